@@ -1,0 +1,56 @@
+"""``phonedeblur simulate``: render a synthetic session with ground truth to MCAP."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from ..recording import write_session
+from ..simulate import SKIMAGE_SCENES, ShakeConfig, SimConfig, simulate_session
+from ._common import add_json_flag, console, print_json
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("simulate", help="render a synthetic phone session with ground truth",
+                       description="Render a synthetic phone session (hand shake, rolling shutter, "
+                                   "gyro with noise and bias, clock offset, gamma, noise, JPEG) from a "
+                                   "sharp image, with its ground truth, into an MCAP recording.")
+    p.add_argument("-o", "--output", required=True, help="output .mcap")
+    p.add_argument("--scene", default="astronaut",
+                   help=f"scikit-image sample ({', '.join(SKIMAGE_SCENES)}), an image file, "
+                        "or dots / checker / flat")
+    p.add_argument("--seed", type=int, default=0)
+    d = SimConfig()
+    p.add_argument("--frames", type=int, default=d.n_frames)
+    p.add_argument("--width", type=int, default=d.width)
+    p.add_argument("--height", type=int, default=d.height)
+    p.add_argument("--fps", type=float, default=d.fps)
+    p.add_argument("--exposure-ms", type=float, default=d.exposure_ns / 1e6)
+    p.add_argument("--readout-ms", type=float, default=d.readout_ns / 1e6)
+    p.add_argument("--td-ms", type=float, default=d.td_ns / 1e6, help="true clock offset t_gyro - t_cam")
+    p.add_argument("--focal-px", type=float, default=d.focal_px)
+    p.add_argument("--nominal-focal-px", type=float, default=None, help="focal the recording claims")
+    p.add_argument("--shake-scale", type=float, default=1.0, help="multiplies the hand-shake rates")
+    p.add_argument("--noise", type=float, default=d.noise_std, help="sensor noise std (linear)")
+    p.add_argument("--gyro-noise", type=float, default=d.gyro_noise_rad_s, help="rad/s")
+    p.add_argument("--jpeg-quality", type=int, default=d.jpeg_quality)
+    add_json_flag(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    cfg = replace(SimConfig(), width=args.width, height=args.height, fps=args.fps, n_frames=args.frames,
+                  exposure_ns=int(args.exposure_ms * 1e6), readout_ns=int(args.readout_ms * 1e6),
+                  td_ns=int(args.td_ms * 1e6), focal_px=args.focal_px,
+                  nominal_focal_px=args.nominal_focal_px, noise_std=args.noise,
+                  gyro_noise_rad_s=args.gyro_noise, jpeg_quality=args.jpeg_quality,
+                  shake=ShakeConfig(shake_scale=args.shake_scale))
+    session, encoded = simulate_session(args.scene, cfg, rng=args.seed)
+    write_session(args.output, session, encoded_frames=encoded)
+    summary = {"output": args.output, "frames": len(session.frames), "gyro_samples": len(session.gyro),
+               "scene": args.scene, "seed": args.seed}
+    if args.json:
+        print_json(summary)
+    else:
+        console.print(f"wrote {args.output}: {len(session.frames)} frames {cfg.width}x{cfg.height}, "
+                      f"{len(session.gyro)} gyro samples, scene {args.scene}, seed {args.seed}")
+    return 0

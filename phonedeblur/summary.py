@@ -1,0 +1,67 @@
+"""A plain-data summary of a recording: topics, counts, rates, durations, calibration."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .model import Session
+from .recording import ReadReport
+
+
+def _rate(times_ns: np.ndarray) -> float:
+    return float(1e9 / np.median(np.diff(times_ns))) if len(times_ns) > 1 else 0.0
+
+
+def summarize(session: Session, report: ReadReport) -> dict:
+    """Everything ``phonedeblur info`` shows, as JSON-ready plain data (times in s, rates Hz)."""
+    ft = np.array([f.timestamp_ns for f in session.frames], dtype=np.int64)
+    gt = session.gyro.timestamps_ns
+    gyro_gaps = []
+    if len(gt) > 1:
+        d = np.diff(gt)
+        big = np.flatnonzero(d > 4 * np.median(d))
+        gyro_gaps = [{"start_s": float(gt[i] * 1e-9), "length_ms": float(d[i] * 1e-6)} for i in big[:20]]
+    seqs = np.array([f.sequence for f in session.frames])
+    dropped = int(np.sum(np.diff(seqs) - 1)) if seqs.size > 1 else 0
+    c = session.calibration
+    out = {
+        "path": report.path,
+        "format_version": session.metadata.get("format_version", "?"),
+        "writer": session.metadata.get("writer", report.library),
+        "truncated": report.truncated,
+        "problems": list(report.problems),
+        "topics": dict(sorted(report.counts.items())),
+        "ignored_topics": dict(report.ignored_topics),
+        "device": {"model": session.device.model, "clock_source": session.device.clock_source,
+                   "R_cam_imu": session.device.R_cam_imu.tolist()},
+        "camera": {"width": session.camera.width, "height": session.camera.height,
+                   "K": session.camera.K.tolist(),
+                   "distortion": None if session.camera.distortion is None else session.camera.distortion.tolist()},
+        "frames": {
+            "count": len(session.frames),
+            "rate_hz": _rate(ft),
+            "duration_s": float((ft[-1] - ft[0]) * 1e-9) if ft.size > 1 else 0.0,
+            "first_s": float(ft[0] * 1e-9) if ft.size else None,
+            "dropped": dropped,
+            "exposure_ms": sorted({round(f.exposure_ns * 1e-6, 3) for f in session.frames})[:8],
+            "readout_ms": sorted({round(f.readout_ns * 1e-6, 3) for f in session.frames})[:8],
+        },
+        "gyro": {
+            "count": len(session.gyro),
+            "rate_hz": _rate(gt),
+            "duration_s": float((gt[-1] - gt[0]) * 1e-9) if len(gt) > 1 else 0.0,
+            "first_s": float(gt[0] * 1e-9) if len(gt) else None,
+            "gaps": gyro_gaps,
+            "rms_rad_s": np.sqrt(np.mean(session.gyro.omega_rad_s**2, axis=0)).tolist() if len(gt) else None,
+        },
+        "calibration": {"source": c.source, "td_ms": c.td_ns * 1e-6, "focal_px": c.focal_px,
+                        "readout_ms": c.readout_ns * 1e-6, "bias_rad_s": c.bias_rad_s.tolist(),
+                        "std": dict(c.std)},
+        "ground_truth": None,
+    }
+    if session.truth is not None:
+        t = session.truth.calibration
+        out["ground_truth"] = {"td_ms": t.td_ns * 1e-6, "focal_px": t.focal_px, "readout_ms": t.readout_ns * 1e-6,
+                               "bias_rad_s": t.bias_rad_s.tolist(), "latent_images": len(session.truth.latent),
+                               "truth_gyro_samples": 0 if session.truth.gyro is None else len(session.truth.gyro)}
+    return out
