@@ -228,7 +228,8 @@ def render_blurred(canvas, K_canvas, K, track, t_frame_ns: int, exposure_ns: int
 
 
 def simulate_session(scene: str = "astronaut", config: SimConfig = SimConfig(), *,
-                     rng: int | np.random.Generator | None = 0) -> tuple[Session, list[bytes]]:
+                     rng: int | np.random.Generator | None = 0,
+                     motion=None) -> tuple[Session, list[bytes]]:
     """Render a synthetic session with ground truth.
 
     Parameters
@@ -238,6 +239,10 @@ def simulate_session(scene: str = "astronaut", config: SimConfig = SimConfig(), 
     config : SimConfig
     rng : int or Generator
         Seed or generator; the result is a deterministic function of it.
+    motion : callable, optional
+        ``motion(t_s) -> (N, 3)`` camera-frame angular rate (rad/s) at times ``t_s`` (s from
+        the start of the simulated span), replacing the hand-shake model (e.g. a constant
+        rate for convention tests).
 
     Returns
     -------
@@ -254,6 +259,8 @@ def simulate_session(scene: str = "astronaut", config: SimConfig = SimConfig(), 
     t_begin = int(t_frames[0]) - c.gyro_margin_ns
     t_end = int(t_frames[-1]) + c.readout_ns + c.exposure_ns + c.gyro_margin_ns
     t_s, omega_cam = hand_shake((t_end - t_begin) * 1e-9, c.shake, rng)
+    if motion is not None:
+        omega_cam = np.asarray(motion(t_s), dtype=np.float64).reshape(t_s.size, 3)
     R_cam_imu = np.asarray(c.R_cam_imu, dtype=np.float64)
     t_truth_cam = t_begin + np.round(t_s * 1e9).astype(np.int64)
 
