@@ -285,7 +285,7 @@ class RecordingWriter:
 
 
 def write_session(path: str | Path, session: Session, *, encoding: str = "jpeg", quality: int = 95,
-                  encoded_frames: list[bytes] | None = None) -> None:
+                  encoded_frames: list[bytes] | None = None, chunk_size: int = DEFAULT_CHUNK_SIZE) -> None:
     """Write a whole :class:`Session` (and its ground truth, if any) to one MCAP file.
 
     Messages are written in log-time order so that a reader streaming the file sees time
@@ -294,7 +294,7 @@ def write_session(path: str | Path, session: Session, *, encoding: str = "jpeg",
     """
     starts = [f.timestamp_ns for f in session.frames[:1]] + [int(t) for t in session.gyro.timestamps_ns[:1]]
     t0 = min(starts, default=0)
-    w = RecordingWriter(path)
+    w = RecordingWriter(path, chunk_size=chunk_size)
     w.start(session.device, extra_metadata={k: str(v) for k, v in session.metadata.items()
                                             if isinstance(v, (str, int, float))})
     w.add_camera(session.camera, t0)
@@ -415,22 +415,21 @@ def _salvage_chunk(body: memoryview, offset: int, report: ReadReport) -> Iterato
     yield from _parse_records(body[hdr:hdr + rlen], offset + hdr, report, in_chunk=True)
 
 
-def _open_chunk(body: memoryview, offset: int, report: ReadReport) -> Iterator:
+def _open_chunk(body: memoryview, offset: int, report: ReadReport):
+    """``(records, damaged)`` of a complete chunk; ``damaged`` when its CRC does not match."""
     crc, compression, rlen, hdr = _chunk_header(body)
     data = body[hdr:hdr + rlen]
     if compression == "":
         raw = data
     else:
-        from mcap.stream_reader import get_chunk_data_stream
         from mcap.records import Chunk
+        from mcap.stream_reader import get_chunk_data_stream
 
         chunk = Chunk.read(ReadDataStream(io.BytesIO(bytes(body))))
         stream, length = get_chunk_data_stream(chunk)
         raw = memoryview(stream.read(length))
-    if crc and zlib.crc32(raw) != crc:
-        report.problems.append(f"offset {offset}: chunk CRC mismatch, the chunk's messages were dropped")
-        return
-    yield from _parse_records(raw, offset + hdr, report, in_chunk=True)
+    damaged = bool(crc) and zlib.crc32(raw) != crc
+    return _parse_records(raw, offset + hdr, report, in_chunk=True), damaged
 
 
 def iter_raw_messages(path: str | Path, report: ReadReport | None = None) -> Iterator[RawMessage]:
@@ -451,11 +450,12 @@ def iter_raw_messages(path: str | Path, report: ReadReport | None = None) -> Ite
     schemas: dict[int, str] = {}
     channels: dict[int, tuple[str, str]] = {}
 
-    def walk(records):
+    def walk(records, damaged=False, chunk_offset=0):
+        dropped: dict[str, int] = {}
         for opcode, body, offset in records:
             try:
                 if opcode == Opcode.CHUNK:
-                    yield from walk(_open_chunk(body, offset, report))
+                    yield from walk(*_open_chunk(body, offset, report), offset)
                 elif opcode == Opcode.HEADER:
                     s = ReadDataStream(io.BytesIO(bytes(body)))
                     s.read_prefixed_string()
@@ -475,9 +475,17 @@ def iter_raw_messages(path: str | Path, report: ReadReport | None = None) -> Ite
                         report.problems.append(f"offset {offset}: message on unknown channel {m.channel_id}")
                         continue
                     topic, schema_name = channels[m.channel_id]
+                    if damaged:
+                        dropped[topic] = dropped.get(topic, 0) + 1
+                        continue
                     yield RawMessage(topic, schema_name, m.log_time, m.publish_time, m.sequence, m.data)
-            except (struct.error, UnicodeDecodeError, ValueError, EOFError) as e:
+            except (struct.error, UnicodeDecodeError, ValueError, EOFError, IndexError) as e:
                 report.problems.append(f"offset {offset}: malformed record (opcode 0x{opcode:02x}): {e}")
+        if damaged:
+            report.problems.append(
+                f"chunk at offset {chunk_offset}: CRC mismatch; its messages "
+                f"were dropped ({', '.join(f'{t}: {n}' for t, n in dropped.items()) or 'none'}), "
+                f"its schema/channel records kept")
 
     yield from walk(_parse_records(memoryview(data)[8:], 8, report, in_chunk=False))
     if not report.truncated and not data.endswith(MCAP_MAGIC):
