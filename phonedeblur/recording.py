@@ -24,6 +24,7 @@ from typing import BinaryIO, Iterator
 import cv2
 import numpy as np
 from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.writer import CompressionType, IndexType, Writer
@@ -479,7 +480,7 @@ def iter_raw_messages(path: str | Path, report: ReadReport | None = None) -> Ite
                         dropped[topic] = dropped.get(topic, 0) + 1
                         continue
                     yield RawMessage(topic, schema_name, m.log_time, m.publish_time, m.sequence, m.data)
-            except (struct.error, UnicodeDecodeError, ValueError, EOFError, IndexError) as e:
+            except (struct.error, UnicodeDecodeError, ValueError, EOFError, IndexError, McapError) as e:
                 report.problems.append(f"offset {offset}: malformed record (opcode 0x{opcode:02x}): {e}")
         if damaged:
             report.problems.append(
@@ -572,7 +573,10 @@ def read_session(path: str | Path) -> tuple[Session, ReadReport]:
         cam = msg_to_camera(camera)
     except ValidationError as e:
         raise RecordingError(f"{report.path}: {TOPIC_CAMERA_CALIBRATION}: {e}") from e
-    device = metadata_to_device(report.metadata.get(META_DEVICE, {}))
+    try:
+        device = metadata_to_device(report.metadata.get(META_DEVICE, {}))
+    except ValidationError as e:
+        raise RecordingError(f"{report.path}: metadata {META_DEVICE}: {e}") from e
 
     frames = []
     for ts in sorted(infos):
@@ -593,9 +597,20 @@ def read_session(path: str | Path) -> tuple[Session, ReadReport]:
         report.problems.append(f"{report.path}: image at t={ts} ns without frame_info; skipped")
 
     gyro = _merge_gyro(gyro_parts, report, TOPIC_GYRO)
-    calibration = msg_to_calibration(calib) if calib is not None else Calibration(
-        focal_px=cam.focal_px, readout_ns=frames[0].readout_ns if frames else 0, source="nominal")
+    calibration = Calibration(focal_px=cam.focal_px, readout_ns=frames[0].readout_ns if frames else 0,
+                              source="nominal")
+    if calib is not None:
+        try:
+            calibration = msg_to_calibration(calib)
+        except ValidationError as e:
+            report.problems.append(f"{report.path}: {TOPIC_SYNC_CALIBRATION}: {e}; using the nominal camera")
     truth = None
+    if truth_calib is not None:
+        try:
+            msg_to_calibration(truth_calib)
+        except ValidationError as e:
+            report.problems.append(f"{report.path}: {TOPIC_TRUTH_CALIBRATION}: {e}; ground truth dropped")
+            truth_calib = None
     if truth_calib is not None:
         by_ts = {f.timestamp_ns: f.sequence for f in frames}
         latent = {}

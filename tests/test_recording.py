@@ -193,7 +193,7 @@ def test_independent_validator_accepts_our_files(small_recording):
     assert "error" not in r.stdout.lower().split("passed")[0] or "0 errors" in r.stdout
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(cut=st.integers(min_value=0, max_value=10**9), flips=st.lists(st.integers(0, 10**9), max_size=4))
 def test_damaged_files_never_crash(small_recording, tmp_path, cut, flips):
     data = bytearray(small_recording.read_bytes())
