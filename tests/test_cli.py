@@ -1,0 +1,47 @@
+"""The command line, run in-process: simulate → info → deblur, and errors."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import pytest
+
+from phonedeblur.cli import main
+
+
+def test_info_json(small_recording, capsys):
+    assert main(["info", str(small_recording), "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["frames"]["count"] == 6
+    assert s["frames"]["rate_hz"] == pytest.approx(30.0, rel=1e-3)
+    assert s["gyro"]["rate_hz"] == pytest.approx(200.0, rel=1e-3)
+    assert s["topics"]["/camera/image"] == 6
+    assert s["ground_truth"]["latent_images"] == 6
+    assert not s["truncated"]
+
+
+def test_info_text(small_recording, capsys):
+    assert main(["info", str(small_recording)]) == 0
+    out = capsys.readouterr().out
+    assert "/imu/gyro" in out and "200.0 Hz" in out and "30.00 Hz" in out
+
+
+def test_simulate_then_deblur(tmp_path, capsys):
+    rec = tmp_path / "s.mcap"
+    assert main(["simulate", "-o", str(rec), "--width", "96", "--height", "64", "--focal-px", "90",
+                 "--frames", "3", "--seed", "5"]) == 0
+    out = tmp_path / "d.png"
+    assert main(["deblur", str(rec), "-o", str(out), "--frame", "1"]) == 0
+    img = cv2.imread(str(out))
+    assert img.shape == (64, 96, 3)
+
+
+def test_errors_exit_nonzero_with_a_message(tmp_path, capsys):
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"nope")
+    assert main(["info", str(bad)]) == 2
+    assert "not an MCAP" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(["deblur"])
+    assert e.value.code != 0
