@@ -34,3 +34,7 @@ class LinkError(PhonedeblurError):
 
 class ImportFormatError(PhonedeblurError):
     """A third-party recording to import is not what its format says."""
+
+
+class AlignmentError(PhonedeblurError):
+    """A helper frame could not be registered to the main frame (no usable homography)."""

@@ -1,0 +1,836 @@
+"""Frame alignment: feature homographies, with the gyro homography as guess, check and fallback.
+
+Stage 6 of the pipeline (seed 001: "align the deblurred images: extract SURF features,
+calculate homography map"; its stated limitation: "the homography-based image alignment
+may fail → blurry image alignment"). A helper frame is registered to the main frame by a
+homography ``H`` that maps **helper pixels to main pixels**, ``x_main ~ H · x_helper``,
+pixels ``(u, v)`` with the origin at the centre of the top-left pixel (OpenCV's
+convention, so ``cv2.warpPerspective(helper, H, ...)`` renders the helper in the main
+frame's geometry).
+
+Two estimates of ``H`` are combined:
+
+* **Features** (:func:`match_features`, :func:`fit_homography`): keypoints and
+  descriptors (ORB by default; SIFT; SURF where the installed OpenCV has the non-free
+  module; AKAZE), nearest-neighbour matching with Lowe's ratio test, a RANSAC homography
+  (Hartley & Zisserman 2004, alg. 4.6) refined on its inliers, then optionally a
+  Lucas–Kanade sub-pixel refinement of the inlier positions and a final least-squares fit.
+* **Gyro** (:func:`gyro_homography`): under a pure rotation, a pixel seen by the helper
+  at orientation ``R_helper`` appears in the main frame at
+  ``x_main ~ K · R_mainᵀ · R_helper · K⁻¹ · x_helper`` (``R`` world-from-camera, DESIGN.md),
+  with each frame's orientation taken at its reference time (middle of the exposure of
+  the centre row, :meth:`phonedeblur.model.Frame.mid_exposure_ns`).
+
+The gyro homography is the initial guess (guided matching: a helper keypoint may only
+match main keypoints within ``gyro_search_radius_px`` of where the gyro predicts it),
+the sanity check (a feature homography whose :func:`corner_error_px` from the gyro one
+exceeds ``max_gyro_disagreement_px`` is rejected) and the fallback (too few matches or
+inliers, a poor fit, inliers covering too little of the image, a degenerate matrix, or
+frames known to be too blurred). :func:`decide` makes that choice and records why in
+:class:`Alignment`.
+
+Images may be ``uint8``, ``uint16`` or float (taken as values in ``[0, 1]``), grey
+``(H, W)`` or RGB ``(H, W, 3)``; features are computed on an 8-bit grey version.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+from .errors import AlignmentError, ValidationError
+
+log = logging.getLogger(__name__)
+
+METHOD_FEATURES = "features"
+METHOD_GYRO = "gyro"
+
+#: Detectors this module knows; :func:`available_detectors` says which work here.
+KNOWN_DETECTORS = ("orb", "sift", "surf", "akaze")
+
+
+# --------------------------------------------------------------------------- detectors
+@lru_cache(maxsize=1)
+def _surf_available() -> bool:
+    try:
+        cv2.xfeatures2d.SURF_create(400)
+    except (AttributeError, cv2.error) as exc:
+        log.info("SURF unavailable in this OpenCV %s (%s); 'surf' falls back to SIFT",
+                 cv2.__version__, str(exc).strip().splitlines()[-1][:120])
+        return False
+    return True
+
+
+@lru_cache(maxsize=1)
+def _sift_available() -> bool:
+    try:
+        cv2.SIFT_create()
+    except (AttributeError, cv2.error):
+        return False
+    return True
+
+
+def available_detectors() -> list[str]:
+    """Names of the feature detectors that work with the installed OpenCV.
+
+    ``"orb"`` and ``"akaze"`` always; ``"sift"`` with OpenCV ≥ 4.4; ``"surf"`` only where
+    ``cv2.xfeatures2d.SURF_create`` works at run time (the PyPI wheels are built without
+    the non-free module: asking for SURF there falls back to SIFT, logged once).
+
+    Examples
+    --------
+    >>> "orb" in available_detectors()
+    True
+    """
+    names = ["orb"]
+    if _sift_available():
+        names.append("sift")
+    if _surf_available():
+        names.append("surf")
+    names.append("akaze")
+    return names
+
+
+_warned_fallback: set = set()
+
+
+def resolve_detector(name: str) -> str:
+    """The detector actually used for a requested ``name`` (SURF → SIFT → ORB fallback)."""
+    key = str(name).lower()
+    if key not in KNOWN_DETECTORS:
+        raise ValidationError(f"AlignConfig.detector {name!r} is not one of {', '.join(KNOWN_DETECTORS)}")
+    avail = available_detectors()
+    if key in avail:
+        return key
+    used = "sift" if "sift" in avail else "orb"
+    if key not in _warned_fallback:
+        _warned_fallback.add(key)
+        log.warning("detector %r is not available in OpenCV %s; using %r instead", key, cv2.__version__, used)
+    return used
+
+
+def _create_detector(name: str, n_features: int):
+    if name == "orb":
+        # a low FAST threshold keeps keypoints on soft (deblurred or slightly blurred) frames
+        return cv2.ORB_create(nfeatures=n_features, scaleFactor=1.2, nlevels=8, edgeThreshold=19,
+                              patchSize=19, fastThreshold=7), cv2.NORM_HAMMING
+    if name == "sift":
+        return cv2.SIFT_create(nfeatures=n_features), cv2.NORM_L2
+    if name == "surf":
+        return cv2.xfeatures2d.SURF_create(hessianThreshold=300), cv2.NORM_L2
+    if name == "akaze":
+        return cv2.AKAZE_create(threshold=5e-4), cv2.NORM_HAMMING
+    raise ValidationError(f"unknown detector {name!r}")
+
+
+# --------------------------------------------------------------------------- config / result
+@dataclass(frozen=True)
+class AlignConfig:
+    """How to align a helper frame to the main frame. Lengths in pixels of the main frame.
+
+    Attributes
+    ----------
+    detector : str
+        ``"orb"`` (default, everywhere), ``"sift"``, ``"surf"`` (non-free OpenCV only; falls
+        back to SIFT), ``"akaze"``.
+    ratio : float
+        Lowe's ratio test: keep a match if its descriptor distance is below ``ratio`` times
+        the second-best candidate's (0.75).
+    n_features : int
+        Keypoints per image (ORB/SIFT cap), 3000.
+    ransac_reproj_px : float
+        RANSAC inlier threshold on the main-frame reprojection error, 2.0 px.
+    ransac_max_iters : int
+        RANSAC iterations, 5000.
+    ransac_confidence : float
+        RANSAC confidence, 0.999.
+    min_matches : int
+        Fewer ratio-test matches than this → gyro (15).
+    min_inliers : int
+        Fewer RANSAC inliers than this → gyro (25).
+    min_inlier_fraction : float
+        Inliers / matches below this → gyro (0.2).
+    max_inlier_rms_px : float or None
+        RMS main-frame residual of the fitted inliers above this → gyro. ``None``
+        (default) means 0.4 px with ``refine="lk"`` and ``0.6 · ransac_reproj_px``
+        without (raw keypoint positions are only good to about a pixel). After the LK
+        refinement a sharp pair fits to 0.1–0.35 px; heavily blurred pairs fit to
+        ≳ 0.5 px and their feature homographies are off by pixels (each frame's blur
+        shifts its features by its own kernel's centroid), so this is the image-only
+        blur test (see ``docs/alignment.md`` for the measurements).
+    min_coverage : float
+        The convex hull of the inliers (in the main frame) must cover at least this
+        fraction of the image (0.15), else the fit extrapolates to the corners → gyro.
+    max_gyro_disagreement_px : float
+        Reject a feature homography whose :func:`corner_error_px` from the gyro homography
+        exceeds this (8.0 px). Must exceed the gyro homography's own error (clock offset,
+        focal, bias and noise errors over the frame gap); far below the period of a
+        repetitive texture.
+    gyro_guided : bool
+        With a gyro homography, restrict candidate matches to main keypoints within
+        ``gyro_search_radius_px`` of the gyro-predicted position (True).
+    gyro_search_radius_px : float
+        Search radius of guided matching (24 px).
+    refine : str
+        ``"lk"`` (default): move the main-frame position of each inlier by pyramidal
+        Lucas–Kanade tracking from the helper (sub-pixel), then refit; ``"none"``.
+    max_blur_px : float
+        When the caller passes the frames' blur extents (``blur_extent_px`` of
+        :func:`align_pair`, e.g. the gyro kernel lengths), a frame blurred more than this
+        skips features and takes the gyro homography (6 px).
+    """
+
+    detector: str = "orb"
+    ratio: float = 0.75
+    n_features: int = 3000
+    ransac_reproj_px: float = 2.0
+    ransac_max_iters: int = 5000
+    ransac_confidence: float = 0.999
+    min_matches: int = 15
+    min_inliers: int = 25
+    min_inlier_fraction: float = 0.2
+    max_inlier_rms_px: float | None = None
+    min_coverage: float = 0.15
+    max_gyro_disagreement_px: float = 8.0
+    gyro_guided: bool = True
+    gyro_search_radius_px: float = 24.0
+    refine: str = "lk"
+    max_blur_px: float = 6.0
+
+    def __post_init__(self):
+        if str(self.detector).lower() not in KNOWN_DETECTORS:
+            raise ValidationError(f"AlignConfig.detector {self.detector!r} is not one of "
+                                  f"{', '.join(KNOWN_DETECTORS)}")
+        if not 0 < self.ratio <= 1:
+            raise ValidationError(f"AlignConfig.ratio must be in (0, 1], got {self.ratio}")
+        if self.refine not in ("lk", "none"):
+            raise ValidationError(f"AlignConfig.refine must be 'lk' or 'none', got {self.refine!r}")
+        if self.max_inlier_rms_px is not None and not self.max_inlier_rms_px > 0:
+            raise ValidationError(f"AlignConfig.max_inlier_rms_px must be > 0 or None, got {self.max_inlier_rms_px}")
+        for name in ("ransac_reproj_px", "max_gyro_disagreement_px",
+                     "gyro_search_radius_px", "max_blur_px"):
+            if not getattr(self, name) > 0:
+                raise ValidationError(f"AlignConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.min_inliers < 4 or self.min_matches < 4:
+            raise ValidationError("AlignConfig.min_inliers and min_matches must be >= 4 "
+                                  f"(a homography needs 4 points), got {self.min_inliers}, {self.min_matches}")
+
+
+    @property
+    def inlier_rms_limit_px(self) -> float:
+        """The effective ``max_inlier_rms_px`` (resolving ``None``)."""
+        if self.max_inlier_rms_px is not None:
+            return float(self.max_inlier_rms_px)
+        return 0.4 if self.refine == "lk" else 0.6 * float(self.ransac_reproj_px)
+
+
+@dataclass(frozen=True)
+class Alignment:
+    """The registration of one helper frame to the main frame.
+
+    Attributes
+    ----------
+    H : (3, 3) float64
+        Maps helper pixels to main pixels, ``x_main ~ H · x_helper``, ``H[2, 2] = 1``.
+    method : str
+        ``"features"`` or ``"gyro"``: which estimate ``H`` is.
+    n_matches : int
+        Matches that passed the ratio test (and the gyro search window).
+    n_inliers : int
+        RANSAC inliers of the feature homography (0 if none was fitted).
+    inlier_rms_px : float
+        RMS main-frame residual of those inliers (nan if none).
+    gyro_disagreement_px : float
+        :func:`corner_error_px` between the feature and gyro homographies (nan if either
+        is missing).
+    reason : str
+        Why the gyro homography was used ("" when features were).
+    H_features, H_gyro : (3, 3) float64 or None
+        Both candidates, for diagnostics (``H_features`` even when rejected).
+    detector : str
+        Detector actually used (after any SURF fallback); "" if none ran.
+    coverage : float
+        Fraction of the main image inside the convex hull of the inliers.
+    """
+
+    H: np.ndarray
+    method: str
+    n_matches: int = 0
+    n_inliers: int = 0
+    inlier_rms_px: float = float("nan")
+    gyro_disagreement_px: float = float("nan")
+    reason: str = ""
+    H_features: np.ndarray | None = None
+    H_gyro: np.ndarray | None = None
+    detector: str = ""
+    coverage: float = 0.0
+
+    @property
+    def used_gyro(self) -> bool:
+        return self.method == METHOD_GYRO
+
+
+# --------------------------------------------------------------------------- geometry
+def normalize_homography(H: np.ndarray, where: str = "homography") -> np.ndarray:
+    """``H / H[2, 2]`` as float64 (3, 3); raises :class:`ValidationError` if not usable."""
+    H = np.asarray(H, dtype=np.float64)
+    if H.shape != (3, 3) or not np.all(np.isfinite(H)):
+        raise ValidationError(f"{where} must be a finite 3x3 matrix, got shape {H.shape}")
+    if abs(H[2, 2]) < 1e-12:
+        raise ValidationError(f"{where} has H[2,2] = 0: {H.tolist()}")
+    return H / H[2, 2]
+
+
+def gyro_homography(K: np.ndarray, R_main: np.ndarray, R_helper: np.ndarray) -> np.ndarray:
+    """The pure-rotation homography from helper pixels to main pixels.
+
+    Parameters
+    ----------
+    K : (3, 3)
+        Intrinsics of both frames (pixels).
+    R_main, R_helper : (3, 3)
+        World-from-camera orientations of the main and helper frames at their reference
+        times (after gyro-camera synchronisation).
+
+    Returns
+    -------
+    (3, 3) float64
+        ``K · R_mainᵀ · R_helper · K⁻¹``, normalised so that ``H[2, 2] = 1``.
+
+    Notes
+    -----
+    A world direction ``d`` is seen by a camera at orientation ``R`` along the ray
+    ``Rᵀ d``, i.e. at pixel ``x ~ K Rᵀ d`` (DESIGN.md). The helper's pixel ``x_h`` is the
+    direction ``d = R_helper K⁻¹ x_h``; the main camera sees it at
+    ``K R_mainᵀ R_helper K⁻¹ x_h`` (Hartley & Zisserman 2004, eq. 8.12, ``H = K R K⁻¹``).
+
+    Examples
+    --------
+    >>> K = np.array([[500., 0, 320], [0, 500, 240], [0, 0, 1]])
+    >>> np.allclose(gyro_homography(K, np.eye(3), np.eye(3)), np.eye(3))
+    True
+    """
+    K = np.asarray(K, dtype=np.float64)
+    R_main = np.asarray(R_main, dtype=np.float64)
+    R_helper = np.asarray(R_helper, dtype=np.float64)
+    if K.shape != (3, 3) or R_main.shape != (3, 3) or R_helper.shape != (3, 3):
+        raise ValidationError(f"gyro_homography needs 3x3 K, R_main, R_helper; got {K.shape}, "
+                              f"{R_main.shape}, {R_helper.shape}")
+    return normalize_homography(K @ R_main.T @ R_helper @ np.linalg.inv(K), "gyro homography")
+
+
+def frame_gyro_homography(track, K: np.ndarray, main, helper, readout_ns: int | None = None) -> np.ndarray:
+    """:func:`gyro_homography` for two :class:`~phonedeblur.model.Frame` s.
+
+    Each orientation is ``track`` (a :class:`~phonedeblur.motion.OrientationTrack`, camera
+    clock) at the frame's reference time :meth:`Frame.mid_exposure_ns` (middle of the
+    exposure of the centre row, with ``readout_ns`` if given, else the frame's own).
+    """
+    t_main = float(main.mid_exposure_ns(readout_ns))
+    t_helper = float(helper.mid_exposure_ns(readout_ns))
+    return gyro_homography(K, track.matrix_at(t_main), track.matrix_at(t_helper))
+
+
+def frame_blur_extent_px(track, K: np.ndarray, frame, readout_ns: int | None = None,
+                         n_steps: int = 16) -> float:
+    """How far the image of a scene point travels during a frame's exposure (pixels).
+
+    Five probe pixels (the four corners and the centre) are followed over their own row's
+    exposure window ``[t + v/(H-1)·readout, +exposure]`` under the pure-rotation model:
+    the probe seen at the reference orientation ``R_ref`` (the frame's mid-exposure, centre
+    row) is at ``x(t) ~ K R(t)ᵀ R_ref K⁻¹ x_ref``. The extent is the largest, over the
+    probes, of the diameter of that path (maximum distance between two of its
+    ``n_steps`` samples): the support size of the blur kernel there. Pass it as
+    ``blur_extent_px`` to :func:`align_pair`.
+    """
+    r = frame.readout_ns if readout_ns is None else int(readout_ns)
+    h, w = frame.height, frame.width
+    K = np.asarray(K, dtype=np.float64)
+    Kinv = np.linalg.inv(K)
+    R_ref = track.matrix_at(float(frame.mid_exposure_ns(r)))
+    probes = np.vstack([image_corners(w, h), [[(w - 1) / 2.0, (h - 1) / 2.0]]])
+    s = np.linspace(0.0, 1.0, max(int(n_steps), 2))
+    extent = 0.0
+    for u, v in probes:
+        t = frame.timestamp_ns + v * (r / max(h - 1, 1)) + s * frame.exposure_ns
+        Rt = track.matrix_at(t)  # (n, 3, 3)
+        ray = R_ref @ Kinv @ np.array([u, v, 1.0])
+        q = np.einsum("ij,njk,k->ni", K, np.transpose(Rt, (0, 2, 1)), ray)
+        p = q[:, :2] / q[:, 2:]
+        d = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=-1)
+        extent = max(extent, float(d.max()))
+    return extent
+
+
+def apply_homography(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Map (N, 2) pixel points ``(u, v)`` by ``H``; returns (N, 2) float64."""
+    p = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+    q = p @ H[:, :2].T + H[:, 2]
+    return q[:, :2] / q[:, 2:3]
+
+
+def image_corners(width: int, height: int) -> np.ndarray:
+    """The centres of the four corner pixels, (4, 2): ``(0,0), (W-1,0), (W-1,H-1), (0,H-1)``."""
+    return np.array([[0.0, 0.0], [width - 1.0, 0.0], [width - 1.0, height - 1.0], [0.0, height - 1.0]])
+
+
+def corner_error_px(H_a: np.ndarray, H_b: np.ndarray, width: int, height: int,
+                    reduce: str = "mean") -> float:
+    """How far apart two homographies put the corners of the image they map.
+
+    The four corner pixel centres of a ``width × height`` image (the helper, i.e. the
+    homographies' source) are mapped by ``H_a`` and by ``H_b``; the result is the mean
+    (``reduce="mean"``, default) or the maximum (``"max"``) of the four Euclidean
+    distances between the two images of each corner, in pixels of the destination frame:
+
+    ``e = 1/4 · Σ_c ‖π(H_a c) − π(H_b c)‖``, ``π(x, y, w) = (x/w, y/w)``.
+
+    The corners are where homography errors are largest for points spread over the image,
+    so this bounds the misalignment of the image content. Returns ``inf`` if either maps a
+    corner to infinity or behind the camera (``w ≤ 0``).
+
+    Examples
+    --------
+    >>> T = np.array([[1., 0, 3], [0, 1, 4], [0, 0, 1]])
+    >>> corner_error_px(T, np.eye(3), 640, 480)
+    5.0
+    """
+    Ha = np.asarray(H_a, dtype=np.float64)
+    Hb = np.asarray(H_b, dtype=np.float64)
+    c = np.hstack([image_corners(width, height), np.ones((4, 1))])
+    qa = c @ Ha.T
+    qb = c @ Hb.T
+    if np.any(qa[:, 2] * np.sign(Ha[2, 2] or 1) <= 1e-12) or np.any(qb[:, 2] * np.sign(Hb[2, 2] or 1) <= 1e-12):
+        return float("inf")
+    d = np.linalg.norm(qa[:, :2] / qa[:, 2:] - qb[:, :2] / qb[:, 2:], axis=1)
+    if reduce == "mean":
+        return float(d.mean())
+    if reduce == "max":
+        return float(d.max())
+    raise ValidationError(f"corner_error_px: reduce must be 'mean' or 'max', got {reduce!r}")
+
+
+def _is_degenerate(H: np.ndarray, width: int, height: int) -> str:
+    """Why ``H`` is not a plausible frame-to-frame homography ("" if it is)."""
+    if H is None or not np.all(np.isfinite(H)):
+        return "feature homography is not finite"
+    det = np.linalg.det(H[:2, :2])
+    if not 0.25 < det < 4.0:
+        return f"feature homography scales area by {det:.3g}"
+    c = np.hstack([image_corners(width, height), np.ones((4, 1))]) @ H.T
+    if np.any(c[:, 2] <= 0):
+        return "feature homography maps an image corner behind the camera"
+    quad = (c[:, :2] / c[:, 2:]).astype(np.float32)
+    if not cv2.isContourConvex(quad.reshape(-1, 1, 2)):
+        return "feature homography folds the image (corners not convex)"
+    return ""
+
+
+# --------------------------------------------------------------------------- images
+def to_gray_u8(image: np.ndarray, where: str = "image") -> np.ndarray:
+    """An 8-bit grey version of a uint8/uint16/float ``(H, W[, 3])`` image for features.
+
+    Float images are taken as values in ``[0, 1]`` (clipped); RGB is averaged with the
+    Rec. 601 weights.
+    """
+    img = np.asarray(image)
+    if img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] not in (1, 3)):
+        raise ValidationError(f"{where}: must be (H, W) or (H, W, 3), got shape {img.shape}")
+    if img.shape[0] < 8 or img.shape[1] < 8:
+        raise ValidationError(f"{where}: too small to align: {img.shape}")
+    if img.dtype == np.uint8:
+        g = img
+    elif img.dtype == np.uint16:
+        g = (img.astype(np.float32) / 257.0 + 0.5).astype(np.uint8)
+    elif np.issubdtype(img.dtype, np.floating):
+        if not np.all(np.isfinite(img)):
+            raise ValidationError(f"{where}: has non-finite pixels")
+        g = (np.clip(img.astype(np.float32), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    else:
+        raise ValidationError(f"{where}: dtype must be uint8, uint16 or float, got {img.dtype}")
+    if g.ndim == 3:
+        g = g[..., 0] if g.shape[2] == 1 else cv2.cvtColor(np.ascontiguousarray(g), cv2.COLOR_RGB2GRAY)
+    return np.ascontiguousarray(g)
+
+
+# --------------------------------------------------------------------------- features
+@dataclass(frozen=True)
+class Matches:
+    """Putative correspondences between a helper and the main frame.
+
+    Attributes
+    ----------
+    pts_helper, pts_main : (N, 2) float64
+        Matched keypoint positions ``(u, v)`` in each frame.
+    n_keypoints_helper, n_keypoints_main : int
+    detector : str
+    """
+
+    pts_helper: np.ndarray
+    pts_main: np.ndarray
+    n_keypoints_helper: int
+    n_keypoints_main: int
+    detector: str
+
+    def __len__(self) -> int:
+        return int(self.pts_helper.shape[0])
+
+
+def _mask_u8(mask, shape, where):
+    if mask is None:
+        return None
+    m = np.asarray(mask)
+    if m.shape != tuple(shape):
+        raise ValidationError(f"{where}: mask shape {m.shape} does not match image {tuple(shape)}")
+    return (m != 0).astype(np.uint8) * 255
+
+
+def detect(gray: np.ndarray, detector: str, n_features: int, mask=None):
+    """Keypoint positions (N, 2) float64 and descriptors of an 8-bit grey image."""
+    det, norm = _create_detector(detector, n_features)
+    kps, desc = det.detectAndCompute(gray, mask)
+    if desc is None or not kps:
+        return np.zeros((0, 2)), None, norm
+    pts = np.array([k.pt for k in kps], dtype=np.float64)
+    return pts, desc, norm
+
+
+def match_features(main_gray: np.ndarray, helper_gray: np.ndarray, config: AlignConfig = AlignConfig(),
+                   H_guess: np.ndarray | None = None, *, mask=None, helper_mask=None) -> Matches:
+    """Detect, describe and match keypoints of the helper against the main frame.
+
+    For each helper descriptor the two nearest main descriptors are found (brute force,
+    Hamming for binary descriptors, L2 otherwise) and the match kept if
+    ``d1 < ratio · d2`` (Lowe 2004, §7.1). With ``H_guess`` (and ``config.gyro_guided``),
+    candidates are restricted to main keypoints within ``gyro_search_radius_px`` of
+    ``H_guess · x_helper`` *before* the ratio test, so a repetitive texture's other
+    periods do not compete; a helper keypoint with a single candidate in its window is
+    kept.
+    """
+    name = resolve_detector(config.detector)
+    m_main = _mask_u8(mask, main_gray.shape, "main")
+    m_help = _mask_u8(helper_mask, helper_gray.shape, "helper")
+    p_m, d_m, norm = detect(main_gray, name, config.n_features, m_main)
+    p_h, d_h, _ = detect(helper_gray, name, config.n_features, m_help)
+    empty = Matches(np.zeros((0, 2)), np.zeros((0, 2)), len(p_h), len(p_m), name)
+    if d_m is None or d_h is None or len(p_m) < 2 or len(p_h) < 1:
+        return empty
+    matcher = cv2.BFMatcher(norm, crossCheck=False)
+    if H_guess is not None and config.gyro_guided:
+        pred = apply_homography(H_guess, p_h).astype(np.float32)
+        r2 = np.float32(config.gyro_search_radius_px ** 2)
+        allowed = np.empty((len(p_h), len(p_m)), np.uint8)
+        pm = p_m.astype(np.float32)
+        step = 512
+        for i in range(0, len(p_h), step):
+            d = pred[i:i + step, None, :] - pm[None, :, :]
+            allowed[i:i + step] = (np.einsum("ijk,ijk->ij", d, d) <= r2)
+        knn = matcher.knnMatch(d_h, d_m, k=2, mask=allowed)
+    else:
+        knn = matcher.knnMatch(d_h, d_m, k=2)
+    ih, im = [], []
+    for cand in knn:
+        if len(cand) == 0:
+            continue
+        if len(cand) == 1 or cand[0].distance < config.ratio * cand[1].distance:
+            ih.append(cand[0].queryIdx)
+            im.append(cand[0].trainIdx)
+    if not ih:
+        return empty
+    # one main keypoint may attract several helper keypoints: keep the best only
+    ih = np.asarray(ih)
+    im = np.asarray(im)
+    _, first = np.unique(im, return_index=True)
+    ih, im = ih[first], im[first]
+    return Matches(p_h[ih], p_m[im], len(p_h), len(p_m), name)
+
+
+@dataclass(frozen=True)
+class HomographyFit:
+    """A RANSAC homography and its inlier statistics (main-frame pixels)."""
+
+    H: np.ndarray | None
+    inliers: np.ndarray  # (N,) bool over the matches
+    inlier_rms_px: float
+    coverage: float
+
+    @property
+    def n_inliers(self) -> int:
+        return int(np.count_nonzero(self.inliers))
+
+
+def _coverage(pts: np.ndarray, width: int, height: int) -> float:
+    if len(pts) < 3:
+        return 0.0
+    hull = cv2.convexHull(pts.astype(np.float32).reshape(-1, 1, 2))
+    return float(cv2.contourArea(hull) / (width * height))
+
+
+def _lk_refine(main_gray, helper_gray, pts_h, H):
+    """Sub-pixel main-frame positions of helper points by pyramidal Lucas–Kanade.
+
+    Tracks each helper point into the main frame starting from ``H · x_helper``
+    (Bouguet 2000); keeps points tracked both ways to within 0.5 px. Returns
+    ``(pts_h, pts_m)`` of the kept points.
+    """
+    if len(pts_h) == 0:
+        return pts_h, pts_h
+    p0 = pts_h.astype(np.float32).reshape(-1, 1, 2)
+    p1 = apply_homography(H, pts_h).astype(np.float32).reshape(-1, 1, 2)
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+    flags = cv2.OPTFLOW_USE_INITIAL_FLOW
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(helper_gray, main_gray, p0, p1.copy(), winSize=(15, 15),
+                                         maxLevel=1, criteria=crit, flags=flags)
+    back, st2, _ = cv2.calcOpticalFlowPyrLK(main_gray, helper_gray, p1, p0.copy(), winSize=(15, 15),
+                                            maxLevel=1, criteria=crit, flags=flags)
+    fb = np.linalg.norm((back - p0).reshape(-1, 2), axis=1)
+    ok = (st.ravel() == 1) & (st2.ravel() == 1) & (fb < 0.5)
+    return pts_h[ok], p1.reshape(-1, 2)[ok].astype(np.float64)
+
+
+def fit_homography(pts_helper: np.ndarray, pts_main: np.ndarray, width: int, height: int,
+                   config: AlignConfig = AlignConfig(), *, main_gray=None, helper_gray=None) -> HomographyFit:
+    """RANSAC homography from matched points, refined on its inliers.
+
+    ``cv2.findHomography`` with RANSAC (threshold ``ransac_reproj_px`` on the main-frame
+    reprojection error ``‖π(H x_h) − x_m‖``), which refits on the inliers by
+    Levenberg–Marquardt. With ``config.refine == "lk"`` and both grey images given, the
+    inliers' main-frame positions are re-measured to sub-pixel precision by Lucas–Kanade
+    from the helper (starting at the RANSAC prediction), and ``H`` is refitted (RANSAC at
+    half the threshold, then least squares on its inliers). ``width, height`` are the
+    main frame's size (for the inlier coverage).
+    """
+    ph = np.asarray(pts_helper, dtype=np.float64).reshape(-1, 2)
+    pm = np.asarray(pts_main, dtype=np.float64).reshape(-1, 2)
+    none = HomographyFit(None, np.zeros(len(ph), bool), float("nan"), 0.0)
+    if len(ph) < 4:
+        return none
+    H, inl = cv2.findHomography(ph, pm, cv2.RANSAC, config.ransac_reproj_px,
+                                maxIters=config.ransac_max_iters, confidence=config.ransac_confidence)
+    if H is None or inl is None:
+        return none
+    inl = inl.ravel().astype(bool)
+    H = H / H[2, 2]
+    fit_h, fit_m = ph[inl], pm[inl]
+    if config.refine == "lk" and main_gray is not None and helper_gray is not None and inl.sum() >= 4:
+        rh, rm = _lk_refine(main_gray, helper_gray, fit_h, H)
+        if len(rh) >= max(4, int(0.5 * inl.sum())):
+            H2, inl2 = cv2.findHomography(rh, rm, cv2.RANSAC, 0.5 * config.ransac_reproj_px,
+                                          maxIters=config.ransac_max_iters, confidence=config.ransac_confidence)
+            if H2 is not None and inl2 is not None and inl2.sum() >= 4:
+                inl2 = inl2.ravel().astype(bool)
+                H3, _ = cv2.findHomography(rh[inl2], rm[inl2], 0)
+                if H3 is not None and np.all(np.isfinite(H3)):
+                    H = H3 / H3[2, 2]
+                    fit_h, fit_m = rh[inl2], rm[inl2]
+                    # report inliers over the original matches: those still consistent with H
+                    res_all = np.linalg.norm(apply_homography(H, ph) - pm, axis=1)
+                    inl = res_all <= config.ransac_reproj_px
+    res = np.linalg.norm(apply_homography(H, fit_h) - fit_m, axis=1)
+    rms = float(np.sqrt(np.mean(res ** 2))) if len(res) else float("nan")
+    return HomographyFit(H, inl, rms, _coverage(fit_m, width, height))
+
+
+# --------------------------------------------------------------------------- decision
+def decide(fit: HomographyFit | None, n_matches: int, H_gyro: np.ndarray | None, width: int, height: int,
+           config: AlignConfig = AlignConfig(), *, detector: str = "", skip_reason: str = "") -> Alignment:
+    """Choose between a feature homography and the gyro homography, and say why.
+
+    The feature homography is used unless one of these holds (checked in this order; the
+    first that holds is the ``reason``): ``skip_reason`` is given (features not tried);
+    fewer than ``min_matches`` matches; no homography; a degenerate one (area scale
+    outside (1/4, 4), a corner behind the camera, corners not convex); fewer than
+    ``min_inliers`` inliers or an inlier fraction below ``min_inlier_fraction``; an
+    inlier RMS above ``config.inlier_rms_limit_px``; inlier coverage below ``min_coverage``; a
+    :func:`corner_error_px` from ``H_gyro`` above ``max_gyro_disagreement_px``.
+
+    ``width, height`` are the helper's size (the homographies' source).
+
+    Raises
+    ------
+    AlignmentError
+        If the features are rejected and there is no ``H_gyro`` to fall back on.
+    """
+    Hg = None if H_gyro is None else normalize_homography(H_gyro, "H_gyro")
+    Hf = None if fit is None or fit.H is None else fit.H
+    n_inl = 0 if fit is None else fit.n_inliers
+    rms = float("nan") if fit is None else fit.inlier_rms_px
+    cov = 0.0 if fit is None else fit.coverage
+    dis = corner_error_px(Hf, Hg, width, height) if (Hf is not None and Hg is not None) else float("nan")
+
+    reason = skip_reason
+    if not reason and n_matches < config.min_matches:
+        reason = f"too few matches ({n_matches} < {config.min_matches})"
+    if not reason and Hf is None:
+        reason = "no feature homography found (RANSAC failed)"
+    if not reason:
+        reason = _is_degenerate(Hf, width, height)
+    if not reason and n_inl < config.min_inliers:
+        reason = f"too few inliers ({n_inl} < {config.min_inliers})"
+    if not reason and n_inl < config.min_inlier_fraction * n_matches:
+        reason = (f"inlier fraction {n_inl}/{n_matches} = {n_inl / max(n_matches, 1):.2f} "
+                  f"< {config.min_inlier_fraction}")
+    if not reason and not rms <= config.inlier_rms_limit_px:
+        reason = f"poor fit (inlier RMS {rms:.2f} px > {config.inlier_rms_limit_px:.2f} px)"
+    if not reason and cov < config.min_coverage:
+        reason = f"inliers cover {cov:.1%} of the image (< {config.min_coverage:.0%})"
+    if not reason and Hg is not None and not dis <= config.max_gyro_disagreement_px:
+        reason = (f"feature homography disagrees with the gyro by {dis:.1f} px "
+                  f"(> {config.max_gyro_disagreement_px} px)")
+    common = dict(n_matches=int(n_matches), n_inliers=n_inl, inlier_rms_px=rms, gyro_disagreement_px=dis,
+                  H_features=Hf, H_gyro=Hg, detector=detector, coverage=cov)
+    if not reason:
+        return Alignment(H=Hf, method=METHOD_FEATURES, reason="", **common)
+    if Hg is None:
+        raise AlignmentError(f"feature alignment failed ({reason}) and no gyro homography was given")
+    log.debug("alignment falls back to the gyro: %s", reason)
+    return Alignment(H=Hg, method=METHOD_GYRO, reason=reason, **common)
+
+
+def align_points(pts_helper: np.ndarray, pts_main: np.ndarray, width: int, height: int,
+                 H_gyro: np.ndarray | None = None, config: AlignConfig = AlignConfig(), *,
+                 main_gray=None, helper_gray=None, detector: str = "") -> Alignment:
+    """:func:`fit_homography` then :func:`decide`, for given putative matches.
+
+    The entry point for correspondences that come from elsewhere (tracks of the sync
+    stage, or a test's deliberately corrupted match set).
+    """
+    ph = np.asarray(pts_helper, dtype=np.float64).reshape(-1, 2)
+    pm = np.asarray(pts_main, dtype=np.float64).reshape(-1, 2)
+    if ph.shape != pm.shape:
+        raise ValidationError(f"align_points: {len(ph)} helper points but {len(pm)} main points")
+    fit = fit_homography(ph, pm, width, height, config, main_gray=main_gray, helper_gray=helper_gray)
+    return decide(fit, len(ph), H_gyro, width, height, config, detector=detector)
+
+
+def align_pair(main: np.ndarray, helper: np.ndarray, H_gyro: np.ndarray | None = None,
+               config: AlignConfig = AlignConfig(), *, mask=None, helper_mask=None,
+               blur_extent_px=None) -> Alignment:
+    """Register a helper frame to the main frame.
+
+    Parameters
+    ----------
+    main, helper : (H, W[, 3]) uint8, uint16 or float in [0, 1]
+        The two images (deblurred and rolling-shutter corrected, in the pipeline). They may
+        differ in size; ``H`` maps helper pixels to main pixels.
+    H_gyro : (3, 3), optional
+        The gyro-predicted homography (helper → main), e.g. :func:`gyro_homography`: guess,
+        check and fallback. Without it a failed feature alignment raises.
+    config : AlignConfig
+    mask, helper_mask : (H, W) bool, optional
+        Where keypoints may be detected in the main / helper image (e.g. valid pixels).
+    blur_extent_px : float or (float, float), optional
+        Blur extent of the main and helper frames (e.g. the length of their gyro kernels);
+        above ``config.max_blur_px`` features are not tried.
+
+    Returns
+    -------
+    Alignment
+
+    Raises
+    ------
+    AlignmentError
+        Features failed and ``H_gyro`` is None.
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> img = cv2.GaussianBlur((rng.random((240, 320)) * 255).astype(np.uint8), (0, 0), 1.5)
+    >>> T = np.array([[1., 0, 4.0], [0, 1, -3.0], [0, 0, 1]])
+    >>> helper = cv2.warpPerspective(img, np.linalg.inv(T), (320, 240))
+    >>> a = align_pair(img, helper, H_gyro=np.eye(3))
+    >>> a.method, corner_error_px(a.H, T, 320, 240) < 0.5
+    ('features', True)
+    """
+    g_main = to_gray_u8(main, "main image")
+    g_help = to_gray_u8(helper, "helper image")
+    hh, hw = g_help.shape
+    Hg = None if H_gyro is None else normalize_homography(H_gyro, "H_gyro")
+    if blur_extent_px is not None:
+        b = np.atleast_1d(np.asarray(blur_extent_px, dtype=np.float64))
+        if np.any(b > config.max_blur_px):
+            return decide(None, 0, Hg, hw, hh, config,
+                          skip_reason=f"frames too blurred for features (blur {b.max():.1f} px > "
+                                      f"{config.max_blur_px} px)")
+    m = match_features(g_main, g_help, config, Hg, mask=mask, helper_mask=helper_mask)
+    mh, mw = g_main.shape
+    fit = fit_homography(m.pts_helper, m.pts_main, mw, mh, config, main_gray=g_main, helper_gray=g_help)
+    return decide(fit, len(m), Hg, hw, hh, config, detector=m.detector)
+
+
+# --------------------------------------------------------------------------- warping
+def warp_to_main(helper: np.ndarray, H: np.ndarray, shape, *, interpolation: str = "linear",
+                 helper_mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Render the helper image in the main frame's geometry.
+
+    Parameters
+    ----------
+    helper : (h, w[, C]) uint8, uint16 or float
+        Helper image (or a deblurred helper tile). Integer images are converted to float32
+        without rescaling (uint8 stays in 0–255).
+    H : (3, 3)
+        Helper → main homography.
+    shape : (H, W) or (H, W, C)
+        Output size (the main frame's).
+    interpolation : ``"linear"`` (default) or ``"cubic"``.
+    helper_mask : (h, w) bool, optional
+        Helper pixels that are themselves valid; the output mask is False wherever the
+        interpolation touched an invalid one.
+
+    Returns
+    -------
+    warped : (H, W[, C]) float32
+        ``warped(x) = helper(π(H⁻¹ x))``, 0 where invalid.
+    valid : (H, W) bool
+        True where ``π(H⁻¹ x)`` falls inside the helper, between pixel centres
+        ``[0, w-1] × [0, h-1]`` (``[1, w-2] × [1, h-2]`` for cubic), so that every
+        interpolation neighbour exists (a half-pixel border of the helper counts as
+        outside), and in front of the camera.
+    """
+    img = np.asarray(helper)
+    if img.ndim not in (2, 3):
+        raise ValidationError(f"warp_to_main: helper must be (h, w[, C]), got {img.shape}")
+    Hm = normalize_homography(H, "warp_to_main H")
+    out_h, out_w = int(shape[0]), int(shape[1])
+    flags = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC}.get(interpolation)
+    if flags is None:
+        raise ValidationError(f"warp_to_main: interpolation must be 'linear' or 'cubic', got {interpolation!r}")
+    src = img.astype(np.float32, copy=False)
+    # OpenCV's warpPerspective takes dst→src with WARP_INVERSE_MAP; give it H⁻¹ explicitly
+    Hinv = np.linalg.inv(Hm)
+    warped = cv2.warpPerspective(src, Hinv, (out_w, out_h), flags=flags | cv2.WARP_INVERSE_MAP,
+                                 borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    if warped.ndim == 2 and img.ndim == 3:
+        warped = warped[..., None]
+    h, w = img.shape[:2]
+    u = np.arange(out_w, dtype=np.float64)[None, :]
+    v = np.arange(out_h, dtype=np.float64)[:, None]
+    X = Hinv[0, 0] * u + Hinv[0, 1] * v + Hinv[0, 2]
+    Y = Hinv[1, 0] * u + Hinv[1, 1] * v + Hinv[1, 2]
+    Z = Hinv[2, 0] * u + Hinv[2, 1] * v + Hinv[2, 2]
+    front = Z > 1e-12
+    Zs = np.where(front, Z, 1.0)
+    xs, ys = X / Zs, Y / Zs
+    eps = 1e-6
+    b = 0.0 if flags == cv2.INTER_LINEAR else 1.0  # bicubic needs one more neighbour each side
+    valid = front & (xs >= b - eps) & (xs <= w - 1 - b + eps) & (ys >= b - eps) & (ys <= h - 1 - b + eps)
+    if helper_mask is not None:
+        hm = np.asarray(helper_mask)
+        if hm.shape != (h, w):
+            raise ValidationError(f"warp_to_main: helper_mask shape {hm.shape} is not the helper's {(h, w)}")
+        bad = (hm == 0).astype(np.uint8)
+        # dilate by one pixel so that any bilinear neighbour that is invalid invalidates
+        bad = cv2.dilate(bad, np.ones((3, 3), np.uint8)) if flags == cv2.INTER_LINEAR else \
+            cv2.dilate(bad, np.ones((5, 5), np.uint8))
+        bad_w = cv2.warpPerspective(bad, Hinv, (out_w, out_h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                                    borderMode=cv2.BORDER_CONSTANT, borderValue=1)
+        valid &= bad_w == 0
+    if warped.ndim == 3:
+        warped = warped * valid[..., None]
+    else:
+        warped = warped * valid
+    return warped.astype(np.float32, copy=False), valid
