@@ -125,40 +125,59 @@ class OrientationTrack:
     def end_ns(self) -> int:
         return int(self.times_ns[-1])
 
-    def check_window(self, t0_ns: float, t1_ns: float) -> None:
-        """Raise :class:`GyroCoverageError` unless ``[t0, t1]`` is covered without a gap."""
-        if t0_ns < self.times_ns[0] or t1_ns > self.times_ns[-1]:
+    def check_window(self, t0_ns: float, t1_ns: float, *, base_ns: int = 0) -> None:
+        """Raise :class:`GyroCoverageError` unless ``[t0, t1]`` is covered without a gap.
+
+        Parameters
+        ----------
+        t0_ns, t1_ns : float
+            Window bounds, camera clock, ns, relative to ``base_ns``.
+        base_ns : int
+            Integer origin added to both bounds (exact int64 arithmetic, so that
+            epoch-scale timestamps keep ns resolution).
+        """
+        tk = self.times_ns - np.int64(base_ns)
+        if t0_ns < tk[0] or t1_ns > tk[-1]:
             raise GyroCoverageError(
-                f"window [{t0_ns:.0f}, {t1_ns:.0f}] ns (camera clock) is outside the gyro span "
-                f"[{self.times_ns[0]}, {self.times_ns[-1]}] ns")
-        i0 = max(int(np.searchsorted(self.times_ns, t0_ns, side="right")) - 1, 0)
-        i1 = min(int(np.searchsorted(self.times_ns, t1_ns, side="left")), self.times_ns.size - 1)
+                f"window [{t0_ns + base_ns:.0f}, {t1_ns + base_ns:.0f}] ns (camera clock) is outside "
+                f"the gyro span [{self.times_ns[0]}, {self.times_ns[-1]}] ns")
+        i0 = max(int(np.searchsorted(tk, t0_ns, side="right")) - 1, 0)
+        i1 = min(int(np.searchsorted(tk, t1_ns, side="left")), tk.size - 1)
         if i1 > i0:
-            d = np.diff(self.times_ns[i0:i1 + 1])
+            d = np.diff(tk[i0:i1 + 1])
             j = int(np.argmax(d))
             if d[j] > self.max_gap_ns:
                 a = self.times_ns[i0 + j]
                 raise GyroCoverageError(
                     f"gyro gap of {d[j] / 1e6:.1f} ms between {a} and {a + d[j]} ns (camera clock) "
-                    f"inside the requested window [{t0_ns:.0f}, {t1_ns:.0f}] ns")
+                    f"inside the requested window [{t0_ns + base_ns:.0f}, {t1_ns + base_ns:.0f}] ns")
 
-    def at(self, t_ns) -> np.ndarray:
-        """Orientation quaternion(s) (..., 4) at camera-clock time(s) ``t_ns`` by slerp.
+    def at(self, t_ns, *, base_ns: int = 0) -> np.ndarray:
+        """Orientation quaternion(s) (..., 4) at camera-clock time(s) ``base_ns + t_ns`` by slerp.
 
-        Raises :class:`GyroCoverageError` if any time is outside the span or in a gap.
+        Parameters
+        ----------
+        t_ns : float or array_like
+            Times, ns, relative to ``base_ns``.
+        base_ns : int
+            Integer origin; knot offsets are formed in int64 before conversion to float, so
+            sub-ns fractions of ``t_ns`` survive even for epoch-scale ``base_ns``.
+
+        Raises :class:`GyroCoverageError` if any time is outside the span or the window
+        ``[min(t), max(t)]`` contains a gap.
         """
         t = np.asarray(t_ns, dtype=np.float64)
         if t.size:
-            self.check_window(float(t.min()), float(t.max()))
-        tk = self.times_ns
+            self.check_window(float(t.min()), float(t.max()), base_ns=base_ns)
+        tk = (self.times_ns - np.int64(base_ns)).astype(np.float64)
         i = np.clip(np.searchsorted(tk, t, side="right") - 1, 0, tk.size - 2)
-        span = (tk[i + 1] - tk[i]).astype(np.float64)
+        span = tk[i + 1] - tk[i]
         s = np.clip((t - tk[i]) / span, 0.0, 1.0)
         return slerp(self.quats[i], self.quats[i + 1], s)
 
-    def matrix_at(self, t_ns) -> np.ndarray:
-        """Rotation matrices (..., 3, 3) at camera-clock time(s) ``t_ns``."""
-        return quat_to_matrix(self.at(t_ns))
+    def matrix_at(self, t_ns, *, base_ns: int = 0) -> np.ndarray:
+        """Rotation matrices (..., 3, 3) at camera-clock time(s) ``base_ns + t_ns``."""
+        return quat_to_matrix(self.at(t_ns, base_ns=base_ns))
 
     def relative(self, t_from_ns, t_to_ns) -> np.ndarray:
         """``R(t_to)ᵀ R(t_from)`` (..., 3, 3): maps camera rays at ``t_from`` to camera at ``t_to``.

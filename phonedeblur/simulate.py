@@ -87,6 +87,8 @@ class SimConfig:
     nominal_td_ns: int = 0
     gyro_margin_ns: int = 300_000_000
     start_ns: int = 1_000_000_000
+    #: Grid spacing of the ``"dots"`` scene (pixels); widen it for long blurs.
+    dots_spacing_px: int = 48
 
 
 def hand_shake(duration_s: float, shake: ShakeConfig, rng: np.random.Generator,
@@ -157,10 +159,11 @@ def checker_scene(width: int, height: int, square_px: int = 40) -> np.ndarray:
     return np.repeat(board[..., None], 3, axis=2)
 
 
-def make_canvas(scene: str, width: int, height: int, response: GammaResponse) -> np.ndarray:
+def make_canvas(scene: str, width: int, height: int, response: GammaResponse, *,
+                dots_spacing_px: int = 48) -> np.ndarray:
     """The linear float32 RGB scene canvas of size ``(height, width)``."""
     if scene == "dots":
-        return dots_scene(width, height)
+        return dots_scene(width, height, spacing_px=dots_spacing_px)
     if scene == "checker":
         return checker_scene(width, height)
     if scene == "flat":
@@ -287,7 +290,7 @@ def simulate_session(scene: str = "astronaut", config: SimConfig = SimConfig(), 
     max_angle = float(np.max(2 * np.arccos(np.clip(np.abs(q_all[:, 0]), 0, 1))))
     margin = int(np.ceil(c.focal_px * np.tan(min(max_angle, 1.0)) * 1.3 + 0.3 * max_angle * c.width)) + 16
     cw, ch = c.width + 2 * margin, c.height + 2 * margin
-    canvas = make_canvas(scene, cw, ch, response)
+    canvas = make_canvas(scene, cw, ch, response, dots_spacing_px=c.dots_spacing_px)
     K_canvas = CameraModel.from_focal(c.focal_px, cw, ch).K
 
     frames, encoded, latent = [], [], {}
