@@ -17,7 +17,7 @@ from ..errors import PhonedeblurError
 from ._common import console, err_console
 
 #: Subcommand modules of this package, in the order ``--help`` lists them.
-SUBCOMMANDS = ["simulate", "info", "deblur"]
+SUBCOMMANDS = ["simulate", "info", "deblur", "rectify"]
 
 EXIT_ERROR = 2
 EXIT_USAGE = 64
