@@ -271,6 +271,20 @@ class RecordingWriter:
             self.write(topic, gyro_to_batch(part, self._gyro_index[topic]), int(part.timestamps_ns[0]))
             self._gyro_index[topic] += len(part)
 
+    def flush(self, *, fsync: bool = False) -> None:
+        """Write out the chunk in progress and flush the file (used by live recording).
+
+        After ``flush`` a crash or ``kill -9`` loses nothing written so far: the file is
+        a valid MCAP prefix that :func:`read_session` reads as truncated. ``fsync`` also
+        asks the OS to put it on disk (survives power loss; slow). Each flush ends a chunk,
+        so flushing more often than every few hundred ms makes many small chunks.
+        """
+        self._writer.flush()
+        if fsync and hasattr(self._stream, "fileno"):
+            import os
+
+            os.fsync(self._stream.fileno())
+
     def finish(self) -> None:
         """Write the summary and close (the stream too, if this writer opened it)."""
         self._writer.finish()

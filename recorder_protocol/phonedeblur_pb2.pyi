@@ -2,7 +2,7 @@ from google.protobuf.internal import containers as _containers
 from google.protobuf import descriptor as _descriptor
 from google.protobuf import message as _message
 from collections.abc import Iterable as _Iterable, Mapping as _Mapping
-from typing import ClassVar as _ClassVar, Optional as _Optional
+from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 
 DESCRIPTOR: _descriptor.FileDescriptor
 
@@ -84,3 +84,72 @@ class DeviceInfo(_message.Message):
     distortion: _containers.RepeatedScalarFieldContainer[float]
     software: str
     def __init__(self, model: _Optional[str] = ..., r_cam_imu: _Optional[_Iterable[float]] = ..., clock_source: _Optional[str] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., k: _Optional[_Iterable[float]] = ..., distortion: _Optional[_Iterable[float]] = ..., software: _Optional[str] = ...) -> None: ...
+
+class Hello(_message.Message):
+    __slots__ = ("protocol_major", "protocol_minor", "device", "metadata", "session_id", "max_chunk_bytes", "device_time_ns")
+    class MetadataEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: str
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[str] = ...) -> None: ...
+    PROTOCOL_MAJOR_FIELD_NUMBER: _ClassVar[int]
+    PROTOCOL_MINOR_FIELD_NUMBER: _ClassVar[int]
+    DEVICE_FIELD_NUMBER: _ClassVar[int]
+    METADATA_FIELD_NUMBER: _ClassVar[int]
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    MAX_CHUNK_BYTES_FIELD_NUMBER: _ClassVar[int]
+    DEVICE_TIME_NS_FIELD_NUMBER: _ClassVar[int]
+    protocol_major: int
+    protocol_minor: int
+    device: DeviceInfo
+    metadata: _containers.ScalarMap[str, str]
+    session_id: int
+    max_chunk_bytes: int
+    device_time_ns: int
+    def __init__(self, protocol_major: _Optional[int] = ..., protocol_minor: _Optional[int] = ..., device: _Optional[_Union[DeviceInfo, _Mapping]] = ..., metadata: _Optional[_Mapping[str, str]] = ..., session_id: _Optional[int] = ..., max_chunk_bytes: _Optional[int] = ..., device_time_ns: _Optional[int] = ...) -> None: ...
+
+class Chunk(_message.Message):
+    __slots__ = ("message_type", "message_id", "total_size", "offset", "data")
+    MESSAGE_TYPE_FIELD_NUMBER: _ClassVar[int]
+    MESSAGE_ID_FIELD_NUMBER: _ClassVar[int]
+    TOTAL_SIZE_FIELD_NUMBER: _ClassVar[int]
+    OFFSET_FIELD_NUMBER: _ClassVar[int]
+    DATA_FIELD_NUMBER: _ClassVar[int]
+    message_type: int
+    message_id: int
+    total_size: int
+    offset: int
+    data: bytes
+    def __init__(self, message_type: _Optional[int] = ..., message_id: _Optional[int] = ..., total_size: _Optional[int] = ..., offset: _Optional[int] = ..., data: _Optional[bytes] = ...) -> None: ...
+
+class Heartbeat(_message.Message):
+    __slots__ = ("device_time_ns", "frames_sent", "frames_dropped", "bytes_sent")
+    DEVICE_TIME_NS_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_SENT_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_DROPPED_FIELD_NUMBER: _ClassVar[int]
+    BYTES_SENT_FIELD_NUMBER: _ClassVar[int]
+    device_time_ns: int
+    frames_sent: int
+    frames_dropped: int
+    bytes_sent: int
+    def __init__(self, device_time_ns: _Optional[int] = ..., frames_sent: _Optional[int] = ..., frames_dropped: _Optional[int] = ..., bytes_sent: _Optional[int] = ...) -> None: ...
+
+class Shutter(_message.Message):
+    __slots__ = ("timestamp_ns", "frame_sequence")
+    TIMESTAMP_NS_FIELD_NUMBER: _ClassVar[int]
+    FRAME_SEQUENCE_FIELD_NUMBER: _ClassVar[int]
+    timestamp_ns: int
+    frame_sequence: int
+    def __init__(self, timestamp_ns: _Optional[int] = ..., frame_sequence: _Optional[int] = ...) -> None: ...
+
+class Goodbye(_message.Message):
+    __slots__ = ("reason", "frames_sent", "messages_sent")
+    REASON_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_SENT_FIELD_NUMBER: _ClassVar[int]
+    MESSAGES_SENT_FIELD_NUMBER: _ClassVar[int]
+    reason: str
+    frames_sent: int
+    messages_sent: int
+    def __init__(self, reason: _Optional[str] = ..., frames_sent: _Optional[int] = ..., messages_sent: _Optional[int] = ...) -> None: ...
