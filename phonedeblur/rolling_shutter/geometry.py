@@ -27,7 +27,8 @@ import numpy as np
 
 from ..errors import GyroCoverageError, ValidationError
 from ..model import Frame
-from ..motion import OrientationTrack, rotation_homography
+from ..motion import (OrientationTrack, quat_conjugate, quat_multiply, quat_to_matrix,
+                      rotation_homography)
 
 
 @dataclass(frozen=True)
@@ -107,9 +108,13 @@ def row_warp(track: OrientationTrack, K: np.ndarray, frame: Frame, rows, *, read
         raise ValidationError(f"frame {frame.sequence}: K must be 3x3, got {K.shape}")
     if readout_ns < 0:
         raise ValidationError(f"frame {frame.sequence}: readout_ns must be >= 0, got {readout_ns}")
-    t = row_times_ns(frame, rows, readout_ns)
+    # times relative to the frame's integer timestamp, so epoch-scale clocks keep ns precision
+    base = int(frame.timestamp_ns)
+    t_rel = rows * (readout_ns / max(frame.height - 1, 1)) + 0.5 * frame.exposure_ns
     try:
-        R_rel = track.relative(float(t_ref_ns), t)  # R(t(v))ᵀ R(t_ref), (n, 3, 3)
+        q_rows = track.at(t_rel, base_ns=base)
+        q_ref = track.at(float(int(t_ref_ns) - base), base_ns=base)
+        R_rel = quat_to_matrix(quat_multiply(quat_conjugate(q_rows), q_ref))  # R(t(v))ᵀ R(t_ref)
     except GyroCoverageError as e:
         raise GyroCoverageError(f"frame {frame.sequence} (t={frame.timestamp_ns} ns): {e}") from e
     M = rotation_homography(K, R_rel)
