@@ -7,13 +7,17 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from google.protobuf import descriptor_pb2
 from google.protobuf.descriptor import Descriptor
 
-from .phonedeblur_pb2 import DeviceInfo, FrameInfo, GyroBatch, SyncCalibration
+from .phonedeblur_pb2 import Chunk, DeviceInfo, FrameInfo, Goodbye, GyroBatch, Heartbeat, Hello, Shutter, SyncCalibration
 
 #: Full protobuf type name → message class, for every message we read or write.
 MESSAGE_TYPES = {
     cls.DESCRIPTOR.full_name: cls
     for cls in (CompressedImage, CameraCalibration, GyroBatch, FrameInfo, SyncCalibration, DeviceInfo)
 }
+
+#: Full protobuf type name → class of the messages that exist only on the live link
+#: (``docs/protocol.md``); recordings never hold them.
+LINK_MESSAGE_TYPES = {cls.DESCRIPTOR.full_name: cls for cls in (Hello, Chunk, Heartbeat, Shutter, Goodbye)}
 
 
 def file_descriptor_set(descriptor: Descriptor) -> bytes:

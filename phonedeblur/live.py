@@ -1,0 +1,718 @@
+"""Live ingest: record, accumulate, synchronise frame by frame, deblur on request.
+
+One streaming pipeline for a live link and for a replayed file alike: it consumes the
+events of a :class:`~phonedeblur.source.MessageSource` (:mod:`phonedeblur.source`).
+
+* :class:`IncrementalRecorder` is a source tap: it writes every message through
+  :meth:`RecordingWriter.write_raw` (bytes and log times as received, so the recording
+  equals what the device sent, message for message) and flushes the file every
+  ``flush_interval_s``, so a crash or ``kill -9`` loses at most the messages of the last
+  flush interval (plus whatever the OS had not yet delivered from the port).
+* :class:`LiveState` accumulates the session: device (hello), camera, calibration, gyro,
+  and frames (JPEG bytes kept for the last ``keep_frames``, decoded on demand).
+* :class:`LivePipeline` runs per-frame hooks (:class:`FrameHook`; :class:`SyncHook`
+  wraps the EKF of :mod:`phonedeblur.sync` when it is installed) once the gyro covers a
+  frame's exposure, reports a status every ``status_interval_s``, and deblurs a frame
+  on request (a ``Shutter`` from the device, :meth:`LivePipeline.request_deblur` from a
+  key press) or at the end, with :func:`phonedeblur.pipeline.deblur_frame` on the
+  session accumulated so far (a window of frames around the requested one).
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from recorder_protocol import FrameInfo, GyroBatch
+
+from .errors import PhonedeblurError, RecordingError, ValidationError
+from .model import Calibration, CameraModel, DeviceInfo, Frame, GyroSeries, Session
+from .recording import (
+    DEFAULT_CHUNK_SIZE,
+    TOPIC_CAMERA_CALIBRATION,
+    TOPIC_FRAME_INFO,
+    TOPIC_GYRO,
+    TOPIC_IMAGE,
+    TOPIC_SYNC_CALIBRATION,
+    RecordingWriter,
+    batch_to_arrays,
+    decode_image,
+    msg_to_calibration,
+    msg_to_camera,
+)
+from .source import MessageSource, SourceEvent, hello_device, hello_metadata
+
+log = logging.getLogger(__name__)
+
+
+# --------------------------------------------------------------------------- recording
+class IncrementalRecorder:
+    """A source tap that writes a recording as messages arrive.
+
+    Parameters
+    ----------
+    path : str or Path
+        Output ``.mcap``.
+    flush_interval_s : float
+        Flush (end the chunk, flush the file) at most this long after a message arrived.
+    chunk_size : int
+        Chunk size of the writer (a chunk also ends at each flush).
+    extra_metadata : dict, optional
+        Added to the recording metadata (after the hello's).
+    max_early_messages : int
+        Messages that arrive before a hello (a lost hello) are held, up to this many; then
+        the recording starts with an unknown device.
+
+    Thread safety: calls may come from the link's reader thread while the pipeline calls
+    :meth:`maybe_flush`; a lock serialises them.
+    """
+
+    def __init__(self, path: str | Path, *, flush_interval_s: float = 0.2, chunk_size: int = DEFAULT_CHUNK_SIZE,
+                 extra_metadata: dict | None = None, max_early_messages: int = 512, fsync: bool = False):
+        self.path = str(path)
+        self.flush_interval_s = float(flush_interval_s)
+        self.extra_metadata = dict(extra_metadata or {})
+        self.max_early_messages = max_early_messages
+        self.fsync = fsync
+        self._writer = RecordingWriter(self.path, chunk_size=chunk_size)
+        self._lock = threading.Lock()
+        self._early: list[SourceEvent] = []
+        self._started = False
+        self._closed = False
+        self._dirty_since: float | None = None
+        self.messages = 0
+        self.flushes = 0
+        self.last_log_time_ns: int | None = None
+
+    def _start(self, device: DeviceInfo, metadata: dict) -> None:
+        meta = dict(metadata)
+        meta.update(self.extra_metadata)
+        self._writer.start(device, extra_metadata=meta)
+        self._started = True
+        for ev in self._early:
+            self._write(ev)
+        self._early.clear()
+        self._flush()
+
+    def __call__(self, event: SourceEvent) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            if event.kind == "hello":
+                if not self._started:
+                    hello = event.decode()
+                    self._start(hello_device(hello), hello_metadata(hello))
+                return
+            if event.kind != "message":
+                return
+            if not self._started:
+                self._early.append(event)
+                if len(self._early) >= self.max_early_messages:
+                    log.warning("%s: no hello after %d messages; recording with an unknown device",
+                                self.path, len(self._early))
+                    self._start(DeviceInfo(), {"device_unknown": "no hello received"})
+                return
+            self._write(event)
+            now = time.monotonic()
+            if self._dirty_since is None:
+                self._dirty_since = now
+            elif now - self._dirty_since >= self.flush_interval_s:
+                self._flush()
+
+    def _write(self, ev: SourceEvent) -> None:
+        self._writer.write_raw(ev.topic, ev.data, ev.log_time_ns)
+        self.messages += 1
+        self.last_log_time_ns = ev.log_time_ns
+        if self._dirty_since is None:
+            self._dirty_since = time.monotonic()
+
+    def _flush(self) -> None:
+        self._writer.flush(fsync=self.fsync)
+        self.flushes += 1
+        self._dirty_since = None
+
+    def maybe_flush(self) -> None:
+        """Flush if something has waited for ``flush_interval_s`` (call this periodically)."""
+        with self._lock:
+            if (self._started and not self._closed and self._dirty_since is not None
+                    and time.monotonic() - self._dirty_since >= self.flush_interval_s):
+                self._flush()
+
+    def close(self) -> None:
+        """Finish the file (summary and footer). Safe to call twice."""
+        with self._lock:
+            if self._closed:
+                return
+            if not self._started:
+                self._start(DeviceInfo(), {"device_unknown": "no hello received"})
+            self._closed = True
+            self._writer.finish()
+
+
+# --------------------------------------------------------------------------- state
+@dataclass
+class _FrameEntry:
+    info: FrameInfo
+    jpeg: bytes | None
+    arrival_s: float
+
+
+class LiveState:
+    """The session accumulated from the events so far.
+
+    Parameters
+    ----------
+    keep_frames : int
+        Encoded images kept (older frames keep their metadata only).
+    decoded_cache : int
+        Decoded images kept.
+    """
+
+    def __init__(self, *, keep_frames: int = 300, decoded_cache: int = 8):
+        self.keep_frames = keep_frames
+        self.device = DeviceInfo()
+        self.metadata: dict = {}
+        self.hello = None
+        self.camera: CameraModel | None = None
+        self.calibration: Calibration | None = None
+        self.frames: list[_FrameEntry] = []
+        self._info_by_t: dict[int, FrameInfo] = {}
+        self._image_by_t: dict[int, bytes] = {}
+        self._gyro_t: list[np.ndarray] = []
+        self._gyro_w: list[np.ndarray] = []
+        self._gyro_cache: GyroSeries | None = None
+        self.gyro_samples = 0
+        self.gyro_end_ns: int | None = None
+        self._decoded: collections.OrderedDict = collections.OrderedDict()
+        self._decoded_cache = decoded_cache
+        self.problems: collections.Counter = collections.Counter()
+        self.events = collections.Counter()
+
+    # -- feeding
+    def add_hello(self, hello) -> None:
+        self.hello = hello
+        self.device = hello_device(hello)
+        self.metadata = hello_metadata(hello)
+
+    def add_message(self, ev: SourceEvent):
+        """Take one message event; returns a :class:`GyroSeries` for new gyro, the index of a
+        completed frame, or ``None``."""
+        self.events[ev.topic] += 1
+        try:
+            msg = ev.decode()
+        except Exception as e:  # protobuf DecodeError and relatives
+            self.problems[f"undecodable {ev.topic}"] += 1
+            log.debug("live: %s at %d ns undecodable: %s", ev.topic, ev.log_time_ns, e)
+            return None
+        if ev.topic == TOPIC_GYRO:
+            return self._add_gyro(msg, ev)
+        if ev.topic == TOPIC_FRAME_INFO:
+            self._info_by_t[msg.timestamp_ns] = msg
+            return self._complete(msg.timestamp_ns)
+        if ev.topic == TOPIC_IMAGE:
+            t = msg.timestamp.ToNanoseconds()
+            self._image_by_t[t] = msg.data
+            return self._complete(t)
+        if ev.topic == TOPIC_CAMERA_CALIBRATION and self.camera is None:
+            try:
+                self.camera = msg_to_camera(msg)
+            except (RecordingError, ValidationError) as e:
+                self.problems[f"camera calibration: {e}"] += 1
+        elif ev.topic == TOPIC_SYNC_CALIBRATION:
+            try:
+                self.calibration = msg_to_calibration(msg)
+            except ValidationError as e:
+                self.problems[f"sync calibration: {e}"] += 1
+        return None
+
+    def _add_gyro(self, msg: GyroBatch, ev: SourceEvent) -> GyroSeries | None:
+        try:
+            t, w = batch_to_arrays(msg, f"live {TOPIC_GYRO} at {ev.log_time_ns} ns")
+        except RecordingError:
+            self.problems["bad gyro batch"] += 1
+            return None
+        keep = np.all(np.isfinite(w), axis=1)
+        if self.gyro_end_ns is not None:
+            keep &= t > self.gyro_end_ns
+        if t.size > 1:
+            keep[1:] &= np.diff(t) > 0
+        if not keep.all():
+            self.problems["gyro samples out of order or repeated"] += int((~keep).sum())
+            t, w = t[keep], w[keep]
+        if not t.size:
+            return None
+        self._gyro_t.append(t)
+        self._gyro_w.append(w)
+        self._gyro_cache = None
+        self.gyro_samples += int(t.size)
+        self.gyro_end_ns = int(t[-1])
+        return GyroSeries(t, w)
+
+    def _complete(self, t: int) -> int | None:
+        if t not in self._info_by_t or t not in self._image_by_t:
+            return None
+        info = self._info_by_t.pop(t)
+        jpeg = self._image_by_t.pop(t)
+        if self.frames and t <= self.frames[-1].info.timestamp_ns:
+            self.problems["frame out of order"] += 1
+            return None
+        self.frames.append(_FrameEntry(info, jpeg, time.monotonic()))
+        if len(self.frames) > self.keep_frames:
+            self.frames[-self.keep_frames - 1].jpeg = None
+        # orphans (a lost image or info) must not pile up
+        for d in (self._info_by_t, self._image_by_t):
+            for old in [k for k in d if k < t]:
+                del d[old]
+                self.problems["frame with a missing part"] += 1
+        return len(self.frames) - 1
+
+    # -- views
+    @property
+    def n_frames(self) -> int:
+        return len(self.frames)
+
+    def gyro(self) -> GyroSeries:
+        """All gyro samples so far (gyro clock, IMU frame)."""
+        if self._gyro_cache is None:
+            if len(self._gyro_t) > 1:  # compact
+                self._gyro_t = [np.concatenate(self._gyro_t)]
+                self._gyro_w = [np.concatenate(self._gyro_w)]
+            self._gyro_cache = (GyroSeries(self._gyro_t[0], self._gyro_w[0]) if self._gyro_t
+                                else GyroSeries(np.zeros(0, np.int64), np.zeros((0, 3))))
+        return self._gyro_cache
+
+    def current_calibration(self) -> Calibration:
+        if self.calibration is not None:
+            return self.calibration
+        focal = self.camera.focal_px if self.camera is not None else 1.0
+        ro = self.frames[0].info.readout_ns if self.frames else 0
+        return Calibration(focal_px=focal, readout_ns=max(int(ro), 0), source="nominal")
+
+    def frame(self, index: int) -> Frame:
+        """Frame ``index`` decoded (raises :class:`PhonedeblurError` if its image was released)."""
+        if index in self._decoded:
+            self._decoded.move_to_end(index)
+            return self._decoded[index]
+        e = self.frames[index]
+        if e.jpeg is None:
+            raise PhonedeblurError(f"live: frame {e.info.sequence} (index {index}) is older than the "
+                                   f"{self.keep_frames} frames kept")
+        img = decode_image(e.jpeg, f"live frame {e.info.sequence}")
+        f = Frame(img, e.info.sequence, e.info.timestamp_ns, e.info.exposure_ns, e.info.readout_ns)
+        self._decoded[index] = f
+        if len(self._decoded) > self._decoded_cache:
+            self._decoded.popitem(last=False)
+        return f
+
+    def frame_end_gyro_ns(self, index: int, calibration: Calibration | None = None) -> int:
+        """Gyro-clock time at which the last row of frame ``index`` ends its exposure."""
+        info = self.frames[index].info
+        cal = calibration or self.current_calibration()
+        return int(info.timestamp_ns + cal.td_ns + max(cal.readout_ns, info.readout_ns) + info.exposure_ns)
+
+    def index_of_sequence(self, sequence: int) -> int | None:
+        for i in range(len(self.frames) - 1, -1, -1):
+            if self.frames[i].info.sequence == sequence:
+                return i
+        return None
+
+    def session(self, index: int | None = None, *, window: int = 8,
+                calibration: Calibration | None = None) -> tuple[Session, int]:
+        """A :class:`Session` of the frames within ``window`` of ``index`` (default: the
+        newest), with all gyro so far; returns it and ``index``'s position in it."""
+        if not self.frames:
+            raise PhonedeblurError("live: no complete frame received yet")
+        if self.camera is None:
+            raise PhonedeblurError(f"live: no {TOPIC_CAMERA_CALIBRATION} message received yet")
+        index = len(self.frames) - 1 if index is None else index
+        lo, hi = max(0, index - window), min(len(self.frames), index + window + 1)
+        frames = []
+        pos = 0
+        for i in range(lo, hi):
+            if self.frames[i].jpeg is None:
+                continue
+            if i == index:
+                pos = len(frames)
+            frames.append(self.frame(i))
+        cal = calibration or self.current_calibration()
+        s = Session(camera=self.camera, device=self.device, calibration=cal, frames=tuple(frames),
+                    gyro=self.gyro(), metadata=dict(self.metadata))
+        return s, pos
+
+
+# --------------------------------------------------------------------------- hooks
+class FrameHook:
+    """A per-frame stage of the live pipeline (subclass and override what you need).
+
+    ``on_gyro`` gets every new gyro piece, ``on_frame`` every complete frame once the
+    gyro covers its exposure (in order; frames may be skipped if the pipeline fell
+    behind). ``status`` returns short fields for the status line; ``calibration`` the
+    hook's best calibration, if it estimates one (used for deblurring).
+    """
+
+    name = "hook"
+
+    def on_gyro(self, state: LiveState, gyro: GyroSeries) -> None:
+        pass
+
+    def on_frame(self, state: LiveState, index: int) -> None:
+        pass
+
+    def status(self) -> dict:
+        return {}
+
+    def calibration(self) -> Calibration | None:
+        return None
+
+    def close(self, state: LiveState) -> dict:
+        return {}
+
+
+class SyncHook(FrameHook):
+    """Continuous gyro-camera synchronisation with ``phonedeblur.sync.SyncFilter`` (the EKF).
+
+    The filter is created at the first frame (camera and nominal calibration known by
+    then) and fed all gyro so far; from then on every gyro piece and every frame.
+    """
+
+    name = "sync"
+
+    def __init__(self, config=None):
+        from . import sync  # noqa: F401  (ImportError: sync is not installed)
+
+        self._sync = sync
+        self.config = config if config is not None else sync.SyncConfig()
+        self.filter = None
+        self.estimate = None
+        self.failures = 0
+        self.seconds = 0.0
+
+    def on_gyro(self, state, gyro):
+        if self.filter is not None:
+            self.filter.add_gyro(gyro)
+
+    def on_frame(self, state, index):
+        t = time.perf_counter()
+        try:
+            if self.filter is None:
+                if state.camera is None:
+                    return
+                self.filter = self._sync.SyncFilter(state.camera, state.current_calibration(),
+                                                    state.device.R_cam_imu, self.config)
+                g = state.gyro()
+                if len(g):
+                    self.filter.add_gyro(g)
+            self.estimate = self.filter.add_frame(state.frame(index))
+        except PhonedeblurError as e:
+            self.failures += 1
+            log.warning("live sync: frame %d: %s", index, e)
+        finally:
+            self.seconds += time.perf_counter() - t
+
+    def status(self) -> dict:
+        e = self.estimate
+        if e is None:
+            return {"sync": "waiting"}
+        if not e.initialised:
+            return {"sync": f"initialising ({e.frames} frames, {e.pending} pairs)"}
+        c = e.calibration
+        std = c.std or {}
+        td_std = std.get("td_ns")
+        return {"sync": f"td {c.td_ns / 1e6:.2f}" + (f"±{td_std / 1e6:.2f}" if td_std else "")
+                + f" ms f {c.focal_px:.0f} px ro {c.readout_ns / 1e6:.1f} ms ({e.pairs_used} updates)"}
+
+    def calibration(self):
+        e = self.estimate
+        return e.calibration if e is not None and e.initialised else None
+
+    def close(self, state):
+        out = {"sync_seconds": self.seconds, "sync_failures": self.failures}
+        if self.filter is not None:
+            try:
+                r = self.filter.result()
+                out["sync"] = r.summary() if hasattr(r, "summary") else str(r)
+            except PhonedeblurError as e:
+                out["sync"] = f"failed: {e}"
+        return out
+
+
+def default_hooks(*, sync: bool = True) -> list[FrameHook]:
+    """The hooks the CLI uses: :class:`SyncHook` if ``phonedeblur.sync`` is importable."""
+    hooks: list[FrameHook] = []
+    if sync:
+        try:
+            hooks.append(SyncHook())
+        except ImportError as e:
+            log.warning("live: phonedeblur.sync is not available (%s); running without sync", e)
+    return hooks
+
+
+# --------------------------------------------------------------------------- pipeline
+@dataclass(frozen=True)
+class LiveConfig:
+    """Live pipeline settings.
+
+    Attributes
+    ----------
+    status_interval_s : float
+        How often ``on_status`` is called (wall time).
+    gyro_margin_ns : int
+        A frame goes to the hooks once the gyro reaches this far past its last row.
+    max_pending_frames : int
+        Frames waiting for gyro coverage; beyond this the oldest go on uncovered.
+    deblur_at_end : bool
+        Deblur the newest frame when the source ends (if nothing was deblurred).
+    deblur_window : int
+        Frames each side of the requested one in the session given to the deblurrer.
+    keep_frames : int
+        Encoded frames kept in memory.
+    """
+
+    status_interval_s: float = 0.5
+    gyro_margin_ns: int = 50_000_000
+    max_pending_frames: int = 60
+    deblur_at_end: bool = False
+    deblur_window: int = 8
+    keep_frames: int = 300
+
+
+@dataclass
+class LiveStatus:
+    """What the status line shows (rates over the last status interval)."""
+
+    elapsed_s: float
+    frames: int
+    gyro_samples: int
+    frame_rate_hz: float
+    gyro_rate_hz: float
+    link: dict = field(default_factory=dict)
+    hooks: dict = field(default_factory=dict)
+    deblurs: int = 0
+    skipped_frames: int = 0
+    recorded: int = 0
+
+
+@dataclass
+class LiveSummary:
+    """What a run did: counts, the source's statistics, hook results, deblurs, CPU time."""
+
+    source: str
+    ended_by: str
+    wall_s: float
+    cpu_s: float
+    frames: int
+    gyro_samples: int
+    events: dict
+    source_stats: dict
+    hooks: dict
+    deblurred: list
+    problems: dict
+    recorded_messages: int = 0
+    recording: str | None = None
+
+
+class LivePipeline:
+    """Consumes a source: hooks per frame, status, deblur on request (see the module doc).
+
+    Parameters
+    ----------
+    hooks : list of FrameHook
+    config : LiveConfig
+    on_status : callable, optional
+        ``on_status(LiveStatus)`` every ``config.status_interval_s``.
+    on_deblur : callable, optional
+        ``on_deblur(result, frame)`` for each deblurred frame
+        (``result`` a :class:`phonedeblur.pipeline.DeblurResult`).
+    deblur : callable, optional
+        ``deblur(session, index) -> DeblurResult``; default
+        :func:`phonedeblur.pipeline.deblur_frame`.
+    recorder : IncrementalRecorder, optional
+        Flushed periodically by the pipeline (it records through a source tap).
+    """
+
+    def __init__(self, *, hooks=(), config: LiveConfig = LiveConfig(), on_status: Callable | None = None,
+                 on_deblur: Callable | None = None, deblur: Callable | None = None,
+                 recorder: IncrementalRecorder | None = None):
+        self.hooks = list(hooks)
+        self.config = config
+        self.on_status = on_status
+        self.on_deblur = on_deblur
+        self._deblur = deblur
+        self.recorder = recorder
+        self.state = LiveState(keep_frames=config.keep_frames)
+        self._requests: collections.deque = collections.deque()
+        self._lock = threading.Lock()
+        self._pending: collections.deque = collections.deque()
+        self.deblurred: list[dict] = []
+        self.skipped_frames = 0
+        self._last_status = None
+
+    def request_deblur(self, sequence: int | None = None) -> None:
+        """Ask for a deblur of the frame with this sequence (``None``: the newest). Thread-safe."""
+        with self._lock:
+            self._requests.append(sequence)
+
+    def _calibration(self) -> Calibration:
+        for h in self.hooks:
+            c = h.calibration()
+            if c is not None:
+                return c
+        return self.state.current_calibration()
+
+    def _run_hooks(self, *, force: bool = False) -> None:
+        st = self.state
+        cal = self._calibration()
+        while self._pending:
+            idx = self._pending[0]
+            covered = st.gyro_end_ns is not None and st.gyro_end_ns >= st.frame_end_gyro_ns(idx, cal) + \
+                self.config.gyro_margin_ns
+            if not (covered or force or len(self._pending) > self.config.max_pending_frames):
+                return
+            self._pending.popleft()
+            for h in self.hooks:
+                h.on_frame(st, idx)
+
+    def _serve_requests(self, *, final: bool = False) -> None:
+        st = self.state
+        while True:
+            with self._lock:
+                if not self._requests:
+                    return
+                seq = self._requests[0]
+            if not st.frames:
+                if final:
+                    with self._lock:
+                        self._requests.popleft()
+                    continue
+                return
+            idx = len(st.frames) - 1 if seq is None else st.index_of_sequence(seq)
+            if idx is None:
+                if final or (st.frames and st.frames[-1].info.sequence > seq):
+                    log.warning("live: no frame with sequence %s to deblur", seq)
+                    with self._lock:
+                        self._requests.popleft()
+                    continue
+                return  # not arrived yet
+            cal = self._calibration()
+            covered = st.gyro_end_ns is not None and st.gyro_end_ns >= st.frame_end_gyro_ns(idx, cal) + \
+                self.config.gyro_margin_ns
+            if not covered and not final:
+                return
+            with self._lock:
+                self._requests.popleft()
+            self._do_deblur(idx, cal)
+
+    def _do_deblur(self, idx: int, cal: Calibration) -> None:
+        st = self.state
+        try:
+            session, pos = st.session(idx, window=self.config.deblur_window, calibration=cal)
+            fn = self._deblur
+            if fn is None:
+                from .pipeline import deblur_frame as fn
+            t = time.perf_counter()
+            result = fn(session, pos)
+            rec = {"sequence": session.frames[pos].sequence, "timestamp_ns": session.frames[pos].timestamp_ns,
+                   "seconds": time.perf_counter() - t, "calibration": cal.source}
+            self.deblurred.append(rec)
+            if self.on_deblur is not None:
+                self.on_deblur(result, session.frames[pos])
+        except PhonedeblurError as e:
+            log.warning("live: deblur of frame index %d failed: %s", idx, e)
+            self.deblurred.append({"index": idx, "error": str(e)})
+
+    def _status(self, source: MessageSource, t0: float) -> LiveStatus:
+        st = self.state
+        now = time.monotonic()
+        prev = self._last_status or (t0, 0, 0)
+        dt = max(now - prev[0], 1e-9)
+        hooks = {}
+        for h in self.hooks:
+            hooks.update(h.status())
+        s = LiveStatus(elapsed_s=now - t0, frames=st.n_frames, gyro_samples=st.gyro_samples,
+                       frame_rate_hz=(st.n_frames - prev[1]) / dt, gyro_rate_hz=(st.gyro_samples - prev[2]) / dt,
+                       link=source.stats(), hooks=hooks, deblurs=len(self.deblurred),
+                       skipped_frames=self.skipped_frames,
+                       recorded=self.recorder.messages if self.recorder is not None else 0)
+        self._last_status = (now, st.n_frames, st.gyro_samples)
+        return s
+
+    def run(self, source: MessageSource) -> LiveSummary:
+        """Consume ``source`` until it ends; returns a :class:`LiveSummary`."""
+        st = self.state
+        t0 = time.monotonic()
+        cpu0 = time.process_time()
+        next_status = t0 + self.config.status_interval_s
+        kinds: collections.Counter = collections.Counter()
+        try:
+            for ev in source:
+                kinds[ev.kind] += 1
+                if ev.kind == "message":
+                    r = st.add_message(ev)
+                    if isinstance(r, GyroSeries):
+                        for h in self.hooks:
+                            h.on_gyro(st, r)
+                    elif r is not None:
+                        self._pending.append(r)
+                elif ev.kind == "hello":
+                    st.add_hello(ev.decode())
+                elif ev.kind == "shutter":
+                    sh = ev.decode()
+                    self.request_deblur(sh.frame_sequence if sh.HasField("frame_sequence") else None)
+                self._run_hooks()
+                self._serve_requests()
+                now = time.monotonic()
+                if now >= next_status:
+                    next_status = now + self.config.status_interval_s
+                    if self.recorder is not None:
+                        self.recorder.maybe_flush()
+                    if self.on_status is not None:
+                        self.on_status(self._status(source, t0))
+        finally:
+            self._run_hooks(force=True)
+            if self.config.deblur_at_end and not self.deblurred and st.frames:
+                self.request_deblur(None)
+            self._serve_requests(final=True)
+        hooks = {}
+        for h in self.hooks:
+            hooks.update(h.close(st))
+        return LiveSummary(source=source.name, ended_by=getattr(source, "ended_by", "") or "end of file",
+                           wall_s=time.monotonic() - t0, cpu_s=time.process_time() - cpu0,
+                           frames=st.n_frames, gyro_samples=st.gyro_samples, events=dict(kinds),
+                           source_stats=source.stats(), hooks=hooks, deblurred=list(self.deblurred),
+                           problems=dict(st.problems),
+                           recorded_messages=self.recorder.messages if self.recorder is not None else 0,
+                           recording=self.recorder.path if self.recorder is not None else None)
+
+
+def run_live(source: MessageSource, *, record: str | Path | None = None, hooks=None,
+             config: LiveConfig = LiveConfig(), flush_interval_s: float = 0.2, on_status=None,
+             on_deblur=None, pipeline_cb=None) -> LiveSummary:
+    """Record (optionally) and run the live pipeline on ``source``; the recording is finished
+    even if the pipeline fails. ``pipeline_cb(pipeline)`` is called before the run (to
+    wire a key press to :meth:`LivePipeline.request_deblur`)."""
+    recorder = None
+    if record is not None:
+        recorder = IncrementalRecorder(record, flush_interval_s=flush_interval_s,
+                                       extra_metadata={"live_source": source.name})
+        source.subscribe(recorder)
+    pipe = LivePipeline(hooks=default_hooks() if hooks is None else hooks, config=config,
+                        on_status=on_status, on_deblur=on_deblur, recorder=recorder)
+    if pipeline_cb is not None:
+        pipeline_cb(pipe)
+    try:
+        return pipe.run(source)
+    finally:
+        source.close()
+        if recorder is not None:
+            recorder.close()
+
+
+__all__ = ["IncrementalRecorder", "LiveState", "FrameHook", "SyncHook", "LiveConfig", "LiveStatus",
+           "LiveSummary", "LivePipeline", "default_hooks", "run_live"]
