@@ -72,3 +72,114 @@ class TileGrid:
         """``(u, v)`` pixel centre of tile ``(i, j)``'s core."""
         return (0.5 * (self.col_edges[j] + self.col_edges[j + 1] - 1),
                 0.5 * (self.row_edges[i] + self.row_edges[i + 1] - 1))
+
+
+# ----------------------------------------------------------------------------- split / blend
+
+def tile_region(grid: TileGrid, i: int, j: int, margin_px=0) -> tuple[tuple[slice, slice], tuple[slice, slice]]:
+    """Support of tile ``(i, j)`` enlarged by ``margin_px`` and where its extent lies in it.
+
+    Parameters
+    ----------
+    grid : TileGrid
+    i, j : int
+        Tile row and column.
+    margin_px : int or (int, int)
+        Extra rows / columns on each side beyond the extent (e.g. the kernel radius, so a
+        deconvolution of the region is exact on the extent); clipped to the image.
+
+    Returns
+    -------
+    region : (slice, slice)
+        Rows and columns of the image to process.
+    inner : (slice, slice)
+        The tile's :meth:`TileGrid.extent`, relative to ``region``.
+    """
+    my, mx = (margin_px, margin_px) if np.isscalar(margin_px) else margin_px
+    ey, ex = grid.extent(i, j)
+    ry = slice(max(ey.start - int(my), 0), min(ey.stop + int(my), grid.height))
+    rx = slice(max(ex.start - int(mx), 0), min(ex.stop + int(mx), grid.width))
+    return (ry, rx), (slice(ey.start - ry.start, ey.stop - ry.start), slice(ex.start - rx.start, ex.stop - rx.start))
+
+
+def split_tiles(image: np.ndarray, grid: TileGrid, margin_px=0) -> list[list[np.ndarray]]:
+    """Views of ``image`` (``(H, W[, C])``) over each tile's :func:`tile_region`."""
+    img = np.asarray(image)
+    if img.shape[:2] != (grid.height, grid.width):
+        raise ValidationError(f"split_tiles: image shape {img.shape} does not match grid {grid.height}x{grid.width}")
+    ny, nx = grid.shape
+    return [[img[tile_region(grid, i, j, margin_px)[0]] for j in range(nx)] for i in range(ny)]
+
+
+def _ramp_1d(edges: np.ndarray, k: int, overlap: int, size: int) -> np.ndarray:
+    """1-D window of tile ``k`` along one axis, over its extent.
+
+    At each interior edge ``e`` the weight falls from 1 to 0 across ``[e − o, e + o)`` as
+    ``½(1 + cos(π t))``, ``t = (x + ½ − (e − o)) / 2o`` (pixel centres), and the neighbour's
+    weight is its complement, so the windows of one axis sum to 1 (a partition of unity)
+    wherever the overlap is at most half the smallest core. At the image border: 1.
+    """
+    o = min(overlap, int(np.min(np.diff(edges))) // 2)
+    start, stop = max(int(edges[k]) - overlap, 0), min(int(edges[k + 1]) + overlap, size)
+    x = np.arange(start, stop, dtype=np.float64) + 0.5
+    w = np.ones(x.size)
+    if o > 0:
+        if k > 0:
+            t = np.clip((x - (edges[k] - o)) / (2 * o), 0, 1)
+            w *= 0.5 * (1 - np.cos(np.pi * t))
+        if k < edges.size - 2:
+            t = np.clip((x - (edges[k + 1] - o)) / (2 * o), 0, 1)
+            w *= 0.5 * (1 + np.cos(np.pi * t))
+    elif k > 0 or k < edges.size - 2:
+        core = (x >= edges[k]) & (x < edges[k + 1])
+        w *= core
+    return w
+
+
+def tile_window(grid: TileGrid, i: int, j: int) -> np.ndarray:
+    """Blending weight of tile ``(i, j)`` over its :meth:`TileGrid.extent`, float32.
+
+    Separable raised-cosine ramps (:func:`_ramp_1d`); the windows of all tiles sum to 1 at
+    every pixel, are C¹-smooth, and equal 1 in the part of a core farther than the overlap
+    from any neighbour.
+    """
+    wy = _ramp_1d(grid.row_edges, i, grid.overlap_px, grid.height)
+    wx = _ramp_1d(grid.col_edges, j, grid.overlap_px, grid.width)
+    return np.outer(wy, wx).astype(np.float32)
+
+
+def blend_tiles(tiles, grid: TileGrid) -> np.ndarray:
+    """Blend per-tile results (each over its :meth:`TileGrid.extent`) into one image.
+
+    Parameters
+    ----------
+    tiles : list of ny lists of nx arrays
+        Tile ``(i, j)`` shaped like ``grid.extent(i, j)`` (``(h, w)`` or ``(h, w, C)``).
+    grid : TileGrid
+
+    Returns
+    -------
+    (H, W[, C]) float32
+        ``Σ w_ij · tile_ij / Σ w_ij`` with the windows of :func:`tile_window` (the
+        normalisation only matters where the overlap had to be clipped).
+    """
+    ny, nx = grid.shape
+    if len(tiles) != ny or any(len(row) != nx for row in tiles):
+        raise ValidationError(f"blend_tiles: expected {ny} rows of {nx} tiles")
+    first = np.asarray(tiles[0][0])
+    extra = first.shape[2:]
+    acc = np.zeros((grid.height, grid.width) + extra, np.float32)
+    wsum = np.zeros((grid.height, grid.width), np.float32)
+    for i in range(ny):
+        for j in range(nx):
+            sl = grid.extent(i, j)
+            t = np.asarray(tiles[i][j], dtype=np.float32)
+            want = (sl[0].stop - sl[0].start, sl[1].stop - sl[1].start)
+            if t.shape[:2] != want or t.shape[2:] != extra:
+                raise ValidationError(f"blend_tiles: tile ({i}, {j}) has shape {t.shape}, expected {want + extra}")
+            w = tile_window(grid, i, j)
+            acc[sl] += t * (w[..., None] if extra else w)
+            wsum[sl] += w
+    if np.any(wsum <= 0):
+        raise ValidationError("blend_tiles: some pixels are covered by no tile window")
+    return acc / (wsum[..., None] if extra else wsum)

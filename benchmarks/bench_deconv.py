@@ -1,0 +1,295 @@
+"""Benchmark of phonedeblur.deconv: quality against ground truth and baselines, and speed.
+
+Run from the repository root::
+
+    /work/venv/bin/python benchmarks/bench_deconv.py quality      # PSNR table + RL/Wiener ratios
+    /work/venv/bin/python benchmarks/bench_deconv.py speed        # 720x480 RGB, 1080p, 12 MP vs FFT floor
+    /work/venv/bin/python benchmarks/bench_deconv.py colour       # per-channel RGB vs opponent space
+    /work/venv/bin/python benchmarks/bench_deconv.py boundary     # full-frame vs interior PSNR
+    /work/venv/bin/python benchmarks/bench_deconv.py tune         # λ, α, μ sweeps
+
+Test data: a simulator scene canvas (``phonedeblur.simulate.make_canvas``, linear) larger
+than the frame by the kernel radius is blurred with a random smooth motion-path kernel
+and cropped to the *valid* part (physical, non-circular blur), then 1 % Gaussian noise in
+linear intensity, the γ = 2.2 response and 8-bit quantisation. PSNR is measured in the
+display domain ([0, 1], full frame unless said otherwise) against the sharp crop.
+Every time is compared with a baseline measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import tracemalloc
+
+import numpy as np
+import scipy.fft as sfft
+from scipy.signal import fftconvolve
+
+from phonedeblur.deconv import DeconvConfig, deconvolve, estimate_noise_std, kernel_blurriness
+from phonedeblur.response import GammaResponse
+from phonedeblur.simulate import make_canvas
+
+RESP = GammaResponse(2.2)
+SCENES = ("camera", "astronaut", "coffee", "rocket", "brick")
+SIZES = (5, 10, 20, 30, 40)
+
+
+def motion_kernel(size_px: int, rng: np.random.Generator) -> np.ndarray:
+    """Random smooth hand-shake-like path whose bounding box spans ``size_px`` pixels,
+    sampled uniformly in time (slow parts weigh more), splatted bilinearly; odd, sum 1."""
+    n = 400
+    acc = rng.normal(size=(n, 2))
+    ker = np.exp(-0.5 * (np.arange(-60, 61) / 20.0) ** 2)
+    vel = np.stack([np.convolve(acc[:, i], ker, mode="same") for i in range(2)], 1)
+    vel += rng.normal(size=2) * vel.std(0).mean() * 1.5
+    path = np.cumsum(vel, 0)
+    path -= 0.5 * (path.max(0) + path.min(0))
+    ext = (path.max(0) - path.min(0)).max()
+    path *= (size_px - 1) / max(ext, 1e-9)
+    r = int(np.ceil(np.abs(path).max())) + 1
+    k = np.zeros((2 * r + 1, 2 * r + 1))
+    for dx, dy in path:
+        ix, iy = int(np.floor(dx)), int(np.floor(dy))
+        fx, fy = dx - ix, dy - iy
+        k[r + iy, r + ix] += (1 - fx) * (1 - fy)
+        k[r + iy, r + ix + 1] += fx * (1 - fy)
+        k[r + iy + 1, r + ix] += (1 - fx) * fy
+        k[r + iy + 1, r + ix + 1] += fx * fy
+    return (k / k.sum()).astype(np.float32)
+
+
+def blur_valid(sharp_big: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """Physical blur: ``k ⊛ L`` on the part of a larger sharp image where it is defined."""
+    if sharp_big.ndim == 3:
+        return np.stack([blur_valid(sharp_big[..., c], k) for c in range(sharp_big.shape[2])], -1)
+    return fftconvolve(sharp_big, k, mode="valid").astype(np.float32)
+
+
+def observe(blur_lin: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
+    """Linear noise, γ response, 8-bit; returns the linear image the deblurrer gets."""
+    noisy = blur_lin + rng.normal(scale=sigma, size=blur_lin.shape).astype(np.float32)
+    return RESP.to_linear(RESP.to_display_u8(noisy))
+
+
+def make_case(scene: str, kernel: np.ndarray, shape: tuple[int, int], sigma: float,
+              rng: np.random.Generator, gray: bool = True, n_helpers: int = 0, helper_size=None):
+    """Sharp (display float) truth, observed linear main image, helper observations/kernels."""
+    r = kernel.shape[0] // 2
+    h, w = shape
+    R = max(r, 21)
+    canvas = make_canvas(scene, w + 2 * R, h + 2 * R, RESP)
+    if gray:
+        canvas = canvas.mean(axis=2)
+    truth = canvas[R:R + h, R:R + w]
+
+    def obs(k):
+        rk = k.shape[0] // 2
+        return observe(blur_valid(canvas[R - rk:R + h + rk, R - rk:R + w + rk], k), sigma, rng)
+
+    helpers = []
+    for _ in range(n_helpers):
+        kh = motion_kernel(helper_size or (kernel.shape[0] - 2), rng)
+        helpers.append((obs(kh), kh))
+    return RESP.to_display(truth), obs(kernel), helpers
+
+
+def psnr(a: np.ndarray, b: np.ndarray, crop: int = 0) -> float:
+    if crop:
+        a, b = a[crop:-crop, crop:-crop], b[crop:-crop, crop:-crop]
+    return float(10 * np.log10(1.0 / np.mean((np.clip(a, 0, 1) - np.clip(b, 0, 1)) ** 2)))
+
+
+def disp(lin: np.ndarray) -> np.ndarray:
+    return RESP.to_display(lin)
+
+
+def timed(fn, *a, **kw):
+    t = time.perf_counter()
+    out = fn(*a, **kw)
+    return out, time.perf_counter() - t
+
+
+def multi_frame(main, k, helpers, config, sigma=None):
+    """Single-frame deblur of the helpers, then the penalised deblur of the main frame."""
+    deb = [deconvolve(hb, hk, config, noise_std=sigma) for hb, hk in helpers]
+    mu = [1.0 / kernel_blurriness(hk) for _, hk in helpers]
+    return deconvolve(main, k, config, helpers=deb, helper_weights=mu, noise_std=sigma)
+
+
+# ----------------------------------------------------------------------------- commands
+
+def cmd_quality(args):
+    from skimage.restoration import richardson_lucy, wiener
+    rng = np.random.default_rng(args.seed)
+    cfg = DeconvConfig()
+    shape = (args.size, args.size)
+    rows = []
+    print(f"quality: {len(args.scenes)} scenes x sizes {args.sizes}, {shape[0]}x{shape[1]} gray, "
+          f"sigma={args.sigma}, 8-bit; PSNR dB full frame (display domain)")
+    print(f"{'scene':10s} {'size':>4s} {'blurred':>8s} {'single':>7s} {'multi4':>7s} {'RL30':>7s} {'wiener':>7s} "
+          f"{'t_kf':>6s} {'t_rl':>6s} {'t_wie':>6s}")
+    for scene in args.scenes:
+        for size in args.sizes:
+            k = motion_kernel(size, rng)
+            truth, B, helpers = make_case(scene, k, shape, args.sigma, rng, n_helpers=4, helper_size=size)
+            p_blur = psnr(disp(B), truth)
+            single, t_kf = timed(deconvolve, B, k, cfg)
+            multi = multi_frame(B, k, helpers, cfg)
+            rl, t_rl = timed(richardson_lucy, B, k.astype(np.float64), num_iter=30, clip=False)
+            best_w = -1.0
+            t_w = 0.0
+            for bal in (0.003, 0.01, 0.03, 0.1):       # oracle balance for wiener (its best)
+                wi, t = timed(wiener, B, k.astype(np.float64), bal, clip=False)
+                t_w = t if bal == 0.01 else t_w
+                best_w = max(best_w, psnr(disp(wi), truth))
+            row = (p_blur, psnr(disp(single), truth), psnr(disp(multi), truth), psnr(disp(rl), truth), best_w,
+                   t_kf, t_rl, t_w)
+            rows.append(row)
+            print(f"{scene:10s} {size:4d} " + " ".join(f"{v:7.2f}" for v in row[:5]) + " "
+                  + " ".join(f"{v:6.3f}" for v in row[5:]), flush=True)
+    a = np.array(rows)
+    m = a.mean(0)
+    print(f"{'mean':10s} {'':4s} " + " ".join(f"{v:7.2f}" for v in m[:5]) + " " + " ".join(f"{v:6.3f}" for v in m[5:]))
+    print(f"single - blurred: {m[1] - m[0]:+.2f} dB   multi4 - single: {m[2] - m[1]:+.2f} dB   "
+          f"single - RL30: {m[1] - m[3]:+.2f} dB   single - wiener(oracle balance): {m[1] - m[4]:+.2f} dB")
+    print(f"time ratio RL30/KF: {a[:, 6].sum() / a[:, 5].sum():.2f}   wiener/KF: {a[:, 7].sum() / a[:, 5].sum():.2f}"
+          f"   (min over cases RL/KF {np.min(a[:, 6] / a[:, 5]):.2f}, wiener/KF {np.min(a[:, 7] / a[:, 5]):.2f})")
+
+
+def cmd_boundary(args):
+    rng = np.random.default_rng(args.seed)
+    shape = (args.size, args.size)
+    print("boundary: full-frame PSNR vs interior PSNR (crop = 2 x kernel radius)")
+    for mode in ("masked", "replicate", "circular"):
+        cfg = DeconvConfig(boundary=mode)
+        d = []
+        for scene in args.scenes:
+            for size in args.sizes:
+                k = motion_kernel(size, rng)
+                truth, B, _ = make_case(scene, k, shape, args.sigma, rng)
+                out = disp(deconvolve(B, k, cfg))
+                c = k.shape[0]
+                d.append((psnr(out, truth), psnr(out, truth, crop=c)))
+        d = np.array(d)
+        print(f"{mode:10s} full {d[:, 0].mean():6.2f} interior {d[:, 1].mean():6.2f}  "
+              f"interior-full mean {np.mean(d[:, 1] - d[:, 0]):+.2f} max {np.max(d[:, 1] - d[:, 0]):+.2f} dB")
+
+
+def cmd_tune(args):
+    rng = np.random.default_rng(args.seed)
+    shape = (args.size, args.size)
+    cases = {}
+    for sigma in args.sigmas:
+        cases[sigma] = []
+        for scene in args.scenes:
+            for size in args.sizes:
+                k = motion_kernel(size, rng)
+                truth, B, helpers = make_case(scene, k, shape, sigma, rng, n_helpers=4 if args.mu else 0,
+                                              helper_size=size)
+                cases[sigma].append((truth, B, k, helpers))
+    for sigma, cs in cases.items():
+        est = np.mean([estimate_noise_std(B) for _, B, _, _ in cs])
+        print(f"sigma={sigma}: estimated {est:.4f}")
+        for alpha in args.alphas:
+            for lam in args.lams:
+                cfg = DeconvConfig(alpha=alpha, lam=lam)
+                if args.mu:
+                    for mu in args.mus:
+                        c2 = DeconvConfig(alpha=alpha, lam=lam, mu=mu)
+                        p = np.mean([psnr(disp(multi_frame(B, k, h, c2)), t) for t, B, k, h in cs])
+                        print(f"  alpha={alpha:.3f} lam={lam:8.1f} mu={mu:5.2f}  multi {p:6.2f}", flush=True)
+                else:
+                    p = np.mean([psnr(disp(deconvolve(B, k, cfg)), t) for t, B, k, _ in cs])
+                    print(f"  alpha={alpha:.3f} lam={lam:8.1f}  single {p:6.2f}  lam*sigma^2={lam * sigma ** 2:.3f}",
+                          flush=True)
+        p = np.mean([psnr(disp(deconvolve(B, k, DeconvConfig())), t) for t, B, k, _ in cs])
+        print(f"  default (lam=None, estimated sigma): {p:6.2f}")
+
+
+def cmd_colour(args):
+    rng = np.random.default_rng(args.seed)
+    shape = (args.size, args.size)
+    res = {"rgb": [], "opponent": []}
+    for scene in args.scenes:
+        for size in args.sizes:
+            k = motion_kernel(size, rng)
+            truth, B, _ = make_case(scene, k, shape, args.sigma, rng, gray=False)
+            for mode in res:
+                out, t = timed(deconvolve, B, k, DeconvConfig(colour=mode))
+                res[mode].append((psnr(disp(out), truth), t))
+    for mode, v in res.items():
+        v = np.array(v)
+        print(f"colour={mode:9s} PSNR {v[:, 0].mean():6.2f} dB  time {v[:, 1].sum():.2f} s")
+    d = np.array(res["opponent"])[:, 0] - np.array(res["rgb"])[:, 0]
+    print(f"opponent - rgb: mean {d.mean():+.3f} dB, min {d.min():+.3f}, max {d.max():+.3f}")
+
+
+def fft_floor(shape, n_fft, n_ifft, workers, repeat=3):
+    """Time of ``n_fft`` rfft2 + ``n_ifft`` irfft2 at ``shape`` (best of ``repeat``)."""
+    x = np.random.default_rng(0).random(shape, dtype=np.float32)
+    X = sfft.rfft2(x, workers=workers)
+    best = np.inf
+    for _ in range(repeat):
+        t = time.perf_counter()
+        for _ in range(n_fft):
+            sfft.rfft2(x, workers=workers)
+        for _ in range(n_ifft):
+            sfft.irfft2(X, s=shape, workers=workers)
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def cmd_speed(args):
+    import os
+    workers = args.workers or os.cpu_count()
+    rng = np.random.default_rng(args.seed)
+    k = motion_kernel(args.kernel, rng)
+    print(f"speed: kernel {k.shape}, workers={workers}, cpu_count={os.cpu_count()}")
+    print(f"{'frame':16s} {'domain':>12s} {'ffts':>9s} {'t_deconv':>9s} {'t_floor':>8s} {'ratio':>6s} {'peak MB':>8s}")
+    cfg = DeconvConfig(workers=workers)
+    for name, (h, w, c) in (("720x480 RGB", (480, 720, 3)), ("1080p gray", (1080, 1920, 1)),
+                            ("1080p RGB", (1080, 1920, 3)), ("12MP gray", (3000, 4000, 1)),
+                            ("12MP RGB", (3000, 4000, 3))):
+        if name not in args.frames:
+            continue
+        img = rng.random((h, w, c), dtype=np.float32) * 0.5 + 0.25
+        img = img[..., 0] if c == 1 else img
+        deconvolve(img[:64, :64], k, cfg)  # warm-up (tables, plans)
+        stats = {}
+        tracemalloc.start()
+        t = time.perf_counter()
+        deconvolve(img, k, cfg, noise_std=0.01, stats=stats)
+        t_dec = time.perf_counter() - t
+        peak = tracemalloc.get_traced_memory()[1] / 2**20
+        tracemalloc.stop()
+        fl = c * fft_floor(stats["domain_shape"], stats["n_fft"], stats["n_ifft"], workers)
+        nf = f"{stats['n_fft']}+{stats['n_ifft']}"
+        print(f"{name:16s} {str(stats['domain_shape']):>12s} {nf:>9s} {t_dec:9.3f} {fl:8.3f} {t_dec / fl:6.2f} {peak:8.0f}",
+              flush=True)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("command", choices=("quality", "speed", "colour", "boundary", "tune"))
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--size", type=int, default=256, help="square test image side (px)")
+    p.add_argument("--sigma", type=float, default=0.01)
+    p.add_argument("--scenes", nargs="+", default=list(SCENES[:4]))
+    p.add_argument("--sizes", nargs="+", type=int, default=list(SIZES))
+    p.add_argument("--sigmas", nargs="+", type=float, default=[0.01])
+    p.add_argument("--alphas", nargs="+", type=float, default=[2 / 3])
+    p.add_argument("--lams", nargs="+", type=float, default=[3000.0])
+    p.add_argument("--mu", action="store_true", help="tune: sweep mu on multi-frame cases")
+    p.add_argument("--mus", nargs="+", type=float, default=[0.5])
+    p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--kernel", type=int, default=25, help="speed: kernel size (px)")
+    p.add_argument("--frames", nargs="+", default=["720x480 RGB", "1080p gray", "1080p RGB", "12MP gray", "12MP RGB"])
+    args = p.parse_args(argv)
+    {"quality": cmd_quality, "speed": cmd_speed, "colour": cmd_colour, "boundary": cmd_boundary,
+     "tune": cmd_tune}[args.command](args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,836 @@
+"""Fast non-blind deconvolution under a hyper-Laplacian gradient prior (Krishnan & Fergus 2009).
+
+Model and objective
+-------------------
+The blurred image is ``B = k ⊛ L + n`` (DESIGN.md; kernel convention of
+:mod:`phonedeblur.kernels`: odd ``(2r+1, 2c+1)`` float32, sum 1,
+``k[r+dy, c+dx]`` = fraction of the exposure during which a latent point is seen at
+``p + (dx, dy)``, so ``B = scipy.signal.convolve(L, k, mode="same")`` for uniform blur).
+Images are linear float32 intensity, roughly in ``[0, 1]``. We minimise ([KF09] eq. 1,
+plus the multi-frame penalty of seed 001, "extension to multiple frames")::
+
+    E(I) = λ/2 ‖M ⊙ (k ⊛ I − B)‖²  +  λμ/2 Σ_i (μ_i/Σ_j μ_j) ‖m_i ⊙ (I − I_i)‖²  +  Σ_x |∂x I|^α + |∂y I|^α
+
+``M`` marks the observed pixels (the solve runs on a larger, periodic domain so that the
+blur is not circular: see *Boundaries*), ``I_i`` are aligned deblurred helper images with
+weights ``μ_i`` (inversely proportional to their blurriness, :func:`kernel_blurriness`) and
+masks ``m_i`` of valid pixels. Note ``μ`` is relative to ``λ`` (dimensionless).
+
+Half-quadratic splitting ([KF09] eq. 2) introduces auxiliary gradients ``w`` with a coupling
+``β/2 ‖∇I − w‖²`` and alternates, while ``β`` grows geometrically (continuation,
+``beta0 · beta_rate^n`` up to ``beta_max``):
+
+* **w-subproblem** ([KF09] eq. 5), per pixel and per gradient component,
+  ``w* = argmin_w |w|^α + β/2 (w − v)²``, ``v = ∂I``. With ``w = β^{-1/(2−α)} ω`` and
+  ``v = β^{-1/(2−α)} s`` it becomes the β-free ``ω*(s) = argmin |ω|^α + ½(ω − s)²``: zero
+  below a threshold ``s*(α)``, otherwise the larger root of ``α ω^{α−1} + ω − s = 0``.
+  For α = 1/2 that root is a cubic ([KF09] eq. 11) solved in closed form (trigonometric
+  Cardano); for α = 2/3 a quartic ([KF09] eq. 12) solved in closed form (Ferrari, whose
+  resolvent cubic here reduces to ``y³ − d y − d/8 = 0``); α = 1 is soft-thresholding; any
+  other α uses a lookup table of ``ω*(s)`` built once by Newton's method ([KF09] §4).
+* **I-subproblem** ([KF09] eq. 3), quadratic, solved by real FFTs (circular domain)::
+
+      F(I) = [λ conj(K)·F(B̃) + λμ F(H̃) + β F(∂xᵀw_x + ∂yᵀw_y)] / [λ|K|² + λμ + β(|Dx|²+|Dy|²)]
+
+  where ``B̃``/``H̃`` are the data / helper targets completed on the unobserved pixels as
+  described next. Everything but the three spatial arrays is precomputed per kernel.
+
+Boundaries and masks (majorise–minimise)
+----------------------------------------
+Real blur is not circular. The image is placed in a periodic domain larger by at least the
+kernel radius (rounded up to a fast FFT length) and the data term is restricted to observed
+pixels ``M``. A masked quadratic has no diagonal Fourier form, so each I-step minimises the
+majoriser obtained by completing the data with the current estimate:
+``B̃ = M⊙B + (1−M)⊙(k ⊛ I_t)``. Because ``‖M⊙(kI−B)‖² ≤ ‖kI − B̃‖²`` with equality at
+``I = I_t``, every step decreases the true objective and the fixed point is the exact
+minimiser of the masked problem (not an edge taper). Helper masks are handled the same way:
+``H̃ = Σ_i w_i (m_i⊙I_i + (1−m_i)⊙I_t)``, so where a helper has no data its penalty vanishes
+at convergence (it pulls towards the current estimate, not towards zero or a fill value).
+The completion costs two extra FFTs per iteration (``k ⊛ I_t`` back to space, ``B̃``
+forward); with helper masks one more.
+
+Colour
+------
+Colour images are deconvolved per channel (the default, ``colour="rgb"``) or in an
+orthonormal opponent space (``colour="opponent"``: luma ``(R+G+B)/√3`` and two chroma
+axes; iid noise stays iid with the same σ). The measured comparison is in
+``docs/deconvolution.md``.
+
+References
+----------
+[KF09] D. Krishnan, R. Fergus, "Fast image deconvolution using hyper-Laplacian priors",
+NIPS 2009.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import math
+import os
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import scipy.fft as sfft
+
+from .errors import PhonedeblurError, ValidationError
+from .tiles import TileGrid, blend_tiles, tile_region
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "DeconvConfig",
+    "DeconvCancelled",
+    "deconvolve",
+    "deconvolve_tiles",
+    "estimate_noise_std",
+    "default_lambda",
+    "kernel_blurriness",
+    "shrink",
+    "OPPONENT",
+]
+
+#: Orthonormal opponent colour transform (rows: luma, red-green, yellow-blue); ``O @ rgb``.
+OPPONENT = np.array([[1, 1, 1], [1, -1, 0], [1, 1, -2]], dtype=np.float64)
+OPPONENT = (OPPONENT / np.linalg.norm(OPPONENT, axis=1, keepdims=True)).astype(np.float32)
+
+
+class DeconvCancelled(PhonedeblurError):
+    """A tiled deconvolution was cancelled through its ``cancel`` callback."""
+
+
+@dataclass(frozen=True)
+class DeconvConfig:
+    """Settings of :func:`deconvolve` (defaults chosen by measurement, docs/deconvolution.md).
+
+    Attributes
+    ----------
+    alpha : float
+        Exponent of the gradient prior ``|∇I|^α``, in (0, 1]. 2/3 and 1/2 use closed-form
+        w-solvers, 1 soft-thresholding, others a lookup table.
+    lam : float or None
+        Data-term weight λ. ``None``: :func:`default_lambda` of the noise std (given or
+        estimated by :func:`estimate_noise_std`).
+    beta0, beta_rate, beta_max : float
+        Continuation schedule of the splitting weight β: ``beta0 · beta_rate**n ≤ beta_max``.
+    inner_iters : int
+        Alternations (w-step then I-step) per β value.
+    mu : float
+        Multi-frame penalty weight relative to λ (the objective has ``λμ/2 · Σ w_i‖I − I_i‖²``
+        with ``w_i = μ_i/Σμ_j``). Used only when helpers are given.
+    pad_px : int
+        Extra unobserved margin beyond the kernel radius on each side of the periodic
+        domain (the domain is then rounded up to a fast FFT length).
+    boundary : {"masked", "replicate", "circular"}
+        ``"masked"``: exact non-circular model (majorise–minimise, see module docs).
+        ``"replicate"``: pad with edge values, treat them as data (cheaper, loses dB).
+        ``"circular"``: no padding (only for synthetic circular blur).
+    colour : {"rgb", "opponent"}
+        How (H, W, 3) images are split into channels.
+    w_solver : {"auto", "exact", "lut"}
+        ``"auto"``: closed form for α ∈ {1/2, 2/3, 1}, lookup table otherwise.
+    workers : int or None
+        ``scipy.fft`` worker threads; ``None``: all CPUs.
+    """
+
+    alpha: float = 2.0 / 3.0
+    lam: float | None = None
+    beta0: float = 4.0
+    beta_rate: float = 2.0 * math.sqrt(2.0)
+    beta_max: float = 4096.0
+    inner_iters: int = 1
+    mu: float = 0.5
+    pad_px: int = 4
+    boundary: str = "masked"
+    colour: str = "rgb"
+    w_solver: str = "auto"
+    workers: int | None = None
+    boundary_momentum: float = 0.0
+
+    def __post_init__(self):
+        if not 0.0 < self.alpha <= 1.0:
+            raise ValidationError(f"DeconvConfig.alpha must be in (0, 1], got {self.alpha}")
+        if self.lam is not None and not self.lam > 0:
+            raise ValidationError(f"DeconvConfig.lam must be > 0 or None, got {self.lam}")
+        if not (self.beta0 > 0 and self.beta_rate > 1 and self.beta_max >= self.beta0):
+            raise ValidationError(f"DeconvConfig beta schedule invalid: beta0={self.beta0}, "
+                                  f"beta_rate={self.beta_rate}, beta_max={self.beta_max}")
+        if self.inner_iters < 1 or self.pad_px < 0 or self.mu < 0:
+            raise ValidationError(f"DeconvConfig: inner_iters={self.inner_iters} must be >= 1, "
+                                  f"pad_px={self.pad_px} and mu={self.mu} >= 0")
+        for name, value, allowed in (("boundary", self.boundary, ("masked", "replicate", "circular")),
+                                     ("colour", self.colour, ("rgb", "opponent")),
+                                     ("w_solver", self.w_solver, ("auto", "exact", "lut"))):
+            if value not in allowed:
+                raise ValidationError(f"DeconvConfig.{name} must be one of {allowed}, got {value!r}")
+
+    def betas(self) -> list[float]:
+        """The β continuation schedule, one entry per alternation."""
+        out, b = [], float(self.beta0)
+        while b <= self.beta_max * (1 + 1e-9):
+            out.extend([b] * self.inner_iters)
+            b *= self.beta_rate
+        return out
+
+
+# ----------------------------------------------------------------------------- noise, λ
+
+def estimate_noise_std(image: np.ndarray) -> float:
+    """Robust std of additive white noise in an image (Donoho's wavelet MAD estimator).
+
+    Parameters
+    ----------
+    image : (H, W[, C]) array
+        Any float or integer image; the estimate is in the image's own units.
+
+    Returns
+    -------
+    float
+        ``median(|HH|) / 0.6745`` of the finest orthonormal Haar diagonal sub-band
+        ``HH = (a − b − c + d)/2`` over 2×2 blocks, the median of the per-channel values for
+        colour. Blur removes the image's own diagonal detail, so on blurred images the
+        sub-band is dominated by noise (Donoho & Johnstone 1994).
+    """
+    img = np.asarray(image, dtype=np.float32)
+    if img.ndim not in (2, 3) or img.shape[0] < 4 or img.shape[1] < 4:
+        raise ValidationError(f"estimate_noise_std needs an (H, W[, C]) image with H, W >= 4, got {img.shape}")
+    chans = img[..., None] if img.ndim == 2 else img
+    h, w = (chans.shape[0] // 2) * 2, (chans.shape[1] // 2) * 2
+    c = chans[:h, :w]
+    hh = 0.5 * (c[0::2, 0::2] - c[0::2, 1::2] - c[1::2, 0::2] + c[1::2, 1::2])
+    sig = [float(np.median(np.abs(hh[..., i]))) / 0.6745 for i in range(hh.shape[-1])]
+    return float(np.median(sig))
+
+
+#: default_lambda(σ) = LAMBDA_COEF · σ^-LAMBDA_EXP, fitted in docs/deconvolution.md.
+LAMBDA_COEF = 0.15
+LAMBDA_EXP = 2.0
+#: Floor on σ used by :func:`default_lambda` (8-bit quantisation in linear units).
+NOISE_FLOOR = 1e-3
+
+
+def default_lambda(noise_std: float) -> float:
+    """Noise-aware data weight ``λ(σ) = LAMBDA_COEF · max(σ, NOISE_FLOOR)^-LAMBDA_EXP``.
+
+    The data term ``λ/2‖k⊛I − B‖²`` is a Gaussian log-likelihood scaled by the prior's
+    weight, so λ ∝ 1/σ² up to the prior's scale; the constants were chosen by measuring
+    the best λ on simulator data at σ ∈ {0.005, 0.01, 0.02} (docs/deconvolution.md).
+    """
+    s = float(noise_std)
+    if not np.isfinite(s) or s < 0:
+        raise ValidationError(f"default_lambda: noise_std must be finite and >= 0, got {noise_std}")
+    return LAMBDA_COEF * max(s, NOISE_FLOOR) ** (-LAMBDA_EXP)
+
+
+def kernel_blurriness(kernel: np.ndarray) -> float:
+    """Blurriness of a kernel in pixels: its RMS radius about its centroid, plus 0.5.
+
+    ``sqrt(Σ k(s) |s − s̄|²) + 0.5``; a delta gives 0.5, a 20 px line about 6.3. Helper
+    weights ``μ_i`` for the multi-frame penalty are ``1 / kernel_blurriness(k_i)`` (seed 001:
+    "penalty weights ... inversely proportional to the blurriness").
+    """
+    k = _check_kernel(kernel, "kernel_blurriness")
+    ys, xs = np.mgrid[:k.shape[0], :k.shape[1]]
+    w = k.astype(np.float64)
+    my, mx = (w * ys).sum(), (w * xs).sum()
+    return float(np.sqrt((w * ((ys - my) ** 2 + (xs - mx) ** 2)).sum()) + 0.5)
+
+
+# ----------------------------------------------------------------------------- w-subproblem
+
+def _scaled_root_newton(s: np.ndarray, alpha: float, iters: int = 60) -> np.ndarray:
+    """Larger root ω of α ω^{α−1} + ω − s = 0 (float64), NaN where none exists."""
+    s = np.asarray(s, dtype=np.float64)
+    w = s.copy()
+    for _ in range(iters):
+        f = alpha * w ** (alpha - 1) + w - s
+        fp = alpha * (alpha - 1) * w ** (alpha - 2) + 1
+        w_new = w - f / fp
+        w = np.where(np.isfinite(w_new) & (w_new > 0), w_new, w * 0.5)
+    ok = np.abs(alpha * w ** (alpha - 1) + w - s) < 1e-9 * np.maximum(s, 1)
+    ok &= (alpha * (alpha - 1) * w ** (alpha - 2) + 1) > 0
+    return np.where(ok, w, np.nan)
+
+
+@functools.lru_cache(maxsize=16)
+def _threshold(alpha: float) -> float:
+    """s*(α): for s > s* the nonzero root beats ω = 0 in |ω|^α + ½(ω − s)²."""
+    if alpha == 1.0:
+        return 1.0
+    wm = (alpha * (1 - alpha)) ** (1 / (2 - alpha))        # where f' = 0
+    lo = alpha * wm ** (alpha - 1) + wm                     # smallest s with a root
+    hi = lo + 4.0
+
+    def gain(s):                                            # E(0) − E(ω*) (> 0: nonzero wins)
+        w = float(_scaled_root_newton(np.array([s]), alpha)[0])
+        return 0.5 * s * s - (w ** alpha + 0.5 * (w - s) ** 2) if np.isfinite(w) else -1.0
+
+    lo = lo * (1 + 1e-12)
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if gain(mid) > 0 else (mid, hi)
+    return hi
+
+
+_LUT_N = 8192
+_LUT_SPAN = 64.0
+
+
+@functools.lru_cache(maxsize=16)
+def _lut(alpha: float) -> tuple[float, float, np.ndarray]:
+    """Table of ω*(s) on a uniform grid from s* to s* + _LUT_SPAN (float32)."""
+    s0 = _threshold(alpha)
+    grid = s0 + np.arange(_LUT_N + 1) * (_LUT_SPAN / _LUT_N)
+    w = _scaled_root_newton(grid, alpha)
+    w[0] = _scaled_root_newton(np.array([s0 * (1 + 1e-9)]), alpha)[0]
+    if not np.all(np.isfinite(w)):
+        raise ValidationError(f"w-subproblem table for alpha={alpha} failed to converge")
+    return s0, _LUT_N / _LUT_SPAN, w.astype(np.float32)
+
+
+def _shrink_lut(s: np.ndarray, alpha: float) -> np.ndarray:
+    s0, inv_h, table = _lut(alpha)
+    x = (s - np.float32(s0)) * np.float32(inv_h)
+    np.clip(x, 0, _LUT_N - 1e-3, out=x)
+    i = x.astype(np.int32)
+    x -= i
+    lo = table[i]
+    out = lo + x * (table[i + 1] - lo)
+    big = s > np.float32(s0 + _LUT_SPAN)
+    if np.any(big):
+        sb = s[big]
+        wb = sb - alpha * sb ** np.float32(alpha - 1)
+        out[big] = sb - alpha * wb ** np.float32(alpha - 1)
+    out[s <= np.float32(s0)] = 0
+    return out
+
+
+def _shrink_half(s: np.ndarray) -> np.ndarray:
+    """α = 1/2 closed form: t = ω/s solves t(1−t)² = 1/(4 s³) (cubic, [KF09] eq. 11).
+
+    Trigonometric Cardano: with φ = arccos(27 c/2 − 1), c = 1/(4 s³), the middle root (the
+    one in (1/3, 1), the local minimum of the energy) is t = (2/3)(1 + cos(φ/3 − 2π/3)).
+    """
+    s0 = np.float32(_threshold(0.5))
+    keep = s > s0
+    ss = np.where(keep, s, np.float32(2.0))
+    c = np.float32(3.375) / (ss * ss * ss)                  # 27/2 · 1/(4 s³)
+    c -= 1
+    np.clip(c, -1, 1, out=c)
+    phi = np.arccos(c)
+    phi *= np.float32(1 / 3)
+    phi -= np.float32(2 * np.pi / 3)
+    t = np.cos(phi)
+    t += 1
+    t *= np.float32(2 / 3)
+    t *= ss
+    t[~keep] = 0
+    return t
+
+
+def _shrink_two_thirds(s: np.ndarray) -> np.ndarray:
+    """α = 2/3 closed form: σ = 1 − ω/s solves σ⁴ − σ³ + d = 0, d = 8/(27 s⁴) (quartic,
+    [KF09] eq. 12), solved by Ferrari's method.
+
+    Depressing ``σ = z + 1/4`` gives ``z⁴ − 3/8 z² − 1/8 z + d − 3/256``; its resolvent cubic
+    in ``m`` shifted by ``m = y + 1/8`` is ``y³ − d y − d/8 = 0``, which for the valid range
+    ``d < 27/256`` has one real root (Cardano). The wanted root (smallest σ, the energy's
+    local minimum) is ``σ = 1/4 + (√(2m) − √(3/4 − 2m + 1/(4√(2m))))/2``.
+    """
+    s0 = np.float32(_threshold(2.0 / 3.0))
+    keep = s > s0
+    ss = np.where(keep, s, np.float32(2.0))
+    s2 = ss * ss
+    d = np.float32(8 / 27) / (s2 * s2)
+    disc = d * d * np.float32(1 / 256) - d * d * d * np.float32(1 / 27)
+    np.maximum(disc, 0, out=disc)
+    np.sqrt(disc, out=disc)
+    a = d * np.float32(1 / 16)
+    y = np.cbrt(a + disc)
+    y += np.cbrt(a - disc)
+    y += np.float32(1 / 8)                                  # m
+    y *= 2
+    r = np.sqrt(y)                                          # √(2m)
+    q = np.float32(0.75) - y + np.float32(0.25) / r
+    np.maximum(q, 0, out=q)
+    np.sqrt(q, out=q)
+    sigma = (r - q) * np.float32(0.5) + np.float32(0.25)
+    out = (1 - sigma) * ss
+    out[~keep] = 0
+    return out
+
+
+def shrink(v: np.ndarray, beta: float, alpha: float, method: str = "auto") -> np.ndarray:
+    """Solve the w-subproblem ``argmin_w |w|^α + β/2 (w − v)²`` elementwise ([KF09] eq. 5).
+
+    Parameters
+    ----------
+    v : ndarray float32
+        Gradient values.
+    beta : float
+        Splitting weight β > 0.
+    alpha : float
+        Prior exponent in (0, 1].
+    method : {"auto", "exact", "lut"}
+        ``"exact"``/``"auto"``: closed form for α ∈ {1/2, 2/3} (and soft-threshold for
+        α = 1); ``"lut"`` (or any other α): lookup table of the scaled solution.
+
+    Returns
+    -------
+    ndarray float32, same shape as ``v``.
+    """
+    v = np.asarray(v, dtype=np.float32)
+    if alpha == 1.0:
+        return np.sign(v) * np.maximum(np.abs(v) - np.float32(1.0 / beta), 0)
+    scale = np.float32(beta ** (1.0 / (2.0 - alpha)))
+    # Only |v| above the threshold s*/scale has a nonzero solution; on natural images that
+    # is a small fraction, so the root is evaluated on those entries alone.
+    flat = v.ravel()
+    idx = np.flatnonzero(np.abs(flat) > np.float32(_threshold(float(alpha))) / scale)
+    out = np.zeros_like(v)
+    if idx.size == 0:
+        return out
+    sv = flat[idx]
+    s = np.abs(sv)
+    s *= scale
+    if method in ("auto", "exact") and abs(alpha - 0.5) < 1e-12:
+        om = _shrink_half(s)
+    elif method in ("auto", "exact") and abs(alpha - 2.0 / 3.0) < 1e-12:
+        om = _shrink_two_thirds(s)
+    else:
+        if method == "exact":
+            log.debug("no closed form for alpha=%g, using the lookup table", alpha)
+        om = _shrink_lut(s, float(alpha))
+    om *= np.float32(1.0) / scale
+    out.ravel()[idx] = np.copysign(om, sv, out=om)
+    return out
+
+
+# ----------------------------------------------------------------------------- FFT solve
+
+def _check_kernel(kernel, where: str) -> np.ndarray:
+    k = np.asarray(kernel, dtype=np.float32)
+    if k.ndim != 2 or k.shape[0] % 2 != 1 or k.shape[1] % 2 != 1:
+        raise ValidationError(f"{where}: kernel must be a 2-D odd-shaped array, got shape {k.shape}")
+    if not np.all(np.isfinite(k)) or k.sum() <= 0:
+        raise ValidationError(f"{where}: kernel must be finite with a positive sum")
+    return k / k.sum()
+
+
+def _otf(kernel: np.ndarray, shape: tuple[int, int], workers) -> np.ndarray:
+    """rfft2 of the kernel placed with its centre at (0, 0) of a periodic ``shape`` array."""
+    kh, kw = kernel.shape
+    if kh > shape[0] or kw > shape[1]:
+        raise ValidationError(f"kernel {kernel.shape} larger than the solve domain {shape}")
+    big = np.zeros(shape, np.float32)
+    big[:kh, :kw] = kernel
+    big = np.roll(big, (-(kh // 2), -(kw // 2)), axis=(0, 1))
+    return sfft.rfft2(big, workers=workers)
+
+
+def _grad_spectrum(shape: tuple[int, int]) -> np.ndarray:
+    """|Dx|² + |Dy|² of circular forward differences on the rfft2 grid (float32)."""
+    h, w = shape
+    fy = (2 - 2 * np.cos(2 * np.pi * np.arange(h) / h)).astype(np.float32)
+    fx = (2 - 2 * np.cos(2 * np.pi * np.arange(w // 2 + 1) / w)).astype(np.float32)
+    return fy[:, None] + fx[None, :]
+
+
+def _grad(I: np.ndarray, vx: np.ndarray, vy: np.ndarray):
+    """Circular forward differences into preallocated ``vx``, ``vy``."""
+    np.subtract(I[:, 1:], I[:, :-1], out=vx[:, :-1])
+    np.subtract(I[:, :1], I[:, -1:], out=vx[:, -1:])
+    np.subtract(I[1:, :], I[:-1, :], out=vy[:-1, :])
+    np.subtract(I[:1, :], I[-1:, :], out=vy[-1:, :])
+
+
+def _div(wx: np.ndarray, wy: np.ndarray, out: np.ndarray):
+    """``∂xᵀ wx + ∂yᵀ wy`` (adjoint of :func:`_grad`) into ``out``."""
+    np.subtract(wx[:, -1:], wx[:, :1], out=out[:, :1])
+    np.subtract(wx[:, :-1], wx[:, 1:], out=out[:, 1:])
+    out[:1, :] += wy[-1:, :]
+    out[:1, :] -= wy[:1, :]
+    out[1:, :] += wy[:-1, :]
+    out[1:, :] -= wy[1:, :]
+
+
+def _wrap(start: int, n: int, size: int) -> np.ndarray:
+    """Indices ``start, start+1, …, start+n−1`` modulo ``size`` (periodic domain)."""
+    return (start + np.arange(n)) % size
+
+
+def _conv_valid(block: np.ndarray, kernel: np.ndarray, ry: int, rx: int) -> np.ndarray:
+    """'valid' 2-D convolution (``kernel`` not flipped beforehand) of a float32 block."""
+    out = cv2.filter2D(block, cv2.CV_32F, kernel, borderType=cv2.BORDER_CONSTANT)
+    return out[ry:out.shape[0] - ry, rx:out.shape[1] - rx]
+
+
+class _Solver:
+    """Per-kernel precomputation shared by all channels of one image (or tile).
+
+    The observed ``(H, W)`` image sits at rows ``py:py+H``, columns ``px:px+W`` of a
+    periodic ``shape`` domain; the rest is the unobserved *band*. For the masked boundary
+    model the completion ``(1−M)⊙(k⊛I)`` and its contribution ``λ kᵀ⋆C`` to the numerator
+    live on the band (dilated by the kernel radius), so they are computed spatially on
+    band strips (OpenCV ``filter2D``) and folded into the one forward FFT per iteration:
+    each iteration costs one ``rfft2`` and one ``irfft2``. (``spatial=False`` does the same
+    with full-domain FFTs, four per iteration: the reference the tests compare against.)
+    """
+
+    def __init__(self, shape, kernel, config: DeconvConfig, lam: float, mu_eff: float, spatial: bool = True):
+        self.H, self.W = shape
+        k = kernel
+        self.config = config
+        self.workers = config.workers if config.workers is not None else (os.cpu_count() or 1)
+        self.ry, self.rx = k.shape[0] // 2, k.shape[1] // 2
+        if config.boundary == "circular":
+            self.py, self.px = 0, 0
+            self.shape = (self.H, self.W)
+        else:
+            self.py, self.px = self.ry + config.pad_px, self.rx + config.pad_px
+            self.shape = (sfft.next_fast_len(self.H + 2 * self.py, real=True),
+                          sfft.next_fast_len(self.W + 2 * self.px, real=True))
+        # strips need the observed block to be larger than the kernel
+        self.spatial = spatial and self.H > 2 * self.ry + 1 and self.W > 2 * self.rx + 1
+        self.lam, self.mu_eff = lam, mu_eff
+        self.k = k
+        self.k_flip = np.ascontiguousarray(k[::-1, ::-1])
+        self.K = _otf(k, self.shape, self.workers)
+        self.Kc_lam = np.conj(self.K) * np.float32(lam)
+        self.K2_lam = (self.K.real ** 2 + self.K.imag ** 2) * np.float32(lam)
+        self.G = _grad_spectrum(self.shape)
+        self.betas = config.betas()
+        self.n_fft = 1  # the kernel's OTF
+        self.n_ifft = 0
+        Hp, Wp = self.shape
+        py, px, ry, rx, H, W = self.py, self.px, self.ry, self.rx, self.H, self.W
+        nb, nv = Hp - H, Wp - W
+        # band strips: horizontal (all columns, rows below+above the image, wrapping) and
+        # vertical (image rows, columns right+left of the image, wrapping)
+        self.h_rows, self.v_cols = _wrap(py + H, nb, Hp), _wrap(px + W, nv, Wp)
+        self.v_rows = np.arange(py, py + H)
+        self.all_cols = np.arange(Wp)
+        # inputs of k⊛I on the strips (dilated by the radius)
+        self.h_in = (_wrap(py + H - ry, nb + 2 * ry, Hp), _wrap(-rx, Wp + 2 * rx, Wp))
+        self.v_in = (np.arange(py - ry, py + H + ry), _wrap(px + W - rx, nv + 2 * rx, Wp))
+        # outputs of kᵀ⋆C (band dilated by the radius) and their inputs
+        self.ch_out = (_wrap(py + H - ry, nb + 2 * ry, Hp), self.all_cols)
+        self.ch_in = (_wrap(py + H - 2 * ry, nb + 4 * ry, Hp), _wrap(-rx, Wp + 2 * rx, Wp))
+        self.cv_out = (np.arange(py + ry, py + H - ry), _wrap(px + W - rx, nv + 2 * rx, Wp))
+        self.cv_in = (np.arange(py, py + H), _wrap(px + W - 2 * rx, nv + 4 * rx, Wp))
+
+    def _fft(self, x):
+        self.n_fft += 1
+        return sfft.rfft2(x, workers=self.workers)
+
+    def _ifft(self, X):
+        self.n_ifft += 1
+        return sfft.irfft2(X, s=self.shape, workers=self.workers)
+
+    def embed(self, img: np.ndarray, fill: str) -> np.ndarray:
+        """Place an (H, W) image at (py, px) of the domain, filling the rest."""
+        ph, pw = self.shape
+        top, left = self.py, self.px
+        out = np.pad(img, ((top, ph - self.H - top), (left, pw - self.W - left)),
+                     mode="edge" if fill == "edge" else "constant")
+        return np.ascontiguousarray(out, dtype=np.float32)
+
+    def _band_blur(self, I: np.ndarray):
+        """``k⊛I`` on the two band strips (horizontal ``(nb, Wp)``, vertical ``(H, nv)``)."""
+        h = _conv_valid(I[np.ix_(*self.h_in)], self.k_flip, self.ry, self.rx)
+        v = _conv_valid(I[np.ix_(*self.v_in)], self.k_flip, self.ry, self.rx)
+        return h, v
+
+    def _add_band_adjoint(self, D: np.ndarray, C: np.ndarray, scale: float):
+        """``D += scale · kᵀ⋆C`` where ``C`` (full domain) is zero outside the band."""
+        s = np.float32(scale)
+        D[np.ix_(*self.ch_out)] += s * _conv_valid(C[np.ix_(*self.ch_in)], self.k, self.ry, self.rx)
+        if self.cv_out[0].size:
+            D[np.ix_(*self.cv_out)] += s * _conv_valid(C[np.ix_(*self.cv_in)], self.k, self.ry, self.rx)
+
+    def solve(self, B: np.ndarray, helper_target=None, helper_cover=None) -> np.ndarray:
+        """Deconvolve one (H, W) channel.
+
+        ``helper_target``: Σ w_i m_i I_i (H, W); ``helper_cover``: Σ w_i m_i (H, W) or
+        None when every helper covers every pixel.
+        """
+        cfg = self.config
+        alpha, lam, mu = cfg.alpha, self.lam, self.mu_eff
+        masked = cfg.boundary == "masked"
+        spatial = masked and self.spatial
+        gamma = np.float32(cfg.boundary_momentum)
+        Bp = self.embed(B, "edge")
+        I = Bp.copy()
+        if masked:
+            obs = self.embed(np.ones_like(B), "zero")
+            N0 = self.Kc_lam * self._fft(Bp * obs)
+            if spatial:
+                C = np.zeros_like(Bp)               # completion, nonzero on the band only
+                KI = self._band_blur(Bp)            # initial: blur of the edge-extended image
+            else:
+                unobs = 1 - obs
+                KI = self._ifft(self.K * self._fft(Bp))
+            KI_prev = None
+        else:
+            N0 = self.Kc_lam * self._fft(Bp)
+        use_helpers = helper_target is not None and mu > 0
+        uncover = None
+        if use_helpers:
+            A = self.embed(helper_target, "zero")
+            if helper_cover is None and (self.py or self.px):
+                helper_cover = np.ones_like(B)
+            if helper_cover is not None:
+                uncover = 1 - self.embed(helper_cover, "zero")
+            N0 = N0 + np.float32(lam * mu) * self._fft(A)
+            del A
+        vx = np.empty_like(I)
+        vy = np.empty_like(I)
+        D = np.empty_like(I)
+        base_den = self.K2_lam + np.float32(lam * mu if use_helpers else 0.0)
+        for beta in self.betas:
+            _grad(I, vx, vy)
+            wx = shrink(vx, beta, alpha, cfg.w_solver)
+            wy = shrink(vy, beta, alpha, cfg.w_solver)
+            _div(wx, wy, D)
+            del wx, wy
+            D *= np.float32(beta)
+            if uncover is not None:                 # masked helper penalty (MM completion)
+                D += np.float32(lam * mu) * (uncover * I)
+            num = None
+            if spatial:
+                if KI_prev is None or not gamma:
+                    ch, cv = KI
+                else:
+                    ch = KI[0] + gamma * (KI[0] - KI_prev[0])
+                    cv = KI[1] + gamma * (KI[1] - KI_prev[1])
+                C[np.ix_(self.h_rows, self.all_cols)] = ch
+                C[np.ix_(self.v_rows, self.v_cols)] = cv
+                self._add_band_adjoint(D, C, lam)
+                KI_prev = KI
+            elif masked:
+                Cf = KI if KI_prev is None or not gamma else KI + gamma * (KI - KI_prev)
+                Cf *= unobs
+                num = self.Kc_lam * self._fft(Cf)
+                KI_prev = KI
+                del Cf
+            FD = self._fft(D)
+            FD += N0
+            if num is not None:
+                FD += num
+            FD /= base_den + np.float32(beta) * self.G
+            I = self._ifft(FD)
+            if spatial:
+                KI = self._band_blur(I)
+            elif masked:
+                FD *= self.K
+                KI = self._ifft(FD)
+        return I[self.py:self.py + self.H, self.px:self.px + self.W]
+
+
+# ----------------------------------------------------------------------------- public API
+
+def _as_channels(x: np.ndarray, colour: str) -> np.ndarray:
+    """(H, W) → (H, W, 1); (H, W, 3) → (H, W, 3) in the working colour space."""
+    if x.ndim == 2:
+        return x[..., None]
+    if colour == "opponent":
+        if x.shape[2] != 3:
+            raise ValidationError(f"colour='opponent' needs 3 channels, got {x.shape}")
+        return np.einsum("ij,hwj->hwi", OPPONENT, x, dtype=np.float32, optimize=True)
+    return x
+
+
+def _from_channels(x: np.ndarray, ndim: int, colour: str) -> np.ndarray:
+    if ndim == 2:
+        return x[..., 0]
+    if colour == "opponent":
+        return np.einsum("ji,hwj->hwi", OPPONENT, x, dtype=np.float32, optimize=True)
+    return x
+
+
+def deconvolve(blurred: np.ndarray, kernel: np.ndarray, config: DeconvConfig = DeconvConfig(), *,
+               helpers=None, helper_weights=None, helper_masks=None, noise_std: float | None = None,
+               stats: dict | None = None) -> np.ndarray:
+    """Non-blind deconvolution of a uniformly blurred image ([KF09] with the seed-001
+    multi-frame penalty and a non-circular boundary; see the module docstring).
+
+    Parameters
+    ----------
+    blurred : (H, W) or (H, W, 3) float32
+        Linear intensity (apply :meth:`GammaResponse.to_linear` first), ~[0, 1].
+    kernel : (2r+1, 2c+1) float
+        Blur kernel (normalised here to sum 1), convention of the module docstring.
+    config : DeconvConfig
+    helpers : list of arrays shaped like ``blurred``, optional
+        Aligned deblurred helper images ``I_i`` (same space: linear intensity).
+    helper_weights : list of float, optional
+        ``μ_i`` (default all 1); e.g. ``1/kernel_blurriness(k_i)``. Only ratios matter;
+        the overall strength is ``config.mu``.
+    helper_masks : list of (H, W) arrays, optional
+        1 where helper ``i`` has data, 0 where not (fractional values allowed). The penalty
+        is masked exactly (majorise–minimise completion, module docstring).
+    noise_std : float, optional
+        Noise std of ``blurred`` (linear units) for the default λ; estimated if None.
+    stats : dict, optional
+        Filled with ``domain_shape``, ``n_fft``, ``n_ifft`` (transforms per channel), ``lam``.
+
+    Returns
+    -------
+    (H, W) or (H, W, 3) float32
+        The latent image estimate, not clipped.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from scipy.signal import convolve
+    >>> rng = np.random.default_rng(0)
+    >>> sharp = rng.random((64, 64)).astype(np.float32)
+    >>> k = np.zeros((5, 5), np.float32); k[2, :] = 0.2
+    >>> out = deconvolve(convolve(sharp, k, mode="same").astype(np.float32), k, noise_std=0.01)
+    >>> out.shape, out.dtype
+    ((64, 64), dtype('float32'))
+    """
+    B = np.asarray(blurred, dtype=np.float32)
+    if B.ndim not in (2, 3) or B.shape[0] < 2 or B.shape[1] < 2:
+        raise ValidationError(f"deconvolve: blurred must be (H, W) or (H, W, C), got shape {B.shape}")
+    if not np.all(np.isfinite(B)):
+        raise ValidationError("deconvolve: blurred image has non-finite values")
+    k = _check_kernel(kernel, "deconvolve")
+    if config.boundary == "circular" and (k.shape[0] > B.shape[0] or k.shape[1] > B.shape[1]):
+        raise ValidationError(f"deconvolve: kernel {k.shape} larger than the image {B.shape[:2]}")
+    if config.lam is not None:
+        lam = float(config.lam)
+    else:
+        lam = default_lambda(estimate_noise_std(B) if noise_std is None else noise_std)
+    Bc = _as_channels(B, config.colour)
+    target = cover = None
+    mu_eff = 0.0
+    if helpers is not None and len(helpers) > 0:
+        target, cover = _helper_target(B, helpers, helper_weights, helper_masks, config.colour)
+        mu_eff = float(config.mu)
+    solver = _Solver(B.shape[:2], k, config, lam, mu_eff)
+    out = np.empty(Bc.shape, np.float32)
+    for ch in range(Bc.shape[2]):
+        out[..., ch] = solver.solve(np.ascontiguousarray(Bc[..., ch]),
+                                    None if target is None else np.ascontiguousarray(target[..., ch]),
+                                    cover)
+    if stats is not None:
+        nch = Bc.shape[2]
+        stats.update(domain_shape=solver.shape, lam=lam, channels=nch,
+                     n_fft=1 + (solver.n_fft - 1) // nch, n_ifft=solver.n_ifft // nch)
+    return _from_channels(out, B.ndim, config.colour)
+
+
+def _helper_target(B, helpers, weights, masks, colour):
+    """Σ w_i m_i I_i per channel and the coverage Σ w_i m_i (None if full everywhere)."""
+    n = len(helpers)
+    wts = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
+    if wts.size != n or np.any(~np.isfinite(wts)) or np.any(wts < 0) or wts.sum() <= 0:
+        raise ValidationError(f"helper_weights must be {n} finite non-negative numbers with a positive sum, got {weights}")
+    if masks is not None and len(masks) != n:
+        raise ValidationError(f"helper_masks has {len(masks)} entries for {n} helpers")
+    wts = wts / wts.sum()
+    target = np.zeros(B.shape if B.ndim == 3 else B.shape + (1,), np.float32)
+    cover = np.zeros(B.shape[:2], np.float32)
+    for i, h in enumerate(helpers):
+        h = np.asarray(h, dtype=np.float32)
+        if h.shape != B.shape:
+            raise ValidationError(f"helper {i} has shape {h.shape}, expected {B.shape}")
+        m = np.ones(B.shape[:2], np.float32) if masks is None else np.asarray(masks[i], dtype=np.float32)
+        if m.shape != B.shape[:2]:
+            raise ValidationError(f"helper_masks[{i}] has shape {m.shape}, expected {B.shape[:2]}")
+        m = np.clip(np.nan_to_num(m), 0, 1) * ~np.any(~np.isfinite(h.reshape(B.shape[0], B.shape[1], -1)), axis=2)
+        hc = _as_channels(np.nan_to_num(h), colour)
+        target += np.float32(wts[i]) * m[..., None] * hc
+        cover += np.float32(wts[i]) * m
+    full = bool(np.all(cover >= 1 - 1e-6))
+    return target, (None if full else cover)
+
+
+def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: DeconvConfig = DeconvConfig(), *,
+                     helpers=None, helper_weights=None, helper_masks=None, noise_std: float | None = None,
+                     progress=None, cancel=None) -> np.ndarray:
+    """Deconvolve each tile with its own kernel and blend the tiles with smooth windows.
+
+    Each tile ``(i, j)`` is solved on its extent (core + ``grid.overlap_px``) enlarged by the
+    kernel radius plus ``config.pad_px`` on every side, clipped to the image (beyond the
+    image the masked boundary model takes over), cropped back to its extent and blended
+    with :func:`phonedeblur.tiles.blend_tiles` (raised-cosine partition of unity across the
+    overlaps, so no seams).
+
+    Parameters
+    ----------
+    blurred : (H, W[, 3]) float32, linear intensity
+    grid : TileGrid of the image (``grid.height, grid.width == H, W``)
+    kernels : list of ny lists of nx kernels
+    config : DeconvConfig
+    helpers : list of (H, W[, 3]) arrays, optional
+        Aligned deblurred helper images.
+    helper_weights : list of (ny, nx) arrays, optional
+        Per-tile ``μ_i`` of each helper (default 1).
+    helper_masks : list of (H, W) arrays, optional
+        Valid-pixel masks of the helpers.
+    noise_std : float, optional
+        Noise std for the default λ; estimated once on the whole image if None.
+    progress : callable(done, total), optional
+    cancel : callable() -> bool, optional
+        Polled before each tile; True raises :class:`DeconvCancelled`.
+
+    Returns
+    -------
+    (H, W[, 3]) float32
+    """
+    B = np.asarray(blurred, dtype=np.float32)
+    if B.ndim not in (2, 3) or B.shape[:2] != (grid.height, grid.width):
+        raise ValidationError(f"deconvolve_tiles: image shape {B.shape} does not match grid "
+                              f"{grid.height}x{grid.width}")
+    ny, nx = grid.shape
+    if len(kernels) != ny or any(len(row) != nx for row in kernels):
+        raise ValidationError(f"deconvolve_tiles: kernels must be {ny} lists of {nx} kernels")
+    nh = 0 if helpers is None else len(helpers)
+    if helper_weights is not None:
+        if len(helper_weights) != nh:
+            raise ValidationError(f"helper_weights has {len(helper_weights)} entries for {nh} helpers")
+        helper_weights = [np.asarray(w, dtype=np.float64) for w in helper_weights]
+        for h, w in enumerate(helper_weights):
+            if w.shape != (ny, nx):
+                raise ValidationError(f"helper_weights[{h}] has shape {w.shape}, expected {(ny, nx)}")
+    if config.lam is None and noise_std is None:
+        noise_std = estimate_noise_std(B)
+    total = ny * nx
+    outs = [[None] * nx for _ in range(ny)]
+    for i in range(ny):
+        for j in range(nx):
+            if cancel is not None and cancel():
+                raise DeconvCancelled(f"deconvolution cancelled before tile ({i}, {j}) of {ny}x{nx}")
+            k = _check_kernel(kernels[i][j], f"deconvolve_tiles tile ({i}, {j})")
+            margin = (k.shape[0] // 2 + config.pad_px, k.shape[1] // 2 + config.pad_px)
+            region, inner = tile_region(grid, i, j, margin)
+            kw = {}
+            if nh:
+                kw["helpers"] = [np.asarray(h)[region] for h in helpers]
+                if helper_weights is not None:
+                    kw["helper_weights"] = [w[i, j] for w in helper_weights]
+                if helper_masks is not None:
+                    kw["helper_masks"] = [np.asarray(m)[region] for m in helper_masks]
+            out = deconvolve(B[region], k, config, noise_std=noise_std, **kw)
+            outs[i][j] = out[inner]
+            if progress is not None:
+                progress(i * nx + j + 1, total)
+    return blend_tiles(outs, grid)
+
+
+def deconvolve_display(image: np.ndarray, grid: TileGrid, kernels, config: DeconvConfig = DeconvConfig(), *,
+                       response=None, **kwargs) -> np.ndarray:
+    """Display-referred image in, display-referred uint8 out: undo the camera response,
+    :func:`deconvolve_tiles` in linear intensity, re-apply the response.
+
+    ``response`` defaults to :class:`phonedeblur.response.GammaResponse` (γ = 2.2); any
+    object with ``to_linear`` and ``to_display_u8`` works. Helpers in ``kwargs`` must already
+    be linear.
+    """
+    from .response import GammaResponse
+    resp = GammaResponse() if response is None else response
+    lin = resp.to_linear(image)
+    return resp.to_display_u8(deconvolve_tiles(lin, grid, kernels, config, **kwargs))
