@@ -1,0 +1,539 @@
+"""Gyro-camera synchronisation and calibration: coarse initialisation + EKF.
+
+Estimates the clock offset ``td`` (``t_gyro = t_cam + td``), the focal length, the
+rolling-shutter readout time and the gyro bias (and, when the recording's ``R_cam_imu``
+is wrong, the axis mapping) from feature tracks and the gyro:
+
+1. :mod:`.tracks` — KLT feature tracks between consecutive frames, each observation
+   with its row time ``t_frame + v/(H-1)·readout + exposure/2``;
+2. :mod:`.coarse` — pixel translation rates against gyro-predicted rates over
+   ± ``search_ms`` to get td, a least-squares focal and bias, and the axis mapping
+   among the 24 signed permutations (seed 001, "pixel translation rates for
+   initialization");
+3. :mod:`.ekf` — a filterpy ``ExtendedKalmanFilter`` on the rotation-only transfer of the
+   tracked features at their row times, gated (Jia & Evans 2014);
+4. a verdict (``good`` / ``weak_motion`` / ``failed``) with its reason, the covariance,
+   and the feature-transfer RMS with the nominal and the estimated calibration.
+
+:func:`synchronise` does this offline for a session; :class:`SyncFilter` runs the same
+filter frame by frame for the live link. Write an estimate back with
+``write_session(path, dataclasses.replace(session, calibration=result.calibration))``.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import SyncError
+from ..model import Calibration, CameraModel, Frame, GyroSeries, Session
+from .coarse import CoarseResult, coarse_sync, signed_permutations
+from .ekf import STATE_NAMES, CalibrationEKF, EKFConfig, UpdateInfo, calibration_from_state, state_from_calibration
+from .tracks import FrameTracker, PairTracks, TrackConfig, track_frames
+from .transfer import RawGyroTrack, transfer_errors
+
+__all__ = ["SyncConfig", "SyncResult", "LiveEstimate", "SyncFilter", "synchronise", "TrackConfig", "EKFConfig",
+           "CoarseResult", "PairTracks", "STATE_NAMES", "signed_permutations", "feature_transfer_rms"]
+
+log = logging.getLogger(__name__)
+
+VERDICTS = ("good", "weak_motion", "failed")
+
+
+@dataclass(frozen=True)
+class SyncConfig:
+    """Synchronisation settings, with their defaults.
+
+    Attributes
+    ----------
+    search_ms : float
+        td is searched over ``[-search_ms, +search_ms]`` around 0 by the coarse stage
+        (default 300 ms).
+    search_step_ms : float
+        Coarse grid step (default 1 ms; refined to ~0.05 ms and a parabola).
+    detect_axes : {"auto", "always", "never"}
+        Axis-mapping detection (see :func:`~phonedeblur.sync.coarse.coarse_sync`);
+        default ``"auto"``: keep the recording's ``R_cam_imu`` unless one of the 24
+        signed permutations explains the image motion better by ``axis_margin``.
+    axis_margin : float
+        Score margin for ``"auto"`` (default 0.05).
+    tracking : TrackConfig
+    ekf : EKFConfig
+    init_std : (6,) tuple
+        Initial one-sigma of the EKF state after the coarse stage, in the units of
+        ``STATE_NAMES``; the focal entry is relative (fraction of the focal).
+        Default (3 ms, 5 %, 8 ms, 5e-3, 5e-3, 5e-3 rad/s).
+    estimate_readout : bool
+        False pins the readout to its nominal value (global shutter or a trusted value).
+    passes : int
+        Offline: the EKF runs over all pairs this many times, each pass restarting from the
+        previous estimate with the initial uncertainty (re-linearisation; default 2).
+    min_coarse_score : float
+        Below this explained fraction of the image motion the sync is ``failed`` (0.5).
+    min_accept_fraction : float
+        ``failed`` if fewer features than this pass the gate (0.5).
+    min_rate_rad_s : float
+        ``weak_motion`` if the RMS camera rotation rate over the frames is below (0.03).
+    max_std : dict
+        ``weak_motion`` if a one-sigma exceeds: ``td_ms`` 1.0, ``focal_rel`` 0.02,
+        ``readout_ms`` 2.0.
+    min_pairs : int
+        Fewer usable frame pairs means ``failed`` (default 10).
+    live_init_s : float
+        :class:`SyncFilter`: seconds of frames collected before the coarse stage (3 s).
+    live_keep_pairs : int
+        :class:`SyncFilter`: pairs kept for the residuals of :meth:`SyncFilter.result`.
+    """
+
+    search_ms: float = 300.0
+    search_step_ms: float = 1.0
+    detect_axes: str = "auto"
+    axis_margin: float = 0.05
+    tracking: TrackConfig = TrackConfig()
+    ekf: EKFConfig = EKFConfig()
+    init_std: tuple = (3.0, 0.05, 8.0, 5e-3, 5e-3, 5e-3)
+    estimate_readout: bool = True
+    passes: int = 2
+    min_coarse_score: float = 0.5
+    min_accept_fraction: float = 0.5
+    min_rate_rad_s: float = 0.03
+    max_std: dict = field(default_factory=lambda: {"td_ms": 1.0, "focal_rel": 0.02, "readout_ms": 2.0})
+    min_pairs: int = 10
+    live_init_s: float = 3.0
+    live_keep_pairs: int = 900
+
+    def __post_init__(self):
+        if self.detect_axes not in ("auto", "always", "never"):
+            raise ValueError(f"SyncConfig.detect_axes must be auto, always or never, got {self.detect_axes!r}")
+        if self.search_ms <= 0 or self.search_step_ms <= 0:
+            raise ValueError("SyncConfig.search_ms and search_step_ms must be > 0")
+
+
+@dataclass(frozen=True)
+class SyncResult:
+    """Estimated calibration with its confidence.
+
+    Attributes
+    ----------
+    calibration : Calibration
+        ``source="estimated"``, ``std`` filled (``td_ns``, ``focal_px``, ``readout_ns``
+        in their units, ``bias_rad_s`` a list of 3).
+    R_cam_imu : (3, 3)
+        The axis mapping used (detected if the recording's was wrong).
+    verdict : {"good", "weak_motion", "failed"}
+    reason : str
+        Why the verdict is what it is (human-readable).
+    residual_before_px, residual_after_px : float
+        RMS feature-transfer error (px) with the nominal calibration and ``R_cam_imu`` of
+        the session, and with the estimate.
+    covariance : (6, 6)
+        State covariance in the units of ``state_names`` (focal in px).
+    state_names : tuple of str
+    coarse : CoarseResult or None
+    axes_detected : bool
+    n_pairs, n_updates : int
+        Frame pairs tracked; EKF updates made (last pass).
+    accept_fraction : float
+        Fraction of offered features that passed the gate (last pass).
+    motion_rms_rad_s : float
+        RMS camera rotation rate over the frames (weak-motion check).
+    median_before_px, median_after_px : float
+        Median transfer errors (robust companions of the RMS values).
+    pairs : tuple of PairTracks
+        The tracks used (for plots and diagnostics).
+    """
+
+    calibration: Calibration
+    R_cam_imu: np.ndarray
+    verdict: str
+    reason: str
+    residual_before_px: float
+    residual_after_px: float
+    covariance: np.ndarray
+    state_names: tuple = STATE_NAMES
+    coarse: CoarseResult | None = None
+    axes_detected: bool = False
+    n_pairs: int = 0
+    n_updates: int = 0
+    accept_fraction: float = 0.0
+    motion_rms_rad_s: float = 0.0
+    median_before_px: float = float("nan")
+    median_after_px: float = float("nan")
+    pairs: tuple = field(default=(), repr=False, compare=False)
+
+    @property
+    def ok(self) -> bool:
+        return self.verdict == "good"
+
+    def summary(self) -> dict:
+        """A JSON-friendly dict of the estimate and its confidence."""
+        c = self.calibration
+        return {"verdict": self.verdict, "reason": self.reason, "td_ms": c.td_ns / 1e6,
+                "td_std_ms": c.std.get("td_ns", float("nan")) / 1e6, "focal_px": c.focal_px,
+                "focal_std_px": c.std.get("focal_px", float("nan")), "readout_ms": c.readout_ns / 1e6,
+                "readout_std_ms": c.std.get("readout_ns", float("nan")) / 1e6,
+                "bias_rad_s": c.bias_rad_s.tolist(), "bias_std_rad_s": c.std.get("bias_rad_s", []),
+                "R_cam_imu": np.asarray(self.R_cam_imu).tolist(), "axes_detected": self.axes_detected,
+                "residual_before_px": self.residual_before_px, "residual_after_px": self.residual_after_px,
+                "median_before_px": self.median_before_px, "median_after_px": self.median_after_px,
+                "n_pairs": self.n_pairs, "n_updates": self.n_updates, "accept_fraction": self.accept_fraction,
+                "motion_rms_rad_s": self.motion_rms_rad_s,
+                "coarse_score": None if self.coarse is None else self.coarse.score,
+                "coarse_runner_up_score": None if self.coarse is None else self.coarse.runner_up_score}
+
+
+@dataclass(frozen=True)
+class LiveEstimate:
+    """What :meth:`SyncFilter.add_frame` returns: the current estimate (nominal before init)."""
+
+    initialised: bool
+    calibration: Calibration
+    R_cam_imu: np.ndarray
+    frames: int
+    pairs_used: int
+    pending: int
+    last_update: UpdateInfo | None = None
+
+
+# --------------------------------------------------------------------------- helpers
+def _x0_std0(coarse: CoarseResult, nominal: Calibration, config: SyncConfig) -> tuple[np.ndarray, np.ndarray]:
+    x0 = np.array([coarse.td_ns / 1e6, coarse.focal_px, nominal.readout_ns / 1e6, *coarse.bias_rad_s])
+    s = np.asarray(config.init_std, dtype=np.float64).copy()
+    s[1] *= coarse.focal_px
+    if not config.estimate_readout:
+        s[2] = 1e-6
+    return x0, s
+
+
+def feature_transfer_rms(pairs, track: RawGyroTrack, calibration: Calibration, R_cam_imu, cx: float,
+                         cy: float) -> tuple[float, float]:
+    """RMS and median (px) of the rotation-only transfer error of all tracked features."""
+    e = transfer_errors(track, pairs, calibration.td_ns, calibration.focal_px, calibration.readout_ns,
+                        calibration.bias_rad_s, np.asarray(R_cam_imu), cx, cy)
+    if e.size == 0:
+        return float("nan"), float("nan")
+    return float(np.sqrt(np.mean(e ** 2))), float(np.median(e))
+
+
+def _motion_rms(track: RawGyroTrack, pairs, td_ns: float, bias) -> float:
+    if not pairs or len(track) < 2:
+        return 0.0
+    t0 = pairs[0].t0_ns + td_ns
+    t1 = pairs[-1].t1_ns + td_ns
+    m = (track.times_ns >= t0) & (track.times_ns <= t1)
+    if m.sum() < 2:
+        return 0.0
+    w = track.omega[m] - np.asarray(bias)
+    return float(np.sqrt(np.mean(np.sum(w ** 2, axis=1))))
+
+
+def _run_pass(ekf: CalibrationEKF, pairs, track: RawGyroTrack, cancel=None, progress=None,
+              base: float = 0.0, span: float = 1.0) -> tuple[int, int, int]:
+    """One EKF pass over ``pairs``; returns (updates, offered, accepted)."""
+    n_up = n_off = n_acc = 0
+    prev_t = None
+    for k, p in enumerate(pairs):
+        if cancel is not None and cancel():
+            raise SyncError(f"sync cancelled in the EKF at frame pair {k} of {len(pairs)}")
+        if not ekf.covers(p, track, margin_ms=2.0):
+            continue
+        dt = 0.0 if prev_t is None else (p.t1_ns - prev_t) * 1e-9
+        prev_t = p.t1_ns
+        ekf.predict(dt)
+        info = ekf.update(p, track)
+        n_off += info.n_offered
+        n_acc += info.n_accepted
+        n_up += info.n_accepted > 0 and not info.skipped
+        if progress is not None and k % 10 == 0:
+            progress(base + span * (k + 1) / len(pairs), "ekf")
+    return n_up, n_off, n_acc
+
+
+def _variance_factor(ekf: CalibrationEKF, pairs, track: RawGyroTrack) -> float:
+    """A-posteriori variance factor: mean squared gated residual / σ² at the final estimate."""
+    x = ekf.x
+    cfg = ekf.config
+    sq, n = 0.0, 0
+    lim = np.sqrt(cfg.gate_chi2) * cfg.pixel_sigma_px
+    for p in pairs:
+        if len(p) < cfg.min_features or not ekf.covers(p, track):
+            continue
+        h, _ = ekf.measurement(x, p, track, with_jacobian=False)
+        r = p.pts1 - h
+        ok = np.linalg.norm(r, axis=1) < max(lim, 3 * cfg.pixel_sigma_px)
+        sq += float(np.sum(r[ok] ** 2))
+        n += 2 * int(ok.sum())
+    if n < 10:
+        return 1.0
+    return max(sq / n / cfg.pixel_sigma_px ** 2, 1e-3)
+
+
+def _assess(config: SyncConfig, coarse: CoarseResult, cal: Calibration, n_pairs: int, accept: float,
+            rms_rate: float, before: float, after: float) -> tuple[str, str]:
+    if n_pairs < config.min_pairs:
+        return "failed", f"only {n_pairs} frame pairs with tracks (need {config.min_pairs})"
+    if not np.isfinite(coarse.score) or coarse.score < config.min_coarse_score:
+        return "failed", (f"image motion does not match the gyro for any td in ±{config.search_ms:.0f} ms "
+                          f"and axis mapping (best explained fraction {coarse.score:.2f} < "
+                          f"{config.min_coarse_score})")
+    if accept < config.min_accept_fraction:
+        return "failed", f"only {accept:.0%} of the tracked features agree with the estimate (gating)"
+    if np.isfinite(before) and np.isfinite(after) and after > before * 1.05:
+        return "failed", f"the estimate transfers features worse ({after:.2f} px) than nominal ({before:.2f} px)"
+    if rms_rate < config.min_rate_rad_s:
+        return "weak_motion", (f"camera rotation RMS {rms_rate:.3f} rad/s < {config.min_rate_rad_s} rad/s: "
+                               "too little motion to observe the calibration")
+    ms = config.max_std
+    s = cal.std
+    problems = []
+    if s.get("td_ns", 0) / 1e6 > ms["td_ms"]:
+        problems.append(f"td std {s['td_ns'] / 1e6:.2f} ms > {ms['td_ms']} ms")
+    if s.get("focal_px", 0) / cal.focal_px > ms["focal_rel"]:
+        problems.append(f"focal std {100 * s['focal_px'] / cal.focal_px:.1f} % > {100 * ms['focal_rel']:.0f} %")
+    if config.estimate_readout and s.get("readout_ns", 0) / 1e6 > ms["readout_ms"]:
+        problems.append(f"readout std {s['readout_ns'] / 1e6:.2f} ms > {ms['readout_ms']} ms")
+    if problems:
+        return "weak_motion", "; ".join(problems)
+    return "good", (f"explained fraction {coarse.score:.3f}, {accept:.0%} features accepted, transfer RMS "
+                    f"{before:.2f} → {after:.2f} px")
+
+
+def _finish(config, coarse, ekf, pairs, track, session_cal, session_C, cx, cy, n_updates, offered, accepted,
+            axes_detected):
+    vf = _variance_factor(ekf, pairs, track)
+    P = ekf.P * vf
+    cal = calibration_from_state(ekf.x, P)
+    before, med_b = feature_transfer_rms(pairs, track, session_cal, session_C, cx, cy)
+    after, med_a = feature_transfer_rms(pairs, track, cal, ekf.C, cx, cy)
+    accept = accepted / offered if offered else 0.0
+    rate = _motion_rms(track, pairs, cal.td_ns, cal.bias_rad_s)
+    verdict, reason = _assess(config, coarse, cal, len(pairs), accept, rate, before, after)
+    log.info("sync %s: %s", verdict, reason)
+    return SyncResult(calibration=cal, R_cam_imu=ekf.C.copy(), verdict=verdict, reason=reason,
+                      residual_before_px=before, residual_after_px=after, covariance=P, coarse=coarse,
+                      axes_detected=axes_detected, n_pairs=len(pairs), n_updates=n_updates,
+                      accept_fraction=accept, motion_rms_rad_s=rate, median_before_px=med_b,
+                      median_after_px=med_a, pairs=tuple(pairs))
+
+
+def _failed(reason: str, session_cal: Calibration, C, pairs=(), coarse=None) -> SyncResult:
+    cal = Calibration(td_ns=session_cal.td_ns, focal_px=session_cal.focal_px, readout_ns=session_cal.readout_ns,
+                      bias_rad_s=session_cal.bias_rad_s, source="estimated", std={})
+    return SyncResult(calibration=cal, R_cam_imu=np.asarray(C), verdict="failed", reason=reason,
+                      residual_before_px=float("nan"), residual_after_px=float("nan"),
+                      covariance=np.full((6, 6), np.nan), coarse=coarse, n_pairs=len(pairs), pairs=tuple(pairs))
+
+
+def _coarse(config: SyncConfig, pairs, track, camera: CameraModel, nominal: Calibration, C) -> CoarseResult:
+    return coarse_sync(pairs, track, cx=camera.K[0, 2], cy=camera.K[1, 2], width=camera.width,
+                       nominal_focal_px=nominal.focal_px, readout_ns=nominal.readout_ns, R_cam_imu=C,
+                       search_ns=config.search_ms * 1e6, step_ns=config.search_step_ms * 1e6,
+                       detect_axes=config.detect_axes, axis_margin=config.axis_margin)
+
+
+# --------------------------------------------------------------------------- offline
+def synchronise(session: Session, config: SyncConfig = SyncConfig(), *, progress=None, cancel=None) -> SyncResult:
+    """Estimate td, focal, readout and gyro bias (and the axis mapping) of a session.
+
+    Parameters
+    ----------
+    session : Session
+        Frames and gyro; its ``calibration`` and ``camera`` are the nominal guess (only
+        the readout guess and the principal point are used directly; td and focal come
+        from the coarse search).
+    config : SyncConfig
+    progress : callable(fraction: float, stage: str) or None
+        Called as work advances (stages ``"tracking"``, ``"coarse"``, ``"ekf"``).
+    cancel : callable() -> bool, or None
+        Polled once per frame; returning True raises :class:`~phonedeblur.errors.SyncError`.
+
+    Returns
+    -------
+    SyncResult
+        Never raises for bad data: an unusable session gives ``verdict="failed"`` and
+        the reason (a session with no gyro at all, too few frames...).
+
+    Examples
+    --------
+    >>> from phonedeblur.simulate import SimConfig, simulate_session
+    >>> s, _ = simulate_session("astronaut", SimConfig(width=320, height=240, n_frames=60,
+    ...                         focal_px=300, exposure_ns=8_000_000, nominal_td_ns=0))
+    >>> r = synchronise(s)
+    >>> r.verdict, abs(r.calibration.td_ns - s.truth.calibration.td_ns) < 2_000_000
+    ('good', True)
+    """
+    C = session.device.R_cam_imu
+    cam = session.camera
+    cx, cy = cam.K[0, 2], cam.K[1, 2]
+    nominal = session.calibration
+    if len(session.gyro) < 2:
+        return _failed(f"the session has {len(session.gyro)} gyro samples", nominal, C)
+    if len(session.frames) < 3:
+        return _failed(f"the session has {len(session.frames)} frames (need at least 3)", nominal, C)
+
+    def prog(frac, stage):
+        if progress is not None:
+            progress(float(frac), stage)
+
+    pairs = track_frames(session.frames, config.tracking, cancel=cancel,
+                         progress=(lambda d, n: prog(0.6 * d / n, "tracking")) if progress else None)
+    pairs = [p for p in pairs if len(p) >= config.ekf.min_features]
+    track = RawGyroTrack.from_gyro(session.gyro)
+    if len(pairs) < config.min_pairs:
+        return _failed(f"only {len(pairs)} frame pairs with at least {config.ekf.min_features} tracked "
+                       f"features (need {config.min_pairs}): blur, no texture or no overlap", nominal, C, pairs)
+    coarse = _coarse(config, pairs, track, cam, nominal, C)
+    prog(0.65, "coarse")
+    if not np.isfinite(coarse.score) or coarse.score < config.min_coarse_score:
+        r = _failed(f"image motion does not match the gyro for any td in ±{config.search_ms:.0f} ms and axis "
+                    f"mapping (best explained fraction {coarse.score:.2f} < {config.min_coarse_score})",
+                    nominal, coarse.R_cam_imu, pairs, coarse)
+        before, med_b = feature_transfer_rms(pairs, track, nominal, C, cx, cy)
+        from dataclasses import replace
+        return replace(r, residual_before_px=before, median_before_px=med_b, axes_detected=coarse.axes_detected)
+    x0, std0 = _x0_std0(coarse, nominal, config)
+    ekf = None
+    n_up = off = acc = 0
+    passes = max(1, int(config.passes))
+    for k in range(passes):
+        ekf = CalibrationEKF(x0, std0, coarse.R_cam_imu, cx, cy, config.ekf)
+        n_up, off, acc = _run_pass(ekf, pairs, track, cancel, prog if progress else None,
+                                   0.65 + 0.35 * k / passes, 0.35 / passes)
+        x0 = ekf.x
+        if not config.estimate_readout:
+            x0[2] = nominal.readout_ns / 1e6
+        log.info("EKF pass %d: x = %s", k + 1, np.array2string(ekf.x, precision=5))
+    res = _finish(config, coarse, ekf, pairs, track, nominal, C, cx, cy, n_up, off, acc, coarse.axes_detected)
+    prog(1.0, "done")
+    return res
+
+
+# --------------------------------------------------------------------------- live
+class SyncFilter:
+    """The same synchronisation, frame by frame, for the live link.
+
+    Gyro arrives with :meth:`add_gyro`, frames with :meth:`add_frame`. The first
+    ``config.live_init_s`` seconds of frame pairs are buffered; then the coarse stage runs
+    on them, the EKF is started and fed those pairs, and every later pair updates the
+    EKF as soon as the gyro covers it. :meth:`result` gives a :class:`SyncResult` at any
+    time after initialisation.
+
+    Parameters
+    ----------
+    camera : CameraModel
+        Nominal intrinsics (principal point used; focal only bounds the coarse search).
+    nominal : Calibration
+        Nominal calibration (its readout is the starting value).
+    R_cam_imu : (3, 3)
+        Recorded axis mapping.
+    config : SyncConfig
+    """
+
+    def __init__(self, camera: CameraModel, nominal: Calibration, R_cam_imu, config: SyncConfig = SyncConfig()):
+        self.camera = camera
+        self.nominal = nominal
+        self.C_given = np.asarray(R_cam_imu, dtype=np.float64)
+        self.config = config
+        self.track = RawGyroTrack()
+        self.tracker = FrameTracker(config.tracking)
+        self.ekf: CalibrationEKF | None = None
+        self.coarse: CoarseResult | None = None
+        self._pending: collections.deque = collections.deque()
+        self._used: collections.deque = collections.deque(maxlen=config.live_keep_pairs)
+        self._frames = 0
+        self._prev_t: int | None = None
+        self._offered = 0
+        self._accepted = 0
+        self._updates = 0
+        self._last: UpdateInfo | None = None
+
+    @classmethod
+    def for_session(cls, session: Session, config: SyncConfig = SyncConfig()) -> "SyncFilter":
+        """A filter set up with a session's camera, nominal calibration and ``R_cam_imu``."""
+        return cls(session.camera, session.calibration, session.device.R_cam_imu, config)
+
+    @property
+    def initialised(self) -> bool:
+        return self.ekf is not None
+
+    def add_gyro(self, gyro: GyroSeries) -> None:
+        """Append gyro samples (gyro clock; samples not after the last one are ignored)."""
+        self.track.extend(gyro)
+        self._drain()
+
+    def add_frame(self, frame: Frame) -> LiveEstimate:
+        """Track the frame against the previous one, update when possible, return the estimate."""
+        pair = self.tracker.push(frame, self._frames)
+        self._frames += 1
+        if pair is not None and len(pair) >= self.config.ekf.min_features:
+            self._pending.append(pair)
+        if self.ekf is None:
+            self._try_init()
+        self._drain()
+        return self.estimate()
+
+    def estimate(self) -> LiveEstimate:
+        if self.ekf is None:
+            return LiveEstimate(False, self.nominal, self.C_given, self._frames, 0, len(self._pending))
+        return LiveEstimate(True, calibration_from_state(self.ekf.x, self.ekf.P), self.ekf.C.copy(),
+                            self._frames, self._updates, len(self._pending), self._last)
+
+    def _try_init(self) -> None:
+        if len(self._pending) < 4:
+            return
+        span = (self._pending[-1].t1_ns - self._pending[0].t0_ns) * 1e-9
+        if span < self.config.live_init_s:
+            return
+        last = self._pending[-1]
+        if self.track.end_ns < last.t1_ns + self.config.search_ms * 1e6:
+            # wait for the gyro to cover the whole search window of the buffered frames
+            return
+        pairs = list(self._pending)
+        coarse = _coarse(self.config, pairs, self.track, self.camera, self.nominal, self.C_given)
+        if not np.isfinite(coarse.score) or coarse.score < self.config.min_coarse_score:
+            log.warning("live sync: coarse search failed (score %.2f); retrying with the next frames", coarse.score)
+            # keep a sliding window so that a bad start (no motion yet) does not block forever
+            while len(self._pending) > 4 and (self._pending[-1].t1_ns - self._pending[0].t0_ns) * 1e-9 > \
+                    self.config.live_init_s * 0.5:
+                self._pending.popleft()
+            return
+        self.coarse = coarse
+        x0, std0 = _x0_std0(coarse, self.nominal, self.config)
+        cam = self.camera
+        self.ekf = CalibrationEKF(x0, std0, coarse.R_cam_imu, cam.K[0, 2], cam.K[1, 2], self.config.ekf)
+
+    def _drain(self) -> None:
+        if self.ekf is None:
+            return
+        while self._pending:
+            p = self._pending[0]
+            x = self.ekf.x
+            t_need = p.t1_ns + 0.5 * p.exposure1_ns + max(x[2], 0) * 1e6 + x[0] * 1e6 + 5e6
+            if self.track.end_ns < t_need:
+                return
+            self._pending.popleft()
+            if not self.ekf.covers(p, self.track):
+                continue
+            dt = 0.0 if self._prev_t is None else (p.t1_ns - self._prev_t) * 1e-9
+            self._prev_t = p.t1_ns
+            self.ekf.predict(dt)
+            info = self.ekf.update(p, self.track)
+            self._last = info
+            self._offered += info.n_offered
+            self._accepted += info.n_accepted
+            self._updates += info.n_accepted > 0 and not info.skipped
+            self._used.append(p)
+
+    def result(self) -> SyncResult:
+        """The current estimate as a :class:`SyncResult` (``failed`` before initialisation)."""
+        if self.ekf is None:
+            return _failed(f"not initialised: {self._frames} frames, {len(self._pending)} pairs buffered "
+                           f"(need {self.config.live_init_s} s of frames with gyro and motion)",
+                           self.nominal, self.C_given, tuple(self._pending))
+        cam = self.camera
+        return _finish(self.config, self.coarse, self.ekf, list(self._used), self.track, self.nominal,
+                       self.C_given, cam.K[0, 2], cam.K[1, 2], self._updates, self._offered, self._accepted,
+                       self.coarse.axes_detected)

@@ -1,0 +1,273 @@
+"""Feature tracks between consecutive frames, robust to moderate blur.
+
+Corners (Shi–Tomasi, bucketed over a grid so that every band of rows is represented:
+rolling-shutter readout is only observable through features on different rows) are
+tracked from one frame to the next with pyramidal Lucas–Kanade, checked
+forward–backward, and filtered by a RANSAC homography. Each observation keeps its pixel
+position, hence its row ``v``, so its time is
+
+``t = t_frame + v/(H-1)·readout + exposure/2``   (camera clock, ns),
+
+the middle of that row's exposure: the centroid of a blurred feature is where the
+feature was at mid-exposure (to first order in the motion), so this is the instant the
+tracked position refers to (the EKF goes further and averages the orientation over the
+exposure, see :mod:`phonedeblur.sync.transfer`). ``readout`` is a parameter of :meth:`PairTracks.times_ns`
+because the synchroniser estimates it.
+
+References
+----------
+J. Shi, C. Tomasi, "Good features to track", CVPR 1994.
+J.-Y. Bouguet, "Pyramidal implementation of the Lucas Kanade feature tracker", 2000.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..model import Frame
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrackConfig:
+    """Feature tracking settings (pixels refer to the full-resolution frame).
+
+    Attributes
+    ----------
+    max_features : int
+        Corners kept per frame after bucketing (default 120).
+    grid : (int, int)
+        Buckets (columns, rows) over which corners are spread (default 6x6).
+    quality_level : float
+        Shi–Tomasi quality relative to the best corner (default 0.005).
+    min_distance_px : float
+        Minimum corner spacing (default 10 px).
+    win_px : int
+        Lucas–Kanade window side at each pyramid level (default 21).
+    levels : int
+        Pyramid levels above the base (default 3).
+    fb_max_px : float
+        Largest forward–backward round-trip error kept (default 1.0 px).
+    ransac_px : float
+        RANSAC homography inlier threshold (default 4 px: rolling shutter bends the
+        homography, the EKF's gating does the fine rejection).
+    border_px : float
+        Observations closer than this to the border are dropped (default 6 px).
+    reuse : bool
+        Track the previous pair's surviving end points on, detecting new corners only to
+        top up (default True; saves the corner detection on most frames).
+    """
+
+    max_features: int = 120
+    grid: tuple = (6, 6)
+    quality_level: float = 0.005
+    min_distance_px: float = 10.0
+    win_px: int = 21
+    levels: int = 3
+    fb_max_px: float = 1.0
+    ransac_px: float = 4.0
+    border_px: float = 6.0
+    reuse: bool = True
+
+
+@dataclass(frozen=True)
+class PairTracks:
+    """Features seen in two frames: ``pts0[k]`` in frame ``index0``, ``pts1[k]`` in ``index1``.
+
+    Attributes
+    ----------
+    index0, index1 : int
+        Frame indices (in the session or in the order frames were given).
+    t0_ns, t1_ns : int
+        Frame timestamps (start of exposure of the top row, camera clock).
+    exposure0_ns, exposure1_ns : int
+        Exposure times of the two frames.
+    height : int
+        Image height ``H`` (rows), for the row-time model.
+    pts0, pts1 : (N, 2) float64
+        Pixel positions ``(u, v)``, origin at the centre of the top-left pixel.
+    """
+
+    index0: int
+    index1: int
+    t0_ns: int
+    t1_ns: int
+    exposure0_ns: int
+    exposure1_ns: int
+    height: int
+    pts0: np.ndarray
+    pts1: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.pts0.shape[0])
+
+    def row_start_ns(self, readout_ns: float) -> tuple[np.ndarray, np.ndarray]:
+        """Start of exposure (camera clock, float ns) of each observation's row in both frames."""
+        k = float(readout_ns) / max(self.height - 1, 1)
+        return self.t0_ns + self.pts0[:, 1] * k, self.t1_ns + self.pts1[:, 1] * k
+
+    def times_ns(self, readout_ns: float) -> tuple[np.ndarray, np.ndarray]:
+        """Camera-clock times (float ns) of each observation in both frames.
+
+        ``t = t_frame + v/(H-1)·readout_ns + exposure/2`` with ``v`` the observed row.
+        """
+        k = float(readout_ns) / max(self.height - 1, 1)
+        t0 = self.t0_ns + 0.5 * self.exposure0_ns + self.pts0[:, 1] * k
+        t1 = self.t1_ns + 0.5 * self.exposure1_ns + self.pts1[:, 1] * k
+        return t0, t1
+
+
+def to_grey(image: np.ndarray) -> np.ndarray:
+    """uint8 grey image from an RGB/grey uint8/uint16 frame."""
+    img = image
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    if img.ndim == 3:
+        img = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY)
+    return np.ascontiguousarray(img)
+
+
+def detect_corners(grey: np.ndarray, config: TrackConfig = TrackConfig(),
+                   existing: np.ndarray | None = None) -> np.ndarray:
+    """Shi–Tomasi corners spread over a grid: (N, 2) float32 ``(u, v)``.
+
+    Parameters
+    ----------
+    grey : (H, W) uint8
+    existing : (M, 2) or None
+        Points already tracked; new corners are not placed within ``min_distance_px`` of
+        them and the total stays at most ``max_features``.
+    """
+    H, W = grey.shape
+    gx, gy = config.grid
+    per_cell = max(1, int(np.ceil(config.max_features / (gx * gy))))
+    mask = None
+    n_exist = 0 if existing is None else len(existing)
+    if n_exist:
+        mask = np.full((H, W), 255, np.uint8)
+        for (u, v) in np.asarray(existing):
+            cv2.circle(mask, (int(round(u)), int(round(v))), int(config.min_distance_px), 0, -1)
+    want = config.max_features - n_exist
+    if want <= 0:
+        return np.zeros((0, 2), np.float32)
+    c = cv2.goodFeaturesToTrack(grey, maxCorners=4 * config.max_features, qualityLevel=config.quality_level,
+                                minDistance=config.min_distance_px, mask=mask, blockSize=7)
+    if c is None:
+        return np.zeros((0, 2), np.float32)
+    c = c.reshape(-1, 2)
+    # bucket: corners come sorted by quality; keep the first few of every cell
+    cell = (np.minimum((c[:, 0] * gx / W).astype(int), gx - 1)
+            + gx * np.minimum((c[:, 1] * gy / H).astype(int), gy - 1))
+    if n_exist:
+        e = np.asarray(existing)
+        ecell = (np.minimum((e[:, 0] * gx / W).astype(int), gx - 1)
+                 + gx * np.minimum((e[:, 1] * gy / H).astype(int), gy - 1))
+        count = np.bincount(ecell, minlength=gx * gy)
+    else:
+        count = np.zeros(gx * gy, int)
+    keep = []
+    for i, ci in enumerate(cell):
+        if count[ci] < per_cell:
+            count[ci] += 1
+            keep.append(i)
+            if len(keep) >= want:
+                break
+    return c[keep].astype(np.float32)
+
+
+def track_points(grey0: np.ndarray, grey1: np.ndarray, pts0: np.ndarray,
+                 config: TrackConfig = TrackConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """Track ``pts0`` from ``grey0`` to ``grey1``; returns the inlier pairs (N, 2) float64 each.
+
+    Outliers removed: LK failures, forward–backward error above ``fb_max_px``, points
+    near the border, and RANSAC-homography outliers (threshold ``ransac_px``).
+    """
+    if len(pts0) < 4:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    H, W = grey0.shape
+    lk = dict(winSize=(config.win_px, config.win_px), maxLevel=config.levels,
+              criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+    p0 = np.ascontiguousarray(pts0, np.float32).reshape(-1, 1, 2)
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(grey0, grey1, p0, None, **lk)
+    p0b, st_b, _ = cv2.calcOpticalFlowPyrLK(grey1, grey0, p1, None, **lk)
+    p0, p1, p0b = p0.reshape(-1, 2), p1.reshape(-1, 2), p0b.reshape(-1, 2)
+    b = config.border_px
+    ok = ((st.ravel() == 1) & (st_b.ravel() == 1)
+          & (np.linalg.norm(p0b - p0, axis=1) < config.fb_max_px)
+          & (p1[:, 0] >= b) & (p1[:, 0] <= W - 1 - b) & (p1[:, 1] >= b) & (p1[:, 1] <= H - 1 - b))
+    p0, p1 = p0[ok], p1[ok]
+    if len(p0) >= 8:
+        Hm, inl = cv2.findHomography(p0, p1, cv2.RANSAC, config.ransac_px)
+        if inl is not None:
+            inl = inl.ravel().astype(bool)
+            p0, p1 = p0[inl], p1[inl]
+    return p0.astype(np.float64), p1.astype(np.float64)
+
+
+class FrameTracker:
+    """Tracks features frame to frame: ``push(frame, index)`` returns the pair with the previous frame.
+
+    The same object serves offline sync (over a session's frames) and the live link.
+    """
+
+    def __init__(self, config: TrackConfig = TrackConfig()):
+        self.config = config
+        self._prev: tuple | None = None  # (grey, frame, index, points to track)
+
+    def reset(self) -> None:
+        self._prev = None
+
+    def push(self, frame: Frame, index: int) -> PairTracks | None:
+        """Add the next frame; returns the tracks from the previous frame (None for the first)."""
+        grey = to_grey(frame.image)
+        out = None
+        carry = None
+        if self._prev is not None:
+            g0, f0, i0, pts = self._prev
+            if g0.shape != grey.shape:
+                log.warning("frame %d: size changed from %s to %s; tracking restarts", frame.sequence,
+                            g0.shape, grey.shape)
+            else:
+                p0, p1 = track_points(g0, grey, pts, self.config)
+                out = PairTracks(i0, index, f0.timestamp_ns, frame.timestamp_ns, f0.exposure_ns,
+                                 frame.exposure_ns, frame.height, p0, p1)
+                carry = p1
+        if self.config.reuse and carry is not None and len(carry) >= self.config.max_features * 0.8:
+            pts_next = carry.astype(np.float32)
+        else:
+            new = detect_corners(grey, self.config, carry if self.config.reuse else None)
+            pts_next = new if carry is None or not self.config.reuse else np.vstack(
+                [carry.astype(np.float32), new])
+        self._prev = (grey, frame, index, pts_next)
+        return out
+
+
+def track_frames(frames, config: TrackConfig = TrackConfig(), *, progress=None, cancel=None) -> list[PairTracks]:
+    """Tracks between each pair of consecutive frames of a sequence.
+
+    Parameters
+    ----------
+    frames : sequence of Frame
+    progress : callable(done: int, total: int) or None
+    cancel : callable() -> bool, or None
+        Checked once per frame; when it returns True, :class:`SyncError` is raised.
+    """
+    from ..errors import SyncError
+
+    tracker = FrameTracker(config)
+    pairs = []
+    n = len(frames)
+    for i, f in enumerate(frames):
+        if cancel is not None and cancel():
+            raise SyncError(f"sync cancelled while tracking frame {i} of {n}")
+        p = tracker.push(f, i)
+        if p is not None:
+            pairs.append(p)
+        if progress is not None:
+            progress(i + 1, n)
+    return pairs

@@ -1,0 +1,326 @@
+"""Rotation-only feature transfer between frames at per-row times (the sync measurement model).
+
+A feature seen at pixel ``x0`` (row ``v0``) of frame ``i`` and at ``x1`` (row ``v1``) of
+frame ``j`` is predicted, for a purely rotating camera (DESIGN.md), at
+
+``x1 ≈ π( K · R_rel · K⁻¹ · x0 )``,   ``R_rel = R(t1)ᵀ R(t0)``,
+
+with ``t0 = t_i + v0/(H-1)·r`` and ``t1 = t_j + v1/(H-1)·r`` the row start times on the
+camera clock, ``r`` the readout time, and each orientation the average over that row's
+exposure ``[t + td, t + td + e]`` on the gyro clock (a blurred feature is tracked at
+its blur centroid; see :meth:`RawGyroTrack.window_mean`). This is the measurement of Jia & Evans (2014), eq. (6)–(9),
+with the observed row standing in for the unknown row of the prediction (a standard
+approximation: the row moves by a few pixels, i.e. microseconds).
+
+The gyro is integrated once, raw (no bias), in the IMU frame (:class:`RawGyroTrack`); a
+bias ``b`` (IMU frame) changes a relative rotation over ``Δt = s1 - s0`` to
+``Exp(b·Δt) · R_rel_raw`` to first order (the error is of order ``|b|·Δt·θ``, below
+1e-5 rad for frame pairs), so the estimator never re-integrates. Camera-frame relative
+rotations are ``C R_rel_imu Cᵀ`` with ``C = R_cam_imu``.
+
+References
+----------
+C. Jia, B. L. Evans, "Online calibration and synchronization of cellphone camera and
+gyroscope", IEEE GlobalSIP 2013 / "Online camera-gyroscope autocalibration for cell
+phones", IEEE TIP 23(12), 2014.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import GyroCoverageError
+from ..model import GyroSeries
+from ..motion import quat_conjugate, quat_from_rotvec, quat_multiply, quat_to_matrix, slerp
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """(..., 3) → (..., 3, 3) cross-product matrices ``[v]×``."""
+    v = np.asarray(v, dtype=np.float64)
+    z = np.zeros(v.shape[:-1])
+    return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1),
+                     np.stack([v[..., 2], z, -v[..., 0]], -1),
+                     np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+
+
+def rotvec_to_matrix(rv: np.ndarray) -> np.ndarray:
+    """Rodrigues: (..., 3) rotation vectors → (..., 3, 3)."""
+    return quat_to_matrix(quat_from_rotvec(rv))
+
+
+def _cumulative_quats(q0: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """``q0 ⊗ s_0 ⊗ … ⊗ s_k`` for every k: (K, 4), by a log-depth (Hillis–Steele) scan."""
+    x = np.asarray(steps, dtype=np.float64).copy()
+    d = 1
+    while d < x.shape[0]:
+        x[d:] = quat_multiply(x[:-d], x[d:])
+        d *= 2
+    x = quat_multiply(q0[None, :], x)
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+class RawGyroTrack:
+    """IMU-frame orientation integrated from raw (bias-uncorrected) gyro, on the gyro clock.
+
+    The rate between samples is reconstructed by a local cubic (Catmull–Rom Hermite with
+    finite-difference tangents) at ``upsample`` points per sample interval, then
+    integrated with the exact exponential map of the mean rate of each fine step (as
+    :func:`phonedeblur.motion.integrate_rates`). The cubic matters: piecewise-linear
+    rates under-estimate the rotation of a 10 Hz tremor sampled at 200 Hz by about
+    ``(π·10/200)²/3 ≈ 0.8 %``, which would bias the focal length by as much; with the
+    cubic the error is far below 0.1 %. Intervals longer than 3 median periods (gaps)
+    are linear. Slerp between fine knots is exact for the piecewise-constant fine rate.
+
+    Grows incrementally with :meth:`extend` (the live link appends batches); the last
+    sample interval waits for the next sample (its cubic needs it) unless
+    :meth:`flush` is called. It also keeps ``Ω(t) = ∫ω dt`` (IMU frame, rad), whose
+    differences are the small-angle rotations used by the coarse search.
+    """
+
+    def __init__(self, upsample: int = 4, max_gap_periods: float = 4.0):
+        self.upsample = max(int(upsample), 1)
+        self.max_gap_periods = max_gap_periods
+        self._raw_t = np.zeros(0, np.int64)
+        self._raw_w = np.zeros((0, 3))
+        self._done = 0           # raw intervals [i, i+1] already expanded, i < _done
+        self.times_ns = np.zeros(0, np.float64)
+        self.omega = np.zeros((0, 3))
+        self.quats = np.zeros((0, 4))
+        self.cumulative = np.zeros((0, 3))
+        self.quat_integral = np.zeros((0, 4))   # ∫ q dt (s), for exposure-window averages
+
+    @classmethod
+    def from_gyro(cls, gyro: GyroSeries, upsample: int = 4) -> "RawGyroTrack":
+        t = cls(upsample)
+        t.extend(gyro)
+        t.flush()
+        return t
+
+    def __len__(self) -> int:
+        return int(self.times_ns.size)
+
+    @property
+    def start_ns(self) -> float:
+        return float(self.times_ns[0]) if len(self) else np.inf
+
+    @property
+    def end_ns(self) -> float:
+        return float(self.times_ns[-1]) if len(self) else -np.inf
+
+    @property
+    def raw_times_ns(self) -> np.ndarray:
+        return self._raw_t
+
+    @property
+    def raw_omega(self) -> np.ndarray:
+        return self._raw_w
+
+    def extend(self, gyro: GyroSeries) -> None:
+        """Append samples later than the last one (earlier or equal ones are ignored)."""
+        t = np.asarray(gyro.timestamps_ns, np.int64)
+        w = np.asarray(gyro.omega_rad_s, np.float64)
+        if self._raw_t.size:
+            keep = t > self._raw_t[-1]
+            t, w = t[keep], w[keep]
+        if t.size == 0:
+            return
+        self._raw_t = np.concatenate([self._raw_t, t])
+        self._raw_w = np.vstack([self._raw_w, w])
+        self._expand(self._raw_t.size - 2)
+
+    def flush(self) -> None:
+        """Expand the last sample interval too (end of data)."""
+        self._expand(self._raw_t.size - 1)
+
+    def _expand(self, upto: int) -> None:
+        """Expand raw intervals ``_done .. upto-1`` to fine knots and integrate them."""
+        t, w = self._raw_t, self._raw_w
+        n = t.size
+        if upto <= self._done or n < 2:
+            if n == 1 and len(self) == 0:
+                pass
+            return
+        i = np.arange(self._done, upto)
+        h = (t[i + 1] - t[i]).astype(np.float64)
+        period = float(np.median(np.diff(t[-min(n, 200):]))) if n > 2 else float(h[0])
+        im1 = np.maximum(i - 1, 0)
+        ip2 = np.minimum(i + 2, n - 1)
+        # finite-difference tangents (rad/s per ns), one-sided at the ends
+        m0 = (w[i + 1] - w[im1]) / (t[i + 1] - t[im1]).astype(np.float64)[:, None]
+        m1 = (w[ip2] - w[i]) / (t[ip2] - t[i]).astype(np.float64)[:, None]
+        U = self.upsample
+        s = np.arange(U) / U                                   # fractions within the interval
+        h00 = 2 * s**3 - 3 * s**2 + 1
+        h10 = s**3 - 2 * s**2 + s
+        h01 = -2 * s**3 + 3 * s**2
+        h11 = s**3 - s**2
+        cubic = (h00[None, :, None] * w[i][:, None] + h10[None, :, None] * (h * 1.0)[:, None, None] * m0[:, None]
+                 + h01[None, :, None] * w[i + 1][:, None] + h11[None, :, None] * h[:, None, None] * m1[:, None])
+        linear = (1 - s)[None, :, None] * w[i][:, None] + s[None, :, None] * w[i + 1][:, None]
+        gap = (h > 3.0 * period)[:, None, None]
+        wf = np.where(gap, linear, cubic).reshape(-1, 3)
+        tf = (t[i][:, None] + s[None, :] * h[:, None]).reshape(-1)
+        last = upto >= n - 1
+        if last:  # close with the final raw sample
+            tf = np.concatenate([tf, t[-1:].astype(np.float64)])
+            wf = np.vstack([wf, w[-1:]])
+        self._append_fine(tf, wf)
+        self._done = upto
+
+    def _append_fine(self, tf: np.ndarray, wf: np.ndarray) -> None:
+        if len(self) == 0:
+            q_prev, c_prev = np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3)
+            tt, ww = tf, wf
+            head_q, head_c = q_prev[None], c_prev[None]
+        else:
+            q_prev, c_prev = self.quats[-1], self.cumulative[-1]
+            tt = np.concatenate([self.times_ns[-1:], tf])
+            ww = np.vstack([self.omega[-1:], wf])
+            head_q, head_c = np.zeros((0, 4)), np.zeros((0, 3))
+        if tt.size < 2:
+            if len(self) == 0:
+                self.times_ns, self.omega, self.quats, self.cumulative = tt, ww, head_q, head_c
+                self.quat_integral = np.zeros((head_q.shape[0], 4))
+            return
+        dt = np.diff(tt) * 1e-9
+        inc = 0.5 * (ww[1:] + ww[:-1]) * dt[:, None]
+        q = _cumulative_quats(q_prev, quat_from_rotvec(inc))
+        c = c_prev + np.cumsum(inc, axis=0)
+        self.times_ns = np.concatenate([self.times_ns, tf])
+        self.omega = np.vstack([self.omega, wf])
+        q_before = self.quats[-1:] if self.quats.shape[0] else head_q
+        qi_prev = self.quat_integral[-1] if self.quat_integral.shape[0] else np.zeros(4)
+        qq = np.vstack([q_before, q])
+        qi = qi_prev + np.cumsum(0.5 * (qq[1:] + qq[:-1]) * dt[:, None], axis=0)
+        self.quats = np.vstack([self.quats, head_q, q])
+        self.cumulative = np.vstack([self.cumulative, head_c, c])
+        self.quat_integral = np.vstack([self.quat_integral, np.zeros((head_q.shape[0], 4)), qi])
+
+    def covers(self, s0: float, s1: float) -> bool:
+        """True if ``[s0, s1]`` (gyro clock) lies inside the span."""
+        return len(self) >= 2 and s0 >= self.times_ns[0] and s1 <= self.times_ns[-1]
+
+    def at(self, s_ns: np.ndarray) -> np.ndarray:
+        """Orientation quaternions (..., 4) at gyro-clock times by slerp (raises outside)."""
+        s = np.asarray(s_ns, dtype=np.float64)
+        tk = self.times_ns
+        if len(self) < 2:
+            raise GyroCoverageError(f"need at least 2 gyro samples, have {len(self)}")
+        if s.size and (s.min() < tk[0] or s.max() > tk[-1]):
+            raise GyroCoverageError(
+                f"times [{s.min():.0f}, {s.max():.0f}] ns (gyro clock) outside the gyro span "
+                f"[{tk[0]}, {tk[-1]}] ns")
+        i = np.clip(np.searchsorted(tk, s, side="right") - 1, 0, tk.size - 2)
+        span = (tk[i + 1] - tk[i]).astype(np.float64)
+        f = np.clip((s - tk[i]) / span, 0.0, 1.0)
+        return slerp(self.quats[i], self.quats[i + 1], f)
+
+    def _integral_at(self, s: np.ndarray) -> np.ndarray:
+        """``∫ q dt`` from the first knot to ``s`` (..., 4), exact for the slerp'd track to O(step²)."""
+        tk = self.times_ns
+        i = np.clip(np.searchsorted(tk, s, side="right") - 1, 0, tk.size - 2)
+        q_s = self.at(s)
+        qi = self.quat_integral[i]
+        return qi + ((s - tk[i]) * 1e-9)[..., None] * 0.5 * (self.quats[i] + q_s)
+
+    def window_mean(self, s_ns: np.ndarray, exposure_ns) -> np.ndarray:
+        """Orientation averaged over ``[s, s + exposure]`` (normalised quaternion mean), (..., 4).
+
+        A feature tracked in a blurred frame sits at the centroid of its blur, i.e. at the
+        time average of its positions over the row's exposure; to first order in the
+        rotation this is the projection through the time-averaged orientation. Using the
+        mid-exposure orientation instead attenuates a tremor of frequency ``F`` by
+        ``sinc(F·exposure)`` (−1 % for 10 Hz and 8 ms), which biases the focal length.
+        """
+        s = np.asarray(s_ns, dtype=np.float64)
+        e = np.broadcast_to(np.asarray(exposure_ns, dtype=np.float64), s.shape)
+        point = e < 1.0
+        q = np.empty(s.shape + (4,))
+        if np.any(point):
+            q[point] = self.at(s[point])
+        w = ~point
+        if np.any(w):
+            a, b = s[w], s[w] + e[w]
+            m = (self._integral_at(b) - self._integral_at(a)) / ((b - a) * 1e-9)[:, None]
+            q[w] = m / np.linalg.norm(m, axis=-1, keepdims=True)
+        return q
+
+    def relative_raw(self, s0: np.ndarray, s1: np.ndarray, exposure0_ns=0.0, exposure1_ns=0.0) -> np.ndarray:
+        """IMU-frame ``R(s1)ᵀ R(s0)`` (N, 3, 3) from the raw track (no bias).
+
+        With exposures, the orientations are averaged over ``[s, s + exposure]``
+        (:meth:`window_mean`); without, they are taken at ``s``.
+        """
+        q0 = self.window_mean(s0, exposure0_ns)
+        q1 = self.window_mean(s1, exposure1_ns)
+        return quat_to_matrix(quat_multiply(quat_conjugate(q1), q0))
+
+    def integral(self, s_ns: np.ndarray) -> np.ndarray:
+        """Cumulative rate integral ``Ω(s)`` (..., 3) rad, linear between knots; NaN outside."""
+        s = np.asarray(s_ns, dtype=np.float64)
+        out = np.empty(s.shape + (3,))
+        tk = self.times_ns
+        for k in range(3):
+            out[..., k] = np.interp(s, tk, self.cumulative[:, k], left=np.nan, right=np.nan)
+        return out
+
+
+def intrinsics(focal_px: float, cx: float, cy: float) -> np.ndarray:
+    return np.array([[focal_px, 0.0, cx], [0.0, focal_px, cy], [0.0, 0.0, 1.0]])
+
+
+def project_transfer(R_rel_imu_raw: np.ndarray, dt_s: np.ndarray, pts0: np.ndarray, focal_px: float,
+                     cx: float, cy: float, bias_rad_s: np.ndarray, C: np.ndarray,
+                     aspect: float = 1.0) -> np.ndarray:
+    """Predicted pixel positions (N, 2) of ``pts0`` after the bias-corrected relative rotations.
+
+    Parameters
+    ----------
+    R_rel_imu_raw : (N, 3, 3)
+        Raw IMU-frame relative rotations ``R(s1)ᵀR(s0)``.
+    dt_s : (N,)
+        ``s1 - s0`` in seconds (for the bias correction ``Exp(b·Δt)``).
+    pts0 : (N, 2)
+        Pixels in the first frame.
+    focal_px, cx, cy : float
+        ``fx = focal·aspect^½``-free model: ``fx = focal_px·√aspect``, ``fy = focal_px/√aspect``
+        (``aspect = fx/fy``, 1 by default; the mean stays close to ``focal_px``).
+    bias_rad_s : (3,)
+        Gyro bias, IMU frame.
+    C : (3, 3)
+        ``R_cam_imu``.
+    """
+    R_b = rotvec_to_matrix(np.asarray(bias_rad_s)[None, :] * np.asarray(dt_s)[:, None])
+    R_imu = R_b @ R_rel_imu_raw
+    R_cam = C @ R_imu @ C.T
+    sa = np.sqrt(aspect)
+    fx, fy = focal_px * sa, focal_px / sa
+    x = (pts0[:, 0] - cx) / fx
+    y = (pts0[:, 1] - cy) / fy
+    ray = np.stack([x, y, np.ones_like(x)], axis=-1)
+    p = np.einsum("nij,nj->ni", R_cam, ray)
+    return np.stack([fx * p[:, 0] / p[:, 2] + cx, fy * p[:, 1] / p[:, 2] + cy], axis=-1)
+
+
+def predict_pair(track: RawGyroTrack, pair, td_ns: float, focal_px: float, readout_ns: float,
+                 bias_rad_s: np.ndarray, C: np.ndarray, cx: float, cy: float) -> np.ndarray:
+    """Predicted ``pts1`` (N, 2) of a :class:`~phonedeblur.sync.tracks.PairTracks` for a calibration."""
+    t0, t1 = pair.row_start_ns(readout_ns)
+    s0, s1 = t0 + td_ns, t1 + td_ns
+    R = track.relative_raw(s0, s1, pair.exposure0_ns, pair.exposure1_ns)
+    return project_transfer(R, (s1 - s0) * 1e-9, pair.pts0, focal_px, cx, cy, bias_rad_s, C)
+
+
+def transfer_errors(track: RawGyroTrack, pairs, td_ns: float, focal_px: float, readout_ns: float,
+                    bias_rad_s, C, cx: float, cy: float, margin_ns: float = 0.0) -> np.ndarray:
+    """Transfer error norms (px) of every feature of every pair the gyro covers, concatenated."""
+    errs = []
+    for p in pairs:
+        if len(p) == 0:
+            continue
+        t0, t1 = p.row_start_ns(readout_ns)
+        if not track.covers(t0.min() + td_ns - margin_ns, t1.max() + p.exposure1_ns + td_ns + margin_ns):
+            continue
+        pred = predict_pair(track, p, td_ns, focal_px, readout_ns, bias_rad_s, C, cx, cy)
+        errs.append(np.linalg.norm(pred - p.pts1, axis=1))
+    return np.concatenate(errs) if errs else np.zeros(0)
