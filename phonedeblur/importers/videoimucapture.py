@@ -1,0 +1,375 @@
+"""VideoIMUCapture-Android recordings: a video plus ``video_meta.pb3``.
+
+The app (github.com/DavidGillsjo/VideoIMUCapture-Android) writes the video and a
+protobuf file of schema ``videoimu.VideoCaptureData`` (its ``protobuf/recording.proto``):
+camera info (intrinsics ``[fx, fy, cx, cy, s]`` at ``resolution``, distortion, sensor
+orientation, timestamp source), IMU info, IMU samples (``time_ns``, uncalibrated
+``gyro`` rad/s, the phone's ``gyro_drift`` estimate) and per-frame metadata (``time_ns``
+= SENSOR_TIMESTAMP, exposure, ``frame_readout_ns`` = ROLLING_SHUTTER_SKEW). Newer app
+versions write a stream of length-delimited ``MessageWrapper`` messages instead; both are
+read. The schema is declared below with protobuf descriptors (field numbers from the
+app's ``recording.proto``), so no generated code is needed.
+
+Conversions:
+
+* Frames: the sensor reads out along its own rows; Android rotates the picture by
+  ``sensor_orientation`` (clockwise) to be upright. A portrait video of a 90° sensor is
+  therefore rotated back counter-clockwise so that the readout runs top to bottom along
+  rows, as our rolling-shutter model assumes (``rotate="auto"``; ``"none"`` keeps the
+  stored orientation, and then the readout runs along columns — our model cannot use it).
+* ``R_cam_imu``: Android's device frame (x right, y up, z out of the screen in the
+  natural portrait orientation) to the upright rear camera is ``diag(1, -1, -1)``; the
+  rotation back to the sensor orientation is applied after it.
+* Bias: the median of the recorder's ``gyro_drift`` (Android's uncalibrated gyroscope
+  reports ``rate + drift`` and the drift estimate; our bias is what to subtract).
+* Video ↔ metadata: the video may hold more frames than the metadata (a re-encode to a
+  constant frame rate repeats pictures); repeated frames are found and dropped
+  (:func:`repeated_video_frames`), or ``video_offset`` gives ``video index = record + offset``.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory, timestamp_pb2
+from google.protobuf.message import DecodeError
+
+from ..errors import ImportFormatError
+from ..model import Calibration, CameraModel, DeviceInfo
+from ._common import (
+    FrameSpec,
+    Imported,
+    base_metadata,
+    format_axis_map,
+    frames_from_specs,
+    make_gyro,
+    repeated_video_frames,
+    rotate_camera,
+    rotation_camera_frame,
+    video_images,
+    video_info,
+)
+
+log = logging.getLogger(__name__)
+
+META_NAMES = ("video_meta.pb3",)
+#: Android device frame → upright rear-camera frame (OpenCV axes).
+R_UPRIGHT_DEVICE = np.diag([1.0, -1.0, -1.0])
+#: sensor_orientation (degrees clockwise to upright) → rotation of the upright image back.
+UNDO_SENSOR_ORIENTATION = {0: "none", 90: "ccw", 180: "180", 270: "cw"}
+
+_F = descriptor_pb2.FieldDescriptorProto
+_TIMESTAMP_SOURCE = {0: "UNKNOWN", 1: "REALTIME"}
+_FOCUS_CALIBRATION = {0: "UNCALIBRATED", 1: "APPROXIMATE", 2: "CALIBRATED"}
+
+
+def _schema():
+    """Message classes ``(VideoCaptureData, MessageWrapper)`` of the app's recording.proto."""
+    fd = descriptor_pb2.FileDescriptorProto(name="phonedeblur_import/videoimu_recording.proto",
+                                            package="videoimu", syntax="proto3",
+                                            dependency=["google/protobuf/timestamp.proto"])
+
+    def msg(name, fields, nested=()):
+        m = descriptor_pb2.DescriptorProto(name=name)
+        for fname, num, ftype, label, tname in fields:
+            f = m.field.add(name=fname, number=num, type=ftype, label=label)
+            if tname:
+                f.type_name = tname
+        for n in nested:
+            m.nested_type.add().CopyFrom(n)
+        return m
+
+    O, R = _F.LABEL_OPTIONAL, _F.LABEL_REPEATED
+    FL, I64, I32, B, S, M = _F.TYPE_FLOAT, _F.TYPE_INT64, _F.TYPE_INT32, _F.TYPE_BOOL, _F.TYPE_STRING, _F.TYPE_MESSAGE
+    size = msg("Size", [("width", 1, I32, O, None), ("height", 2, I32, O, None)])
+    camera = msg("CameraInfo", [
+        ("intrinsic_params", 1, FL, R, None), ("distortion_params", 2, FL, R, None),
+        ("optical_image_stabilization", 3, B, O, None), ("video_stabilization", 4, B, O, None),
+        ("focus_calibration", 5, I32, O, None), ("timestamp_source", 6, I32, O, None),
+        ("lens_pose_reference", 7, I32, O, None), ("lens_pose_rotation", 8, FL, R, None),
+        ("lens_pose_translation", 9, FL, R, None), ("distortion_correction", 10, B, O, None),
+        ("resolution", 11, M, O, ".videoimu.CameraInfo.Size"),
+        ("pre_correction_active_array_size", 12, M, O, ".videoimu.CameraInfo.Size"),
+        ("original_intrinsic_params", 13, FL, R, None), ("sensor_orientation", 14, I32, O, None)], [size])
+    frame_time = msg("VideoFrameToTimestamp", [("time_us", 1, I64, O, None), ("frame_nbr", 2, I64, O, None)])
+    ois = msg("OISSample", [("time_ns", 1, I64, O, None), ("x_shift", 2, FL, O, None), ("y_shift", 3, FL, O, None)])
+    frame = msg("VideoFrameMetaData", [
+        ("time_ns", 1, I64, O, None), ("frame_number", 2, I64, O, None), ("exposure_time_ns", 3, I64, O, None),
+        ("frame_duration_ns", 4, I64, O, None), ("frame_readout_ns", 5, I64, O, None), ("iso", 6, I32, O, None),
+        ("focal_length_mm", 7, FL, O, None), ("est_focal_length_pix", 8, FL, O, None),
+        ("focus_distance_diopters", 9, FL, O, None),
+        ("OIS_samples", 10, M, R, ".videoimu.VideoFrameMetaData.OISSample"), ("focus_locked", 11, B, O, None)], [ois])
+    imu_info = msg("IMUInfo", [("gyro_info", 1, S, O, None), ("gyro_resolution", 2, FL, O, None),
+                               ("accel_info", 3, S, O, None), ("accel_resolution", 4, FL, O, None),
+                               ("sample_frequency", 5, FL, O, None), ("placement", 6, FL, R, None)])
+    imu = msg("IMUData", [("time_ns", 1, I64, O, None), ("gyro", 2, FL, R, None), ("gyro_drift", 3, FL, R, None),
+                          ("accel", 4, FL, R, None), ("accel_bias", 5, FL, R, None),
+                          ("gyro_accuracy", 6, I32, O, None), ("accel_accuracy", 7, I32, O, None)])
+    capture = msg("VideoCaptureData", [
+        ("time", 1, M, O, ".google.protobuf.Timestamp"), ("camera_meta", 2, M, O, ".videoimu.CameraInfo"),
+        ("imu_meta", 3, M, O, ".videoimu.IMUInfo"), ("imu", 4, M, R, ".videoimu.IMUData"),
+        ("video_meta", 5, M, R, ".videoimu.VideoFrameMetaData")])
+    wrapper = msg("MessageWrapper", [
+        ("camera_meta", 1, M, O, ".videoimu.CameraInfo"), ("imu_data", 2, M, O, ".videoimu.IMUData"),
+        ("imu_meta", 3, M, O, ".videoimu.IMUInfo"), ("frame_meta", 4, M, O, ".videoimu.VideoFrameMetaData"),
+        ("frame_time", 5, M, O, ".videoimu.VideoFrameToTimestamp")])
+    wrapper.oneof_decl.add(name="msg")
+    for f in wrapper.field:
+        f.oneof_index = 0
+    for m in (camera, frame_time, frame, imu_info, imu, capture, wrapper):
+        fd.message_type.add().CopyFrom(m)
+    pool = descriptor_pool.DescriptorPool()
+    ts = descriptor_pb2.FileDescriptorProto()
+    timestamp_pb2.DESCRIPTOR.CopyToProto(ts)
+    pool.Add(ts)
+    pool.Add(fd)
+    get = message_factory.GetMessageClass
+    return (get(pool.FindMessageTypeByName("videoimu.VideoCaptureData")),
+            get(pool.FindMessageTypeByName("videoimu.MessageWrapper")))
+
+
+VideoCaptureData, MessageWrapper = _schema()
+
+
+def _read_varint(data: bytes, pos: int) -> tuple[int, int]:
+    shift = value = 0
+    while True:
+        if pos >= len(data):
+            raise ImportFormatError("length prefix runs past the end of the file")
+        b = data[pos]
+        pos += 1
+        value |= (b & 0x7F) << shift
+        if not b & 0x80:
+            return value, pos
+        shift += 7
+        if shift > 63:
+            raise ImportFormatError("length prefix is longer than 10 bytes")
+
+
+def read_metadata(path: str | Path):
+    """Parse ``video_meta.pb3`` (one ``VideoCaptureData`` or a delimited ``MessageWrapper``
+    stream) into a ``VideoCaptureData`` message."""
+    path = Path(path)
+    data = path.read_bytes()
+    if not data:
+        raise ImportFormatError(f"{path}: empty file")
+    try:
+        whole = VideoCaptureData.FromString(data)
+        if len(whole.video_meta) or len(whole.imu):
+            return whole
+        whole_err = "no frame or IMU records"
+    except DecodeError as e:
+        whole_err = str(e)
+    out = VideoCaptureData()
+    pos, n = 0, 0
+    try:
+        while pos < len(data):
+            start = pos
+            length, pos = _read_varint(data, pos)
+            if pos + length > len(data):
+                raise ImportFormatError(f"message {n} at byte {start} claims {length} bytes; "
+                                        f"only {len(data) - pos} remain")
+            w = MessageWrapper.FromString(data[pos:pos + length])
+            pos += length
+            n += 1
+            kind = w.WhichOneof("msg")
+            if kind == "camera_meta":
+                out.camera_meta.CopyFrom(w.camera_meta)
+            elif kind == "imu_meta":
+                out.imu_meta.CopyFrom(w.imu_meta)
+            elif kind == "imu_data":
+                out.imu.add().CopyFrom(w.imu_data)
+            elif kind == "frame_meta":
+                out.video_meta.add().CopyFrom(w.frame_meta)
+    except (ImportFormatError, DecodeError) as e:
+        raise ImportFormatError(
+            f"{path}: not VideoIMUCapture metadata: as one VideoCaptureData: {whole_err}; as a "
+            f"delimited MessageWrapper stream: {e}") from None
+    if not (len(out.video_meta) and len(out.imu)):
+        raise ImportFormatError(f"{path}: no frame or IMU records (as VideoCaptureData: {whole_err})")
+    return out
+
+
+def find_files(src: str | Path, video: str | None = None) -> tuple[Path, Path]:
+    """``(video, metadata)`` of a recording folder (or of the metadata file itself)."""
+    src = Path(src)
+    root = src.parent if src.is_file() else src
+    meta = src if src.is_file() and src.suffix == ".pb3" else next(
+        (root / n for n in META_NAMES if (root / n).is_file()), None)
+    if meta is None:
+        pb3 = sorted(root.glob("*.pb3"))
+        if len(pb3) != 1:
+            raise ImportFormatError(f"{root}: expected one VideoIMUCapture metadata file (*.pb3), found {len(pb3)}")
+        meta = pb3[0]
+    if video:
+        v = Path(video) if Path(video).is_absolute() else root / video
+    elif src.is_file() and src.suffix.lower() in (".mp4", ".mov"):
+        v = src
+    else:
+        vids = sorted(p for p in root.iterdir() if p.suffix.lower() in (".mp4", ".mov"))
+        if len(vids) != 1:
+            raise ImportFormatError(f"{root}: expected one video (*.mp4), found {len(vids)}: pass video=NAME")
+        v = vids[0]
+    if not v.is_file():
+        raise ImportFormatError(f"{v}: video not found")
+    return v, meta
+
+
+def detect(path: str | Path) -> bool:
+    p = Path(path)
+    if p.is_file():
+        return p.suffix == ".pb3"
+    return p.is_dir() and any(p.glob("*.pb3")) and any(q.suffix.lower() == ".mp4" for q in p.iterdir())
+
+
+def load(src: str | Path, *, video: str | None = None, video_offset: int | None = None,
+         rotate: str = "auto", td_ms: float = 0.0) -> Imported:
+    """Import a VideoIMUCapture recording (see the module docstring).
+
+    Parameters
+    ----------
+    src : folder with the video and ``video_meta.pb3`` (or either file)
+    video : video file name in the folder, if there are several
+    video_offset : int or None
+        ``video index = metadata record index + video_offset``; ``None``: equal counts map
+        one to one, more video frames are matched by dropping repeated pictures.
+    rotate : {"auto", "none", "cw", "ccw", "180"}
+        Image rotation; ``auto`` undoes the sensor orientation of a portrait video.
+    td_ms : float
+        Assumed clock offset (REALTIME: camera and IMU on one clock, so 0).
+    """
+    video_path, meta_path = find_files(src, video)
+    cap = read_metadata(meta_path)
+    cam = cap.camera_meta
+    meta = base_metadata("videoimucapture", Path(src), **{
+        "import.video": video_path.name, "import.metadata_file": meta_path.name,
+        "import.capture_time": cap.time.ToJsonString() if cap.HasField("time") else "unknown",
+        "import.gyro_sensor": cap.imu_meta.gyro_info or "unknown",
+        "import.imu_sample_frequency_hz": f"{cap.imu_meta.sample_frequency:g}",
+        "import.optical_image_stabilization": str(cam.optical_image_stabilization),
+        "import.video_stabilization": str(cam.video_stabilization),
+        "import.sensor_orientation_deg": str(cam.sensor_orientation),
+    })
+    if cam.optical_image_stabilization or cam.video_stabilization:
+        log.warning("%s: OIS/DVS was on during capture: the intrinsics change from frame to frame", meta_path)
+
+    # --- video ↔ metadata records
+    records = sorted(cap.video_meta, key=lambda r: r.time_ns)
+    info = video_info(video_path)
+    n_v, n_m = info["count"], len(records)
+    if n_v == 0:
+        raise ImportFormatError(f"{video_path}: no frames could be decoded")
+    if video_offset is not None:
+        vidx = [k + video_offset for k in range(n_m)]
+        keep = [k for k in range(n_m) if 0 <= vidx[k] < n_v]
+        mapping = f"given: video index = record + {video_offset}"
+    elif n_v == n_m:
+        vidx, keep, mapping = list(range(n_m)), list(range(n_m)), "one to one (equal counts)"
+    elif n_v > n_m:
+        rep = set(repeated_video_frames(video_path, n_v - n_m))
+        vidx = [v for v in range(n_v) if v not in rep]
+        keep = list(range(n_m))
+        mapping = (f"measured: the video has {n_v} frames, the metadata {n_m}; video frames "
+                   f"{sorted(rep)} repeat their predecessor (no image motion) and were dropped, the rest map one to one")
+    else:
+        raise ImportFormatError(f"{video_path}: {n_v} video frames but {meta_path.name} has {n_m} frame records: "
+                                f"pass video_offset to map them")
+    dropped_records = n_m - len(keep)
+
+    # --- orientation and camera
+    W, H = info["width"], info["height"]
+    so = int(cam.sensor_orientation) % 360
+    if rotate == "auto":
+        rotation = UNDO_SENSOR_ORIENTATION.get(so, "none") if (H > W and so in (90, 270)) else "none"
+    else:
+        rotation = rotate
+    if rotation not in ("none", "cw", "ccw", "180"):
+        raise ImportFormatError(f"rotate={rotate!r}: one of auto, none, cw, ccw, 180")
+    p = list(cam.intrinsic_params)
+    res = (cam.resolution.width, cam.resolution.height)
+    if len(p) >= 4 and p[0] > 0 and p[1] > 0:
+        fx, fy, cx, cy = p[:4]
+        if res == (W, H) or res == (0, 0):
+            stored = CameraModel(K=[[fx, 0, cx], [0, fy, cy], [0, 0, 1]], width=W, height=H)
+            camera = rotate_camera(stored, rotation)
+            where = "stored-video"
+        elif res == (H, W) and rotation in ("cw", "ccw"):
+            camera = CameraModel(K=[[fx, 0, cx], [0, fy, cy], [0, 0, 1]], width=H, height=W)
+            where = "sensor"
+        else:
+            raise ImportFormatError(f"{meta_path}: camera_meta.resolution {res[0]}x{res[1]} does not match the "
+                                    f"video {W}x{H}")
+        d = list(cam.distortion_params)
+        if any(d):
+            k = (d + [0.0] * 5)[:5]  # recorder order: k1, k2, k3 radial, k4, k5 tangential
+            dist = np.array([k[0], k[1], k[3], k[4], k[2]])
+            if rotation != "none" and (k[3] or k[4]):
+                log.warning("%s: tangential distortion is not rotated with the image; dropped", meta_path)
+                dist[2:4] = 0
+            camera = CameraModel(K=camera.K, width=camera.width, height=camera.height, distortion=dist)
+        meta["provenance.focal_px"] = (f"recorder: camera_meta.intrinsic_params (LENS_INTRINSIC_CALIBRATION scaled "
+                                       f"to {res[0]}x{res[1]}, focus_calibration "
+                                       f"{_FOCUS_CALIBRATION.get(cam.focus_calibration, cam.focus_calibration)}), "
+                                       f"in {where} orientation, rotated '{rotation}'")
+        focal_measured = True
+    else:
+        f0 = float(np.median([r.est_focal_length_pix for r in records])) if records else 0.0
+        if f0 <= 0:
+            f0 = float(max(W, H))
+        camera = rotate_camera(CameraModel.from_focal(f0, W, H), rotation)
+        meta["provenance.focal_px"] = f"assumed: {f0:g} px (no intrinsics in the metadata)"
+        focal_measured = False
+    R = rotation_camera_frame(rotation) @ R_UPRIGHT_DEVICE
+
+    # --- frames
+    specs = []
+    for k in keep:
+        r = records[k]
+        if r.exposure_time_ns <= 0:
+            raise ImportFormatError(f"{meta_path}: frame record {k} (frame_number {r.frame_number}): "
+                                    f"exposure_time_ns {r.exposure_time_ns}")
+        specs.append(FrameSpec(sequence=int(r.frame_number), timestamp_ns=int(r.time_ns),
+                               exposure_ns=int(r.exposure_time_ns), readout_ns=int(max(r.frame_readout_ns, 0)),
+                               source_index=vidx[k]))
+    frames = frames_from_specs(specs)
+    readouts = [s.readout_ns for s in frames]
+    readout_ns = int(np.median(readouts))
+
+    # --- gyro
+    t, w, drift = [], [], []
+    for i, s in enumerate(cap.imu):
+        if len(s.gyro) < 3:
+            raise ImportFormatError(f"{meta_path}: imu record {i} (time_ns {s.time_ns}) has {len(s.gyro)} gyro values")
+        t.append(int(s.time_ns))
+        w.append(list(s.gyro[:3]))
+        if len(s.gyro_drift) >= 3:
+            drift.append(list(s.gyro_drift[:3]))
+    order = np.argsort(np.array(t), kind="stable")
+    gyro = make_gyro(np.array(t)[order], np.array(w)[order], f"{meta_path}: imu", meta=meta)
+    bias = np.median(np.array(drift), axis=0) if len(drift) == len(t) and drift else np.zeros(3)
+
+    clock = _TIMESTAMP_SOURCE.get(cam.timestamp_source, str(cam.timestamp_source))
+    device = DeviceInfo(model=f"VideoIMUCapture-Android ({cap.imu_meta.gyro_info.split(',')[0].strip('{') or 'unknown IMU'})",
+                        R_cam_imu=R, clock_source=clock)
+    calibration = Calibration(td_ns=int(round(td_ms * 1e6)), focal_px=camera.focal_px, readout_ns=readout_ns,
+                              bias_rad_s=bias, source="recorder" if focal_measured else "assumed")
+    meta.update({
+        "provenance.timestamps": "recorder: video_meta.time_ns (SENSOR_TIMESTAMP: start of exposure of the top row)",
+        "provenance.frame_mapping": mapping + (f"; {dropped_records} records without a video frame skipped"
+                                               if dropped_records else ""),
+        "provenance.exposure": "recorder: video_meta.exposure_time_ns",
+        "provenance.readout": f"recorder: video_meta.frame_readout_ns (ROLLING_SHUTTER_SKEW), median "
+                              f"{readout_ns / 1e6:.3f} ms",
+        "provenance.readout_direction": f"assumed: along sensor rows, top to bottom after rotating the video "
+                                        f"'{rotation}' (sensor_orientation {so} deg)",
+        "provenance.td": f"assumed: {td_ms} ms (timestamp_source {clock})",
+        "provenance.bias": ("recorder: median of imu.gyro_drift (the phone's drift estimate)" if drift
+                            else "assumed: 0 (no gyro_drift in the metadata)"),
+        "provenance.R_cam_imu": f"assumed: Android device axes, rear camera, then the image rotation: "
+                                f"{format_axis_map(R)}",
+        "provenance.gyro": "recorder: imu.gyro (uncalibrated rate, rad/s, IMU clock)",
+    })
+    return Imported(camera=camera, device=device, calibration=calibration, gyro=gyro, frames=frames,
+                    images=video_images(video_path, rotation), metadata=meta)
