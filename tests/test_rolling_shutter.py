@@ -196,7 +196,7 @@ def test_checker_edges_land_where_global_shutter_puts_them(checker):
 
 def test_reference_time_lands_in_another_frames_geometry(strong):
     """Rectified to frame 1's reference, frame 0 matches frame 1's latent image."""
-    f0, f1 = strong.session.frames[0], strong.session.frames[1]
+    f1 = strong.session.frames[1]
     lat1 = strong.session.truth.latent[f1.sequence]
     out, valid = strong.rectify(0, "cpu", t_ref_ns=f1.mid_exposure_ns(strong.readout_ns))
     m = interior(valid)
