@@ -92,7 +92,7 @@ def calibration_from_state(x: np.ndarray, P: np.ndarray | None = None, source: s
     if P is not None:
         s = np.sqrt(np.maximum(np.diag(P), 0.0))
         std = {"td_ns": float(s[0] * 1e6), "focal_px": float(s[1]), "readout_ns": float(s[2] * 1e6),
-               "bias_rad_s": [float(v) for v in s[3:6]]}
+               "bias_x_rad_s": float(s[3]), "bias_y_rad_s": float(s[4]), "bias_z_rad_s": float(s[5])}
     return Calibration(td_ns=int(round(x[0] * 1e6)), focal_px=float(max(x[1], 1e-6)),
                        readout_ns=int(round(max(x[2], 0.0) * 1e6)), bias_rad_s=x[3:6].copy(),
                        source=source, std=std)

@@ -1,0 +1,90 @@
+"""``phonedeblur sync``: estimate td, focal, readout and gyro bias of a recording."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+
+from ..errors import PhonedeblurError
+from ..recording import read_session, write_session
+from ..sync import SyncConfig, synchronise
+from ._common import add_json_flag, console, print_json
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("sync", help="synchronise gyro and camera: td, focal, readout, gyro bias",
+                       description="Estimate the gyro-camera clock offset td (t_gyro = t_cam + td), focal "
+                                   "length, rolling-shutter readout and gyro bias (and detect a wrong "
+                                   "R_cam_imu) from feature tracks and the gyro; print them with "
+                                   "uncertainties and a verdict; optionally write a new recording with the "
+                                   "estimate as its calibration (never in place) and a plot.")
+    p.add_argument("recording", help="a phonedeblur .mcap recording")
+    p.add_argument("-o", "--output", default=None, help="write a copy with the estimated calibration here")
+    p.add_argument("--plot", default=None, help="save gyro-predicted vs measured image motion (PNG)")
+    p.add_argument("--search-ms", type=float, default=SyncConfig.search_ms,
+                   help="td search range ± (ms, default %(default)s)")
+    p.add_argument("--axes", choices=("auto", "always", "never"), default="auto",
+                   help="detect the IMU-camera axis mapping (default auto)")
+    p.add_argument("--fixed-readout", action="store_true", help="keep the recording's readout time")
+    p.add_argument("--force", action="store_true", help="write -o even when the verdict is not good")
+    add_json_flag(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    src = Path(args.recording)
+    if args.output is not None:
+        out = Path(args.output)
+        if out.resolve() == src.resolve() or (out.exists() and os.path.samefile(out, src)):
+            raise PhonedeblurError(f"{args.output}: refusing to write over the input recording; "
+                                   "choose another output path")
+    session, report = read_session(src)
+    cfg = SyncConfig(search_ms=args.search_ms, detect_axes=args.axes, estimate_readout=not args.fixed_readout)
+    result = synchronise(session, cfg)
+    written = None
+    if args.output is not None and (result.verdict == "good" or args.force):
+        device = dataclasses.replace(session.device, R_cam_imu=result.R_cam_imu)
+        new = dataclasses.replace(session, calibration=result.calibration, device=device,
+                                  camera=session.camera.with_focal(result.calibration.focal_px))
+        write_session(args.output, new)
+        written = args.output
+    if args.plot:
+        from ..sync.plot import plot_sync
+
+        plot_sync(session, result, args.plot)
+    summary = result.summary()
+    summary.update({"recording": str(src), "written": written, "plot": args.plot,
+                    "nominal": {"td_ms": session.calibration.td_ns / 1e6, "focal_px": session.calibration.focal_px,
+                                "readout_ms": session.calibration.readout_ns / 1e6},
+                    "truth": None})
+    if session.truth is not None:
+        t = session.truth.calibration
+        summary["truth"] = {"td_ms": t.td_ns / 1e6, "focal_px": t.focal_px, "readout_ms": t.readout_ns / 1e6,
+                            "bias_rad_s": t.bias_rad_s.tolist()}
+    if args.json:
+        print_json(summary)
+    else:
+        s = summary
+        colour = {"good": "green", "weak_motion": "yellow", "failed": "red"}[result.verdict]
+        console.print(f"[bold]{src}[/]: [{colour}]{result.verdict}[/] — {result.reason}")
+        console.print(f"td       {s['td_ms']:9.3f} ± {s['td_std_ms']:.3f} ms   (t_gyro = t_cam + td)")
+        console.print(f"focal    {s['focal_px']:9.2f} ± {s['focal_std_px']:.2f} px")
+        console.print(f"readout  {s['readout_ms']:9.3f} ± {s['readout_std_ms']:.3f} ms")
+        bs = s["bias_std_rad_s"] or [float("nan")] * 3
+        console.print("bias     " + ", ".join(f"{b:+.5f} ± {e:.5f}" for b, e in zip(s["bias_rad_s"], bs)) + " rad/s")
+        console.print(f"R_cam_imu {s['R_cam_imu']}" + ("  [yellow](detected: differs from the recording)[/]"
+                                                       if s["axes_detected"] else ""))
+        console.print(f"transfer RMS  nominal {s['residual_before_px']:.3f} px → estimated "
+                      f"{s['residual_after_px']:.3f} px  ({s['n_pairs']} frame pairs)")
+        if s["truth"]:
+            t = s["truth"]
+            console.print(f"truth    td {t['td_ms']:.3f} ms, focal {t['focal_px']:.2f} px, readout "
+                          f"{t['readout_ms']:.3f} ms, bias {[round(b, 5) for b in t['bias_rad_s']]}")
+        if written:
+            console.print(f"wrote {written} with the estimated calibration")
+        elif args.output:
+            console.print(f"[yellow]not written: verdict {result.verdict} (use --force to write anyway)[/]")
+        if args.plot:
+            console.print(f"plot saved to {args.plot}")
+    return 0 if result.verdict != "failed" else 1
