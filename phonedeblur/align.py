@@ -155,13 +155,14 @@ class AlignConfig:
     min_inlier_fraction : float
         Inliers / matches below this → gyro (0.2).
     max_inlier_rms_px : float or None
-        RMS main-frame residual of the fitted inliers above this → gyro. ``None``
-        (default) means 0.4 px with ``refine="lk"`` and ``0.6 · ransac_reproj_px``
-        without (raw keypoint positions are only good to about a pixel). After the LK
-        refinement a sharp pair fits to 0.1–0.35 px; heavily blurred pairs fit to
-        ≳ 0.5 px and their feature homographies are off by pixels (each frame's blur
-        shifts its features by its own kernel's centroid), so this is the image-only
-        blur test (see ``docs/alignment.md`` for the measurements).
+        RMS main-frame residual of the fitted inliers above this → gyro ("poor fit").
+        ``None`` (default) means 0.6 px for LK-refined fits and ``0.6 · ransac_reproj_px``
+        for raw keypoint positions (``refine="none"``, or points given to
+        :func:`align_points` without images), which are only good to about a pixel. After the LK
+        refinement, sharp simulated pairs fit to 0.05–0.35 px and sharp real CC9 pairs
+        (parallax, moving cars) to 0.2–0.5 px; heavily blurred simulated pairs fit to
+        0.45–1.4 px. The two overlap, so blur is judged by ``max_blur_px`` instead
+        (measurements in ``docs/alignment.md``).
     min_coverage : float
         The convex hull of the inliers (in the main frame) must cover at least this
         fraction of the image (0.15), else the fit extrapolates to the corners → gyro.
@@ -180,8 +181,14 @@ class AlignConfig:
         Lucas–Kanade tracking from the helper (sub-pixel), then refit; ``"none"``.
     max_blur_px : float
         When the caller passes the frames' blur extents (``blur_extent_px`` of
-        :func:`align_pair`, e.g. the gyro kernel lengths), a frame blurred more than this
-        skips features and takes the gyro homography (6 px).
+        :func:`align_pair`, e.g. :func:`frame_blur_extent_px` or the gyro kernels' size),
+        a frame blurred more than this skips features and takes the gyro homography
+        (4 px). Features on blurred frames register the blurred content, whose position
+        is shifted from the latent (mid-exposure) one by each frame's own kernel
+        centroid: on simulated frames blurred by 6–15 px their homographies were off by
+        0.4–8 px, with 4 px of blur by 0.15–0.35 px. Pass blur extents only for frames
+        that have not been deblurred (deblurred frames are referred to their latent
+        orientation already).
     """
 
     detector: str = "orb"
@@ -199,7 +206,7 @@ class AlignConfig:
     gyro_guided: bool = True
     gyro_search_radius_px: float = 24.0
     refine: str = "lk"
-    max_blur_px: float = 6.0
+    max_blur_px: float = 4.0
 
     def __post_init__(self):
         if str(self.detector).lower() not in KNOWN_DETECTORS:
@@ -210,7 +217,8 @@ class AlignConfig:
         if self.refine not in ("lk", "none"):
             raise ValidationError(f"AlignConfig.refine must be 'lk' or 'none', got {self.refine!r}")
         if self.max_inlier_rms_px is not None and not self.max_inlier_rms_px > 0:
-            raise ValidationError(f"AlignConfig.max_inlier_rms_px must be > 0 or None, got {self.max_inlier_rms_px}")
+            raise ValidationError("AlignConfig.max_inlier_rms_px must be > 0 or None, "
+                                  f"got {self.max_inlier_rms_px}")
         for name in ("ransac_reproj_px", "max_gyro_disagreement_px",
                      "gyro_search_radius_px", "max_blur_px"):
             if not getattr(self, name) > 0:
@@ -220,12 +228,11 @@ class AlignConfig:
                                   f"(a homography needs 4 points), got {self.min_inliers}, {self.min_matches}")
 
 
-    @property
-    def inlier_rms_limit_px(self) -> float:
-        """The effective ``max_inlier_rms_px`` (resolving ``None``)."""
+    def inlier_rms_limit_px(self, refined: bool = True) -> float:
+        """The effective ``max_inlier_rms_px`` for a fit that was (or was not) LK-refined."""
         if self.max_inlier_rms_px is not None:
             return float(self.max_inlier_rms_px)
-        return 0.4 if self.refine == "lk" else 0.6 * float(self.ransac_reproj_px)
+        return 0.6 if refined else 0.6 * float(self.ransac_reproj_px)
 
 
 @dataclass(frozen=True)
@@ -557,6 +564,7 @@ class HomographyFit:
     inliers: np.ndarray  # (N,) bool over the matches
     inlier_rms_px: float
     coverage: float
+    refined: bool = False  # True when H was refitted to LK sub-pixel positions
 
     @property
     def n_inliers(self) -> int:
@@ -616,6 +624,7 @@ def fit_homography(pts_helper: np.ndarray, pts_main: np.ndarray, width: int, hei
     inl = inl.ravel().astype(bool)
     H = H / H[2, 2]
     fit_h, fit_m = ph[inl], pm[inl]
+    refined = False
     if config.refine == "lk" and main_gray is not None and helper_gray is not None and inl.sum() >= 4:
         rh, rm = _lk_refine(main_gray, helper_gray, fit_h, H)
         if len(rh) >= max(4, int(0.5 * inl.sum())):
@@ -627,12 +636,13 @@ def fit_homography(pts_helper: np.ndarray, pts_main: np.ndarray, width: int, hei
                 if H3 is not None and np.all(np.isfinite(H3)):
                     H = H3 / H3[2, 2]
                     fit_h, fit_m = rh[inl2], rm[inl2]
+                    refined = True
                     # report inliers over the original matches: those still consistent with H
                     res_all = np.linalg.norm(apply_homography(H, ph) - pm, axis=1)
                     inl = res_all <= config.ransac_reproj_px
     res = np.linalg.norm(apply_homography(H, fit_h) - fit_m, axis=1)
     rms = float(np.sqrt(np.mean(res ** 2))) if len(res) else float("nan")
-    return HomographyFit(H, inl, rms, _coverage(fit_m, width, height))
+    return HomographyFit(H, inl, rms, _coverage(fit_m, width, height), refined)
 
 
 # --------------------------------------------------------------------------- decision
@@ -645,8 +655,9 @@ def decide(fit: HomographyFit | None, n_matches: int, H_gyro: np.ndarray | None,
     fewer than ``min_matches`` matches; no homography; a degenerate one (area scale
     outside (1/4, 4), a corner behind the camera, corners not convex); fewer than
     ``min_inliers`` inliers or an inlier fraction below ``min_inlier_fraction``; an
-    inlier RMS above ``config.inlier_rms_limit_px``; inlier coverage below ``min_coverage``; a
-    :func:`corner_error_px` from ``H_gyro`` above ``max_gyro_disagreement_px``.
+    inlier RMS above ``config.inlier_rms_limit_px(fit.refined)``; inlier coverage below
+    ``min_coverage``; a :func:`corner_error_px` from ``H_gyro`` above
+    ``max_gyro_disagreement_px``.
 
     ``width, height`` are the helper's size (the homographies' source).
 
@@ -674,8 +685,9 @@ def decide(fit: HomographyFit | None, n_matches: int, H_gyro: np.ndarray | None,
     if not reason and n_inl < config.min_inlier_fraction * n_matches:
         reason = (f"inlier fraction {n_inl}/{n_matches} = {n_inl / max(n_matches, 1):.2f} "
                   f"< {config.min_inlier_fraction}")
-    if not reason and not rms <= config.inlier_rms_limit_px:
-        reason = f"poor fit (inlier RMS {rms:.2f} px > {config.inlier_rms_limit_px:.2f} px)"
+    rms_limit = config.inlier_rms_limit_px(fit is not None and fit.refined)
+    if not reason and not rms <= rms_limit:
+        reason = f"poor fit (inlier RMS {rms:.2f} px > {rms_limit:.2f} px)"
     if not reason and cov < config.min_coverage:
         reason = f"inliers cover {cov:.1%} of the image (< {config.min_coverage:.0%})"
     if not reason and Hg is not None and not dis <= config.max_gyro_disagreement_px:

@@ -1,0 +1,281 @@
+"""Feature, gyro and upstream homographies on the real CC9 frames (lhaippp/gyro-video-stabilization).
+
+Data: ``shared/data/real/lhaippp_cc9_gyro_video/`` (see its README): 103 consecutive
+800x600 frames ``RE_frame-99 … 201``, ``framestamp.txt`` (s), ``gyro.txt``
+(``wx,wy,wz,t``, rad/s, s), ``gyro_dump.txt`` (per-frame exposure) and
+``gyro_homo_h33_source.npy``, the upstream gyro homographies: ``(101, 10, 9)``, for
+``i = 0..100`` the homography (10 row bands) that upstream's ``gyro_aglinment.py`` feeds to
+``cv2.warpPerspective`` to carry ``RE_frame-(100+i)`` onto ``RE_frame-(101+i)``, i.e. it
+maps pixels of frame ``100+i`` to pixels of frame ``101+i`` — the same direction as our
+``Alignment.H`` with helper = frame ``n``, main = frame ``n+1``. Upstream computes band
+``b`` from the gyro between ``framestamp[n-1] + b·T/10`` and ``framestamp[n] + b·T/10``
+(0-based lines; ``T`` = 33.312 ms), i.e. it takes ``RE_frame-n`` to be line ``n`` (1-based).
+
+What this script does (raw files parsed here, minimally; phonedeblur.importers is used
+instead when it provides a CC9 reader):
+
+1. Feature homographies (ORB, no gyro involved) for the 102 consecutive pairs.
+2. The IMU→camera rotation (the 24 axis permutations with signs) and the clock offset
+   ``td`` (for either frame↔line mapping) that make our gyro homographies
+   :func:`phonedeblur.align.gyro_homography` agree best with the feature ones
+   (median corner error): the sync this data set needs, by brute force.
+3. Corner differences (:func:`phonedeblur.align.corner_error_px`, mean over the four
+   corners, px) between features, our gyro, and upstream (band 5, the band holding the
+   centre row, and each band), plus the full :func:`align_pair` decision per pair.
+
+Run: ``/work/venv/bin/python benchmarks/cc9_homographies.py [--data DIR] [--json OUT]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import logging
+import re
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from phonedeblur import align as A
+from phonedeblur.model import Calibration, GyroSeries
+from phonedeblur.motion import orientation_track
+
+DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "lhaippp_cc9_gyro_video"
+if not DEFAULT_DATA.exists():
+    DEFAULT_DATA = Path("/work/shared/data/real/lhaippp_cc9_gyro_video")
+
+#: Upstream intrinsics at 800x600 (README; upstream's K also has a skew of -0.6974 px).
+K_CC9 = np.array([[573.8534, 0.0, 406.0101], [0.0, 575.0448, 309.0112], [0.0, 0.0, 1.0]])
+#: Upstream's assumed readout time (the frame period; an assumption, not a measurement).
+READOUT_NS = 33_312_000
+FIRST, LAST = 99, 201
+
+log = logging.getLogger("cc9")
+
+
+# --------------------------------------------------------------------------- raw files
+def load_raw(data: Path):
+    """Frames (dict n → grey uint8), frame times (ns, 1-based line → value), gyro, exposures."""
+    frames = {}
+    for n in range(FIRST, LAST + 1):
+        p = data / "frames" / f"RE_frame-{n}.jpg"
+        img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise SystemExit(f"cannot read {p}")
+        frames[n] = img
+    stamps_s = np.loadtxt(data / "framestamp.txt", dtype=np.float64)
+    stamps_ns = np.round(stamps_s * 1e9).astype(np.int64)
+    g = np.loadtxt(data / "gyro.txt", delimiter=",", dtype=np.float64)
+    t_ns = np.round(g[:, 3] * 1e9).astype(np.int64)
+    keep = np.concatenate([[True], np.diff(t_ns) > 0])  # drop repeated time stamps
+    if not keep.all():
+        log.info("gyro.txt: dropped %d samples with non-increasing time", int((~keep).sum()))
+    gyro = GyroSeries(t_ns[keep], g[keep, :3])
+    exposure = {}
+    pat = re.compile(r"SOF\s+(\d+),\s*frameNum\s*:(\d+)\s+exp time\s+([0-9.eE+-]+)")
+    with open(data / "gyro_dump.txt", encoding="ascii", errors="replace") as fh:
+        for line in fh:
+            m = pat.match(line)
+            if m:
+                exposure[int(m.group(2))] = int(round(float(m.group(3)) * 1e9))
+    return frames, stamps_ns, gyro, exposure
+
+
+def try_importer(data: Path):
+    """The shared importer's session, if phonedeblur.importers has a CC9 reader (else None)."""
+    try:
+        import phonedeblur.importers as imp  # noqa: F401
+    except ImportError:
+        return None
+    for name in ("read_cc9", "read_lhaippp", "import_cc9", "import_lhaippp"):
+        fn = getattr(imp, name, None)
+        if fn is not None:
+            log.info("using phonedeblur.importers.%s", name)
+            return fn(data)
+    return None
+
+
+def signed_permutations():
+    """The 24 proper rotations that permute and flip axes."""
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            R = np.zeros((3, 3))
+            for i, (j, s) in enumerate(zip(perm, signs)):
+                R[i, j] = s
+            if np.linalg.det(R) > 0:
+                out.append(R)
+    return out
+
+
+def ref_time_ns(stamps_ns, exposure, n, offset):
+    """Reference time (camera clock) of RE_frame-n under line mapping ``line = n + offset``."""
+    line = n + offset  # 1-based line of framestamp.txt
+    t0 = int(stamps_ns[line - 1])
+    e = exposure.get(line, 5_300_000)
+    return t0 + READOUT_NS // 2 + e // 2
+
+
+def make_track(gyro, R_cam_imu, K):
+    """Orientation track with td = 0 (query it at ``t_cam + td`` for another offset)."""
+    return orientation_track(gyro, Calibration(td_ns=0, focal_px=float(K[0, 0]), source="assumed"), R_cam_imu)
+
+
+def gyro_Hs(track, td_ns, stamps_ns, exposure, offset, pairs, K):
+    """Our gyro homographies (helper → main) for ``pairs`` with clock offset ``td_ns``."""
+    out = []
+    for h, m in pairs:
+        t_h = ref_time_ns(stamps_ns, exposure, h, offset) + td_ns
+        t_m = ref_time_ns(stamps_ns, exposure, m, offset) + td_ns
+        out.append(A.gyro_homography(K, track.matrix_at(float(t_m)), track.matrix_at(float(t_h))))
+    return out
+
+
+def stats(x):
+    x = np.asarray(x, dtype=np.float64)
+    return {"median": float(np.median(x)), "mean": float(np.mean(x)), "p90": float(np.percentile(x, 90)),
+            "max": float(np.max(x)), "n": int(x.size)}
+
+
+def fmt(s):
+    return (f"median {s['median']:6.2f}  mean {s['mean']:6.2f}  p90 {s['p90']:6.2f}  max {s['max']:6.2f}"
+            f"  (n={s['n']})")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    ap.add_argument("--json", type=Path, default=None, help="write the figures here")
+    ap.add_argument("--detector", default="orb")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+
+    if try_importer(args.data) is not None:
+        log.info("(importer found; this script still parses the raw files for the upstream layout)")
+    frames, stamps_ns, gyro, exposure = load_raw(args.data)
+    # only the span of the frames (plus a margin) is integrated
+    gyro = gyro.slice_ns(int(stamps_ns[FIRST - 3]) - 200_000_000, int(stamps_ns[LAST + 1]) + 200_000_000)
+    W, Hh = frames[FIRST].shape[1], frames[FIRST].shape[0]
+    pairs = [(n, n + 1) for n in range(FIRST, LAST)]  # helper n → main n+1
+    cfg = A.AlignConfig(detector=args.detector)
+
+    # 1. features alone
+    t0 = time.perf_counter()
+    feat = {}
+    for h, m in pairs:
+        mt = A.match_features(frames[m], frames[h], cfg)
+        fit = A.fit_homography(mt.pts_helper, mt.pts_main, W, Hh, cfg, main_gray=frames[m], helper_gray=frames[h])
+        feat[(h, m)] = (fit, len(mt))
+    t_feat = time.perf_counter() - t0
+    good = [p for p in pairs if feat[p][0].H is not None and feat[p][0].n_inliers >= cfg.min_inliers]
+    print(f"features ({cfg.detector}): {len(good)}/{len(pairs)} pairs fitted with >= {cfg.min_inliers} inliers; "
+          f"inliers median {np.median([feat[p][0].n_inliers for p in good]):.0f}, inlier RMS median "
+          f"{np.median([feat[p][0].inlier_rms_px for p in good]):.3f} px; {t_feat / len(pairs) * 1e3:.0f} ms/pair")
+    motion = [A.corner_error_px(feat[p][0].H, np.eye(3), W, Hh) for p in good]
+    print(f"inter-frame motion (features vs identity): {fmt(stats(motion))}")
+
+    # 2. axes, mapping and td by agreement with the features. The metric is the RMS
+    # difference of where the two homographies put the image centre: the scene is seen
+    # from a moving car, so the feature homographies also hold the perspective change of
+    # the translation, which no rotation explains; the centre's motion is rotation-dominated.
+    Hf_all = [feat[p][0].H for p in good]
+    centre = np.array([[(W - 1) / 2.0, (Hh - 1) / 2.0]])
+    d_feat = np.array([A.apply_homography(H, centre)[0] for H in Hf_all])
+
+    def centre_rms(Hg):
+        d_g = np.array([A.apply_homography(H, centre)[0] for H in Hg])
+        return float(np.sqrt(np.mean(np.sum((d_feat - d_g) ** 2, axis=1))))
+
+    best = None
+    tracks = {}
+    for i, R in enumerate(signed_permutations()):
+        tracks[i] = (R, make_track(gyro, R, K_CC9))
+        for offset in (0, -1):
+            for td in range(-50_000_000, 50_000_001, 5_000_000):
+                e = centre_rms(gyro_Hs(tracks[i][1], td, stamps_ns, exposure, offset, good, K_CC9))
+                if best is None or e < best[0]:
+                    best = (e, i)
+    R_best, track = tracks[best[1]]
+    scan = {}
+    for off in (0, -1):
+        for td in range(-50_000_000, 50_000_001, 1_000_000):
+            scan[(off, td)] = centre_rms(gyro_Hs(track, td, stamps_ns, exposure, off, good, K_CC9))
+    (offset, td_best), e_best = min(scan.items(), key=lambda kv: kv[1])
+    print(f"R_cam_imu = {R_best.astype(int).tolist()} (best of the 24 axis permutations)")
+    alt = {}
+    for off in (0, -1):
+        e_off, td_off = min((v, t) for (o, t), v in scan.items() if o == off)
+        alt[off] = (td_off, e_off)
+        print(f"  if RE_frame-n is framestamp line n{off:+d}: best td {td_off / 1e6:+.0f} ms, centre RMS "
+              f"difference {e_off:.3f} px")
+    print(f"chosen: line n{offset:+d}, td = {td_best / 1e6:+.0f} ms (t_gyro = t_frame + td; reference time "
+          f"= stamp + {READOUT_NS / 2e6:.3f} ms + exposure/2). The two mappings differ by one frame period "
+          f"in td, so alignment alone cannot tell them apart; the one with |td| near 0 is the plausible one.")
+
+    # 3. comparisons
+    H_gyro = dict(zip(pairs, gyro_Hs(track, td_best, stamps_ns, exposure, offset, pairs, K_CC9)))
+    up = np.load(args.data / "gyro_homo_h33_source.npy").reshape(-1, 10, 3, 3)
+    up_pairs = [(100 + i, 101 + i) for i in range(up.shape[0])]
+    H_up = {p: up[i, 5] / up[i, 5, 2, 2] for i, p in enumerate(up_pairs)}
+    both = [p for p in good if p in H_up]
+    res = {"n_pairs": len(pairs), "n_feature_pairs": len(good), "R_cam_imu": R_best.tolist(),
+           "line_offset": offset, "td_ns": td_best, "centre_rms_px": e_best,
+           "alternatives": {str(k): v for k, v in alt.items()}, "motion_px": stats(motion)}
+    def centre_diff(Ha, Hb):
+        return float(np.linalg.norm(A.apply_homography(Ha, centre) - A.apply_homography(Hb, centre)))
+
+    rows = [
+        ("centre: features vs our gyro", [centre_diff(feat[p][0].H, H_gyro[p]) for p in good]),
+        ("centre: features vs upstream (band 5)", [centre_diff(feat[p][0].H, H_up[p]) for p in both]),
+        ("centre: our gyro vs upstream (band 5)", [centre_diff(H_gyro[p], H_up[p]) for p in both]),
+        ("features vs our gyro", [A.corner_error_px(feat[p][0].H, H_gyro[p], W, Hh) for p in good]),
+        ("features vs upstream (band 5)", [A.corner_error_px(feat[p][0].H, H_up[p], W, Hh) for p in both]),
+        ("features vs inverse upstream (band 5)",
+         [A.corner_error_px(feat[p][0].H, np.linalg.inv(H_up[p]), W, Hh) for p in both]),
+        ("our gyro vs upstream (band 5)", [A.corner_error_px(H_gyro[p], H_up[p], W, Hh) for p in both]),
+        ("our gyro vs inverse upstream (band 5)",
+         [A.corner_error_px(H_gyro[p], np.linalg.inv(H_up[p]), W, Hh) for p in both]),
+    ]
+    print("\ndifferences over pairs, px: 'centre' = distance of the images of the frame centre; the others "
+          "= corner_error_px (mean over the 4 corners of the 800x600 frame):")
+    for name, vals in rows:
+        s = stats(vals)
+        res[name] = s
+        print(f"  {name:40s} {fmt(s)}")
+    per_band = []
+    for b in range(10):
+        e = [A.corner_error_px(feat[p][0].H, up[up_pairs.index(p), b] / up[up_pairs.index(p), b, 2, 2], W, Hh)
+             for p in both]
+        per_band.append(float(np.median(e)))
+    res["features_vs_upstream_band_median"] = per_band
+    print("  features vs upstream, median per band 0..9: " + " ".join(f"{v:.2f}" for v in per_band))
+
+    print("\nfull align_pair decision (gyro-guided, checked, with fallback):")
+    methods = {"features": 0, "gyro": 0}
+    reasons = []
+    t0 = time.perf_counter()
+    chosen_err = []
+    for h, m in pairs:
+        a = A.align_pair(frames[m], frames[h], H_gyro[(h, m)], cfg)
+        methods[a.method] += 1
+        if a.reason:
+            reasons.append(f"{h}->{m}: {a.reason}")
+        chosen_err.append(a.gyro_disagreement_px)
+    t_align = time.perf_counter() - t0
+    print(f"  methods: {methods}; {t_align / len(pairs) * 1e3:.0f} ms/pair; feature-gyro disagreement "
+          f"{fmt(stats(np.asarray(chosen_err)[np.isfinite(chosen_err)]))}")
+    for r in reasons[:10]:
+        print("   ", r)
+    res["align_pair_methods"] = methods
+    res["align_pair_reasons"] = reasons
+    if args.json:
+        args.json.write_text(json.dumps(res, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

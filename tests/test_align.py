@@ -1,0 +1,305 @@
+"""Frame alignment against simulator ground truth: features, gyro fallback, gyro check, warping."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import replace
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from phonedeblur import align as A
+from phonedeblur.errors import AlignmentError, ValidationError
+from phonedeblur.model import Calibration, Frame, GyroSeries
+from phonedeblur.motion import orientation_track, quat_from_rotvec, quat_to_matrix
+from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session
+
+W, H = 320, 240
+BASE = SimConfig(width=W, height=H, n_frames=5, focal_px=320.0, exposure_ns=2_000_000, readout_ns=0)
+
+
+class Pairs:
+    """A simulated session with, for each helper frame, the true and the gyro homography
+    (helper → main = the middle frame), and the frames' blur extents."""
+
+    def __init__(self, scene: str, config: SimConfig, seed: int):
+        self.session, _ = simulate_session(scene, config, rng=seed)
+        s = self.session
+        cal = s.truth.calibration
+        self.K = s.camera_for(cal).K
+        true_track = orientation_track(s.truth.gyro, cal, s.device.R_cam_imu)
+        # the measured (noisy) gyro after a perfect sync: what the pipeline would have
+        self.track = orientation_track(s.gyro, cal, s.device.R_cam_imu)
+        self.main = s.frames[len(s.frames) // 2]
+        self.helpers = [f for f in s.frames if f is not self.main]
+        self.H_true = [A.frame_gyro_homography(true_track, self.K, self.main, f) for f in self.helpers]
+        self.H_gyro = [A.frame_gyro_homography(self.track, self.K, self.main, f) for f in self.helpers]
+        self.blur = [(A.frame_blur_extent_px(self.track, self.K, self.main),
+                      A.frame_blur_extent_px(self.track, self.K, f)) for f in self.helpers]
+
+    def errors(self, alignments, attr="H"):
+        return np.array([A.corner_error_px(getattr(a, attr), Ht, W, H) for a, Ht in zip(alignments, self.H_true)])
+
+
+@pytest.fixture(scope="module")
+def sharp():
+    return Pairs("astronaut", BASE, seed=3)
+
+
+@pytest.fixture(scope="module")
+def blurred():
+    cfg = replace(BASE, exposure_ns=60_000_000, shake=ShakeConfig(shake_scale=4.0))
+    return Pairs("astronaut", cfg, seed=3)
+
+
+# --------------------------------------------------------------------------- conventions
+def test_gyro_homography_direction_on_latent_images(sharp):
+    """The true gyro homography carries the helper's sharp latent image onto the main's."""
+    lat = sharp.session.truth.latent
+    main = lat[sharp.main.sequence].astype(np.float32)
+    for f, Ht in zip(sharp.helpers, sharp.H_true):
+        assert A.corner_error_px(Ht, np.eye(3), W, H) > 0.5  # there is motion to undo
+        warped, valid = A.warp_to_main(lat[f.sequence], Ht, main.shape)
+        inner = valid.copy()
+        inner[:8], inner[-8:], inner[:, :8], inner[:, -8:] = False, False, False, False
+        good = np.abs(warped - main)[inner].mean()
+        unwarped = np.abs(lat[f.sequence].astype(np.float32) - main)[inner].mean()
+        wrong_way, vw = A.warp_to_main(lat[f.sequence], np.linalg.inv(Ht), main.shape)
+        bad = np.abs(wrong_way - main)[inner & vw].mean()
+        assert good < 2.0 < unwarped and good < 0.5 * bad
+
+
+def test_gyro_homography_identity_and_composition():
+    K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+    R1 = quat_to_matrix(quat_from_rotvec(np.array([0.01, -0.02, 0.005])))
+    R2 = quat_to_matrix(quat_from_rotvec(np.array([-0.015, 0.01, 0.0])))
+    R3 = quat_to_matrix(quat_from_rotvec(np.array([0.0, 0.03, -0.01])))
+    assert np.allclose(A.gyro_homography(K, R1, R1), np.eye(3))
+    # main ← helper = (main ← mid) (mid ← helper)
+    H13 = A.gyro_homography(K, R1, R3)
+    H12, H23 = A.gyro_homography(K, R1, R2), A.gyro_homography(K, R2, R3)
+    C = H12 @ H23
+    assert np.allclose(H13, C / C[2, 2])
+    # small rotation about camera y (x right, y down, z forward): R_helper = R_y(+a) with
+    # R_main = I means the helper looked further right, so its pixels appear further right
+    # in the main frame: u increases by about f·a
+    a = 0.01
+    Ry = quat_to_matrix(quat_from_rotvec(np.array([0.0, a, 0.0])))
+    du = A.apply_homography(A.gyro_homography(K, np.eye(3), Ry), [[159.5, 119.5]])[0] - [159.5, 119.5]
+    assert du[0] == pytest.approx(300.0 * np.tan(a), rel=1e-6) and abs(du[1]) < 1e-9
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.floats(-50, 50), st.floats(-50, 50), st.floats(-50, 50), st.floats(-50, 50),
+       st.integers(8, 2000), st.integers(8, 2000))
+def test_corner_error_of_translations(ax, ay, bx, by, w, h):
+    Ta = np.array([[1.0, 0, ax], [0, 1, ay], [0, 0, 1]])
+    Tb = np.array([[1.0, 0, bx], [0, 1, by], [0, 0, 1]])
+    e = A.corner_error_px(Ta, Tb, w, h)
+    assert e == pytest.approx(np.hypot(ax - bx, ay - by), abs=1e-9)
+    assert A.corner_error_px(Tb, Ta, w, h) == pytest.approx(e, abs=1e-12)
+    assert A.corner_error_px(Ta, 3.0 * Ta, w, h) == pytest.approx(0.0, abs=1e-9)  # scale-free
+
+
+def test_corner_error_definition():
+    S = np.diag([1.01, 1.01, 1.0])  # 1 % zoom about the origin (top-left pixel centre)
+    c = A.image_corners(101, 51)
+    expected = np.linalg.norm(0.01 * c, axis=1)
+    assert A.corner_error_px(S, np.eye(3), 101, 51) == pytest.approx(expected.mean())
+    assert A.corner_error_px(S, np.eye(3), 101, 51, reduce="max") == pytest.approx(expected.max())
+    behind = np.array([[1.0, 0, 0], [0, 1, 0], [-0.02, 0, 1]])  # w < 0 at u = 100
+    assert A.corner_error_px(behind, np.eye(3), 101, 51) == np.inf
+    with pytest.raises(ValidationError):
+        A.corner_error_px(S, S, 10, 10, reduce="median")
+
+
+# --------------------------------------------------------------------------- features
+def test_features_on_sharp_frames(sharp):
+    al = [A.align_pair(sharp.main.image, f.image, Hg) for f, Hg in zip(sharp.helpers, sharp.H_gyro)]
+    assert [a.method for a in al] == ["features"] * len(al), [a.reason for a in al]
+    err = sharp.errors(al)
+    motion = np.array([A.corner_error_px(np.eye(3), Ht, W, H) for Ht in sharp.H_true])
+    assert np.median(err) <= 0.5 and err.max() <= 1.0
+    assert np.median(motion) > 4 * np.median(err)
+    for a in al:
+        assert a.n_inliers >= 25 and a.inlier_rms_px < 0.6 and a.reason == ""
+        assert a.gyro_disagreement_px < 1.0 and a.detector == "orb"
+
+
+def test_features_without_gyro_and_on_float_linear_images(sharp):
+    """No gyro at all; float [0, 1] linear images (what deblurring outputs)."""
+    lin = lambda im: (im.astype(np.float32) / 255.0) ** 2.2
+    al = [A.align_pair(lin(sharp.main.image), lin(f.image)) for f in sharp.helpers]
+    assert all(a.method == "features" and a.H_gyro is None for a in al)
+    assert np.median(sharp.errors(al)) <= 0.5
+
+
+def test_sift(sharp):
+    assert "sift" in A.available_detectors()
+    cfg = A.AlignConfig(detector="sift")
+    al = [A.align_pair(sharp.main.image, f.image, Hg, cfg) for f, Hg in zip(sharp.helpers, sharp.H_gyro)]
+    assert all(a.method == "features" and a.detector == "sift" for a in al)
+    assert np.median(sharp.errors(al)) <= 0.5
+
+
+def test_surf_falls_back_when_missing(caplog):
+    names = A.available_detectors()
+    assert names[0] == "orb"
+    if "surf" in names:
+        pytest.skip("this OpenCV has the non-free SURF")
+    A._warned_fallback.discard("surf")
+    with caplog.at_level(logging.WARNING, logger="phonedeblur.align"):
+        assert A.resolve_detector("surf") == "sift"
+        assert A.resolve_detector("SURF") == "sift"
+    assert sum("surf" in r.getMessage() for r in caplog.records) == 1  # logged once
+    with pytest.raises(ValidationError, match="detector"):
+        A.AlignConfig(detector="brisk-ish")
+
+
+# --------------------------------------------------------------------------- fallback
+def test_heavy_blur_takes_the_gyro(blurred):
+    # the frames are blurred by 6-9 px; features register the blurred content, off by pixels
+    assert min(max(b) for b in blurred.blur) > 6.0  # (max_blur_px is 4)
+    raw = [A.align_pair(blurred.main.image, f.image, None, A.AlignConfig(max_inlier_rms_px=10.0))
+           for f in blurred.helpers]
+    assert np.median(blurred.errors(raw)) > 1.0
+    al = [A.align_pair(blurred.main.image, f.image, Hg, blur_extent_px=b)
+          for f, Hg, b in zip(blurred.helpers, blurred.H_gyro, blurred.blur)]
+    assert [a.method for a in al] == ["gyro"] * len(al)
+    assert all("blurred" in a.reason for a in al)
+    err = blurred.errors(al)
+    assert err.max() <= 2.0
+
+
+def test_blur_extent_of_a_constant_rate():
+    """Global shutter, constant rate ω about camera y: the centre moves f·ω·T, corners more."""
+    w_rad_s, f_px, T_ns = 0.5, 300.0, 20_000_000
+    t = np.arange(0, 200_000_001, 1_000_000, dtype=np.int64)
+    gyro = GyroSeries(t, np.tile([0.0, w_rad_s, 0.0], (t.size, 1)))
+    track = orientation_track(gyro, Calibration(focal_px=f_px), np.eye(3))
+    K = np.array([[f_px, 0, 159.5], [0, f_px, 119.5], [0, 0, 1]])
+    frame = Frame(np.zeros((240, 320), np.uint8), 0, 50_000_000, T_ns, 0)
+    e = A.frame_blur_extent_px(track, K, frame)
+    centre = f_px * w_rad_s * T_ns * 1e-9
+    assert centre < e < 1.5 * centre
+
+
+def test_flat_scene_takes_the_gyro():
+    p = Pairs("flat", BASE, seed=5)
+    al = [A.align_pair(p.main.image, f.image, Hg) for f, Hg in zip(p.helpers, p.H_gyro)]
+    assert [a.method for a in al] == ["gyro"] * len(al)
+    assert all("too few matches" in a.reason for a in al)
+    assert p.errors(al).max() <= 2.0
+    with pytest.raises(AlignmentError, match="no gyro homography"):
+        A.align_pair(p.main.image, p.helpers[0].image)
+
+
+# --------------------------------------------------------------------------- gyro check
+def test_corrupted_match_set_is_rejected_by_the_gyro_check(sharp):
+    f, Hg, Ht = sharp.helpers[0], sharp.H_gyro[0], sharp.H_true[0]
+    m = A.match_features(sharp.main.image, f.image, A.AlignConfig(), Hg)
+    assert len(m) > 100
+    # every match moved by the same offset: a clean, consistent, wrong homography
+    wrong = m.pts_main + np.array([30.0, -20.0])
+    unchecked = A.align_points(m.pts_helper, wrong, W, H, None)
+    assert unchecked.method == "features" and A.corner_error_px(unchecked.H, Ht, W, H) > 30
+    checked = A.align_points(m.pts_helper, wrong, W, H, Hg)
+    assert checked.method == "gyro" and "disagrees with the gyro" in checked.reason
+    assert checked.gyro_disagreement_px > 30
+    assert A.corner_error_px(checked.H, Ht, W, H) <= 2.0
+    # the untouched matches pass the same check
+    ok = A.align_points(m.pts_helper, m.pts_main, W, H, Hg)
+    assert ok.method == "features" and A.corner_error_px(ok.H, Ht, W, H) < 1.0
+
+
+def test_repetitive_scene(sharp):
+    p = Pairs("checker", BASE, seed=3)
+    guided = [A.align_pair(p.main.image, f.image, Hg) for f, Hg in zip(p.helpers, p.H_gyro)]
+    assert all(a.method == "features" for a in guided)
+    assert np.median(p.errors(guided)) <= 0.5
+    # without the gyro window, the checkerboard's identical corners are matched to the
+    # wrong squares; whatever homography RANSAC makes of it is refused
+    cfg = A.AlignConfig(gyro_guided=False, ratio=1.0)
+    unguided = [A.align_pair(p.main.image, f.image, Hg, cfg) for f, Hg in zip(p.helpers, p.H_gyro)]
+    assert all(a.method == "gyro" for a in unguided), [a.reason for a in unguided]
+    assert p.errors(unguided).max() <= 2.0
+
+
+def test_decide_reasons():
+    fit = A.HomographyFit(np.eye(3), np.ones(40, bool), 0.1, 0.5, refined=True)
+    cfg = A.AlignConfig()
+    assert A.decide(fit, 40, np.eye(3), W, H, cfg).method == "features"
+    assert "too few inliers" in A.decide(replace(fit, inliers=np.ones(10, bool)), 40, np.eye(3), W, H).reason
+    assert "poor fit" in A.decide(replace(fit, inlier_rms_px=2.0), 40, np.eye(3), W, H).reason
+    assert "cover" in A.decide(replace(fit, coverage=0.01), 40, np.eye(3), W, H).reason
+    assert "inlier fraction" in A.decide(fit, 400, np.eye(3), W, H).reason
+    flip = np.diag([-1.0, 1.0, 1.0])
+    assert "area" in A.decide(replace(fit, H=flip), 40, np.eye(3), W, H).reason
+    with pytest.raises(ValidationError, match="H_gyro"):
+        A.decide(fit, 40, np.full((3, 3), np.nan), W, H)
+
+
+# --------------------------------------------------------------------------- warping
+def test_warp_to_main_translation_and_mask():
+    rng = np.random.default_rng(1)
+    img = cv2.GaussianBlur(rng.random((60, 80)).astype(np.float32), (0, 0), 2.0)
+    T = np.array([[1.0, 0, 10.25], [0, 1, -5.5], [0, 0, 1]])
+    out, valid = A.warp_to_main(img, T, (60, 80))
+    assert out.dtype == np.float32 and valid.dtype == bool
+    # main u comes from helper u - 10.25 ∈ [0, 79] → u ∈ [10.25, 89.25]; v from v + 5.5 ∈ [0, 59]
+    cols = np.flatnonzero(valid.any(axis=0))
+    rows = np.flatnonzero(valid.any(axis=1))
+    assert (cols[0], cols[-1]) == (11, 79) and (rows[0], rows[-1]) == (0, 53)
+    assert not np.any(out[~valid])
+    # bilinear value at a valid pixel
+    u, v = 40, 20
+    x, y = u - 10.25, v + 5.5
+    x0, y0 = int(x), int(y)
+    fx, fy = x - x0, y - y0
+    ref = ((1 - fx) * (1 - fy) * img[y0, x0] + fx * (1 - fy) * img[y0, x0 + 1]
+           + (1 - fx) * fy * img[y0 + 1, x0] + fx * fy * img[y0 + 1, x0 + 1])
+    assert out[v, u] == pytest.approx(ref, abs=2e-3)
+    # cubic needs one more pixel each side
+    _, vc = A.warp_to_main(img, T, (60, 80), interpolation="cubic")
+    assert np.count_nonzero(vc) < np.count_nonzero(valid) and not np.any(vc & ~valid)
+    # invalid helper pixels invalidate what they touch; colour keeps its channels
+    hm = np.ones((60, 80), bool)
+    hm[30, 40] = False
+    rgb = np.repeat(img[..., None], 3, axis=2)
+    out3, v3 = A.warp_to_main(rgb, T, (60, 80), helper_mask=hm)
+    assert out3.shape == (60, 80, 3)
+    assert not v3[30 - 5, 40 + 10] and v3[30 - 5, 40 + 20]
+    assert np.allclose(out3[..., 0], np.where(v3, out, 0), atol=1e-6)
+
+
+def test_warp_to_main_identity_keeps_everything():
+    img = (np.arange(12 * 16).reshape(12, 16) % 251).astype(np.uint8)
+    out, valid = A.warp_to_main(img, np.eye(3), img.shape)
+    assert valid.all() and np.array_equal(out, img.astype(np.float32))
+
+
+def test_bad_inputs_are_named():
+    with pytest.raises(ValidationError, match="main image"):
+        A.align_pair(np.zeros((4, 4), np.uint8), np.zeros((40, 40), np.uint8), np.eye(3))
+    with pytest.raises(ValidationError, match="helper image"):
+        A.align_pair(np.zeros((40, 40), np.uint8), np.full((40, 40), np.nan, np.float32), np.eye(3))
+    with pytest.raises(ValidationError, match="mask shape"):
+        A.align_pair(np.zeros((40, 40), np.uint8), np.zeros((40, 40), np.uint8), np.eye(3),
+                     mask=np.ones((10, 10), bool))
+    with pytest.raises(ValidationError, match="3x3"):
+        A.gyro_homography(np.eye(3), np.eye(2), np.eye(3))
+    with pytest.raises(ValidationError, match="helper points"):
+        A.align_points(np.zeros((5, 2)), np.zeros((6, 2)), W, H)
+
+
+def test_rms_limit_depends_on_refinement():
+    cfg = A.AlignConfig()
+    assert cfg.inlier_rms_limit_px(True) == 0.6
+    assert cfg.inlier_rms_limit_px(False) == pytest.approx(0.6 * cfg.ransac_reproj_px)
+    raw = A.HomographyFit(np.eye(3), np.ones(40, bool), 1.0, 0.5, refined=False)
+    assert A.decide(raw, 40, np.eye(3), W, H).method == "features"
+    assert A.decide(replace(raw, refined=True), 40, np.eye(3), W, H).method == "gyro"
+    assert A.AlignConfig(max_inlier_rms_px=2.0).inlier_rms_limit_px(True) == 2.0
