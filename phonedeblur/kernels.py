@@ -55,6 +55,7 @@ from .tiles import TileGrid
 log = logging.getLogger(__name__)
 
 ROW_WINDOWS = ("observed", "latent")
+WEIGHTINGS = ("time", "area")
 
 
 @dataclass(frozen=True)
@@ -84,6 +85,13 @@ class KernelConfig:
         Time samples per probe trajectory (32); also the first, coarse rendering pass.
     row_window : {"observed", "latent"}
         Exposure window of a moving point, see the module docstring ("observed").
+    weighting : {"time", "area"}
+        ``"time"`` (default, the kernel convention): each instant of the exposure weighs
+        the same. ``"area"``: each instant is weighted by the area magnification
+        ``|det ∂x/∂p|`` of the rotation homography at ``p``, which makes the kernel the
+        exact (normalised) column of the radiance-warp model
+        ``B(x) = (1/t_e) ∫ L(W_t⁻¹ x) dt`` that the simulator renders; the difference is
+        a few percent of weight along the trail at wide angles and large rotations.
     max_kernel_px : int
         A kernel side beyond this is refused (401): such blur means a wrong calibration.
     max_substeps : int
@@ -99,6 +107,7 @@ class KernelConfig:
     probe_grid: tuple = (9, 13)
     probe_samples: int = 32
     row_window: str = "observed"
+    weighting: str = "area"
     max_kernel_px: int = 401
     max_substeps: int = 20000
 
@@ -111,6 +120,8 @@ class KernelConfig:
             raise ValidationError(f"KernelConfig.tolerance_px must be > 0, got {self.tolerance_px}")
         if self.row_window not in ROW_WINDOWS:
             raise ValidationError(f"KernelConfig.row_window must be one of {ROW_WINDOWS}, got {self.row_window!r}")
+        if self.weighting not in WEIGHTINGS:
+            raise ValidationError(f"KernelConfig.weighting must be one of {WEIGHTINGS}, got {self.weighting!r}")
         if min(self.probe_grid) < 2 or self.probe_samples < 2:
             raise ValidationError(f"KernelConfig.probe_grid {self.probe_grid} and probe_samples "
                                   f"{self.probe_samples} must be >= 2")
@@ -193,8 +204,13 @@ def _as_points(points_uv) -> np.ndarray:
 
 
 def _project_offsets(track: OrientationTrack, K: np.ndarray, rays: np.ndarray, pts: np.ndarray,
-                     t_rel: np.ndarray, base_ns: int, frame: Frame) -> np.ndarray:
-    """Offsets ``x(t) − p`` (P, n, 2) of points whose world rays are ``rays`` (P, 3)."""
+                     t_rel: np.ndarray, base_ns: int, frame: Frame, *, with_depth: bool = False):
+    """Offsets ``x(t) − p`` (P, n, 2) of points whose world rays are ``rays`` (P, 3).
+
+    With ``with_depth`` also ``w`` (P, n): the third homogeneous coordinate of
+    ``H_t p̃ = K R(t)ᵀ R_ref K⁻¹ p̃``, whose ``w⁻³`` is the area magnification
+    ``|det ∂x/∂p|`` of the map (``det H_t = 1``).
+    """
     R = track.matrix_at(t_rel, base_ns=base_ns)                    # (P, n, 3, 3)
     c = np.einsum("pnji,pj->pni", R, rays)                         # R(t)ᵀ · ray
     z = c[..., 2]
@@ -203,7 +219,8 @@ def _project_offsets(track: OrientationTrack, K: np.ndarray, rays: np.ndarray, p
                               f"exposure (rotation > 90°?)")
     x = (K[0, 0] * c[..., 0] + K[0, 1] * c[..., 1]) / z + K[0, 2]
     y = K[1, 1] * c[..., 1] / z + K[1, 2]
-    return np.stack([x - pts[:, None, 0], y - pts[:, None, 1]], axis=-1)
+    off = np.stack([x - pts[:, None, 0], y - pts[:, None, 1]], axis=-1)
+    return (off, z) if with_depth else off
 
 
 def _reference(track, K, frame, pts, readout_ns, t_ref_ns):
@@ -326,7 +343,7 @@ def render_kernels(track: OrientationTrack, K: np.ndarray, frame: Frame, points_
         n = int(np.clip(np.ceil(1.25 * float(span.max()) * speed / config.substep_px), 8, config.max_substeps))
         dt = span / n
         t = w0[:, None] + (np.arange(n) + 0.5)[None, :] * dt[:, None]
-        s = _project_offsets(track, K, rays, pts, t, base, frame)
+        s, depth = _project_offsets(track, K, rays, pts, t, base, frame, with_depth=True)
         max_step = float(np.max(np.linalg.norm(np.diff(s, axis=1), axis=-1)))
         iy = np.floor(s[..., 1])
         if observed:
@@ -356,6 +373,9 @@ def render_kernels(track: OrientationTrack, K: np.ndarray, frame: Frame, points_
     ix = np.floor(s[..., 0])
     fx = s[..., 0] - ix
     fy = s[..., 1] - iy
+    if config.weighting == "area":
+        area = depth ** -3.0
+        c0, c1 = c0 * area, c1 * area
     wr0 = (1.0 - fy) * c0
     wr1 = fy * c1
     live = (wr0 > 0) | (wr1 > 0)
@@ -618,7 +638,7 @@ def find_dots(latent: np.ndarray, *, threshold: float = 0.25) -> np.ndarray:
 
 def match_dots(observed: np.ndarray, latent: np.ndarray, track: OrientationTrack, K: np.ndarray, frame: Frame,
                *, readout_ns: int, t_ref_ns: int | None = None, config: KernelConfig = KernelConfig(),
-               border_px: int = 2, patch_radius: int = 4) -> DotMatch:
+               border_px: int = 2, patch_radius: int = 4, centroid_margin_px: int = 3) -> DotMatch:
     """Compare the observed images of point lights with latent dots blurred by rendered kernels.
 
     Parameters
@@ -634,6 +654,10 @@ def match_dots(observed: np.ndarray, latent: np.ndarray, track: OrientationTrack
         Dots whose comparison window comes closer than this to the frame edge are skipped.
     patch_radius : int
         Half-size of the latent patch taken around each dot.
+    centroid_margin_px : int
+        Centroids are taken over the pixels where the prediction exceeds 5 % of its peak,
+        grown by this many pixels (sensor noise over a large empty window would otherwise
+        dominate them); NCC uses the whole window.
 
     Returns
     -------
@@ -646,6 +670,7 @@ def match_dots(observed: np.ndarray, latent: np.ndarray, track: OrientationTrack
     that long trails that reach a neighbour's window are predicted too. The window of a
     dot is the support of its own prediction. Background of each image: its median.
     """
+    from scipy import ndimage
     from scipy.signal import convolve
 
     obs = np.asarray(observed, dtype=np.float64)
@@ -681,9 +706,12 @@ def match_dots(observed: np.ndarray, latent: np.ndarray, track: OrientationTrack
         a, b = obs0[win], pred[win]
         a_c, b_c = a - a.mean(), b - b.mean()
         ncc.append(float((a_c * b_c).sum() / np.sqrt((a_c ** 2).sum() * (b_c ** 2).sum() + 1e-30)))
+        # centroids over the predicted support grown by ``centroid_margin_px`` (noise and
+        # quantisation over a large empty window would otherwise dominate the centroid)
+        m = ndimage.binary_dilation(b > 0.05 * b.max(), iterations=centroid_margin_px)
         yy, xx = np.mgrid[win]
-        ca = np.array([(a * xx).sum(), (a * yy).sum()]) / a.sum()
-        cb = np.array([(b * xx).sum(), (b * yy).sum()]) / b.sum()
+        ca = np.array([(a * xx)[m].sum(), (a * yy)[m].sum()]) / a[m].sum()
+        cb = np.array([(b * xx)[m].sum(), (b * yy)[m].sum()]) / b[m].sum()
         cerr.append(float(np.hypot(*(ca - cb))))
         k = ks[d]
         nz_r, nz_c = np.flatnonzero(k.any(axis=1)), np.flatnonzero(k.any(axis=0))
