@@ -339,3 +339,22 @@ def test_cli_rectify_to_mcap_and_dir(small_recording, tmp_path):
     assert [e["sequence"] for e in index["frames"]] == [1, 3]
     assert (d / "frame_000001.png").exists() and (d / "frame_000003_mask.png").exists()
     assert main(["rectify", str(small_recording), "-o", str(d), "--frame", "99"]) == 2
+
+
+@needs_gl
+def test_default_rectifier_is_not_used_from_another_thread(strong):
+    """A GL context belongs to its thread: 'auto' from another thread runs on the CPU."""
+    import threading
+
+    assert rs.default_gl_rectifier() is not None  # created in this thread
+    result = {}
+
+    def work():
+        result["default"] = rs.default_gl_rectifier()
+        result["out"] = strong.rectify(0, "auto")
+
+    t = threading.Thread(target=work)
+    t.start()
+    t.join()
+    assert result["default"] is None
+    np.testing.assert_array_equal(result["out"][0], strong.rectify(0, "cpu")[0])

@@ -50,18 +50,28 @@ BACKENDS = ("auto", "gl", "cpu")
 _lock = threading.Lock()
 _default: GLRectifier | None = None
 _default_error: GLUnavailableError | None = None
+_default_thread: int | None = None
+_warned_thread = False
 
 
 def default_gl_rectifier() -> GLRectifier | None:
     """The module-level :class:`GLRectifier`, created on first call; ``None`` without GL.
 
     The first failure is logged once as a warning and remembered (no retry). Set
-    ``PHONEDEBLUR_NO_GL=1`` to skip GL altogether.
+    ``PHONEDEBLUR_NO_GL=1`` to skip GL altogether. A GL context is bound to the thread
+    that created it: called from any other thread this returns ``None`` (so ``"auto"``
+    uses the CPU there; logged once); give such threads their own :class:`GLRectifier`.
     """
-    global _default, _default_error
+    global _default, _default_error, _default_thread, _warned_thread
     with _lock:
         if _default is not None:
-            return _default
+            if threading.get_ident() == _default_thread:
+                return _default
+            if not _warned_thread:
+                _warned_thread = True
+                log.info("rolling shutter: the default GL context belongs to another thread; "
+                         "using the CPU warp in this one")
+            return None
         if _default_error is not None:
             return None
         if os.environ.get("PHONEDEBLUR_NO_GL", "") not in ("", "0"):
@@ -76,17 +86,22 @@ def default_gl_rectifier() -> GLRectifier | None:
             log.warning("rolling shutter: no GL context (%s); using the CPU warp", e)
             return None
         _default = r
+        _default_thread = threading.get_ident()
         return r
 
 
 def release_default() -> None:
     """Release the module-level GL rectifier (and forget a remembered failure)."""
-    global _default, _default_error
+    global _default, _default_error, _default_thread
     with _lock:
-        if _default is not None:
+        if _default is not None and threading.get_ident() == _default_thread:
             _default.release()
+        elif _default is not None:
+            log.warning("rolling shutter: release_default() from another thread; dropping the context "
+                        "without releasing it")
         _default = None
         _default_error = None
+        _default_thread = None
 
 
 atexit.register(release_default)
