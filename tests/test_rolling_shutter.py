@@ -291,6 +291,7 @@ def test_auto_falls_back_to_cpu_and_says_so_once(strong, monkeypatch, caplog):
         raise RuntimeError("no EGL display (test)")
 
     rs.release_default()
+    monkeypatch.delenv("PHONEDEBLUR_NO_GL", raising=False)
     monkeypatch.setattr(moderngl, "create_standalone_context", no_gl)
     try:
         with caplog.at_level(logging.WARNING, logger="phonedeblur.rolling_shutter"):
