@@ -66,6 +66,20 @@ def _surf_available() -> bool:
 
 
 @lru_cache(maxsize=1)
+def _akaze_factory():
+    """``cv2.AKAZE_create`` (OpenCV 4) or ``cv2.xfeatures2d.AKAZE_create`` (OpenCV 5), or None."""
+    for mod in (cv2, getattr(cv2, "xfeatures2d", None)):
+        fn = getattr(mod, "AKAZE_create", None) if mod is not None else None
+        if fn is not None:
+            try:
+                fn()
+            except cv2.error:
+                continue
+            return fn
+    return None
+
+
+@lru_cache(maxsize=1)
 def _sift_available() -> bool:
     try:
         cv2.SIFT_create()
@@ -77,7 +91,8 @@ def _sift_available() -> bool:
 def available_detectors() -> list[str]:
     """Names of the feature detectors that work with the installed OpenCV.
 
-    ``"orb"`` and ``"akaze"`` always; ``"sift"`` with OpenCV ≥ 4.4; ``"surf"`` only where
+    ``"orb"`` always; ``"sift"`` with OpenCV ≥ 4.4; ``"akaze"`` where found (main module
+    in OpenCV 4, ``xfeatures2d`` in OpenCV 5); ``"surf"`` only where
     ``cv2.xfeatures2d.SURF_create`` works at run time (the PyPI wheels are built without
     the non-free module: asking for SURF there falls back to SIFT, logged once).
 
@@ -91,7 +106,8 @@ def available_detectors() -> list[str]:
         names.append("sift")
     if _surf_available():
         names.append("surf")
-    names.append("akaze")
+    if _akaze_factory() is not None:
+        names.append("akaze")
     return names
 
 
@@ -99,14 +115,14 @@ _warned_fallback: set = set()
 
 
 def resolve_detector(name: str) -> str:
-    """The detector actually used for a requested ``name`` (SURF → SIFT → ORB fallback)."""
+    """The detector actually used for a requested ``name`` (SURF → SIFT; others → ORB)."""
     key = str(name).lower()
     if key not in KNOWN_DETECTORS:
         raise ValidationError(f"AlignConfig.detector {name!r} is not one of {', '.join(KNOWN_DETECTORS)}")
     avail = available_detectors()
     if key in avail:
         return key
-    used = "sift" if "sift" in avail else "orb"
+    used = "sift" if ("sift" in avail and key == "surf") else "orb"
     if key not in _warned_fallback:
         _warned_fallback.add(key)
         log.warning("detector %r is not available in OpenCV %s; using %r instead", key, cv2.__version__, used)
@@ -123,7 +139,7 @@ def _create_detector(name: str, n_features: int):
     if name == "surf":
         return cv2.xfeatures2d.SURF_create(hessianThreshold=300), cv2.NORM_L2
     if name == "akaze":
-        return cv2.AKAZE_create(threshold=5e-4), cv2.NORM_HAMMING
+        return _akaze_factory()(threshold=5e-4), cv2.NORM_HAMMING
     raise ValidationError(f"unknown detector {name!r}")
 
 
@@ -772,6 +788,27 @@ def align_pair(main: np.ndarray, helper: np.ndarray, H_gyro: np.ndarray | None =
     mh, mw = g_main.shape
     fit = fit_homography(m.pts_helper, m.pts_main, mw, mh, config, main_gray=g_main, helper_gray=g_help)
     return decide(fit, len(m), Hg, hw, hh, config, detector=m.detector)
+
+
+def align_frames(main, helper, track, K: np.ndarray, config: AlignConfig = AlignConfig(), *,
+                 main_image: np.ndarray | None = None, helper_image: np.ndarray | None = None,
+                 deblurred: bool = False, readout_ns: int | None = None, mask=None,
+                 helper_mask=None) -> Alignment:
+    """Align two :class:`~phonedeblur.model.Frame` s with their gyro prediction.
+
+    Computes the gyro homography (:func:`frame_gyro_homography`, orientations from the
+    synchronised ``track`` at each frame's reference time) and, unless the images are
+    ``deblurred``, both frames' blur extents (:func:`frame_blur_extent_px`), then calls
+    :func:`align_pair`. ``main_image`` / ``helper_image`` replace the frames' own pixels
+    (e.g. their deblurred, rolling-shutter-corrected versions, same geometry).
+    """
+    Hg = frame_gyro_homography(track, K, main, helper, readout_ns)
+    blur = None
+    if not deblurred:
+        blur = (frame_blur_extent_px(track, K, main, readout_ns), frame_blur_extent_px(track, K, helper, readout_ns))
+    return align_pair(main.image if main_image is None else main_image,
+                      helper.image if helper_image is None else helper_image, Hg, config,
+                      mask=mask, helper_mask=helper_mask, blur_extent_px=blur)
 
 
 # --------------------------------------------------------------------------- warping

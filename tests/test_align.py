@@ -303,3 +303,16 @@ def test_rms_limit_depends_on_refinement():
     assert A.decide(raw, 40, np.eye(3), W, H).method == "features"
     assert A.decide(replace(raw, refined=True), 40, np.eye(3), W, H).method == "gyro"
     assert A.AlignConfig(max_inlier_rms_px=2.0).inlier_rms_limit_px(True) == 2.0
+
+
+def test_align_frames_uses_the_blur_extent_unless_deblurred(sharp, blurred):
+    a = A.align_frames(blurred.main, blurred.helpers[1], blurred.track, blurred.K)
+    assert a.method == "gyro" and "blurred" in a.reason
+    assert A.corner_error_px(a.H, blurred.H_true[1], W, H) <= 2.0
+    # the sharp latent images stand in for deblurred frames: features again
+    lat = blurred.session.truth.latent
+    d = A.align_frames(blurred.main, blurred.helpers[1], blurred.track, blurred.K, deblurred=True,
+                       main_image=lat[blurred.main.sequence], helper_image=lat[blurred.helpers[1].sequence])
+    assert d.method == "features" and A.corner_error_px(d.H, blurred.H_true[1], W, H) <= 0.5
+    s = A.align_frames(sharp.main, sharp.helpers[0], sharp.track, sharp.K)
+    assert s.method == "features"
