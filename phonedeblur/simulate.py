@@ -63,7 +63,9 @@ class SimConfig:
 
     ``focal_px`` is the true focal length; ``nominal_focal_px`` (default: true) is what
     the recording claims, so sync can be tested from a wrong guess. Likewise
-    ``nominal_readout_ns`` and ``nominal_td_ns``.
+    ``nominal_readout_ns`` and ``nominal_td_ns``. ``latent_frames``: how many frames, in
+    the middle of the session, get a stored sharp latent image (0: all), to keep long
+    sample recordings small.
     """
 
     width: int = 720
@@ -87,6 +89,7 @@ class SimConfig:
     nominal_td_ns: int = 0
     gyro_margin_ns: int = 300_000_000
     start_ns: int = 1_000_000_000
+    latent_frames: int = 0
     #: Grid spacing of the ``"dots"`` scene (pixels); widen it for long blurs.
     dots_spacing_px: int = 48
 
@@ -303,6 +306,8 @@ def simulate_session(scene: str = "astronaut", config: SimConfig = SimConfig(), 
         frame = Frame(decode_image(jpg, f"simulated frame {i}"), i, int(tf), c.exposure_ns, c.readout_ns)
         frames.append(frame)
         encoded.append(jpg)
+        if c.latent_frames and abs(i - (c.n_frames - 1) / 2) > c.latent_frames / 2:
+            continue
         t_ref = frame.mid_exposure_ns(c.readout_ns)
         R_ref = track.matrix_at(float(t_ref))
         sharp = render_rows(canvas, K_canvas, K, np.repeat(R_ref[None], c.height, axis=0), c.width)

@@ -33,6 +33,8 @@ def add_parser(sub) -> None:
     p.add_argument("--noise", type=float, default=d.noise_std, help="sensor noise std (linear)")
     p.add_argument("--gyro-noise", type=float, default=d.gyro_noise_rad_s, help="rad/s")
     p.add_argument("--jpeg-quality", type=int, default=d.jpeg_quality)
+    p.add_argument("--latent-frames", type=int, default=0,
+                   help="store sharp latent images for this many middle frames only (default 0: all)")
     add_json_flag(p)
     p.set_defaults(func=run)
 
@@ -43,6 +45,7 @@ def run(args) -> int:
                   td_ns=int(args.td_ms * 1e6), focal_px=args.focal_px,
                   nominal_focal_px=args.nominal_focal_px, noise_std=args.noise,
                   gyro_noise_rad_s=args.gyro_noise, jpeg_quality=args.jpeg_quality,
+                  latent_frames=args.latent_frames,
                   shake=ShakeConfig(shake_scale=args.shake_scale))
     session, encoded = simulate_session(args.scene, cfg, rng=args.seed)
     write_session(args.output, session, encoded_frames=encoded)
