@@ -553,6 +553,17 @@ class LivePipeline:
         self.deblurred: list[dict] = []
         self.skipped_frames = 0
         self._last_status = None
+        self.hook_errors: dict[str, str] = {}
+
+    def _call(self, hook: FrameHook, method: str, *args) -> None:
+        """Call a hook; a hook that raises is reported and switched off (the ingest goes on)."""
+        if hook.name in self.hook_errors:
+            return
+        try:
+            getattr(hook, method)(*args)
+        except Exception as e:  # a failing stage must not stop the recording
+            log.exception("live: hook %s failed in %s; it is switched off", hook.name, method)
+            self.hook_errors[hook.name] = f"{type(e).__name__}: {e}"
 
     def request_deblur(self, sequence: int | None = None) -> None:
         """Ask for a deblur of the frame with this sequence (``None``: the newest). Thread-safe."""
@@ -561,9 +572,10 @@ class LivePipeline:
 
     def _calibration(self) -> Calibration:
         for h in self.hooks:
-            c = h.calibration()
-            if c is not None:
-                return c
+            if h.name not in self.hook_errors:
+                c = h.calibration()
+                if c is not None:
+                    return c
         return self.state.current_calibration()
 
     def _run_hooks(self, *, force: bool = False) -> None:
@@ -577,7 +589,7 @@ class LivePipeline:
                 return
             self._pending.popleft()
             for h in self.hooks:
-                h.on_frame(st, idx)
+                self._call(h, "on_frame", st, idx)
 
     def _serve_requests(self, *, final: bool = False) -> None:
         st = self.state
@@ -634,7 +646,7 @@ class LivePipeline:
         dt = max(now - prev[0], 1e-9)
         hooks = {}
         for h in self.hooks:
-            hooks.update(h.status())
+            hooks.update({h.name: "off (failed)"} if h.name in self.hook_errors else h.status())
         s = LiveStatus(elapsed_s=now - t0, frames=st.n_frames, gyro_samples=st.gyro_samples,
                        frame_rate_hz=(st.n_frames - prev[1]) / dt, gyro_rate_hz=(st.gyro_samples - prev[2]) / dt,
                        link=source.stats(), hooks=hooks, deblurs=len(self.deblurred),
@@ -657,7 +669,7 @@ class LivePipeline:
                     r = st.add_message(ev)
                     if isinstance(r, GyroSeries):
                         for h in self.hooks:
-                            h.on_gyro(st, r)
+                            self._call(h, "on_gyro", st, r)
                     elif r is not None:
                         self._pending.append(r)
                 elif ev.kind == "hello":
@@ -681,7 +693,13 @@ class LivePipeline:
             self._serve_requests(final=True)
         hooks = {}
         for h in self.hooks:
-            hooks.update(h.close(st))
+            if h.name in self.hook_errors:
+                hooks[f"{h.name}_error"] = self.hook_errors[h.name]
+                continue
+            try:
+                hooks.update(h.close(st))
+            except Exception as e:  # noqa: BLE001  (reported, not raised)
+                hooks[f"{h.name}_error"] = f"{type(e).__name__}: {e}"
         return LiveSummary(source=source.name, ended_by=getattr(source, "ended_by", "") or "end of file",
                            wall_s=time.monotonic() - t0, cpu_s=time.process_time() - cpu0,
                            frames=st.n_frames, gyro_samples=st.gyro_samples, events=dict(kinds),

@@ -169,7 +169,7 @@ class FdSink:
     def reconnect(self) -> bool:
         return True
 
-    def close(self) -> None:
+    def close(self, linger_s: float = 0.0) -> None:
         pass
 
 
@@ -183,8 +183,28 @@ class PtySink(FdSink):
         self.slave_path = os.ttyname(slave)
         super().__init__(master, stall_timeout_s=stall_timeout_s, name=f"pty {self.slave_path}")
 
-    def close(self) -> None:
+    def wait_host(self, timeout_s: float) -> bool:
+        ok = super().wait_host(timeout_s)
+        if ok and self._slave is not None:
+            # the host has the slave open: drop our copy, so that the host closing it
+            # shows as a hang-up on the master (see close)
+            os.close(self._slave)
+            self._slave = None
+        return ok
+
+    def close(self, linger_s: float = 3.0) -> None:
+        """Close once the host has hung up (or after ``linger_s``): closing the master
+        first would make the host's reads fail and discard what it has not read yet."""
+        if self._slave is None:
+            poller = select.poll()
+            poller.register(self.fd, select.POLLHUP)
+            deadline = time.monotonic() + linger_s
+            while time.monotonic() < deadline:
+                if any(ev & (select.POLLHUP | select.POLLERR) for _, ev in poller.poll(50)):
+                    break
         for fd in (self.fd, self._slave):
+            if fd is None:
+                continue
             try:
                 os.close(fd)
             except OSError:
@@ -204,11 +224,21 @@ class TcpServerSink:
         self.accepted = 0
         self.on_connect: Callable[[], None] | None = None
 
-    def _accept(self, timeout_s: float) -> bool:
+    def _accept(self, timeout_s: float, ready_timeout_s: float = 2.0) -> bool:
         r, _, _ = select.select([self.server], [], [], max(timeout_s, 0))
         if not r:
             return False
-        self.client, _ = self.server.accept()
+        client, _ = self.server.accept()
+        # wait for the host's HOST_READY: pyserial discards what arrived before it was open
+        r, _, _ = select.select([client], [], [], ready_timeout_s)
+        try:
+            if not r or not client.recv(4096):
+                client.close()
+                return False
+        except OSError:
+            client.close()
+            return False
+        self.client = client
         self.client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.client.settimeout(self.stall_timeout_s)
         self.accepted += 1
@@ -243,7 +273,22 @@ class TcpServerSink:
     def reconnect(self) -> bool:
         return self.client is not None or self._accept(0)
 
-    def close(self) -> None:
+    def close(self, linger_s: float = 2.0) -> None:
+        """Half-close, wait (up to ``linger_s``) for the host to close, then close."""
+        c = self.client
+        if c is not None:
+            try:
+                c.shutdown(socket.SHUT_WR)
+                c.settimeout(0.1)
+                deadline = time.monotonic() + linger_s
+                while time.monotonic() < deadline:
+                    try:
+                        if not c.recv(4096):
+                            break
+                    except socket.timeout:
+                        continue
+            except OSError:
+                pass
         self._drop_client()
         self.server.close()
 
@@ -291,7 +336,12 @@ class PortSink:
                 return False
         return True
 
-    def close(self) -> None:
+    def close(self, linger_s: float = 2.0) -> None:
+        if self.port is not None:
+            try:
+                self.port.flush()
+            except (self._serial.SerialException, OSError):
+                pass
         self.disconnect()
 
 
@@ -475,6 +525,8 @@ class DeviceSimulator:
         bye = Goodbye(reason="end of recording", frames_sent=rep.images_sent, messages_sent=rep.messages_sent)
         if offline_until is not None:
             sink.reconnect()
+        if isinstance(sink, TcpServerSink) and sink.client is None:
+            sink.wait_host(2.0)  # a host reconnecting now should still get the goodbye
         self._send(sink, self.encoder.encode(MsgType.GOODBYE, bye.SerializeToString(), last_t))
         rep.bit_errors, rep.dropped_bytes = self.injector.bit_errors, self.injector.dropped_bytes
         rep.wall_s = time.monotonic() - wall0

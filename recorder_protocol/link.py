@@ -72,7 +72,7 @@ class LinkConfig:
 
     baudrate: int = 921600
     read_size: int = 65536
-    read_timeout_s: float = 0.05
+    read_timeout_s: float = 0.02
     max_queued_frames: int = 30
     max_queued_messages: int = 100_000
     reconnect: bool = True
@@ -325,9 +325,9 @@ class Link:
             last_byte = time.monotonic()
             while not self._stop.is_set():
                 try:
-                    port = self._port
-                    waiting = port.in_waiting
-                    data = port.read(min(max(waiting, 1), cfg.read_size))
+                    # read() returns after read_timeout_s with what came (pyserial's
+                    # in_waiting is only 0/1 for socket://, so it cannot size the read)
+                    data = self._port.read(cfg.read_size)
                 except (serial.SerialException, OSError, AttributeError, TypeError) as e:
                     # pyserial raises SerialException when a socket peer closes or a pty/USB
                     # device disappears; a port closed under it can raise the others
