@@ -23,6 +23,7 @@ import sys
 import time
 import tracemalloc
 
+import cv2
 import numpy as np
 import scipy.fft as sfft
 from scipy.signal import fftconvolve
@@ -135,14 +136,19 @@ def cmd_quality(args):
             k = motion_kernel(size, rng)
             truth, B, helpers = make_case(scene, k, shape, args.sigma, rng, n_helpers=4, helper_size=size)
             p_blur = psnr(disp(B), truth)
+            deconvolve(B[:32, :32], np.ones((1, 1), np.float32), cfg)   # warm-up (w-solver tables)
             single, t_kf = timed(deconvolve, B, k, cfg)
             multi = multi_frame(B, k, helpers, cfg)
-            rl, t_rl = timed(richardson_lucy, B, k.astype(np.float64), num_iter=30, clip=False)
+            # baselines get the same help at the border: edge-replicated padding, then crop
+            pad = k.shape[0]
+            Bpad = np.pad(B, pad, mode="edge").astype(np.float64)
+            crop = (slice(pad, -pad), slice(pad, -pad))
+            rl, t_rl = timed(lambda: richardson_lucy(Bpad, k.astype(np.float64), num_iter=30, clip=False)[crop])
             best_w = -1.0
-            t_w = 0.0
+            t_w = np.inf
             for bal in (0.003, 0.01, 0.03, 0.1):       # oracle balance for wiener (its best)
-                wi, t = timed(wiener, B, k.astype(np.float64), bal, clip=False)
-                t_w = t if bal == 0.01 else t_w
+                wi, t = timed(lambda: wiener(Bpad, k.astype(np.float64), bal, clip=False)[crop])
+                t_w = min(t, t_w)
                 best_w = max(best_w, psnr(disp(wi), truth))
             row = (p_blur, psnr(disp(single), truth), psnr(disp(multi), truth), psnr(disp(rl), truth), best_w,
                    t_kf, t_rl, t_w)
@@ -254,8 +260,10 @@ def cmd_speed(args):
                             ("12MP RGB", (3000, 4000, 3))):
         if name not in args.frames:
             continue
-        img = rng.random((h, w, c), dtype=np.float32) * 0.5 + 0.25
-        img = img[..., 0] if c == 1 else img
+        img = make_canvas(args.scene, w, h, RESP)
+        img = img.mean(axis=2) if c == 1 else img
+        img = observe(np.stack([cv2.filter2D(img[..., i] if c > 1 else img, -1, k[::-1, ::-1])
+                                for i in range(c)], -1).squeeze(), 0.01, rng)
         deconvolve(img[:64, :64], k, cfg)  # warm-up (tables, plans)
         stats = {}
         tracemalloc.start()
@@ -284,6 +292,7 @@ def main(argv=None):
     p.add_argument("--mu", action="store_true", help="tune: sweep mu on multi-frame cases")
     p.add_argument("--mus", nargs="+", type=float, default=[0.5])
     p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--scene", default="astronaut", help="speed: scene")
     p.add_argument("--kernel", type=int, default=25, help="speed: kernel size (px)")
     p.add_argument("--frames", nargs="+", default=["720x480 RGB", "1080p gray", "1080p RGB", "12MP gray", "12MP RGB"])
     args = p.parse_args(argv)

@@ -132,6 +132,13 @@ class DeconvConfig:
         ``"auto"``: closed form for α ∈ {1/2, 2/3, 1}, lookup table otherwise.
     workers : int or None
         ``scipy.fft`` worker threads; ``None``: all CPUs.
+    boundary_momentum : float
+        Extrapolation ``γ`` of the boundary completion, ``C_t = k⊛(I_t + γ(I_t − I_{t−1}))``
+        on the unobserved band (speeds up the slow majorise–minimise convergence there;
+        0 is plain MM).
+    completion : {"auto", "spatial", "fft"}
+        How the boundary completion is computed: on band strips with OpenCV (one FFT pair
+        per iteration) or with two more domain FFTs; ``"auto"`` picks by strip area.
     """
 
     alpha: float = 2.0 / 3.0
@@ -140,13 +147,14 @@ class DeconvConfig:
     beta_rate: float = 2.0 * math.sqrt(2.0)
     beta_max: float = 4096.0
     inner_iters: int = 1
-    mu: float = 0.5
+    mu: float = 0.3
     pad_px: int = 4
     boundary: str = "masked"
     colour: str = "rgb"
     w_solver: str = "auto"
     workers: int | None = None
-    boundary_momentum: float = 0.0
+    boundary_momentum: float = 1.0
+    completion: str = "auto"
 
     def __post_init__(self):
         if not 0.0 < self.alpha <= 1.0:
@@ -161,7 +169,8 @@ class DeconvConfig:
                                   f"pad_px={self.pad_px} and mu={self.mu} >= 0")
         for name, value, allowed in (("boundary", self.boundary, ("masked", "replicate", "circular")),
                                      ("colour", self.colour, ("rgb", "opponent")),
-                                     ("w_solver", self.w_solver, ("auto", "exact", "lut"))):
+                                     ("w_solver", self.w_solver, ("auto", "exact", "lut")),
+                                     ("completion", self.completion, ("auto", "spatial", "fft"))):
             if value not in allowed:
                 raise ValidationError(f"DeconvConfig.{name} must be one of {allowed}, got {value!r}")
 
@@ -204,8 +213,8 @@ def estimate_noise_std(image: np.ndarray) -> float:
 
 
 #: default_lambda(σ) = LAMBDA_COEF · σ^-LAMBDA_EXP, fitted in docs/deconvolution.md.
-LAMBDA_COEF = 0.15
-LAMBDA_EXP = 2.0
+LAMBDA_COEF = 15.0
+LAMBDA_EXP = 1.0
 #: Floor on σ used by :func:`default_lambda` (8-bit quantisation in linear units).
 NOISE_FLOOR = 1e-3
 
@@ -213,9 +222,10 @@ NOISE_FLOOR = 1e-3
 def default_lambda(noise_std: float) -> float:
     """Noise-aware data weight ``λ(σ) = LAMBDA_COEF · max(σ, NOISE_FLOOR)^-LAMBDA_EXP``.
 
-    The data term ``λ/2‖k⊛I − B‖²`` is a Gaussian log-likelihood scaled by the prior's
-    weight, so λ ∝ 1/σ² up to the prior's scale; the constants were chosen by measuring
-    the best λ on simulator data at σ ∈ {0.005, 0.01, 0.02} (docs/deconvolution.md).
+    A Gaussian likelihood alone would give λ ∝ 1/σ², but the best λ measured on
+    physically blurred simulator scenes (4 scenes, blur 5–40 px, 8-bit, γ 2.2) is
+    1500 at σ = 0.01, 3000 at σ = 0.005 and 750 at σ = 0.02 (of 375…12000 tried):
+    λ ≈ 15/σ (docs/deconvolution.md, ``bench_deconv.py tune``). σ is in linear units.
     """
     s = float(noise_std)
     if not np.isfinite(s) or s < 0:
@@ -438,21 +448,28 @@ def _grad_spectrum(shape: tuple[int, int]) -> np.ndarray:
 
 
 def _grad(I: np.ndarray, vx: np.ndarray, vy: np.ndarray):
-    """Circular forward differences into preallocated ``vx``, ``vy``."""
-    np.subtract(I[:, 1:], I[:, :-1], out=vx[:, :-1])
-    np.subtract(I[:, :1], I[:, -1:], out=vx[:, -1:])
-    np.subtract(I[1:, :], I[:-1, :], out=vy[:-1, :])
-    np.subtract(I[:1, :], I[-1:, :], out=vy[-1:, :])
+    """Circular forward differences along the last two axes into ``vx``, ``vy``."""
+    np.subtract(I[..., 1:], I[..., :-1], out=vx[..., :-1])
+    np.subtract(I[..., :1], I[..., -1:], out=vx[..., -1:])
+    np.subtract(I[..., 1:, :], I[..., :-1, :], out=vy[..., :-1, :])
+    np.subtract(I[..., :1, :], I[..., -1:, :], out=vy[..., -1:, :])
 
 
 def _div(wx: np.ndarray, wy: np.ndarray, out: np.ndarray):
     """``∂xᵀ wx + ∂yᵀ wy`` (adjoint of :func:`_grad`) into ``out``."""
-    np.subtract(wx[:, -1:], wx[:, :1], out=out[:, :1])
-    np.subtract(wx[:, :-1], wx[:, 1:], out=out[:, 1:])
-    out[:1, :] += wy[-1:, :]
-    out[:1, :] -= wy[:1, :]
-    out[1:, :] += wy[:-1, :]
-    out[1:, :] -= wy[1:, :]
+    np.subtract(wx[..., -1:], wx[..., :1], out=out[..., :1])
+    np.subtract(wx[..., :-1], wx[..., 1:], out=out[..., 1:])
+    out[..., :1, :] += wy[..., -1:, :]
+    out[..., :1, :] -= wy[..., :1, :]
+    out[..., 1:, :] += wy[..., :-1, :]
+    out[..., 1:, :] -= wy[..., 1:, :]
+
+
+def _scale_complex(X: np.ndarray, real: np.ndarray):
+    """``X *= real`` for complex64 ``X`` and a float32 array broadcast over its last axes,
+    without promoting ``real`` to complex (a real multiply of the interleaved parts)."""
+    Xv = X.view(np.float32).reshape(X.shape + (2,))
+    Xv *= real[..., None]
 
 
 def _wrap(start: int, n: int, size: int) -> np.ndarray:
@@ -461,7 +478,8 @@ def _wrap(start: int, n: int, size: int) -> np.ndarray:
 
 
 def _conv_valid(block: np.ndarray, kernel: np.ndarray, ry: int, rx: int) -> np.ndarray:
-    """'valid' 2-D convolution (``kernel`` not flipped beforehand) of a float32 block."""
+    """'valid' part of the 2-D correlation of a float32 block with ``kernel`` (pass the
+    flipped kernel for a convolution)."""
     out = cv2.filter2D(block, cv2.CV_32F, kernel, borderType=cv2.BORDER_CONSTANT)
     return out[ry:out.shape[0] - ry, rx:out.shape[1] - rx]
 
@@ -478,7 +496,7 @@ class _Solver:
     with full-domain FFTs, four per iteration: the reference the tests compare against.)
     """
 
-    def __init__(self, shape, kernel, config: DeconvConfig, lam: float, mu_eff: float, spatial: bool = True):
+    def __init__(self, shape, kernel, config: DeconvConfig, lam: float, mu_eff: float, spatial=None):
         self.H, self.W = shape
         k = kernel
         self.config = config
@@ -492,13 +510,22 @@ class _Solver:
             self.shape = (sfft.next_fast_len(self.H + 2 * self.py, real=True),
                           sfft.next_fast_len(self.W + 2 * self.px, real=True))
         # strips need the observed block to be larger than the kernel
+        if spatial is None:
+            if config.completion == "auto":
+                # strips cost ~4 small correlations per iteration, the FFT route 2 domain
+                # transforms; measured break-even where the strips are ~1/3 of the domain
+                Hp, Wp = self.shape
+                strips = (Hp - self.H + 4 * self.ry) * Wp + self.H * (Wp - self.W + 4 * self.rx)
+                spatial = strips < 0.3 * Hp * Wp
+            else:
+                spatial = config.completion == "spatial"
         self.spatial = spatial and self.H > 2 * self.ry + 1 and self.W > 2 * self.rx + 1
         self.lam, self.mu_eff = lam, mu_eff
         self.k = k
         self.k_flip = np.ascontiguousarray(k[::-1, ::-1])
         self.K = _otf(k, self.shape, self.workers)
         self.Kc_lam = np.conj(self.K) * np.float32(lam)
-        self.K2_lam = (self.K.real ** 2 + self.K.imag ** 2) * np.float32(lam)
+        self.K2_lam = ((self.K.real ** 2 + self.K.imag ** 2) * np.float32(lam)).astype(np.float32)
         self.G = _grad_spectrum(self.shape)
         self.betas = config.betas()
         self.n_fft = 1  # the kernel's OTF
@@ -521,39 +548,41 @@ class _Solver:
         self.cv_in = (np.arange(py, py + H), _wrap(px + W - 2 * rx, nv + 4 * rx, Wp))
 
     def _fft(self, x):
-        self.n_fft += 1
+        self.n_fft += 1 if x.ndim == 2 else x.shape[0]
         return sfft.rfft2(x, workers=self.workers)
 
     def _ifft(self, X):
-        self.n_ifft += 1
+        self.n_ifft += 1 if X.ndim == 2 else X.shape[0]
         return sfft.irfft2(X, s=self.shape, workers=self.workers)
 
     def embed(self, img: np.ndarray, fill: str) -> np.ndarray:
-        """Place an (H, W) image at (py, px) of the domain, filling the rest."""
+        """Place ``(..., H, W)`` images at (py, px) of the domain, filling the rest."""
         ph, pw = self.shape
         top, left = self.py, self.px
-        out = np.pad(img, ((top, ph - self.H - top), (left, pw - self.W - left)),
+        lead = ((0, 0),) * (img.ndim - 2)
+        out = np.pad(img, lead + ((top, ph - self.H - top), (left, pw - self.W - left)),
                      mode="edge" if fill == "edge" else "constant")
         return np.ascontiguousarray(out, dtype=np.float32)
 
     def _band_blur(self, I: np.ndarray):
-        """``k⊛I`` on the two band strips (horizontal ``(nb, Wp)``, vertical ``(H, nv)``)."""
-        h = _conv_valid(I[np.ix_(*self.h_in)], self.k_flip, self.ry, self.rx)
-        v = _conv_valid(I[np.ix_(*self.v_in)], self.k_flip, self.ry, self.rx)
+        """``k⊛I`` on the two band strips: ``(C, nb, Wp)`` and ``(C, H, nv)``."""
+        h = np.stack([_conv_valid(c[np.ix_(*self.h_in)], self.k_flip, self.ry, self.rx) for c in I])
+        v = np.stack([_conv_valid(c[np.ix_(*self.v_in)], self.k_flip, self.ry, self.rx) for c in I])
         return h, v
 
     def _add_band_adjoint(self, D: np.ndarray, C: np.ndarray, scale: float):
-        """``D += scale · kᵀ⋆C`` where ``C`` (full domain) is zero outside the band."""
+        """``D += scale · kᵀ⋆C`` per channel, where ``C`` is zero outside the band."""
         s = np.float32(scale)
-        D[np.ix_(*self.ch_out)] += s * _conv_valid(C[np.ix_(*self.ch_in)], self.k, self.ry, self.rx)
-        if self.cv_out[0].size:
-            D[np.ix_(*self.cv_out)] += s * _conv_valid(C[np.ix_(*self.cv_in)], self.k, self.ry, self.rx)
+        for d, c in zip(D, C):
+            d[np.ix_(*self.ch_out)] += s * _conv_valid(c[np.ix_(*self.ch_in)], self.k, self.ry, self.rx)
+            if self.cv_out[0].size:
+                d[np.ix_(*self.cv_out)] += s * _conv_valid(c[np.ix_(*self.cv_in)], self.k, self.ry, self.rx)
 
     def solve(self, B: np.ndarray, helper_target=None, helper_cover=None) -> np.ndarray:
-        """Deconvolve one (H, W) channel.
+        """Deconvolve a stack of channels ``(C, H, W)`` (all with this kernel).
 
-        ``helper_target``: Σ w_i m_i I_i (H, W); ``helper_cover``: Σ w_i m_i (H, W) or
-        None when every helper covers every pixel.
+        ``helper_target``: ``(C, H, W)`` Σ w_i m_i I_i; ``helper_cover``: ``(H, W)``
+        Σ w_i m_i, or None when every helper covers every pixel.
         """
         cfg = self.config
         alpha, lam, mu = cfg.alpha, self.lam, self.mu_eff
@@ -563,8 +592,8 @@ class _Solver:
         Bp = self.embed(B, "edge")
         I = Bp.copy()
         if masked:
-            obs = self.embed(np.ones_like(B), "zero")
-            N0 = self.Kc_lam * self._fft(Bp * obs)
+            obs = self.embed(np.ones(B.shape[-2:], np.float32), "zero")
+            N0 = self._fft(Bp * obs)
             if spatial:
                 C = np.zeros_like(Bp)               # completion, nonzero on the band only
                 KI = self._band_blur(Bp)            # initial: blur of the edge-extended image
@@ -573,17 +602,21 @@ class _Solver:
                 KI = self._ifft(self.K * self._fft(Bp))
             KI_prev = None
         else:
-            N0 = self.Kc_lam * self._fft(Bp)
+            N0 = self._fft(Bp)
+        N0 *= self.Kc_lam
         use_helpers = helper_target is not None and mu > 0
         uncover = None
         if use_helpers:
             A = self.embed(helper_target, "zero")
             if helper_cover is None and (self.py or self.px):
-                helper_cover = np.ones_like(B)
+                helper_cover = np.ones(B.shape[-2:], np.float32)
             if helper_cover is not None:
                 uncover = 1 - self.embed(helper_cover, "zero")
-            N0 = N0 + np.float32(lam * mu) * self._fft(A)
+            FA = self._fft(A)
             del A
+            FA *= np.float32(lam * mu)
+            N0 += FA
+            del FA
         vx = np.empty_like(I)
         vy = np.empty_like(I)
         D = np.empty_like(I)
@@ -604,31 +637,38 @@ class _Solver:
                 else:
                     ch = KI[0] + gamma * (KI[0] - KI_prev[0])
                     cv = KI[1] + gamma * (KI[1] - KI_prev[1])
-                C[np.ix_(self.h_rows, self.all_cols)] = ch
-                C[np.ix_(self.v_rows, self.v_cols)] = cv
+                C[:, self.h_rows[:, None], self.all_cols[None, :]] = ch
+                C[:, self.v_rows[:, None], self.v_cols[None, :]] = cv
                 self._add_band_adjoint(D, C, lam)
                 KI_prev = KI
             elif masked:
                 Cf = KI if KI_prev is None or not gamma else KI + gamma * (KI - KI_prev)
                 Cf *= unobs
-                num = self.Kc_lam * self._fft(Cf)
+                num = self._fft(Cf)
+                num *= self.Kc_lam
                 KI_prev = KI
                 del Cf
             FD = self._fft(D)
             FD += N0
             if num is not None:
                 FD += num
-            FD /= base_den + np.float32(beta) * self.G
+            inv_den = base_den + np.float32(beta) * self.G
+            np.reciprocal(inv_den, out=inv_den)
+            _scale_complex(FD, inv_den)
+            del inv_den
             I = self._ifft(FD)
             if spatial:
                 KI = self._band_blur(I)
             elif masked:
                 FD *= self.K
                 KI = self._ifft(FD)
-        return I[self.py:self.py + self.H, self.px:self.px + self.W]
+        return I[:, self.py:self.py + self.H, self.px:self.px + self.W]
 
 
 # ----------------------------------------------------------------------------- public API
+
+#: Largest channels × domain pixels solved as one batch (bounds peak memory).
+BATCH_PIXELS = 8_000_000
 
 def _as_channels(x: np.ndarray, colour: str) -> np.ndarray:
     """(H, W) → (H, W, 1); (H, W, 3) → (H, W, 3) in the working colour space."""
@@ -710,13 +750,17 @@ def deconvolve(blurred: np.ndarray, kernel: np.ndarray, config: DeconvConfig = D
         target, cover = _helper_target(B, helpers, helper_weights, helper_masks, config.colour)
         mu_eff = float(config.mu)
     solver = _Solver(B.shape[:2], k, config, lam, mu_eff)
+    nch = Bc.shape[2]
+    planes = np.ascontiguousarray(np.moveaxis(Bc, 2, 0))
+    tplanes = None if target is None else np.ascontiguousarray(np.moveaxis(target, 2, 0))
+    # channels share one batched solve while the stack is small; big frames go one by one
+    step = nch if nch * solver.shape[0] * solver.shape[1] <= BATCH_PIXELS else 1
     out = np.empty(Bc.shape, np.float32)
-    for ch in range(Bc.shape[2]):
-        out[..., ch] = solver.solve(np.ascontiguousarray(Bc[..., ch]),
-                                    None if target is None else np.ascontiguousarray(target[..., ch]),
-                                    cover)
+    for c0 in range(0, nch, step):
+        sl = slice(c0, c0 + step)
+        res = solver.solve(planes[sl], None if tplanes is None else tplanes[sl], cover)
+        out[..., sl] = np.moveaxis(res, 0, 2)
     if stats is not None:
-        nch = Bc.shape[2]
         stats.update(domain_shape=solver.shape, lam=lam, channels=nch,
                      n_fft=1 + (solver.n_fft - 1) // nch, n_ifft=solver.n_ifft // nch)
     return _from_channels(out, B.ndim, config.colour)
