@@ -638,7 +638,7 @@ def find_dots(latent: np.ndarray, *, threshold: float = 0.25) -> np.ndarray:
 
 def match_dots(observed: np.ndarray, latent: np.ndarray, track: OrientationTrack, K: np.ndarray, frame: Frame,
                *, readout_ns: int, t_ref_ns: int | None = None, config: KernelConfig = KernelConfig(),
-               border_px: int = 2, patch_radius: int = 4, centroid_margin_px: int = 3) -> DotMatch:
+               border_px: int = 2, patch_radius: int = 4, centroid_margin_px: int = 2) -> DotMatch:
     """Compare the observed images of point lights with latent dots blurred by rendered kernels.
 
     Parameters
