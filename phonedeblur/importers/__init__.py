@@ -81,11 +81,13 @@ def detect_format(path: str | Path) -> str:
 def load(src: str | Path, fmt: str | None = None, **options) -> Imported:
     """Import ``src`` as an :class:`Imported` (pixels decoded lazily).
 
-    ``first``, ``stop``, ``step`` select frames (``frames[first:stop:step]``); other
-    options go to the format's ``load``.
+    ``first``, ``stop``, ``step`` select frames (``frames[first:stop:step]``),
+    ``gyro_margin_s`` keeps only the gyro within that many seconds of the kept frames;
+    other options go to the format's ``load``.
     """
     fmt = fmt or detect_format(src)
     first, stop, step = options.pop("first", None), options.pop("stop", None), options.pop("step", 1)
+    margin = options.pop("gyro_margin_s", None)
     mod_opts = dict(FORMATS[fmt][1] if fmt in FORMATS else {})
     mod_opts.update({k: v for k, v in options.items() if v is not None})
     try:
@@ -94,6 +96,8 @@ def load(src: str | Path, fmt: str | None = None, **options) -> Imported:
         raise ImportFormatError(f"format {fmt}: bad option(s): {e}") from None
     if first is not None or stop is not None or step != 1:
         imported = imported.select(first, stop, step)
+    if margin is not None:
+        imported = imported.trim_gyro(float(margin))
     return imported
 
 

@@ -95,6 +95,18 @@ class Imported:
                                               f"{len(self.frames)}")
         return replace(self, frames=tuple(kept), metadata=meta)
 
+    def trim_gyro(self, margin_s: float) -> "Imported":
+        """Keep gyro samples within ``margin_s`` seconds of the first and last frame."""
+        t0 = self.frames[0].timestamp_ns - int(margin_s * 1e9)
+        t1 = self.frames[-1].timestamp_ns + self.frames[-1].readout_ns + self.frames[-1].exposure_ns \
+            + int(margin_s * 1e9)
+        g = self.gyro.slice_ns(t0, t1)
+        if len(g) == 0:
+            raise ImportFormatError(f"no gyro samples within {margin_s} s of the frames")
+        meta = dict(self.metadata)
+        meta["import.gyro_trimmed"] = f"kept {len(g)} of {len(self.gyro)} samples within {margin_s} s of the frames"
+        return replace(self, gyro=g, metadata=meta)
+
     def iter_frames(self) -> Iterator[tuple[Frame, "bytes | None"]]:
         """Decode the frames in order: ``(Frame, original encoded bytes or None)``."""
         n = 0
@@ -546,3 +558,43 @@ def frames_from_specs(specs: Iterable[FrameSpec]) -> tuple:
             raise ImportFormatError(f"frames {a.sequence} and {b.sequence} have the same timestamp "
                                     f"{a.timestamp_ns} ns")
     return out
+
+
+# --------------------------------------------------------------------------- Android orientation
+#: Android device frame (x right, y up, z out of the screen, natural portrait) → upright
+#: rear-camera frame (OpenCV axes).
+R_UPRIGHT_DEVICE = np.diag([1.0, -1.0, -1.0])
+#: sensor_orientation (degrees clockwise from sensor to upright) → rotation back to the sensor.
+UNDO_SENSOR_ORIENTATION = {0: "none", 90: "ccw", 180: "180", 270: "cw"}
+
+
+def android_orientation(width: int, height: int, sensor_orientation_deg: int,
+                        rotate: str = "auto") -> tuple[str, np.ndarray]:
+    """Image rotation and ``R_cam_imu`` for an Android rear-camera video.
+
+    The sensor reads out along its rows; a video may be stored in the sensor's orientation
+    (landscape for a 90° sensor, often with a rotation tag we ignore) or already rotated
+    upright (portrait). ``auto`` rotates a portrait video of a 90°/270° sensor back to the
+    sensor orientation, so the readout runs top to bottom. Either way the image ends in
+    sensor orientation and ``R_cam_imu = R_rot(undo sensor orientation) · diag(1, -1, -1)``.
+    With an explicit ``rotate`` the rotation is applied to the stored image and
+    ``R_cam_imu`` follows it, assuming the stored image was upright when it is portrait.
+    """
+    so = int(sensor_orientation_deg) % 360
+    undo = UNDO_SENSOR_ORIENTATION.get(so, "none")
+    portrait = height > width
+    if rotate == "auto":
+        rotation = undo if (portrait and so in (90, 270)) else "none"
+        return rotation, rotation_camera_frame(undo) @ R_UPRIGHT_DEVICE
+    if rotate not in ROTATIONS:
+        raise ImportFormatError(f"rotate={rotate!r}: one of auto, {', '.join(ROTATIONS)}")
+    # stored image axes: upright if portrait, else the sensor's (undo already applied)
+    base = R_UPRIGHT_DEVICE if portrait or so in (0, 180) else rotation_camera_frame(undo) @ R_UPRIGHT_DEVICE
+    return rotate, rotation_camera_frame(rotate) @ base
+
+
+def video_frame_times(path: Path) -> tuple[dict, np.ndarray]:
+    """Video info and each decoded frame's presentation time in int ns (from the container)."""
+    info = video_info(path)
+    pts = np.round(info["pts_ms"] * 1e6).astype(np.int64)
+    return info, pts
