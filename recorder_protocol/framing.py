@@ -230,7 +230,8 @@ class SequenceTracker:
     """Detects lost frames from the per-type sequence numbers.
 
     ``observe(type, seq)`` returns how many frames of that type were skipped since the
-    last one seen (0 if none). A sequence that goes backwards (a device restart) is
+    last one seen (0 if none); after the session's hello (:attr:`from_zero`) a type's
+    first frame is expected to be 0. A sequence that goes backwards (a device restart) is
     counted in ``restarts`` and starts a new count.
     """
 
@@ -238,9 +239,11 @@ class SequenceTracker:
     lost: dict = field(default_factory=dict)
     gap_events: int = 0
     restarts: int = 0
+    #: set once the start of a session was seen (its hello): every type then counts from 0
+    from_zero: bool = False
 
     def observe(self, msg_type: int, seq: int) -> int:
-        exp = self.expected.get(msg_type)
+        exp = self.expected.get(msg_type, 0 if self.from_zero else None)
         self.expected[msg_type] = (seq + 1) % _SEQ_MOD
         if exp is None:
             return 0
@@ -254,8 +257,9 @@ class SequenceTracker:
         self.gap_events += 1
         return gap
 
-    def reset(self) -> None:
+    def reset(self, *, from_zero: bool = False) -> None:
         self.expected.clear()
+        self.from_zero = from_zero
 
     @property
     def total_lost(self) -> int:

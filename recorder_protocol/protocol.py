@@ -233,11 +233,15 @@ class MessageDecoder:
                     f"device {hello.device.model or '?'} speaks link protocol {hello.protocol_major}."
                     f"{hello.protocol_minor}; this host speaks {PROTOCOL_MAJOR}.{PROTOCOL_MINOR}")
             self.stats.hellos += 1
-            if self.session_id is not None and hello.session_id != self.session_id:
-                # a new session: sequence numbers start again
-                self._seq.reset()
-                self._seq.observe(MsgType.HELLO, msg.sequence)
+            if self.session_id is None or hello.session_id != self.session_id:
+                # a new session: every type's sequence numbers start again at 0; the
+                # frames of this session seen before its hello (if any) are kept as seen
+                seen = {t: e for t, e in self._seq.expected.items() if self.session_id is None}
+                self._seq.reset(from_zero=True)
+                self._seq.expected.update(seen)
+                self._seq.expected[MsgType.HELLO] = (msg.sequence + 1) % (1 << 32)
                 self._partial.clear()
+                self._dropped_id.clear()
             self.session_id = hello.session_id
             self.hello = hello
             return True
