@@ -1,95 +1,369 @@
-"""The deblurring pipeline: session + main frame → deblurred image and a result record.
+"""The deblurring pipeline: a session and a main frame → a deblurred image and its record.
 
-First end-to-end version: one blur kernel for the whole frame, rendered from the gyro at
-the image centre with the session's calibration, and a Wiener deconvolution in linear
-intensity. Later stages (per-tile kernels, hyper-Laplacian deconvolution, rolling-shutter
-rectification, helper frames) replace its parts.
+Stages (DESIGN.md, seed 001's algorithm outline), each a function of another module:
+
+1. **calibration** — the recording's estimate, or :func:`phonedeblur.sync.synchronise`
+   (refuses, :class:`~phonedeblur.errors.SyncError`, unless the verdict is ``good``);
+2. **kernels** — per-tile kernels from the gyro (:func:`phonedeblur.kernels.frame_kernels`);
+3. **rolling shutter** — by default the kernels carry each row's rolling-shutter shift
+   relative to the latent reference, so the deconvolution itself undoes the skew; with
+   ``rectify`` set, frames are first warped to the reference pose
+   (:func:`phonedeblur.rolling_shutter.rectify_frame`, GL or CPU) and the kernels are
+   centred on each tile row's own time;
+4. **single-frame deconvolution** of the main frame and of each helper
+   (:func:`phonedeblur.deconv.deconvolve_tiles`, linear intensity);
+5. **alignment** of the deblurred helpers to the main frame
+   (:func:`phonedeblur.align.align_pair`, the gyro homography as guess, check, fallback);
+6. **multi-frame deconvolution** of the main frame with the aligned helpers, each tile
+   weighted by the inverse of the helper's blurriness there (seed 001);
+7. the camera response is re-applied.
+
+Every stage is timed (``DeblurResult.timings_s``). Long work takes ``progress(stage,
+done, total)`` and ``cancel() -> bool``.
 """
 
 from __future__ import annotations
 
+import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .errors import ValidationError
-from .model import Session
-from .motion import orientation_track, rotation_homography
+from .align import AlignConfig, align_pair, frame_gyro_homography, warp_to_main
+from .deconv import DeconvConfig, deconvolve_tiles, estimate_noise_std
+from .errors import GyroCoverageError, PhonedeblurError, SyncError, ValidationError
+from .kernels import KernelConfig, TileKernels, frame_kernels, render_kernels
+from .model import Calibration, Frame, Session
+from .motion import OrientationTrack, orientation_track
 from .response import GammaResponse
+
+log = logging.getLogger(__name__)
+
+SYNC_MODES = ("auto", "estimate", "recording")
+RECTIFY_MODES = ("none", "auto", "gl", "cpu")
+ALIGN_MODES = ("features", "gyro")
+
+
+class Cancelled(PhonedeblurError):
+    """The caller's ``cancel()`` returned True."""
 
 
 @dataclass(frozen=True)
 class PipelineConfig:
-    """Pipeline settings. ``gamma``: camera response; ``snr``: Wiener signal-to-noise ratio."""
+    """Pipeline settings.
 
+    Attributes
+    ----------
+    helpers : int
+        Neighbouring frames used as helpers (0: single-frame only). Default 4 (seed 001
+        uses two before and two after).
+    sync : {"auto", "estimate", "recording"}
+        ``"auto"``: use the recording's calibration if it is ``estimated`` or ``truth``,
+        else run the sync; ``"estimate"``: always run it; ``"recording"``: use the
+        recording's calibration as it is, whatever its source.
+    rectify : {"none", "auto", "gl", "cpu"}
+        ``"none"`` (default): rolling shutter is undone by the deconvolution through
+        kernels that carry each row's shift. Otherwise frames are rectified first with
+        that backend and kernels are centred.
+    alignment : {"features", "gyro"}
+        Register helpers by features (with the gyro as guess, check and fallback) or by
+        the gyro homography alone.
+    gamma : float
+        Camera response (gamma curve) undone before and re-applied after deconvolution.
+    """
+
+    helpers: int = 4
+    sync: str = "auto"
+    rectify: str = "none"
+    alignment: str = "features"
     gamma: float = 2.2
-    snr: float = 100.0
+    kernels: KernelConfig = KernelConfig()
+    deconv: DeconvConfig = DeconvConfig()
+    align: AlignConfig = AlignConfig()
+    sync_config: object = None  # phonedeblur.sync.SyncConfig; None: its defaults
+
+    def __post_init__(self):
+        for name, allowed in (("sync", SYNC_MODES), ("rectify", RECTIFY_MODES), ("alignment", ALIGN_MODES)):
+            if getattr(self, name) not in allowed:
+                raise ValidationError(f"PipelineConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if self.helpers < 0:
+            raise ValidationError(f"PipelineConfig.helpers must be >= 0, got {self.helpers}")
+
+
+@dataclass
+class HelperRecord:
+    """How one helper frame was used."""
+
+    index: int
+    sequence: int
+    method: str
+    weight_mean: float
+    blurriness_mean: float
+    n_inliers: int = 0
+    gyro_disagreement_px: float = float("nan")
+    valid_fraction: float = 0.0
+    reason: str = ""
 
 
 @dataclass
 class DeblurResult:
-    """A deblurred frame and how it was made."""
+    """A deblurred frame and how it was made.
+
+    Attributes
+    ----------
+    image : (H, W[, 3]) uint8
+        The final (multi-frame if helpers were used) display-referred image.
+    single_image : (H, W[, 3]) uint8
+        The single-frame result of the main frame.
+    frame_index, sequence : int
+    calibration : Calibration
+        What was used; ``sync`` holds the sync summary when the sync ran.
+    kernels : TileKernels
+        The main frame's tile grid and kernels.
+    helpers : list of HelperRecord
+    timings_s : dict
+        Seconds per stage (``sync``, ``kernels``, ``rectify``, ``deconv_main``,
+        ``deconv_helpers``, ``align``, ``multiframe``, ``total``).
+    """
 
     image: np.ndarray
+    single_image: np.ndarray
     frame_index: int
     sequence: int
-    kernel: np.ndarray
+    calibration: Calibration
+    kernels: TileKernels
+    helpers: list = field(default_factory=list)
     timings_s: dict = field(default_factory=dict)
+    sync: dict | None = None
+    noise_std: float = float("nan")
+    R_cam_imu: np.ndarray | None = None
 
 
-def centre_kernel(session: Session, index: int, *, substep_px: float = 0.25) -> np.ndarray:
-    """Blur kernel at the image centre of frame ``index``, rendered from the gyro (sum 1)."""
-    f = session.frames[index]
-    cal = session.calibration
-    track = orientation_track(session.gyro, cal, session.device.R_cam_imu)
+class _Timer:
+    def __init__(self):
+        self.t = {}
+
+    def add(self, stage: str, seconds: float):
+        self.t[stage] = self.t.get(stage, 0.0) + seconds
+
+
+def resolve_calibration(session: Session, config: PipelineConfig = PipelineConfig(), *, progress=None,
+                        cancel=None) -> tuple[Calibration, np.ndarray, dict | None]:
+    """The calibration and ``R_cam_imu`` to deblur with, running the sync if needed.
+
+    Returns ``(calibration, R_cam_imu, sync_summary or None)``. Raises
+    :class:`SyncError` when the sync ran and its verdict is not ``good``.
+    """
+    use_recording = config.sync == "recording" or (
+        config.sync == "auto" and session.calibration.source in ("estimated", "truth"))
+    if use_recording:
+        return session.calibration, session.device.R_cam_imu, None
+    from .sync import SyncConfig, synchronise
+
+    result = synchronise(session, config.sync_config or SyncConfig(), progress=progress, cancel=cancel)
+    summary = result.summary()
+    if result.verdict != "good":
+        raise SyncError(f"gyro-camera sync {result.verdict}: {result.reason}. Refusing to deblur with an "
+                        f"unreliable calibration (use --sync recording to force the recording's calibration)")
+    return result.calibration, result.R_cam_imu, summary
+
+
+def choose_frame(session: Session, *, index: int | None = None, time_ns: int | None = None,
+                 sharpest: bool = False, calibration: Calibration | None = None,
+                 R_cam_imu: np.ndarray | None = None) -> int:
+    """Index of the main frame: given, nearest to a camera-clock time, or the sharpest.
+
+    "Sharpest" is the frame whose gyro-predicted blur (mean kernel blurriness on a 3×3
+    grid) is least among the frames the gyro covers. Default: the middle frame.
+    """
+    n = len(session.frames)
+    if n == 0:
+        raise ValidationError("the session has no frames")
+    if index is not None:
+        if not -n <= index < n:
+            raise ValidationError(f"frame index {index} out of range (0..{n - 1})")
+        return index % n
+    if time_ns is not None:
+        mids = np.array([f.mid_exposure_ns() for f in session.frames])
+        return int(np.argmin(np.abs(mids - time_ns)))
+    if not sharpest:
+        return n // 2
+    cal = calibration or session.calibration
+    R = session.device.R_cam_imu if R_cam_imu is None else R_cam_imu
+    track = orientation_track(session.gyro, cal, R)
     K = session.camera_for(cal).K
-    v = (f.height - 1) / 2
-    t0 = f.row_start_ns(v, cal.readout_ns)
-    t_ref = f.mid_exposure_ns(cal.readout_ns)
-    n = 400
-    t = t0 + np.linspace(0, f.exposure_ns, n)
-    H = rotation_homography(K, track.relative(np.full(n, t_ref), t))
-    p = np.array([(f.width - 1) / 2, v, 1.0])
-    x = H @ p
-    xy = x[:, :2] / x[:, 2:]
-    off = xy - p[:2]
-    r = int(np.ceil(np.abs(off).max())) + 2
-    k = np.zeros((2 * r + 1, 2 * r + 1))
-    for (dx, dy) in off:
-        ix, iy = int(np.floor(dx)), int(np.floor(dy))
-        fx, fy = dx - ix, dy - iy
-        for (ox, oy, w) in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
-            k[r + iy + oy, r + ix + ox] += w
-    return k / k.sum()
+    blur = np.full(n, np.inf)
+    from .tiles import TileGrid
+
+    for i, f in enumerate(session.frames):
+        try:
+            grid = TileGrid.uniform(f.height, f.width, 3, 3, 0)
+            blur[i] = frame_kernels(track, f, cal, K, grid=grid).blurriness.mean()
+        except GyroCoverageError:
+            continue
+    if not np.isfinite(blur).any():
+        raise GyroCoverageError("the gyro covers the exposure of no frame")
+    return int(np.argmin(blur))
 
 
-def wiener(image: np.ndarray, kernel: np.ndarray, snr: float) -> np.ndarray:
-    """Wiener deconvolution of a linear (H, W) image with edge-replicated padding."""
-    pad = kernel.shape[0]
-    big = np.pad(image, pad, mode="edge")
-    kh, kw = kernel.shape
-    kp = np.zeros_like(big)
-    kp[:kh, :kw] = kernel
-    kp = np.roll(kp, (-(kh // 2), -(kw // 2)), axis=(0, 1))
-    Kf = np.fft.rfft2(kp)
-    out = np.fft.irfft2(np.fft.rfft2(big) * np.conj(Kf) / (np.abs(Kf) ** 2 + 1.0 / snr), s=big.shape)
-    return out[pad:-pad, pad:-pad]
+def choose_helpers(session: Session, main: int, count: int, track: OrientationTrack,
+                   calibration: Calibration) -> list[int]:
+    """Up to ``count`` nearest frames (alternating after/before) whose exposure the gyro covers."""
+    out = []
+    for d in range(1, len(session.frames)):
+        for i in (main + d, main - d):
+            if len(out) >= count:
+                return out
+            if 0 <= i < len(session.frames) and _covered(track, session.frames[i], calibration):
+                out.append(i)
+    return out
 
 
-def deblur_frame(session: Session, index: int, config: PipelineConfig = PipelineConfig()) -> DeblurResult:
-    """Deblur frame ``index`` of ``session``; returns a display-referred uint8 image."""
-    if not 0 <= index < len(session.frames):
-        raise ValidationError(f"frame index {index} out of range (0..{len(session.frames) - 1})")
-    t = time.perf_counter()
+def _covered(track: OrientationTrack, f: Frame, cal: Calibration) -> bool:
+    try:
+        track.check_window(f.timestamp_ns, f.timestamp_ns + cal.readout_ns + f.exposure_ns)
+        return True
+    except GyroCoverageError:
+        return False
+
+
+def _centred_kernels(track, K, frame, cal, config: KernelConfig, grid) -> TileKernels:
+    """Kernels for a rectified frame: each tile row centred on its own mid-exposure time."""
+    base = frame_kernels(track, frame, cal, K, config=config, grid=grid)
+    ny, nx = base.grid.shape
+    kernels = []
+    for i in range(ny):
+        v = base.centres_uv[i, 0, 1]
+        t_ref = int(round(frame.row_start_ns(v, cal.readout_ns) + frame.exposure_ns / 2))
+        kernels.append(render_kernels(track, K, frame, base.centres_uv[i], readout_ns=cal.readout_ns,
+                                      t_ref_ns=t_ref, config=config))
+    from .kernels import blurriness
+
+    blur = np.array([[blurriness(k) for k in row] for row in kernels])
+    return replace(base, kernels=kernels, blurriness=blur)
+
+
+def _single(session, index, track, K, cal, config, timer, *, grid=None, noise_std=None, cancel=None):
+    """Single-frame deconvolution of frame ``index`` → (linear image, TileKernels, noise std)."""
     f = session.frames[index]
-    k = centre_kernel(session, index)
-    t_kernel = time.perf_counter()
     resp = GammaResponse(config.gamma)
     lin = resp.to_linear(f.image)
-    chans = lin[..., None] if lin.ndim == 2 else lin
-    out = np.stack([wiener(chans[..., c], k, config.snr) for c in range(chans.shape[2])], axis=-1)
-    out = out[..., 0] if lin.ndim == 2 else out
-    img = resp.to_display_u8(out)
-    t_end = time.perf_counter()
-    return DeblurResult(img, index, f.sequence, k, {"kernels": t_kernel - t, "deconvolution": t_end - t_kernel})
+    t = time.perf_counter()
+    if config.rectify == "none":
+        tk = frame_kernels(track, f, cal, K, config=config.kernels, grid=grid)
+    else:
+        tk = _centred_kernels(track, K, f, cal, config.kernels, grid)
+    timer.add("kernels", time.perf_counter() - t)
+    if config.rectify != "none":
+        from .rolling_shutter import rectify_frame
+
+        t = time.perf_counter()
+        rect, valid = rectify_frame(lin, track, K, f, readout_ns=cal.readout_ns, backend=config.rectify)
+        lin = np.where(valid[..., None] if lin.ndim == 3 else valid, rect, lin).astype(np.float32)
+        timer.add("rectify", time.perf_counter() - t)
+    if noise_std is None:
+        noise_std = estimate_noise_std(lin)
+    t = time.perf_counter()
+    out = deconvolve_tiles(lin, tk.grid, tk.kernels, config.deconv, noise_std=noise_std, cancel=cancel)
+    timer.add("deconv_main" if grid is None else "deconv_helpers", time.perf_counter() - t)
+    return out, tk, noise_std
+
+
+def deblur_frame(session: Session, index: int | None = None, config: PipelineConfig = PipelineConfig(), *,
+                 calibration: Calibration | None = None, R_cam_imu: np.ndarray | None = None,
+                 progress=None, cancel=None) -> DeblurResult:
+    """Deblur one frame of ``session`` with the gyro and (optionally) its neighbours.
+
+    Parameters
+    ----------
+    session : Session
+    index : int, optional
+        Main frame index (default: :func:`choose_frame`'s default, the middle frame).
+    config : PipelineConfig
+    calibration, R_cam_imu : optional
+        Use these instead of resolving them (:func:`resolve_calibration`), e.g. the
+        ground truth for an oracle run.
+    progress : callable(stage: str, done: int, total: int), optional
+    cancel : callable() -> bool, optional
+
+    Returns
+    -------
+    DeblurResult
+
+    Raises
+    ------
+    SyncError
+        The sync ran and failed (nothing is deblurred with a bad calibration).
+    GyroCoverageError
+        The gyro does not cover the main frame's exposure.
+    """
+    t_start = time.perf_counter()
+    timer = _Timer()
+
+    def step(stage, done, total):
+        if cancel is not None and cancel():
+            raise Cancelled(f"cancelled during {stage}")
+        if progress is not None:
+            progress(stage, done, total)
+
+    sync_summary = None
+    if calibration is None:
+        t = time.perf_counter()
+        step("sync", 0, 1)
+        calibration, R_auto, sync_summary = resolve_calibration(session, config, cancel=cancel)
+        R_cam_imu = R_auto if R_cam_imu is None else R_cam_imu
+        timer.add("sync", time.perf_counter() - t)
+    R_cam_imu = session.device.R_cam_imu if R_cam_imu is None else np.asarray(R_cam_imu)
+    index = choose_frame(session, index=index)
+    main = session.frames[index]
+    track = orientation_track(session.gyro, calibration, R_cam_imu)
+    track.check_window(main.timestamp_ns, main.timestamp_ns + calibration.readout_ns + main.exposure_ns)
+    K = session.camera_for(calibration).K
+    resp = GammaResponse(config.gamma)
+
+    helper_ids = choose_helpers(session, index, config.helpers, track, calibration)
+    total = 2 + 2 * len(helper_ids)
+    step("main frame", 0, total)
+    single, tk, noise = _single(session, index, track, K, calibration, config, timer, cancel=cancel)
+    single_u8 = resp.to_display_u8(single)
+    final = single
+    records, helpers, weights, masks = [], [], [], []
+    for n, h in enumerate(helper_ids):
+        step("helper frames", 1 + 2 * n, total)
+        hf = session.frames[h]
+        h_lin, h_tk, _ = _single(session, h, track, K, calibration, config, timer, grid=tk.grid, cancel=cancel)
+        t = time.perf_counter()
+        H_gyro = frame_gyro_homography(track, K, main, hf, calibration.readout_ns)
+        if config.alignment == "features":
+            al = align_pair(single_u8, resp.to_display_u8(h_lin), H_gyro, config.align)
+            H, method = al.H, al.method
+            extra = dict(n_inliers=al.n_inliers, gyro_disagreement_px=al.gyro_disagreement_px, reason=al.reason)
+        else:
+            H, method, extra = H_gyro, "gyro", {"reason": "gyro alignment requested"}
+        warped, valid = warp_to_main(h_lin, H, single.shape[:2])
+        timer.add("align", time.perf_counter() - t)
+        w = 1.0 / np.maximum(h_tk.blurriness, 1e-6)
+        records.append(HelperRecord(index=h, sequence=hf.sequence, method=method, weight_mean=float(w.mean()),
+                                    blurriness_mean=float(h_tk.blurriness.mean()),
+                                    valid_fraction=float(valid.mean()), **extra))
+        helpers.append(warped)
+        weights.append(w)
+        masks.append(valid)
+    if helpers:
+        step("multi-frame", total - 1, total)
+        t = time.perf_counter()
+        lin = resp.to_linear(main.image)
+        if config.rectify != "none":
+            from .rolling_shutter import rectify_frame
+
+            rect, valid = rectify_frame(lin, track, K, main, readout_ns=calibration.readout_ns, backend=config.rectify)
+            lin = np.where(valid[..., None] if lin.ndim == 3 else valid, rect, lin).astype(np.float32)
+        final = deconvolve_tiles(lin, tk.grid, tk.kernels, config.deconv, helpers=helpers, helper_weights=weights,
+                                 helper_masks=masks, noise_std=noise, cancel=cancel)
+        timer.add("multiframe", time.perf_counter() - t)
+    step("done", total, total)
+    timer.add("total", time.perf_counter() - t_start)
+    return DeblurResult(image=resp.to_display_u8(final), single_image=single_u8, frame_index=index,
+                        sequence=main.sequence, calibration=calibration, kernels=tk, helpers=records,
+                        timings_s=timer.t, sync=sync_summary, noise_std=float(noise), R_cam_imu=R_cam_imu)

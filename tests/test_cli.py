@@ -32,7 +32,13 @@ def test_simulate_then_deblur(tmp_path, capsys):
     assert main(["simulate", "-o", str(rec), "--width", "96", "--height", "64", "--focal-px", "90",
                  "--frames", "3", "--seed", "5"]) == 0
     out = tmp_path / "d.png"
-    assert main(["deblur", str(rec), "-o", str(out), "--frame", "1"]) == 0
+    # three frames are too few for the sync: it refuses, saying why
+    assert main(["deblur", str(rec), "-o", str(out), "--frame", "1"]) == 2
+    assert "sync failed" in capsys.readouterr().err
+    assert not out.exists()
+    assert main(["deblur", str(rec), "-o", str(out), "--frame", "1", "--sync", "recording", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["calibration"]["source"] == "nominal" and len(summary["helpers"]) == 2
     img = cv2.imread(str(out))
     assert img.shape == (64, 96, 3)
 

@@ -1,40 +1,141 @@
-"""``phonedeblur deblur``: deblur a frame of a recording and write an image."""
+"""``phonedeblur deblur``: deblur frames of a recording and write images."""
 
 from __future__ import annotations
 
-import cv2
+import time
+from dataclasses import replace
+from pathlib import Path
 
+import cv2
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from ..align import AlignConfig, available_detectors
 from ..errors import PhonedeblurError
-from ..pipeline import PipelineConfig, deblur_frame
+from ..pipeline import ALIGN_MODES, RECTIFY_MODES, SYNC_MODES, PipelineConfig, choose_frame, deblur_frame, resolve_calibration
 from ..recording import read_session
-from ._common import add_json_flag, console, print_json
+from ._common import add_json_flag, console, err_console, print_json
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("deblur", help="deblur a frame of a recording",
-                       description="Deblur one frame of a recording using the gyro and write it as an image.")
-    p.add_argument("recording", help="a phonedeblur .mcap recording")
-    p.add_argument("-o", "--output", required=True, help="output image (.png, .jpg)")
-    p.add_argument("--frame", type=int, default=None, help="frame index (default: the middle frame)")
+    p = sub.add_parser(
+        "deblur", help="deblur a frame (or all frames) of a recording",
+        description="Deblur a frame of a recording with the gyro and its neighbouring frames. The gyro-camera "
+                    "calibration is estimated first unless the recording already holds an estimate; a failed "
+                    "sync refuses to deblur. Examples:\n"
+                    "  phonedeblur deblur rec.mcap -o out.png              # the middle frame\n"
+                    "  phonedeblur deblur rec.mcap --sharpest -o out.png   # the least blurred frame\n"
+                    "  phonedeblur deblur rec.mcap --all -o outdir/        # every frame",
+        formatter_class=__import__("argparse").RawDescriptionHelpFormatter)
+    p.add_argument("recording", help="a phonedeblur .mcap recording (see `phonedeblur import` for others)")
+    p.add_argument("-o", "--output", required=True,
+                   help="output image (.png/.jpg); with --all a directory (frame_<seq>.png)")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--frame", type=int, help="frame index (default: the middle frame)")
+    which.add_argument("--time", type=float, help="camera-clock time in seconds: the nearest frame")
+    which.add_argument("--sharpest", action="store_true", help="the frame with the least gyro-predicted blur")
+    which.add_argument("--all", action="store_true", help="every frame the gyro covers")
+    p.add_argument("--helpers", type=int, default=4, help="neighbouring frames to use (0: single-frame; default 4)")
+    p.add_argument("--sync", choices=SYNC_MODES, default="auto",
+                   help="auto: estimate unless the recording holds an estimate; estimate: always; "
+                        "recording: trust the recording's calibration")
+    p.add_argument("--rectify", choices=RECTIFY_MODES, default="none",
+                   help="rectify rolling shutter first (GL on EGL, CPU); none: the kernels undo it")
+    p.add_argument("--alignment", choices=ALIGN_MODES, default="features")
+    p.add_argument("--detector", default="orb", help=f"feature detector ({', '.join(available_detectors())})")
+    p.add_argument("--gamma", type=float, default=2.2, help="camera response gamma (1: linear)")
+    p.add_argument("--single-out", help="also write the single-frame result here")
     add_json_flag(p)
     p.set_defaults(func=run)
+
+
+def _write(path: str, img) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(path, img[..., ::-1] if img.ndim == 3 else img):
+        raise PhonedeblurError(f"{path}: could not write the image (unknown extension?)")
 
 
 def run(args) -> int:
     session, report = read_session(args.recording)
     if not session.frames:
         raise PhonedeblurError(f"{args.recording}: no frames")
-    index = len(session.frames) // 2 if args.frame is None else args.frame
-    result = deblur_frame(session, index, PipelineConfig())
-    img = result.image[..., ::-1] if result.image.ndim == 3 else result.image
-    if not cv2.imwrite(args.output, img):
-        raise PhonedeblurError(f"{args.output}: could not write the image")
-    summary = {"output": args.output, "frame_index": index, "sequence": result.sequence,
-               "kernel_size": list(result.kernel.shape), "timings_s": result.timings_s}
+    config = PipelineConfig(helpers=args.helpers, sync=args.sync, rectify=args.rectify, alignment=args.alignment,
+                            gamma=args.gamma, align=replace(AlignConfig(), detector=args.detector))
+    results = []
+    with Progress(TextColumn("{task.description:<14}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  TimeElapsedColumn(), console=err_console, transient=True, disable=args.json) as bar:
+        task = bar.add_task("sync", total=1)
+        t0 = time.perf_counter()
+        calibration, R, sync_summary = resolve_calibration(session, config)
+        sync_s = time.perf_counter() - t0
+        bar.update(task, completed=1)
+        if args.all:
+            indices = list(range(len(session.frames)))
+        else:
+            indices = [choose_frame(session, index=args.frame,
+                                    time_ns=None if args.time is None else int(round(args.time * 1e9)),
+                                    sharpest=args.sharpest, calibration=calibration, R_cam_imu=R)]
+        for n, idx in enumerate(indices):
+            def progress(stage, done, total, n=n):
+                bar.update(task, description=f"frame {n + 1}/{len(indices)}: {stage}"[:40],
+                           completed=done, total=total)
+            try:
+                r = deblur_frame(session, idx, config, calibration=calibration, R_cam_imu=R, progress=progress)
+            except PhonedeblurError as e:
+                if not args.all:
+                    raise
+                err_console.print(f"[yellow]frame {idx}: skipped: {e}[/]")
+                continue
+            r.sync = sync_summary
+            if sync_summary is not None:
+                r.timings_s = {"sync": sync_s, **r.timings_s}
+            out = str(Path(args.output) / f"frame_{r.sequence:06d}.png") if args.all else args.output
+            _write(out, r.image)
+            if args.single_out and not args.all:
+                _write(args.single_out, r.single_image)
+            results.append((out, r))
+    if not results:
+        raise PhonedeblurError("no frame could be deblurred")
+    summary = [_summary(out, r) for out, r in results]
     if args.json:
-        print_json(summary)
-    else:
-        console.print(f"wrote {args.output}: frame {index} (sequence {result.sequence}), kernel "
-                      f"{result.kernel.shape[1]}x{result.kernel.shape[0]}, "
-                      + ", ".join(f"{k} {v:.3f} s" for k, v in result.timings_s.items()))
+        print_json(summary if args.all else summary[0])
+        return 0
+    _print_summary(results, sync_summary, report)
     return 0
+
+
+def _summary(out: str, r) -> dict:
+    c = r.calibration
+    return {"output": out, "frame_index": r.frame_index, "sequence": r.sequence,
+            "calibration": {"source": c.source, "td_ms": c.td_ns / 1e6, "focal_px": c.focal_px,
+                            "readout_ms": c.readout_ns / 1e6, "bias_rad_s": c.bias_rad_s.tolist()},
+            "sync": r.sync, "tiles": list(r.kernels.grid.shape),
+            "blurriness_mean_px": float(r.kernels.blurriness.mean()),
+            "helpers": [vars(h) for h in r.helpers], "timings_s": r.timings_s}
+
+
+def _print_summary(results, sync_summary, report) -> None:
+    out, r = results[-1]
+    c = r.calibration
+    if sync_summary:
+        console.print(f"sync      {sync_summary['verdict']}: td {c.td_ns / 1e6:.2f} ms, focal {c.focal_px:.1f} px, "
+                      f"readout {c.readout_ns / 1e6:.2f} ms ({sync_summary['reason']})")
+    else:
+        console.print(f"calib     {c.source} (from the recording): td {c.td_ns / 1e6:.2f} ms, "
+                      f"focal {c.focal_px:.1f} px, readout {c.readout_ns / 1e6:.2f} ms")
+    if report.truncated:
+        console.print("[yellow]the recording is truncated; frames before the cut were used[/]")
+    for out, r in results[-5:]:
+        ny, nx = r.kernels.grid.shape
+        console.print(f"frame {r.frame_index} (seq {r.sequence}) → {out}: {ny}x{nx} tiles, mean blur "
+                      f"{r.kernels.blurriness.mean():.1f} px, {len(r.helpers)} helper(s), "
+                      f"{r.timings_s.get('total', 0):.2f} s")
+    if len(results) > 5:
+        console.print(f"... {len(results)} frames in all")
+    if r.helpers:
+        t = Table("helper", "seq", "alignment", "inliers", "Δgyro px", "weight", "blur px")
+        for h in r.helpers:
+            t.add_row(str(h.index), str(h.sequence), h.method, str(h.n_inliers), f"{h.gyro_disagreement_px:.2f}",
+                      f"{h.weight_mean:.3f}", f"{h.blurriness_mean:.1f}")
+        console.print(t)
+    console.print("time      " + ", ".join(f"{k} {v:.2f} s" for k, v in r.timings_s.items()))
