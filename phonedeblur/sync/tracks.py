@@ -52,10 +52,14 @@ class TrackConfig:
     levels : int
         Pyramid levels above the base (default 3).
     fb_max_px : float
-        Largest forward–backward round-trip error kept (default 1.0 px).
+        Largest forward–backward round-trip error kept (default 1.5 px).
     ransac_px : float
-        RANSAC homography inlier threshold (default 4 px: rolling shutter bends the
-        homography, the EKF's gating does the fine rejection).
+        RANSAC homography inlier threshold, at least (default 4 px: rolling shutter bends
+        the homography, the EKF's gating does the fine rejection).
+    ransac_flow_frac : float
+        The threshold grows to this fraction of the median flow (default 0.35): under
+        fast motion the rolling-shutter skew departs from any homography by a fraction
+        of the flow, and a fixed threshold would keep only one band of rows.
     border_px : float
         Observations closer than this to the border are dropped (default 6 px).
     reuse : bool
@@ -69,8 +73,9 @@ class TrackConfig:
     min_distance_px: float = 10.0
     win_px: int = 21
     levels: int = 3
-    fb_max_px: float = 1.0
+    fb_max_px: float = 1.5
     ransac_px: float = 4.0
+    ransac_flow_frac: float = 0.35
     border_px: float = 6.0
     reuse: bool = True
 
@@ -202,7 +207,8 @@ def track_points(grey0: np.ndarray, grey1: np.ndarray, pts0: np.ndarray,
           & (p1[:, 0] >= b) & (p1[:, 0] <= W - 1 - b) & (p1[:, 1] >= b) & (p1[:, 1] <= H - 1 - b))
     p0, p1 = p0[ok], p1[ok]
     if len(p0) >= 8:
-        Hm, inl = cv2.findHomography(p0, p1, cv2.RANSAC, config.ransac_px)
+        thr = max(config.ransac_px, config.ransac_flow_frac * float(np.median(np.linalg.norm(p1 - p0, axis=1))))
+        Hm, inl = cv2.findHomography(p0, p1, cv2.RANSAC, thr)
         if inl is not None:
             inl = inl.ravel().astype(bool)
             p0, p1 = p0[inl], p1[inl]

@@ -1,0 +1,175 @@
+"""Sync benchmarks: accuracy over seeded synthetic sessions, throughput, real recordings.
+
+    python benchmarks/bench_sync.py table [--seeds 10] [--seconds 10]
+    python benchmarks/bench_sync.py throughput [--seconds 10]
+    python benchmarks/bench_sync.py real
+
+``table``: sessions from the simulator (480x320, 30 fps, exposure 5–10 ms) with true td
+uniform in [-80, 80] ms, focal 400 px with the nominal off by up to ±20 %, readout
+uniform in [10, 33] ms, bias components uniform in ±0.01 rad/s; the initial td guess is
+off by 100 ms (sign random), the readout guess is 16.7 ms. Prints a markdown table of
+the errors and whether each meets the issue's bounds (|td| ≤ 0.5 ms, focal ≤ 1 %,
+readout ≤ 1 ms, bias ≤ 2e-3 rad/s).
+
+``throughput``: a 720x480 30 fps session; the sync time is printed as a ratio to the
+session's real duration (the baseline, measured in the same run: the duration itself),
+and split into tracking / coarse / EKF.
+
+``real``: the VideoIMUCapture and CC9 recordings of ``shared/data/real`` through
+:mod:`phonedeblur.importers` (frames halved in size for speed, intrinsics scaled, focal
+reported at full size), with the residual under the recorder's nominal calibration and
+under the estimate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from phonedeblur.simulate import SimConfig, simulate_session
+from phonedeblur.sync import SyncConfig, synchronise
+from phonedeblur.sync.coarse import coarse_sync
+from phonedeblur.sync.tracks import track_frames
+from phonedeblur.sync.transfer import RawGyroTrack
+
+SCENES = ("astronaut", "coffee", "chelsea", "rocket", "brick", "motorcycle", "cat", "text", "gravel", "moon")
+REAL = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real"
+
+
+def table(seeds: int, seconds: float) -> int:
+    rows = []
+    print("| seed | scene | td true (ms) | focal true/nominal | readout (ms) | exp (ms) | td err (ms) | "
+          "focal err (%) | readout err (ms) | max bias err (rad/s) | verdict | RMS before→after (px) | sync (s) | ok |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for seed in range(seeds):
+        g = np.random.default_rng(1000 + seed)
+        td = int(g.uniform(-80e6, 80e6))
+        readout = int(g.uniform(10e6, 33e6))
+        bias = tuple(g.uniform(-0.01, 0.01, 3))
+        exp = int(g.uniform(5e6, 10e6))
+        nominal_f = 400.0 * (1 + g.choice([-1, 1]) * g.uniform(0.1, 0.2))
+        cfg = SimConfig(width=480, height=320, n_frames=int(round(30 * seconds)), exposure_ns=exp, readout_ns=readout,
+                        focal_px=400.0, td_ns=td, bias_rad_s=bias, nominal_focal_px=nominal_f,
+                        nominal_readout_ns=16_700_000, nominal_td_ns=td + int(g.choice([-1, 1]) * 100e6))
+        scene = SCENES[seed % len(SCENES)]
+        s, _ = simulate_session(scene, cfg, rng=seed)
+        t = time.perf_counter()
+        r = synchronise(s)
+        el = time.perf_counter() - t
+        c, tr = r.calibration, s.truth.calibration
+        e_td = (c.td_ns - tr.td_ns) / 1e6
+        e_f = 100 * (c.focal_px / tr.focal_px - 1)
+        e_r = (c.readout_ns - tr.readout_ns) / 1e6
+        e_b = float(np.abs(c.bias_rad_s - tr.bias_rad_s).max())
+        ok = abs(e_td) <= 0.5 and abs(e_f) <= 1 and abs(e_r) <= 1 and e_b <= 2e-3
+        rows.append((e_td, e_f, e_r, e_b, ok, el))
+        print(f"| {seed} | {scene} | {td / 1e6:.1f} | 400/{nominal_f:.0f} | {readout / 1e6:.1f} | {exp / 1e6:.1f} | "
+              f"{e_td:+.3f} | {e_f:+.3f} | {e_r:+.3f} | {e_b:.1e} | {r.verdict} | "
+              f"{r.residual_before_px:.2f}→{r.residual_after_px:.3f} | {el:.1f} | {'yes' if ok else 'NO'} |",
+              flush=True)
+    a = np.array([x[:4] for x in rows])
+    print(f"\nmax |err|: td {np.abs(a[:, 0]).max():.3f} ms, focal {np.abs(a[:, 1]).max():.3f} %, readout "
+          f"{np.abs(a[:, 2]).max():.3f} ms, bias {a[:, 3].max():.1e} rad/s; {sum(x[4] for x in rows)}/{len(rows)} "
+          f"within bounds; {seconds:.0f} s sessions")
+    return 0
+
+
+def throughput(seconds: float) -> int:
+    cfg = SimConfig(width=720, height=480, n_frames=int(round(30 * seconds)), exposure_ns=8_000_000,
+                    readout_ns=25_000_000, focal_px=700.0, nominal_focal_px=780.0, nominal_td_ns=100_000_000)
+    s, _ = simulate_session("astronaut", cfg, rng=0)
+    real_s = (s.frames[-1].timestamp_ns - s.frames[0].timestamp_ns) * 1e-9 + 1 / 30
+    stages = {}
+
+    def progress(frac, stage):
+        stages.setdefault(stage, time.perf_counter())
+
+    for passes in (1, 2):
+        stages.clear()
+        t0 = time.perf_counter()
+        r = synchronise(s, SyncConfig(passes=passes), progress=progress)
+        el = time.perf_counter() - t0
+        e_td = (r.calibration.td_ns - s.truth.calibration.td_ns) / 1e6
+        marks = [("tracking", t0)] + sorted(((k, v) for k, v in stages.items() if k != "tracking"), key=lambda kv: kv[1])
+        split = {k: (marks[i + 1][1] if i + 1 < len(marks) else t0 + el) - v for i, (k, v) in enumerate(marks)}
+        print(f"720x480 @30 fps, {real_s:.2f} s of frames, passes={passes}: sync {el:.2f} s = "
+              f"{real_s / el:.2f}x real time (target >= 10x); td err {e_td:+.3f} ms; split "
+              + ", ".join(f"{k} {v:.2f} s" for k, v in split.items()))
+    return 0
+
+
+def _half(session):
+    import cv2
+
+    from phonedeblur.model import CameraModel, Frame
+
+    frames = tuple(Frame(cv2.resize(f.image, (f.width // 2, f.height // 2), interpolation=cv2.INTER_AREA), f.sequence,
+                         f.timestamp_ns, f.exposure_ns, f.readout_ns) for f in session.frames)
+    K = session.camera.K.copy()
+    K[:2, :2] *= 0.5
+    K[:2, 2] = (K[:2, 2] + 0.5) * 0.5 - 0.5
+    cam = CameraModel(K, session.camera.width // 2, session.camera.height // 2)
+    cal = dataclasses.replace(session.calibration, focal_px=session.calibration.focal_px * 0.5)
+    return dataclasses.replace(session, frames=frames, camera=cam, calibration=cal)
+
+
+def real() -> int:
+    from phonedeblur.importers import import_recording
+
+    cases = [("videoimucapture_sevivi", "videoimucapture", {}), ("lhaippp_cc9_gyro_video", "cc9", {})]
+    for name, fmt, opts in cases:
+        src = REAL / name
+        t = time.perf_counter()
+        s = import_recording(src, fmt, **opts)
+        t_imp = time.perf_counter() - t
+        h = _half(s)
+        for label, cfg in (("default", SyncConfig()), ("coarse gate off", SyncConfig(min_coarse_score=-1.0))):
+            t = time.perf_counter()
+            r = synchronise(h, cfg)
+            el = time.perf_counter() - t
+            c = r.calibration
+            print(f"\n## {name} ({fmt}), config {label}: {len(s.frames)} frames {s.camera.width}x{s.camera.height} (synced at half size), "
+                  f"gyro {len(s.gyro)} samples at {s.gyro.rate_hz:.0f} Hz; import {t_imp:.1f} s, sync {el:.1f} s")
+            print(f"recorder claims: readout {s.calibration.readout_ns / 1e6:.3f} ms, clock source "
+                  f"{s.device.clock_source!r}, focal {s.calibration.focal_px:.1f} px, td {s.calibration.td_ns / 1e6:.1f} ms, "
+                  f"R_cam_imu {s.device.R_cam_imu.astype(int).tolist()}")
+            for k in ("provenance.readout", "provenance.td", "provenance.frame_mapping"):
+                if k in s.metadata:
+                    print(f"  {k}: {s.metadata[k]}")
+            sd = c.std
+            print(f"estimate ({r.verdict}: {r.reason}):")
+            print(f"  td {c.td_ns / 1e6:.3f} ± {sd.get('td_ns', np.nan) / 1e6:.3f} ms, focal {2 * c.focal_px:.1f} ± "
+                  f"{2 * sd.get('focal_px', np.nan):.1f} px (full size), readout {c.readout_ns / 1e6:.3f} ± "
+                  f"{sd.get('readout_ns', np.nan) / 1e6:.3f} ms, bias {np.round(c.bias_rad_s, 5).tolist()} rad/s")
+            print(f"  R_cam_imu {r.R_cam_imu.astype(int).tolist()} (detected: {r.axes_detected}); coarse score "
+                  f"{r.coarse.score if r.coarse else float('nan'):.3f}, runner-up "
+                  f"{r.coarse.runner_up_score if r.coarse else float('nan'):.3f}")
+            print(f"  feature-transfer RMS (half-size px): nominal {r.residual_before_px:.3f} → estimated "
+                  f"{r.residual_after_px:.3f}; median {r.median_before_px:.3f} → {r.median_after_px:.3f}; "
+                  f"{r.n_pairs} pairs, {r.accept_fraction:.0%} features accepted, median "
+                  f"{np.median([len(p) for p in r.pairs]) if r.pairs else 0:.0f} features per pair")
+            if r.verdict != "failed":
+                break
+    return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("what", choices=("table", "throughput", "real"))
+    p.add_argument("--seeds", type=int, default=10)
+    p.add_argument("--seconds", type=float, default=10.0)
+    a = p.parse_args(argv)
+    if a.what == "table":
+        return table(a.seeds, a.seconds)
+    if a.what == "throughput":
+        return throughput(a.seconds)
+    return real()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
