@@ -35,19 +35,28 @@ Half-quadratic splitting ([KF09] eq. 2) introduces auxiliary gradients ``w`` wit
   where ``B̃``/``H̃`` are the data / helper targets completed on the unobserved pixels as
   described next. Everything but the three spatial arrays is precomputed per kernel.
 
-Boundaries and masks (majorise–minimise)
-----------------------------------------
+Boundaries (majorise–minimise)
+------------------------------
 Real blur is not circular. The image is placed in a periodic domain larger by at least the
 kernel radius (rounded up to a fast FFT length) and the data term is restricted to observed
 pixels ``M``. A masked quadratic has no diagonal Fourier form, so each I-step minimises the
 majoriser obtained by completing the data with the current estimate:
 ``B̃ = M⊙B + (1−M)⊙(k ⊛ I_t)``. Because ``‖M⊙(kI−B)‖² ≤ ‖kI − B̃‖²`` with equality at
 ``I = I_t``, every step decreases the true objective and the fixed point is the exact
-minimiser of the masked problem (not an edge taper). Helper masks are handled the same way:
-``H̃ = Σ_i w_i (m_i⊙I_i + (1−m_i)⊙I_t)``, so where a helper has no data its penalty vanishes
-at convergence (it pulls towards the current estimate, not towards zero or a fill value).
-The completion costs two extra FFTs per iteration (``k ⊛ I_t`` back to space, ``B̃``
-forward); with helper masks one more.
+minimiser of the masked problem (not an edge taper). The completion costs two small
+correlations on band strips per iteration (or two more domain FFTs for small frames), and
+``boundary_momentum`` extrapolates it to speed up the otherwise slow convergence there.
+
+Helper masks
+------------
+Where helper ``i`` has no data (``m_i = 0``), its term is completed with the main frame's
+own single-frame estimate ``I_0`` (the minimiser without the penalty):
+``H = Σ_i w_i (m_i⊙I_i + (1−m_i)⊙I_0)`` so the penalty weight stays spatially uniform (one
+FFT-diagonal term, closed form) while pixels no helper covers are pulled only towards what
+the main frame alone gives. (Completing with the current iterate instead would be an exact
+majoriser but acts as a proximal brake: measured, it leaves uncovered regions far from
+converged in the few iterations of the β schedule.) Outside the image, on the unobserved
+band, the helper term is completed with the current iterate (it has no data there either).
 
 Colour
 ------
@@ -199,7 +208,9 @@ def estimate_noise_std(image: np.ndarray) -> float:
         ``median(|HH|) / 0.6745`` of the finest orthonormal Haar diagonal sub-band
         ``HH = (a − b − c + d)/2`` over 2×2 blocks, the median of the per-channel values for
         colour. Blur removes the image's own diagonal detail, so on blurred images the
-        sub-band is dominated by noise (Donoho & Johnstone 1994).
+        sub-band is dominated by noise (Donoho & Johnstone 1994). Residual image detail
+        biases it up at low noise: measured ×1.2–1.3 at σ = 0.003, ×1.05 at σ = 0.01 on
+        300 px blurred skimage scenes.
     """
     img = np.asarray(image, dtype=np.float32)
     if img.ndim not in (2, 3) or img.shape[0] < 4 or img.shape[1] < 4:
@@ -691,7 +702,7 @@ def _from_channels(x: np.ndarray, ndim: int, colour: str) -> np.ndarray:
 
 def deconvolve(blurred: np.ndarray, kernel: np.ndarray, config: DeconvConfig = DeconvConfig(), *,
                helpers=None, helper_weights=None, helper_masks=None, noise_std: float | None = None,
-               stats: dict | None = None) -> np.ndarray:
+               main_estimate=None, stats: dict | None = None) -> np.ndarray:
     """Non-blind deconvolution of a uniformly blurred image ([KF09] with the seed-001
     multi-frame penalty and a non-circular boundary; see the module docstring).
 
@@ -708,10 +719,14 @@ def deconvolve(blurred: np.ndarray, kernel: np.ndarray, config: DeconvConfig = D
         ``μ_i`` (default all 1); e.g. ``1/kernel_blurriness(k_i)``. Only ratios matter;
         the overall strength is ``config.mu``.
     helper_masks : list of (H, W) arrays, optional
-        1 where helper ``i`` has data, 0 where not (fractional values allowed). The penalty
-        is masked exactly (majorise–minimise completion, module docstring).
+        1 where helper ``i`` has data, 0 where not (fractional values allowed). Where the
+        masks leave a pixel uncovered, the helper target there is the main frame's own
+        single-frame estimate (module docstring, *Helper masks*).
     noise_std : float, optional
         Noise std of ``blurred`` (linear units) for the default λ; estimated if None.
+    main_estimate : array shaped like ``blurred``, optional
+        Single-frame deconvolution of ``blurred`` (the pipeline has it from its first
+        pass); computed here when helper masks need it and it is not given.
     stats : dict, optional
         Filled with ``domain_shape``, ``n_fft``, ``n_ifft`` (transforms per channel), ``lam``.
 
@@ -749,6 +764,17 @@ def deconvolve(blurred: np.ndarray, kernel: np.ndarray, config: DeconvConfig = D
     if helpers is not None and len(helpers) > 0:
         target, cover = _helper_target(B, helpers, helper_weights, helper_masks, config.colour)
         mu_eff = float(config.mu)
+        if cover is not None:
+            # Where helpers lack data, complete the target with the main frame's own
+            # single-frame estimate (its penalty-free optimum), so the penalty is neutral
+            # there; see "Helper masks" in the module docstring.
+            if main_estimate is None:
+                main_estimate = deconvolve(B, k, config, noise_std=noise_std if config.lam is None else None)
+            I0 = np.asarray(main_estimate, dtype=np.float32)
+            if I0.shape != B.shape:
+                raise ValidationError(f"main_estimate has shape {I0.shape}, expected {B.shape}")
+            target += (1 - cover)[..., None] * _as_channels(I0, config.colour)
+            cover = None
     solver = _Solver(B.shape[:2], k, config, lam, mu_eff)
     nch = Bc.shape[2]
     planes = np.ascontiguousarray(np.moveaxis(Bc, 2, 0))
@@ -794,7 +820,7 @@ def _helper_target(B, helpers, weights, masks, colour):
 
 def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: DeconvConfig = DeconvConfig(), *,
                      helpers=None, helper_weights=None, helper_masks=None, noise_std: float | None = None,
-                     progress=None, cancel=None) -> np.ndarray:
+                     main_estimate=None, progress=None, cancel=None) -> np.ndarray:
     """Deconvolve each tile with its own kernel and blend the tiles with smooth windows.
 
     Each tile ``(i, j)`` is solved on its extent (core + ``grid.overlap_px``) enlarged by the
@@ -817,6 +843,9 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
         Valid-pixel masks of the helpers.
     noise_std : float, optional
         Noise std for the default λ; estimated once on the whole image if None.
+    main_estimate : (H, W[, 3]) array, optional
+        Single-frame result for the main image, used where helper masks leave pixels
+        uncovered (see :func:`deconvolve`).
     progress : callable(done, total), optional
     cancel : callable() -> bool, optional
         Polled before each tile; True raises :class:`DeconvCancelled`.
@@ -858,6 +887,8 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
                     kw["helper_weights"] = [w[i, j] for w in helper_weights]
                 if helper_masks is not None:
                     kw["helper_masks"] = [np.asarray(m)[region] for m in helper_masks]
+                if main_estimate is not None:
+                    kw["main_estimate"] = np.asarray(main_estimate)[region]
             out = deconvolve(B[region], k, config, noise_std=noise_std, **kw)
             outs[i][j] = out[inner]
             if progress is not None:

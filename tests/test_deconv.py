@@ -1,0 +1,255 @@
+"""Non-blind deconvolution (Krishnan & Fergus 2009) with masked boundary and multi-frame penalty."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.signal import fftconvolve
+
+from phonedeblur import deconv as D
+from phonedeblur.deconv import (DeconvCancelled, DeconvConfig, default_lambda, deconvolve, deconvolve_display,
+                                deconvolve_tiles, estimate_noise_std, kernel_blurriness, shrink)
+from phonedeblur.errors import ValidationError
+from phonedeblur.response import GammaResponse
+from phonedeblur.simulate import make_canvas
+from phonedeblur.tiles import TileGrid
+
+RESP = GammaResponse(2.2)
+
+
+def motion_kernel(size_px, rng):
+    """Random smooth motion path spanning ``size_px``, splatted bilinearly (odd, sum 1)."""
+    n = 300
+    vel = np.cumsum(rng.normal(size=(n, 2)), 0) * 0.05 + rng.normal(size=2)
+    path = np.cumsum(vel, 0)
+    path -= 0.5 * (path.max(0) + path.min(0))
+    path *= (size_px - 1) / max((path.max(0) - path.min(0)).max(), 1e-9)
+    r = int(np.ceil(np.abs(path).max())) + 1
+    k = np.zeros((2 * r + 1, 2 * r + 1))
+    for dx, dy in path:
+        ix, iy = int(np.floor(dx)), int(np.floor(dy))
+        fx, fy = dx - ix, dy - iy
+        k[r + iy:r + iy + 2, r + ix:r + ix + 2] += np.outer([1 - fy, fy], [1 - fx, fx])
+    return (k / k.sum()).astype(np.float32)
+
+
+def physical_case(shape, k, sigma, rng, scene="camera", colour=False):
+    """Truth crop (linear) and an observation blurred on a larger canvas ('valid': not circular)."""
+    h, w = shape
+    R = 24
+    canvas = make_canvas(scene, w + 2 * R, h + 2 * R, RESP)
+    canvas = canvas if colour else canvas.mean(axis=2)
+    r = k.shape[0] // 2
+    src = canvas[R - r:R + h + r, R - r:R + w + r]
+    if colour:
+        blurred = np.stack([fftconvolve(src[..., c], k, mode="valid") for c in range(3)], -1)
+    else:
+        blurred = fftconvolve(src, k, mode="valid")
+    noisy = blurred + rng.normal(scale=sigma, size=blurred.shape)
+    obs = RESP.to_linear(RESP.to_display_u8(noisy.astype(np.float32)))
+    return canvas[R:R + h, R:R + w].astype(np.float32), obs
+
+
+def psnr(a, b):
+    return 10 * np.log10(1 / np.mean((np.clip(a, 0, 1) - np.clip(b, 0, 1)) ** 2))
+
+
+# ----------------------------------------------------------------------------- w-subproblem
+
+def _brute(v, beta, alpha):
+    w = np.linspace(min(0, v) - 0.1, max(0, v) + 0.1, 200001)
+    e = np.abs(w) ** alpha + beta / 2 * (w - v) ** 2
+    return w[np.argmin(e)], e.min()
+
+
+@pytest.mark.parametrize("alpha", [0.5, 2 / 3, 0.8, 1.0])
+@pytest.mark.parametrize("method", ["exact", "lut"])
+def test_shrink_matches_brute_force(alpha, method):
+    beta = 7.0
+    vs = np.array([-1.3, -0.6, -0.31, -0.05, 0.0, 0.02, 0.2, 0.33, 0.5, 0.9, 2.0], np.float32)
+    w = shrink(vs, beta, alpha, method)
+    for v, wi in zip(vs, w):
+        wb, eb = _brute(float(v), beta, alpha)
+        e = abs(float(wi)) ** alpha + beta / 2 * (float(wi) - float(v)) ** 2
+        assert e <= eb + 1e-5, (v, wi, wb)
+
+
+@settings(max_examples=60, deadline=None)
+@given(v=st.floats(-3, 3, allow_nan=False), beta=st.floats(0.5, 5000), alpha=st.sampled_from([0.5, 2 / 3, 0.7]))
+def test_shrink_is_a_global_minimiser(v, beta, alpha):
+    w = float(shrink(np.array([v], np.float32), beta, alpha)[0])
+    v32 = float(np.float32(v))
+    e = lambda x: abs(x) ** alpha + beta / 2 * (x - v32) ** 2
+    grid = np.linspace(-abs(v32) - 0.01, abs(v32) + 0.01, 4001)
+    assert e(w) <= np.min(np.abs(grid) ** alpha + beta / 2 * (grid - v32) ** 2) + 1e-4 * (1 + beta * v32 * v32)
+    assert w == 0 or np.sign(w) == np.sign(v32)
+
+
+def test_closed_forms_agree_with_lookup_table():
+    s = np.linspace(-30, 30, 100001).astype(np.float32)
+    for alpha in (0.5, 2 / 3):
+        a, b = shrink(s, 1.0, alpha, "exact"), shrink(s, 1.0, alpha, "lut")
+        thr = D._threshold(alpha)
+        away = np.abs(np.abs(s) - thr) > 1e-2            # the jump at the threshold
+        np.testing.assert_allclose(a[away], b[away], atol=2e-4)
+
+
+# ----------------------------------------------------------------------------- deconvolution
+
+@pytest.fixture(scope="module")
+def case():
+    rng = np.random.default_rng(5)
+    k = motion_kernel(15, rng)
+    truth, obs = physical_case((96, 112), k, 0.01, rng)
+    return truth, obs, k
+
+
+def test_deconvolve_improves_physical_blur(case):
+    truth, obs, k = case
+    out = deconvolve(obs, k, noise_std=0.01)
+    assert out.shape == obs.shape and out.dtype == np.float32
+    gain = psnr(RESP.to_display(out), RESP.to_display(truth)) - psnr(RESP.to_display(obs), RESP.to_display(truth))
+    assert gain > 3.0, gain
+
+
+def test_masked_boundary_beats_replicate_and_circular(case):
+    truth, obs, k = case
+    p = {b: psnr(deconvolve(obs, k, DeconvConfig(boundary=b), noise_std=0.01), truth)
+         for b in ("masked", "replicate", "circular")}
+    assert p["masked"] > p["replicate"] + 0.5 and p["masked"] > p["circular"] + 1.0, p
+
+
+def test_spatial_completion_equals_fft_reference(case):
+    _, obs, k = case
+    cfg = DeconvConfig(lam=1500.0)
+    a = D._Solver(obs.shape, k, cfg, 1500.0, 0.0, spatial=True)
+    b = D._Solver(obs.shape, k, cfg, 1500.0, 0.0, spatial=False)
+    assert a.spatial and not b.spatial
+    ia, ib = a.solve(obs[None])[0], b.solve(obs[None])[0]
+    assert np.abs(ia - ib).mean() < 1e-4 and np.abs(ia - ib).max() < 0.02
+
+
+def test_stats_count_transforms(case):
+    _, obs, k = case
+    st_ = {}
+    deconvolve(obs, k, DeconvConfig(completion="spatial"), noise_std=0.01, stats=st_)
+    n = len(DeconvConfig().betas())
+    assert st_["n_fft"] == 2 + n and st_["n_ifft"] == n
+    assert st_["domain_shape"][0] >= obs.shape[0] + k.shape[0] - 1
+
+
+def test_colour_batched_equals_per_channel():
+    rng = np.random.default_rng(2)
+    k = motion_kernel(9, rng)
+    _, obs = physical_case((48, 64), k, 0.01, rng, scene="astronaut", colour=True)
+    cfg = DeconvConfig(lam=1500.0)
+    rgb = deconvolve(obs, k, cfg)
+    for c in range(3):
+        np.testing.assert_allclose(rgb[..., c], deconvolve(obs[..., c], k, cfg), atol=1e-4)
+    opp = deconvolve(obs, k, DeconvConfig(lam=1500.0, colour="opponent"))
+    assert opp.shape == obs.shape and np.abs(opp - rgb).mean() < 0.02
+
+
+def test_helpers_improve_and_masks_exclude_bad_data():
+    rng = np.random.default_rng(11)
+    k = motion_kernel(21, rng)
+    truth, obs = physical_case((80, 96), k, 0.01, rng, scene="coffee")
+    helpers, mus = [], []
+    for _ in range(3):
+        kh = motion_kernel(21, rng)
+        _, hobs = physical_case((80, 96), kh, 0.01, rng, scene="coffee")
+        helpers.append(deconvolve(hobs, kh, noise_std=0.01))
+        mus.append(1 / kernel_blurriness(kh))
+    single = psnr(deconvolve(obs, k, noise_std=0.01), truth)
+    multi = psnr(deconvolve(obs, k, helpers=helpers, helper_weights=mus, noise_std=0.01), truth)
+    assert multi > single + 0.5, (single, multi)
+    # helpers with no data (zeros) on the left half: masked out there, they must not pull to 0
+    bad = [h.copy() for h in helpers]
+    masks = []
+    for h in bad:
+        h[:, :48] = 0
+        m = np.ones(h.shape, np.float32)
+        m[:, :48] = 0
+        masks.append(m)
+    cfg = DeconvConfig(mu=3.0)
+    masked = deconvolve(obs, k, cfg, helpers=bad, helper_weights=mus, helper_masks=masks, noise_std=0.01)
+    unmasked = deconvolve(obs, k, cfg, helpers=bad, helper_weights=mus, noise_std=0.01)
+    left = (slice(None), slice(8, 40))
+    assert psnr(masked[left], truth[left]) > psnr(unmasked[left], truth[left]) + 3
+    assert psnr(masked[left], truth[left]) > single - 1.5
+    right = (slice(None), slice(56, 96))
+    assert psnr(masked[right], truth[right]) > psnr(deconvolve(obs, k, noise_std=0.01)[right], truth[right])
+
+
+def test_noise_estimate_and_default_lambda():
+    rng = np.random.default_rng(0)
+    k = motion_kernel(11, rng)
+    canvas = make_canvas("astronaut", 300, 300, RESP).mean(axis=2)
+    clean = fftconvolve(canvas, k, mode="valid")
+    for sigma, rel in ((0.005, 0.25), (0.01, 0.12), (0.03, 0.05)):   # image detail biases low σ up
+        obs = clean + rng.normal(scale=sigma, size=clean.shape)
+        assert estimate_noise_std(obs) == pytest.approx(sigma, rel=rel)
+        assert estimate_noise_std(np.stack([obs] * 3, -1)) == pytest.approx(sigma, rel=rel)
+    assert default_lambda(0.005) > default_lambda(0.01) > default_lambda(0.02) > 0
+    assert np.isfinite(default_lambda(0.0))
+    with pytest.raises(ValidationError):
+        default_lambda(float("nan"))
+
+
+def test_kernel_blurriness_orders_kernels():
+    delta = np.ones((1, 1), np.float32)
+    line = np.zeros((21, 21), np.float32)
+    line[10, :] = 1
+    assert kernel_blurriness(delta) == pytest.approx(0.5)
+    assert kernel_blurriness(line) == pytest.approx(np.sqrt(np.mean((np.arange(21) - 10.0) ** 2)) + 0.5, rel=1e-5)
+
+
+def test_validation_errors(case):
+    _, obs, k = case
+    with pytest.raises(ValidationError, match="odd"):
+        deconvolve(obs, np.ones((4, 5), np.float32))
+    with pytest.raises(ValidationError, match="non-finite"):
+        bad = obs.copy()
+        bad[3, 4] = np.nan
+        deconvolve(bad, k)
+    with pytest.raises(ValidationError, match="helper 0"):
+        deconvolve(obs, k, helpers=[obs[:10]])
+    with pytest.raises(ValidationError, match="alpha"):
+        DeconvConfig(alpha=1.5)
+    with pytest.raises(ValidationError, match="boundary"):
+        DeconvConfig(boundary="mirror")
+
+
+def test_tiles_single_tile_equals_deconvolve_and_cancel(case):
+    _, obs, k = case
+    grid = TileGrid.uniform(*obs.shape, 1, 1, overlap_px=8)
+    np.testing.assert_allclose(deconvolve_tiles(obs, grid, [[k]], noise_std=0.01),
+                               deconvolve(obs, k, noise_std=0.01), atol=1e-5)
+    grid2 = TileGrid.uniform(*obs.shape, 2, 2, overlap_px=8)
+    calls = []
+    with pytest.raises(DeconvCancelled, match=r"tile \(0, 1\)"):
+        deconvolve_tiles(obs, grid2, [[k, k], [k, k]], noise_std=0.01,
+                         cancel=lambda: calls.append(1) or len(calls) > 1)
+    with pytest.raises(ValidationError, match="kernels"):
+        deconvolve_tiles(obs, grid2, [[k]])
+
+
+def test_tiles_with_helpers_and_weights(case):
+    truth, obs, k = case
+    grid = TileGrid.uniform(*obs.shape, 2, 2, overlap_px=8)
+    helper = truth + np.random.default_rng(1).normal(scale=0.01, size=truth.shape).astype(np.float32)
+    w = np.ones((2, 2))
+    out = deconvolve_tiles(obs, grid, [[k, k], [k, k]], helpers=[helper], helper_weights=[w], noise_std=0.01)
+    single = deconvolve_tiles(obs, grid, [[k, k], [k, k]], noise_std=0.01)
+    assert psnr(out, truth) > psnr(single, truth) + 1
+    with pytest.raises(ValidationError, match="helper_weights"):
+        deconvolve_tiles(obs, grid, [[k, k], [k, k]], helpers=[helper], helper_weights=[np.ones((3, 2))])
+
+
+def test_display_roundtrip_through_response():
+    rng = np.random.default_rng(4)
+    img = (rng.random((40, 50, 3)) * 255).astype(np.uint8)
+    grid = TileGrid.uniform(40, 50, 1, 1)
+    delta = np.ones((1, 1), np.float32)
+    out = deconvolve_display(img, grid, [[delta]], DeconvConfig(lam=1e6))
+    assert out.dtype == np.uint8 and np.abs(out.astype(int) - img).max() <= 2
