@@ -510,13 +510,15 @@ def choose_tile_grid(track: OrientationTrack, K: np.ndarray, frame: Frame, *, re
 
 
 def kernel_spread_px(k: np.ndarray) -> float:
-    """RMS radius of kernel ``k`` about its centroid, pixels."""
+    """RMS radius of kernel ``k`` about its centroid, pixels: ``sqrt(Var dx + Var dy)``."""
     k = np.asarray(k, dtype=np.float64)
-    r, c = (k.shape[0] - 1) // 2, (k.shape[1] - 1) // 2
-    yy, xx = np.mgrid[-r:r + 1, -c:c + 1]
     m = k.sum()
-    my, mx = (k * yy).sum() / m, (k * xx).sum() / m
-    return float(np.sqrt((k * ((yy - my) ** 2 + (xx - mx) ** 2)).sum() / m))
+    out = 0.0
+    for marginal in (k.sum(axis=1), k.sum(axis=0)):           # rows (dy), then columns (dx)
+        d = np.arange(marginal.size) - (marginal.size - 1) / 2
+        mu = (marginal * d).sum() / m
+        out += (marginal * (d - mu) ** 2).sum() / m
+    return float(np.sqrt(out))
 
 
 def blurriness(k: np.ndarray) -> float:
