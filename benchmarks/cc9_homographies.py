@@ -135,6 +135,23 @@ def gyro_Hs(track, td_ns, stamps_ns, exposure, offset, pairs, K):
     return out
 
 
+def rotation_only_fit(H, K, width, height):
+    """The pure-rotation homography ``K R K⁻¹`` closest to ``H`` on a 9x7 grid of pixels."""
+    from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
+
+    uu, vv = np.meshgrid(np.linspace(0, width - 1, 9), np.linspace(0, height - 1, 7))
+    grid = np.stack([uu.ravel(), vv.ravel()], axis=1)
+    target = A.apply_homography(H, grid)
+    Kinv = np.linalg.inv(K)
+
+    def res(rv):
+        return (A.apply_homography(K @ Rotation.from_rotvec(rv).as_matrix() @ Kinv, grid) - target).ravel()
+
+    rv = least_squares(res, np.zeros(3)).x
+    return A.gyro_homography(K, np.eye(3), Rotation.from_rotvec(rv).as_matrix())
+
+
 def stats(x):
     x = np.asarray(x, dtype=np.float64)
     return {"median": float(np.median(x)), "mean": float(np.mean(x)), "p90": float(np.percentile(x, 90)),
@@ -225,6 +242,8 @@ def main(argv=None):
     res = {"n_pairs": len(pairs), "n_feature_pairs": len(good), "R_cam_imu": R_best.tolist(),
            "line_offset": offset, "td_ns": td_best, "centre_rms_px": e_best,
            "alternatives": {str(k): v for k, v in alt.items()}, "motion_px": stats(motion)}
+    H_rot = {p: rotation_only_fit(feat[p][0].H, K_CC9, W, Hh) for p in good}
+
     def centre_diff(Ha, Hb):
         return float(np.linalg.norm(A.apply_homography(Ha, centre) - A.apply_homography(Hb, centre)))
 
@@ -234,6 +253,10 @@ def main(argv=None):
         ("centre: our gyro vs upstream (band 5)", [centre_diff(H_gyro[p], H_up[p]) for p in both]),
         ("features vs our gyro", [A.corner_error_px(feat[p][0].H, H_gyro[p], W, Hh) for p in good]),
         ("features vs upstream (band 5)", [A.corner_error_px(feat[p][0].H, H_up[p], W, Hh) for p in both]),
+        ("features vs its best rotation-only fit",
+         [A.corner_error_px(feat[p][0].H, H_rot[p], W, Hh) for p in good]),
+        ("rotation-only fit of features vs our gyro",
+         [A.corner_error_px(H_rot[p], H_gyro[p], W, Hh) for p in good]),
         ("features vs inverse upstream (band 5)",
          [A.corner_error_px(feat[p][0].H, np.linalg.inv(H_up[p]), W, Hh) for p in both]),
         ("our gyro vs upstream (band 5)", [A.corner_error_px(H_gyro[p], H_up[p], W, Hh) for p in both]),
@@ -245,7 +268,7 @@ def main(argv=None):
     for name, vals in rows:
         s = stats(vals)
         res[name] = s
-        print(f"  {name:40s} {fmt(s)}")
+        print(f"  {name:42s} {fmt(s)}")
     per_band = []
     for b in range(10):
         e = [A.corner_error_px(feat[p][0].H, up[up_pairs.index(p), b] / up[up_pairs.index(p), b, 2, 2], W, Hh)
