@@ -149,10 +149,11 @@ class _Timer:
 
 
 def resolve_calibration(session: Session, config: PipelineConfig = PipelineConfig(), *, progress=None,
-                        cancel=None) -> tuple[Calibration, np.ndarray, dict | None]:
+                        cancel=None) -> tuple[Calibration, np.ndarray, object]:
     """The calibration and ``R_cam_imu`` to deblur with, running the sync if needed.
 
-    Returns ``(calibration, R_cam_imu, sync_summary or None)``. Raises
+    Returns ``(calibration, R_cam_imu, SyncResult or None)`` (None: the recording's
+    calibration was used). Raises
     :class:`SyncError` when the sync ran and its verdict is not ``good``.
     """
     use_recording = config.sync == "recording" or (
@@ -162,11 +163,10 @@ def resolve_calibration(session: Session, config: PipelineConfig = PipelineConfi
     from .sync import SyncConfig, synchronise
 
     result = synchronise(session, config.sync_config or SyncConfig(), progress=progress, cancel=cancel)
-    summary = result.summary()
     if result.verdict != "good":
         raise SyncError(f"gyro-camera sync {result.verdict}: {result.reason}. Refusing to deblur with an "
                         f"unreliable calibration (use --sync recording to force the recording's calibration)")
-    return result.calibration, result.R_cam_imu, summary
+    return result.calibration, result.R_cam_imu, result
 
 
 def choose_frame(session: Session, *, index: int | None = None, time_ns: int | None = None,
@@ -311,7 +311,8 @@ def deblur_frame(session: Session, index: int | None = None, config: PipelineCon
     if calibration is None:
         t = time.perf_counter()
         step("sync", 0, 1)
-        calibration, R_auto, sync_summary = resolve_calibration(session, config, cancel=cancel)
+        calibration, R_auto, sync_result = resolve_calibration(session, config, cancel=cancel)
+        sync_summary = None if sync_result is None else sync_result.summary()
         R_cam_imu = R_auto if R_cam_imu is None else R_cam_imu
         timer.add("sync", time.perf_counter() - t)
     R_cam_imu = session.device.R_cam_imu if R_cam_imu is None else np.asarray(R_cam_imu)

@@ -66,7 +66,8 @@ def run(args) -> int:
                   TimeElapsedColumn(), console=err_console, transient=True, disable=args.json) as bar:
         task = bar.add_task("sync", total=1)
         t0 = time.perf_counter()
-        calibration, R, sync_summary = resolve_calibration(session, config)
+        calibration, R, sync_result = resolve_calibration(session, config)
+        sync_summary = None if sync_result is None else sync_result.summary()
         sync_s = time.perf_counter() - t0
         bar.update(task, completed=1)
         if args.all:

@@ -1,0 +1,61 @@
+"""``phonedeblur evaluate``: quality and speed against ground truth and baselines, as HTML + JSON."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+from rich.table import Table
+
+from ..evaluate import METHODS, EvalConfig, evaluate_session, overall, report_sections
+from ..pipeline import PipelineConfig
+from ..recording import read_session
+from ..report import render_html, table
+from ._common import _default, add_json_flag, console, err_console, print_json
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "evaluate", help="score the pipeline against ground truth and baselines (HTML report)",
+        description="Deblur the main frame of each recording with the pipeline (estimated calibration), the "
+                    "oracle (true kernels and calibration) and the Richardson-Lucy and Wiener baselines; score "
+                    "PSNR/SSIM against the ground truth where the recording has it (simulated sessions), a "
+                    "no-reference sharpness otherwise; write one self-contained HTML report and a JSON file.")
+    p.add_argument("recordings", nargs="+", help="phonedeblur .mcap recordings")
+    p.add_argument("--report", default="report.html", help="HTML report to write (default report.html)")
+    p.add_argument("--numbers", help="JSON of the numbers (default: the report's name with .json)")
+    p.add_argument("--frame", type=int, help="main frame index (default: the middle frame with ground truth)")
+    p.add_argument("--helpers", type=int, default=4)
+    p.add_argument("--no-baselines", action="store_true", help="skip Richardson-Lucy and Wiener")
+    add_json_flag(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    config = EvalConfig(pipeline=replace(PipelineConfig(), helpers=args.helpers), baselines=not args.no_baselines,
+                        frame=args.frame)
+    per, sections = [], []
+    for path in args.recordings:
+        session, _ = read_session(path)
+        with console.status(f"evaluating {path}") as status:
+            numbers, images = evaluate_session(session, config, name=Path(path).name,
+                                               progress=lambda s: status.update(f"evaluating {s}"))
+        per.append(numbers)
+        sections += report_sections(numbers, images, session)
+    summary = overall(per)
+    rows = [{"method": m, **summary[m]} for m in METHODS if m in summary]
+    cols = ["method", "sessions", "psnr", "psnr_interior", "ssim", "sharpness", "seconds"]
+    sections.insert(0, {"title": "overall (mean over sessions)", "html": table(rows, cols)})
+    Path(args.report).write_text(render_html("phonedeblur evaluation", sections), encoding="utf-8")
+    numbers_path = args.numbers or str(Path(args.report).with_suffix(".json"))
+    Path(numbers_path).write_text(json.dumps({"overall": summary, "sessions": per}, indent=2, default=_default))
+    if args.json:
+        print_json({"overall": summary, "sessions": per, "report": args.report, "numbers": numbers_path})
+        return 0
+    t = Table(*cols, title="overall")
+    for r in rows:
+        t.add_row(*[r["method"]] + [("—" if r.get(c) is None else f"{r[c]:.3f}") for c in cols[1:]])
+    console.print(t)
+    console.print(f"wrote {args.report} and {numbers_path}")
+    return 0

@@ -1,0 +1,257 @@
+"""Offline evaluation: quality and speed of the pipeline against ground truth and baselines.
+
+For a session with ground truth (the simulator's), the main frame is deblurred by
+
+* ``single`` and ``multi`` — the pipeline with the *estimated* calibration (sync run here);
+* ``oracle_single`` and ``oracle_multi`` — the same pipeline with the true calibration, the
+  noise-free truth gyro (exact kernels) and gyro alignment;
+* ``richardson_lucy`` and ``wiener`` — scikit-image's deconvolutions, tile by tile with
+  the pipeline's own kernels, blended the same way;
+
+and each is scored against the sharp latent image (PSNR full frame and interior, SSIM).
+Sessions without ground truth get the same runs minus the truth columns, and a
+no-reference sharpness. All numbers are plain data (JSON-ready); :func:`report_sections`
+turns them, with figures, into HTML sections.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from .errors import PhonedeblurError
+from .metrics import psnr, sharpness, ssim
+from .model import Session
+from .pipeline import DeblurResult, PipelineConfig, deblur_frame, resolve_calibration
+from .response import GammaResponse
+from .tiles import blend_tiles, tile_region
+
+log = logging.getLogger(__name__)
+
+METHODS = ("blurred", "single", "multi", "oracle_single", "oracle_multi", "richardson_lucy", "wiener")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation settings.
+
+    Attributes
+    ----------
+    pipeline : PipelineConfig
+    border_px : int
+        Margin excluded from the "interior" scores (24 px).
+    baselines : bool
+        Run the Richardson–Lucy and Wiener baselines.
+    rl_iters : int
+        Richardson–Lucy iterations (30, scikit-image's default).
+    wiener_balance : float
+        Wiener regularisation (scikit-image's ``balance``), 0.05: chosen on the samples among
+        0.005–0.5 for its PSNR.
+    frame : int or None
+        Main frame index; default the frame with ground truth closest to the middle.
+    """
+
+    pipeline: PipelineConfig = PipelineConfig()
+    border_px: int = 24
+    baselines: bool = True
+    rl_iters: int = 30
+    wiener_balance: float = 0.05
+    frame: int | None = None
+
+
+def _scores(img: np.ndarray, ref: np.ndarray | None, border: int) -> dict:
+    out = {"sharpness": sharpness(img, border_px=border)}
+    if ref is not None:
+        out.update(psnr=psnr(img, ref), psnr_interior=psnr(img, ref, border_px=border),
+                   ssim=ssim(img, ref), ssim_interior=ssim(img, ref, border_px=border))
+    return out
+
+
+def baseline_tiles(method: str, linear: np.ndarray, result: DeblurResult, config: EvalConfig) -> np.ndarray:
+    """scikit-image's ``richardson_lucy`` or ``wiener``, tile by tile with ``result``'s kernels."""
+    from skimage.restoration import richardson_lucy, wiener
+
+    tk = result.kernels
+    ny, nx = tk.grid.shape
+    chans = linear[..., None] if linear.ndim == 2 else linear
+    outs = [[None] * nx for _ in range(ny)]
+    for i in range(ny):
+        for j in range(nx):
+            k = tk.kernels[i][j].astype(np.float64)
+            region, inner = tile_region(tk.grid, i, j, (k.shape[0] // 2 + 4, k.shape[1] // 2 + 4))
+            tile = chans[region].astype(np.float64)
+            res = np.empty_like(tile)
+            for c in range(tile.shape[2]):
+                if method == "richardson_lucy":
+                    res[..., c] = richardson_lucy(tile[..., c], k, num_iter=config.rl_iters, clip=False)
+                else:
+                    res[..., c] = wiener(tile[..., c], k, balance=config.wiener_balance, clip=False)
+            outs[i][j] = res[inner].astype(np.float32)
+    out = blend_tiles(outs, tk.grid)
+    return out[..., 0] if linear.ndim == 2 else out
+
+
+def _sync_errors(cal, truth) -> dict:
+    return {"td_error_ms": (cal.td_ns - truth.td_ns) / 1e6,
+            "focal_error_pct": 100.0 * (cal.focal_px - truth.focal_px) / truth.focal_px,
+            "readout_error_ms": (cal.readout_ns - truth.readout_ns) / 1e6,
+            "bias_error_rad_s": float(np.linalg.norm(cal.bias_rad_s - truth.bias_rad_s))}
+
+
+def evaluate_session(session: Session, config: EvalConfig = EvalConfig(), *, name: str = "session",
+                     progress=None) -> tuple[dict, dict]:
+    """Evaluate one session.
+
+    Returns
+    -------
+    numbers : dict
+        ``{"name", "frame_index", "sequence", "has_truth", "methods": {method: scores and
+        seconds}, "sync": {...}, "timings_s": {...}, "helpers": [...]}`` — JSON-ready.
+    images : dict
+        ``{method: uint8 image}`` plus ``"truth"``, and ``"_result"`` (the estimated-pipeline
+        :class:`~phonedeblur.pipeline.DeblurResult`) for figures.
+    """
+    truth = session.truth
+    has_truth = truth is not None and bool(truth.latent)
+    if config.frame is not None:
+        idx = config.frame
+    elif has_truth:
+        seqs = [i for i, f in enumerate(session.frames) if f.sequence in truth.latent]
+        idx = min(seqs, key=lambda i: abs(i - (len(session.frames) - 1) / 2))
+    else:
+        idx = len(session.frames) // 2
+    main = session.frames[idx]
+    ref = truth.latent.get(main.sequence) if has_truth else None
+    if has_truth and ref is None:
+        raise PhonedeblurError(f"{name}: frame {idx} has no ground-truth latent image")
+    b = config.border_px
+    numbers = {"name": name, "frame_index": idx, "sequence": main.sequence, "has_truth": has_truth,
+               "width": main.width, "height": main.height, "methods": {}, "sync": {}}
+    images = {"blurred": main.image}
+    numbers["methods"]["blurred"] = _scores(main.image, ref, b)
+
+    def note(stage):
+        if progress is not None:
+            progress(f"{name}: {stage}")
+
+    note("sync")
+    t = time.perf_counter()
+    cal, R, sync_result = resolve_calibration(session, config.pipeline)
+    images["_sync"] = sync_result
+    numbers["sync"] = {"seconds": time.perf_counter() - t,
+                       "summary": None if sync_result is None else sync_result.summary(),
+                       "calibration": {"source": cal.source, "td_ms": cal.td_ns / 1e6, "focal_px": cal.focal_px,
+                                       "readout_ms": cal.readout_ns / 1e6, "bias_rad_s": cal.bias_rad_s.tolist()}}
+    if has_truth:
+        numbers["sync"]["errors"] = _sync_errors(cal, truth.calibration)
+
+    note("pipeline")
+    res = deblur_frame(session, idx, config.pipeline, calibration=cal, R_cam_imu=R)
+    numbers["timings_s"] = res.timings_s
+    numbers["helpers"] = [vars(h) for h in res.helpers]
+    numbers["tiles"] = list(res.kernels.grid.shape)
+    t_single = sum(res.timings_s.get(k, 0.0) for k in ("kernels", "rectify", "deconv_main"))
+    images["single"], images["multi"] = res.single_image, res.image
+    numbers["methods"]["single"] = {**_scores(res.single_image, ref, b), "seconds": t_single}
+    numbers["methods"]["multi"] = {**_scores(res.image, ref, b), "seconds": res.timings_s.get("total")}
+    images["_result"] = res
+
+    if has_truth and truth.gyro is not None:
+        note("oracle")
+        oracle_session = replace(session, gyro=truth.gyro)
+        ocfg = replace(config.pipeline, alignment="gyro")
+        t = time.perf_counter()
+        o = deblur_frame(oracle_session, idx, ocfg, calibration=truth.calibration, R_cam_imu=session.device.R_cam_imu)
+        images["oracle_single"], images["oracle_multi"] = o.single_image, o.image
+        numbers["methods"]["oracle_single"] = _scores(o.single_image, ref, b)
+        numbers["methods"]["oracle_multi"] = {**_scores(o.image, ref, b), "seconds": time.perf_counter() - t}
+
+    if config.baselines:
+        resp = GammaResponse(config.pipeline.gamma)
+        lin = resp.to_linear(main.image)
+        for m in ("richardson_lucy", "wiener"):
+            note(m)
+            t = time.perf_counter()
+            out = resp.to_display_u8(baseline_tiles(m, lin, res, config))
+            images[m] = out
+            numbers["methods"][m] = {**_scores(out, ref, b), "seconds": time.perf_counter() - t}
+    if ref is not None:
+        images["truth"] = ref
+    return numbers, images
+
+
+def overall(per_session: list[dict]) -> dict:
+    """Mean of each method's scores over the sessions that have them."""
+    out = {}
+    for m in METHODS:
+        rows = [s["methods"][m] for s in per_session if m in s["methods"]]
+        if rows:
+            keys = {k for r in rows for k, v in r.items() if isinstance(v, (int, float)) and v is not None}
+            out[m] = {k: float(np.mean([r[k] for r in rows if r.get(k) is not None])) for k in sorted(keys)}
+            out[m]["sessions"] = len(rows)
+    return out
+
+
+def report_sections(numbers: dict, images: dict, session: Session) -> list[dict]:
+    """HTML sections (tables and figures) for one evaluated session."""
+    from . import report
+    from .plots import plot_kernel_grid
+
+    rows = []
+    for m in METHODS:
+        if m in numbers["methods"]:
+            rows.append({"method": m, **numbers["methods"][m]})
+    cols = ["method", "psnr", "psnr_interior", "ssim", "sharpness", "seconds"] if numbers["has_truth"] else \
+        ["method", "sharpness", "seconds"]
+    html = [f"<p>frame {numbers['frame_index']} (sequence {numbers['sequence']}), "
+            f"{numbers['width']}×{numbers['height']}, {numbers['tiles'][0]}×{numbers['tiles'][1]} tiles. "
+            f"Interior: {numbers.get('border_px', 24)} px border excluded.</p>", report.table(rows, cols)]
+    sync = numbers["sync"]
+    c = sync["calibration"]
+    srow = {"source": c["source"], "td_ms": c["td_ms"], "focal_px": c["focal_px"], "readout_ms": c["readout_ms"],
+            "seconds": sync["seconds"]}
+    scols = ["source", "td_ms", "focal_px", "readout_ms", "seconds"]
+    if "errors" in sync:
+        srow.update(sync["errors"])
+        scols += ["td_error_ms", "focal_error_pct", "readout_error_ms", "bias_error_rad_s"]
+    if sync.get("summary"):
+        srow["verdict"] = sync["summary"].get("verdict")
+        scols.insert(1, "verdict")
+    html += ["<h3>calibration</h3>", report.table([srow], scols)]
+    html += ["<h3>time per stage (s)</h3>", report.table([numbers["timings_s"]], list(numbers["timings_s"]))]
+    if numbers["helpers"]:
+        html += ["<h3>helpers</h3>", report.table(numbers["helpers"], ["index", "sequence", "method", "n_inliers",
+                                                                      "gyro_disagreement_px", "weight_mean",
+                                                                      "blurriness_mean", "valid_fraction"])]
+    figs = [("gyro angular rate", report.figure_png(report.gyro_figure(session)))]
+    res = images["_result"]
+    figs.append(("kernel grid over the main frame (kernels magnified)",
+                 report.figure_png(plot_kernel_grid(session.frames[numbers["frame_index"]].image, res.kernels))))
+    sync_result = images.get("_sync")
+    if sync_result is not None and getattr(sync_result, "pairs", None):
+        import os
+        import tempfile
+
+        from .sync.plot import plot_sync
+
+        with tempfile.TemporaryDirectory() as d:
+            path = os.path.join(d, "sync.png")
+            plot_sync(session, sync_result, path)
+            with open(path, "rb") as f:
+                figs.append(("image motion measured by tracking vs predicted by the gyro, before/after sync",
+                             f.read()))
+    crops = {k: v for k, v in images.items() if not k.startswith("_")}
+    main = images["blurred"]
+    g = main.astype(np.float64).mean(axis=2) if main.ndim == 3 else main.astype(np.float64)
+    gy, gx = np.gradient(g)
+    e = gx**2 + gy**2
+    bs = 200
+    h, w = g.shape
+    best = max(((e[y:y + bs, x:x + bs].sum(), (x + bs // 2, y + bs // 2))
+                for y in range(0, max(h - bs, 1), 40) for x in range(0, max(w - bs, 1), 40)), key=lambda t: t[0])[1]
+    figs.append(("full-resolution crops (most textured 200×200 region)",
+                 report.figure_png(report.crops_figure(crops, best, bs))))
+    return [{"title": numbers["name"], "html": "\n".join(html), "figures": figs}]
