@@ -147,16 +147,28 @@ class CalibrationEKF:
     def measurement(self, x: np.ndarray, pair: PairTracks, track: RawGyroTrack, with_jacobian: bool = True):
         """``h(x)`` as (N, 2) and, if asked, ``H`` as (2N, 6) (rows interleaved u, v per feature)."""
         x = np.asarray(x, dtype=np.float64).ravel()
-        R, dt = self._rel(track, pair, x[0], x[2])
-        h0 = self._h(x, R, dt, pair.pts0)
         if not with_jacobian:
-            return h0, None
+            R, dt = self._rel(track, pair, x[0], x[2])
+            return self._h(x, R, dt, pair.pts0), None
+        # the base point and the td / readout steps in one gyro interpolation
+        n = len(pair)
+        rows = []
+        for td_ms, r_ms in ((x[0], x[2]), (x[0] + _EPS[0], x[2]), (x[0], x[2] + _EPS[2])):
+            t0, t1 = pair.row_start_ns(r_ms * 1e6)
+            rows.append((t0 + td_ms * 1e6, t1 + td_ms * 1e6))
+        s0 = np.concatenate([r[0] for r in rows])
+        s1 = np.concatenate([r[1] for r in rows])
+        Rall = track.relative_raw(s0, s1, pair.exposure0_ns, pair.exposure1_ns)
+        dtall = (s1 - s0) * 1e-9
+        rel = {0: (Rall[n:2 * n], dtall[n:2 * n]), 2: (Rall[2 * n:], dtall[2 * n:])}
+        R, dt = Rall[:n], dtall[:n]
+        h0 = self._h(x, R, dt, pair.pts0)
         cols = []
         for i in range(6):
             xe = x.copy()
             xe[i] += _EPS[i]
             if i in (0, 2):
-                Re, dte = self._rel(track, pair, xe[0], xe[2])
+                Re, dte = rel[i]
             else:
                 Re, dte = R, dt
             cols.append(((self._h(xe, Re, dte, pair.pts0) - h0) / _EPS[i]).reshape(-1))

@@ -241,7 +241,8 @@ class RawGyroTrack:
         w = ~point
         if np.any(w):
             a, b = s[w], s[w] + e[w]
-            m = (self._integral_at(b) - self._integral_at(a)) / ((b - a) * 1e-9)[:, None]
+            ib = self._integral_at(np.concatenate([a, b]))
+            m = (ib[a.size:] - ib[:a.size]) / ((b - a) * 1e-9)[:, None]
             q[w] = m / np.linalg.norm(m, axis=-1, keepdims=True)
         return q
 
@@ -251,9 +252,12 @@ class RawGyroTrack:
         With exposures, the orientations are averaged over ``[s, s + exposure]``
         (:meth:`window_mean`); without, they are taken at ``s``.
         """
-        q0 = self.window_mean(s0, exposure0_ns)
-        q1 = self.window_mean(s1, exposure1_ns)
-        return quat_to_matrix(quat_multiply(quat_conjugate(q1), q0))
+        s0 = np.asarray(s0, dtype=np.float64)
+        n = s0.size
+        q = self.window_mean(np.concatenate([s0.ravel(), np.asarray(s1, dtype=np.float64).ravel()]),
+                             np.concatenate([np.broadcast_to(np.asarray(exposure0_ns, np.float64), (n,)),
+                                             np.broadcast_to(np.asarray(exposure1_ns, np.float64), (n,))]))
+        return quat_to_matrix(quat_multiply(quat_conjugate(q[n:]), q[:n]))
 
     def integral(self, s_ns: np.ndarray) -> np.ndarray:
         """Cumulative rate integral ``Ω(s)`` (..., 3) rad, linear between knots; NaN outside."""
