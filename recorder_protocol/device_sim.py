@@ -274,12 +274,13 @@ class TcpServerSink:
         return self.client is not None or self._accept(0)
 
     def close(self, linger_s: float = 2.0) -> None:
-        """Half-close, wait (up to ``linger_s``) for the host to close, then close."""
+        """Wait (up to ``linger_s``) for the host to close first, then close: closing first
+        could cut off the last bytes (pyserial drops what it read in the call that sees
+        the end of the connection)."""
         c = self.client
         if c is not None:
             try:
-                c.shutdown(socket.SHUT_WR)
-                c.settimeout(0.1)
+                c.settimeout(0.05)
                 deadline = time.monotonic() + linger_s
                 while time.monotonic() < deadline:
                     try:
@@ -501,7 +502,8 @@ class DeviceSimulator:
                 self._hello(sink, t_ns)
             while stream_s >= next_hb:
                 hb = Heartbeat(device_time_ns=t_ns, frames_sent=rep.images_sent, bytes_sent=rep.bytes_sent,
-                               frames_dropped=rep.dropped_messages + rep.offline_messages)
+                               frames_dropped=rep.dropped_messages + rep.offline_messages,
+                               next_sequence=self.encoder.next_sequences())
                 self._send(sink, self.encoder.encode(MsgType.HEARTBEAT, hb.SerializeToString(), t_ns),
                            offline=offline_until is not None)
                 next_hb += self.heartbeat_s
@@ -522,11 +524,14 @@ class DeviceSimulator:
             if self._greet:  # accepted during this write: the host missed the hello
                 self._greet = False
                 self._hello(sink, t_ns)
-        bye = Goodbye(reason="end of recording", frames_sent=rep.images_sent, messages_sent=rep.messages_sent)
+        bye = Goodbye(reason="end of recording", frames_sent=rep.images_sent, messages_sent=rep.messages_sent,
+                      next_sequence=self.encoder.next_sequences())
         if offline_until is not None:
             sink.reconnect()
         if isinstance(sink, TcpServerSink) and sink.client is None:
             sink.wait_host(2.0)  # a host reconnecting now should still get the goodbye
+        if self._greet:
+            self._hello(sink, last_t)
         self._send(sink, self.encoder.encode(MsgType.GOODBYE, bye.SerializeToString(), last_t))
         rep.bit_errors, rep.dropped_bytes = self.injector.bit_errors, self.injector.dropped_bytes
         rep.wall_s = time.monotonic() - wall0

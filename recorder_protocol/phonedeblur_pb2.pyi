@@ -125,16 +125,25 @@ class Chunk(_message.Message):
     def __init__(self, message_type: _Optional[int] = ..., message_id: _Optional[int] = ..., total_size: _Optional[int] = ..., offset: _Optional[int] = ..., data: _Optional[bytes] = ...) -> None: ...
 
 class Heartbeat(_message.Message):
-    __slots__ = ("device_time_ns", "frames_sent", "frames_dropped", "bytes_sent")
+    __slots__ = ("device_time_ns", "frames_sent", "frames_dropped", "bytes_sent", "next_sequence")
+    class NextSequenceEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: int
+        value: int
+        def __init__(self, key: _Optional[int] = ..., value: _Optional[int] = ...) -> None: ...
     DEVICE_TIME_NS_FIELD_NUMBER: _ClassVar[int]
     FRAMES_SENT_FIELD_NUMBER: _ClassVar[int]
     FRAMES_DROPPED_FIELD_NUMBER: _ClassVar[int]
     BYTES_SENT_FIELD_NUMBER: _ClassVar[int]
+    NEXT_SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     device_time_ns: int
     frames_sent: int
     frames_dropped: int
     bytes_sent: int
-    def __init__(self, device_time_ns: _Optional[int] = ..., frames_sent: _Optional[int] = ..., frames_dropped: _Optional[int] = ..., bytes_sent: _Optional[int] = ...) -> None: ...
+    next_sequence: _containers.ScalarMap[int, int]
+    def __init__(self, device_time_ns: _Optional[int] = ..., frames_sent: _Optional[int] = ..., frames_dropped: _Optional[int] = ..., bytes_sent: _Optional[int] = ..., next_sequence: _Optional[_Mapping[int, int]] = ...) -> None: ...
 
 class Shutter(_message.Message):
     __slots__ = ("timestamp_ns", "frame_sequence")
@@ -145,11 +154,20 @@ class Shutter(_message.Message):
     def __init__(self, timestamp_ns: _Optional[int] = ..., frame_sequence: _Optional[int] = ...) -> None: ...
 
 class Goodbye(_message.Message):
-    __slots__ = ("reason", "frames_sent", "messages_sent")
+    __slots__ = ("reason", "frames_sent", "messages_sent", "next_sequence")
+    class NextSequenceEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: int
+        value: int
+        def __init__(self, key: _Optional[int] = ..., value: _Optional[int] = ...) -> None: ...
     REASON_FIELD_NUMBER: _ClassVar[int]
     FRAMES_SENT_FIELD_NUMBER: _ClassVar[int]
     MESSAGES_SENT_FIELD_NUMBER: _ClassVar[int]
+    NEXT_SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     reason: str
     frames_sent: int
     messages_sent: int
-    def __init__(self, reason: _Optional[str] = ..., frames_sent: _Optional[int] = ..., messages_sent: _Optional[int] = ...) -> None: ...
+    next_sequence: _containers.ScalarMap[int, int]
+    def __init__(self, reason: _Optional[str] = ..., frames_sent: _Optional[int] = ..., messages_sent: _Optional[int] = ..., next_sequence: _Optional[_Mapping[int, int]] = ...) -> None: ...

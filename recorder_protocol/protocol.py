@@ -27,7 +27,7 @@ from .framing import (
     SequenceTracker,
     encode_frame,
 )
-from .phonedeblur_pb2 import Chunk, Hello
+from .phonedeblur_pb2 import Chunk, Goodbye, Heartbeat, Hello
 
 log = logging.getLogger(__name__)
 
@@ -103,6 +103,10 @@ class MessageEncoder:
                                                  offset=off, data=payload[off:off + self.chunk_bytes]
                                                  ).SerializeToString(), time_ns)
                 for off in range(0, total, self.chunk_bytes)]
+
+    def next_sequences(self) -> dict[int, int]:
+        """Per frame type, the sequence number of its next frame (for Heartbeat/Goodbye)."""
+        return {t: n % (1 << 32) for t, n in self._seq.items()}
 
     def hello(self, hello: Hello, time_ns: int = 0) -> list[bytes]:
         hello.protocol_major = PROTOCOL_MAJOR
@@ -248,7 +252,28 @@ class MessageDecoder:
         if msg.type not in MsgType._value2member_map_:
             self.stats.unknown_types += 1
             return False
+        if msg.type in (MsgType.HEARTBEAT, MsgType.GOODBYE):
+            try:
+                counts = (Heartbeat if msg.type == MsgType.HEARTBEAT else Goodbye).FromString(msg.payload)
+            except DecodeError:
+                self.stats.malformed += 1
+                return False
+            self._close_books(msg.type, counts.next_sequence)
         return True
+
+    def _close_books(self, own_type: int, next_sequence) -> None:
+        """Count frames that the device sent (by its counters) and that never arrived."""
+        for t, nxt in next_sequence.items():
+            if t == own_type:
+                continue
+            exp = self._seq.expected.get(t, 0 if self._seq.from_zero else None)
+            if exp is None:
+                continue
+            gap = (nxt - exp) % (1 << 32)
+            if 0 < gap < (1 << 31):
+                self.stats.lost_frames[t] = self.stats.lost_frames.get(t, 0) + gap
+                self.stats.gap_events += 1
+                self._seq.expected[t] = nxt
 
     def _chunk(self, pkt) -> WireMessage | None:
         try:
