@@ -527,6 +527,9 @@ def write_imported(imported: Imported, output: str | Path, *, quality: int = 95)
     gt = imported.gyro.timestamps_ns
     starts = [f.timestamp_ns for f in imported.frames[:1]] + [int(t) for t in gt[:1]]
     t0 = min(starts, default=0)
+    if t0 < 0:
+        raise ImportFormatError(f"{imported.metadata.get('import.source', '?')}: times before 0 ns ({t0} ns) "
+                                f"cannot be written (MCAP log times are unsigned)")
     w = RecordingWriter(output)
     w.start(imported.device, extra_metadata=meta)
     w.add_camera(imported.camera, t0)

@@ -188,7 +188,13 @@ def load(src: str | Path, *, video: str | None = None, exposure_ms: float = 10.0
     exposure_ns = int(round(exposure_ms * 1e6))
     if exposure_ns <= 0:
         raise ImportFormatError(f"exposure_ms must be > 0, got {exposure_ms}")
-    frames = frames_from_specs(FrameSpec(sequence=i, timestamp_ns=int(p), exposure_ns=exposure_ns,
+    # MCAP times are unsigned: a log that starts before the video moves both clocks forward
+    first = min(int(pts[0]) if len(pts) else 0, int(gyro.timestamps_ns[0]))
+    shift = 0 if first >= 0 else -(first // 1_000_000_000) * 1_000_000_000
+    if shift:
+        gyro = type(gyro)(gyro.timestamps_ns + shift, gyro.omega_rad_s)
+        meta["import.time_shift_ns"] = f"{shift} (added to video and gcsv times so none is negative)"
+    frames = frames_from_specs(FrameSpec(sequence=i, timestamp_ns=int(p) + shift, exposure_ns=exposure_ns,
                                          readout_ns=readout_ns, source_index=i) for i, p in enumerate(pts))
     W, H = info["width"], info["height"]
     f = float(focal_px) if focal_px else float(max(W, H))
