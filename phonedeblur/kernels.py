@@ -54,6 +54,8 @@ from .tiles import TileGrid
 
 log = logging.getLogger(__name__)
 
+#: Points × sub-steps projected per batch (bounds temporary memory to ~100 MB).
+_CHUNK_SAMPLES = 1_000_000
 ROW_WINDOWS = ("observed", "latent")
 WEIGHTINGS = ("time", "area")
 
@@ -211,8 +213,11 @@ def _project_offsets(track: OrientationTrack, K: np.ndarray, rays: np.ndarray, p
     ``H_t p̃ = K R(t)ᵀ R_ref K⁻¹ p̃``, whose ``w⁻³`` is the area magnification
     ``|det ∂x/∂p|`` of the map (``det H_t = 1``).
     """
-    R = track.matrix_at(t_rel, base_ns=base_ns)                    # (P, n, 3, 3)
-    c = np.einsum("pnji,pj->pni", R, rays)                         # R(t)ᵀ · ray
+    c = np.empty(t_rel.shape + (3,))
+    step = max(1, _CHUNK_SAMPLES // max(t_rel.shape[1], 1))        # bound the (P, n, 3, 3) temporaries
+    for a in range(0, t_rel.shape[0], step):
+        R = track.matrix_at(t_rel[a:a + step], base_ns=base_ns)     # (p, n, 3, 3)
+        c[a:a + step] = np.einsum("pnji,pj->pni", R, rays[a:a + step])   # R(t)ᵀ · ray
     z = c[..., 2]
     if np.any(z <= 1e-6):
         raise ValidationError(f"frame {frame.sequence}: a point turns behind the camera during the "

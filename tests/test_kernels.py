@@ -13,7 +13,7 @@ from phonedeblur.errors import GyroCoverageError, ValidationError
 from phonedeblur.kernels import (KernelConfig, TileKernels, blurriness, choose_tile_grid, frame_kernels,
                                  kernel_spread_px, match_dots, max_block_rows, pose_overlap, render_kernel,
                                  render_kernels)
-from phonedeblur.model import Calibration, Frame
+from phonedeblur.model import Frame
 from phonedeblur.motion import OrientationTrack, integrate_rates, orientation_track
 from phonedeblur.response import GammaResponse
 from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session
@@ -119,6 +119,18 @@ def test_observed_row_window_follows_a_point_that_runs_with_the_shutter():
         # the kernel points the way the point moves (observed minus latent)
         assert np.sign(centroid(render_kernel(track, K, f, (320, 240), readout_ns=0,
                                               t_ref_ns=f.timestamp_ns))[1]) == np.sign(w)
+
+
+def test_batched_projection_gives_the_same_kernels(monkeypatch):
+    import phonedeblur.kernels as kernels_module
+
+    f = frame(20_000_000, 20_000_000)
+    track = constant_track((0.4, -0.8, 0.6))
+    pts = [(10, 10), (320, 240), (600, 450), (50, 400)]
+    whole = render_kernels(track, K, f, pts, readout_ns=20_000_000)
+    monkeypatch.setattr(kernels_module, "_CHUNK_SAMPLES", 50)
+    parts = render_kernels(track, K, f, pts, readout_ns=20_000_000)
+    assert all(a.shape == b.shape and np.array_equal(a, b) for a, b in zip(whole, parts))
 
 
 def test_errors_name_the_problem():
