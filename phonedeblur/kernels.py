@@ -316,10 +316,11 @@ def render_kernels(track: OrientationTrack, K: np.ndarray, frame: Frame, points_
 
     Notes
     -----
-    ``k(s) = (1/t_e) ∫ δ(s − (x(t) − p)) · 1[t ∈ W(row(x(t)))] dt`` with
-    ``x(t) = π(K R(t)ᵀ R_ref K⁻¹ p)`` and ``W(w) = [t_frame + w·t_row, +t_e]`` (or the
-    latent row's window for ``row_window="latent"``), discretised by the midpoint rule
-    and bilinear splatting, then normalised to sum 1.
+    ``k(s) ∝ ∫ a(t) · δ(s − (x(t) − p)) · 1[t ∈ W(row(x(t)))] dt`` with
+    ``x(t) = π(K R(t)ᵀ R_ref K⁻¹ p)``, ``W(w) = [t_frame + w·t_row, +t_e]`` (or the
+    latent row's window for ``row_window="latent"``) and ``a(t) = |det ∂x/∂p|`` for
+    ``weighting="area"`` (1 for ``"time"``), discretised by the midpoint rule and
+    bilinear splatting, then normalised to sum 1.
     """
     K = np.asarray(K, dtype=np.float64)
     pts = _as_points(points_uv)
