@@ -371,6 +371,10 @@ class FrameHook:
     def calibration(self) -> Calibration | None:
         return None
 
+    def R_cam_imu(self) -> np.ndarray | None:
+        """The hook's estimate of ``R_cam_imu`` with :meth:`calibration` (``None``: the device's)."""
+        return None
+
     def close(self, state: LiveState) -> dict:
         return {}
 
@@ -431,6 +435,10 @@ class SyncHook(FrameHook):
     def calibration(self):
         e = self.estimate
         return e.calibration if e is not None and e.initialised else None
+
+    def R_cam_imu(self):
+        e = self.estimate
+        return e.R_cam_imu if e is not None and e.initialised else None
 
     def close(self, state):
         out = {"sync_seconds": self.seconds, "sync_failures": self.failures}
@@ -625,19 +633,38 @@ class LivePipeline:
         st = self.state
         try:
             session, pos = st.session(idx, window=self.config.deblur_window, calibration=cal)
-            fn = self._deblur
-            if fn is None:
-                from .pipeline import deblur_frame as fn
             t = time.perf_counter()
-            result = fn(session, pos)
+            if self._deblur is not None:
+                result, how = self._deblur(session, pos), cal.source
+            else:
+                result, how = self._default_deblur(session, pos)
             rec = {"sequence": session.frames[pos].sequence, "timestamp_ns": session.frames[pos].timestamp_ns,
-                   "seconds": time.perf_counter() - t, "calibration": cal.source}
+                   "seconds": time.perf_counter() - t, "calibration": how}
             self.deblurred.append(rec)
             if self.on_deblur is not None:
                 self.on_deblur(result, session.frames[pos])
         except PhonedeblurError as e:
             log.warning("live: deblur of frame index %d failed: %s", idx, e)
             self.deblurred.append({"index": idx, "error": str(e)})
+
+    def _default_deblur(self, session: Session, pos: int):
+        """:func:`phonedeblur.pipeline.deblur_frame` with the live sync's estimate if there is
+        one; else the pipeline resolves the calibration itself, and if its own sync fails
+        on the short window, the session's (nominal or recorded) calibration is used."""
+        from .errors import SyncError
+        from .pipeline import deblur_frame
+
+        for h in self.hooks:
+            if h.name not in self.hook_errors and h.calibration() is not None:
+                return deblur_frame(session, pos, calibration=h.calibration(), R_cam_imu=h.R_cam_imu()), \
+                    f"{h.name} estimate"
+        try:
+            return deblur_frame(session, pos), "resolved by the pipeline"
+        except SyncError as e:
+            log.warning("live: the pipeline's sync failed on the live window (%s); deblurring with the "
+                        "%s calibration", e, session.calibration.source)
+            return deblur_frame(session, pos, calibration=session.calibration), \
+                f"{session.calibration.source} (sync failed)"
 
     def _status(self, source: MessageSource, t0: float) -> LiveStatus:
         st = self.state

@@ -1,0 +1,219 @@
+"""Live ingest end to end: stream a recording → link (pty, socket://) → live → record.
+
+The recorded MCAP must equal the source message for message (topic, log and publish
+time, sequence, bytes); replay and live must give the pipeline the same events; a
+``kill -9`` of a recording ``phonedeblur live`` leaves a readable file.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import replace
+
+import pytest
+
+from phonedeblur.live import FrameHook, IncrementalRecorder, LiveConfig, LivePipeline, run_live
+from phonedeblur.recording import iter_raw_messages, read_session, write_session
+from phonedeblur.simulate import SimConfig, simulate_session
+from phonedeblur.source import LinkSource, McapSource, check_topic_map
+from recorder_protocol.device_sim import DeviceSimulator, PtySink, TcpServerSink
+from recorder_protocol.link import LinkConfig
+from recorder_protocol.phonedeblur_pb2 import Hello, Shutter
+
+FAST = LinkConfig(read_timeout_s=0.01, reconnect_interval_s=0.05, reconnect_timeout_s=1.0, idle_timeout_s=None)
+
+
+def raw(path):
+    return [(m.topic, m.log_time_ns, m.publish_time_ns, m.sequence, m.data) for m in iter_raw_messages(path)]
+
+
+def device_messages(path):
+    """(hello, [(type, time, payload)]) of a recording, as `phonedeblur stream` sends them."""
+    it = iter(McapSource(path))
+    hello = Hello.FromString(next(it).data)
+    hello.session_id = 1234
+    return hello, [(ev.msg_type, ev.log_time_ns, ev.data) for ev in it]
+
+
+def stream_in_thread(sink, hello, msgs, rate=None, extra=()):
+    sim = DeviceSimulator(hello, rate=rate)
+    th = threading.Thread(target=lambda: (sim.run(sink, list(msgs) + list(extra)), sink.close()), daemon=True)
+    th.start()
+    return sim, th
+
+
+class CountingHook(FrameHook):
+    name = "count"
+
+    def __init__(self):
+        self.frames, self.gyro = [], 0
+
+    def on_gyro(self, state, gyro):
+        self.gyro += len(gyro)
+
+    def on_frame(self, state, index):
+        f = state.frame(index)
+        # the hook is called once the gyro covers the frame's exposure
+        assert state.gyro_end_ns >= state.frame_end_gyro_ns(index)
+        self.frames.append(f.sequence)
+
+
+def test_topic_map_matches_the_recording_format():
+    check_topic_map()
+
+
+def test_pty_end_to_end_recording_equals_source(small_recording, tmp_path):
+    hello, msgs = device_messages(small_recording)
+    sink = PtySink()
+    out = tmp_path / "live.mcap"
+    hook = CountingHook()
+    sim, th = stream_in_thread(sink, hello, msgs)
+    summary = run_live(LinkSource(sink.slave_path, FAST, max_duration_s=30), record=out, hooks=[hook])
+    th.join(10)
+    assert summary.ended_by == "goodbye"
+    assert raw(out) == raw(small_recording)
+    session, report = read_session(out)
+    src, _ = read_session(small_recording)
+    assert not report.truncated and not report.problems
+    assert [f.timestamp_ns for f in session.frames] == [f.timestamp_ns for f in src.frames]
+    assert session.device.model == src.device.model and session.metadata["simulator_scene"] == "astronaut"
+    assert hook.frames == [f.sequence for f in src.frames] and hook.gyro == len(src.gyro)
+    assert summary.source_stats["crc_errors"] == 0 and sum(summary.source_stats["lost_frames"].values()) == 0
+
+
+def test_socket_end_to_end_recording_equals_source(small_recording, tmp_path):
+    hello, msgs = device_messages(small_recording)
+    sink = TcpServerSink("127.0.0.1", 0)
+    out = tmp_path / "live.mcap"
+    sim, th = stream_in_thread(sink, hello, msgs)
+    summary = run_live(LinkSource(f"socket://127.0.0.1:{sink.address[1]}", FAST, max_duration_s=30),
+                       record=out, hooks=[])
+    th.join(10)
+    assert summary.ended_by == "goodbye"
+    assert raw(out) == raw(small_recording)
+
+
+def test_replay_and_live_feed_the_pipeline_the_same_events(small_recording):
+    seen_file = []
+    src = McapSource(small_recording)
+    src.subscribe(seen_file.append)
+    LivePipeline(hooks=[]).run(src)
+
+    hello, msgs = device_messages(small_recording)
+    sink = PtySink()
+    seen_link = []
+    ls = LinkSource(sink.slave_path, FAST, max_duration_s=30)
+    ls.subscribe(seen_link.append)
+    _, th = stream_in_thread(sink, hello, msgs)
+    LivePipeline(hooks=[]).run(ls)
+    th.join(10)
+
+    def key(evs):
+        return [(e.kind, e.topic, e.log_time_ns, e.data) for e in evs if e.kind == "message"]
+
+    assert key(seen_link) == key(seen_file) and len(key(seen_file)) > 20
+    assert [e.kind for e in seen_file][0] == [e.kind for e in seen_link][0] == "hello"
+
+
+def test_shutter_message_deblurs_the_frame_it_names(small_recording, tmp_path):
+    hello, msgs = device_messages(small_recording)
+    # the shutter names frame 2 and arrives after frame 3
+    t3 = [t for ty, t, _ in msgs if ty == 3][3]
+    i = max(k for k, (ty, t, _) in enumerate(msgs) if t <= t3)
+    shutter = (8, t3, Shutter(timestamp_ns=t3, frame_sequence=2).SerializeToString())
+    msgs = msgs[:i + 1] + [shutter] + msgs[i + 1:]
+    sink = PtySink()
+    done = []
+    calls = []
+
+    def fake_deblur(session, index):
+        calls.append(session.frames[index].sequence)
+        return "result"
+
+    _, th = stream_in_thread(sink, hello, msgs)
+    pipe = LivePipeline(hooks=[], deblur=fake_deblur, on_deblur=lambda r, f: done.append((r, f.sequence)))
+    pipe.run(LinkSource(sink.slave_path, FAST, max_duration_s=30))
+    th.join(10)
+    assert calls == [2] and done == [("result", 2)]
+
+
+def test_deblur_at_end_runs_the_real_pipeline(small_recording):
+    got = []
+    pipe = LivePipeline(hooks=[], config=LiveConfig(deblur_at_end=True), on_deblur=lambda r, f: got.append((r, f)))
+    summary = pipe.run(McapSource(small_recording))
+    assert len(got) == 1 and got[0][1].sequence == 5
+    assert got[0][0].image.shape == got[0][1].image.shape
+    assert summary.deblurred[0]["sequence"] == 5
+
+
+def test_failing_hook_is_switched_off_and_ingest_goes_on(small_recording, tmp_path):
+    class Broken(FrameHook):
+        name = "broken"
+
+        def on_frame(self, state, index):
+            raise RuntimeError("boom")
+
+    rec = IncrementalRecorder(tmp_path / "r.mcap")
+    src = McapSource(small_recording)
+    src.subscribe(rec)
+    summary = LivePipeline(hooks=[Broken()], recorder=rec).run(src)
+    rec.close()
+    assert summary.frames == 6 and "boom" in summary.hooks["broken_error"]
+    assert raw(tmp_path / "r.mcap") == raw(small_recording)
+
+
+@pytest.fixture(scope="module")
+def longer_recording(tmp_path_factory):
+    cfg = replace(SimConfig(), width=96, height=64, n_frames=90, focal_px=100.0, exposure_ns=10_000_000,
+                  readout_ns=10_000_000)
+    session, encoded = simulate_session("checker", cfg, rng=1)
+    path = tmp_path_factory.mktemp("long") / "long.mcap"
+    write_session(path, session, encoded_frames=encoded)
+    return path
+
+
+def test_kill_9_leaves_a_readable_recording(longer_recording, tmp_path):
+    """``phonedeblur live`` in a subprocess records a 3.6 s stream; kill -9 at ~1.5 s of it.
+    The file reads as truncated and holds exactly the source's first messages; the loss
+    (stream time between the last recorded message and the kill) is printed."""
+    hello, msgs = device_messages(longer_recording)
+    sink = PtySink()
+    out = tmp_path / "killed.mcap"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "phonedeblur", "live", "--port", sink.slave_path, "--record",
+                             str(out), "--no-sync", "--quiet", "--flush-interval", "0.2"],
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    sim = DeviceSimulator(hello, rate=1.0)
+    stop = threading.Event()
+    th = threading.Thread(target=lambda: sim.run(sink, msgs, stop=stop, wait_host_s=30), daemon=True)
+    th.start()
+    try:
+        deadline = time.monotonic() + 40
+        while time.monotonic() < deadline and sim.report.stream_s == 0 and sim.report.messages_sent < 1:
+            time.sleep(0.05)
+        time.sleep(1.5)
+        sent_at_kill = sim.report.messages_sent
+        t_kill_ns = None
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        stop.set()
+        th.join(10)
+        sink.close(linger_s=0)
+    session, report = read_session(out)
+    got = raw(out)
+    src = raw(longer_recording)
+    assert report.truncated
+    assert got == src[:len(got)] and len(session.frames) >= 10
+    # messages sent before the kill (less the hello, heartbeats) that are not in the file
+    t_last = got[-1][1]
+    t_kill_ns = msgs[min(sent_at_kill, len(msgs)) - 1][1]
+    lost_s = (t_kill_ns - t_last) * 1e-9
+    print(f"\nkill -9: {len(got)} of ~{sent_at_kill} messages sent before the kill are in the file; "
+          f"last recorded message {lost_s * 1e3:.0f} ms of stream before the kill")
+    assert lost_s < 2.0
