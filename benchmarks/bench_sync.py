@@ -37,7 +37,7 @@ from phonedeblur.sync.coarse import coarse_sync
 from phonedeblur.sync.tracks import track_frames
 from phonedeblur.sync.transfer import RawGyroTrack
 
-SCENES = ("astronaut", "coffee", "chelsea", "rocket", "brick", "motorcycle", "cat", "text", "gravel", "moon")
+SCENES = ("astronaut", "coffee", "chelsea", "rocket", "brick", "camera", "cat", "text", "gravel", "moon")
 REAL = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real"
 
 
