@@ -266,13 +266,16 @@ def cmd_speed(args):
                                 for i in range(c)], -1).squeeze(), 0.01, rng)
         deconvolve(img[:64, :64], k, cfg)  # warm-up (tables, plans)
         stats = {}
+        t_dec = np.inf
+        for _ in range(args.repeat):                       # best of N: the machine is shared
+            t = time.perf_counter()
+            deconvolve(img, k, cfg, noise_std=0.01, stats=stats)
+            t_dec = min(t_dec, time.perf_counter() - t)
         tracemalloc.start()
-        t = time.perf_counter()
-        deconvolve(img, k, cfg, noise_std=0.01, stats=stats)
-        t_dec = time.perf_counter() - t
+        deconvolve(img, k, cfg, noise_std=0.01)
         peak = tracemalloc.get_traced_memory()[1] / 2**20
         tracemalloc.stop()
-        fl = c * fft_floor(stats["domain_shape"], stats["n_fft"], stats["n_ifft"], workers)
+        fl = c * fft_floor(stats["domain_shape"], stats["n_fft"], stats["n_ifft"], workers, repeat=args.repeat)
         nf = f"{stats['n_fft']}+{stats['n_ifft']}"
         print(f"{name:16s} {str(stats['domain_shape']):>12s} {nf:>9s} {t_dec:9.3f} {fl:8.3f} {t_dec / fl:6.2f} {peak:8.0f}",
               flush=True)
@@ -293,6 +296,7 @@ def main(argv=None):
     p.add_argument("--mus", nargs="+", type=float, default=[0.5])
     p.add_argument("--workers", type=int, default=None)
     p.add_argument("--scene", default="astronaut", help="speed: scene")
+    p.add_argument("--repeat", type=int, default=3, help="speed: best of N")
     p.add_argument("--kernel", type=int, default=25, help="speed: kernel size (px)")
     p.add_argument("--frames", nargs="+", default=["720x480 RGB", "1080p gray", "1080p RGB", "12MP gray", "12MP RGB"])
     args = p.parse_args(argv)
