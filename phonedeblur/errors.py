@@ -38,3 +38,7 @@ class ImportFormatError(PhonedeblurError):
 
 class AlignmentError(PhonedeblurError):
     """A helper frame could not be registered to the main frame (no usable homography)."""
+
+
+class Cancelled(PhonedeblurError):
+    """A long operation was cancelled by its caller's ``cancel()`` callback."""

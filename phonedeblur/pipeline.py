@@ -32,7 +32,8 @@ import numpy as np
 
 from .align import AlignConfig, align_pair, frame_gyro_homography, warp_to_main
 from .deconv import DeconvConfig, deconvolve_tiles, estimate_noise_std
-from .errors import GyroCoverageError, PhonedeblurError, SyncError, ValidationError
+from .deconv import DeconvCancelled
+from .errors import Cancelled, GyroCoverageError, SyncError, ValidationError
 from .kernels import KernelConfig, TileKernels, frame_kernels, render_kernels
 from .model import Calibration, Frame, Session
 from .motion import OrientationTrack, orientation_track
@@ -43,10 +44,6 @@ log = logging.getLogger(__name__)
 SYNC_MODES = ("auto", "estimate", "recording")
 RECTIFY_MODES = ("none", "auto", "gl", "cpu")
 ALIGN_MODES = ("features", "gyro")
-
-
-class Cancelled(PhonedeblurError):
-    """The caller's ``cancel()`` returned True."""
 
 
 @dataclass(frozen=True)
@@ -298,6 +295,13 @@ def deblur_frame(session: Session, index: int | None = None, config: PipelineCon
     GyroCoverageError
         The gyro does not cover the main frame's exposure.
     """
+    try:
+        return _deblur_frame(session, index, config, calibration, R_cam_imu, progress, cancel)
+    except DeconvCancelled as e:
+        raise Cancelled(str(e)) from e
+
+
+def _deblur_frame(session, index, config, calibration, R_cam_imu, progress, cancel) -> DeblurResult:
     t_start = time.perf_counter()
     timer = _Timer()
 

@@ -1,0 +1,93 @@
+"""The pipeline end to end on simulated sessions, scored against ground truth."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from phonedeblur.errors import GyroCoverageError, SyncError
+from phonedeblur.metrics import psnr
+from phonedeblur.model import GyroSeries
+from phonedeblur.pipeline import Cancelled, PipelineConfig, choose_frame, deblur_frame
+from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session
+
+CFG = replace(SimConfig(), width=320, height=240, focal_px=330.0, n_frames=16, latent_frames=3,
+              shake=ShakeConfig(shake_scale=4.0), td_ns=-18_000_000)
+
+
+@pytest.fixture(scope="module")
+def session():
+    return simulate_session("astronaut", CFG, rng=21)[0]
+
+
+@pytest.fixture(scope="module")
+def results(session):
+    idx = 8
+    est = deblur_frame(session, idx, PipelineConfig())
+    oracle = deblur_frame(replace(session, gyro=session.truth.gyro), idx, PipelineConfig(alignment="gyro"),
+                          calibration=session.truth.calibration, R_cam_imu=session.device.R_cam_imu)
+    return idx, est, oracle
+
+
+def test_multi_frame_beats_single_frame_beats_blurred(session, results):
+    idx, est, oracle = results
+    ref = session.truth.latent[session.frames[idx].sequence]
+    p_blur = psnr(session.frames[idx].image, ref)
+    p_single, p_multi = psnr(est.single_image, ref), psnr(est.image, ref)
+    p_oracle = psnr(oracle.image, ref)
+    assert p_single > p_blur + 1.0
+    assert p_multi > p_single + 0.5
+    assert p_multi > p_oracle - 1.0  # within 1 dB of the oracle with the true kernels
+    assert est.sync is not None and est.sync["verdict"] == "good"
+    assert abs(est.calibration.td_ns - CFG.td_ns) < 2e6
+    assert len(est.helpers) == 4 and all(h.method in ("features", "gyro") for h in est.helpers)
+    assert set(est.timings_s) >= {"sync", "kernels", "deconv_main", "deconv_helpers", "align", "multiframe", "total"}
+
+
+def test_refuses_a_failed_sync(session):
+    short = replace(session, frames=session.frames[:3])
+    with pytest.raises(SyncError, match="Refusing"):
+        deblur_frame(short, 1)
+
+
+def test_refuses_when_the_gyro_does_not_cover_the_exposure(session):
+    f = session.frames[8]
+    g = session.gyro
+    keep = (g.timestamps_ns - session.truth.calibration.td_ns < f.timestamp_ns - 5_000_000) | \
+           (g.timestamps_ns - session.truth.calibration.td_ns > f.timestamp_ns + 80_000_000)
+    holed = replace(session, gyro=GyroSeries(g.timestamps_ns[keep], g.omega_rad_s[keep]))
+    with pytest.raises(GyroCoverageError, match="gap"):
+        deblur_frame(holed, 8, PipelineConfig(helpers=0), calibration=session.truth.calibration)
+
+
+def test_cancel_and_progress(session):
+    seen = []
+    with pytest.raises(Cancelled):
+        deblur_frame(session, 8, PipelineConfig(helpers=2), calibration=session.truth.calibration,
+                     progress=lambda stage, d, t: seen.append(stage), cancel=lambda: len(seen) >= 2)
+    assert seen[:2] == ["main frame", "helper frames"]
+
+
+def test_choose_frame(session):
+    assert choose_frame(session) == len(session.frames) // 2
+    assert choose_frame(session, index=-1) == len(session.frames) - 1
+    assert choose_frame(session, time_ns=session.frames[3].mid_exposure_ns() + 1000) == 3
+    sharp = choose_frame(session, sharpest=True, calibration=session.truth.calibration)
+    from phonedeblur.kernels import frame_kernels
+    from phonedeblur.tiles import TileGrid
+
+    g = TileGrid.uniform(CFG.height, CFG.width, 3, 3, 0)
+    blur = [frame_kernels(session, i, session.truth.calibration, grid=g).blurriness.mean()
+            for i in range(2, len(session.frames) - 2)]
+    assert sharp == 2 + int(np.argmin(blur))
+
+
+@pytest.mark.parametrize("backend", ["cpu", "gl"])
+def test_rectify_first_path(session, backend):
+    idx = 8
+    ref = session.truth.latent[session.frames[idx].sequence]
+    r = deblur_frame(session, idx, PipelineConfig(helpers=0, rectify=backend), calibration=session.truth.calibration)
+    assert psnr(r.image, ref) > psnr(session.frames[idx].image, ref) + 1.0
+    assert r.timings_s["rectify"] > 0
