@@ -172,6 +172,19 @@ class FrameDecoder:
             self._lost = True
             self.stats.resyncs += 1
 
+    def finish(self) -> list[Packet]:
+        """End of stream: give up on a frame still waiting for its payload (its header was
+        verified but the bytes never came: a cut or forged frame; counted as a payload
+        CRC error) and return the frames found in the bytes buffered after it."""
+        out: list[Packet] = []
+        while len(self._buf) >= HEADER_BYTES:  # feed() left a verified header waiting at 0
+            self.stats.payload_crc_errors += 1
+            self._skip(1)
+            del self._buf[:1]
+            out += self.feed(b"")
+        self._buf.clear()
+        return out
+
     def feed(self, data: bytes) -> list[Packet]:
         """Add ``data`` and return every frame completed by it, in order."""
         st = self.stats

@@ -366,7 +366,14 @@ class Link:
             self.error = e
         finally:
             self._close("stopped", final=True)
-            with self._cond:
-                self.decoder.finish()
-                self._done = True
-                self._cond.notify_all()
+            try:
+                with self._cond:
+                    tail = self.decoder.finish()
+                for msg in tail:
+                    if self._on_message is not None:
+                        self._on_message(msg)
+                    self._enqueue(msg)
+            finally:
+                with self._cond:
+                    self._done = True
+                    self._cond.notify_all()

@@ -205,25 +205,7 @@ class MessageDecoder:
         ProtocolVersionError
             A verified hello names another protocol major version.
         """
-        out: list[WireMessage] = []
-        for pkt in self.frames.feed(data):
-            gap = self._seq.observe(pkt.type, pkt.sequence)
-            if gap:
-                self.stats.lost_frames[pkt.type] = self.stats.lost_frames.get(pkt.type, 0) + gap
-                self.stats.gap_events += 1
-                log.debug("link: %d frame(s) of type %d lost before sequence %d", gap, pkt.type, pkt.sequence)
-            self.stats.sequence_restarts = self._seq.restarts
-            if pkt.type == MsgType.CHUNK:
-                msg = self._chunk(pkt)
-                if msg is None:
-                    continue
-            else:
-                msg = WireMessage(pkt.type, pkt.time_ns, pkt.payload, pkt.sequence)
-            if not self._accept(msg):
-                continue
-            self.stats.messages[msg.type] = self.stats.messages.get(msg.type, 0) + 1
-            out.append(msg)
-        return out
+        return self.feed_packets(self.frames.feed(data))
 
     def _accept(self, msg: WireMessage) -> bool:
         if msg.type == MsgType.HELLO:
@@ -308,9 +290,31 @@ class MessageDecoder:
         self._dropped_id[msg_type] = message_id
         self._partial.pop(msg_type, None)
 
-    def finish(self) -> int:
-        """End of stream: count partial messages as incomplete; returns how many."""
-        n = len(self._partial)
-        self.stats.incomplete_messages += n
+    def feed_packets(self, packets) -> list[WireMessage]:
+        out: list[WireMessage] = []
+        for pkt in packets:
+            gap = self._seq.observe(pkt.type, pkt.sequence)
+            if gap:
+                self.stats.lost_frames[pkt.type] = self.stats.lost_frames.get(pkt.type, 0) + gap
+                self.stats.gap_events += 1
+                log.debug("link: %d frame(s) of type %d lost before sequence %d", gap, pkt.type, pkt.sequence)
+            self.stats.sequence_restarts = self._seq.restarts
+            if pkt.type == MsgType.CHUNK:
+                msg = self._chunk(pkt)
+                if msg is None:
+                    continue
+            else:
+                msg = WireMessage(pkt.type, pkt.time_ns, pkt.payload, pkt.sequence)
+            if not self._accept(msg):
+                continue
+            self.stats.messages[msg.type] = self.stats.messages.get(msg.type, 0) + 1
+            out.append(msg)
+        return out
+
+    def finish(self) -> list[WireMessage]:
+        """End of stream: the messages still recoverable from buffered bytes (see
+        :meth:`FrameDecoder.finish`); partial chunked messages are counted incomplete."""
+        out = self.feed_packets(self.frames.finish())
+        self.stats.incomplete_messages += len(self._partial)
         self._partial.clear()
-        return n
+        return out

@@ -96,6 +96,15 @@ def test_garbage_never_crashes_and_stays_bounded(data, cuts):
             assert len(m.payload) <= dec.max_message_bytes
         prev = max(prev, c)
         assert dec.frames.buffered < dec.frames.bound
+    dec.finish()
+    assert dec.buffered == 0
+
+
+def test_finish_recovers_frames_behind_a_forged_header():
+    dec = MessageDecoder()
+    good = encode_frame(MsgType.GYRO, b"behind", sequence=0)
+    assert dec.feed(_forged_header(60000) + good) == []  # waits for the forged payload
+    assert [m.payload for m in dec.finish()] == [b"behind"]
 
 
 @FUZZ
