@@ -35,6 +35,7 @@ def test_layout_matches_the_document():
     assert struct.unpack_from("<I", f, 24)[0] == zlib.crc32(f[:24])
     assert f[28:31] == b"abc" and struct.unpack_from("<I", f, 31)[0] == zlib.crc32(b"abc")
     assert len(f) == 35
+    assert f.hex() == ("a55a3cc3010200000700000003000000fbffffffffffffff" "75134433" "616263" "c2412435")
 
 
 def test_round_trip_any_split():
