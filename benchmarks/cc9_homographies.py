@@ -11,17 +11,20 @@ maps pixels of frame ``100+i`` to pixels of frame ``101+i`` — the same directi
 ``b`` from the gyro between ``framestamp[n-1] + b·T/10`` and ``framestamp[n] + b·T/10``
 (0-based lines; ``T`` = 33.312 ms), i.e. it takes ``RE_frame-n`` to be line ``n`` (1-based).
 
-What this script does (raw files parsed here, minimally; phonedeblur.importers is used
-instead when it provides a CC9 reader):
+What this script does. Frames, frame times, gyro and intrinsics come from the shared
+importer (``phonedeblur.importers``, format ``cc9``) when it exists, else (or with
+``--raw``) from the raw files, parsed here minimally (frame n ↔ line n of
+``framestamp.txt``, exposure from the dump, upstream intrinsics and readout).
 
 1. Feature homographies (ORB, no gyro involved) for the 102 consecutive pairs.
 2. The IMU→camera rotation (the 24 axis permutations with signs) and the clock offset
-   ``td`` (for either frame↔line mapping) that make our gyro homographies
-   :func:`phonedeblur.align.gyro_homography` agree best with the feature ones
-   (median corner error): the sync this data set needs, by brute force.
-3. Corner differences (:func:`phonedeblur.align.corner_error_px`, mean over the four
-   corners, px) between features, our gyro, and upstream (band 5, the band holding the
-   centre row, and each band), plus the full :func:`align_pair` decision per pair.
+   ``td`` that make our gyro homographies (:func:`phonedeblur.align.gyro_homography`)
+   agree best with the feature ones at the image centre: the sync this data set needs,
+   by brute force, checked against the importer's axis map.
+3. Differences (:func:`phonedeblur.align.corner_error_px`, mean over the four corners,
+   px; and the distance of the images of the centre) between features, our gyro, and
+   upstream (band 5, the band holding the centre row, and each band), plus the full
+   :func:`align_pair` decision per pair.
 
 Run: ``/work/venv/bin/python benchmarks/cc9_homographies.py [--data DIR] [--json OUT]``.
 """
@@ -35,6 +38,7 @@ import logging
 import re
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -57,9 +61,33 @@ FIRST, LAST = 99, 201
 log = logging.getLogger("cc9")
 
 
-# --------------------------------------------------------------------------- raw files
-def load_raw(data: Path):
-    """Frames (dict n → grey uint8), frame times (ns, 1-based line → value), gyro, exposures."""
+# --------------------------------------------------------------------------- loading
+@dataclass
+class Cc9:
+    """What this comparison needs: grey frames and reference times by frame number n."""
+
+    frames: dict          # n → (600, 800) uint8
+    ref_ns: dict          # n → reference time (mid-exposure, centre row), camera clock, ns
+    gyro: GyroSeries      # IMU frame, gyro clock
+    K: np.ndarray
+    R_given: np.ndarray | None  # the importer's R_cam_imu, None when parsed here
+    source: str
+
+
+def load_importer(data: Path) -> Cc9 | None:
+    """The shared importer (``phonedeblur.importers``, format ``cc9``), if present."""
+    try:
+        from phonedeblur.importers import import_recording
+    except ImportError:
+        return None
+    s = import_recording(data, "cc9")
+    frames = {f.sequence: A.to_gray_u8(f.image, f"frame {f.sequence}") for f in s.frames}
+    ref = {f.sequence: f.mid_exposure_ns() for f in s.frames}
+    return Cc9(frames, ref, s.gyro, s.camera.K, s.device.R_cam_imu, "phonedeblur.importers (cc9)")
+
+
+def load_raw(data: Path) -> Cc9:
+    """Parse the raw files: frame n ↔ line n of framestamp.txt (1-based), exposure from the dump."""
     frames = {}
     for n in range(FIRST, LAST + 1):
         p = data / "frames" / f"RE_frame-{n}.jpg"
@@ -67,8 +95,7 @@ def load_raw(data: Path):
         if img is None:
             raise SystemExit(f"cannot read {p}")
         frames[n] = img
-    stamps_s = np.loadtxt(data / "framestamp.txt", dtype=np.float64)
-    stamps_ns = np.round(stamps_s * 1e9).astype(np.int64)
+    stamps_ns = np.round(np.loadtxt(data / "framestamp.txt", dtype=np.float64) * 1e9).astype(np.int64)
     g = np.loadtxt(data / "gyro.txt", delimiter=",", dtype=np.float64)
     t_ns = np.round(g[:, 3] * 1e9).astype(np.int64)
     keep = np.concatenate([[True], np.diff(t_ns) > 0])  # drop repeated time stamps
@@ -82,21 +109,8 @@ def load_raw(data: Path):
             m = pat.match(line)
             if m:
                 exposure[int(m.group(2))] = int(round(float(m.group(3)) * 1e9))
-    return frames, stamps_ns, gyro, exposure
-
-
-def try_importer(data: Path):
-    """The shared importer's session, if phonedeblur.importers has a CC9 reader (else None)."""
-    try:
-        import phonedeblur.importers as imp  # noqa: F401
-    except ImportError:
-        return None
-    for name in ("read_cc9", "read_lhaippp", "import_cc9", "import_lhaippp"):
-        fn = getattr(imp, name, None)
-        if fn is not None:
-            log.info("using phonedeblur.importers.%s", name)
-            return fn(data)
-    return None
+    ref = {n: int(stamps_ns[n - 1]) + READOUT_NS // 2 + exposure.get(n, 5_300_000) // 2 for n in frames}
+    return Cc9(frames, ref, gyro, K_CC9, None, "raw files parsed by this script")
 
 
 def signed_permutations():
@@ -112,27 +126,15 @@ def signed_permutations():
     return out
 
 
-def ref_time_ns(stamps_ns, exposure, n, offset):
-    """Reference time (camera clock) of RE_frame-n under line mapping ``line = n + offset``."""
-    line = n + offset  # 1-based line of framestamp.txt
-    t0 = int(stamps_ns[line - 1])
-    e = exposure.get(line, 5_300_000)
-    return t0 + READOUT_NS // 2 + e // 2
-
-
 def make_track(gyro, R_cam_imu, K):
     """Orientation track with td = 0 (query it at ``t_cam + td`` for another offset)."""
     return orientation_track(gyro, Calibration(td_ns=0, focal_px=float(K[0, 0]), source="assumed"), R_cam_imu)
 
 
-def gyro_Hs(track, td_ns, stamps_ns, exposure, offset, pairs, K):
+def gyro_Hs(track, td_ns, ref_ns, pairs, K):
     """Our gyro homographies (helper → main) for ``pairs`` with clock offset ``td_ns``."""
-    out = []
-    for h, m in pairs:
-        t_h = ref_time_ns(stamps_ns, exposure, h, offset) + td_ns
-        t_m = ref_time_ns(stamps_ns, exposure, m, offset) + td_ns
-        out.append(A.gyro_homography(K, track.matrix_at(float(t_m)), track.matrix_at(float(t_h))))
-    return out
+    R = track.matrix_at
+    return [A.gyro_homography(K, R(float(ref_ns[m] + td_ns)), R(float(ref_ns[h] + td_ns))) for h, m in pairs]
 
 
 def rotation_only_fit(H, K, width, height):
@@ -168,14 +170,17 @@ def main(argv=None):
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
     ap.add_argument("--json", type=Path, default=None, help="write the figures here")
     ap.add_argument("--detector", default="orb")
+    ap.add_argument("--raw", action="store_true", help="parse the raw files even if the importer exists")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
 
-    if try_importer(args.data) is not None:
-        log.info("(importer found; this script still parses the raw files for the upstream layout)")
-    frames, stamps_ns, gyro, exposure = load_raw(args.data)
+    d = None if args.raw else load_importer(args.data)
+    if d is None:
+        d = load_raw(args.data)
+    print(f"data: {d.source}")
+    frames, ref_ns, K = d.frames, d.ref_ns, d.K
     # only the span of the frames (plus a margin) is integrated
-    gyro = gyro.slice_ns(int(stamps_ns[FIRST - 3]) - 200_000_000, int(stamps_ns[LAST + 1]) + 200_000_000)
+    gyro = d.gyro.slice_ns(min(ref_ns.values()) - 300_000_000, max(ref_ns.values()) + 300_000_000)
     W, Hh = frames[FIRST].shape[1], frames[FIRST].shape[0]
     pairs = [(n, n + 1) for n in range(FIRST, LAST)]  # helper n → main n+1
     cfg = A.AlignConfig(detector=args.detector)
@@ -210,39 +215,37 @@ def main(argv=None):
     best = None
     tracks = {}
     for i, R in enumerate(signed_permutations()):
-        tracks[i] = (R, make_track(gyro, R, K_CC9))
-        for offset in (0, -1):
-            for td in range(-50_000_000, 50_000_001, 5_000_000):
-                e = centre_rms(gyro_Hs(tracks[i][1], td, stamps_ns, exposure, offset, good, K_CC9))
-                if best is None or e < best[0]:
-                    best = (e, i)
+        tracks[i] = (R, make_track(gyro, R, K))
+        for td in range(-50_000_000, 50_000_001, 5_000_000):
+            e = centre_rms(gyro_Hs(tracks[i][1], td, ref_ns, good, K))
+            if best is None or e < best[0]:
+                best = (e, i)
     R_best, track = tracks[best[1]]
-    scan = {}
-    for off in (0, -1):
-        for td in range(-50_000_000, 50_000_001, 1_000_000):
-            scan[(off, td)] = centre_rms(gyro_Hs(track, td, stamps_ns, exposure, off, good, K_CC9))
-    (offset, td_best), e_best = min(scan.items(), key=lambda kv: kv[1])
-    print(f"R_cam_imu = {R_best.astype(int).tolist()} (best of the 24 axis permutations)")
-    alt = {}
-    for off in (0, -1):
-        e_off, td_off = min((v, t) for (o, t), v in scan.items() if o == off)
-        alt[off] = (td_off, e_off)
-        print(f"  if RE_frame-n is framestamp line n{off:+d}: best td {td_off / 1e6:+.0f} ms, centre RMS "
-              f"difference {e_off:.3f} px")
-    print(f"chosen: line n{offset:+d}, td = {td_best / 1e6:+.0f} ms (t_gyro = t_frame + td; reference time "
-          f"= stamp + {READOUT_NS / 2e6:.3f} ms + exposure/2). The two mappings differ by one frame period "
-          f"in td, so alignment alone cannot tell them apart; the one with |td| near 0 is the plausible one.")
+    scan = {td: centre_rms(gyro_Hs(track, td, ref_ns, good, K))
+            for td in range(-50_000_000, 50_000_001, 1_000_000)}
+    td_best, e_best = min(scan.items(), key=lambda kv: kv[1])
+    print(f"R_cam_imu = {R_best.astype(int).tolist()} (best of the 24 axis permutations)"
+          + ("" if d.R_given is None else
+             f"; the importer's: {d.R_given.astype(int).tolist()} "
+             f"({'same' if np.allclose(d.R_given, R_best) else 'DIFFERENT'})"))
+    period = float(np.median(np.diff(sorted(ref_ns.values()))))
+    print(f"td = {td_best / 1e6:+.0f} ms (t_gyro = t_cam + td; frame n <-> framestamp line n; reference "
+          f"time = top-row start + {READOUT_NS / 2e6:.3f} ms + exposure/2): centre RMS difference {e_best:.3f} px. "
+          f"Mapping frame n to line n-1 instead is the same as td + {period / 1e6:.1f} ms, so alignment "
+          f"alone cannot tell the mappings apart; td near 0 (one clock, upstream) favours line n.")
+    if d.R_given is not None and not np.allclose(d.R_given, R_best):
+        log.warning("the importer's R_cam_imu differs from the best axis map; using the best")
+    alt = {"td_line_n_minus_1_ns": td_best + period}
 
     # 3. comparisons
-    H_gyro = dict(zip(pairs, gyro_Hs(track, td_best, stamps_ns, exposure, offset, pairs, K_CC9)))
+    H_gyro = dict(zip(pairs, gyro_Hs(track, td_best, ref_ns, pairs, K)))
     up = np.load(args.data / "gyro_homo_h33_source.npy").reshape(-1, 10, 3, 3)
     up_pairs = [(100 + i, 101 + i) for i in range(up.shape[0])]
     H_up = {p: up[i, 5] / up[i, 5, 2, 2] for i, p in enumerate(up_pairs)}
     both = [p for p in good if p in H_up]
     res = {"n_pairs": len(pairs), "n_feature_pairs": len(good), "R_cam_imu": R_best.tolist(),
-           "line_offset": offset, "td_ns": td_best, "centre_rms_px": e_best,
-           "alternatives": {str(k): v for k, v in alt.items()}, "motion_px": stats(motion)}
-    H_rot = {p: rotation_only_fit(feat[p][0].H, K_CC9, W, Hh) for p in good}
+           "td_ns": td_best, "centre_rms_px": e_best, "source": d.source, **alt, "motion_px": stats(motion)}
+    H_rot = {p: rotation_only_fit(feat[p][0].H, K, W, Hh) for p in good}
 
     def centre_diff(Ha, Hb):
         return float(np.linalg.norm(A.apply_homography(Ha, centre) - A.apply_homography(Hb, centre)))

@@ -532,9 +532,11 @@ def match_features(main_gray: np.ndarray, helper_gray: np.ndarray, config: Align
     candidates are restricted to main keypoints within ``gyro_search_radius_px`` of
     ``H_guess · x_helper`` *before* the ratio test, so a repetitive texture's other
     periods do not compete; a helper keypoint with a single candidate in its window is
-    kept.
+    kept. Images may be anything :func:`to_gray_u8` takes.
     """
     name = resolve_detector(config.detector)
+    main_gray = to_gray_u8(main_gray, "main image")
+    helper_gray = to_gray_u8(helper_gray, "helper image")
     m_main = _mask_u8(mask, main_gray.shape, "main")
     m_help = _mask_u8(helper_mask, helper_gray.shape, "helper")
     p_m, d_m, norm = detect(main_gray, name, config.n_features, m_main)
@@ -630,6 +632,9 @@ def fit_homography(pts_helper: np.ndarray, pts_main: np.ndarray, width: int, hei
     """
     ph = np.asarray(pts_helper, dtype=np.float64).reshape(-1, 2)
     pm = np.asarray(pts_main, dtype=np.float64).reshape(-1, 2)
+    if main_gray is not None and helper_gray is not None:
+        main_gray = to_gray_u8(main_gray, "main image")
+        helper_gray = to_gray_u8(helper_gray, "helper image")
     none = HomographyFit(None, np.zeros(len(ph), bool), float("nan"), 0.0)
     if len(ph) < 4:
         return none
