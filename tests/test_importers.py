@@ -253,11 +253,13 @@ def test_cli_import_then_info_and_mcap_doctor(tmp_path):
 @needs_real
 def test_real_conversion_passes_mcap_doctor(tmp_path):
     out = tmp_path / "cc9.mcap"
-    counts = convert(CC9, out, stop=5, gyro_margin_s=0.2)
+    counts = convert(CC9, out, stop=5, gyro_margin_s=0.2, license="MIT (test)")
     assert counts["frames"] == counts["frames_original_jpeg"] == 5
     assert doctor(out).returncode == 0
     s, report = read_session(out)
     assert not report.problems and len(s.gyro) < 300
+    assert s.metadata["import.license"] == "MIT (test)"
+    assert s.metadata["import.frame_selection"] == "frames[:5:1] of 103"
     assert s.frames[0].image.shape == (600, 800, 3)
 
 

@@ -32,6 +32,7 @@ def add_parser(sub) -> None:
     p.add_argument("--step", type=int, default=1, help="keep every STEP-th frame")
     p.add_argument("--gyro-margin-s", type=float, default=None,
                    help="keep only the gyro within this many seconds of the kept frames")
+    p.add_argument("--license", default=None, help="licence notice of the source, stored in the metadata")
     p.add_argument("--quality", type=int, default=95, help="JPEG quality where frames are re-encoded")
     p.add_argument("--imu-topic", default=None, help="ros2: the sensor_msgs/msg/Imu topic")
     p.add_argument("--image-topic", default=None, help="ros2: the Image or CompressedImage topic")
@@ -57,7 +58,7 @@ def run(args) -> int:
              "rotate": args.rotate, "td_ms": args.td_ms, "readout_ms": args.readout_ms, "axis_map": args.axis_map}
     opts.update({k: v for k, v in named.items() if v is not None})
     counts = convert(args.src, args.output, fmt, quality=args.quality, first=args.first, stop=args.stop,
-                     step=args.step, gyro_margin_s=args.gyro_margin_s, **opts)
+                     step=args.step, gyro_margin_s=args.gyro_margin_s, license=args.license, **opts)
     counts["output"] = args.output
     if args.json:
         print_json(counts)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import importlib
 import logging
+from dataclasses import replace
 from pathlib import Path
 
 from ..errors import ImportFormatError
@@ -82,12 +83,13 @@ def load(src: str | Path, fmt: str | None = None, **options) -> Imported:
     """Import ``src`` as an :class:`Imported` (pixels decoded lazily).
 
     ``first``, ``stop``, ``step`` select frames (``frames[first:stop:step]``),
-    ``gyro_margin_s`` keeps only the gyro within that many seconds of the kept frames;
-    other options go to the format's ``load``.
+    ``gyro_margin_s`` keeps only the gyro within that many seconds of the kept frames,
+    ``license`` is stored as ``import.license``; other options go to the format's ``load``.
     """
     fmt = fmt or detect_format(src)
     first, stop, step = options.pop("first", None), options.pop("stop", None), options.pop("step", 1)
     margin = options.pop("gyro_margin_s", None)
+    notice = options.pop("license", None)
     mod_opts = dict(FORMATS[fmt][1] if fmt in FORMATS else {})
     mod_opts.update({k: v for k, v in options.items() if v is not None})
     try:
@@ -98,6 +100,8 @@ def load(src: str | Path, fmt: str | None = None, **options) -> Imported:
         imported = imported.select(first, stop, step)
     if margin is not None:
         imported = imported.trim_gyro(float(margin))
+    if notice:
+        imported = replace(imported, metadata={**imported.metadata, "import.license": str(notice)})
     return imported
 
 
