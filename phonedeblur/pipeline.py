@@ -68,6 +68,14 @@ class PipelineConfig:
         the gyro homography alone.
     gamma : float
         Camera response (gamma curve) undone before and re-applied after deconvolution.
+    lambda_per_noise : float or None
+        Data weight ``λ = lambda_per_noise / σ`` with ``σ`` the noise std that
+        :func:`~phonedeblur.deconv.estimate_noise_std` reads off the linearised frame
+        (3.0, measured over simulated sessions of several scenes, noise levels and seeds:
+        ``benchmarks/bench_pipeline.py tune``). JPEG removes much of the high-frequency
+        noise the estimator sees while keeping its own artefacts, so phone frames need a
+        smaller λ than :func:`~phonedeblur.deconv.default_lambda`'s (tuned on PNG data);
+        ``None`` uses that default. Ignored when ``deconv.lam`` is set.
     """
 
     helpers: int = 4
@@ -75,6 +83,7 @@ class PipelineConfig:
     rectify: str = "none"
     alignment: str = "features"
     gamma: float = 2.2
+    lambda_per_noise: float | None = 3.0
     kernels: KernelConfig = KernelConfig()
     deconv: DeconvConfig = DeconvConfig()
     align: AlignConfig = AlignConfig()
@@ -241,6 +250,12 @@ def _centred_kernels(track, K, frame, cal, config: KernelConfig, grid) -> TileKe
     return replace(base, kernels=kernels, blurriness=blur)
 
 
+def _deconv_config(config: PipelineConfig, noise_std: float) -> DeconvConfig:
+    if config.deconv.lam is not None or config.lambda_per_noise is None:
+        return config.deconv
+    return replace(config.deconv, lam=config.lambda_per_noise / max(noise_std, 1e-4))
+
+
 def _single(session, index, track, K, cal, config, timer, *, grid=None, noise_std=None, cancel=None):
     """Single-frame deconvolution of frame ``index`` → (linear image, TileKernels, noise std)."""
     f = session.frames[index]
@@ -262,7 +277,8 @@ def _single(session, index, track, K, cal, config, timer, *, grid=None, noise_st
     if noise_std is None:
         noise_std = estimate_noise_std(lin)
     t = time.perf_counter()
-    out = deconvolve_tiles(lin, tk.grid, tk.kernels, config.deconv, noise_std=noise_std, cancel=cancel)
+    out = deconvolve_tiles(lin, tk.grid, tk.kernels, _deconv_config(config, noise_std), noise_std=noise_std,
+                           cancel=cancel)
     timer.add("deconv_main" if grid is None else "deconv_helpers", time.perf_counter() - t)
     return out, tk, noise_std
 
@@ -364,7 +380,7 @@ def _deblur_frame(session, index, config, calibration, R_cam_imu, progress, canc
 
             rect, valid = rectify_frame(lin, track, K, main, readout_ns=calibration.readout_ns, backend=config.rectify)
             lin = np.where(valid[..., None] if lin.ndim == 3 else valid, rect, lin).astype(np.float32)
-        final = deconvolve_tiles(lin, tk.grid, tk.kernels, config.deconv, helpers=helpers, helper_weights=weights,
+        final = deconvolve_tiles(lin, tk.grid, tk.kernels, _deconv_config(config, noise), helpers=helpers, helper_weights=weights,
                                  helper_masks=masks, noise_std=noise, cancel=cancel)
         timer.add("multiframe", time.perf_counter() - t)
     step("done", total, total)

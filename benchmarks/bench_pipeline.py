@@ -1,0 +1,113 @@
+"""Whole-pipeline benchmark: quality against the oracle and speed per stage, over many sessions.
+
+    python benchmarks/bench_pipeline.py quality [--sessions 6] [--size 720x480]
+    python benchmarks/bench_pipeline.py speed   [--repeat 3]
+    python benchmarks/bench_pipeline.py tune    [--sessions 6]
+
+``quality``: fresh simulator sessions (scenes and seeds other than the shipped samples),
+sync estimated by the pipeline; PSNR of blurred, single-frame, multi-frame and the oracle
+(true calibration, noise-free truth gyro, gyro alignment), mean over sessions.
+``speed``: a 720×480 main frame with 4 helpers, end to end with sync already done, per
+stage, beside the single-frame time measured in the same run (ratio).
+``tune``: the pipeline's λ-per-noise and kernel-grid tolerance, over the same sessions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from phonedeblur.kernels import KernelConfig  # noqa: E402
+from phonedeblur.metrics import psnr  # noqa: E402
+from phonedeblur.pipeline import PipelineConfig, deblur_frame, resolve_calibration  # noqa: E402
+from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session  # noqa: E402
+
+SCENES = ["rocket", "chelsea", "camera", "immunohistochemistry", "coins", "motorcycle", "page", "brick"]
+
+
+def sessions(n: int, width: int, height: int, frames: int = 20):
+    """(name, session, main index) for n fresh simulated sessions (seeds 100+)."""
+    for k in range(n):
+        scene = SCENES[k % len(SCENES)]
+        cfg = replace(SimConfig(), width=width, height=height, focal_px=width * 0.97, n_frames=frames,
+                      latent_frames=1, shake=ShakeConfig(shake_scale=2.0 + (k % 3)), td_ns=int((k * 37 % 81 - 40) * 1e6),
+                      readout_ns=int((10 + (k * 7) % 23) * 1e6), noise_std=(0.005, 0.01, 0.02)[k % 3])
+        s, _ = simulate_session(scene, cfg, rng=100 + k)
+        yield f"{scene}/seed{100 + k}", s, frames // 2
+
+
+def quality(args):
+    w, h = map(int, args.size.split("x"))
+    rows = []
+    print(f"{'session':28s} {'blur':>6s} {'single':>7s} {'multi':>7s} {'oracle1':>7s} {'oracleM':>7s}  td_err_ms  tiles")
+    for name, s, idx in sessions(args.sessions, w, h):
+        ref = s.truth.latent[s.frames[idx].sequence]
+        cal, R, _ = resolve_calibration(s, PipelineConfig())
+        est = deblur_frame(s, idx, PipelineConfig(), calibration=cal, R_cam_imu=R)
+        o = deblur_frame(replace(s, gyro=s.truth.gyro), idx, PipelineConfig(alignment="gyro"),
+                         calibration=s.truth.calibration, R_cam_imu=s.device.R_cam_imu)
+        r = [psnr(s.frames[idx].image, ref), psnr(est.single_image, ref), psnr(est.image, ref),
+             psnr(o.single_image, ref), psnr(o.image, ref)]
+        rows.append(r)
+        print(f"{name:28s} " + " ".join(f"{v:7.2f}" for v in r) +
+              f"  {(cal.td_ns - s.truth.calibration.td_ns) / 1e6:9.2f}  {est.kernels.grid.shape}", flush=True)
+    m = np.mean(rows, axis=0)
+    print(f"{'mean':28s} " + " ".join(f"{v:7.2f}" for v in m))
+    print(f"single - blurred {m[1] - m[0]:+.2f} dB; multi - single {m[2] - m[1]:+.2f} dB; "
+          f"multi - oracle multi {m[2] - m[4]:+.2f} dB")
+
+
+def speed(args):
+    name, s, idx = next(sessions(1, 720, 480))
+    cal, R, _ = resolve_calibration(s, PipelineConfig())
+    single, multi = [], []
+    for _ in range(args.repeat):
+        t = time.perf_counter()
+        deblur_frame(s, idx, PipelineConfig(helpers=0), calibration=cal, R_cam_imu=R)
+        single.append(time.perf_counter() - t)
+        r = deblur_frame(s, idx, PipelineConfig(), calibration=cal, R_cam_imu=R)
+        multi.append(r.timings_s)
+    best = min(multi, key=lambda t: t["total"])
+    print(f"720x480 RGB, {r.kernels.grid.shape} tiles, 4 helpers, sync done; best of {args.repeat}")
+    for k, v in best.items():
+        print(f"  {k:15s} {v:7.3f} s")
+    print(f"single-frame alone: {min(single):.3f} s; whole pipeline / single-frame = "
+          f"{best['total'] / min(single):.2f}")
+
+
+def tune(args):
+    w, h = map(int, args.size.split("x"))
+    data = list(sessions(args.sessions, w, h))
+    for label, cfg in [(f"lambda_per_noise={c}", PipelineConfig(helpers=0, lambda_per_noise=c)) for c in (1.5, 3.0, 6.0, None)] + \
+                      [(f"tolerance_px={t}", PipelineConfig(helpers=0, kernels=replace(KernelConfig(), tolerance_px=t)))
+                       for t in (0.5, 1.0, 2.0)]:
+        gains, times = [], []
+        for name, s, idx in data:
+            ref = s.truth.latent[s.frames[idx].sequence]
+            t = time.perf_counter()
+            r = deblur_frame(replace(s, gyro=s.truth.gyro), idx, cfg, calibration=s.truth.calibration)
+            times.append(time.perf_counter() - t)
+            gains.append(psnr(r.image, ref) - psnr(s.frames[idx].image, ref))
+        print(f"{label:24s} gain over blurred {np.mean(gains):+.2f} dB (min {np.min(gains):+.2f}), "
+              f"time {np.mean(times):.2f} s", flush=True)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("mode", choices=["quality", "speed", "tune"])
+    p.add_argument("--sessions", type=int, default=6)
+    p.add_argument("--size", default="480x320")
+    p.add_argument("--repeat", type=int, default=3)
+    args = p.parse_args()
+    {"quality": quality, "speed": speed, "tune": tune}[args.mode](args)
+
+
+if __name__ == "__main__":
+    main()
