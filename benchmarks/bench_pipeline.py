@@ -29,7 +29,7 @@ from phonedeblur.metrics import psnr  # noqa: E402
 from phonedeblur.pipeline import PipelineConfig, deblur_frame, resolve_calibration  # noqa: E402
 from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session  # noqa: E402
 
-SCENES = ["rocket", "chelsea", "camera", "immunohistochemistry", "coins", "motorcycle", "page", "brick"]
+SCENES = ["rocket", "chelsea", "camera", "immunohistochemistry", "coins", "hubble_deep_field", "clock", "brick"]
 
 
 def sessions(n: int, width: int, height: int, frames: int = 20):

@@ -42,7 +42,7 @@ PHONE_R_CAM_IMU = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]
 
 SKIMAGE_SCENES = ("astronaut", "coffee", "rocket", "chelsea", "camera", "immunohistochemistry",
                   "retina", "hubble_deep_field", "brick", "grass", "gravel", "text", "coins", "moon",
-                  "page", "cat", "motorcycle")
+                  "page", "cat", "horse", "clock")
 
 
 @dataclass(frozen=True)
