@@ -118,3 +118,11 @@ def test_hand_shake_amplitudes_and_spectrum():
     freqs = np.fft.rfftfreq(t.size, t[1] - t[0])
     tremor = spec[(freqs > 7) & (freqs < 13)].sum()
     assert tremor / spec.sum() > 0.5  # the rate is dominated by the 8–12 Hz tremor
+
+
+def test_every_listed_scene_loads_offline():
+    from phonedeblur.simulate import SKIMAGE_SCENES, load_scene_image
+
+    for name in SKIMAGE_SCENES:
+        img = load_scene_image(name)
+        assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3, name
