@@ -85,7 +85,8 @@ def speed(args):
 def tune(args):
     w, h = map(int, args.size.split("x"))
     data = list(sessions(args.sessions, w, h))
-    for label, cfg in [(f"lambda_per_noise={c}", PipelineConfig(helpers=0, lambda_per_noise=c)) for c in (1.5, 3.0, 6.0, None)] + \
+    for label, cfg in [(f"lambda_per_noise={c}", PipelineConfig(helpers=0, lambda_per_noise=c))
+                       for c in (1.5, 3.0, 4.0, 5.0, 6.0, None)] + \
                       [(f"tolerance_px={t}", PipelineConfig(helpers=0, kernels=replace(KernelConfig(), tolerance_px=t)))
                        for t in (0.5, 1.0, 2.0)]:
         gains, times = [], []

@@ -77,7 +77,8 @@ import functools
 import logging
 import math
 import os
-from dataclasses import dataclass
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -140,7 +141,10 @@ class DeconvConfig:
     w_solver : {"auto", "exact", "lut"}
         ``"auto"``: closed form for α ∈ {1/2, 2/3, 1}, lookup table otherwise.
     workers : int or None
-        ``scipy.fft`` worker threads; ``None``: all CPUs.
+        ``scipy.fft`` worker threads; ``None``: all CPUs (one per tile when tiles run in
+        parallel).
+    tile_threads : int or None
+        Threads solving tiles of :func:`deconvolve_tiles` in parallel; ``None``: all CPUs.
     boundary_momentum : float
         Extrapolation ``γ`` of the boundary completion, ``C_t = k⊛(I_t + γ(I_t − I_{t−1}))``
         on the unobserved band (speeds up the slow majorise–minimise convergence there;
@@ -162,6 +166,7 @@ class DeconvConfig:
     colour: str = "rgb"
     w_solver: str = "auto"
     workers: int | None = None
+    tile_threads: int | None = None
     boundary_momentum: float = 1.0
     completion: str = "auto"
 
@@ -873,26 +878,41 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
         noise_std = estimate_noise_std(B)
     total = ny * nx
     outs = [[None] * nx for _ in range(ny)]
-    for i in range(ny):
-        for j in range(nx):
-            if cancel is not None and cancel():
-                raise DeconvCancelled(f"deconvolution cancelled before tile ({i}, {j}) of {ny}x{nx}")
-            k = _check_kernel(kernels[i][j], f"deconvolve_tiles tile ({i}, {j})")
-            margin = (k.shape[0] // 2 + config.pad_px, k.shape[1] // 2 + config.pad_px)
-            region, inner = tile_region(grid, i, j, margin)
-            kw = {}
-            if nh:
-                kw["helpers"] = [np.asarray(h)[region] for h in helpers]
-                if helper_weights is not None:
-                    kw["helper_weights"] = [w[i, j] for w in helper_weights]
-                if helper_masks is not None:
-                    kw["helper_masks"] = [np.asarray(m)[region] for m in helper_masks]
-                if main_estimate is not None:
-                    kw["main_estimate"] = np.asarray(main_estimate)[region]
-            out = deconvolve(B[region], k, config, noise_std=noise_std, **kw)
-            outs[i][j] = out[inner]
+
+    def solve(i, j):
+        if cancel is not None and cancel():
+            raise DeconvCancelled(f"deconvolution cancelled before tile ({i}, {j}) of {ny}x{nx}")
+        k = _check_kernel(kernels[i][j], f"deconvolve_tiles tile ({i}, {j})")
+        margin = (k.shape[0] // 2 + config.pad_px, k.shape[1] // 2 + config.pad_px)
+        region, inner = tile_region(grid, i, j, margin)
+        kw = {}
+        if nh:
+            kw["helpers"] = [np.asarray(h)[region] for h in helpers]
+            if helper_weights is not None:
+                kw["helper_weights"] = [w[i, j] for w in helper_weights]
+            if helper_masks is not None:
+                kw["helper_masks"] = [np.asarray(m)[region] for m in helper_masks]
+            if main_estimate is not None:
+                kw["main_estimate"] = np.asarray(main_estimate)[region]
+        outs[i][j] = deconvolve(B[region], k, tile_config, noise_std=noise_std, **kw)[inner]
+
+    # Tiles are independent: solve them on a thread pool (numpy and scipy.fft release the
+    # GIL), each tile's FFTs single-threaded so the pool does not oversubscribe the cores.
+    threads = config.tile_threads or (os.cpu_count() or 1)
+    tile_config = replace(config, workers=1) if threads > 1 and config.workers is None else config
+    order = [(i, j) for i in range(ny) for j in range(nx)]
+    if threads > 1 and total > 1:
+        with ThreadPoolExecutor(max_workers=min(threads, total)) as pool:
+            futures = [pool.submit(solve, i, j) for i, j in order]
+            for n, fut in enumerate(futures):
+                fut.result()
+                if progress is not None:
+                    progress(n + 1, total)
+    else:
+        for n, (i, j) in enumerate(order):
+            solve(i, j)
             if progress is not None:
-                progress(i * nx + j + 1, total)
+                progress(n + 1, total)
     return blend_tiles(outs, grid)
 
 
