@@ -76,6 +76,10 @@ class PipelineConfig:
         noise the estimator sees while keeping its own artefacts, so phone frames need a
         smaller λ than :func:`~phonedeblur.deconv.default_lambda`'s (tuned on PNG data);
         ``None`` uses that default. Ignored when ``deconv.lam`` is set.
+    kernels : KernelConfig
+        Tile grid tolerance 1.0 px (KernelConfig's own default is 0.5): over 8 simulated
+        sessions it costs 0.18 dB and halves the deconvolution time
+        (``benchmarks/bench_pipeline.py tune``).
     """
 
     helpers: int = 4
@@ -84,7 +88,7 @@ class PipelineConfig:
     alignment: str = "features"
     gamma: float = 2.2
     lambda_per_noise: float | None = 3.0
-    kernels: KernelConfig = KernelConfig()
+    kernels: KernelConfig = KernelConfig(tolerance_px=1.0)
     deconv: DeconvConfig = DeconvConfig()
     align: AlignConfig = AlignConfig()
     sync_config: object = None  # phonedeblur.sync.SyncConfig; None: its defaults
