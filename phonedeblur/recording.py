@@ -579,7 +579,10 @@ def read_session(path: str | Path) -> tuple[Session, ReadReport]:
         elif m.topic == TOPIC_TRUTH_CALIBRATION:
             truth_calib = msg
     _check_format(report)
-    missing = [t for t in REQUIRED_TOPICS if not report.counts.get(t)]
+    if camera is None:
+        camera = _nominal_camera(report)
+    missing = [t for t in REQUIRED_TOPICS if not report.counts.get(t)
+               and not (t == TOPIC_CAMERA_CALIBRATION and camera is not None)]
     if missing:
         cut = " (the file is truncated)" if report.truncated else ""
         raise RecordingError(f"{report.path}: required topic(s) missing: {', '.join(missing)}{cut}")
@@ -645,6 +648,19 @@ def read_session(path: str | Path) -> tuple[Session, ReadReport]:
     for p in report.problems:
         log.warning("%s", p)
     return session, report
+
+
+def _nominal_camera(report: ReadReport) -> CameraCalibration | None:
+    """The device's nominal intrinsics from the recording metadata, if the topic was lost."""
+    meta = report.metadata.get(META_RECORDING, {})
+    try:
+        k = json.loads(meta["nominal_k"])
+        msg = CameraCalibration(width=int(meta["nominal_width"]), height=int(meta["nominal_height"]), K=k)
+    except (KeyError, ValueError, TypeError):
+        return None
+    report.problems.append(f"{report.path}: no {TOPIC_CAMERA_CALIBRATION} message; using the device's nominal "
+                           f"intrinsics from the metadata (nominal_k)")
+    return msg
 
 
 def _merge_gyro(parts, report: ReadReport, topic: str) -> GyroSeries:

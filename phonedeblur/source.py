@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator
 
+from recorder_protocol import CameraCalibration
 from recorder_protocol.framing import MsgType
 from recorder_protocol.link import Link, LinkClosed, LinkConfig
 from recorder_protocol.phonedeblur_pb2 import DeviceInfo as DeviceInfoMsg
@@ -31,7 +32,8 @@ from recorder_protocol.protocol import TOPIC_FOR_TYPE, TYPE_FOR_TOPIC, WireMessa
 
 from .errors import LinkError
 from .model import DeviceInfo
-from .recording import META_DEVICE, META_RECORDING, TOPICS, ReadReport, iter_raw_messages, metadata_to_device
+from .recording import (META_DEVICE, META_RECORDING, TOPIC_CAMERA_CALIBRATION, TOPICS, ReadReport, iter_raw_messages,
+                        metadata_to_device)
 
 log = logging.getLogger(__name__)
 
@@ -86,8 +88,18 @@ def hello_device(hello: Hello) -> DeviceInfo:
 
 
 def hello_metadata(hello: Hello) -> dict[str, str]:
-    """Hello metadata to copy into a recording (the writer's own keys removed)."""
-    return {k: v for k, v in hello.metadata.items() if k not in RESERVED_METADATA}
+    """Hello metadata to copy into a recording (the writer's own keys removed).
+
+    The device's nominal intrinsics (``DeviceInfo.k``, ``width``, ``height``), when the
+    hello has them, are kept as ``nominal_k`` (JSON, 9 values), ``nominal_width`` and
+    ``nominal_height``, so that a recording whose camera calibration message was lost on
+    the link stays readable.
+    """
+    meta = {k: v for k, v in hello.metadata.items() if k not in RESERVED_METADATA}
+    d = hello.device
+    if len(d.k) == 9 and d.width and d.height:
+        meta.update(nominal_k=json.dumps(list(d.k)), nominal_width=str(d.width), nominal_height=str(d.height))
+    return meta
 
 
 def event_from_wire(msg: WireMessage) -> SourceEvent | None:
@@ -158,15 +170,24 @@ class McapSource(MessageSource):
         self.report = ReadReport(self.path)
         self.events = 0
 
-    def _make_hello(self) -> Hello:
+    def _make_hello(self, first_message=None) -> Hello:
+        """The hello: device metadata, and the nominal intrinsics when the file's first
+        message is its camera calibration (as in files we write)."""
         dev = self.report.metadata.get(META_DEVICE, {})
         device = metadata_to_device(dev)
         meta = {k: v for k, v in self.report.metadata.get(META_RECORDING, {}).items()
                 if k not in RESERVED_METADATA}
-        return Hello(device=DeviceInfoMsg(model=device.model, clock_source=device.clock_source,
-                                          r_cam_imu=device.R_cam_imu.ravel().tolist(),
-                                          software=self.report.library),
-                     metadata=meta)
+        msg = DeviceInfoMsg(model=device.model, clock_source=device.clock_source,
+                            r_cam_imu=device.R_cam_imu.ravel().tolist(), software=self.report.library)
+        if first_message is not None and first_message.topic == TOPIC_CAMERA_CALIBRATION:
+            try:
+                cam = CameraCalibration.FromString(first_message.data)
+                if len(cam.K) == 9:
+                    msg.k.extend(cam.K)
+                    msg.width, msg.height = cam.width, cam.height
+            except Exception:  # a damaged calibration: the hello goes without intrinsics
+                pass
+        return Hello(device=msg, metadata=meta)
 
     def __iter__(self) -> Iterator[SourceEvent]:
         wall0 = time.monotonic()
@@ -176,7 +197,7 @@ class McapSource(MessageSource):
             if first:
                 # metadata records precede the first message in our files
                 first = False
-                ev = SourceEvent("hello", None, m.log_time_ns, self._make_hello().SerializeToString())
+                ev = SourceEvent("hello", None, m.log_time_ns, self._make_hello(m).SerializeToString())
                 self._publish(ev)
                 yield ev
             if m.topic not in TYPE_FOR_TOPIC:

@@ -205,3 +205,20 @@ def test_damaged_files_never_crash(small_recording, tmp_path, cut, flips):
         read_session(path)
     except RecordingError:
         pass
+
+
+def test_lost_camera_calibration_falls_back_to_nominal_metadata(small_session, tmp_path):
+    import json as _json
+
+    path = tmp_path / "nocam.mcap"
+    w = RecordingWriter(path)
+    w.start(small_session.device, extra_metadata={
+        "nominal_k": _json.dumps(small_session.camera.K.ravel().tolist()),
+        "nominal_width": str(small_session.camera.width), "nominal_height": str(small_session.camera.height)})
+    for f in small_session.frames:
+        w.add_frame(f)
+    w.add_gyro(small_session.gyro)
+    w.finish()
+    s, report = read_session(path)
+    assert np.array_equal(s.camera.K, small_session.camera.K)
+    assert any("nominal intrinsics" in p for p in report.problems)
