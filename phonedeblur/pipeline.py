@@ -80,6 +80,9 @@ class PipelineConfig:
         Tile grid tolerance 1.0 px (KernelConfig's own default is 0.5): over 8 simulated
         sessions it costs 0.18 dB and halves the deconvolution time
         (``benchmarks/bench_pipeline.py tune``).
+    align : AlignConfig
+        1000 ORB features (AlignConfig's own default is 3000): on the samples the same
+        PSNR and alignment to within 0.1 px of the gyro, at a quarter of the time.
     """
 
     helpers: int = 4
@@ -90,7 +93,7 @@ class PipelineConfig:
     lambda_per_noise: float | None = 3.0
     kernels: KernelConfig = KernelConfig(tolerance_px=1.0)
     deconv: DeconvConfig = DeconvConfig()
-    align: AlignConfig = AlignConfig()
+    align: AlignConfig = AlignConfig(n_features=1000)
     sync_config: object = None  # phonedeblur.sync.SyncConfig; None: its defaults
 
     def __post_init__(self):
@@ -385,7 +388,7 @@ def _deblur_frame(session, index, config, calibration, R_cam_imu, progress, canc
             rect, valid = rectify_frame(lin, track, K, main, readout_ns=calibration.readout_ns, backend=config.rectify)
             lin = np.where(valid[..., None] if lin.ndim == 3 else valid, rect, lin).astype(np.float32)
         final = deconvolve_tiles(lin, tk.grid, tk.kernels, _deconv_config(config, noise), helpers=helpers, helper_weights=weights,
-                                 helper_masks=masks, noise_std=noise, cancel=cancel)
+                                 helper_masks=masks, noise_std=noise, main_estimate=single, cancel=cancel)
         timer.add("multiframe", time.perf_counter() - t)
     step("done", total, total)
     timer.add("total", time.perf_counter() - t_start)
