@@ -32,7 +32,6 @@ Run: ``/work/venv/bin/python benchmarks/cc9_homographies.py [--data DIR] [--json
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import logging
 import re
@@ -47,6 +46,7 @@ import numpy as np
 from phonedeblur import align as A
 from phonedeblur.model import Calibration, GyroSeries
 from phonedeblur.motion import orientation_track
+from phonedeblur.sync.coarse import signed_permutations
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "lhaippp_cc9_gyro_video"
 if not DEFAULT_DATA.exists():
@@ -111,19 +111,6 @@ def load_raw(data: Path) -> Cc9:
                 exposure[int(m.group(2))] = int(round(float(m.group(3)) * 1e9))
     ref = {n: int(stamps_ns[n - 1]) + READOUT_NS // 2 + exposure.get(n, 5_300_000) // 2 for n in frames}
     return Cc9(frames, ref, gyro, K_CC9, None, "raw files parsed by this script")
-
-
-def signed_permutations():
-    """The 24 proper rotations that permute and flip axes."""
-    out = []
-    for perm in itertools.permutations(range(3)):
-        for signs in itertools.product((1.0, -1.0), repeat=3):
-            R = np.zeros((3, 3))
-            for i, (j, s) in enumerate(zip(perm, signs)):
-                R[i, j] = s
-            if np.linalg.det(R) > 0:
-                out.append(R)
-    return out
 
 
 def make_track(gyro, R_cam_imu, K):

@@ -29,3 +29,13 @@ def print_json(obj) -> None:
 
 def add_json_flag(parser) -> None:
     parser.add_argument("--json", action="store_true", help="machine-readable JSON on stdout")
+
+
+def speed_or_max(text: str) -> float | None:
+    """argparse type for a replay speed or rate: a positive number, or ``max`` (None: as fast as possible)."""
+    if text == "max":
+        return None
+    v = float(text)
+    if not v > 0:
+        raise ValueError(text)
+    return v

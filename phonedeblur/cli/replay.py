@@ -5,16 +5,8 @@ from __future__ import annotations
 import threading
 
 from ..source import McapSource
+from ._common import speed_or_max
 from .live import add_pipeline_args, run_pipeline
-
-
-def _speed(text: str) -> float | None:
-    if text == "max":
-        return None
-    v = float(text)
-    if not v > 0:
-        raise ValueError(text)
-    return v
 
 
 def add_parser(sub) -> None:
@@ -22,7 +14,7 @@ def add_parser(sub) -> None:
                        description="Feed a recording to the streaming pipeline of `phonedeblur live`, at "
                                    "real-time speed or as fast as possible.")
     p.add_argument("recording", help="a phonedeblur .mcap recording")
-    p.add_argument("--speed", type=_speed, default=1.0, help="1.0 = real time, 2 = twice as fast, `max`")
+    p.add_argument("--speed", type=speed_or_max, default=1.0, help="1.0 = real time, 2 = twice as fast, `max`")
     add_pipeline_args(p)
     p.set_defaults(func=run)
 

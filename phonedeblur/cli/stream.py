@@ -11,16 +11,7 @@ from recorder_protocol.phonedeblur_pb2 import Hello
 
 from ..errors import LinkError
 from ..source import McapSource
-from ._common import add_json_flag, console, err_console, print_json
-
-
-def _rate(text: str) -> float | None:
-    if text == "max":
-        return None
-    v = float(text)
-    if not v > 0:
-        raise ValueError(text)
-    return v
+from ._common import add_json_flag, console, err_console, print_json, speed_or_max
 
 
 def add_parser(sub) -> None:
@@ -32,7 +23,7 @@ def add_parser(sub) -> None:
                                    "does (connect with `phonedeblur live --port socket://HOST:PORT`).")
     p.add_argument("recording", help="a phonedeblur .mcap recording")
     p.add_argument("--port", required=True, help="pty | socket://HOST:PORT | /dev/ttyX | pyserial URL")
-    p.add_argument("--rate", type=_rate, default=1.0, help="playback speed (1.0 = real time) or `max`")
+    p.add_argument("--rate", type=speed_or_max, default=1.0, help="playback speed (1.0 = real time) or `max`")
     p.add_argument("--faults", default="", help="e.g. ber=1e-4,drop=1e-5,disconnect=5,offline=0.5 "
                                                 "(bit error rate, dropped-byte rate, disconnect every N s "
                                                 "of stream time for `offline` s)")
