@@ -22,7 +22,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .errors import PhonedeblurError
+from .errors import PhonedeblurError, SyncError
 from .metrics import psnr, sharpness, ssim
 from .model import Session
 from .pipeline import DeblurResult, PipelineConfig, deblur_frame, resolve_calibration
@@ -139,9 +139,16 @@ def evaluate_session(session: Session, config: EvalConfig = EvalConfig(), *, nam
 
     note("sync")
     t = time.perf_counter()
-    cal, R, sync_result = resolve_calibration(session, config.pipeline)
+    try:
+        cal, R, sync_result = resolve_calibration(session, config.pipeline)
+        failure = None
+    except SyncError as e:
+        # an evaluation reports a failed sync and goes on with the recording's calibration
+        failure = str(e)
+        cal, R, sync_result = session.calibration, session.device.R_cam_imu, None
+        log.warning("%s: %s; evaluating with the recording's calibration", name, e)
     images["_sync"] = sync_result
-    numbers["sync"] = {"seconds": time.perf_counter() - t,
+    numbers["sync"] = {"seconds": time.perf_counter() - t, "failed": failure,
                        "summary": None if sync_result is None else sync_result.summary(),
                        "calibration": {"source": cal.source, "td_ms": cal.td_ns / 1e6, "focal_px": cal.focal_px,
                                        "readout_ms": cal.readout_ns / 1e6, "bias_rad_s": cal.bias_rad_s.tolist()}}
@@ -220,6 +227,9 @@ def report_sections(numbers: dict, images: dict, session: Session) -> list[dict]
     if sync.get("summary"):
         srow["verdict"] = sync["summary"].get("verdict")
         scols.insert(1, "verdict")
+    if sync.get("failed"):
+        html.append(f"<p><b>sync failed</b>: {report.html.escape(sync['failed'])} — evaluated with the "
+                    f"recording's calibration.</p>")
     html += ["<h3>calibration</h3>", report.table([srow], scols)]
     html += ["<h3>time per stage (s)</h3>", report.table([numbers["timings_s"]], list(numbers["timings_s"]))]
     if numbers["helpers"]:

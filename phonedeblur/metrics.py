@@ -38,14 +38,21 @@ def ssim(image: np.ndarray, reference: np.ndarray, *, border_px: int = 0) -> flo
                                        use_sample_covariance=False, **kw))
 
 
-def sharpness(image: np.ndarray, *, border_px: int = 0) -> float:
-    """No-reference sharpness: variance of the Laplacian of the grey image in [0, 1] (×1000).
+def sharpness(image: np.ndarray, *, border_px: int = 0, percentile: float = 99.0) -> float:
+    """No-reference sharpness: strength of the strongest edges, robust to noise.
 
-    Higher is sharper for the same scene; noise also raises it, so compare images of one
-    scene at similar noise levels only.
+    The ``percentile`` (99 %) of the gradient magnitude of the grey image in [0, 1], after a
+    light Gaussian smoothing (σ = 0.7 px) that removes pixel noise but not edges, ×100
+    (grey levels per pixel, in %). Blur lowers the strongest edges' slope; noise and JPEG
+    artefacts hardly reach the top percentile (the variance of the Laplacian, by contrast,
+    rises with noise and ranks a noisy blurred frame above its sharp truth). Over-sharpening
+    and ringing raise it too: compare images of one scene only.
     """
-    from scipy import ndimage
+    import cv2
 
     a = _crop(_as_unit(image), border_px)
-    g = a.mean(axis=2) if a.ndim == 3 else a
-    return float(1000.0 * ndimage.laplace(g).var())
+    g = (a.mean(axis=2) if a.ndim == 3 else a).astype(np.float32)
+    g = cv2.GaussianBlur(g, (0, 0), 0.7)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    return float(100.0 * np.percentile(np.hypot(gx, gy), percentile))
