@@ -9,7 +9,9 @@ sync estimated by the pipeline; PSNR of blurred, single-frame, multi-frame and t
 (true calibration, noise-free truth gyro, gyro alignment), mean over sessions.
 ``speed``: a 720×480 main frame with 4 helpers, end to end with sync already done, per
 stage, beside the single-frame time measured in the same run (ratio).
-``tune``: the pipeline's λ-per-noise and kernel-grid tolerance, over the same sessions.
+``tune``: the pipeline's λ-per-noise, kernel-grid tolerance and rolling-shutter mode
+(kernels carrying the row shifts vs rectify first), over the same sessions (true
+calibration and truth gyro, so only these choices differ).
 """
 
 from __future__ import annotations
@@ -88,7 +90,10 @@ def tune(args):
     for label, cfg in [(f"lambda_per_noise={c}", PipelineConfig(helpers=0, lambda_per_noise=c))
                        for c in (1.5, 3.0, 4.0, 5.0, 6.0, None)] + \
                       [(f"tolerance_px={t}", PipelineConfig(helpers=0, kernels=replace(KernelConfig(), tolerance_px=t)))
-                       for t in (0.5, 1.0, 2.0)]:
+                       for t in (0.5, 1.0, 2.0)] + \
+                      [(f"rectify={m} (2 helpers)", PipelineConfig(helpers=2, rectify=m)) for m in ("none", "auto")]:
+        if args.only not in label:
+            continue
         gains, times = [], []
         for name, s, idx in data:
             ref = s.truth.latent[s.frames[idx].sequence]
@@ -105,6 +110,7 @@ def main():
     p.add_argument("mode", choices=["quality", "speed", "tune"])
     p.add_argument("--sessions", type=int, default=6)
     p.add_argument("--size", default="480x320")
+    p.add_argument("--only", default="", help="tune: only the settings whose label contains this")
     p.add_argument("--repeat", type=int, default=3)
     args = p.parse_args()
     {"quality": quality, "speed": speed, "tune": tune}[args.mode](args)
