@@ -433,6 +433,111 @@ def shrink(v: np.ndarray, beta: float, alpha: float, method: str = "auto") -> np
     return out
 
 
+# ----------------------------------------------------------------------------- w-step table
+
+#: Spacing of the solver's w-step table in gradient units (linear intensity): 2^-14.
+TABLE_STEP = 2.0 ** -14
+#: Largest table (entries); wider gradient ranges get a coarser spacing.
+_TABLE_MAX = 2 ** 18 + 1
+
+
+@functools.lru_cache(maxsize=64)
+def _w_table(alpha: float, beta: float, vmax: float, method: str) -> tuple[np.ndarray, float, int]:
+    """``β·w*(v)`` tabulated on ``v = (j − n)·h``, ``j = 0 … 2n`` (``h·n ≥ vmax``).
+
+    The solver's w-step is then one rounding ``j = round(v/h) + n`` and one gather, instead
+    of the closed-form roots per pixel: ``h = TABLE_STEP`` bounds the error of ``w`` by
+    ``h/2 · |dw/dv|`` (≈ 3e-5 away from the threshold jump, i.e. far below 8-bit
+    quantisation). The entries are the exact solutions of :func:`shrink`. The factor β is
+    folded in because the I-step needs ``β ∂ᵀw``.
+
+    Returns
+    -------
+    table : (2n + 1,) float32
+    inv_h : float
+        ``1/h``.
+    n : int
+        Index of ``v = 0``.
+    """
+    h = TABLE_STEP
+    n = int(math.ceil(vmax / h))
+    if 2 * n + 1 > _TABLE_MAX:
+        n = (_TABLE_MAX - 1) // 2
+        h = vmax / n
+    v = (np.arange(-n, n + 1, dtype=np.float64) * h).astype(np.float32)
+    table = shrink(v, beta, alpha, method)
+    table *= np.float32(beta)
+    return table, 1.0 / h, n
+
+
+def _table_vmax(lo: float, hi: float) -> float:
+    """Table half-width for iterates in ``[lo, hi]``: a power of two ≥ ``hi − lo`` (≥ 1),
+    so that every gradient (a difference of two pixels) is inside the table."""
+    span = max(float(hi) - float(lo), 1.0)
+    if not np.isfinite(span):
+        raise ValidationError("deconvolve: the iterate became non-finite")
+    return float(2.0 ** math.ceil(math.log2(span)))
+
+
+def _w_div_rows(I: np.ndarray, D: np.ndarray, r0: int, r1: int, table: np.ndarray, inv_h: float, n: int,
+                scratch: dict, extra=None):
+    """``D[r0:r1] = ∂ᵀ w*(∂I)`` (times β, folded into ``table``) for one channel, rows r0…r1−1.
+
+    ``I``, ``D``: (Hp, Wp) float32, periodic. The rows are processed in small chunks so that
+    the intermediate index and ``w`` arrays stay in cache; each chunk recomputes the
+    y-gradient of the row above it, so chunks (and threads) are independent.
+    ``extra``: optional ``(A, X)`` with ``D += A ⊙ X`` on the rows (helper-mask term).
+    """
+    Hp, Wp = I.shape
+    R = max(1, min(r1 - r0, _CHUNK_ELEMS // Wp))
+    s = float(inv_h)
+    off = float(n)
+    last = 2 * n
+    ix = scratch.get("ix")
+    if ix is None or ix.shape[0] < R:
+        ix = scratch["ix"] = np.empty((R, Wp), np.int32)
+        scratch["iy"] = np.empty((R + 1, Wp), np.int32)
+        scratch["wx"] = np.empty((R, Wp), np.float32)
+        scratch["wy"] = np.empty((R + 1, Wp), np.float32)
+        scratch["col"] = np.empty(R + 1, np.float32)
+    iy_all, wx_all, wy_all, col_all = scratch["iy"], scratch["wx"], scratch["wy"], scratch["col"]
+    for a in range(r0, r1, R):
+        b = min(a + R, r1)
+        m = b - a
+        ixc, iyc, wxc, wyc, col = ix[:m], iy_all[:m + 1], wx_all[:m], wy_all[:m + 1], col_all[:m + 1]
+        rows = I[a:b]
+        # x: j = round(s·(I[:, x+1] − I[:, x])) + n, the last column wrapping to column 0
+        cv2.addWeighted(rows[:, 1:], s, rows[:, :-1], -s, off, dst=ixc[:, :-1], dtype=cv2.CV_32S)
+        np.subtract(rows[:, 0], rows[:, -1], out=col[:m])
+        col[:m] *= np.float32(s)
+        col[:m] += np.float32(off)
+        np.rint(col[:m], out=col[:m])
+        np.clip(col[:m], 0, last, out=col[:m])
+        ixc[:, -1] = col[:m]
+        table.take(ixc, mode="clip", out=wxc)
+        # y for rows a−1 … b−1: I[r+1] − I[r] (periodic)
+        if a > 0 and b < Hp:
+            src = I[a - 1:b + 1]
+        else:
+            src = I.take(np.arange(a - 1, b + 1) % Hp, axis=0)
+        cv2.addWeighted(src[1:], s, src[:-1], -s, off, dst=iyc, dtype=cv2.CV_32S)
+        table.take(iyc, mode="clip", out=wyc)
+        d = D[a:b]
+        np.subtract(wyc[:-1], wyc[1:], out=d)
+        d[:, 1:] += wxc[:, :-1]
+        d[:, 1:] -= wxc[:, 1:]
+        d[:, 0] += wxc[:, -1]
+        d[:, 0] -= wxc[:, 0]
+        if extra is not None:
+            d += extra[0][a:b] * extra[1][a:b]
+
+
+#: Elements per chunk of :func:`_w_div_rows` (a few hundred kB of scratch: stays in L2).
+_CHUNK_ELEMS = 48 * 1024
+#: Smallest stack (channels × domain pixels) for which the pixel work is split over threads.
+_THREAD_MIN_PIXELS = 400_000
+
+
 # ----------------------------------------------------------------------------- FFT solve
 
 def _check_kernel(kernel, where: str) -> np.ndarray:
@@ -594,90 +699,119 @@ class _Solver:
             if self.cv_out[0].size:
                 d[np.ix_(*self.cv_out)] += s * _conv_valid(c[np.ix_(*self.cv_in)], self.k, self.ry, self.rx)
 
+    def _pixel_step(self, I, D, table, inv_h, n, pool, scratches, extra=None):
+        """``D = β ∂ᵀ w*(∂I)`` for every channel (plus ``extra ⊙ I``), split over threads."""
+        nc, Hp = I.shape[0], I.shape[1]
+        nt = len(scratches)
+        bounds = np.linspace(0, Hp, nt + 1).astype(int)
+
+        def part(t):
+            for c in range(nc):
+                ex = None if extra is None else (extra, I[c])
+                _w_div_rows(I[c], D[c], bounds[t], bounds[t + 1], table, inv_h, n, scratches[t], ex)
+
+        if pool is None:
+            part(0)
+        else:
+            for f in [pool.submit(part, t) for t in range(nt)]:
+                f.result()
+
     def solve(self, B: np.ndarray, helper_target=None, helper_cover=None) -> np.ndarray:
         """Deconvolve a stack of channels ``(C, H, W)`` (all with this kernel).
 
         ``helper_target``: ``(C, H, W)`` Σ w_i m_i I_i; ``helper_cover``: ``(H, W)``
         Σ w_i m_i, or None when every helper covers every pixel.
+
+        Per β: the w-step and ``β ∂ᵀw`` by table lookup on row chunks (threads share the
+        rows when the stack is large), the boundary completion, then one ``rfft2``, the
+        diagonal division and one ``irfft2`` (two more transforms for the FFT completion).
         """
         cfg = self.config
         alpha, lam, mu = cfg.alpha, self.lam, self.mu_eff
         masked = cfg.boundary == "masked"
         spatial = masked and self.spatial
-        gamma = np.float32(cfg.boundary_momentum)
+        gamma = float(cfg.boundary_momentum)
+        nc = B.shape[0]
         Bp = self.embed(B, "edge")
-        I = Bp.copy()
+        I = Bp
         if masked:
-            obs = self.embed(np.ones(B.shape[-2:], np.float32), "zero")
-            N0 = self._fft(Bp * obs)
+            N0 = self._fft(self.embed(B, "zero"))
             if spatial:
                 C = np.zeros_like(Bp)               # completion, nonzero on the band only
                 KI = self._band_blur(Bp)            # initial: blur of the edge-extended image
             else:
-                unobs = 1 - obs
+                unobs = 1 - self.embed(np.ones(B.shape[-2:], np.float32), "zero")
                 KI = self._ifft(self.K * self._fft(Bp))
             KI_prev = None
         else:
             N0 = self._fft(Bp)
         N0 *= self.Kc_lam
         use_helpers = helper_target is not None and mu > 0
-        uncover = None
+        extra = None
         if use_helpers:
             A = self.embed(helper_target, "zero")
             if helper_cover is None and (self.py or self.px):
                 helper_cover = np.ones(B.shape[-2:], np.float32)
-            if helper_cover is not None:
-                uncover = 1 - self.embed(helper_cover, "zero")
+            if helper_cover is not None:            # masked helper penalty (MM completion)
+                extra = (1 - self.embed(helper_cover, "zero")) * np.float32(lam * mu)
             FA = self._fft(A)
             del A
             FA *= np.float32(lam * mu)
             N0 += FA
             del FA
-        vx = np.empty_like(I)
-        vy = np.empty_like(I)
         D = np.empty_like(I)
         base_den = self.K2_lam + np.float32(lam * mu if use_helpers else 0.0)
-        for beta in self.betas:
-            _grad(I, vx, vy)
-            wx = shrink(vx, beta, alpha, cfg.w_solver)
-            wy = shrink(vy, beta, alpha, cfg.w_solver)
-            _div(wx, wy, D)
-            del wx, wy
-            D *= np.float32(beta)
-            if uncover is not None:                 # masked helper penalty (MM completion)
-                D += np.float32(lam * mu) * (uncover * I)
-            num = None
-            if spatial:
-                if KI_prev is None or not gamma:
-                    ch, cv = KI
-                else:
-                    ch = KI[0] + gamma * (KI[0] - KI_prev[0])
-                    cv = KI[1] + gamma * (KI[1] - KI_prev[1])
-                C[:, self.h_rows[:, None], self.all_cols[None, :]] = ch
-                C[:, self.v_rows[:, None], self.v_cols[None, :]] = cv
-                self._add_band_adjoint(D, C, lam)
-                KI_prev = KI
-            elif masked:
-                Cf = KI if KI_prev is None or not gamma else KI + gamma * (KI - KI_prev)
-                Cf *= unobs
-                num = self._fft(Cf)
-                num *= self.Kc_lam
-                KI_prev = KI
-                del Cf
-            FD = self._fft(D)
-            FD += N0
-            if num is not None:
-                FD += num
-            inv_den = base_den + np.float32(beta) * self.G
-            np.reciprocal(inv_den, out=inv_den)
-            _scale_complex(FD, inv_den)
-            del inv_den
-            I = self._ifft(FD)
-            if spatial:
-                KI = self._band_blur(I)
-            elif masked:
-                FD *= self.K
-                KI = self._ifft(FD)
+        nt = self.workers if I.size >= _THREAD_MIN_PIXELS else 1
+        scratches = [{} for _ in range(max(1, min(nt, I.shape[1] // 8)))]
+        pool = ThreadPoolExecutor(max_workers=len(scratches)) if len(scratches) > 1 else None
+        try:
+            lo, hi = cv2.minMaxLoc(I.reshape(-1, I.shape[-1]))[:2]
+            for beta in self.betas:
+                table, inv_h, n = _w_table(float(alpha), float(beta), _table_vmax(lo, hi), cfg.w_solver)
+                self._pixel_step(I, D, table, inv_h, n, pool, scratches, extra)
+                num = None
+                if spatial:
+                    if KI_prev is None or not gamma:
+                        ch, cv = KI
+                    else:
+                        ch = KI[0] + np.float32(gamma) * (KI[0] - KI_prev[0])
+                        cv = KI[1] + np.float32(gamma) * (KI[1] - KI_prev[1])
+                    C[:, self.h_rows[:, None], self.all_cols[None, :]] = ch
+                    C[:, self.v_rows[:, None], self.v_cols[None, :]] = cv
+                    self._add_band_adjoint(D, C, lam)
+                    KI_prev = KI
+                elif masked:
+                    if KI_prev is None or not gamma:
+                        Cf = KI
+                    else:
+                        Cf = np.empty_like(KI)
+                        for c in range(nc):
+                            cv2.addWeighted(KI[c], 1 + gamma, KI_prev[c], -gamma, 0.0, dst=Cf[c])
+                    Cf *= unobs
+                    num = self._fft(Cf)
+                    num *= self.Kc_lam
+                    KI_prev = KI
+                    del Cf
+                FD = self._fft(D)
+                FD += N0
+                if num is not None:
+                    FD += num
+                    del num
+                inv_den = base_den + np.float32(beta) * self.G
+                np.reciprocal(inv_den, out=inv_den)
+                _scale_complex(FD, inv_den)
+                del inv_den
+                I = self._ifft(FD)
+                lo, hi = cv2.minMaxLoc(I.reshape(-1, I.shape[-1]))[:2]
+                if spatial:
+                    KI = self._band_blur(I)
+                elif masked:
+                    FD *= self.K
+                    KI = self._ifft(FD)
+                del FD
+        finally:
+            if pool is not None:
+                pool.shutdown()
         return I[:, self.py:self.py + self.H, self.px:self.px + self.W]
 
 
