@@ -33,7 +33,7 @@ from ..model import Calibration, CameraModel, Frame, GyroSeries, Session
 from .coarse import CoarseResult, coarse_sync, signed_permutations
 from .ekf import STATE_NAMES, CalibrationEKF, EKFConfig, UpdateInfo, calibration_from_state, state_from_calibration
 from .tracks import FrameTracker, PairTracks, TrackConfig, track_frames
-from .transfer import RawGyroTrack, transfer_errors
+from .transfer import RawGyroTrack, predict_pairs, transfer_errors
 
 __all__ = ["SyncConfig", "SyncResult", "LiveEstimate", "SyncFilter", "synchronise", "TrackConfig", "EKFConfig",
            "CoarseResult", "PairTracks", "STATE_NAMES", "signed_permutations", "feature_transfer_rms"]
@@ -253,23 +253,24 @@ def _run_pass(ekf: CalibrationEKF, pairs, track: RawGyroTrack, cancel=None, prog
     return n_up, n_off, n_acc
 
 
-def _variance_factor(ekf: CalibrationEKF, pairs, track: RawGyroTrack) -> float:
-    """A-posteriori variance factor: mean squared gated residual / σ² at the final estimate."""
-    x = ekf.x
-    cfg = ekf.config
-    sq, n = 0.0, 0
-    lim = np.sqrt(cfg.gate_chi2) * cfg.pixel_sigma_px
-    for p in pairs:
-        if len(p) < cfg.min_features or not ekf.covers(p, track):
-            continue
-        h, _ = ekf.measurement(x, p, track, with_jacobian=False)
-        r = p.pts1 - h
-        ok = np.linalg.norm(r, axis=1) < max(lim, 3 * cfg.pixel_sigma_px)
-        sq += float(np.sum(r[ok] ** 2))
-        n += 2 * int(ok.sum())
+def _variance_factor(config: EKFConfig, residuals: np.ndarray) -> float:
+    """A-posteriori variance factor: mean squared gated residual / σ² at the final estimate.
+
+    ``residuals`` (M, 2) are the transfer errors of all features under the estimate; those
+    with a norm above ``max(√gate_chi2, 3)·σ`` are left out (the gate's outliers).
+    """
+    lim = max(np.sqrt(config.gate_chi2), 3.0) * config.pixel_sigma_px
+    r = residuals[np.linalg.norm(residuals, axis=1) < lim] if residuals.size else residuals
+    n = 2 * r.shape[0]
     if n < 10:
         return 1.0
-    return max(sq / n / cfg.pixel_sigma_px ** 2, 1e-3)
+    return max(float(np.sum(r ** 2)) / n / config.pixel_sigma_px ** 2, 1e-3)
+
+
+def _rms_median(err: np.ndarray) -> tuple[float, float]:
+    if err.size == 0:
+        return float("nan"), float("nan")
+    return float(np.sqrt(np.mean(err ** 2))), float(np.median(err))
 
 
 def _assess(config: SyncConfig, coarse: CoarseResult, cal: Calibration, n_pairs: int, accept: float,
@@ -304,11 +305,13 @@ def _assess(config: SyncConfig, coarse: CoarseResult, cal: Calibration, n_pairs:
 
 def _finish(config, coarse, ekf, pairs, track, session_cal, session_C, cx, cy, n_updates, offered, accepted,
             axes_detected):
-    vf = _variance_factor(ekf, pairs, track)
-    P = ekf.P * vf
-    cal = calibration_from_state(ekf.x, P)
+    x = ekf.x
+    pred, obs, _ = predict_pairs(track, pairs, x[0] * 1e6, x[1], max(x[2], 0.0) * 1e6, x[3:6], ekf.C, cx, cy)
+    res = obs - pred
+    P = ekf.P * _variance_factor(ekf.config, res)
+    cal = calibration_from_state(x, P)
     before, med_b = feature_transfer_rms(pairs, track, session_cal, session_C, cx, cy)
-    after, med_a = feature_transfer_rms(pairs, track, cal, ekf.C, cx, cy)
+    after, med_a = _rms_median(np.linalg.norm(res, axis=1))
     accept = accepted / offered if offered else 0.0
     rate = _motion_rms(track, pairs, cal.td_ns, cal.bias_rad_s)
     verdict, reason = _assess(config, coarse, cal, len(pairs), accept, rate, before, after)

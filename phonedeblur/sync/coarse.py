@@ -132,44 +132,69 @@ def pair_motion(pairs: list[PairTracks], cx: float, cy: float, readout_ns: float
     return PairMotion(np.asarray(abc), np.asarray(tau0), np.asarray(tau1), float(np.sqrt(np.mean(r2))))
 
 
-def _fit_scores(theta_imu: np.ndarray, dt_s: np.ndarray, m: PairMotion, C: np.ndarray,
-                f_range: tuple[float, float], min_valid: int):
-    """Least-squares focal/bias and score for every grid row of ``theta_imu`` (G, K, 3)."""
-    # R_rel = R(t1)ᵀR(t0) = Exp(−θ): the image moves against the camera rotation
-    th = -(theta_imu @ C.T)                     # (G, K, 3) camera frame, rotation vector of R_rel
-    valid = np.all(np.isfinite(th), axis=-1)    # (G, K)
-    th = np.where(valid[..., None], th, 0.0)
-    a, b, c = m.abc[:, 0], m.abc[:, 1], m.abc[:, 2]
+def _moments(theta_imu: np.ndarray, dt_s: np.ndarray, m: PairMotion) -> dict:
+    """Sums over the pairs, per grid row, that every axis mapping's fit is built from.
+
+    ``theta_imu`` (G, K, 3) holds the gyro rotation vectors (IMU frame) of the K pairs for
+    the G offsets of the grid, NaN where the gyro does not cover a pair. The fit of
+    :func:`_fit_scores` for a mapping ``C`` needs only these second moments, because the
+    camera-frame rotation is ``−C θ`` and ``C`` is the same for all pairs: with them the
+    24 signed permutations cost O(G) each instead of O(G·K).
+    """
+    valid = np.all(np.isfinite(theta_imu), axis=-1)         # (G, K)
+    th = np.where(valid[..., None], theta_imu, 0.0)
     w = valid.astype(np.float64)
-    dt = dt_s[None, :]
-    # rows for a: [θy, -Δt, 0]·z = a ; rows for b: [-θx, 0, Δt]·z = b ; z = (f, f·by, f·bx)
-    tx, ty = th[..., 0], th[..., 1]
-    N = np.zeros(th.shape[:1] + (3, 3))
-    N[:, 0, 0] = np.sum(w * (ty**2 + tx**2), 1)
-    N[:, 0, 1] = N[:, 1, 0] = np.sum(w * (-ty * dt), 1)
-    N[:, 0, 2] = N[:, 2, 0] = np.sum(w * (-tx * dt), 1)
-    N[:, 1, 1] = np.sum(w * dt**2, 1)
-    N[:, 2, 2] = N[:, 1, 1]
-    rhs = np.stack([np.sum(w * (ty * a - tx * b), 1), np.sum(w * (-dt * a), 1), np.sum(w * (dt * b), 1)], -1)
+    a, b, c = m.abc[:, 0], m.abc[:, 1], m.abc[:, 2]
+    return {
+        "n": valid.sum(1),
+        "tt": np.einsum("gki,gkj->gij", th, th),             # Σ θ θᵀ
+        "td": np.einsum("gki,k->gi", th, dt_s),              # Σ θ Δt
+        "ta": np.einsum("gki,k->gi", th, a), "tb": np.einsum("gki,k->gi", th, b),
+        "tc": np.einsum("gki,k->gi", th, c),
+        "dd": w @ dt_s ** 2, "da": w @ (dt_s * a), "db": w @ (dt_s * b), "dc": w @ (dt_s * c),
+        "aa": w @ a ** 2, "bb": w @ b ** 2, "cc": w @ c ** 2,
+    }
+
+
+def _fit_scores(mom: dict, C: np.ndarray, r_typ_px: float, f_range: tuple[float, float], min_valid: int):
+    """Least-squares focal/bias and score for every grid row, for one axis mapping ``C``.
+
+    The model (module docstring), with ``φ = −C θ_imu`` the camera-frame rotation of
+    ``R_rel`` and ``z = (f, f·b_y, f·b_x)``: ``a ≈ f φ_y − z₁Δt``, ``b ≈ −f φ_x + z₂Δt``
+    (normal equations ``N z = r``), and ``c ≈ φ_z − b_z Δt``. The residual sums of
+    squares come from the moments (``‖y − A z‖² = yᵀy − 2zᵀAᵀy + zᵀAᵀA z``), so no
+    per-pair residual is formed. Returns ``(score, focal, bias_cam)`` of shapes (G,),
+    (G,), (G, 3).
+    """
+    C = np.asarray(C, dtype=np.float64)
+    M = np.einsum("ij,gjk,lk->gil", C, mom["tt"], C)        # Σ φ φᵀ
+    md = -mom["td"] @ C.T                                   # Σ φ Δt
+    ma, mb, mc = -mom["ta"] @ C.T, -mom["tb"] @ C.T, -mom["tc"] @ C.T
+    dd = mom["dd"]
+    G = dd.shape[0]
+    N = np.zeros((G, 3, 3))
+    N[:, 0, 0] = M[:, 1, 1] + M[:, 0, 0]
+    N[:, 0, 1] = N[:, 1, 0] = -md[:, 1]
+    N[:, 0, 2] = N[:, 2, 0] = -md[:, 0]
+    N[:, 1, 1] = N[:, 2, 2] = dd
     N += np.eye(3)[None] * 1e-12
+    rhs = np.stack([ma[:, 1] - mb[:, 0], -mom["da"], mom["db"]], -1)
     z = np.linalg.solve(N, rhs[..., None])[..., 0]
-    f, p, q = z[:, 0:1], z[:, 1:2], z[:, 2:3]
-    ra = a - (f * ty - p * dt)
-    rb = b - (-f * tx + q * dt)
-    # roll: c = θz − bz·Δt
-    tz = th[..., 2]
-    bz = np.sum(w * (tz - c) * dt, 1) / np.maximum(np.sum(w * dt**2, 1), 1e-30)
-    rc = (c - (tz - bz[:, None] * dt)) * m.r_typ_px
-    cost = np.sum(w * (ra**2 + rb**2 + rc**2), 1)
-    total = np.sum(w * (a**2 + b**2 + (c * m.r_typ_px) ** 2), 1)
+    ss_ab = mom["aa"] + mom["bb"] - 2 * np.sum(z * rhs, 1) + np.einsum("gi,gij,gj->g", z, N, z)
+    # roll: c = φz − bz·Δt
+    bz = (md[:, 2] - mom["dc"]) / np.maximum(dd, 1e-30)
+    ss_c = (mom["cc"] + M[:, 2, 2] + bz ** 2 * dd - 2 * mc[:, 2] + 2 * bz * mom["dc"] - 2 * bz * md[:, 2])
+    r2 = r_typ_px ** 2
+    cost = np.maximum(ss_ab, 0.0) + r2 * np.maximum(ss_c, 0.0)
+    total = mom["aa"] + mom["bb"] + r2 * mom["cc"]
     score = 1.0 - cost / np.maximum(total, 1e-30)
-    nvalid = valid.sum(1)
-    ok = (nvalid >= min_valid) & (f[:, 0] > f_range[0]) & (f[:, 0] < f_range[1])
+    f, p, q = z[:, 0], z[:, 1], z[:, 2]
+    ok = (mom["n"] >= min_valid) & (f > f_range[0]) & (f < f_range[1])
     score = np.where(ok, score, -np.inf)
     # with φ = −θ_gyro + b·Δt the fitted (f·by, f·bx, bz) above carry the opposite sign
-    bias_cam = -np.stack([q[:, 0] / np.where(f[:, 0] != 0, f[:, 0], 1), p[:, 0] / np.where(f[:, 0] != 0, f[:, 0], 1),
-                         bz], -1)
-    return score, f[:, 0], bias_cam
+    fs = np.where(f != 0, f, 1.0)
+    bias_cam = -np.stack([q / fs, p / fs, bz], -1)
+    return score, f, bias_cam
 
 
 def coarse_sync(pairs: list[PairTracks], track: RawGyroTrack, *, cx: float, cy: float, width: int,
@@ -221,9 +246,10 @@ def coarse_sync(pairs: list[PairTracks], track: RawGyroTrack, *, cx: float, cy: 
     min_valid = max(4, int(0.6 * K))
     given = np.asarray(R_cam_imu, dtype=np.float64)
     cands = [given] if detect_axes == "never" else [given] + signed_permutations()
+    mom = _moments(th, dt_s, m)
     best = []
     for C in cands:
-        s, f, b = _fit_scores(th, dt_s, m, C, f_range, min_valid)
+        s, f, b = _fit_scores(mom, C, m.r_typ_px, f_range, min_valid)
         j = int(np.argmax(s))
         best.append((float(s[j]), j, s))
     given_score = best[0][0]
@@ -246,7 +272,7 @@ def coarse_sync(pairs: list[PairTracks], track: RawGyroTrack, *, cx: float, cy: 
                             grid, curve)
     # fine search around the coarse optimum, then a parabola through the best three
     fine = grid[j] + np.arange(-2 * step_ns, 2 * step_ns + 1, step_ns / 20)
-    s_f, f_f, b_f = _fit_scores(thetas(fine), dt_s, m, C, f_range, min_valid)
+    s_f, f_f, b_f = _fit_scores(_moments(thetas(fine), dt_s, m), C, m.r_typ_px, f_range, min_valid)
     k = int(np.argmax(s_f))
     td = fine[k]
     if 0 < k < fine.size - 1 and np.all(np.isfinite(s_f[k - 1:k + 2])):
@@ -254,7 +280,7 @@ def coarse_sync(pairs: list[PairTracks], track: RawGyroTrack, *, cx: float, cy: 
         den = y0 - 2 * y1 + y2
         if den < 0:
             td = fine[k] + 0.5 * (y0 - y2) / den * (fine[1] - fine[0])
-    s_td, f_td, b_td = _fit_scores(thetas(np.array([td])), dt_s, m, C, f_range, min_valid)
+    s_td, f_td, b_td = _fit_scores(_moments(thetas(np.array([td])), dt_s, m), C, m.r_typ_px, f_range, min_valid)
     bias_imu = C.T @ b_td[0]
     log.info("coarse sync: td %.2f ms, focal %.1f px, score %.4f (runner-up %.4f, given axes %.4f), %d pairs",
              td / 1e6, f_td[0], s_td[0], runner, given_score, K)

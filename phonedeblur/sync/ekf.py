@@ -11,9 +11,9 @@ frame, predicted by the rotation-only transfer of :mod:`phonedeblur.sync.transfe
 from their positions in the previous frame at their row times, ``h(x)``; noise
 ``R = σ²·I``; the update is given to filterpy in compressed form (QR of ``H``,
 six rows that carry all the information of the 2N, see :meth:`CalibrationEKF.update`).
-The Jacobian ``H = ∂h/∂x`` is a forward difference; only the td and
-readout columns need new gyro interpolation, the focal and bias columns reuse the
-relative rotations.
+The Jacobian ``H = ∂h/∂x`` is analytic in focal and bias
+(:func:`~phonedeblur.sync.transfer.transfer_jacobian`) and a forward difference in td and
+readout, whose shifted times share one gyro interpolation with the base point.
 
 Gating: a feature whose innovation ``y_k`` (2-vector) has Mahalanobis distance
 ``y_kᵀ S_k⁻¹ y_k`` above ``gate_chi2`` (χ² with 2 dof; ``S_k`` its 2x2 block of
@@ -36,7 +36,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 
 from ..model import Calibration
 from .tracks import PairTracks
-from .transfer import RawGyroTrack, project_transfer
+from .transfer import RawGyroTrack, camera_rotations, project_rays, project_transfer, rotated_rays, transfer_jacobian
 
 log = logging.getLogger(__name__)
 
@@ -145,34 +145,36 @@ class CalibrationEKF:
         return project_transfer(R, dt, pts0, x[1], self.cx, self.cy, x[3:6], self.C)
 
     def measurement(self, x: np.ndarray, pair: PairTracks, track: RawGyroTrack, with_jacobian: bool = True):
-        """``h(x)`` as (N, 2) and, if asked, ``H`` as (2N, 6) (rows interleaved u, v per feature)."""
+        """``h(x)`` as (N, 2) and, if asked, ``H`` as (2N, 6) (rows interleaved u, v per feature).
+
+        The focal and bias columns are analytic (:func:`~phonedeblur.sync.transfer.transfer_jacobian`);
+        the td and readout columns are forward differences (steps ``_EPS``), their shifted
+        observation times interpolated in the same gyro look-up as the base point.
+        """
         x = np.asarray(x, dtype=np.float64).ravel()
         if not with_jacobian:
             R, dt = self._rel(track, pair, x[0], x[2])
             return self._h(x, R, dt, pair.pts0), None
-        # the base point and the td / readout steps in one gyro interpolation
         n = len(pair)
-        rows = []
-        for td_ms, r_ms in ((x[0], x[2]), (x[0] + _EPS[0], x[2]), (x[0], x[2] + _EPS[2])):
-            t0, t1 = pair.row_start_ns(r_ms * 1e6)
-            rows.append((t0 + td_ms * 1e6, t1 + td_ms * 1e6))
-        s0 = np.concatenate([r[0] for r in rows])
-        s1 = np.concatenate([r[1] for r in rows])
+        t0, t1 = pair.row_start_ns(x[2] * 1e6)
+        k_eps = _EPS[2] * 1e6 / max(pair.height - 1, 1)       # readout step per row (ns)
+        td0, td1 = x[0] * 1e6, (x[0] + _EPS[0]) * 1e6
+        s0 = np.concatenate([t0 + td0, t0 + td1, t0 + td0 + pair.pts0[:, 1] * k_eps])
+        s1 = np.concatenate([t1 + td0, t1 + td1, t1 + td0 + pair.pts1[:, 1] * k_eps])
         Rall = track.relative_raw(s0, s1, pair.exposure0_ns, pair.exposure1_ns)
         dtall = (s1 - s0) * 1e-9
-        rel = {0: (Rall[n:2 * n], dtall[n:2 * n]), 2: (Rall[2 * n:], dtall[2 * n:])}
-        R, dt = Rall[:n], dtall[:n]
-        h0 = self._h(x, R, dt, pair.pts0)
-        cols = []
-        for i in range(6):
-            xe = x.copy()
-            xe[i] += _EPS[i]
-            if i in (0, 2):
-                Re, dte = rel[i]
-            else:
-                Re, dte = R, dt
-            cols.append(((self._h(xe, Re, dte, pair.pts0) - h0) / _EPS[i]).reshape(-1))
-        return h0, np.stack(cols, axis=1)
+        R_cam = camera_rotations(Rall, dtall, x[3:6], self.C)
+        pts = np.concatenate([pair.pts0, pair.pts0, pair.pts0])
+        p = rotated_rays(R_cam, pts, x[1], self.cx, self.cy)
+        h = project_rays(p, x[1], self.cx, self.cy)
+        h0 = h[:n]
+        H = np.empty((n, 2, 6))
+        H[:, :, 0] = (h[n:2 * n] - h0) / _EPS[0]
+        H[:, :, 2] = (h[2 * n:] - h0) / _EPS[2]
+        dh_df, dh_db = transfer_jacobian(R_cam[:n], p[:n], dtall[:n], x[1], self.C)
+        H[:, :, 1] = dh_df
+        H[:, :, 3:6] = dh_db
+        return h0, H.reshape(2 * n, 6)
 
     def covers(self, pair: PairTracks, track: RawGyroTrack, margin_ms: float = 0.0) -> bool:
         """True if the gyro spans the pair's observation times under the current estimate (± margin)."""

@@ -3,7 +3,13 @@
 Corners (Shi–Tomasi, bucketed over a grid so that every band of rows is represented:
 rolling-shutter readout is only observable through features on different rows) are
 tracked from one frame to the next with pyramidal Lucas–Kanade, checked
-forward–backward, and filtered by a RANSAC homography. Each observation keeps its pixel
+forward–backward, and filtered by a RANSAC homography. For speed, detection and
+tracking run on a level of the image pyramid (``TrackConfig.track_level``, default 1:
+half size, ``cv2.pyrDown``), and positions are scaled back to full-resolution pixels:
+``pyrDown`` centres level pixel ``x`` on full-resolution pixel ``2x``, so with the pixel-centre
+origin of DESIGN.md ``u_full = 2^level · u_level`` exactly. The pyramid's blur makes LK a little
+less precise per feature (measured: the transfer residual after sync grows by well
+under the 0.5 px noise the EKF assumes) and costs a quarter of the work. Each observation keeps its pixel
 position, hence its row ``v``, so its time is
 
 ``t = t_frame + v/(H-1)·readout + exposure/2``   (camera clock, ns),
@@ -35,7 +41,10 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class TrackConfig:
-    """Feature tracking settings (pixels refer to the full-resolution frame).
+    """Feature tracking settings.
+
+    Distances (``min_distance_px``, ``fb_max_px``, ``ransac_px``, ``border_px``) are in
+    full-resolution pixels; ``win_px`` is the Lucas–Kanade window at the tracking level.
 
     Attributes
     ----------
@@ -47,10 +56,18 @@ class TrackConfig:
         Shi–Tomasi quality relative to the best corner (default 0.005).
     min_distance_px : float
         Minimum corner spacing (default 10 px).
+    track_level : int
+        Pyramid level the corners are detected and tracked on: 0 full resolution, 1 half
+        size (default), 2 quarter size. Positions are reported at full resolution.
     win_px : int
-        Lucas–Kanade window side at each pyramid level (default 21).
+        Lucas–Kanade window side at each pyramid level, in pixels of the tracking level
+        (default 11, i.e. 22 full-resolution pixels at level 1).
     levels : int
-        Pyramid levels above the base (default 3).
+        Pyramid levels above the tracking level (default 2: a motion of up to about
+        ``win_px·2^(track_level+levels)`` px per frame is caught).
+    lk_iterations, lk_epsilon : int, float
+        Lucas–Kanade stopping criteria per level (default 20 iterations or a step below
+        0.03 px of the tracking level).
     fb_max_px : float
         Largest forward–backward round-trip error kept (default 1.5 px).
     ransac_px : float
@@ -71,13 +88,25 @@ class TrackConfig:
     grid: tuple = (6, 6)
     quality_level: float = 0.005
     min_distance_px: float = 10.0
-    win_px: int = 21
-    levels: int = 3
+    track_level: int = 1
+    win_px: int = 11
+    levels: int = 2
+    lk_iterations: int = 20
+    lk_epsilon: float = 0.03
     fb_max_px: float = 1.5
     ransac_px: float = 4.0
     ransac_flow_frac: float = 0.35
     border_px: float = 6.0
     reuse: bool = True
+
+    def __post_init__(self):
+        if not 0 <= int(self.track_level) <= 4:
+            raise ValueError(f"TrackConfig.track_level must be 0..4, got {self.track_level}")
+
+    @property
+    def scale(self) -> float:
+        """Full-resolution pixels per pixel of the tracking level (``2^track_level``)."""
+        return float(2 ** int(self.track_level))
 
 
 @dataclass(frozen=True)
@@ -137,31 +166,46 @@ def to_grey(image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(img)
 
 
+def tracking_image(image: np.ndarray, level: int) -> np.ndarray:
+    """The uint8 grey image at pyramid ``level`` (``cv2.pyrDown`` applied ``level`` times).
+
+    Level pixel ``(u, v)`` is centred on full-resolution pixel ``(2^level·u, 2^level·v)``.
+    """
+    g = to_grey(image)
+    for _ in range(int(level)):
+        g = cv2.pyrDown(g)
+    return g
+
+
 def detect_corners(grey: np.ndarray, config: TrackConfig = TrackConfig(),
-                   existing: np.ndarray | None = None) -> np.ndarray:
-    """Shi–Tomasi corners spread over a grid: (N, 2) float32 ``(u, v)``.
+                   existing: np.ndarray | None = None, scale: float = 1.0) -> np.ndarray:
+    """Shi–Tomasi corners spread over a grid: (N, 2) float32 ``(u, v)`` in ``grey``'s pixels.
 
     Parameters
     ----------
     grey : (H, W) uint8
     existing : (M, 2) or None
-        Points already tracked; new corners are not placed within ``min_distance_px`` of
-        them and the total stays at most ``max_features``.
+        Points already tracked (``grey``'s pixels); new corners are not placed within
+        ``min_distance_px`` of them and the total stays at most ``max_features``.
+    scale : float
+        Full-resolution pixels per pixel of ``grey`` (distances in ``config`` are divided by it).
     """
     H, W = grey.shape
     gx, gy = config.grid
     per_cell = max(1, int(np.ceil(config.max_features / (gx * gy))))
+    min_d = max(config.min_distance_px / scale, 1.0)
     mask = None
     n_exist = 0 if existing is None else len(existing)
     if n_exist:
         mask = np.full((H, W), 255, np.uint8)
+        r = max(int(round(min_d)), 1)
         for (u, v) in np.asarray(existing):
-            cv2.circle(mask, (int(round(u)), int(round(v))), int(config.min_distance_px), 0, -1)
+            cv2.circle(mask, (int(round(u)), int(round(v))), r, 0, -1)
     want = config.max_features - n_exist
     if want <= 0:
         return np.zeros((0, 2), np.float32)
     c = cv2.goodFeaturesToTrack(grey, maxCorners=4 * config.max_features, qualityLevel=config.quality_level,
-                                minDistance=config.min_distance_px, mask=mask, blockSize=7)
+                                minDistance=min_d, mask=mask, blockSize=7 if scale <= 1 else 5)
     if c is None:
         return np.zeros((0, 2), np.float32)
     c = c.reshape(-1, 2)
@@ -170,8 +214,8 @@ def detect_corners(grey: np.ndarray, config: TrackConfig = TrackConfig(),
             + gx * np.minimum((c[:, 1] * gy / H).astype(int), gy - 1))
     if n_exist:
         e = np.asarray(existing)
-        ecell = (np.minimum((e[:, 0] * gx / W).astype(int), gx - 1)
-                 + gx * np.minimum((e[:, 1] * gy / H).astype(int), gy - 1))
+        ecell = (np.clip((e[:, 0] * gx / W).astype(int), 0, gx - 1)
+                 + gx * np.clip((e[:, 1] * gy / H).astype(int), 0, gy - 1))
         count = np.bincount(ecell, minlength=gx * gy)
     else:
         count = np.zeros(gx * gy, int)
@@ -186,28 +230,33 @@ def detect_corners(grey: np.ndarray, config: TrackConfig = TrackConfig(),
 
 
 def track_points(grey0: np.ndarray, grey1: np.ndarray, pts0: np.ndarray,
-                 config: TrackConfig = TrackConfig()) -> tuple[np.ndarray, np.ndarray]:
+                 config: TrackConfig = TrackConfig(), scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Track ``pts0`` from ``grey0`` to ``grey1``; returns the inlier pairs (N, 2) float64 each.
 
+    Points are in the images' pixels; ``scale`` (full-resolution pixels per image pixel)
+    converts the thresholds of ``config``, which are in full-resolution pixels.
     Outliers removed: LK failures, forward–backward error above ``fb_max_px``, points
-    near the border, and RANSAC-homography outliers (threshold ``ransac_px``).
+    near the border, and RANSAC-homography outliers (threshold ``ransac_px``, or
+    ``ransac_flow_frac`` of the median flow if larger).
     """
     if len(pts0) < 4:
         return np.zeros((0, 2)), np.zeros((0, 2))
     H, W = grey0.shape
     lk = dict(winSize=(config.win_px, config.win_px), maxLevel=config.levels,
-              criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+              criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, int(config.lk_iterations),
+                        float(config.lk_epsilon)))
     p0 = np.ascontiguousarray(pts0, np.float32).reshape(-1, 1, 2)
     p1, st, _ = cv2.calcOpticalFlowPyrLK(grey0, grey1, p0, None, **lk)
     p0b, st_b, _ = cv2.calcOpticalFlowPyrLK(grey1, grey0, p1, None, **lk)
     p0, p1, p0b = p0.reshape(-1, 2), p1.reshape(-1, 2), p0b.reshape(-1, 2)
-    b = config.border_px
+    b = config.border_px / scale
     ok = ((st.ravel() == 1) & (st_b.ravel() == 1)
-          & (np.linalg.norm(p0b - p0, axis=1) < config.fb_max_px)
+          & (np.linalg.norm(p0b - p0, axis=1) < config.fb_max_px / scale)
           & (p1[:, 0] >= b) & (p1[:, 0] <= W - 1 - b) & (p1[:, 1] >= b) & (p1[:, 1] <= H - 1 - b))
     p0, p1 = p0[ok], p1[ok]
     if len(p0) >= 8:
-        thr = max(config.ransac_px, config.ransac_flow_frac * float(np.median(np.linalg.norm(p1 - p0, axis=1))))
+        thr = max(config.ransac_px / scale,
+                  config.ransac_flow_frac * float(np.median(np.linalg.norm(p1 - p0, axis=1))))
         Hm, inl = cv2.findHomography(p0, p1, cv2.RANSAC, thr)
         if inl is not None:
             inl = inl.ravel().astype(bool)
@@ -223,14 +272,16 @@ class FrameTracker:
 
     def __init__(self, config: TrackConfig = TrackConfig()):
         self.config = config
-        self._prev: tuple | None = None  # (grey, frame, index, points to track)
+        self._prev: tuple | None = None  # (level image, frame, index, points to track in level pixels)
 
     def reset(self) -> None:
         self._prev = None
 
     def push(self, frame: Frame, index: int) -> PairTracks | None:
         """Add the next frame; returns the tracks from the previous frame (None for the first)."""
-        grey = to_grey(frame.image)
+        cfg = self.config
+        scale = cfg.scale
+        grey = tracking_image(frame.image, cfg.track_level)
         out = None
         carry = None
         if self._prev is not None:
@@ -239,15 +290,15 @@ class FrameTracker:
                 log.warning("frame %d: size changed from %s to %s; tracking restarts", frame.sequence,
                             g0.shape, grey.shape)
             else:
-                p0, p1 = track_points(g0, grey, pts, self.config)
+                p0, p1 = track_points(g0, grey, pts, cfg, scale)
                 out = PairTracks(i0, index, f0.timestamp_ns, frame.timestamp_ns, f0.exposure_ns,
-                                 frame.exposure_ns, frame.height, p0, p1)
+                                 frame.exposure_ns, frame.height, p0 * scale, p1 * scale)
                 carry = p1
-        if self.config.reuse and carry is not None and len(carry) >= self.config.max_features * 0.8:
+        if cfg.reuse and carry is not None and len(carry) >= cfg.max_features * 0.8:
             pts_next = carry.astype(np.float32)
         else:
-            new = detect_corners(grey, self.config, carry if self.config.reuse else None)
-            pts_next = new if carry is None or not self.config.reuse else np.vstack(
+            new = detect_corners(grey, cfg, carry if cfg.reuse else None, scale)
+            pts_next = new if carry is None or not cfg.reuse else np.vstack(
                 [carry.astype(np.float32), new])
         self._prev = (grey, frame, index, pts_next)
         return out

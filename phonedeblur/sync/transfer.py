@@ -216,12 +216,22 @@ class RawGyroTrack:
         return slerp(self.quats[i], self.quats[i + 1], f)
 
     def _integral_at(self, s: np.ndarray) -> np.ndarray:
-        """``∫ q dt`` from the first knot to ``s`` (..., 4), exact for the slerp'd track to O(step²)."""
+        """``∫ q dt`` from the first knot to ``s`` (..., 4): exact for quaternions interpolated
+        linearly between the fine knots, which differs from the slerp'd track by O(step²)."""
         tk = self.times_ns
+        if len(self) < 2:
+            raise GyroCoverageError(f"need at least 2 gyro samples, have {len(self)}")
+        if s.size and (s.min() < tk[0] or s.max() > tk[-1]):
+            raise GyroCoverageError(
+                f"times [{s.min():.0f}, {s.max():.0f}] ns (gyro clock) outside the gyro span "
+                f"[{tk[0]}, {tk[-1]}] ns")
         i = np.clip(np.searchsorted(tk, s, side="right") - 1, 0, tk.size - 2)
-        q_s = self.at(s)
-        qi = self.quat_integral[i]
-        return qi + ((s - tk[i]) * 1e-9)[..., None] * 0.5 * (self.quats[i] + q_s)
+        f = ((s - tk[i]) / (tk[i + 1] - tk[i]))[..., None]
+        q_i = self.quats[i]
+        # the running integral is the trapezoid rule over the knots, i.e. the exact integral of
+        # the quaternions interpolated linearly between knots; continue it the same way to s
+        q_s = q_i + f * (self.quats[i + 1] - q_i)
+        return self.quat_integral[i] + ((s - tk[i]) * 1e-9)[..., None] * 0.5 * (q_i + q_s)
 
     def window_mean(self, s_ns: np.ndarray, exposure_ns) -> np.ndarray:
         """Orientation averaged over ``[s, s + exposure]`` (normalised quaternion mean), (..., 4).
@@ -273,6 +283,72 @@ def intrinsics(focal_px: float, cx: float, cy: float) -> np.ndarray:
     return np.array([[focal_px, 0.0, cx], [0.0, focal_px, cy], [0.0, 0.0, 1.0]])
 
 
+def exp_so3(rv: np.ndarray) -> np.ndarray:
+    """Rodrigues ``Exp(rv)`` (..., 3) → (..., 3, 3), with the series for small angles."""
+    rv = np.asarray(rv, dtype=np.float64)
+    th2 = np.sum(rv * rv, axis=-1)
+    small = th2 < 1e-8
+    th = np.sqrt(np.where(small, 1.0, th2))
+    A = np.where(small, 1.0 - th2 / 6.0, np.sin(th) / th)
+    B = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(th)) / np.where(small, 1.0, th2))
+    Kx = skew(rv)
+    return np.eye(3) + A[..., None, None] * Kx + B[..., None, None] * (Kx @ Kx)
+
+
+def camera_rotations(R_rel_imu_raw: np.ndarray, dt_s: np.ndarray, bias_rad_s: np.ndarray,
+                     C: np.ndarray) -> np.ndarray:
+    """Camera-frame relative rotations ``C · Exp(b·Δt) · R_raw · Cᵀ`` (N, 3, 3)."""
+    R_b = exp_so3(np.asarray(bias_rad_s, dtype=np.float64)[None, :] * np.asarray(dt_s)[:, None])
+    return C @ (R_b @ R_rel_imu_raw) @ C.T
+
+
+def rotated_rays(R_cam: np.ndarray, pts0: np.ndarray, focal_px: float, cx: float, cy: float) -> np.ndarray:
+    """``p = R_cam · K⁻¹ x0`` (N, 3) for pixels ``pts0`` (N, 2), square pixels."""
+    ray = np.empty((pts0.shape[0], 3))
+    ray[:, 0] = (pts0[:, 0] - cx) / focal_px
+    ray[:, 1] = (pts0[:, 1] - cy) / focal_px
+    ray[:, 2] = 1.0
+    return np.einsum("nij,nj->ni", R_cam, ray)
+
+
+def project_rays(p: np.ndarray, focal_px: float, cx: float, cy: float) -> np.ndarray:
+    """Pixels ``π(K p)`` (N, 2) of camera-frame rays ``p`` (N, 3)."""
+    out = np.empty((p.shape[0], 2))
+    out[:, 0] = focal_px * p[:, 0] / p[:, 2] + cx
+    out[:, 1] = focal_px * p[:, 1] / p[:, 2] + cy
+    return out
+
+
+def transfer_jacobian(R_cam: np.ndarray, p: np.ndarray, dt_s: np.ndarray, focal_px: float,
+                      C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Analytic ``∂h/∂f`` (N, 2) and ``∂h/∂b`` (N, 2, 3) of the transfer ``h = π(K p)``.
+
+    With ``p = R_cam·K⁻¹x0``, ``h = f·p_xy/p_z + c``:
+
+    * focal: ``K⁻¹x0 = ((u−cx)/f, (v−cy)/f, 1)``, so ``∂p/∂f = −(p − R_cam e_z)/f`` and
+      ``∂h/∂f = p_xy/p_z + f·(∂p_xy·p_z − p_xy·∂p_z)/p_z²``;
+    * bias (IMU frame): ``R_cam = C Exp(bΔt) R_raw Cᵀ``; a change ``δb`` rotates by
+      ``Exp(J_l δb Δt)`` on the left of ``Exp(bΔt)`` (``J_l ≈ I`` for ``|bΔt| ≪ 1``, here
+      ≲ 1e-3), so ``∂p/∂b_j = Δt · C (e_j × Cᵀp)``, i.e. ``∂p/∂b = −Δt · C [Cᵀp]×``.
+
+    Both are chained through ``∂h/∂p = f/p_z · [[1, 0, −p_x/p_z], [0, 1, −p_y/p_z]]``.
+    """
+    pz = p[:, 2]
+    hx, hy = p[:, 0] / pz, p[:, 1] / pz
+    # ∂h/∂p rows (N, 2, 3)
+    Jp = np.zeros((p.shape[0], 2, 3))
+    Jp[:, 0, 0] = focal_px / pz
+    Jp[:, 0, 2] = -focal_px * hx / pz
+    Jp[:, 1, 1] = focal_px / pz
+    Jp[:, 1, 2] = -focal_px * hy / pz
+    dp_df = -(p - R_cam[:, :, 2]) / focal_px
+    dh_df = np.stack([hx, hy], -1) + np.einsum("nij,nj->ni", Jp, dp_df)
+    q = p @ C                                   # Cᵀp per row
+    dp_db = -dt_s[:, None, None] * (C[None] @ skew(q))
+    dh_db = Jp @ dp_db
+    return dh_df, dh_db
+
+
 def project_transfer(R_rel_imu_raw: np.ndarray, dt_s: np.ndarray, pts0: np.ndarray, focal_px: float,
                      cx: float, cy: float, bias_rad_s: np.ndarray, C: np.ndarray,
                      aspect: float = 1.0) -> np.ndarray:
@@ -294,9 +370,9 @@ def project_transfer(R_rel_imu_raw: np.ndarray, dt_s: np.ndarray, pts0: np.ndarr
     C : (3, 3)
         ``R_cam_imu``.
     """
-    R_b = rotvec_to_matrix(np.asarray(bias_rad_s)[None, :] * np.asarray(dt_s)[:, None])
-    R_imu = R_b @ R_rel_imu_raw
-    R_cam = C @ R_imu @ C.T
+    R_cam = camera_rotations(R_rel_imu_raw, dt_s, bias_rad_s, C)
+    if aspect == 1.0:
+        return project_rays(rotated_rays(R_cam, pts0, focal_px, cx, cy), focal_px, cx, cy)
     sa = np.sqrt(aspect)
     fx, fy = focal_px * sa, focal_px / sa
     x = (pts0[:, 0] - cx) / fx
@@ -315,16 +391,48 @@ def predict_pair(track: RawGyroTrack, pair, td_ns: float, focal_px: float, reado
     return project_transfer(R, (s1 - s0) * 1e-9, pair.pts0, focal_px, cx, cy, bias_rad_s, C)
 
 
-def transfer_errors(track: RawGyroTrack, pairs, td_ns: float, focal_px: float, readout_ns: float,
-                    bias_rad_s, C, cx: float, cy: float, margin_ns: float = 0.0) -> np.ndarray:
-    """Transfer error norms (px) of every feature of every pair the gyro covers, concatenated."""
-    errs = []
-    for p in pairs:
+def covered_pairs(track: RawGyroTrack, pairs, td_ns: float, readout_ns: float, margin_ns: float = 0.0) -> list:
+    """Indices of the non-empty pairs whose observation windows the gyro spans (gyro clock, ± margin)."""
+    out = []
+    for k, p in enumerate(pairs):
         if len(p) == 0:
             continue
         t0, t1 = p.row_start_ns(readout_ns)
-        if not track.covers(t0.min() + td_ns - margin_ns, t1.max() + p.exposure1_ns + td_ns + margin_ns):
-            continue
-        pred = predict_pair(track, p, td_ns, focal_px, readout_ns, bias_rad_s, C, cx, cy)
-        errs.append(np.linalg.norm(pred - p.pts1, axis=1))
-    return np.concatenate(errs) if errs else np.zeros(0)
+        if track.covers(t0.min() + td_ns - margin_ns, t1.max() + p.exposure1_ns + td_ns + margin_ns):
+            out.append(k)
+    return out
+
+
+def predict_pairs(track: RawGyroTrack, pairs, td_ns: float, focal_px: float, readout_ns: float, bias_rad_s, C,
+                  cx: float, cy: float, margin_ns: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`predict_pair` for many pairs in one gyro interpolation.
+
+    Returns ``(pred, obs, pair)``: predicted and observed ``pts1`` (M, 2) of every feature
+    of every pair the gyro covers, and the index of its pair in ``pairs`` (M,).
+    """
+    idx = covered_pairs(track, pairs, td_ns, readout_ns, margin_ns)
+    if not idx:
+        return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, int)
+    sel = [pairs[k] for k in idx]
+    s0, s1, e0, e1 = [], [], [], []
+    for p in sel:
+        t0, t1 = p.row_start_ns(readout_ns)
+        s0.append(t0 + td_ns)
+        s1.append(t1 + td_ns)
+        e0.append(np.full(len(p), float(p.exposure0_ns)))
+        e1.append(np.full(len(p), float(p.exposure1_ns)))
+    s0, s1 = np.concatenate(s0), np.concatenate(s1)
+    R = track.relative_raw(s0, s1, np.concatenate(e0), np.concatenate(e1))
+    pts0 = np.concatenate([p.pts0 for p in sel])
+    pred = project_transfer(R, (s1 - s0) * 1e-9, pts0, focal_px, cx, cy, np.asarray(bias_rad_s, np.float64),
+                            np.asarray(C, np.float64))
+    obs = np.concatenate([p.pts1 for p in sel])
+    which = np.concatenate([np.full(len(p), k) for k, p in zip(idx, sel)])
+    return pred, obs, which
+
+
+def transfer_errors(track: RawGyroTrack, pairs, td_ns: float, focal_px: float, readout_ns: float,
+                    bias_rad_s, C, cx: float, cy: float, margin_ns: float = 0.0) -> np.ndarray:
+    """Transfer error norms (px) of every feature of every pair the gyro covers, concatenated."""
+    pred, obs, _ = predict_pairs(track, pairs, td_ns, focal_px, readout_ns, bias_rad_s, C, cx, cy, margin_ns)
+    return np.linalg.norm(pred - obs, axis=1)
