@@ -5,11 +5,11 @@ Stages (DESIGN.md, seed 001's algorithm outline), each a function of another mod
 1. **calibration** — the recording's estimate, or :func:`phonedeblur.sync.synchronise`
    (refuses, :class:`~phonedeblur.errors.SyncError`, unless the verdict is ``good``);
 2. **kernels** — per-tile kernels from the gyro (:func:`phonedeblur.kernels.frame_kernels`);
-3. **rolling shutter** — by default the kernels carry each row's rolling-shutter shift
-   relative to the latent reference, so the deconvolution itself undoes the skew; with
-   ``rectify`` set, frames are first warped to the reference pose
+3. **rolling shutter** — frames are first warped to their reference pose
    (:func:`phonedeblur.rolling_shutter.rectify_frame`, GL or CPU) and the kernels are
-   centred on each tile row's own time;
+   centred on each tile row's own time; or (``rectify="none"``) the kernels carry each
+   row's rolling-shutter shift relative to the latent reference, so the deconvolution
+   itself undoes the skew;
 4. **single-frame deconvolution** of the main frame and of each helper
    (:func:`phonedeblur.deconv.deconvolve_tiles`, linear intensity);
 5. **alignment** of the deblurred helpers to the main frame
@@ -42,7 +42,7 @@ from .response import GammaResponse
 log = logging.getLogger(__name__)
 
 SYNC_MODES = ("auto", "estimate", "recording")
-RECTIFY_MODES = ("none", "auto", "gl", "cpu")
+RECTIFY_MODES = ("auto", "gl", "cpu", "none")
 ALIGN_MODES = ("features", "gyro")
 
 
@@ -59,10 +59,13 @@ class PipelineConfig:
         ``"auto"``: use the recording's calibration if it is ``estimated`` or ``truth``,
         else run the sync; ``"estimate"``: always run it; ``"recording"``: use the
         recording's calibration as it is, whatever its source.
-    rectify : {"none", "auto", "gl", "cpu"}
-        ``"none"`` (default): rolling shutter is undone by the deconvolution through
-        kernels that carry each row's shift. Otherwise frames are rectified first with
-        that backend and kernels are centred.
+    rectify : {"auto", "gl", "cpu", "none"}
+        ``"auto"`` (default): frames are first rectified to their reference pose, on GL
+        (moderngl, EGL) when a context can be made, else on the CPU, and the kernels are
+        centred on each tile row's own time; ``"gl"``/``"cpu"`` force a backend.
+        ``"none"``: rolling shutter is undone by the deconvolution itself through kernels
+        that carry each row's shift. Rectifying first measured +0.20 dB over ``"none"`` at
+        the same time (8 sessions, ``benchmarks/bench_pipeline.py tune --only rectify``).
     alignment : {"features", "gyro"}
         Register helpers by features (with the gyro as guess, check and fallback) or by
         the gyro homography alone.
@@ -87,7 +90,7 @@ class PipelineConfig:
 
     helpers: int = 4
     sync: str = "auto"
-    rectify: str = "none"
+    rectify: str = "auto"
     alignment: str = "features"
     gamma: float = 2.2
     lambda_per_noise: float | None = 3.0

@@ -39,8 +39,9 @@ def add_parser(sub) -> None:
     p.add_argument("--sync", choices=SYNC_MODES, default="auto",
                    help="auto: estimate unless the recording holds an estimate; estimate: always; "
                         "recording: trust the recording's calibration")
-    p.add_argument("--rectify", choices=RECTIFY_MODES, default="none",
-                   help="rectify rolling shutter first (GL on EGL, CPU); none: the kernels undo it")
+    p.add_argument("--rectify", choices=RECTIFY_MODES, default="auto",
+                   help="rectify rolling shutter first: auto (GL on EGL if available, else CPU), gl, cpu; "
+                        "none: the kernels carry the row shifts and the deconvolution undoes them")
     p.add_argument("--alignment", choices=ALIGN_MODES, default="features")
     p.add_argument("--detector", default="orb", help=f"feature detector ({', '.join(available_detectors())})")
     p.add_argument("--gamma", type=float, default=2.2, help="camera response gamma (1: linear)")
