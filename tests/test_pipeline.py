@@ -84,10 +84,10 @@ def test_choose_frame(session):
     assert sharp == 2 + int(np.argmin(blur))
 
 
-@pytest.mark.parametrize("backend", ["cpu", "gl"])
-def test_rectify_first_path(session, backend):
+@pytest.mark.parametrize("backend", ["cpu", "gl", "none"])
+def test_rolling_shutter_paths(session, backend):
     idx = 8
     ref = session.truth.latent[session.frames[idx].sequence]
     r = deblur_frame(session, idx, PipelineConfig(helpers=0, rectify=backend), calibration=session.truth.calibration)
     assert psnr(r.image, ref) > psnr(session.frames[idx].image, ref) + 1.0
-    assert r.timings_s["rectify"] > 0
+    assert (r.timings_s.get("rectify", 0) > 0) == (backend != "none")
