@@ -560,14 +560,6 @@ def _otf(kernel: np.ndarray, shape: tuple[int, int], workers) -> np.ndarray:
     return sfft.rfft2(big, workers=workers)
 
 
-def _grad_spectrum(shape: tuple[int, int]) -> np.ndarray:
-    """|Dx|² + |Dy|² of circular forward differences on the rfft2 grid (float32)."""
-    h, w = shape
-    fy = (2 - 2 * np.cos(2 * np.pi * np.arange(h) / h)).astype(np.float32)
-    fx = (2 - 2 * np.cos(2 * np.pi * np.arange(w // 2 + 1) / w)).astype(np.float32)
-    return fy[:, None] + fx[None, :]
-
-
 def _grad(I: np.ndarray, vx: np.ndarray, vy: np.ndarray):
     """Circular forward differences along the last two axes into ``vx``, ``vy``."""
     np.subtract(I[..., 1:], I[..., :-1], out=vx[..., :-1])
@@ -591,6 +583,57 @@ def _scale_complex(X: np.ndarray, real: np.ndarray):
     without promoting ``real`` to complex (a real multiply of the interleaved parts)."""
     Xv = X.view(np.float32).reshape(X.shape + (2,))
     Xv *= real[..., None]
+
+
+def _spectral_rows(FD, N0, num, Kc, base_den, fy, fx, beta: float, r0: int, r1: int):
+    """I-step division on spectrum rows r0…r1−1 of every channel ([KF09] eq. 3)::
+
+        FD ← (FD + N0 [+ Kc·num]) / (base_den + β(|Dy|² + |Dx|²))
+
+    ``FD``, ``N0``, ``num``: (C, Hp, Wf) complex64; ``Kc``, ``base_den``: (Hp, Wf);
+    ``fy``: (Hp,), ``fx``: (Wf,) float32 (the separable ``|Dy|²``, ``|Dx|²``). Chunked so
+    the denominator is built in cache and never stored whole.
+    """
+    Wf = FD.shape[-1]
+    R = max(1, min(r1 - r0, _CHUNK_ELEMS // Wf))
+    b32 = np.float32(beta)
+    inv = np.empty((R, Wf), np.float32)
+    tmp = np.empty((R, Wf), np.complex64) if num is not None else None
+    for a in range(r0, r1, R):
+        b = min(a + R, r1)
+        m = b - a
+        iv = inv[:m]
+        np.add(fy[a:b, None], fx[None, :], out=iv)
+        iv *= b32
+        iv += base_den[a:b]
+        np.reciprocal(iv, out=iv)
+        for c in range(FD.shape[0]):
+            f = FD[c, a:b]
+            f += N0[c, a:b]
+            if num is not None:
+                np.multiply(num[c, a:b], Kc[a:b], out=tmp[:m])
+                f += tmp[:m]
+            _scale_complex(f, iv)
+
+
+def _run_rows(pool, nthreads: int, nrows: int, fn):
+    """Call ``fn(t, r0, r1)`` on ``nthreads`` contiguous row ranges, on ``pool`` if given."""
+    bounds = np.linspace(0, nrows, nthreads + 1).astype(int)
+    if pool is None or nthreads == 1:
+        for t in range(nthreads):
+            fn(t, int(bounds[t]), int(bounds[t + 1]))
+        return None
+    futures = [pool.submit(fn, t, int(bounds[t]), int(bounds[t + 1])) for t in range(nthreads)]
+    return [f.result() for f in futures]
+
+
+def _min_max(I: np.ndarray, pool, nthreads: int) -> tuple[float, float]:
+    """Smallest and largest value of a (C, Hp, Wp) stack."""
+    flat = I.reshape(-1, I.shape[-1])
+    res = _run_rows(pool, nthreads, flat.shape[0], lambda t, a, b: cv2.minMaxLoc(flat[a:b])[:2])
+    if res is None:
+        return cv2.minMaxLoc(flat)[:2]
+    return min(r[0] for r in res), max(r[1] for r in res)
 
 
 def _wrap(start: int, n: int, size: int) -> np.ndarray:
@@ -647,7 +690,9 @@ class _Solver:
         self.K = _otf(k, self.shape, self.workers)
         self.Kc_lam = np.conj(self.K) * np.float32(lam)
         self.K2_lam = ((self.K.real ** 2 + self.K.imag ** 2) * np.float32(lam)).astype(np.float32)
-        self.G = _grad_spectrum(self.shape)
+        h_, w_ = self.shape       # |Dy|² + |Dx|² = fy[:, None] + fx[None, :] (separable)
+        self.fy = (2 - 2 * np.cos(2 * np.pi * np.arange(h_) / h_)).astype(np.float32)
+        self.fx = (2 - 2 * np.cos(2 * np.pi * np.arange(w_ // 2 + 1) / w_)).astype(np.float32)
         self.betas = config.betas()
         self.n_fft = 1  # the kernel's OTF
         self.n_ifft = 0
@@ -700,21 +745,13 @@ class _Solver:
                 d[np.ix_(*self.cv_out)] += s * _conv_valid(c[np.ix_(*self.cv_in)], self.k, self.ry, self.rx)
 
     def _pixel_step(self, I, D, table, inv_h, n, pool, scratches, extra=None):
-        """``D = β ∂ᵀ w*(∂I)`` for every channel (plus ``extra ⊙ I``), split over threads."""
-        nc, Hp = I.shape[0], I.shape[1]
-        nt = len(scratches)
-        bounds = np.linspace(0, Hp, nt + 1).astype(int)
-
-        def part(t):
-            for c in range(nc):
+        """``D = β ∂ᵀ w*(∂I)`` for every channel (plus ``extra ⊙ I``), rows split over threads."""
+        def part(t, r0, r1):
+            for c in range(I.shape[0]):
                 ex = None if extra is None else (extra, I[c])
-                _w_div_rows(I[c], D[c], bounds[t], bounds[t + 1], table, inv_h, n, scratches[t], ex)
+                _w_div_rows(I[c], D[c], r0, r1, table, inv_h, n, scratches[t], ex)
 
-        if pool is None:
-            part(0)
-        else:
-            for f in [pool.submit(part, t) for t in range(nt)]:
-                f.result()
+        _run_rows(pool, len(scratches), I.shape[1], part)
 
     def solve(self, B: np.ndarray, helper_target=None, helper_cover=None) -> np.ndarray:
         """Deconvolve a stack of channels ``(C, H, W)`` (all with this kernel).
@@ -765,7 +802,8 @@ class _Solver:
         scratches = [{} for _ in range(max(1, min(nt, I.shape[1] // 8)))]
         pool = ThreadPoolExecutor(max_workers=len(scratches)) if len(scratches) > 1 else None
         try:
-            lo, hi = cv2.minMaxLoc(I.reshape(-1, I.shape[-1]))[:2]
+            nt = len(scratches)
+            lo, hi = _min_max(I, pool, nt)
             for beta in self.betas:
                 table, inv_h, n = _w_table(float(alpha), float(beta), _table_vmax(lo, hi), cfg.w_solver)
                 self._pixel_step(I, D, table, inv_h, n, pool, scratches, extra)
@@ -789,20 +827,15 @@ class _Solver:
                             cv2.addWeighted(KI[c], 1 + gamma, KI_prev[c], -gamma, 0.0, dst=Cf[c])
                     Cf *= unobs
                     num = self._fft(Cf)
-                    num *= self.Kc_lam
                     KI_prev = KI
                     del Cf
                 FD = self._fft(D)
-                FD += N0
-                if num is not None:
-                    FD += num
-                    del num
-                inv_den = base_den + np.float32(beta) * self.G
-                np.reciprocal(inv_den, out=inv_den)
-                _scale_complex(FD, inv_den)
-                del inv_den
+                _run_rows(pool, nt, FD.shape[1],
+                          lambda t, a, b: _spectral_rows(FD, N0, num, self.Kc_lam, base_den, self.fy, self.fx,
+                                                         beta, a, b))
+                del num
                 I = self._ifft(FD)
-                lo, hi = cv2.minMaxLoc(I.reshape(-1, I.shape[-1]))[:2]
+                lo, hi = _min_max(I, pool, nt)
                 if spatial:
                     KI = self._band_blur(I)
                 elif masked:
