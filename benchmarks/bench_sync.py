@@ -11,9 +11,10 @@ off by 100 ms (sign random), the readout guess is 16.7 ms. Prints a markdown tab
 the errors and whether each meets the issue's bounds (|td| ≤ 0.5 ms, focal ≤ 1 %,
 readout ≤ 1 ms, bias ≤ 2e-3 rad/s).
 
-``throughput``: a 720x480 30 fps session; the sync time is printed as a ratio to the
-session's real duration (the baseline, measured in the same run: the duration itself),
-and split into tracking / coarse / EKF.
+``throughput``: a 720x480 30 fps session; the sync time (best of 3) is printed as a ratio
+to the session's real duration (the baseline: the duration itself), then split into
+tracking / gyro / coarse / EKF, with the former full-resolution tracker (21 px window,
+3 levels, 30 iterations) timed on the same frames as a baseline for the tracking stage.
 
 ``real``: the VideoIMUCapture and CC9 recordings of ``shared/data/real`` through
 :mod:`phonedeblur.importers` (frames halved in size for speed, intrinsics scaled, focal
@@ -79,27 +80,53 @@ def table(seeds: int, seconds: float) -> int:
     return 0
 
 
-def throughput(seconds: float) -> int:
+def _best(fn, repeats):
+    best, out = float("inf"), None
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t)
+    return best, out
+
+
+def throughput(seconds: float, repeats: int = 3) -> int:
+    from phonedeblur.sync import _coarse, _run_pass, _x0_std0
+    from phonedeblur.sync.ekf import CalibrationEKF
+    from phonedeblur.sync.tracks import TrackConfig
+
     cfg = SimConfig(width=720, height=480, n_frames=int(round(30 * seconds)), exposure_ns=8_000_000,
                     readout_ns=25_000_000, focal_px=700.0, nominal_focal_px=780.0, nominal_td_ns=100_000_000)
     s, _ = simulate_session("astronaut", cfg, rng=0)
     real_s = (s.frames[-1].timestamp_ns - s.frames[0].timestamp_ns) * 1e-9 + 1 / 30
-    stages = {}
-
-    def progress(frac, stage):
-        stages.setdefault(stage, time.perf_counter())
-
+    print(f"720x480 @30 fps, {real_s:.2f} s of frames; best of {repeats} runs each (shared machine)")
     for passes in (1, 2):
-        stages.clear()
-        t0 = time.perf_counter()
-        r = synchronise(s, SyncConfig(passes=passes), progress=progress)
-        el = time.perf_counter() - t0
+        el, r = _best(lambda: synchronise(s, SyncConfig(passes=passes)), repeats)
         e_td = (r.calibration.td_ns - s.truth.calibration.td_ns) / 1e6
-        marks = [("tracking", t0)] + sorted(((k, v) for k, v in stages.items() if k != "tracking"), key=lambda kv: kv[1])
-        split = {k: (marks[i + 1][1] if i + 1 < len(marks) else t0 + el) - v for i, (k, v) in enumerate(marks)}
-        print(f"720x480 @30 fps, {real_s:.2f} s of frames, passes={passes}: sync {el:.2f} s = "
-              f"{real_s / el:.2f}x real time (target >= 10x); td err {e_td:+.3f} ms; split "
-              + ", ".join(f"{k} {v:.2f} s" for k, v in split.items()))
+        e_f = 100 * (r.calibration.focal_px / s.truth.calibration.focal_px - 1)
+        print(f"  synchronise, passes={passes}: {el:.3f} s = {real_s / el:.2f}x real time (target >= 10x); "
+              f"td err {e_td:+.3f} ms, focal err {e_f:+.3f} %, {r.verdict}")
+    # stage split (default config), and the former full-resolution tracker as a baseline
+    sc = SyncConfig()
+    former = TrackConfig(track_level=0, win_px=21, levels=3, lk_iterations=30, lk_epsilon=0.01)
+    t_full, _ = _best(lambda: track_frames(s.frames, former), repeats)
+    t_trk, pairs = _best(lambda: track_frames(s.frames, sc.tracking), repeats)
+    pairs = [p for p in pairs if len(p) >= sc.ekf.min_features]
+    t_gyro, track = _best(lambda: RawGyroTrack.from_gyro(s.gyro), repeats)
+    t_co, co = _best(lambda: _coarse(sc, pairs, track, s.camera, s.calibration, s.device.R_cam_imu), repeats)
+    x0, std0 = _x0_std0(co, s.calibration, sc)
+    K = s.camera.K
+
+    def one_pass(use):
+        e = CalibrationEKF(x0, std0, co.R_cam_imu, K[0, 2], K[1, 2], sc.ekf)
+        _run_pass(e, use, track)
+        return e
+
+    t_ekf, _ = _best(lambda: one_pass(pairs), repeats)
+    t_ekf3, _ = _best(lambda: one_pass(pairs[::sc.early_pass_stride]), repeats)
+    print(f"  stages: tracking {t_trk:.3f} s ({1e3 * t_trk / len(s.frames):.2f} ms/frame; former full-resolution "
+          f"tracker {t_full:.3f} s = {t_full / t_trk:.1f}x slower), gyro track {t_gyro:.3f} s, coarse {t_co:.3f} s, "
+          f"EKF pass over all {len(pairs)} pairs {t_ekf:.3f} s ({1e3 * t_ekf / len(pairs):.2f} ms/update), "
+          f"early pass over every {sc.early_pass_stride}rd pair {t_ekf3:.3f} s")
     return 0
 
 

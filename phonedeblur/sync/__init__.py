@@ -69,8 +69,13 @@ class SyncConfig:
     estimate_readout : bool
         False pins the readout to its nominal value (global shutter or a trusted value).
     passes : int
-        Offline: the EKF runs over all pairs this many times, each pass restarting from the
+        Offline: the EKF runs over the pairs this many times, each pass restarting from the
         previous estimate with the initial uncertainty (re-linearisation; default 2).
+    early_pass_stride : int
+        Offline: passes before the last use every ``early_pass_stride``-th pair only
+        (default 3). They only move the linearisation point into the basin of the final
+        pass, which uses every pair; measured on the accuracy table, the errors stay
+        within the issue's bounds while the EKF time drops by a third.
     min_coarse_score : float
         Below this explained fraction of the image motion the sync is ``failed`` (0.5).
     min_accept_fraction : float
@@ -97,6 +102,7 @@ class SyncConfig:
     init_std: tuple = (3.0, 0.05, 8.0, 5e-3, 5e-3, 5e-3)
     estimate_readout: bool = True
     passes: int = 2
+    early_pass_stride: int = 3
     min_coarse_score: float = 0.5
     min_accept_fraction: float = 0.5
     min_rate_rad_s: float = 0.03
@@ -402,9 +408,11 @@ def synchronise(session: Session, config: SyncConfig = SyncConfig(), *, progress
     ekf = None
     n_up = off = acc = 0
     passes = max(1, int(config.passes))
+    stride = max(1, int(config.early_pass_stride))
     for k in range(passes):
         ekf = CalibrationEKF(x0, std0, coarse.R_cam_imu, cx, cy, config.ekf)
-        n_up, off, acc = _run_pass(ekf, pairs, track, cancel, prog if progress else None,
+        use = pairs if k == passes - 1 else pairs[::stride]
+        n_up, off, acc = _run_pass(ekf, use, track, cancel, prog if progress else None,
                                    0.65 + 0.35 * k / passes, 0.35 / passes)
         x0 = ekf.x
         if not config.estimate_readout:

@@ -101,35 +101,62 @@ class CoarseResult:
 
 def pair_motion(pairs: list[PairTracks], cx: float, cy: float, readout_ns: float,
                 min_features: int = 8) -> PairMotion:
-    """Fit the small-rotation flow model to every pair with enough features (one trimmed refit)."""
-    abc, tau0, tau1, r2 = [], [], [], []
-    for p in pairs:
-        n = len(p)
-        if n < min_features:
-            continue
-        d = p.pts1 - p.pts0
-        u, v = p.pts0[:, 0] - cx, p.pts0[:, 1] - cy
-        A = np.zeros((2 * n, 3))
-        A[:n, 0] = 1.0
-        A[:n, 2] = -v
-        A[n:, 1] = 1.0
-        A[n:, 2] = u
-        y = np.concatenate([d[:, 0], d[:, 1]])
-        keep = np.ones(2 * n, bool)
-        sol = None
-        for _ in range(2):
-            sol, *_ = np.linalg.lstsq(A[keep], y[keep], rcond=None)
-            res = np.abs(A @ sol - y)
-            mad = np.median(res[keep]) + 1e-3
-            keep = res < 4.0 * 1.4826 * mad + 0.5
-        t0, t1 = p.times_ns(readout_ns)
-        abc.append(sol)
-        tau0.append(t0.mean())
-        tau1.append(t1.mean())
-        r2.append(np.mean(u**2 + v**2))
-    if not abc:
+    """Fit the small-rotation flow model to every pair with enough features (one trimmed refit).
+
+    Per pair, least squares of ``du = a − c·v``, ``dv = b + c·u`` (principal-point-centred
+    ``u, v``) by its 3x3 normal equations; then the rows whose residual exceeds
+    ``4·1.4826·MAD + 0.5`` px are dropped and the fit repeated. All pairs are solved at
+    once on arrays padded to the largest pair.
+    """
+    use = [p for p in pairs if len(p) >= min_features]
+    if not use:
         return PairMotion(np.zeros((0, 3)), np.zeros(0), np.zeros(0), 1.0)
-    return PairMotion(np.asarray(abc), np.asarray(tau0), np.asarray(tau1), float(np.sqrt(np.mean(r2))))
+    K, L = len(use), max(len(p) for p in use)
+    valid = np.zeros((K, L), bool)
+    P0 = np.zeros((K, L, 2))
+    D = np.zeros((K, L, 2))
+    for k, p in enumerate(use):
+        n = len(p)
+        valid[k, :n] = True
+        P0[k, :n] = p.pts0
+        D[k, :n] = p.pts1 - p.pts0
+    u, v = P0[..., 0] - cx, P0[..., 1] - cy
+    du, dv = D[..., 0], D[..., 1]
+    ka = valid.copy()
+    kb = valid.copy()
+    sol = np.zeros((K, 3))
+    for it in range(2):
+        wa, wb = ka.astype(np.float64), kb.astype(np.float64)
+        sa, sb = np.sum(wa * v, 1), np.sum(wb * u, 1)
+        N = np.zeros((K, 3, 3))
+        N[:, 0, 0] = wa.sum(1)
+        N[:, 1, 1] = wb.sum(1)
+        N[:, 0, 2] = N[:, 2, 0] = -sa
+        N[:, 1, 2] = N[:, 2, 1] = sb
+        N[:, 2, 2] = np.sum(wa * v * v, 1) + np.sum(wb * u * u, 1)
+        rhs = np.stack([np.sum(wa * du, 1), np.sum(wb * dv, 1), -np.sum(wa * v * du, 1) + np.sum(wb * u * dv, 1)], 1)
+        ok = np.abs(np.linalg.det(N)) > 1e-9 * np.maximum(N[:, 2, 2], 1.0)
+        new = np.zeros((K, 3))
+        new[ok] = np.linalg.solve(N[ok], rhs[ok][..., None])[..., 0]
+        sol = np.where(ok[:, None], new, sol)
+        if it == 1:
+            break
+        ra = np.abs(sol[:, :1] - sol[:, 2:] * v - du)
+        rb = np.abs(sol[:, 1:2] + sol[:, 2:] * u - dv)
+        both = np.concatenate([np.where(ka, ra, np.nan), np.where(kb, rb, np.nan)], 1)
+        lim = 4.0 * 1.4826 * (np.nanmedian(both, axis=1) + 1e-3) + 0.5
+        na, nb = valid & (ra < lim[:, None]), valid & (rb < lim[:, None])
+        enough = (na.sum(1) >= 2) & (nb.sum(1) >= 2)
+        ka = np.where(enough[:, None], na, ka)
+        kb = np.where(enough[:, None], nb, kb)
+    tau0 = np.empty(K)
+    tau1 = np.empty(K)
+    for k, p in enumerate(use):
+        t0, t1 = p.times_ns(readout_ns)
+        tau0[k], tau1[k] = t0.mean(), t1.mean()
+    n = valid.sum(1)
+    r2 = np.sum(np.where(valid, u ** 2 + v ** 2, 0.0), 1) / n
+    return PairMotion(sol, tau0, tau1, float(np.sqrt(np.mean(r2))))
 
 
 def _moments(theta_imu: np.ndarray, dt_s: np.ndarray, m: PairMotion) -> dict:

@@ -63,8 +63,9 @@ class TrackConfig:
         Lucas–Kanade window side at each pyramid level, in pixels of the tracking level
         (default 11, i.e. 22 full-resolution pixels at level 1).
     levels : int
-        Pyramid levels above the tracking level (default 2: a motion of up to about
-        ``win_px·2^(track_level+levels)`` px per frame is caught).
+        Pyramid levels above the tracking level (default 3: motions up to about
+        ``win_px/2·2^(track_level+levels)`` ≈ 90 full-resolution px per frame are caught,
+        as with the former full-resolution 21 px window and 3 levels).
     lk_iterations, lk_epsilon : int, float
         Lucas–Kanade stopping criteria per level (default 20 iterations or a step below
         0.03 px of the tracking level).
@@ -90,7 +91,7 @@ class TrackConfig:
     min_distance_px: float = 10.0
     track_level: int = 1
     win_px: int = 11
-    levels: int = 2
+    levels: int = 3
     lk_iterations: int = 20
     lk_epsilon: float = 0.03
     fb_max_px: float = 1.5

@@ -272,10 +272,14 @@ class RawGyroTrack:
     def integral(self, s_ns: np.ndarray) -> np.ndarray:
         """Cumulative rate integral ``Ω(s)`` (..., 3) rad, linear between knots; NaN outside."""
         s = np.asarray(s_ns, dtype=np.float64)
-        out = np.empty(s.shape + (3,))
         tk = self.times_ns
-        for k in range(3):
-            out[..., k] = np.interp(s, tk, self.cumulative[:, k], left=np.nan, right=np.nan)
+        if len(self) < 2:
+            return np.full(s.shape + (3,), np.nan)
+        i = np.clip(np.searchsorted(tk, s, side="right") - 1, 0, tk.size - 2)
+        f = ((s - tk[i]) / (tk[i + 1] - tk[i]))[..., None]
+        c0 = self.cumulative[i]
+        out = c0 + f * (self.cumulative[i + 1] - c0)
+        out[(s < tk[0]) | (s > tk[-1])] = np.nan
         return out
 
 
