@@ -2,6 +2,7 @@
 
     python benchmarks/bench_sync.py table [--seeds 10] [--seconds 10]
     python benchmarks/bench_sync.py throughput [--seconds 10]
+    python benchmarks/bench_sync.py live [--seconds 10]
     python benchmarks/bench_sync.py real
 
 ``table``: sessions from the simulator (480x320, 30 fps, exposure 5–10 ms) with true td
@@ -15,6 +16,12 @@ readout ≤ 1 ms, bias ≤ 2e-3 rad/s).
 to the session's real duration (the baseline: the duration itself), then split into
 tracking / gyro / coarse / EKF, with the former full-resolution tracker (21 px window,
 3 levels, 30 iterations) timed on the same frames as a baseline for the tracking stage.
+
+``live``: :class:`~phonedeblur.sync.SyncFilter` fed a 720x480 30 fps JPEG stream and its
+gyro in batches, JPEG decoding included (as the live hook does); the process CPU time
+over the stream's duration is the fraction of one core. Baseline in the same run: the
+JPEG decoding alone. Rows: every frame tracked (stride 1), the converged policy with
+every frame decoded, and with the skipped frames not decoded (:meth:`wants_frame`).
 
 ``real``: the VideoIMUCapture and CC9 recordings of ``shared/data/real`` through
 :mod:`phonedeblur.importers` (frames halved in size for speed, intrinsics scaled, focal
@@ -130,6 +137,60 @@ def throughput(seconds: float, repeats: int = 3) -> int:
     return 0
 
 
+def live(seconds: float) -> int:
+    """CPU of :class:`SyncFilter` on a 720x480 30 fps stream, as the live hook runs it."""
+    import dataclasses as dc
+
+    from phonedeblur.model import Frame
+    from phonedeblur.recording import decode_image
+    from phonedeblur.sync import SyncFilter
+
+    cfg = SimConfig(width=720, height=480, n_frames=int(round(30 * seconds)), exposure_ns=8_000_000,
+                    readout_ns=25_000_000, focal_px=700.0, nominal_focal_px=780.0, nominal_td_ns=100_000_000)
+    s, jpegs = simulate_session("astronaut", cfg, rng=0)
+    real_s = len(s.frames) / 30.0
+    g = s.gyro
+    print(f"SyncFilter on {len(s.frames)} frames 720x480 JPEG at 30 fps ({real_s:.1f} s) + "
+          f"{g.rate_hz:.0f} Hz gyro in batches of 20; CPU s of this process (all threads) / stream seconds")
+
+    def stream(sync_cfg, decode_all=True):
+        """CPU seconds to feed the stream; ``decode_all=False`` asks ``wants_frame()`` first."""
+        f = SyncFilter.for_session(s, sync_cfg) if sync_cfg is not None else None
+        gi, est = 0, None
+        t = time.process_time()
+        for fr, jpg in zip(s.frames, jpegs):
+            # gyro arrives in batches of 20 samples, up to 0.4 s ahead of the frames
+            while gi < len(g) and g.timestamps_ns[gi] <= fr.timestamp_ns + 400_000_000:
+                j = min(gi + 20, len(g))
+                if f is not None:
+                    f.add_gyro(dc.replace(g, timestamps_ns=g.timestamps_ns[gi:j], omega_rad_s=g.omega_rad_s[gi:j]))
+                gi = j
+            if f is None:
+                decode_image(jpg, "bench")
+            elif decode_all or f.wants_frame():
+                # decode and add_frame, as phonedeblur.live.SyncHook does
+                est = f.add_frame(Frame(decode_image(jpg, "bench"), fr.sequence, fr.timestamp_ns, fr.exposure_ns,
+                                        fr.readout_ns))
+            else:
+                est = f.skip_frame()
+        return time.process_time() - t, f, est
+
+    base = min(stream(None)[0] for _ in range(2))
+    print(f"  JPEG decode alone: {base:.2f} CPU s = {100 * base / real_s:.1f} % of one core")
+    stride = SyncConfig().live_converged_stride
+    for label, sc, decode_all in (("every frame tracked (stride 1)", SyncConfig(live_converged_stride=1), True),
+                                  (f"converged stride {stride}, every frame decoded", SyncConfig(), True),
+                                  (f"converged stride {stride}, skipped frames not decoded", SyncConfig(), False)):
+        cpu, f, est = min((stream(sc, decode_all) for _ in range(2)), key=lambda r: r[0])
+        r = f.result()
+        e_td = (r.calibration.td_ns - s.truth.calibration.td_ns) / 1e6
+        e_f = 100 * (r.calibration.focal_px / s.truth.calibration.focal_px - 1)
+        print(f"  {label}: {cpu:.2f} CPU s = {100 * cpu / real_s:.1f} % of one core (sync alone "
+              f"{100 * (cpu - base) / real_s:.1f} %); {est.pairs_used} updates, {est.skipped} frames skipped; "
+              f"td err {e_td:+.3f} ms, focal err {e_f:+.3f} %, {r.verdict}")
+    return 0
+
+
 def _half(session):
     import cv2
 
@@ -187,7 +248,7 @@ def real() -> int:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("what", choices=("table", "throughput", "real"))
+    p.add_argument("what", choices=("table", "throughput", "live", "real"))
     p.add_argument("--seeds", type=int, default=10)
     p.add_argument("--seconds", type=float, default=10.0)
     a = p.parse_args(argv)
@@ -195,6 +256,8 @@ def main(argv=None) -> int:
         return table(a.seeds, a.seconds)
     if a.what == "throughput":
         return throughput(a.seconds)
+    if a.what == "live":
+        return live(a.seconds)
     return real()
 
 

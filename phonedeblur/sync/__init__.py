@@ -91,6 +91,18 @@ class SyncConfig:
         :class:`SyncFilter`: seconds of frames collected before the coarse stage (3 s).
     live_keep_pairs : int
         :class:`SyncFilter`: pairs kept for the residuals of :meth:`SyncFilter.result`.
+    live_converged_stride : int
+        :class:`SyncFilter`: once converged, only one frame in ``live_converged_stride`` is
+        tracked (against the previous tracked frame, so pairs then span that many frame
+        periods) and fed to the EKF; the others are counted and dropped (default 3; 1
+        tracks every frame). See :meth:`SyncFilter.wants_frame`.
+    live_converged_fraction : float
+        Converged means: at least ``live_converged_updates`` updates, and the one-sigmas
+        of td, focal and readout below this fraction of ``max_std`` (default 0.5). Every
+        frame is tracked again as soon as an update is skipped or accepts fewer than
+        ``min_accept_fraction`` of its features (the motion or the scene changed).
+    live_converged_updates : int
+        See ``live_converged_fraction`` (default 30, one second at 30 fps).
     """
 
     search_ms: float = 300.0
@@ -110,6 +122,9 @@ class SyncConfig:
     min_pairs: int = 10
     live_init_s: float = 3.0
     live_keep_pairs: int = 900
+    live_converged_stride: int = 3
+    live_converged_fraction: float = 0.5
+    live_converged_updates: int = 30
 
     def __post_init__(self):
         if self.detect_axes not in ("auto", "always", "never"):
@@ -194,7 +209,11 @@ class SyncResult:
 
 @dataclass(frozen=True)
 class LiveEstimate:
-    """What :meth:`SyncFilter.add_frame` returns: the current estimate (nominal before init)."""
+    """What :meth:`SyncFilter.add_frame` returns: the current estimate (nominal before init).
+
+    ``skipped`` counts the frames the converged policy did not track; ``converged`` is
+    whether that policy is on now (see ``SyncConfig.live_converged_stride``).
+    """
 
     initialised: bool
     calibration: Calibration
@@ -203,6 +222,8 @@ class LiveEstimate:
     pairs_used: int
     pending: int
     last_update: UpdateInfo | None = None
+    skipped: int = 0
+    converged: bool = False
 
 
 # --------------------------------------------------------------------------- helpers
@@ -433,6 +454,14 @@ class SyncFilter:
     EKF as soon as the gyro covers it. :meth:`result` gives a :class:`SyncResult` at any
     time after initialisation.
 
+    Converged policy (to bound the CPU of the live link): once the filter has made
+    ``live_converged_updates`` updates and its td, focal and readout one-sigmas are below
+    ``live_converged_fraction`` of ``max_std``, only one frame in
+    ``live_converged_stride`` is tracked (against the previous tracked frame) and used;
+    :meth:`wants_frame` says which, so that a caller may skip decoding the others
+    (:meth:`skip_frame`). The first skipped or badly gated update (fewer than
+    ``min_accept_fraction`` of its features accepted) returns to every frame.
+
     Parameters
     ----------
     camera : CameraModel
@@ -461,6 +490,8 @@ class SyncFilter:
         self._accepted = 0
         self._updates = 0
         self._last: UpdateInfo | None = None
+        self._converged_at: int | None = None   # frame count when the converged policy started
+        self._skipped = 0
 
     @classmethod
     def for_session(cls, session: Session, config: SyncConfig = SyncConfig()) -> "SyncFilter":
@@ -476,8 +507,55 @@ class SyncFilter:
         self.track.extend(gyro)
         self._drain()
 
+    @property
+    def converged(self) -> bool:
+        """True while the converged policy skips frames (see ``SyncConfig.live_converged_stride``)."""
+        return self._converged_at is not None
+
+    def wants_frame(self) -> bool:
+        """Whether the next :meth:`add_frame` will track its frame.
+
+        False for frames the converged policy skips: a caller that can avoid decoding
+        such a frame may call :meth:`skip_frame` instead of :meth:`add_frame`.
+        """
+        if self._converged_at is None:
+            return True
+        return (self._frames - self._converged_at) % max(1, int(self.config.live_converged_stride)) == 0
+
+    def skip_frame(self) -> LiveEstimate:
+        """Count a frame without tracking it (the converged policy); returns the estimate."""
+        self._frames += 1
+        self._skipped += 1
+        return self.estimate()
+
+    def _check_converged(self, info: UpdateInfo) -> None:
+        cfg = self.config
+        if cfg.live_converged_stride <= 1:
+            return
+        bad = bool(info.skipped) or (info.n_offered and info.n_accepted < cfg.min_accept_fraction * info.n_offered)
+        if self._converged_at is not None:
+            if bad:
+                log.info("live sync: frame %d: update %s; tracking every frame again", self._frames,
+                         info.skipped or f"accepted {info.n_accepted} of {info.n_offered}")
+                self._converged_at = None
+            return
+        if bad or self._updates < cfg.live_converged_updates:
+            return
+        sd = np.sqrt(np.maximum(np.diag(self.ekf.P), 0.0))
+        k, ms = cfg.live_converged_fraction, cfg.max_std
+        if (sd[0] < k * ms["td_ms"] and sd[1] < k * ms["focal_rel"] * abs(self.ekf.x[1])
+                and (not cfg.estimate_readout or sd[2] < k * ms["readout_ms"])):
+            self._converged_at = self._frames
+            log.info("live sync: converged after %d updates; tracking one frame in %d", self._updates,
+                     cfg.live_converged_stride)
+
     def add_frame(self, frame: Frame) -> LiveEstimate:
-        """Track the frame against the previous one, update when possible, return the estimate."""
+        """Track the frame against the previous one, update when possible, return the estimate.
+
+        Once converged, frames that :meth:`wants_frame` declines are only counted.
+        """
+        if not self.wants_frame():
+            return self.skip_frame()
         pair = self.tracker.push(frame, self._frames)
         self._frames += 1
         if pair is not None and len(pair) >= self.config.ekf.min_features:
@@ -489,9 +567,11 @@ class SyncFilter:
 
     def estimate(self) -> LiveEstimate:
         if self.ekf is None:
-            return LiveEstimate(False, self.nominal, self.C_given, self._frames, 0, len(self._pending))
+            return LiveEstimate(False, self.nominal, self.C_given, self._frames, 0, len(self._pending),
+                                skipped=self._skipped)
         return LiveEstimate(True, calibration_from_state(self.ekf.x, self.ekf.P), self.ekf.C.copy(),
-                            self._frames, self._updates, len(self._pending), self._last)
+                            self._frames, self._updates, len(self._pending), self._last, self._skipped,
+                            self._converged_at is not None)
 
     def _try_init(self) -> None:
         if len(self._pending) < 4:
@@ -538,6 +618,7 @@ class SyncFilter:
             self._accepted += info.n_accepted
             self._updates += info.n_accepted > 0 and not info.skipped
             self._used.append(p)
+            self._check_converged(info)
 
     def result(self) -> SyncResult:
         """The current estimate as a :class:`SyncResult` (``failed`` before initialisation)."""
