@@ -717,9 +717,9 @@ class _Solver:
         self.n_fft += 1 if x.ndim == 2 else x.shape[0]
         return sfft.rfft2(x, workers=self.workers)
 
-    def _ifft(self, X):
+    def _ifft(self, X, overwrite=False):
         self.n_ifft += 1 if X.ndim == 2 else X.shape[0]
-        return sfft.irfft2(X, s=self.shape, workers=self.workers)
+        return sfft.irfft2(X, s=self.shape, workers=self.workers, overwrite_x=overwrite)
 
     def embed(self, img: np.ndarray, fill: str) -> np.ndarray:
         """Place ``(..., H, W)`` images at (py, px) of the domain, filling the rest."""
@@ -804,7 +804,8 @@ class _Solver:
         try:
             nt = len(scratches)
             lo, hi = _min_max(I, pool, nt)
-            for beta in self.betas:
+            for it, beta in enumerate(self.betas):
+                last = it == len(self.betas) - 1
                 table, inv_h, n = _w_table(float(alpha), float(beta), _table_vmax(lo, hi), cfg.w_solver)
                 self._pixel_step(I, D, table, inv_h, n, pool, scratches, extra)
                 num = None
@@ -834,14 +835,18 @@ class _Solver:
                           lambda t, a, b: _spectral_rows(FD, N0, num, self.Kc_lam, base_den, self.fy, self.fx,
                                                          beta, a, b))
                 del num
-                I = self._ifft(FD)
+                if masked and not spatial and not last:
+                    KFD = FD * self.K               # k⊛I for the next completion
+                I = self._ifft(FD, overwrite=True)
+                del FD
+                if last:
+                    break
                 lo, hi = _min_max(I, pool, nt)
                 if spatial:
                     KI = self._band_blur(I)
                 elif masked:
-                    FD *= self.K
-                    KI = self._ifft(FD)
-                del FD
+                    KI = self._ifft(KFD, overwrite=True)
+                    del KFD
         finally:
             if pool is not None:
                 pool.shutdown()
