@@ -161,13 +161,13 @@ class DeconvConfig:
     beta_max: float = 4096.0
     inner_iters: int = 1
     mu: float = 0.3
-    pad_px: int = 4
+    pad_px: int = 2
     boundary: str = "masked"
     colour: str = "rgb"
     w_solver: str = "auto"
     workers: int | None = None
     tile_threads: int | None = None
-    boundary_momentum: float = 1.0
+    boundary_momentum: float = 1.5
     completion: str = "auto"
 
     def __post_init__(self):
@@ -687,6 +687,8 @@ class _Solver:
         self.lam, self.mu_eff = lam, mu_eff
         self.k = k
         self.k_flip = np.ascontiguousarray(k[::-1, ::-1])
+        self.kk = cv2.filter2D(np.pad(k, ((self.ry,) * 2, (self.rx,) * 2)), cv2.CV_32F, k,
+                               borderType=cv2.BORDER_CONSTANT)   # kᵀ⋆k (autocorrelation, zero-phase)
         self.K = _otf(k, self.shape, self.workers)
         self.Kc_lam = np.conj(self.K) * np.float32(lam)
         self.K2_lam = ((self.K.real ** 2 + self.K.imag ** 2) * np.float32(lam)).astype(np.float32)
@@ -703,6 +705,10 @@ class _Solver:
         # vertical (image rows, columns right+left of the image, wrapping)
         self.h_rows, self.v_cols = _wrap(py + H, nb, Hp), _wrap(px + W, nv, Wp)
         self.v_rows = np.arange(py, py + H)
+        # the band as rectangles: rows below / above the image, columns right / left of it
+        self.band_rects = [r for r in ((slice(py + H, Hp), slice(0, Wp)), (slice(0, py), slice(0, Wp)),
+                                       (slice(py, py + H), slice(px + W, Wp)), (slice(py, py + H), slice(0, px)))
+                           if r[0].stop > r[0].start and r[1].stop > r[1].start]
         self.all_cols = np.arange(Wp)
         # inputs of k⊛I on the strips (dilated by the radius)
         self.h_in = (_wrap(py + H - ry, nb + 2 * ry, Hp), _wrap(-rx, Wp + 2 * rx, Wp))
@@ -730,10 +736,24 @@ class _Solver:
                      mode="edge" if fill == "edge" else "constant")
         return np.ascontiguousarray(out, dtype=np.float32)
 
-    def _band_blur(self, I: np.ndarray):
-        """``k⊛I`` on the two band strips: ``(C, nb, Wp)`` and ``(C, H, nv)``."""
-        h = np.stack([_conv_valid(c[np.ix_(*self.h_in)], self.k_flip, self.ry, self.rx) for c in I])
-        v = np.stack([_conv_valid(c[np.ix_(*self.v_in)], self.k_flip, self.ry, self.rx) for c in I])
+    def _band_blur(self, I: np.ndarray, kernel=None):
+        """``k⊛I`` on the two band strips: ``(C, nb, Wp)`` and ``(C, H, nv)``.
+
+        ``kernel``: another odd kernel to correlate with instead (e.g. ``kk``, whose strips
+        are dilated by its own radius).
+        """
+        if kernel is None:
+            h_in, v_in, kern, ry, rx = self.h_in, self.v_in, self.k_flip, self.ry, self.rx
+        else:
+            Hp, Wp = self.shape
+            ry, rx = kernel.shape[0] // 2, kernel.shape[1] // 2
+            py, px, H, W = self.py, self.px, self.H, self.W
+            nb, nv = Hp - H, Wp - W
+            h_in = (_wrap(py + H - ry, nb + 2 * ry, Hp), _wrap(-rx, Wp + 2 * rx, Wp))
+            v_in = (_wrap(py - ry, H + 2 * ry, Hp), _wrap(px + W - rx, nv + 2 * rx, Wp))
+            kern = np.ascontiguousarray(kernel[::-1, ::-1])
+        h = np.stack([_conv_valid(c[np.ix_(*h_in)], kern, ry, rx) for c in I])
+        v = np.stack([_conv_valid(c[np.ix_(*v_in)], kern, ry, rx) for c in I])
         return h, v
 
     def _add_band_adjoint(self, D: np.ndarray, C: np.ndarray, scale: float):
@@ -771,14 +791,17 @@ class _Solver:
         nc = B.shape[0]
         Bp = self.embed(B, "edge")
         I = Bp
+        betas = self.betas
         if masked:
             N0 = self._fft(self.embed(B, "zero"))
+            # initial completion: kᵀ⋆k⊛ of the edge-extended image (zero-phase; measured
+            # better than k⊛Bp, and far better than Bp itself, see docs/deconvolution.md)
             if spatial:
                 C = np.zeros_like(Bp)               # completion, nonzero on the band only
-                KI = self._band_blur(Bp)            # initial: blur of the edge-extended image
+                KI = self._band_blur(Bp, self.kk)
             else:
-                unobs = 1 - self.embed(np.ones(B.shape[-2:], np.float32), "zero")
-                KI = self._ifft(self.K * self._fft(Bp))
+                Cf = np.zeros_like(Bp)              # completion, written on the band only
+                KI = self._ifft(self.K2_lam * np.float32(1 / lam) * self._fft(Bp))
             KI_prev = None
         else:
             N0 = self._fft(Bp)
@@ -804,8 +827,8 @@ class _Solver:
         try:
             nt = len(scratches)
             lo, hi = _min_max(I, pool, nt)
-            for it, beta in enumerate(self.betas):
-                last = it == len(self.betas) - 1
+            for it, beta in enumerate(betas):
+                last = it == len(betas) - 1
                 table, inv_h, n = _w_table(float(alpha), float(beta), _table_vmax(lo, hi), cfg.w_solver)
                 self._pixel_step(I, D, table, inv_h, n, pool, scratches, extra)
                 num = None
@@ -820,16 +843,16 @@ class _Solver:
                     self._add_band_adjoint(D, C, lam)
                     KI_prev = KI
                 elif masked:
-                    if KI_prev is None or not gamma:
-                        Cf = KI
-                    else:
-                        Cf = np.empty_like(KI)
-                        for c in range(nc):
-                            cv2.addWeighted(KI[c], 1 + gamma, KI_prev[c], -gamma, 0.0, dst=Cf[c])
-                    Cf *= unobs
+                    g1, g0 = np.float32(1 + gamma), np.float32(-gamma)
+                    for rs, cs in self.band_rects:
+                        dst = Cf[:, rs, cs]
+                        if KI_prev is None or not gamma:
+                            dst[...] = KI[:, rs, cs]
+                        else:
+                            np.multiply(KI[:, rs, cs], g1, out=dst)
+                            dst += g0 * KI_prev[:, rs, cs]
                     num = self._fft(Cf)
                     KI_prev = KI
-                    del Cf
                 FD = self._fft(D)
                 _run_rows(pool, nt, FD.shape[1],
                           lambda t, a, b: _spectral_rows(FD, N0, num, self.Kc_lam, base_den, self.fy, self.fx,
