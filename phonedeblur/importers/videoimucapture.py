@@ -22,9 +22,22 @@ Conversions:
   rotation back to the sensor orientation is applied after it.
 * Bias: the median of the recorder's ``gyro_drift`` (Android's uncalibrated gyroscope
   reports ``rate + drift`` and the drift estimate; our bias is what to subtract).
-* Video ↔ metadata: the video may hold more frames than the metadata (a re-encode to a
-  constant frame rate repeats pictures); repeated frames are found and dropped
-  (:func:`repeated_video_frames`), or ``video_offset`` gives ``video index = record + offset``.
+* Video ↔ metadata: the video may hold more frames than the metadata. A re-encode to a
+  constant frame rate fills a picture the phone's encoder lost by repeating its
+  predecessor; repeated frames (no image motion at all) are found, and by default
+  (``repeats="lost"``) each stands in for a lost picture: it is dropped together with its
+  record, and video and records are offset by a constant (the extra frames sit at the
+  ends), chosen as the offset whose frame-to-frame image motion the gyro explains best
+  (:func:`choose_video_offset`). ``repeats="extra"`` treats the repeats as inserted frames
+  instead (drop them, map the rest one to one); ``video_offset`` fixes
+  ``video index = record + offset``.
+
+  Measured on the sevivi sample (635 video frames, 633 records at a regular 33.32 ms, so
+  no record is missing; repeats at video frames 2 and 103): with the "extra" mapping the
+  coarse gyro-camera offset jumps by one frame period across frame 103 (td −1.8 ms on
+  records 0–59, +27 ms on 110–199, +38 ms on 520–632), which one clock (REALTIME) cannot
+  do; with ``video index = record + 1`` throughout it is −1.8, −6.1 and +5.1 ms, and the
+  gyro explains the image motion best at that offset (see docs/importers.md).
 """
 
 from __future__ import annotations
@@ -32,6 +45,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+import cv2
 import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory, timestamp_pb2
 from google.protobuf.message import DecodeError
@@ -44,6 +58,7 @@ from ._common import (
     base_metadata,
     format_axis_map,
     frames_from_specs,
+    iter_video,
     make_gyro,
     repeated_video_frames,
     rotate_camera,
@@ -217,6 +232,73 @@ def find_files(src: str | Path, video: str | None = None) -> tuple[Path, Path]:
     return v, meta
 
 
+def video_flows(path: Path) -> np.ndarray:
+    """Median corner displacement ``(du, dv)`` (px of the stored video) from each frame to the next.
+
+    (N-1, 2) float64 for N frames; NaN where fewer than 10 corners track forward and back
+    to within 1 px (a blurred or featureless pair). Lucas–Kanade on a half-size grey image,
+    as :func:`~phonedeblur.importers._common.repeated_video_frames`, scaled to full size.
+    """
+    out = []
+    prev = None
+    for _, g in iter_video(path, gray_small=2):
+        if prev is not None:
+            v = np.array([np.nan, np.nan])
+            p = cv2.goodFeaturesToTrack(prev, 300, 0.01, 8)
+            if p is not None and len(p) >= 10:
+                q, st, _ = cv2.calcOpticalFlowPyrLK(prev, g, p, None, winSize=(21, 21), maxLevel=4)
+                r, st2, _ = cv2.calcOpticalFlowPyrLK(g, prev, q, None, winSize=(21, 21), maxLevel=4)
+                ok = (st[:, 0] == 1) & (st2[:, 0] == 1) & (np.linalg.norm((r - p)[:, 0], axis=1) < 1.0)
+                if ok.sum() >= 10:
+                    v = 2.0 * np.median((q - p)[ok, 0], axis=0)
+            out.append(v)
+        prev = g
+    return np.array(out).reshape(-1, 2)
+
+
+def choose_video_offset(flows: np.ndarray, repeats: set, record_mid_ns: np.ndarray, gyro_t_ns: np.ndarray,
+                        gyro_w: np.ndarray, candidates) -> tuple[int, dict]:
+    """The offset ``c`` (``video index = record + c``) whose image motion the gyro explains best.
+
+    For each candidate, the median flow of every consecutive video pair that maps to two
+    records (neither frame a repeat) is regressed on the gyro rotation vector between the
+    two records' mid-exposure times (trapezoid integral of the rate, IMU frame) with a
+    free 3x2 gain matrix and an intercept, so no axis mapping or focal is assumed; the
+    score is the mean R² of the two image axes. A wrong offset pairs each image motion
+    with the rotation of a neighbouring frame interval and explains less.
+
+    Returns ``(best c, {c: R²})``.
+    """
+    t = np.asarray(gyro_t_ns, dtype=np.float64)
+    w = np.asarray(gyro_w, dtype=np.float64)
+    cum = np.vstack([np.zeros((1, 3)), np.cumsum(0.5 * (w[1:] + w[:-1]) * (np.diff(t) * 1e-9)[:, None], axis=0)])
+    Om = np.stack([np.interp(record_mid_ns, t, cum[:, k]) for k in range(3)], 1)
+    n_m = len(record_mid_ns)
+    scores = {}
+    for c in candidates:
+        X, Y = [], []
+        for v in range(flows.shape[0]):
+            r0, r1 = v - c, v + 1 - c
+            if (0 <= r0 and r1 < n_m and v not in repeats and v + 1 not in repeats
+                    and np.all(np.isfinite(flows[v]))):
+                X.append(Om[r1] - Om[r0])
+                Y.append(flows[v])
+        if len(X) < 10:
+            scores[c] = float("nan")
+            continue
+        X, Y = np.array(X), np.array(Y)
+        A = np.hstack([X, np.ones((len(X), 1))])
+        sol, *_ = np.linalg.lstsq(A, Y, rcond=None)
+        res = Y - A @ sol
+        r2 = 1.0 - (res ** 2).sum(0) / np.maximum(((Y - Y.mean(0)) ** 2).sum(0), 1e-12)
+        scores[c] = float(np.mean(r2))
+    finite = {c: v for c, v in scores.items() if np.isfinite(v)}
+    if not finite:
+        raise ImportFormatError("cannot choose the video/metadata offset: too few frame pairs with tracked "
+                                "motion; pass video_offset")
+    return max(finite, key=finite.get), scores
+
+
 def detect(path: str | Path) -> bool:
     p = Path(path)
     if p.is_file():
@@ -225,7 +307,7 @@ def detect(path: str | Path) -> bool:
 
 
 def load(src: str | Path, *, video: str | None = None, video_offset: int | None = None,
-         rotate: str = "auto", td_ms: float = 0.0) -> Imported:
+         rotate: str = "auto", td_ms: float = 0.0, repeats: str = "lost") -> Imported:
     """Import a VideoIMUCapture recording (see the module docstring).
 
     Parameters
@@ -234,7 +316,13 @@ def load(src: str | Path, *, video: str | None = None, video_offset: int | None 
     video : video file name in the folder, if there are several
     video_offset : int or None
         ``video index = metadata record index + video_offset``; ``None``: equal counts map
-        one to one, more video frames are matched by dropping repeated pictures.
+        one to one, more video frames are matched as ``repeats`` says.
+    repeats : {"lost", "extra"}
+        With more video frames than records: ``"lost"`` (default) — each repeated
+        picture stands in for one the encoder lost and is dropped with its record, and
+        the constant offset is chosen by :func:`choose_video_offset` (or is
+        ``video_offset``); ``"extra"`` — the repeats are inserted frames, dropped, and the
+        rest map one to one.
     rotate : {"auto", "none", "cw", "ccw", "180"}
         Image rotation; ``auto`` undoes the sensor orientation of a portrait video.
     td_ms : float
@@ -261,18 +349,47 @@ def load(src: str | Path, *, video: str | None = None, video_offset: int | None 
     n_v, n_m = info["count"], len(records)
     if n_v == 0:
         raise ImportFormatError(f"{video_path}: no frames could be decoded")
-    if video_offset is not None:
+    if repeats not in ("lost", "extra"):
+        raise ImportFormatError(f"repeats={repeats!r}: one of lost, extra")
+    if video_offset is not None and not (n_v > n_m and repeats == "lost"):
         vidx = [k + video_offset for k in range(n_m)]
         keep = [k for k in range(n_m) if 0 <= vidx[k] < n_v]
         mapping = f"given: video index = record + {video_offset}"
     elif n_v == n_m:
         vidx, keep, mapping = list(range(n_m)), list(range(n_m)), "one to one (equal counts)"
-    elif n_v > n_m:
+    elif n_v > n_m and repeats == "extra":
         rep = set(repeated_video_frames(video_path, n_v - n_m))
         vidx = [v for v in range(n_v) if v not in rep]
         keep = list(range(n_m))
         mapping = (f"measured: the video has {n_v} frames, the metadata {n_m}; video frames "
-                   f"{sorted(rep)} repeat their predecessor (no image motion) and were dropped, the rest map one to one")
+                   f"{sorted(rep)} repeat their predecessor (no image motion) and were dropped as inserted frames, "
+                   f"the rest map one to one")
+    elif n_v > n_m:
+        flows = video_flows(video_path)
+        moved = np.linalg.norm(flows, axis=1)
+        rep = {int(k) + 1 for k in np.flatnonzero(moved < 0.05)}   # NaN (undecided) is never a repeat
+        t_imu = np.array([x.time_ns for x in cap.imu], dtype=np.float64)
+        order_imu = np.argsort(t_imu, kind="stable")
+        w_imu = np.array([list(x.gyro[:3]) for x in cap.imu], dtype=np.float64)[order_imu]
+        mid = np.array([r.time_ns + 0.5 * r.exposure_time_ns + 0.5 * max(r.frame_readout_ns, 0) for r in records],
+                       dtype=np.float64)
+        if video_offset is not None:
+            c, scores, how = int(video_offset), {}, "given"
+        else:
+            c, scores = choose_video_offset(flows, rep, mid, t_imu[order_imu], w_imu, range(0, n_v - n_m + 1))
+            how = "measured"
+        pairs = [(k, k + c) for k in range(n_m) if 0 <= k + c < n_v and (k + c) not in rep]
+        keep = [k for k, _ in pairs]
+        vidx = [0] * n_m
+        for k, v in pairs:
+            vidx[k] = v
+        lost = sorted(v - c for v in rep if 0 <= v - c < n_m)
+        mapping = (f"{how}: the video has {n_v} frames, the metadata {n_m}; video frames {sorted(rep)} repeat their "
+                   f"predecessor (no image motion): pictures the encoder lost, dropped with records {lost}; "
+                   f"video index = record + {c}"
+                   + (" (the offset whose image motion the gyro explains best, R² by offset: "
+                      + ", ".join(f"+{k} {v:.3f}" for k, v in scores.items()) + ")" if scores else ""))
+        log.info("%s: %s", video_path, mapping)
     else:
         raise ImportFormatError(f"{video_path}: {n_v} video frames but {meta_path.name} has {n_m} frame records: "
                                 f"pass video_offset to map them")
