@@ -161,3 +161,139 @@ def test_cli_writes_a_new_file_and_refuses_in_place(session, tmp_path, capsys):
     before = src.read_bytes()
     assert main(["sync", str(src), "-o", str(src)]) == 2
     assert src.read_bytes() == before
+
+
+# --------------------------------------------------------------------------- speed-ups keep the numerics
+def test_analytic_jacobian_matches_forward_differences(session):
+    from phonedeblur.sync.ekf import _EPS, CalibrationEKF
+
+    pairs = track_frames(session.frames[:12])
+    track = RawGyroTrack.from_gyro(session.gyro)
+    tr = session.truth.calibration
+    x = np.array([tr.td_ns / 1e6 + 0.4, tr.focal_px * 1.02, tr.readout_ns / 1e6 - 2, *(tr.bias_rad_s + 0.003)])
+    ekf = CalibrationEKF(x, np.ones(6), session.device.R_cam_imu, session.camera.K[0, 2], session.camera.K[1, 2])
+    p = max(pairs, key=len)
+    h0, H = ekf.measurement(x, p, track)
+    cols = []
+    for i in range(6):
+        xe = x.copy()
+        xe[i] += _EPS[i]
+        he, _ = ekf.measurement(xe, p, track, with_jacobian=False)
+        cols.append(((he - h0) / _EPS[i]).reshape(-1))
+    H_fd = np.stack(cols, 1)
+    np.testing.assert_allclose(h0, ekf.measurement(x, p, track, with_jacobian=False)[0])
+    scale = np.abs(H_fd).max(0)
+    assert np.all(scale > 0)
+    assert np.all(np.abs(H - H_fd).max(0) <= 1e-3 * scale + 1e-9), np.abs(H - H_fd).max(0) / scale
+
+
+def test_coarse_fit_from_moments_equals_direct_residuals(session):
+    from phonedeblur.sync import coarse as C
+
+    pairs = track_frames(session.frames[:40])
+    track = RawGyroTrack.from_gyro(session.gyro)
+    K = session.camera.K
+    m = C.pair_motion(pairs, K[0, 2], K[1, 2], 20e6)
+    # pair_motion equals a per-pair least-squares fit with one trimmed refit
+    for k, p in enumerate([q for q in pairs if len(q) >= 8][:5]):
+        u, v = p.pts0[:, 0] - K[0, 2], p.pts0[:, 1] - K[1, 2]
+        d = p.pts1 - p.pts0
+        n = len(p)
+        A = np.zeros((2 * n, 3))
+        A[:n, 0], A[:n, 2], A[n:, 1], A[n:, 2] = 1, -v, 1, u
+        y = np.concatenate([d[:, 0], d[:, 1]])
+        sol = np.linalg.lstsq(A, y, rcond=None)[0]
+        res = np.abs(A @ sol - y)
+        keep = res < 4 * 1.4826 * (np.median(res) + 1e-3) + 0.5
+        sol = np.linalg.lstsq(A[keep], y[keep], rcond=None)[0]
+        np.testing.assert_allclose(m.abc[k], sol, atol=1e-9)
+    grid = np.arange(-60e6, 60e6 + 1, 10e6)
+    th = track.integral(m.tau1[None] + grid[:, None]) - track.integral(m.tau0[None] + grid[:, None])
+    dt = (m.tau1 - m.tau0) * 1e-9
+    mom = C._moments(th, dt, m)
+    for Cm in [session.device.R_cam_imu] + C.signed_permutations()[:3]:
+        score, f, b = C._fit_scores(mom, Cm, m.r_typ_px, (10.0, 1e4), 4)
+        for g in range(grid.size):
+            if not np.isfinite(score[g]):
+                continue
+            phi = -(th[g] @ Cm.T)
+            a, bb, c = m.abc.T
+            ra = a - (f[g] * phi[:, 1] + f[g] * b[g, 1] * dt)      # bias_cam = -(fby/f, fbx/f, bz) convention
+            rb = bb - (-f[g] * phi[:, 0] - f[g] * b[g, 0] * dt)
+            rc = (c - (phi[:, 2] + b[g, 2] * dt)) * m.r_typ_px
+            direct = 1 - np.sum(ra ** 2 + rb ** 2 + rc ** 2) / np.sum(a ** 2 + bb ** 2 + (c * m.r_typ_px) ** 2)
+            assert score[g] == pytest.approx(direct, abs=1e-8)
+
+
+def test_tracking_on_pyramid_level_reports_full_resolution_pixels():
+    from phonedeblur.model import Frame
+    from phonedeblur.sync.tracks import TrackConfig
+
+    rng = np.random.default_rng(3)
+    import cv2
+
+    base = cv2.GaussianBlur((rng.random((300, 400)) * 255).astype(np.uint8), (0, 0), 2.0)
+    shift = (5.25, -3.5)
+    M = np.float32([[1, 0, shift[0]], [0, 1, shift[1]]])
+    moved = cv2.warpAffine(base, M, (400, 300), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    crop = (slice(40, 260), slice(50, 350))
+    f0 = Frame(np.ascontiguousarray(base[crop]), 0, 0, 5_000_000, 0)
+    f1 = Frame(np.ascontiguousarray(moved[crop]), 1, 33_000_000, 5_000_000, 0)
+    for level in (0, 1, 2):
+        pairs = track_frames([f0, f1], TrackConfig(track_level=level))
+        p = pairs[0]
+        assert len(p) > 30
+        d = np.median(p.pts1 - p.pts0, axis=0)
+        np.testing.assert_allclose(d, shift, atol=0.1 * 2 ** level)
+        assert p.pts0[:, 0].max() > 200 and p.pts0[:, 1].max() > 150  # full-resolution coordinates
+
+
+def test_live_filter_skips_frames_once_converged(session):
+    cfg = SyncConfig(live_init_s=1.0, live_converged_updates=8, live_converged_stride=3)
+    f = SyncFilter.for_session(session, cfg)
+    f.add_gyro(session.gyro)
+    skipped_seen = False
+    for frame in session.frames:
+        wanted = f.wants_frame()
+        est = f.add_frame(frame)
+        skipped_seen |= not wanted
+    assert est.initialised and est.converged and est.skipped > 10 and skipped_seen
+    assert est.frames == len(session.frames)
+    r = f.result()
+    td, focal, readout, bias = _errors(r.calibration, session.truth.calibration)
+    assert td < 1.0 and focal < 0.02 and readout < 2.0, (td, focal, readout)
+
+
+def test_verdict_refuses_implausible_bias_and_a_worse_median(session, result):
+    from phonedeblur.sync import _assess
+
+    cfg = SyncConfig()
+    cal = result.calibration
+    nominal = session.calibration
+    ok = _assess(cfg, result.coarse, cal, 50, 0.9, 0.3, 2.0, 0.2, 1.5, 0.15, nominal)
+    assert ok[0] == "good", ok
+    biased = dataclasses.replace(cal, bias_rad_s=nominal.bias_rad_s + np.array([0.0, 0.05, 0.0]))
+    v, why = _assess(cfg, result.coarse, biased, 50, 0.9, 0.3, 2.0, 0.2, 1.5, 0.15, nominal)
+    assert v == "failed" and "implausible gyro bias" in why
+    v, why = _assess(cfg, result.coarse, cal, 50, 0.9, 0.3, 2.0, 1.9, 1.0, 1.2, nominal)
+    assert v == "failed" and "median" in why
+
+
+def test_video_offset_is_the_one_the_gyro_explains():
+    from phonedeblur.importers.videoimucapture import choose_video_offset
+
+    rng = np.random.default_rng(5)
+    t = np.arange(0, 12e9, 5e6)
+    w = np.stack([np.convolve(rng.standard_normal(t.size), np.ones(40) / 40, "same") for _ in range(3)], 1) * 3
+    rec_mid = 1e9 + np.arange(300) * 33.3e6
+    cum = np.vstack([np.zeros((1, 3)), np.cumsum(0.5 * (w[1:] + w[:-1]) * (np.diff(t) * 1e-9)[:, None], axis=0)])
+    Om = np.stack([np.interp(rec_mid, t, cum[:, k]) for k in range(3)], 1)
+    true_c, n_v = 1, 302
+    G = np.array([[0.0, 900.0], [-900.0, 0.0], [30.0, -20.0]])
+    flows = np.full((n_v - 1, 2), np.nan)
+    for v in range(n_v - 1):
+        r0, r1 = v - true_c, v + 1 - true_c
+        if 0 <= r0 and r1 < 300:
+            flows[v] = (Om[r1] - Om[r0]) @ G + rng.normal(0, 0.5, 2)
+    c, scores = choose_video_offset(flows, set(), rec_mid, t, w, range(0, 3))
+    assert c == true_c and scores[1] > 0.9 and scores[1] > max(scores[0], scores[2]) + 0.1, scores

@@ -87,6 +87,16 @@ class SyncConfig:
         ``readout_ms`` 2.0.
     min_pairs : int
         Fewer usable frame pairs means ``failed`` (default 10).
+    max_bias_rad_s : float
+        ``failed`` if the estimated bias differs from the nominal one by more than this in
+        any axis (default 0.03 rad/s ≈ 1.7 °/s, above the zero-rate offset of phone MEMS
+        gyros, typically ≤ 1 °/s): a larger "bias" means the rotation-only model is
+        absorbing something else (translation parallax, moving objects, a wrong frame
+        mapping).
+    max_worse : float
+        ``failed`` if the transfer RMS *or* median with the estimate exceeds the nominal
+        one by more than this factor (default 1.05): the median catches a bulk that fits
+        worse, the RMS a tail that grows.
     live_init_s : float
         :class:`SyncFilter`: seconds of frames collected before the coarse stage (3 s).
     live_keep_pairs : int
@@ -120,6 +130,8 @@ class SyncConfig:
     min_rate_rad_s: float = 0.03
     max_std: dict = field(default_factory=lambda: {"td_ms": 1.0, "focal_rel": 0.02, "readout_ms": 2.0})
     min_pairs: int = 10
+    max_bias_rad_s: float = 0.03
+    max_worse: float = 1.05
     live_init_s: float = 3.0
     live_keep_pairs: int = 900
     live_converged_stride: int = 3
@@ -301,7 +313,8 @@ def _rms_median(err: np.ndarray) -> tuple[float, float]:
 
 
 def _assess(config: SyncConfig, coarse: CoarseResult, cal: Calibration, n_pairs: int, accept: float,
-            rms_rate: float, before: float, after: float) -> tuple[str, str]:
+            rms_rate: float, before: float, after: float, med_before: float = float("nan"),
+            med_after: float = float("nan"), nominal: Calibration | None = None) -> tuple[str, str]:
     if n_pairs < config.min_pairs:
         return "failed", f"only {n_pairs} frame pairs with tracks (need {config.min_pairs})"
     if not np.isfinite(coarse.score) or coarse.score < config.min_coarse_score:
@@ -310,8 +323,21 @@ def _assess(config: SyncConfig, coarse: CoarseResult, cal: Calibration, n_pairs:
                           f"{config.min_coarse_score})")
     if accept < config.min_accept_fraction:
         return "failed", f"only {accept:.0%} of the tracked features agree with the estimate (gating)"
-    if np.isfinite(before) and np.isfinite(after) and after > before * 1.05:
-        return "failed", f"the estimate transfers features worse ({after:.2f} px) than nominal ({before:.2f} px)"
+    k = config.max_worse
+    if np.isfinite(before) and np.isfinite(after) and after > before * k:
+        return "failed", (f"the estimate transfers features worse than nominal: RMS {before:.2f} → {after:.2f} px "
+                          f"(median {med_before:.2f} → {med_after:.2f} px)")
+    if np.isfinite(med_before) and np.isfinite(med_after) and med_after > med_before * k:
+        return "failed", (f"the estimate transfers the bulk of the features worse than nominal: median "
+                          f"{med_before:.2f} → {med_after:.2f} px (RMS {before:.2f} → {after:.2f} px)")
+    if nominal is not None:
+        db = np.asarray(cal.bias_rad_s) - np.asarray(nominal.bias_rad_s)
+        if np.max(np.abs(db)) > config.max_bias_rad_s:
+            return "failed", (f"implausible gyro bias: the estimate {np.round(cal.bias_rad_s, 4).tolist()} rad/s "
+                              f"differs from the nominal by up to {np.max(np.abs(db)):.3f} rad/s (> "
+                              f"{config.max_bias_rad_s} rad/s, more than a phone gyro's offset): the rotation-only "
+                              f"model is absorbing something else (parallax, moving objects, frame mapping); "
+                              f"RMS {before:.2f} → {after:.2f} px, median {med_before:.2f} → {med_after:.2f} px")
     if rms_rate < config.min_rate_rad_s:
         return "weak_motion", (f"camera rotation RMS {rms_rate:.3f} rad/s < {config.min_rate_rad_s} rad/s: "
                                "too little motion to observe the calibration")
@@ -327,7 +353,7 @@ def _assess(config: SyncConfig, coarse: CoarseResult, cal: Calibration, n_pairs:
     if problems:
         return "weak_motion", "; ".join(problems)
     return "good", (f"explained fraction {coarse.score:.3f}, {accept:.0%} features accepted, transfer RMS "
-                    f"{before:.2f} → {after:.2f} px")
+                    f"{before:.2f} → {after:.2f} px, median {med_before:.2f} → {med_after:.2f} px")
 
 
 def _finish(config, coarse, ekf, pairs, track, session_cal, session_C, cx, cy, n_updates, offered, accepted,
@@ -341,7 +367,8 @@ def _finish(config, coarse, ekf, pairs, track, session_cal, session_C, cx, cy, n
     after, med_a = _rms_median(np.linalg.norm(res, axis=1))
     accept = accepted / offered if offered else 0.0
     rate = _motion_rms(track, pairs, cal.td_ns, cal.bias_rad_s)
-    verdict, reason = _assess(config, coarse, cal, len(pairs), accept, rate, before, after)
+    verdict, reason = _assess(config, coarse, cal, len(pairs), accept, rate, before, after, med_b, med_a,
+                              session_cal)
     log.info("sync %s: %s", verdict, reason)
     return SyncResult(calibration=cal, R_cam_imu=ekf.C.copy(), verdict=verdict, reason=reason,
                       residual_before_px=before, residual_after_px=after, covariance=P, coarse=coarse,
