@@ -28,12 +28,17 @@ Half-quadratic splitting ([KF09] eq. 2) introduces auxiliary gradients ``w`` wit
   Cardano); for α = 2/3 a quartic ([KF09] eq. 12) solved in closed form (Ferrari, whose
   resolvent cubic here reduces to ``y³ − d y − d/8 = 0``); α = 1 is soft-thresholding; any
   other α uses a lookup table of ``ω*(s)`` built once by Newton's method ([KF09] §4).
+  Inside the solver these exact solutions are tabulated once per (α, β) as ``β·w*(v)`` on
+  a grid of step ``2^-14`` covering the iterate's range ([KF09] §4 suggests the same kind
+  of table), so the w-step is one rounding and one gather per gradient, fused with the
+  divergence ``β ∂ᵀw`` on cache-sized row chunks (threads share the rows of large images).
 * **I-subproblem** ([KF09] eq. 3), quadratic, solved by real FFTs (circular domain)::
 
       F(I) = [λ conj(K)·F(B̃) + λμ F(H̃) + β F(∂xᵀw_x + ∂yᵀw_y)] / [λ|K|² + λμ + β(|Dx|²+|Dy|²)]
 
   where ``B̃``/``H̃`` are the data / helper targets completed on the unobserved pixels as
-  described next. Everything but the three spatial arrays is precomputed per kernel.
+  described next. Everything but the three spatial arrays is precomputed per kernel; the
+  denominator is built per row chunk from the separable ``|Dy|² + |Dx|²`` and never stored.
 
 Boundaries (majorise–minimise)
 ------------------------------
@@ -46,6 +51,9 @@ majoriser obtained by completing the data with the current estimate:
 minimiser of the masked problem (not an edge taper). The completion costs two small
 correlations on band strips per iteration (or two more domain FFTs for small frames), and
 ``boundary_momentum`` extrapolates it to speed up the otherwise slow convergence there.
+The first completion is ``kᵀ⋆k⊛`` of the edge-extended image (zero-phase): measured
+better than ``k⊛`` of it, and much better than the edge-extended image itself, because
+the momentum extrapolates from that first value (docs/deconvolution.md).
 
 Helper masks
 ------------
@@ -131,7 +139,8 @@ class DeconvConfig:
         with ``w_i = μ_i/Σμ_j``). Used only when helpers are given.
     pad_px : int
         Extra unobserved margin beyond the kernel radius on each side of the periodic
-        domain (the domain is then rounded up to a fast FFT length).
+        domain (the domain is then rounded up to a fast FFT length). 2 measured equal to
+        4 (0 loses 0.05 dB) and it shrinks many domains to a smaller fast length.
     boundary : {"masked", "replicate", "circular"}
         ``"masked"``: exact non-circular model (majorise–minimise, see module docs).
         ``"replicate"``: pad with edge values, treat them as data (cheaper, loses dB).
@@ -141,14 +150,15 @@ class DeconvConfig:
     w_solver : {"auto", "exact", "lut"}
         ``"auto"``: closed form for α ∈ {1/2, 2/3, 1}, lookup table otherwise.
     workers : int or None
-        ``scipy.fft`` worker threads; ``None``: all CPUs (one per tile when tiles run in
-        parallel).
+        ``scipy.fft`` worker threads, also the threads that share the w-step and the
+        spectral division of large images; ``None``: all CPUs (one per tile when tiles run
+        in parallel).
     tile_threads : int or None
         Threads solving tiles of :func:`deconvolve_tiles` in parallel; ``None``: all CPUs.
     boundary_momentum : float
         Extrapolation ``γ`` of the boundary completion, ``C_t = k⊛(I_t + γ(I_t − I_{t−1}))``
         on the unobserved band (speeds up the slow majorise–minimise convergence there;
-        0 is plain MM).
+        0 is plain MM). 1.5 measured best of 0…5 (≥ 2 diverges; docs/deconvolution.md).
     completion : {"auto", "spatial", "fft"}
         How the boundary completion is computed: on band strips with OpenCV (one FFT pair
         per iteration) or with two more domain FFTs; ``"auto"`` picks by strip area.

@@ -253,3 +253,87 @@ def test_display_roundtrip_through_response():
     delta = np.ones((1, 1), np.float32)
     out = deconvolve_display(img, grid, [[delta]], DeconvConfig(lam=1e6))
     assert out.dtype == np.uint8 and np.abs(out.astype(int) - img).max() <= 2
+
+
+# ----------------------------------------------------------------------------- fast paths
+
+@pytest.mark.parametrize("alpha", [0.5, 2 / 3, 0.8])
+def test_w_table_matches_exact_shrink(alpha):
+    """The solver's per-β table (β·w, nearest entry) agrees with shrink() to within the
+    table step away from the threshold jump."""
+    rng = np.random.default_rng(0)
+    v = (rng.standard_normal(20000) * 0.05).astype(np.float32)
+    for beta in (4.0, 90.5, 4096.0):
+        table, inv_h, n = D._w_table(alpha, beta, 1.0, "auto")
+        j = np.clip(np.rint(v * inv_h) + n, 0, 2 * n).astype(np.int64)
+        w_tab = table[j] / beta
+        w_ref = shrink(v, beta, alpha)
+        thr = D._threshold(alpha) / beta ** (1 / (2 - alpha))
+        away = np.abs(np.abs(v) - thr) > 2 / inv_h
+        assert away.mean() > 0.9
+        np.testing.assert_allclose(w_tab[away], w_ref[away], atol=2 / inv_h)
+
+
+def test_w_div_rows_equals_reference_divergence():
+    """Chunked, wrap-aware β ∂ᵀ w*(∂I) equals the whole-array reference (any chunking)."""
+    rng = np.random.default_rng(1)
+    I = np.cumsum(rng.normal(size=(37, 53)).astype(np.float32) * 0.05, 1)
+    beta, alpha = 90.5, 2 / 3
+    table, inv_h, n = D._w_table(alpha, beta, D._table_vmax(I.min(), I.max()), "auto")
+    vx = np.roll(I, -1, 1) - I
+    vy = np.roll(I, -1, 0) - I
+    q = lambda g: table[np.clip(np.rint(g * inv_h) + n, 0, 2 * n).astype(np.int64)]
+    wx, wy = q(vx), q(vy)
+    ref = (np.roll(wx, 1, 1) - wx) + (np.roll(wy, 1, 0) - wy)
+    old = D._CHUNK_ELEMS
+    try:
+        for chunk in (53, 5 * 53, 10 ** 6):
+            D._CHUNK_ELEMS = chunk
+            out = np.full_like(I, np.nan)
+            sc = {}
+            D._w_div_rows(I, out, 0, 20, table, inv_h, n, sc)
+            D._w_div_rows(I, out, 20, 37, table, inv_h, n, sc)
+            # rounding of the index may differ by one entry on exact ties
+            assert np.abs(out - ref).max() < 4 * beta / inv_h
+    finally:
+        D._CHUNK_ELEMS = old
+
+
+def test_threaded_solve_equals_serial():
+    rng = np.random.default_rng(3)
+    k = motion_kernel(13, rng)
+    _, obs = physical_case((160, 200), k, 0.01, rng, scene="astronaut", colour=True)
+    old = D._THREAD_MIN_PIXELS
+    try:
+        D._THREAD_MIN_PIXELS = 1
+        a = deconvolve(obs, k, DeconvConfig(workers=2), noise_std=0.01)
+        b = deconvolve(obs, k, DeconvConfig(workers=1), noise_std=0.01)
+    finally:
+        D._THREAD_MIN_PIXELS = old
+    np.testing.assert_allclose(a, b, atol=1e-4)
+
+
+def test_initial_completion_strips_match_fft():
+    """The zero-phase initial completion kᵀ⋆k⊛I on the band strips equals the FFT version."""
+    rng = np.random.default_rng(4)
+    k = motion_kernel(9, rng)
+    S = D._Solver((60, 70), k, DeconvConfig(), 100.0, 0.0)
+    I = rng.random((2,) + S.shape).astype(np.float32)
+    full = S._ifft(S.K2_lam / np.float32(100.0) * S._fft(I))
+    h, v = S._band_blur(I, S.kk)
+    np.testing.assert_allclose(h, full[:, S.h_rows][:, :, S.all_cols], atol=1e-5)
+    np.testing.assert_allclose(v, full[:, S.v_rows][:, :, S.v_cols], atol=1e-5)
+
+
+def test_table_range_follows_the_iterate():
+    assert D._table_vmax(0.0, 0.7) == 1.0
+    assert D._table_vmax(-0.5, 1.2) == 2.0
+    assert D._table_vmax(0.0, 100.0) == 128.0
+    with pytest.raises(ValidationError, match="non-finite"):
+        D._table_vmax(0.0, float("nan"))
+    # a bright (HDR-like) image still deconvolves: the table widens, entries stay bounded
+    rng = np.random.default_rng(5)
+    k = motion_kernel(7, rng)
+    truth, obs = physical_case((48, 56), k, 0.01, rng)
+    out = deconvolve(obs * 50, k, DeconvConfig(lam=30.0))
+    assert np.all(np.isfinite(out)) and psnr(out / 50, truth) > psnr(obs, truth)
