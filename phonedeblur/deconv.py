@@ -687,10 +687,11 @@ class _Solver:
         if spatial is None:
             if config.completion == "auto":
                 # strips cost ~4 small correlations per iteration, the FFT route 2 domain
-                # transforms; measured break-even where the strips are ~1/3 of the domain
+                # transforms; measured break-even where the strips are ~1/5 of the domain
+                # (strip fraction 0.16 and 0.15: strips faster; 0.27, 0.33, 0.36: FFTs)
                 Hp, Wp = self.shape
                 strips = (Hp - self.H + 4 * self.ry) * Wp + self.H * (Wp - self.W + 4 * self.rx)
-                spatial = strips < 0.3 * Hp * Wp
+                spatial = strips < SPATIAL_STRIP_FRACTION * Hp * Wp
             else:
                 spatial = config.completion == "spatial"
         self.spatial = spatial and self.H > 2 * self.ry + 1 and self.W > 2 * self.rx + 1
@@ -887,6 +888,9 @@ class _Solver:
 
 
 # ----------------------------------------------------------------------------- public API
+
+#: ``completion="auto"`` uses band strips when they cover less than this part of the domain.
+SPATIAL_STRIP_FRACTION = 0.2
 
 #: Largest channels × domain pixels solved as one batch (bounds peak memory).
 BATCH_PIXELS = 8_000_000
