@@ -274,9 +274,13 @@ def test_verdict_refuses_implausible_bias_and_a_worse_median(session, result):
     assert ok[0] == "good", ok
     biased = dataclasses.replace(cal, bias_rad_s=nominal.bias_rad_s + np.array([0.0, 0.05, 0.0]))
     v, why = _assess(cfg, result.coarse, biased, 50, 0.9, 0.3, 2.0, 0.2, 1.5, 0.15, nominal)
-    assert v == "failed" and "implausible gyro bias" in why
+    assert v == "failed" and "implausible" in why and "gyro bias" in why
     v, why = _assess(cfg, result.coarse, cal, 50, 0.9, 0.3, 2.0, 1.9, 1.0, 1.2, nominal)
     assert v == "failed" and "median" in why
+    slow = dataclasses.replace(cal, readout_ns=40_000_000)
+    v, why = _assess(cfg, result.coarse, slow, 50, 0.9, 0.3, 2.0, 0.2, 1.5, 0.15, nominal, 33_333_333)
+    assert v == "failed" and "frame period" in why
+    assert _assess(cfg, result.coarse, cal, 50, 0.9, 0.3, 2.0, 0.2, 1.5, 0.15, nominal, 33_333_333)[0] == "good"
 
 
 def test_video_offset_is_the_one_the_gyro_explains():

@@ -92,7 +92,8 @@ class SyncConfig:
         any axis (default 0.03 rad/s ≈ 1.7 °/s, above the zero-rate offset of phone MEMS
         gyros, typically ≤ 1 °/s): a larger "bias" means the rotation-only model is
         absorbing something else (translation parallax, moving objects, a wrong frame
-        mapping).
+        mapping). Likewise ``failed`` if the readout exceeds the frame period by more than
+        three of its one-sigmas (a sensor cannot read out slower than it delivers frames).
     max_worse : float
         ``failed`` if the transfer RMS *or* median with the estimate exceeds the nominal
         one by more than this factor (default 1.05): the median catches a bulk that fits
@@ -314,7 +315,8 @@ def _rms_median(err: np.ndarray) -> tuple[float, float]:
 
 def _assess(config: SyncConfig, coarse: CoarseResult, cal: Calibration, n_pairs: int, accept: float,
             rms_rate: float, before: float, after: float, med_before: float = float("nan"),
-            med_after: float = float("nan"), nominal: Calibration | None = None) -> tuple[str, str]:
+            med_after: float = float("nan"), nominal: Calibration | None = None,
+            frame_period_ns: float = float("nan")) -> tuple[str, str]:
     if n_pairs < config.min_pairs:
         return "failed", f"only {n_pairs} frame pairs with tracks (need {config.min_pairs})"
     if not np.isfinite(coarse.score) or coarse.score < config.min_coarse_score:
@@ -330,14 +332,22 @@ def _assess(config: SyncConfig, coarse: CoarseResult, cal: Calibration, n_pairs:
     if np.isfinite(med_before) and np.isfinite(med_after) and med_after > med_before * k:
         return "failed", (f"the estimate transfers the bulk of the features worse than nominal: median "
                           f"{med_before:.2f} → {med_after:.2f} px (RMS {before:.2f} → {after:.2f} px)")
+    implausible = []
+    ro_sd = cal.std.get("readout_ns", 0.0)
+    if (config.estimate_readout and np.isfinite(frame_period_ns) and frame_period_ns > 0
+            and cal.readout_ns - 3 * ro_sd > frame_period_ns):
+        implausible.append(f"readout {cal.readout_ns / 1e6:.1f} ± {ro_sd / 1e6:.1f} ms is longer than the frame "
+                           f"period {frame_period_ns / 1e6:.1f} ms")
     if nominal is not None:
         db = np.asarray(cal.bias_rad_s) - np.asarray(nominal.bias_rad_s)
         if np.max(np.abs(db)) > config.max_bias_rad_s:
-            return "failed", (f"implausible gyro bias: the estimate {np.round(cal.bias_rad_s, 4).tolist()} rad/s "
-                              f"differs from the nominal by up to {np.max(np.abs(db)):.3f} rad/s (> "
-                              f"{config.max_bias_rad_s} rad/s, more than a phone gyro's offset): the rotation-only "
-                              f"model is absorbing something else (parallax, moving objects, frame mapping); "
-                              f"RMS {before:.2f} → {after:.2f} px, median {med_before:.2f} → {med_after:.2f} px")
+            implausible.append(f"gyro bias {np.round(cal.bias_rad_s, 4).tolist()} rad/s differs from the nominal by "
+                               f"up to {np.max(np.abs(db)):.3f} rad/s (> {config.max_bias_rad_s}, more than a phone "
+                               f"gyro's offset)")
+    if implausible:
+        return "failed", ("implausible estimate: " + "; ".join(implausible) + ": the rotation-only model is "
+                          "absorbing something else (parallax, moving objects, frame mapping); transfer RMS "
+                          f"{before:.2f} → {after:.2f} px, median {med_before:.2f} → {med_after:.2f} px")
     if rms_rate < config.min_rate_rad_s:
         return "weak_motion", (f"camera rotation RMS {rms_rate:.3f} rad/s < {config.min_rate_rad_s} rad/s: "
                                "too little motion to observe the calibration")
@@ -367,8 +377,10 @@ def _finish(config, coarse, ekf, pairs, track, session_cal, session_C, cx, cy, n
     after, med_a = _rms_median(np.linalg.norm(res, axis=1))
     accept = accepted / offered if offered else 0.0
     rate = _motion_rms(track, pairs, cal.td_ns, cal.bias_rad_s)
+    steps = [(p.t1_ns - p.t0_ns) / (p.index1 - p.index0) for p in pairs if p.index1 > p.index0]
+    period = float(np.median(steps)) if steps else float("nan")
     verdict, reason = _assess(config, coarse, cal, len(pairs), accept, rate, before, after, med_b, med_a,
-                              session_cal)
+                              session_cal, period)
     log.info("sync %s: %s", verdict, reason)
     return SyncResult(calibration=cal, R_cam_imu=ekf.C.copy(), verdict=verdict, reason=reason,
                       residual_before_px=before, residual_after_px=after, covariance=P, coarse=coarse,
