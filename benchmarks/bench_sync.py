@@ -41,7 +41,6 @@ import numpy as np
 
 from phonedeblur.simulate import SimConfig, simulate_session
 from phonedeblur.sync import SyncConfig, synchronise
-from phonedeblur.sync.coarse import coarse_sync
 from phonedeblur.sync.tracks import track_frames
 from phonedeblur.sync.transfer import RawGyroTrack
 
