@@ -413,7 +413,11 @@ class SyncHook(FrameHook):
                 g = state.gyro()
                 if len(g):
                     self.filter.add_gyro(g)
-            self.estimate = self.filter.add_frame(state.frame(index))
+            # a converged filter tracks one frame in a few: skip the JPEG decode of the others
+            if self.filter.wants_frame():
+                self.estimate = self.filter.add_frame(state.frame(index))
+            else:
+                self.estimate = self.filter.skip_frame()
         except PhonedeblurError as e:
             self.failures += 1
             log.warning("live sync: frame %d: %s", index, e)
