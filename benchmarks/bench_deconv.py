@@ -6,6 +6,7 @@ Run from the repository root::
     /work/venv/bin/python benchmarks/bench_deconv.py speed        # 720x480 RGB, 1080p, 12 MP vs FFT floor
     /work/venv/bin/python benchmarks/bench_deconv.py colour       # per-channel RGB vs opponent space
     /work/venv/bin/python benchmarks/bench_deconv.py boundary     # full-frame vs interior PSNR
+    /work/venv/bin/python benchmarks/bench_deconv.py boundary --size 256 --variants "" "inner_iters=4"
     /work/venv/bin/python benchmarks/bench_deconv.py tune         # λ, α, μ sweeps
 
 Test data: a simulator scene canvas (``phonedeblur.simulate.make_canvas``, linear) larger
@@ -165,22 +166,34 @@ def cmd_quality(args):
 
 
 def cmd_boundary(args):
+    """Full-frame vs interior PSNR per boundary mode, or per ``--variants`` (DeconvConfig
+    keyword strings such as ``"boundary_momentum=1.0"``, ``"inner_iters=4"``), all on the
+    same cases."""
     rng = np.random.default_rng(args.seed)
     shape = (args.size, args.size)
+    cases = []
+    for scene in args.scenes:
+        for size in args.sizes:
+            k = motion_kernel(size, rng)
+            truth, B, _ = make_case(scene, k, shape, args.sigma, rng)
+            cases.append((truth, B, k))
     print("boundary: full-frame PSNR vs interior PSNR (crop = 2 x kernel radius)")
-    for mode in ("masked", "replicate", "circular"):
-        cfg = DeconvConfig(boundary=mode)
+    if args.variants:
+        variants = [(v or "default", eval(f"dict({v})", {"__builtins__": {}, "dict": dict})) for v in args.variants]
+    else:
+        variants = [(mode, {"boundary": mode}) for mode in ("masked", "replicate", "circular")]
+    for label, kw in variants:
+        cfg = DeconvConfig(**kw)
         d = []
-        for scene in args.scenes:
-            for size in args.sizes:
-                k = motion_kernel(size, rng)
-                truth, B, _ = make_case(scene, k, shape, args.sigma, rng)
-                out = disp(deconvolve(B, k, cfg))
-                c = k.shape[0]
-                d.append((psnr(out, truth), psnr(out, truth, crop=c)))
+        t0 = time.perf_counter()
+        for truth, B, k in cases:
+            out = disp(deconvolve(B, k, cfg))
+            d.append((psnr(out, truth), psnr(out, truth, crop=k.shape[0])))
+        t = time.perf_counter() - t0
         d = np.array(d)
-        print(f"{mode:10s} full {d[:, 0].mean():6.2f} interior {d[:, 1].mean():6.2f}  "
-              f"interior-full mean {np.mean(d[:, 1] - d[:, 0]):+.2f} max {np.max(d[:, 1] - d[:, 0]):+.2f} dB")
+        print(f"{label:28s} full {d[:, 0].mean():6.2f} interior {d[:, 1].mean():6.2f}  "
+              f"interior-full mean {np.mean(d[:, 1] - d[:, 0]):+.2f} max {np.max(d[:, 1] - d[:, 0]):+.2f} dB"
+              f"  time {t:.1f} s", flush=True)
 
 
 def cmd_tune(args):
@@ -298,6 +311,8 @@ def main(argv=None):
     p.add_argument("--scene", default="astronaut", help="speed: scene")
     p.add_argument("--repeat", type=int, default=3, help="speed: best of N")
     p.add_argument("--kernel", type=int, default=25, help="speed: kernel size (px)")
+    p.add_argument("--variants", nargs="*", default=None,
+                   help='boundary: DeconvConfig keywords per variant, e.g. "" "boundary_momentum=1.0" "inner_iters=4"')
     p.add_argument("--frames", nargs="+", default=["720x480 RGB", "1080p gray", "1080p RGB", "12MP gray", "12MP RGB"])
     args = p.parse_args(argv)
     {"quality": cmd_quality, "speed": cmd_speed, "colour": cmd_colour, "boundary": cmd_boundary,

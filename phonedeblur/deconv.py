@@ -651,6 +651,42 @@ def _wrap(start: int, n: int, size: int) -> np.ndarray:
     return (start + np.arange(n)) % size
 
 
+def _pieces(start: int, n: int, size: int) -> list[tuple[slice, slice]]:
+    """``(domain slice, block slice)`` pairs covering ``start … start+n−1`` modulo ``size``."""
+    out, pos, at = [], 0, start % size
+    while pos < n:
+        take = min(n - pos, size - at)
+        out.append((slice(at, at + take), slice(pos, pos + take)))
+        pos += take
+        at = 0
+    return out
+
+
+def _get_block(a: np.ndarray, spec) -> np.ndarray:
+    """The ``(nr, nc)`` block of the periodic 2-D ``a`` at ``spec = (r0, nr, c0, nc)``
+    (a view when it does not wrap, else a copy assembled from slices)."""
+    r0, nr, c0, nc = spec
+    rp, cp = _pieces(r0, nr, a.shape[0]), _pieces(c0, nc, a.shape[1])
+    if len(rp) == 1 and len(cp) == 1:
+        return a[rp[0][0], cp[0][0]]
+    out = np.empty((nr, nc), a.dtype)
+    for rs, rb in rp:
+        for cs, cb in cp:
+            out[rb, cb] = a[rs, cs]
+    return out
+
+
+def _put_block(a: np.ndarray, spec, x: np.ndarray, add: bool = False):
+    """``a[block] = x`` (or ``+= x``) for the periodic block ``spec`` of :func:`_get_block`."""
+    r0, nr, c0, nc = spec
+    for rs, rb in _pieces(r0, nr, a.shape[0]):
+        for cs, cb in _pieces(c0, nc, a.shape[1]):
+            if add:
+                a[rs, cs] += x[rb, cb]
+            else:
+                a[rs, cs] = x[rb, cb]
+
+
 def _conv_valid(block: np.ndarray, kernel: np.ndarray, ry: int, rx: int) -> np.ndarray:
     """'valid' part of the 2-D correlation of a float32 block with ``kernel`` (pass the
     flipped kernel for a convolution)."""
@@ -721,14 +757,15 @@ class _Solver:
                                        (slice(py, py + H), slice(px + W, Wp)), (slice(py, py + H), slice(0, px)))
                            if r[0].stop > r[0].start and r[1].stop > r[1].start]
         self.all_cols = np.arange(Wp)
-        # inputs of k⊛I on the strips (dilated by the radius)
-        self.h_in = (_wrap(py + H - ry, nb + 2 * ry, Hp), _wrap(-rx, Wp + 2 * rx, Wp))
-        self.v_in = (np.arange(py - ry, py + H + ry), _wrap(px + W - rx, nv + 2 * rx, Wp))
-        # outputs of kᵀ⋆C (band dilated by the radius) and their inputs
-        self.ch_out = (_wrap(py + H - ry, nb + 2 * ry, Hp), self.all_cols)
-        self.ch_in = (_wrap(py + H - 2 * ry, nb + 4 * ry, Hp), _wrap(-rx, Wp + 2 * rx, Wp))
-        self.cv_out = (np.arange(py + ry, py + H - ry), _wrap(px + W - rx, nv + 2 * rx, Wp))
-        self.cv_in = (np.arange(py, py + H), _wrap(px + W - 2 * rx, nv + 4 * rx, Wp))
+        # periodic blocks (r0, rows, c0, cols): the band strips themselves, the inputs of
+        # k⊛I there (dilated by the radius), the outputs of kᵀ⋆C (band dilated by the
+        # radius) and their inputs
+        self.h_band, self.v_band = (py + H, nb, 0, Wp), (py, H, px + W, nv)
+        self.h_in, self.v_in = self._strip_inputs(ry, rx)
+        self.ch_out = (py + H - ry, nb + 2 * ry, 0, Wp)
+        self.ch_in = (py + H - 2 * ry, nb + 4 * ry, -rx, Wp + 2 * rx)
+        self.cv_out = (py + ry, H - 2 * ry, px + W - rx, nv + 2 * rx)
+        self.cv_in = (py, H, px + W - 2 * rx, nv + 4 * rx)
 
     def _fft(self, x):
         self.n_fft += 1 if x.ndim == 2 else x.shape[0]
@@ -747,6 +784,13 @@ class _Solver:
                      mode="edge" if fill == "edge" else "constant")
         return np.ascontiguousarray(out, dtype=np.float32)
 
+    def _strip_inputs(self, ry: int, rx: int):
+        """Blocks whose 'valid' correlation with a (2ry+1, 2rx+1) kernel is the band strips."""
+        Hp, Wp = self.shape
+        py, px, H, W = self.py, self.px, self.H, self.W
+        nb, nv = Hp - H, Wp - W
+        return (py + H - ry, nb + 2 * ry, -rx, Wp + 2 * rx), (py - ry, H + 2 * ry, px + W - rx, nv + 2 * rx)
+
     def _band_blur(self, I: np.ndarray, kernel=None):
         """``k⊛I`` on the two band strips: ``(C, nb, Wp)`` and ``(C, H, nv)``.
 
@@ -754,26 +798,26 @@ class _Solver:
         are dilated by its own radius).
         """
         if kernel is None:
-            h_in, v_in, kern, ry, rx = self.h_in, self.v_in, self.k_flip, self.ry, self.rx
+            (h_in, v_in), kern, ry, rx = (self.h_in, self.v_in), self.k_flip, self.ry, self.rx
         else:
-            Hp, Wp = self.shape
             ry, rx = kernel.shape[0] // 2, kernel.shape[1] // 2
-            py, px, H, W = self.py, self.px, self.H, self.W
-            nb, nv = Hp - H, Wp - W
-            h_in = (_wrap(py + H - ry, nb + 2 * ry, Hp), _wrap(-rx, Wp + 2 * rx, Wp))
-            v_in = (_wrap(py - ry, H + 2 * ry, Hp), _wrap(px + W - rx, nv + 2 * rx, Wp))
+            h_in, v_in = self._strip_inputs(ry, rx)
             kern = np.ascontiguousarray(kernel[::-1, ::-1])
-        h = np.stack([_conv_valid(c[np.ix_(*h_in)], kern, ry, rx) for c in I])
-        v = np.stack([_conv_valid(c[np.ix_(*v_in)], kern, ry, rx) for c in I])
+        h = np.stack([_conv_valid(_get_block(c, h_in), kern, ry, rx) for c in I])
+        v = np.stack([_conv_valid(_get_block(c, v_in), kern, ry, rx) for c in I])
         return h, v
 
     def _add_band_adjoint(self, D: np.ndarray, C: np.ndarray, scale: float):
         """``D += scale · kᵀ⋆C`` per channel, where ``C`` is zero outside the band."""
         s = np.float32(scale)
         for d, c in zip(D, C):
-            d[np.ix_(*self.ch_out)] += s * _conv_valid(c[np.ix_(*self.ch_in)], self.k, self.ry, self.rx)
-            if self.cv_out[0].size:
-                d[np.ix_(*self.cv_out)] += s * _conv_valid(c[np.ix_(*self.cv_in)], self.k, self.ry, self.rx)
+            x = _conv_valid(_get_block(c, self.ch_in), self.k, self.ry, self.rx)
+            x *= s
+            _put_block(d, self.ch_out, x, add=True)
+            if self.cv_out[1] > 0:
+                x = _conv_valid(_get_block(c, self.cv_in), self.k, self.ry, self.rx)
+                x *= s
+                _put_block(d, self.cv_out, x, add=True)
 
     def _pixel_step(self, I, D, table, inv_h, n, pool, scratches, extra=None):
         """``D = β ∂ᵀ w*(∂I)`` for every channel (plus ``extra ⊙ I``), rows split over threads."""
@@ -849,8 +893,9 @@ class _Solver:
                     else:
                         ch = KI[0] + np.float32(gamma) * (KI[0] - KI_prev[0])
                         cv = KI[1] + np.float32(gamma) * (KI[1] - KI_prev[1])
-                    C[:, self.h_rows[:, None], self.all_cols[None, :]] = ch
-                    C[:, self.v_rows[:, None], self.v_cols[None, :]] = cv
+                    for c in range(nc):
+                        _put_block(C[c], self.h_band, ch[c])
+                        _put_block(C[c], self.v_band, cv[c])
                     self._add_band_adjoint(D, C, lam)
                     KI_prev = KI
                 elif masked:
