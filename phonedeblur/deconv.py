@@ -158,7 +158,9 @@ class DeconvConfig:
     boundary_momentum : float
         Extrapolation ``γ`` of the boundary completion, ``C_t = k⊛(I_t + γ(I_t − I_{t−1}))``
         on the unobserved band (speeds up the slow majorise–minimise convergence there;
-        0 is plain MM). 1.5 measured best of 0…5 (≥ 2 diverges; docs/deconvolution.md).
+        0 is plain MM). 1.5 measured best with one step per β (2 is worse); when β
+        repeats (``inner_iters`` > 1) it is capped at 1 there, where more diverges
+        (docs/deconvolution.md).
     completion : {"auto", "spatial", "fft"}
         How the boundary completion is computed: on band strips with OpenCV (one FFT pair
         per iteration) or with two more domain FFTs; ``"auto"`` picks by strip area.
@@ -842,7 +844,7 @@ class _Solver:
         alpha, lam, mu = cfg.alpha, self.lam, self.mu_eff
         masked = cfg.boundary == "masked"
         spatial = masked and self.spatial
-        gamma = float(cfg.boundary_momentum)
+        g_cfg = float(cfg.boundary_momentum)
         nc = B.shape[0]
         Bp = self.embed(B, "edge")
         I = Bp
@@ -885,6 +887,9 @@ class _Solver:
             for it, beta in enumerate(betas):
                 last = it == len(betas) - 1
                 table, inv_h, n = _w_table(float(alpha), float(beta), _table_vmax(lo, hi), cfg.w_solver)
+                # momentum above 1 only across a β increase: at a repeated β the operator is
+                # fixed and an extrapolation > 1 diverges (measured, docs/deconvolution.md)
+                gamma = g_cfg if it == 0 or beta != betas[it - 1] else min(g_cfg, 1.0)
                 self._pixel_step(I, D, table, inv_h, n, pool, scratches, extra)
                 num = None
                 if spatial:
