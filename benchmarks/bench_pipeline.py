@@ -26,6 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from phonedeblur.deconv import DeconvConfig  # noqa: E402
 from phonedeblur.kernels import KernelConfig  # noqa: E402
 from phonedeblur.metrics import psnr  # noqa: E402
 from phonedeblur.pipeline import PipelineConfig, deblur_frame, resolve_calibration  # noqa: E402
@@ -91,7 +92,12 @@ def tune(args):
                        for c in (1.5, 3.0, 4.0, 5.0, 6.0, None)] + \
                       [(f"tolerance_px={t}", PipelineConfig(helpers=0, kernels=replace(KernelConfig(), tolerance_px=t)))
                        for t in (0.5, 1.0, 2.0)] + \
-                      [(f"rectify={m} (2 helpers)", PipelineConfig(helpers=2, rectify=m)) for m in ("none", "auto")]:
+                      [(f"rectify={m} (2 helpers)", PipelineConfig(helpers=2, rectify=m)) for m in ("none", "auto")] + \
+                      [(f"helper_deconv {label} (4 helpers)", PipelineConfig(helper_deconv=hd))
+                       for label, hd in (("default", None), ("beta_rate=8", DeconvConfig(beta_rate=8.0)),
+                                         ("beta_max=256", DeconvConfig(beta_max=256.0)),
+                                         ("beta_rate=16", DeconvConfig(beta_rate=16.0)),
+                                         ("beta_rate=8,beta_max=256", DeconvConfig(beta_rate=8.0, beta_max=256.0)))]:
         if args.only not in label:
             continue
         gains, times = [], []

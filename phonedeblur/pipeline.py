@@ -83,6 +83,12 @@ class PipelineConfig:
         Tile grid tolerance 1.0 px (KernelConfig's own default is 0.5): over 8 simulated
         sessions it costs 0.18 dB and halves the deconvolution time
         (``benchmarks/bench_pipeline.py tune``).
+    helper_deconv : DeconvConfig or None
+        Deconvolution of the helper frames (``None``: the same as ``deconv``). Default:
+        β grows ×16 per step (3 steps instead of 7): over 8 sessions the multi-frame
+        result is 0.33 dB *better* than with fully deconvolved helpers (less ringing and
+        noise in the targets of the penalty) and the pipeline 25 % faster
+        (``benchmarks/bench_pipeline.py tune --only helper_deconv``).
     align : AlignConfig
         1000 ORB features (AlignConfig's own default is 3000): on the samples the same
         PSNR and alignment to within 0.1 px of the gyro, at a quarter of the time.
@@ -96,6 +102,7 @@ class PipelineConfig:
     lambda_per_noise: float | None = 3.0
     kernels: KernelConfig = KernelConfig(tolerance_px=1.0)
     deconv: DeconvConfig = DeconvConfig()
+    helper_deconv: DeconvConfig | None = DeconvConfig(beta_rate=16.0)
     align: AlignConfig = AlignConfig(n_features=1000)
     sync_config: object = None  # phonedeblur.sync.SyncConfig; None: its defaults
 
@@ -260,10 +267,11 @@ def _centred_kernels(track, K, frame, cal, config: KernelConfig, grid) -> TileKe
     return replace(base, kernels=kernels, blurriness=blur)
 
 
-def _deconv_config(config: PipelineConfig, noise_std: float) -> DeconvConfig:
-    if config.deconv.lam is not None or config.lambda_per_noise is None:
-        return config.deconv
-    return replace(config.deconv, lam=config.lambda_per_noise / max(noise_std, 1e-4))
+def _deconv_config(config: PipelineConfig, noise_std: float, *, helper: bool = False) -> DeconvConfig:
+    base = config.helper_deconv if helper and config.helper_deconv is not None else config.deconv
+    if base.lam is not None or config.lambda_per_noise is None:
+        return base
+    return replace(base, lam=config.lambda_per_noise / max(noise_std, 1e-4))
 
 
 def _single(session, index, track, K, cal, config, timer, *, grid=None, noise_std=None, cancel=None):
@@ -287,8 +295,8 @@ def _single(session, index, track, K, cal, config, timer, *, grid=None, noise_st
     if noise_std is None:
         noise_std = estimate_noise_std(lin)
     t = time.perf_counter()
-    out = deconvolve_tiles(lin, tk.grid, tk.kernels, _deconv_config(config, noise_std), noise_std=noise_std,
-                           cancel=cancel)
+    out = deconvolve_tiles(lin, tk.grid, tk.kernels, _deconv_config(config, noise_std, helper=grid is not None),
+                           noise_std=noise_std, cancel=cancel)
     timer.add("deconv_main" if grid is None else "deconv_helpers", time.perf_counter() - t)
     return out, tk, noise_std
 
