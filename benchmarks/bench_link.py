@@ -56,6 +56,18 @@ def phone_like_recording(path: str, seconds: float, rng: np.random.Generator) ->
     return {"frames": n, "mean_jpeg_bytes": float(np.mean([len(e) for e in encoded]))}
 
 
+def simulated_recording(path: str, seconds: float, seed: int = 0) -> dict:
+    """A simulator session: hand-shake gyro that matches the frames, so the live sync converges."""
+    from dataclasses import replace
+
+    from phonedeblur.simulate import SimConfig, simulate_session
+
+    s, encoded = simulate_session("astronaut", replace(SimConfig(), n_frames=int(seconds * 30), exposure_ns=10_000_000,
+                                                       latent_frames=1), rng=seed)
+    write_session(path, replace(s, truth=None), encoded_frames=encoded)
+    return {"frames": len(s.frames), "mean_jpeg_bytes": float(np.mean([len(e) for e in encoded]))}
+
+
 def decoder_throughput(path: str, repeats: int = 5) -> dict:
     src = McapSource(path)
     it = iter(src)
@@ -108,11 +120,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--sync", action="store_true", help="run the sync EKF hook in the live process")
+    ap.add_argument("--simulated", action="store_true",
+                    help="stream a simulator session (gyro matching the frames: the sync converges and then "
+                         "tracks one frame in three) instead of shifted crops with random gyro (the worst case: "
+                         "the sync never converges)")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "phone.mcap")
-        info = phone_like_recording(path, args.seconds, rng)
+        info = (simulated_recording(path, args.seconds) if args.simulated
+                else phone_like_recording(path, args.seconds, rng))
         print(f"stream: {info['frames']} frames 720x480 JPEG (mean {info['mean_jpeg_bytes'] / 1e3:.1f} kB) "
               f"+ 200 Hz gyro over {args.seconds:.1f} s")
         d = decoder_throughput(path)

@@ -110,8 +110,8 @@ def decode_image(data: bytes, where: str) -> np.ndarray:
     if img is None:
         raise RecordingError(f"{where}: image data could not be decoded ({len(data)} bytes)")
     if img.ndim == 3:
-        img = img[..., :3][..., ::-1]
-    return np.ascontiguousarray(img)
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+    return img
 
 
 def gyro_to_batch(gyro: GyroSeries, first_index: int = 0) -> GyroBatch:
