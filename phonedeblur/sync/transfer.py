@@ -200,9 +200,8 @@ class RawGyroTrack:
         """True if ``[s0, s1]`` (gyro clock) lies inside the span."""
         return len(self) >= 2 and s0 >= self.times_ns[0] and s1 <= self.times_ns[-1]
 
-    def at(self, s_ns: np.ndarray) -> np.ndarray:
-        """Orientation quaternions (..., 4) at gyro-clock times by slerp (raises outside)."""
-        s = np.asarray(s_ns, dtype=np.float64)
+    def _check_span(self, s: np.ndarray) -> np.ndarray:
+        """The knot times, after checking that every time in ``s`` (gyro clock) is inside them."""
         tk = self.times_ns
         if len(self) < 2:
             raise GyroCoverageError(f"need at least 2 gyro samples, have {len(self)}")
@@ -210,6 +209,12 @@ class RawGyroTrack:
             raise GyroCoverageError(
                 f"times [{s.min():.0f}, {s.max():.0f}] ns (gyro clock) outside the gyro span "
                 f"[{tk[0]}, {tk[-1]}] ns")
+        return tk
+
+    def at(self, s_ns: np.ndarray) -> np.ndarray:
+        """Orientation quaternions (..., 4) at gyro-clock times by slerp (raises outside)."""
+        s = np.asarray(s_ns, dtype=np.float64)
+        tk = self._check_span(s)
         i = np.clip(np.searchsorted(tk, s, side="right") - 1, 0, tk.size - 2)
         span = (tk[i + 1] - tk[i]).astype(np.float64)
         f = np.clip((s - tk[i]) / span, 0.0, 1.0)
@@ -218,13 +223,7 @@ class RawGyroTrack:
     def _integral_at(self, s: np.ndarray) -> np.ndarray:
         """``∫ q dt`` from the first knot to ``s`` (..., 4): exact for quaternions interpolated
         linearly between the fine knots, which differs from the slerp'd track by O(step²)."""
-        tk = self.times_ns
-        if len(self) < 2:
-            raise GyroCoverageError(f"need at least 2 gyro samples, have {len(self)}")
-        if s.size and (s.min() < tk[0] or s.max() > tk[-1]):
-            raise GyroCoverageError(
-                f"times [{s.min():.0f}, {s.max():.0f}] ns (gyro clock) outside the gyro span "
-                f"[{tk[0]}, {tk[-1]}] ns")
+        tk = self._check_span(s)
         i = np.clip(np.searchsorted(tk, s, side="right") - 1, 0, tk.size - 2)
         f = ((s - tk[i]) / (tk[i + 1] - tk[i]))[..., None]
         q_i = self.quats[i]
