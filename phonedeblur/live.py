@@ -485,6 +485,10 @@ class LiveConfig:
         Frames each side of the requested one in the session given to the deblurrer.
     keep_frames : int
         Encoded frames kept in memory.
+    allow_unsynced : bool
+        When neither the live sync nor the pipeline's own sync (on the deblur window) has a
+        good calibration: deblur with the session's nominal calibration anyway (True), or
+        refuse and record why (False, the default, as ``phonedeblur deblur`` does).
     """
 
     status_interval_s: float = 0.5
@@ -493,6 +497,7 @@ class LiveConfig:
     deblur_at_end: bool = False
     deblur_window: int = 8
     keep_frames: int = 300
+    allow_unsynced: bool = False
 
 
 @dataclass
@@ -653,8 +658,9 @@ class LivePipeline:
 
     def _default_deblur(self, session: Session, pos: int):
         """:func:`phonedeblur.pipeline.deblur_frame` with the live sync's estimate if there is
-        one; else the pipeline resolves the calibration itself, and if its own sync fails
-        on the short window, the session's (nominal or recorded) calibration is used."""
+        one; else the pipeline resolves the calibration itself; if its own sync fails on
+        the short window, :class:`SyncError` (refused) unless ``allow_unsynced``, then the
+        session's (nominal or recorded) calibration is used."""
         from .errors import SyncError
         from .pipeline import deblur_frame
 
@@ -665,6 +671,8 @@ class LivePipeline:
         try:
             return deblur_frame(session, pos), "resolved by the pipeline"
         except SyncError as e:
+            if not self.config.allow_unsynced:
+                raise
             log.warning("live: the pipeline's sync failed on the live window (%s); deblurring with the "
                         "%s calibration", e, session.calibration.source)
             return deblur_frame(session, pos, calibration=session.calibration), \

@@ -144,11 +144,20 @@ def test_shutter_message_deblurs_the_frame_it_names(small_recording, tmp_path):
 
 def test_deblur_at_end_runs_the_real_pipeline(small_recording):
     got = []
-    pipe = LivePipeline(hooks=[], config=LiveConfig(deblur_at_end=True), on_deblur=lambda r, f: got.append((r, f)))
+    pipe = LivePipeline(hooks=[], config=LiveConfig(deblur_at_end=True, allow_unsynced=True),
+                        on_deblur=lambda r, f: got.append((r, f)))
     summary = pipe.run(McapSource(small_recording))
     assert len(got) == 1 and got[0][1].sequence == 5
     assert got[0][0].image.shape == got[0][1].image.shape
     assert summary.deblurred[0]["sequence"] == 5
+
+
+def test_deblur_without_a_good_sync_is_refused_by_default(small_recording):
+    got = []
+    pipe = LivePipeline(hooks=[], config=LiveConfig(deblur_at_end=True), on_deblur=lambda r, f: got.append(r))
+    summary = pipe.run(McapSource(small_recording))  # 6 frames: too few for any sync
+    assert not got
+    assert "Refusing" in summary.deblurred[0]["error"]
 
 
 def test_failing_hook_is_switched_off_and_ingest_goes_on(small_recording, tmp_path):

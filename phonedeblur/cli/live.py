@@ -21,6 +21,9 @@ def add_pipeline_args(p) -> None:
                    help="seconds between recording flushes (what a crash may lose)")
     p.add_argument("--deblur-dir", help="write deblurred frames (on shutter, Enter, or at the end) here as PNG")
     p.add_argument("--deblur-at-end", action="store_true", help="deblur the newest frame when the stream ends")
+    p.add_argument("--allow-unsynced", action="store_true",
+                   help="deblur with the nominal calibration when no sync estimate is good yet "
+                        "(default: refuse, and say so)")
     p.add_argument("--no-sync", action="store_true", help="do not run the gyro-camera sync EKF")
     p.add_argument("--quiet", action="store_true", help="no status line")
     add_json_flag(p)
@@ -90,7 +93,7 @@ def key_listener(pipe: LivePipeline) -> None:
 
 
 def run_pipeline(args, source: MessageSource) -> int:
-    config = LiveConfig(deblur_at_end=args.deblur_at_end or False)
+    config = LiveConfig(deblur_at_end=args.deblur_at_end or False, allow_unsynced=args.allow_unsynced)
     hooks = default_hooks(sync=not args.no_sync)
     stop = getattr(source, "stop", None)
     if stop is not None:
