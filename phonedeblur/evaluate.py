@@ -262,6 +262,6 @@ def report_sections(numbers: dict, images: dict, session: Session) -> list[dict]
     h, w = g.shape
     best = max(((e[y:y + bs, x:x + bs].sum(), (x + bs // 2, y + bs // 2))
                 for y in range(0, max(h - bs, 1), 40) for x in range(0, max(w - bs, 1), 40)), key=lambda t: t[0])[1]
-    figs.append(("full-resolution crops (most textured 200×200 region)",
-                 report.figure_png(report.crops_figure(crops, best, bs))))
+    html += ["<h3>full-resolution crops (the most textured 200×200 region of the main frame)</h3>",
+             report.crops_html(crops, best, bs)]
     return [{"title": numbers["name"], "html": "\n".join(html), "figures": figs}]

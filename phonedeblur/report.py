@@ -18,6 +18,7 @@ body{font-family:system-ui,sans-serif;margin:2em;max-width:1400px;color:#222}
 table{border-collapse:collapse;margin:0.6em 0}td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}
 th{background:#f2f2f2}td:first-child,th:first-child{text-align:left}
 img{max-width:100%;border:1px solid #ddd;margin:4px 0}.note{color:#666;font-size:90%}
+.crops{display:flex;flex-wrap:wrap;gap:6px}.crop{margin:0}img.native{max-width:none;image-rendering:pixelated}
 h2{border-bottom:2px solid #444;padding-bottom:2px;margin-top:2em}
 """
 
@@ -97,25 +98,17 @@ def gyro_figure(session):
     return fig
 
 
-def crops_figure(images: dict, centre_uv: tuple[int, int], size: int = 200):
-    """Figure: the same full-resolution crop of several images side by side."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+def crops_html(images: dict, centre_uv: tuple[int, int], size: int = 200) -> str:
+    """The same crop of several images side by side, embedded at full resolution (1:1 pixels)."""
     u, v = centre_uv
-    names = list(images)
-    fig, axes = plt.subplots(1, len(names), figsize=(2.6 * len(names), 2.9))
-    axes = np.atleast_1d(axes)
-    for ax, name in zip(axes, names):
-        img = images[name]
+    cells = []
+    for name, img in images.items():
         h, w = img.shape[:2]
         y0 = int(np.clip(v - size // 2, 0, max(h - size, 0)))
         x0 = int(np.clip(u - size // 2, 0, max(w - size, 0)))
-        crop = img[y0:y0 + size, x0:x0 + size]
-        ax.imshow(crop, cmap="gray" if crop.ndim == 2 else None, vmin=0, vmax=255, interpolation="nearest")
-        ax.set_title(name, fontsize=9)
-        ax.axis("off")
-    fig.tight_layout()
-    return fig
+        crop = np.ascontiguousarray(img[y0:y0 + size, x0:x0 + size])
+        png = base64.b64encode(image_png(crop)).decode()
+        cells.append(f"<figure class='crop'><img class='native' width='{crop.shape[1]}' height='{crop.shape[0]}' "
+                     f"alt='{html.escape(name)}' src='data:image/png;base64,{png}'>"
+                     f"<figcaption class='note'>{html.escape(name)}</figcaption></figure>")
+    return f"<div class='crops'>{''.join(cells)}</div>"
