@@ -51,3 +51,22 @@ def test_errors_exit_nonzero_with_a_message(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["deblur"])
     assert e.value.code != 0
+
+
+def test_deblur_all_sharpest_and_time(small_recording, tmp_path, capsys):
+    base = ["--sync", "recording", "--helpers", "0", "--json"]
+    outdir = tmp_path / "all"
+    assert main(["deblur", str(small_recording), "-o", str(outdir), "--all"] + base) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert len(summary) == 6 and len(list(outdir.glob("frame_*.png"))) == 6
+    assert main(["deblur", str(small_recording), "-o", str(tmp_path / "s.png"), "--sharpest"] + base) == 0
+    sharp = json.loads(capsys.readouterr().out)
+    assert 0 <= sharp["frame_index"] < 6
+    from phonedeblur.recording import read_session
+
+    s, _ = read_session(small_recording)
+    t = s.frames[4].mid_exposure_ns() * 1e-9
+    assert main(["deblur", str(small_recording), "-o", str(tmp_path / "t.png"), "--time", f"{t:.6f}"] + base) == 0
+    assert json.loads(capsys.readouterr().out)["frame_index"] == 4
+    assert main(["deblur", str(small_recording), "-o", str(tmp_path / "x.png"), "--frame", "99"] + base) == 2
+    assert "out of range" in capsys.readouterr().err
