@@ -34,10 +34,11 @@ from .align import AlignConfig, align_pair, frame_gyro_homography, warp_to_main
 from .deconv import DeconvConfig, deconvolve_tiles, estimate_noise_std
 from .deconv import DeconvCancelled
 from .errors import Cancelled, GyroCoverageError, SyncError, ValidationError
-from .kernels import KernelConfig, TileKernels, frame_kernels, render_kernels
+from .kernels import KernelConfig, TileKernels, blurriness, frame_kernels, render_kernels
 from .model import Calibration, Frame, Session
 from .motion import OrientationTrack, orientation_track
 from .response import GammaResponse
+from .tiles import TileGrid
 
 log = logging.getLogger(__name__)
 
@@ -217,8 +218,6 @@ def choose_frame(session: Session, *, index: int | None = None, time_ns: int | N
     track = orientation_track(session.gyro, cal, R)
     K = session.camera_for(cal).K
     blur = np.full(n, np.inf)
-    from .tiles import TileGrid
-
     for i, f in enumerate(session.frames):
         try:
             grid = TileGrid.uniform(f.height, f.width, 3, 3, 0)
@@ -261,8 +260,6 @@ def _centred_kernels(track, K, frame, cal, config: KernelConfig, grid) -> TileKe
         t_ref = int(round(frame.row_start_ns(v, cal.readout_ns) + frame.exposure_ns / 2))
         kernels.append(render_kernels(track, K, frame, base.centres_uv[i], readout_ns=cal.readout_ns,
                                       t_ref_ns=t_ref, config=config))
-    from .kernels import blurriness
-
     blur = np.array([[blurriness(k) for k in row] for row in kernels])
     return replace(base, kernels=kernels, blurriness=blur)
 
