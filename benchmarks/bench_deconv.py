@@ -168,32 +168,60 @@ def cmd_quality(args):
 def cmd_boundary(args):
     """Full-frame vs interior PSNR per boundary mode, or per ``--variants`` (DeconvConfig
     keyword strings such as ``"boundary_momentum=1.0"``, ``"inner_iters=4"``), all on the
-    same cases."""
+    same cases; the gap is also split by kernel size.
+
+    ``--oracle`` adds a bound on what any boundary handling can reach: the frame is observed
+    with an extra margin of ``ORACLE_MARGIN`` × the kernel radius (the same noise on the
+    frame itself), deconvolved with the default config and cropped back to the frame, so
+    the frame's border pixels are no longer at the edge of the data. Its interior − full
+    gap is what remains from the scene content alone (border vs interior texture and the
+    8-bit/noise floor), not from missing information. The cases then have a larger canvas
+    margin, so their figures differ slightly from a run without ``--oracle``."""
     rng = np.random.default_rng(args.seed)
     shape = (args.size, args.size)
     cases = []
     for scene in args.scenes:
         for size in args.sizes:
             k = motion_kernel(size, rng)
-            truth, B, _ = make_case(scene, k, shape, args.sigma, rng)
-            cases.append((truth, B, k))
+            if args.oracle:
+                r = k.shape[0] // 2
+                e = ORACLE_MARGIN * r
+                truth, Bx, _ = make_case(scene, k, (shape[0] + 2 * e, shape[1] + 2 * e), args.sigma, rng)
+                truth = truth[e:e + shape[0], e:e + shape[1]]
+                cases.append((truth, Bx[e:e + shape[0], e:e + shape[1]], k, size, (Bx, e)))
+            else:
+                truth, B, _ = make_case(scene, k, shape, args.sigma, rng)
+                cases.append((truth, B, k, size, None))
     print("boundary: full-frame PSNR vs interior PSNR (crop = 2 x kernel radius)")
     if args.variants:
         variants = [(v or "default", eval(f"dict({v})", {"__builtins__": {}, "dict": dict})) for v in args.variants]
     else:
         variants = [(mode, {"boundary": mode}) for mode in ("masked", "replicate", "circular")]
+    if args.oracle:
+        variants.append(("oracle (observed margin)", None))
+    sizes = sorted({c[3] for c in cases})
     for label, kw in variants:
-        cfg = DeconvConfig(**kw)
+        cfg = DeconvConfig(**(kw or {}))
         d = []
         t0 = time.perf_counter()
-        for truth, B, k in cases:
-            out = disp(deconvolve(B, k, cfg))
-            d.append((psnr(out, truth), psnr(out, truth, crop=k.shape[0])))
+        for truth, B, k, size, ext in cases:
+            if kw is None:
+                Bx, e = ext
+                out = disp(deconvolve(Bx, k, cfg)[e:e + B.shape[0], e:e + B.shape[1]])
+            else:
+                out = disp(deconvolve(B, k, cfg))
+            d.append((psnr(out, truth), psnr(out, truth, crop=k.shape[0]), size))
         t = time.perf_counter() - t0
         d = np.array(d)
+        gap = d[:, 1] - d[:, 0]
+        by_size = " ".join(f"{s}:{gap[d[:, 2] == s].mean():+.2f}" for s in sizes)
         print(f"{label:28s} full {d[:, 0].mean():6.2f} interior {d[:, 1].mean():6.2f}  "
-              f"interior-full mean {np.mean(d[:, 1] - d[:, 0]):+.2f} max {np.max(d[:, 1] - d[:, 0]):+.2f} dB"
-              f"  time {t:.1f} s", flush=True)
+              f"interior-full mean {np.mean(gap):+.2f} max {np.max(gap):+.2f} dB"
+              f"  time {t:.1f} s   gap by kernel px {by_size}", flush=True)
+
+
+#: ``boundary --oracle``: observed margin around the frame, in kernel radii.
+ORACLE_MARGIN = 3
 
 
 def cmd_tune(args):
@@ -313,6 +341,8 @@ def main(argv=None):
     p.add_argument("--kernel", type=int, default=25, help="speed: kernel size (px)")
     p.add_argument("--variants", nargs="*", default=None,
                    help='boundary: DeconvConfig keywords per variant, e.g. "" "boundary_momentum=1.0" "inner_iters=4"')
+    p.add_argument("--oracle", action="store_true",
+                   help="boundary: add the bound with the frame observed on a larger margin")
     p.add_argument("--frames", nargs="+", default=["720x480 RGB", "1080p gray", "1080p RGB", "12MP gray", "12MP RGB"])
     args = p.parse_args(argv)
     {"quality": cmd_quality, "speed": cmd_speed, "colour": cmd_colour, "boundary": cmd_boundary,

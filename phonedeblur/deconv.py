@@ -164,6 +164,11 @@ class DeconvConfig:
     completion : {"auto", "spatial", "fft"}
         How the boundary completion is computed: on band strips with OpenCV (one FFT pair
         per iteration) or with two more domain FFTs; ``"auto"`` picks by strip area.
+    completion_steps : int
+        Extra majorise–minimise steps per β with ``w`` fixed (completion from the latest
+        iterate, no momentum, four domain transforms each). A convergence reference for the
+        boundary (``bench_deconv.py boundary``), not a default: it costs ≈ +40 % time per
+        step (docs/deconvolution.md).
     """
 
     alpha: float = 2.0 / 3.0
@@ -181,6 +186,7 @@ class DeconvConfig:
     tile_threads: int | None = None
     boundary_momentum: float = 1.5
     completion: str = "auto"
+    completion_steps: int = 0
 
     def __post_init__(self):
         if not 0.0 < self.alpha <= 1.0:
@@ -190,9 +196,10 @@ class DeconvConfig:
         if not (self.beta0 > 0 and self.beta_rate > 1 and self.beta_max >= self.beta0):
             raise ValidationError(f"DeconvConfig beta schedule invalid: beta0={self.beta0}, "
                                   f"beta_rate={self.beta_rate}, beta_max={self.beta_max}")
-        if self.inner_iters < 1 or self.pad_px < 0 or self.mu < 0:
+        if self.inner_iters < 1 or self.pad_px < 0 or self.mu < 0 or self.completion_steps < 0:
             raise ValidationError(f"DeconvConfig: inner_iters={self.inner_iters} must be >= 1, "
-                                  f"pad_px={self.pad_px} and mu={self.mu} >= 0")
+                                  f"pad_px={self.pad_px}, mu={self.mu} and "
+                                  f"completion_steps={self.completion_steps} >= 0")
         for name, value, allowed in (("boundary", self.boundary, ("masked", "replicate", "circular")),
                                      ("colour", self.colour, ("rgb", "opponent")),
                                      ("w_solver", self.w_solver, ("auto", "exact", "lut")),
@@ -891,6 +898,8 @@ class _Solver:
                 # fixed and an extrapolation > 1 diverges (measured, docs/deconvolution.md)
                 gamma = g_cfg if it == 0 or beta != betas[it - 1] else min(g_cfg, 1.0)
                 self._pixel_step(I, D, table, inv_h, n, pool, scratches, extra)
+                n_extra = cfg.completion_steps if masked else 0
+                D0 = D.copy() if n_extra and spatial else D     # β∂ᵀw without the band adjoint
                 num = None
                 if spatial:
                     if KI_prev is None or not gamma:
@@ -923,6 +932,23 @@ class _Solver:
                     KFD = FD * self.K               # k⊛I for the next completion
                 I = self._ifft(FD, overwrite=True)
                 del FD
+                for _ in range(n_extra):            # w fixed: plain MM on the completion only
+                    KIx = self._ifft(self._fft(I) * self.K, overwrite=True)
+                    Cx = np.zeros_like(I)
+                    for rs, cs in self.band_rects:
+                        Cx[:, rs, cs] = KIx[:, rs, cs]
+                    del KIx
+                    numx = self._fft(Cx)
+                    del Cx
+                    FD = self._fft(D0)
+                    _run_rows(pool, nt, FD.shape[1],
+                              lambda t, a, b: _spectral_rows(FD, N0, numx, self.Kc_lam, base_den, self.fy,
+                                                             self.fx, beta, a, b))
+                    del numx
+                    if masked and not spatial and not last:
+                        KFD = FD * self.K
+                    I = self._ifft(FD, overwrite=True)
+                    del FD
                 if last:
                     break
                 lo, hi = _min_max(I, pool, nt)

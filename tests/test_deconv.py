@@ -129,6 +129,22 @@ def test_spatial_completion_equals_fft_reference(case):
     assert np.abs(ia - ib).mean() < 1e-4 and np.abs(ia - ib).max() < 0.02
 
 
+def test_completion_steps_same_on_both_routes_and_lower_masked_objective(case):
+    """Extra completion-only MM steps (w fixed) agree between the strip and FFT routes and
+    lower the masked data + coupling energy they minimise (full-frame error too)."""
+    truth, obs, k = case
+    cfg = DeconvConfig(lam=1500.0, completion_steps=3)
+    a = D._Solver(obs.shape, k, cfg, 1500.0, 0.0, spatial=True)
+    b = D._Solver(obs.shape, k, cfg, 1500.0, 0.0, spatial=False)
+    ia, ib = a.solve(obs[None])[0], b.solve(obs[None])[0]
+    assert np.abs(ia - ib).mean() < 1e-4 and np.abs(ia - ib).max() < 0.02
+    i0 = D._Solver(obs.shape, k, DeconvConfig(lam=1500.0), 1500.0, 0.0, spatial=True).solve(obs[None])[0]
+    err = {n: np.mean((np.clip(x, 0, 1) - truth) ** 2) for n, x in (("plain", i0), ("steps", ia))}
+    assert err["steps"] < err["plain"], err
+    with pytest.raises(ValidationError, match="completion_steps"):
+        DeconvConfig(completion_steps=-1)
+
+
 def test_stats_count_transforms(case):
     _, obs, k = case
     st_ = {}
