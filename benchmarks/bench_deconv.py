@@ -7,6 +7,7 @@ Run from the repository root::
     /work/venv/bin/python benchmarks/bench_deconv.py colour       # per-channel RGB vs opponent space
     /work/venv/bin/python benchmarks/bench_deconv.py boundary     # full-frame vs interior PSNR
     /work/venv/bin/python benchmarks/bench_deconv.py boundary --size 256 --variants "" "inner_iters=4"
+    /work/venv/bin/python benchmarks/bench_deconv.py boundary --size 480 --variants "" "completion_steps=20" --oracle
     /work/venv/bin/python benchmarks/bench_deconv.py tune         # λ, α, μ sweeps
 
 Test data: a simulator scene canvas (``phonedeblur.simulate.make_canvas``, linear) larger
