@@ -579,24 +579,6 @@ def _otf(kernel: np.ndarray, shape: tuple[int, int], workers) -> np.ndarray:
     return sfft.rfft2(big, workers=workers)
 
 
-def _grad(I: np.ndarray, vx: np.ndarray, vy: np.ndarray):
-    """Circular forward differences along the last two axes into ``vx``, ``vy``."""
-    np.subtract(I[..., 1:], I[..., :-1], out=vx[..., :-1])
-    np.subtract(I[..., :1], I[..., -1:], out=vx[..., -1:])
-    np.subtract(I[..., 1:, :], I[..., :-1, :], out=vy[..., :-1, :])
-    np.subtract(I[..., :1, :], I[..., -1:, :], out=vy[..., -1:, :])
-
-
-def _div(wx: np.ndarray, wy: np.ndarray, out: np.ndarray):
-    """``∂xᵀ wx + ∂yᵀ wy`` (adjoint of :func:`_grad`) into ``out``."""
-    np.subtract(wx[..., -1:], wx[..., :1], out=out[..., :1])
-    np.subtract(wx[..., :-1], wx[..., 1:], out=out[..., 1:])
-    out[..., :1, :] += wy[..., -1:, :]
-    out[..., :1, :] -= wy[..., :1, :]
-    out[..., 1:, :] += wy[..., :-1, :]
-    out[..., 1:, :] -= wy[..., 1:, :]
-
-
 def _scale_complex(X: np.ndarray, real: np.ndarray):
     """``X *= real`` for complex64 ``X`` and a float32 array broadcast over its last axes,
     without promoting ``real`` to complex (a real multiply of the interleaved parts)."""

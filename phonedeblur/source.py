@@ -298,13 +298,6 @@ class LinkSource(MessageSource):
         self.link.stop()
 
 
-def wire_messages(source: MessageSource) -> Iterator[tuple[int, int, bytes]]:
-    """``(type, time_ns, payload)`` of a source's recording messages (for a device simulator)."""
-    for ev in source:
-        if ev.kind == "message":
-            yield ev.msg_type, ev.log_time_ns, ev.data
-
-
 def check_topic_map() -> None:
     """Raise if the link's topic map and the recording format disagree (a test calls it)."""
     missing = set(TYPE_FOR_TOPIC) - set(TOPICS)

@@ -14,7 +14,7 @@ import sys
 
 from .. import __version__
 from ..errors import PhonedeblurError
-from ._common import console, err_console
+from ._common import err_console
 
 #: Subcommand modules of this package, in the order ``--help`` lists them.
 SUBCOMMANDS = ["simulate", "info", "deblur", "evaluate", "sync", "rectify", "import_", "stream", "replay", "live"]

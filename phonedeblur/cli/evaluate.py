@@ -12,7 +12,7 @@ from ..evaluate import METHODS, EvalConfig, evaluate_session, overall, report_se
 from ..pipeline import PipelineConfig
 from ..recording import read_session
 from ..report import render_html, table
-from ._common import _default, add_json_flag, console, err_console, print_json
+from ._common import _default, add_json_flag, console, print_json
 
 
 def add_parser(sub) -> None:

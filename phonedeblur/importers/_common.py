@@ -595,9 +595,3 @@ def android_orientation(width: int, height: int, sensor_orientation_deg: int,
     base = R_UPRIGHT_DEVICE if portrait or so in (0, 180) else rotation_camera_frame(undo) @ R_UPRIGHT_DEVICE
     return rotate, rotation_camera_frame(rotate) @ base
 
-
-def video_frame_times(path: Path) -> tuple[dict, np.ndarray]:
-    """Video info and each decoded frame's presentation time in int ns (from the container)."""
-    info = video_info(path)
-    pts = np.round(info["pts_ms"] * 1e6).astype(np.int64)
-    return info, pts

@@ -31,7 +31,7 @@ import numpy as np
 from ..errors import SyncError
 from ..model import Calibration, CameraModel, Frame, GyroSeries, Session
 from .coarse import CoarseResult, coarse_sync, signed_permutations
-from .ekf import STATE_NAMES, CalibrationEKF, EKFConfig, UpdateInfo, calibration_from_state, state_from_calibration
+from .ekf import STATE_NAMES, CalibrationEKF, EKFConfig, UpdateInfo, calibration_from_state
 from .tracks import FrameTracker, PairTracks, TrackConfig, track_frames
 from .transfer import RawGyroTrack, predict_pairs, transfer_errors
 

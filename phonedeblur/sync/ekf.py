@@ -81,10 +81,6 @@ class UpdateInfo:
     skipped: str = ""
 
 
-def state_from_calibration(cal: Calibration) -> np.ndarray:
-    return np.array([cal.td_ns / 1e6, cal.focal_px, cal.readout_ns / 1e6, *cal.bias_rad_s], dtype=np.float64)
-
-
 def calibration_from_state(x: np.ndarray, P: np.ndarray | None = None, source: str = "estimated") -> Calibration:
     """Calibration from a state vector (readout clipped at 0); ``std`` from ``P`` if given."""
     x = np.asarray(x, dtype=np.float64).ravel()

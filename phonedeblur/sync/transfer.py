@@ -43,11 +43,6 @@ def skew(v: np.ndarray) -> np.ndarray:
                      np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
 
 
-def rotvec_to_matrix(rv: np.ndarray) -> np.ndarray:
-    """Rodrigues: (..., 3) rotation vectors → (..., 3, 3)."""
-    return quat_to_matrix(quat_from_rotvec(rv))
-
-
 def _cumulative_quats(q0: np.ndarray, steps: np.ndarray) -> np.ndarray:
     """``q0 ⊗ s_0 ⊗ … ⊗ s_k`` for every k: (K, 4), by a log-depth (Hillis–Steele) scan."""
     x = np.asarray(steps, dtype=np.float64).copy()
@@ -282,10 +277,6 @@ class RawGyroTrack:
         return out
 
 
-def intrinsics(focal_px: float, cx: float, cy: float) -> np.ndarray:
-    return np.array([[focal_px, 0.0, cx], [0.0, focal_px, cy], [0.0, 0.0, 1.0]])
-
-
 def exp_so3(rv: np.ndarray) -> np.ndarray:
     """Rodrigues ``Exp(rv)`` (..., 3) → (..., 3, 3), with the series for small angles."""
     rv = np.asarray(rv, dtype=np.float64)
@@ -385,15 +376,6 @@ def project_transfer(R_rel_imu_raw: np.ndarray, dt_s: np.ndarray, pts0: np.ndarr
     return np.stack([fx * p[:, 0] / p[:, 2] + cx, fy * p[:, 1] / p[:, 2] + cy], axis=-1)
 
 
-def predict_pair(track: RawGyroTrack, pair, td_ns: float, focal_px: float, readout_ns: float,
-                 bias_rad_s: np.ndarray, C: np.ndarray, cx: float, cy: float) -> np.ndarray:
-    """Predicted ``pts1`` (N, 2) of a :class:`~phonedeblur.sync.tracks.PairTracks` for a calibration."""
-    t0, t1 = pair.row_start_ns(readout_ns)
-    s0, s1 = t0 + td_ns, t1 + td_ns
-    R = track.relative_raw(s0, s1, pair.exposure0_ns, pair.exposure1_ns)
-    return project_transfer(R, (s1 - s0) * 1e-9, pair.pts0, focal_px, cx, cy, bias_rad_s, C)
-
-
 def covered_pairs(track: RawGyroTrack, pairs, td_ns: float, readout_ns: float, margin_ns: float = 0.0) -> list:
     """Indices of the non-empty pairs whose observation windows the gyro spans (gyro clock, ± margin)."""
     out = []
@@ -408,7 +390,7 @@ def covered_pairs(track: RawGyroTrack, pairs, td_ns: float, readout_ns: float, m
 
 def predict_pairs(track: RawGyroTrack, pairs, td_ns: float, focal_px: float, readout_ns: float, bias_rad_s, C,
                   cx: float, cy: float, margin_ns: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`predict_pair` for many pairs in one gyro interpolation.
+    """Gyro-predicted positions of the tracked features of many pairs, in one gyro interpolation.
 
     Returns ``(pred, obs, pair)``: predicted and observed ``pts1`` (M, 2) of every feature
     of every pair the gyro covers, and the index of its pair in ``pairs`` (M,).
