@@ -8,6 +8,9 @@ Run from the repository root::
     /work/venv/bin/python benchmarks/bench_deconv.py boundary     # full-frame vs interior PSNR
     /work/venv/bin/python benchmarks/bench_deconv.py boundary --size 256 --variants "" "inner_iters=4"
     /work/venv/bin/python benchmarks/bench_deconv.py boundary --size 480 --variants "" "completion_steps=20" --oracle
+    /work/venv/bin/python benchmarks/bench_deconv.py boundary --size 384 --canvas 512 --crops 2 \
+        --scenes camera astronaut coffee rocket chelsea brick immunohistochemistry gravel \
+        --variants "" --helpers 4 --helper-shift 16      # random framing; multi-frame border
     /work/venv/bin/python benchmarks/bench_deconv.py tune         # λ, α, μ sweeps
 
 Test data: a simulator scene canvas (``phonedeblur.simulate.make_canvas``, linear) larger
@@ -21,6 +24,8 @@ Every time is compared with a baseline measured in the same run.
 from __future__ import annotations
 
 import argparse
+import itertools
+import os
 import sys
 import time
 import tracemalloc
@@ -77,24 +82,44 @@ def observe(blur_lin: np.ndarray, sigma: float, rng: np.random.Generator) -> np.
 
 
 def make_case(scene: str, kernel: np.ndarray, shape: tuple[int, int], sigma: float,
-              rng: np.random.Generator, gray: bool = True, n_helpers: int = 0, helper_size=None):
-    """Sharp (display float) truth, observed linear main image, helper observations/kernels."""
+              rng: np.random.Generator, gray: bool = True, n_helpers: int = 0, helper_size=None,
+              canvas_px: int | None = None, helper_shift: int = 0):
+    """Sharp (display float) truth, observed linear main image, helper observations/kernels.
+
+    Framing: by default the scene is scaled to the frame plus a thin margin (``max(r, 21)``
+    px), so the frame's border is the photograph's own border. With ``canvas_px`` the scene
+    is scaled to a ``canvas_px`` square and the frame is a crop at a random position in it
+    (at least the margin from the canvas edge): the frame's border then shows arbitrary
+    scene content, as a phone frame's border does.
+
+    Helpers are ``(observation, kernel, (dy, dx))``: helper pixel ``(y, x)`` sees the scene
+    at main pixel ``(y + dy, x + dx)``; the shift is 0 unless ``helper_shift`` > 0, then
+    uniform in ``[-helper_shift, helper_shift]`` (neighbouring frames moved by the shake)."""
     r = kernel.shape[0] // 2
     h, w = shape
-    R = max(r, 21)
-    canvas = make_canvas(scene, w + 2 * R, h + 2 * R, RESP)
+    R = max(r, 21) + helper_shift
+    if canvas_px is None:
+        canvas = make_canvas(scene, w + 2 * R, h + 2 * R, RESP)
+        y0 = x0 = R
+    else:
+        if canvas_px < max(h, w) + 2 * R:
+            raise SystemExit(f"--canvas {canvas_px} is smaller than the frame + 2 x {R} px")
+        canvas = make_canvas(scene, canvas_px, canvas_px, RESP)
+        y0, x0 = (int(rng.integers(R, canvas_px - n - R + 1)) for n in (h, w))
     if gray:
         canvas = canvas.mean(axis=2)
-    truth = canvas[R:R + h, R:R + w]
+    truth = canvas[y0:y0 + h, x0:x0 + w]
 
-    def obs(k):
+    def obs(k, dy=0, dx=0):
         rk = k.shape[0] // 2
-        return observe(blur_valid(canvas[R - rk:R + h + rk, R - rk:R + w + rk], k), sigma, rng)
+        ys, xs = y0 + dy, x0 + dx
+        return observe(blur_valid(canvas[ys - rk:ys + h + rk, xs - rk:xs + w + rk], k), sigma, rng)
 
     helpers = []
     for _ in range(n_helpers):
         kh = motion_kernel(helper_size or (kernel.shape[0] - 2), rng)
-        helpers.append((obs(kh), kh))
+        shift = tuple(int(v) for v in rng.integers(-helper_shift, helper_shift + 1, size=2)) if helper_shift else (0, 0)
+        helpers.append((obs(kh, *shift), kh, shift))
     return RESP.to_display(truth), obs(kernel), helpers
 
 
@@ -115,10 +140,22 @@ def timed(fn, *a, **kw):
 
 
 def multi_frame(main, k, helpers, config, sigma=None):
-    """Single-frame deblur of the helpers, then the penalised deblur of the main frame."""
-    deb = [deconvolve(hb, hk, config, noise_std=sigma) for hb, hk in helpers]
-    mu = [1.0 / kernel_blurriness(hk) for _, hk in helpers]
-    return deconvolve(main, k, config, helpers=deb, helper_weights=mu, noise_std=sigma)
+    """Single-frame deblur of the helpers, then the penalised deblur of the main frame
+    (shifted helpers are moved back exactly, with masks where they have no data)."""
+    deb, masks = [], []
+    for hb, hk, (dy, dx) in helpers:
+        d = deconvolve(hb, hk, config, noise_std=sigma)
+        h, w = d.shape[:2]
+        aligned, mask = np.zeros_like(d), np.zeros((h, w), np.float32)
+        dst = (slice(max(dy, 0), h + min(dy, 0)), slice(max(dx, 0), w + min(dx, 0)))
+        src = (slice(max(-dy, 0), h + min(-dy, 0)), slice(max(-dx, 0), w + min(-dx, 0)))
+        aligned[dst], mask[dst] = d[src], 1
+        deb.append(aligned)
+        masks.append(mask)
+    mu = [1.0 / kernel_blurriness(hk) for _, hk, _ in helpers]
+    shifted = any(shift != (0, 0) for _, _, shift in helpers)
+    return deconvolve(main, k, config, helpers=deb, helper_weights=mu, noise_std=sigma,
+                      helper_masks=masks if shifted else None)
 
 
 # ----------------------------------------------------------------------------- commands
@@ -132,14 +169,17 @@ def cmd_quality(args):
     print(f"quality: {len(args.scenes)} scenes x sizes {args.sizes}, {shape[0]}x{shape[1]} gray, "
           f"sigma={args.sigma}, 8-bit; PSNR dB full frame (display domain)")
     print(f"{'scene':10s} {'size':>4s} {'blurred':>8s} {'single':>7s} {'multi4':>7s} {'RL30':>7s} {'wiener':>7s} "
-          f"{'t_kf':>6s} {'t_rl':>6s} {'t_wie':>6s}")
+          f"{'t_kf':>6s} {'t_rl':>6s} {'t_wie':>6s} {'t_fft':>6s}")
     for scene in args.scenes:
         for size in args.sizes:
             k = motion_kernel(size, rng)
             truth, B, helpers = make_case(scene, k, shape, args.sigma, rng, n_helpers=4, helper_size=size)
             p_blur = psnr(disp(B), truth)
             deconvolve(B[:32, :32], np.ones((1, 1), np.float32), cfg)   # warm-up (w-solver tables)
-            single, t_kf = timed(deconvolve, B, k, cfg)
+            stats = {}
+            single, t_kf = timed(deconvolve, B, k, cfg, stats=stats)
+            # the solver's own transforms alone (its FFT floor), to compare Wiener's total with
+            t_fft = fft_floor(stats["domain_shape"], stats["n_fft"], stats["n_ifft"], os.cpu_count(), repeat=3)
             multi = multi_frame(B, k, helpers, cfg)
             # baselines get the same help at the border: edge-replicated padding, then crop
             pad = k.shape[0]
@@ -153,7 +193,7 @@ def cmd_quality(args):
                 t_w = min(t, t_w)
                 best_w = max(best_w, psnr(disp(wi), truth))
             row = (p_blur, psnr(disp(single), truth), psnr(disp(multi), truth), psnr(disp(rl), truth), best_w,
-                   t_kf, t_rl, t_w)
+                   t_kf, t_rl, t_w, t_fft)
             rows.append(row)
             print(f"{scene:10s} {size:4d} " + " ".join(f"{v:7.2f}" for v in row[:5]) + " "
                   + " ".join(f"{v:6.3f}" for v in row[5:]), flush=True)
@@ -164,6 +204,9 @@ def cmd_quality(args):
           f"single - RL30: {m[1] - m[3]:+.2f} dB   single - wiener(oracle balance): {m[1] - m[4]:+.2f} dB")
     print(f"time ratio RL30/KF: {a[:, 6].sum() / a[:, 5].sum():.2f}   wiener/KF: {a[:, 7].sum() / a[:, 5].sum():.2f}"
           f"   (min over cases RL/KF {np.min(a[:, 6] / a[:, 5]):.2f}, wiener/KF {np.min(a[:, 7] / a[:, 5]):.2f})")
+    print(f"wiener / KF's transforms alone (its FFT floor): {a[:, 7].sum() / a[:, 8].sum():.2f} "
+          f"(per case {np.min(a[:, 7] / a[:, 8]):.2f}-{np.max(a[:, 7] / a[:, 8]):.2f}); KF's FFT floor is "
+          f"{a[:, 8].sum() / a[:, 5].sum():.0%} of its time")
 
 
 def cmd_boundary(args):
@@ -177,23 +220,33 @@ def cmd_boundary(args):
     the frame's border pixels are no longer at the edge of the data. Its interior − full
     gap is what remains from the scene content alone (border vs interior texture and the
     8-bit/noise floor), not from missing information. The cases then have a larger canvas
-    margin, so their figures differ slightly from a run without ``--oracle``."""
+    margin, so their figures differ slightly from a run without ``--oracle``.
+
+    ``--canvas N`` frames each case as a random crop of the scene scaled to an N px square
+    (the border shows arbitrary content instead of the photograph's own border; ``--crops``
+    cases per scene and kernel size). ``--helpers N`` adds, per variant, the multi-frame
+    result with N helpers (other kernels of the same size, true alignment), which see the
+    scene shifted by up to ``--helper-shift`` px."""
     rng = np.random.default_rng(args.seed)
     shape = (args.size, args.size)
     cases = []
-    for scene in args.scenes:
-        for size in args.sizes:
-            k = motion_kernel(size, rng)
-            if args.oracle:
-                r = k.shape[0] // 2
-                e = ORACLE_MARGIN * r
-                truth, Bx, _ = make_case(scene, k, (shape[0] + 2 * e, shape[1] + 2 * e), args.sigma, rng)
-                truth = truth[e:e + shape[0], e:e + shape[1]]
-                cases.append((truth, Bx[e:e + shape[0], e:e + shape[1]], k, size, (Bx, e)))
-            else:
-                truth, B, _ = make_case(scene, k, shape, args.sigma, rng)
-                cases.append((truth, B, k, size, None))
-    print("boundary: full-frame PSNR vs interior PSNR (crop = 2 x kernel radius)")
+    if args.oracle and (args.canvas or args.helpers):
+        raise SystemExit("--oracle cannot be combined with --canvas or --helpers")
+    for scene, size, _ in itertools.product(args.scenes, args.sizes, range(args.crops)):
+        k = motion_kernel(size, rng)
+        if args.oracle:
+            r = k.shape[0] // 2
+            e = ORACLE_MARGIN * r
+            truth, Bx, _ = make_case(scene, k, (shape[0] + 2 * e, shape[1] + 2 * e), args.sigma, rng)
+            truth = truth[e:e + shape[0], e:e + shape[1]]
+            cases.append((truth, Bx[e:e + shape[0], e:e + shape[1]], k, size, (Bx, e)))
+        else:
+            truth, B, helpers = make_case(scene, k, shape, args.sigma, rng, canvas_px=args.canvas,
+                                          n_helpers=args.helpers, helper_size=size, helper_shift=args.helper_shift)
+            cases.append((truth, B, k, size, helpers or None))
+    framing = "photo border" if not args.canvas else f"random crops of a {args.canvas} px canvas"
+    print(f"boundary: full-frame PSNR vs interior PSNR (crop = 2 x kernel radius); {len(cases)} cases, "
+          f"{shape[0]} px, framing: {framing}")
     if args.variants:
         variants = [(v or "default", eval(f"dict({v})", {"__builtins__": {}, "dict": dict})) for v in args.variants]
     else:
@@ -201,7 +254,8 @@ def cmd_boundary(args):
     if args.oracle:
         variants.append(("oracle (observed margin)", None))
     sizes = sorted({c[3] for c in cases})
-    for label, kw in variants:
+    runs = [(label, kw, multi) for label, kw in variants for multi in ((False, True) if args.helpers else (False,))]
+    for label, kw, multi in runs:
         cfg = DeconvConfig(**(kw or {}))
         d = []
         t0 = time.perf_counter()
@@ -209,6 +263,8 @@ def cmd_boundary(args):
             if kw is None:
                 Bx, e = ext
                 out = disp(deconvolve(Bx, k, cfg)[e:e + B.shape[0], e:e + B.shape[1]])
+            elif multi:
+                out = disp(multi_frame(B, k, ext, cfg))
             else:
                 out = disp(deconvolve(B, k, cfg))
             d.append((psnr(out, truth), psnr(out, truth, crop=k.shape[0]), size))
@@ -216,6 +272,8 @@ def cmd_boundary(args):
         d = np.array(d)
         gap = d[:, 1] - d[:, 0]
         by_size = " ".join(f"{s}:{gap[d[:, 2] == s].mean():+.2f}" for s in sizes)
+        if multi:
+            label = f"{label}, {args.helpers} helpers"
         print(f"{label:28s} full {d[:, 0].mean():6.2f} interior {d[:, 1].mean():6.2f}  "
               f"interior-full mean {np.mean(gap):+.2f} max {np.max(gap):+.2f} dB"
               f"  time {t:.1f} s   gap by kernel px {by_size}", flush=True)
@@ -290,7 +348,6 @@ def fft_floor(shape, n_fft, n_ifft, workers, repeat=3):
 
 
 def cmd_speed(args):
-    import os
     workers = args.workers or os.cpu_count()
     rng = np.random.default_rng(args.seed)
     k = motion_kernel(args.kernel, rng)
@@ -344,6 +401,13 @@ def main(argv=None):
                    help='boundary: DeconvConfig keywords per variant, e.g. "" "boundary_momentum=1.0" "inner_iters=4"')
     p.add_argument("--oracle", action="store_true",
                    help="boundary: add the bound with the frame observed on a larger margin")
+    p.add_argument("--canvas", type=int, default=None,
+                   help="boundary: frames are random crops of the scene scaled to this square (px)")
+    p.add_argument("--crops", type=int, default=1, help="boundary: cases per scene and kernel size")
+    p.add_argument("--helpers", type=int, default=0,
+                   help="boundary: also the multi-frame result with this many helpers (true alignment)")
+    p.add_argument("--helper-shift", type=int, default=0,
+                   help="boundary: helpers see the scene shifted by up to this many px (moved back exactly)")
     p.add_argument("--frames", nargs="+", default=["720x480 RGB", "1080p gray", "1080p RGB", "12MP gray", "12MP RGB"])
     args = p.parse_args(argv)
     {"quality": cmd_quality, "speed": cmd_speed, "colour": cmd_colour, "boundary": cmd_boundary,

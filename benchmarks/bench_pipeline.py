@@ -49,22 +49,27 @@ def sessions(n: int, width: int, height: int, frames: int = 20):
 def quality(args):
     w, h = map(int, args.size.split("x"))
     rows = []
-    print(f"{'session':28s} {'blur':>6s} {'single':>7s} {'multi':>7s} {'oracle1':>7s} {'oracleM':>7s}  td_err_ms  tiles")
+    print(f"{'session':28s} {'blur':>6s} {'single':>7s} {'multi':>7s} {'oracle1':>7s} {'oracleM':>7s} "
+          f"{'gap1':>6s} {'gapM':>6s}  td_err_ms  tiles")
     for name, s, idx in sessions(args.sessions, w, h):
         ref = s.truth.latent[s.frames[idx].sequence]
         cal, R, _ = resolve_calibration(s, PipelineConfig())
         est = deblur_frame(s, idx, PipelineConfig(), calibration=cal, R_cam_imu=R)
         o = deblur_frame(replace(s, gyro=s.truth.gyro), idx, PipelineConfig(alignment="gyro"),
                          calibration=s.truth.calibration, R_cam_imu=s.device.R_cam_imu)
+        # border gap: interior PSNR (crop = the largest kernel's size) minus full-frame PSNR
+        crop = max(max(k.shape) for row in est.kernels.kernels for k in row)
         r = [psnr(s.frames[idx].image, ref), psnr(est.single_image, ref), psnr(est.image, ref),
              psnr(o.single_image, ref), psnr(o.image, ref)]
+        r += [psnr(est.single_image, ref, border_px=crop) - r[1], psnr(est.image, ref, border_px=crop) - r[2]]
         rows.append(r)
-        print(f"{name:28s} " + " ".join(f"{v:7.2f}" for v in r) +
+        print(f"{name:28s} " + " ".join(f"{v:7.2f}" for v in r[:5]) + " " + " ".join(f"{v:+6.2f}" for v in r[5:]) +
               f"  {(cal.td_ns - s.truth.calibration.td_ns) / 1e6:9.2f}  {est.kernels.grid.shape}", flush=True)
     m = np.mean(rows, axis=0)
-    print(f"{'mean':28s} " + " ".join(f"{v:7.2f}" for v in m))
+    print(f"{'mean':28s} " + " ".join(f"{v:7.2f}" for v in m[:5]) + " " + " ".join(f"{v:+6.2f}" for v in m[5:]))
     print(f"single - blurred {m[1] - m[0]:+.2f} dB; multi - single {m[2] - m[1]:+.2f} dB; "
-          f"multi - oracle multi {m[2] - m[4]:+.2f} dB")
+          f"multi - oracle multi {m[2] - m[4]:+.2f} dB; interior - full (border gap): single {m[5]:+.2f}, "
+          f"multi {m[6]:+.2f} dB")
 
 
 def speed(args):
