@@ -100,6 +100,8 @@ def tune(args):
                       [(f"rectify={m} (2 helpers)", PipelineConfig(helpers=2, rectify=m)) for m in ("none", "auto")] + \
                       [(f"pad_px={p}", PipelineConfig(helpers=0, deconv=replace(DeconvConfig(), pad_px=p)))
                        for p in (2, 6, 10)] + \
+                      [(f"gamma_threshold={g}", PipelineConfig(helpers=0, kernels=replace(PipelineConfig().kernels, gamma_threshold=g)))
+                       for g in (0.8, 0.5, 0.0)] + \
                       [(f"helper_deconv {label} (4 helpers)", PipelineConfig(helper_deconv=hd))
                        for label, hd in (("default", None), ("beta_rate=8", DeconvConfig(beta_rate=8.0)),
                                          ("beta_max=256", DeconvConfig(beta_max=256.0)),

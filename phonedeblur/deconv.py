@@ -697,7 +697,8 @@ class _Solver:
     with full-domain FFTs, four per iteration: the reference the tests compare against.)
     """
 
-    def __init__(self, shape, kernel, config: DeconvConfig, lam: float, mu_eff: float, spatial=None):
+    def __init__(self, shape, kernel, config: DeconvConfig, lam: float, mu_eff: float, spatial=None,
+                 data_mask=None):
         self.H, self.W = shape
         k = kernel
         self.config = config
@@ -722,6 +723,12 @@ class _Solver:
             else:
                 spatial = config.completion == "spatial"
         self.spatial = spatial and self.H > 2 * self.ry + 1 and self.W > 2 * self.rx + 1
+        # unobserved pixels inside the frame too: the completion runs on the whole domain,
+        # weighted by 1 − M (the FFT route; the strips cover the band only)
+        self.unobserved = None
+        if data_mask is not None:
+            self.spatial = False
+            self.unobserved = 1 - self.embed(np.asarray(data_mask, np.float32), "zero")
         self.lam, self.mu_eff = lam, mu_eff
         self.k = k
         self.k_flip = np.ascontiguousarray(k[::-1, ::-1])
@@ -810,6 +817,23 @@ class _Solver:
                 x *= s
                 _put_block(d, self.cv_out, x, add=True)
 
+    def _complete(self, C, KI, KI_prev, gamma: float):
+        """Write the completion ``(1 − M)⊙(k⊛I_t + γ(k⊛I_t − k⊛I_{t−1}))`` into ``C`` on the
+        unobserved pixels: the band rectangles, or, with a data mask, the whole domain."""
+        if self.unobserved is not None:
+            np.multiply(KI, self.unobserved, out=C)
+            if KI_prev is not None:
+                C += np.float32(gamma) * self.unobserved * (KI - KI_prev)
+            return
+        g1, g0 = np.float32(1 + gamma), np.float32(-gamma)
+        for rs, cs in self.band_rects:
+            dst = C[:, rs, cs]
+            if KI_prev is None:
+                dst[...] = KI[:, rs, cs]
+            else:
+                np.multiply(KI[:, rs, cs], g1, out=dst)
+                dst += g0 * KI_prev[:, rs, cs]
+
     def _pixel_step(self, I, D, table, inv_h, n, pool, scratches, extra=None):
         """``D = β ∂ᵀ w*(∂I)`` for every channel (plus ``extra ⊙ I``), rows split over threads."""
         def part(t, r0, r1):
@@ -839,7 +863,7 @@ class _Solver:
         I = Bp
         betas = self.betas
         if masked:
-            N0 = self._fft(self.embed(B, "zero"))
+            N0 = self._fft(self.embed(B, "zero") if self.unobserved is None else self.embed(B, "zero") * (1 - self.unobserved))
             # initial completion: kᵀ⋆k⊛ of the edge-extended image (zero-phase; measured
             # better than k⊛Bp, and far better than Bp itself, see docs/deconvolution.md)
             if spatial:
@@ -895,14 +919,7 @@ class _Solver:
                     self._add_band_adjoint(D, C, lam)
                     KI_prev = KI
                 elif masked:
-                    g1, g0 = np.float32(1 + gamma), np.float32(-gamma)
-                    for rs, cs in self.band_rects:
-                        dst = Cf[:, rs, cs]
-                        if KI_prev is None or not gamma:
-                            dst[...] = KI[:, rs, cs]
-                        else:
-                            np.multiply(KI[:, rs, cs], g1, out=dst)
-                            dst += g0 * KI_prev[:, rs, cs]
+                    self._complete(Cf, KI, None if not gamma else KI_prev, gamma)
                     num = self._fft(Cf)
                     KI_prev = KI
                 FD = self._fft(D)
@@ -917,8 +934,7 @@ class _Solver:
                 for _ in range(n_extra):            # w fixed: plain MM on the completion only
                     KIx = self._ifft(self._fft(I) * self.K, overwrite=True)
                     Cx = np.zeros_like(I)
-                    for rs, cs in self.band_rects:
-                        Cx[:, rs, cs] = KIx[:, rs, cs]
+                    self._complete(Cx, KIx, None, 0.0)
                     del KIx
                     numx = self._fft(Cx)
                     del Cx
@@ -974,7 +990,7 @@ def _from_channels(x: np.ndarray, ndim: int, colour: str) -> np.ndarray:
 
 def deconvolve(blurred: np.ndarray, kernel: np.ndarray, config: DeconvConfig = DeconvConfig(), *,
                helpers=None, helper_weights=None, helper_masks=None, noise_std: float | None = None,
-               main_estimate=None, stats: dict | None = None) -> np.ndarray:
+               main_estimate=None, data_mask=None, stats: dict | None = None) -> np.ndarray:
     """Non-blind deconvolution of a uniformly blurred image ([KF09] with the seed-001
     multi-frame penalty and a non-circular boundary; see the module docstring).
 
@@ -999,6 +1015,11 @@ def deconvolve(blurred: np.ndarray, kernel: np.ndarray, config: DeconvConfig = D
     main_estimate : array shaped like ``blurred``, optional
         Single-frame deconvolution of ``blurred`` (the pipeline has it from its first
         pass); computed here when helper masks need it and it is not given.
+    data_mask : (H, W) array, optional
+        1 where ``blurred`` was observed, 0 where not (e.g. where a rolling-shutter
+        rectification had no source pixel; fractional values weigh the data). Unobserved
+        pixels are handled like the band outside the frame (majorise–minimise completion;
+        their values in ``blurred`` only start the iteration). Needs ``boundary="masked"``.
     stats : dict, optional
         Filled with ``domain_shape``, ``n_fft``, ``n_ifft`` (transforms per channel), ``lam``.
 
@@ -1047,7 +1068,8 @@ def deconvolve(blurred: np.ndarray, kernel: np.ndarray, config: DeconvConfig = D
                 raise ValidationError(f"main_estimate has shape {I0.shape}, expected {B.shape}")
             target += (1 - cover)[..., None] * _as_channels(I0, config.colour)
             cover = None
-    solver = _Solver(B.shape[:2], k, config, lam, mu_eff)
+    mask = _check_data_mask(data_mask, B.shape[:2], config.boundary)
+    solver = _Solver(B.shape[:2], k, config, lam, mu_eff, data_mask=mask)
     nch = Bc.shape[2]
     planes = np.ascontiguousarray(np.moveaxis(Bc, 2, 0))
     tplanes = None if target is None else np.ascontiguousarray(np.moveaxis(target, 2, 0))
@@ -1062,6 +1084,24 @@ def deconvolve(blurred: np.ndarray, kernel: np.ndarray, config: DeconvConfig = D
         stats.update(domain_shape=solver.shape, lam=lam, channels=nch,
                      n_fft=1 + (solver.n_fft - 1) // nch, n_ifft=solver.n_ifft // nch)
     return _from_channels(out, B.ndim, config.colour)
+
+
+def _check_data_mask(data_mask, shape, boundary):
+    """The data mask as float32 in [0, 1], or None where it observes every pixel."""
+    if data_mask is None:
+        return None
+    m = np.asarray(data_mask, dtype=np.float32)
+    if m.shape != tuple(shape):
+        raise ValidationError(f"data_mask has shape {m.shape}, expected {tuple(shape)}")
+    if not np.all(np.isfinite(m)) or m.min() < 0 or m.max() > 1:
+        raise ValidationError("data_mask must be finite values in [0, 1]")
+    if m.min() >= 1:
+        return None
+    if boundary != "masked":
+        raise ValidationError(f"data_mask needs boundary='masked', got {boundary!r}")
+    if m.max() <= 0:
+        raise ValidationError("data_mask marks no pixel as observed")
+    return m
 
 
 def _helper_target(B, helpers, weights, masks, colour):
@@ -1092,7 +1132,7 @@ def _helper_target(B, helpers, weights, masks, colour):
 
 def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: DeconvConfig = DeconvConfig(), *,
                      helpers=None, helper_weights=None, helper_masks=None, noise_std: float | None = None,
-                     main_estimate=None, progress=None, cancel=None) -> np.ndarray:
+                     main_estimate=None, data_mask=None, progress=None, cancel=None) -> np.ndarray:
     """Deconvolve each tile with its own kernel and blend the tiles with smooth windows.
 
     Each tile ``(i, j)`` is solved on its extent (core + ``grid.overlap_px``) enlarged by the
@@ -1118,6 +1158,8 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
     main_estimate : (H, W[, 3]) array, optional
         Single-frame result for the main image, used where helper masks leave pixels
         uncovered (see :func:`deconvolve`).
+    data_mask : (H, W) array, optional
+        Observed pixels of ``blurred`` (see :func:`deconvolve`), cut per tile like it.
     progress : callable(done, total), optional
     cancel : callable() -> bool, optional
         Polled before each tile; True raises :class:`DeconvCancelled`.
@@ -1141,6 +1183,7 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
         for h, w in enumerate(helper_weights):
             if w.shape != (ny, nx):
                 raise ValidationError(f"helper_weights[{h}] has shape {w.shape}, expected {(ny, nx)}")
+    mask = _check_data_mask(data_mask, B.shape[:2], config.boundary)
     if config.lam is None and noise_std is None:
         noise_std = estimate_noise_std(B)
     total = ny * nx
@@ -1153,6 +1196,8 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
         margin = (k.shape[0] // 2 + config.pad_px, k.shape[1] // 2 + config.pad_px)
         region, inner = tile_region(grid, i, j, margin)
         kw = {}
+        if mask is not None:
+            kw["data_mask"] = mask[region]
         if nh:
             kw["helpers"] = [np.asarray(h)[region] for h in helpers]
             if helper_weights is not None:

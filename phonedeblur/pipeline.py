@@ -29,6 +29,7 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from scipy import ndimage
 
 from .align import AlignConfig, align_pair, frame_gyro_homography, warp_to_main
 from .deconv import DeconvConfig, deconvolve_tiles, estimate_noise_std
@@ -264,6 +265,23 @@ def _centred_kernels(track, K, frame, cal, config: KernelConfig, grid) -> TileKe
     return replace(base, kernels=kernels, blurriness=blur)
 
 
+def _rectify(lin, track, K, frame, cal, backend):
+    """Rolling-shutter rectified linear frame and its observed-pixel mask.
+
+    Where the rectification has no source pixel (wedges along the edges when the camera
+    turned during the readout) the image is filled with the nearest observed pixel, only
+    to start the deconvolution, which treats those pixels as unobserved (``data_mask``)."""
+    from .rolling_shutter import rectify_frame
+
+    rect, valid = rectify_frame(lin, track, K, frame, readout_ns=cal.readout_ns, backend=backend)
+    if valid.all():
+        return rect.astype(np.float32, copy=False), None
+    if not valid.any():
+        raise ValidationError(f"frame {frame.sequence}: the rolling-shutter rectification left no valid pixel")
+    iy, ix = ndimage.distance_transform_edt(~valid, return_distances=False, return_indices=True)
+    return rect[iy, ix].astype(np.float32), valid
+
+
 def _deconv_config(config: PipelineConfig, noise_std: float, *, helper: bool = False) -> DeconvConfig:
     base = config.helper_deconv if helper and config.helper_deconv is not None else config.deconv
     if base.lam is not None or config.lambda_per_noise is None:
@@ -282,18 +300,16 @@ def _single(session, index, track, K, cal, config, timer, *, grid=None, noise_st
     else:
         tk = _centred_kernels(track, K, f, cal, config.kernels, grid)
     timer.add("kernels", time.perf_counter() - t)
+    observed = None
     if config.rectify != "none":
-        from .rolling_shutter import rectify_frame
-
         t = time.perf_counter()
-        rect, valid = rectify_frame(lin, track, K, f, readout_ns=cal.readout_ns, backend=config.rectify)
-        lin = np.where(valid[..., None] if lin.ndim == 3 else valid, rect, lin).astype(np.float32)
+        lin, observed = _rectify(lin, track, K, f, cal, config.rectify)
         timer.add("rectify", time.perf_counter() - t)
     if noise_std is None:
         noise_std = estimate_noise_std(lin)
     t = time.perf_counter()
     out = deconvolve_tiles(lin, tk.grid, tk.kernels, _deconv_config(config, noise_std, helper=grid is not None),
-                           noise_std=noise_std, cancel=cancel)
+                           noise_std=noise_std, data_mask=observed, cancel=cancel)
     timer.add("deconv_main" if grid is None else "deconv_helpers", time.perf_counter() - t)
     return out, tk, noise_std
 
@@ -389,14 +405,12 @@ def _deblur_frame(session, index, config, calibration, R_cam_imu, progress, canc
     if helpers:
         step("multi-frame", total - 1, total)
         t = time.perf_counter()
-        lin = resp.to_linear(main.image)
+        lin, observed = resp.to_linear(main.image), None
         if config.rectify != "none":
-            from .rolling_shutter import rectify_frame
-
-            rect, valid = rectify_frame(lin, track, K, main, readout_ns=calibration.readout_ns, backend=config.rectify)
-            lin = np.where(valid[..., None] if lin.ndim == 3 else valid, rect, lin).astype(np.float32)
+            lin, observed = _rectify(lin, track, K, main, calibration, config.rectify)
         final = deconvolve_tiles(lin, tk.grid, tk.kernels, _deconv_config(config, noise), helpers=helpers, helper_weights=weights,
-                                 helper_masks=masks, noise_std=noise, main_estimate=single, cancel=cancel)
+                                 helper_masks=masks, noise_std=noise, main_estimate=single, data_mask=observed,
+                                 cancel=cancel)
         timer.add("multiframe", time.perf_counter() - t)
     step("done", total, total)
     timer.add("total", time.perf_counter() - t_start)

@@ -353,3 +353,34 @@ def test_table_range_follows_the_iterate():
     truth, obs = physical_case((48, 56), k, 0.01, rng)
     out = deconvolve(obs * 50, k, DeconvConfig(lam=30.0))
     assert np.all(np.isfinite(out)) and psnr(out / 50, truth) > psnr(obs, truth)
+
+
+def test_data_mask_treats_holes_as_unobserved(case):
+    truth, obs, k = case
+    assert np.array_equal(deconvolve(obs, k, noise_std=0.01), deconvolve(obs, k, noise_std=0.01,
+                                                                          data_mask=np.ones(obs.shape)))
+    h, w = obs.shape
+    yy, xx = np.mgrid[:h, :w]
+    hole = xx < 0.25 * yy                       # a rectification wedge along the left edge
+    bad = obs.copy()
+    bad[hole] = 0.9                             # whatever filled it is not data
+    keep = ~hole & (xx > k.shape[1])            # judge away from the frame border
+
+    def p(out):
+        return psnr(RESP.to_display(out)[keep], RESP.to_display(truth)[keep])
+
+    as_data = p(deconvolve(bad, k, noise_std=0.01))
+    masked = p(deconvolve(bad, k, noise_std=0.01, data_mask=~hole))
+    clean = p(deconvolve(obs, k, noise_std=0.01))
+    assert masked > as_data + 2.0, (masked, as_data, clean)
+    # tiles cut the mask with the image: one tile equals the whole-frame solve
+    grid = TileGrid.uniform(h, w, 1, 1, overlap_px=0)
+    cfg = DeconvConfig(workers=1)
+    assert np.allclose(deconvolve_tiles(bad, grid, [[k]], cfg, noise_std=0.01, data_mask=~hole),
+                       deconvolve(bad, k, cfg, noise_std=0.01, data_mask=~hole), atol=1e-5)
+    for m, msg in ((np.ones((3, 3)), "shape"), (np.full(obs.shape, 2.0), r"\[0, 1\]"),
+                   (np.zeros(obs.shape), "no pixel")):
+        with pytest.raises(ValidationError, match=msg):
+            deconvolve(obs, k, data_mask=m)
+    with pytest.raises(ValidationError, match="masked"):
+        deconvolve(obs, k, DeconvConfig(boundary="replicate"), data_mask=~hole)

@@ -10,7 +10,10 @@ import pytest
 from phonedeblur.errors import GyroCoverageError, SyncError
 from phonedeblur.metrics import psnr
 from phonedeblur.model import GyroSeries
-from phonedeblur.pipeline import Cancelled, PipelineConfig, choose_frame, deblur_frame
+from phonedeblur.motion import orientation_track
+from phonedeblur.pipeline import Cancelled, PipelineConfig, _rectify, choose_frame, deblur_frame
+from phonedeblur.response import GammaResponse
+from phonedeblur.rolling_shutter import rectify_frame
 from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session
 
 CFG = replace(SimConfig(), width=320, height=240, focal_px=330.0, n_frames=16, latent_frames=3,
@@ -91,3 +94,26 @@ def test_rolling_shutter_paths(session, backend):
     r = deblur_frame(session, idx, PipelineConfig(helpers=0, rectify=backend), calibration=session.truth.calibration)
     assert psnr(r.image, ref) > psnr(session.frames[idx].image, ref) + 1.0
     assert (r.timings_s.get("rectify", 0) > 0) == (backend != "none")
+
+
+def test_rectification_holes_are_not_data():
+    """Short exposure, long readout, strong shake: the rectified frame has empty wedges
+    along its edges. They are filled from the nearest observed pixel and left out of the
+    data term; filled with the unrectified pixels and taken as data (as before) this frame
+    lost 5.9 dB to the no-rectification path."""
+    cfg = replace(SimConfig(), width=720, height=480, focal_px=698.0, n_frames=8, latent_frames=1,
+                  exposure_ns=6_000_000, readout_ns=29_000_000, shake=ShakeConfig(shake_scale=8.0), noise_std=0.01)
+    s = simulate_session("brick", cfg, rng=207)[0]
+    idx, cal = 4, s.truth.calibration
+    frame = s.frames[idx]
+    track = orientation_track(s.truth.gyro, cal, s.device.R_cam_imu)
+    lin = GammaResponse().to_linear(frame.image)
+    filled, observed = _rectify(lin, track, s.camera_for(cal).K, frame, cal, "cpu")
+    assert observed is not None and 0.9 < observed.mean() < 0.995
+    rect, valid = rectify_frame(lin, track, s.camera_for(cal).K, frame, readout_ns=cal.readout_ns, backend="cpu")
+    assert np.array_equal(valid, observed) and np.array_equal(filled[valid], rect[valid])
+    assert np.isin(filled[~valid][:, 0], rect[valid][:, 0]).all()       # copied from observed pixels
+    ref = s.truth.latent[frame.sequence]
+    p = {b: psnr(deblur_frame(s, idx, PipelineConfig(helpers=0, rectify=b), calibration=cal).image, ref)
+         for b in ("cpu", "none")}
+    assert p["cpu"] > p["none"] - 0.3 and p["cpu"] > psnr(frame.image, ref) + 10, p
