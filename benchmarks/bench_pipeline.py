@@ -3,6 +3,7 @@
     python benchmarks/bench_pipeline.py quality [--sessions 6] [--size 720x480]
     python benchmarks/bench_pipeline.py speed   [--repeat 3]
     python benchmarks/bench_pipeline.py tune    [--sessions 6]
+    python benchmarks/bench_pipeline.py strong_rs --sessions 8 [--helpers 0]
 
 ``quality``: fresh simulator sessions (scenes and seeds other than the shipped samples),
 sync estimated by the pipeline; PSNR of blurred, single-frame, multi-frame and the oracle
@@ -12,6 +13,8 @@ stage, beside the single-frame time measured in the same run (ratio).
 ``tune``: the pipeline's λ-per-noise, kernel-grid tolerance and rolling-shutter mode
 (kernels carrying the row shifts vs rectify first), over the same sessions (true
 calibration and truth gyro, so only these choices differ).
+``strong_rs``: 720×480 sessions with a short exposure (4–8 ms), a long readout (25–33 ms)
+and a fast shake (×6–10): rectify first vs kernels carrying the shear, true calibration.
 """
 
 from __future__ import annotations
@@ -120,15 +123,35 @@ def tune(args):
               f"time {np.mean(times):.2f} s", flush=True)
 
 
+def strong_rs(args):
+    """Short exposure, long readout, fast shake: rectified vs kernels that carry the shear."""
+    data = []
+    for k in range(args.sessions):
+        cfg = replace(SimConfig(), width=720, height=480, focal_px=720 * 0.97, n_frames=20, latent_frames=1,
+                      exposure_ns=int((4 + 2 * (k % 3)) * 1e6), readout_ns=int((25 + (k * 7) % 9) * 1e6),
+                      shake=ShakeConfig(shake_scale=6.0 + 2 * (k % 3)), noise_std=(0.005, 0.01, 0.02)[k % 3])
+        data.append((SCENES[k % len(SCENES)], simulate_session(SCENES[k % len(SCENES)], cfg, rng=200 + k)[0]))
+    for rect in ("none", "auto"):
+        p = []
+        for name, s in data:
+            ref = s.truth.latent[s.frames[10].sequence]
+            r = deblur_frame(replace(s, gyro=s.truth.gyro), 10, PipelineConfig(helpers=args.helpers, rectify=rect),
+                             calibration=s.truth.calibration)
+            p.append(psnr(r.image, ref))
+        print(f"rectify={rect:5s} mean {np.mean(p):.2f} dB  " + " ".join(f"{n}:{v:.2f}" for (n, _), v in zip(data, p)),
+              flush=True)
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("mode", choices=["quality", "speed", "tune"])
+    p.add_argument("mode", choices=["quality", "speed", "tune", "strong_rs"])
     p.add_argument("--sessions", type=int, default=6)
     p.add_argument("--size", default="480x320")
     p.add_argument("--only", default="", help="tune: only the settings whose label contains this")
     p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--helpers", type=int, default=0, help="strong_rs: helper frames")
     args = p.parse_args()
-    {"quality": quality, "speed": speed, "tune": tune}[args.mode](args)
+    {"quality": quality, "speed": speed, "tune": tune, "strong_rs": strong_rs}[args.mode](args)
 
 
 if __name__ == "__main__":

@@ -51,6 +51,9 @@ majoriser obtained by completing the data with the current estimate:
 minimiser of the masked problem (not an edge taper). The completion costs two small
 correlations on band strips per iteration (or two more domain FFTs for small frames), and
 ``boundary_momentum`` extrapolates it to speed up the otherwise slow convergence there.
+Pixels inside the frame that were not observed (``data_mask``, e.g. the empty wedges of a
+rolling-shutter rectification) are treated the same way: ``M`` is then the mask embedded in
+the domain and the completion is written wherever ``M < 1``.
 The first completion is ``kᵀ⋆k⊛`` of the edge-extended image (zero-phase): measured
 better than ``k⊛`` of it, and much better than the edge-extended image itself, because
 the momentum extrapolates from that first value (docs/deconvolution.md).
