@@ -132,14 +132,16 @@ def strong_rs(args):
                       shake=ShakeConfig(shake_scale=6.0 + 2 * (k % 3)), noise_std=(0.005, 0.01, 0.02)[k % 3])
         data.append((SCENES[k % len(SCENES)], simulate_session(SCENES[k % len(SCENES)], cfg, rng=200 + k)[0]))
     for rect in ("none", "auto"):
-        p = []
+        p, t = [], []
         for name, s in data:
             ref = s.truth.latent[s.frames[10].sequence]
+            t0 = time.perf_counter()
             r = deblur_frame(replace(s, gyro=s.truth.gyro), 10, PipelineConfig(helpers=args.helpers, rectify=rect),
                              calibration=s.truth.calibration)
+            t.append(time.perf_counter() - t0)
             p.append(psnr(r.image, ref))
-        print(f"rectify={rect:5s} mean {np.mean(p):.2f} dB  " + " ".join(f"{n}:{v:.2f}" for (n, _), v in zip(data, p)),
-              flush=True)
+        print(f"rectify={rect:5s} mean {np.mean(p):.2f} dB, {np.mean(t):.2f} s per frame  "
+              + " ".join(f"{n}:{v:.2f}" for (n, _), v in zip(data, p)), flush=True)
 
 
 def main():

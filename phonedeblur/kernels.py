@@ -76,7 +76,8 @@ class KernelConfig:
     min_tile_px : int
         Smallest tile core side the blur variation may ask for (32).
     gamma_threshold : float
-        Γ (seed 000, eq. 1) that every tile row's height must keep (0.8).
+        Γ (seed 000, eq. 1) that every tile row's height must keep (0.8). The pipeline
+        applies it to kernels that carry the rolling shutter (``rectify="none"``) only.
     tolerance_px : float
         Largest deviation, over the exposure, of a trajectory inside a tile core from the
         trajectory at its centre, that the grid aims for (0.5 px).

@@ -252,8 +252,13 @@ def _covered(track: OrientationTrack, f: Frame, cal: Calibration) -> bool:
 
 
 def _centred_kernels(track, K, frame, cal, config: KernelConfig, grid) -> TileKernels:
-    """Kernels for a rectified frame: each tile row centred on its own mid-exposure time."""
-    base = frame_kernels(track, frame, cal, K, config=config, grid=grid)
+    """Kernels for a rectified frame: each tile row centred on its own mid-exposure time.
+
+    The tile grid follows the kernels' variation alone: the Γ rule bounds how far a tile's
+    rows may be apart in readout time so that one kernel can carry their rolling-shutter
+    shift, and rectified rows have none left (measured in docs/pipeline.md, *Strong
+    rolling shutter*)."""
+    base = frame_kernels(track, frame, cal, K, config=replace(config, gamma_threshold=0.0), grid=grid)
     ny, nx = base.grid.shape
     kernels = []
     for i in range(ny):
