@@ -27,9 +27,10 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
+import cv2
 import numpy as np
-from scipy import ndimage
 
 from .align import AlignConfig, align_pair, frame_gyro_homography, warp_to_main
 from .deconv import DeconvConfig, deconvolve_tiles, estimate_noise_std
@@ -283,8 +284,15 @@ def _rectify(lin, track, K, frame, cal, backend):
         return rect.astype(np.float32, copy=False), None
     if not valid.any():
         raise ValidationError(f"frame {frame.sequence}: the rolling-shutter rectification left no valid pixel")
-    iy, ix = ndimage.distance_transform_edt(~valid, return_distances=False, return_indices=True)
-    return rect[iy, ix].astype(np.float32), valid
+    # nearest observed pixel of each hole: OpenCV labels every zero (observed) pixel in
+    # raster order and gives each hole pixel the label of its nearest one
+    _, label = cv2.distanceTransformWithLabels((~valid).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_5,
+                                               labelType=cv2.DIST_LABEL_PIXEL)
+    out = np.array(rect, dtype=np.float32)
+    holes = ~valid
+    src = np.flatnonzero(valid)[label[holes] - 1]
+    out[holes] = out.reshape(out.shape[0] * out.shape[1], -1)[src].reshape(out[holes].shape)
+    return out, valid
 
 
 def _deconv_config(config: PipelineConfig, noise_std: float, *, helper: bool = False) -> DeconvConfig:
@@ -294,8 +302,18 @@ def _deconv_config(config: PipelineConfig, noise_std: float, *, helper: bool = F
     return replace(base, lam=config.lambda_per_noise / max(noise_std, 1e-4))
 
 
-def _single(session, index, track, K, cal, config, timer, *, grid=None, noise_std=None, cancel=None):
-    """Single-frame deconvolution of frame ``index`` → (linear image, TileKernels, noise std)."""
+class _Single(NamedTuple):
+    """One frame deconvolved alone, and the (rectified) linear input it was solved from."""
+
+    image: np.ndarray           # linear latent estimate
+    kernels: TileKernels
+    noise_std: float
+    observed_image: np.ndarray  # the linear input (rectified unless rectify="none")
+    observed: np.ndarray | None  # its observed-pixel mask (None: every pixel)
+
+
+def _single(session, index, track, K, cal, config, timer, *, grid=None, noise_std=None, cancel=None) -> _Single:
+    """Single-frame deconvolution of frame ``index``."""
     f = session.frames[index]
     resp = GammaResponse(config.gamma)
     lin = resp.to_linear(f.image)
@@ -316,7 +334,7 @@ def _single(session, index, track, K, cal, config, timer, *, grid=None, noise_st
     out = deconvolve_tiles(lin, tk.grid, tk.kernels, _deconv_config(config, noise_std, helper=grid is not None),
                            noise_std=noise_std, data_mask=observed, cancel=cancel)
     timer.add("deconv_main" if grid is None else "deconv_helpers", time.perf_counter() - t)
-    return out, tk, noise_std
+    return _Single(out, tk, noise_std, lin, observed)
 
 
 def deblur_frame(session: Session, index: int | None = None, config: PipelineConfig = PipelineConfig(), *,
@@ -382,14 +400,15 @@ def _deblur_frame(session, index, config, calibration, R_cam_imu, progress, canc
     helper_ids = choose_helpers(session, index, config.helpers, track, calibration)
     total = 2 + 2 * len(helper_ids)
     step("main frame", 0, total)
-    single, tk, noise = _single(session, index, track, K, calibration, config, timer, cancel=cancel)
+    first = _single(session, index, track, K, calibration, config, timer, cancel=cancel)
+    single, tk, noise = first.image, first.kernels, first.noise_std
     single_u8 = resp.to_display_u8(single)
     final = single
     records, helpers, weights, masks = [], [], [], []
     for n, h in enumerate(helper_ids):
         step("helper frames", 1 + 2 * n, total)
         hf = session.frames[h]
-        h_lin, h_tk, _ = _single(session, h, track, K, calibration, config, timer, grid=tk.grid, cancel=cancel)
+        h_lin, h_tk = _single(session, h, track, K, calibration, config, timer, grid=tk.grid, cancel=cancel)[:2]
         t = time.perf_counter()
         H_gyro = frame_gyro_homography(track, K, main, hf, calibration.readout_ns)
         if config.alignment == "features":
@@ -410,11 +429,8 @@ def _deblur_frame(session, index, config, calibration, R_cam_imu, progress, canc
     if helpers:
         step("multi-frame", total - 1, total)
         t = time.perf_counter()
-        lin, observed = resp.to_linear(main.image), None
-        if config.rectify != "none":
-            lin, observed = _rectify(lin, track, K, main, calibration, config.rectify)
-        final = deconvolve_tiles(lin, tk.grid, tk.kernels, _deconv_config(config, noise), helpers=helpers, helper_weights=weights,
-                                 helper_masks=masks, noise_std=noise, main_estimate=single, data_mask=observed,
+        final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, _deconv_config(config, noise), helpers=helpers, helper_weights=weights,
+                                 helper_masks=masks, noise_std=noise, main_estimate=single, data_mask=first.observed,
                                  cancel=cancel)
         timer.add("multiframe", time.perf_counter() - t)
     step("done", total, total)
