@@ -866,7 +866,11 @@ class _Solver:
         I = Bp
         betas = self.betas
         if masked:
-            N0 = self._fft(self.embed(B, "zero") if self.unobserved is None else self.embed(B, "zero") * (1 - self.unobserved))
+            Bz = self.embed(B, "zero")
+            if self.unobserved is not None:
+                Bz *= 1 - self.unobserved
+            N0 = self._fft(Bz)
+            del Bz
             # initial completion: kᵀ⋆k⊛ of the edge-extended image (zero-phase; measured
             # better than k⊛Bp, and far better than Bp itself, see docs/deconvolution.md)
             if spatial:

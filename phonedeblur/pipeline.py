@@ -290,8 +290,8 @@ def _rectify(lin, track, K, frame, cal, backend):
                                                labelType=cv2.DIST_LABEL_PIXEL)
     out = np.array(rect, dtype=np.float32)
     holes = ~valid
-    src = np.flatnonzero(valid)[label[holes] - 1]
-    out[holes] = out.reshape(out.shape[0] * out.shape[1], -1)[src].reshape(out[holes].shape)
+    flat = out.reshape(holes.size, -1)                  # a view: rows are pixels
+    flat[np.flatnonzero(holes)] = flat[np.flatnonzero(valid)[label[holes] - 1]]
     return out, valid
 
 
