@@ -4,6 +4,7 @@
     python benchmarks/bench_pipeline.py speed   [--repeat 3]
     python benchmarks/bench_pipeline.py tune    [--sessions 6]
     python benchmarks/bench_pipeline.py strong_rs --sessions 8 [--helpers 0]
+    python benchmarks/bench_pipeline.py moving_object --sessions 8 [--factors none 3 5 8 12]
 
 ``quality``: fresh simulator sessions (scenes and seeds other than the shipped samples),
 sync estimated by the pipeline; PSNR of blurred, single-frame, multi-frame and the oracle
@@ -15,6 +16,8 @@ stage, beside the single-frame time measured in the same run (ratio).
 calibration and truth gyro, so only these choices differ).
 ``strong_rs``: 720×480 sessions with a short exposure (4–8 ms), a long readout (25–33 ms)
 and a fast shake (×6–10): rectify first vs kernels carrying the shear, true calibration.
+``moving_object``: the helper agreement mask with and without a block that moves between
+frames (static PSNR, full-frame PSNR with the moved block, PSNR inside the block).
 """
 
 from __future__ import annotations
@@ -144,16 +147,46 @@ def strong_rs(args):
               + " ".join(f"{n}:{v:.2f}" for (n, _), v in zip(data, p)), flush=True)
 
 
+def moving_object(args):
+    """Helper agreement masks: each session as it is and with an 'object' (a 130×150 block)
+    moved by 6 px per frame in every frame but the main one; truth calibration and gyro."""
+    Y, X = slice(150, 280), slice(250, 400)
+    factors = [None if f == "none" else float(f) for f in args.factors]
+    res = {f: [] for f in factors}
+    for name, s, idx in sessions(args.sessions, 720, 480):
+        s = replace(s, gyro=s.truth.gyro)
+        ref = s.truth.latent[s.frames[idx].sequence]
+        frames = []
+        for j, f in enumerate(s.frames):
+            img = f.image.copy()
+            dx = int(np.clip(6 * (j - idx), -200, 200))
+            img[Y, X] = f.image[Y, slice(X.start + dx, X.stop + dx)]
+            frames.append(f if j == idx else replace(f, image=img))
+        moved = replace(s, frames=frames)
+        for fac in factors:
+            cfg = PipelineConfig(helper_agreement=fac)
+            a = deblur_frame(s, idx, cfg, calibration=s.truth.calibration).image
+            b = deblur_frame(moved, idx, cfg, calibration=s.truth.calibration).image
+            res[fac].append((psnr(a, ref), psnr(b, ref), psnr(b[Y, X], ref[Y, X])))
+        print(name, " ".join(f"{fac}: {r[-1][0]:.2f}/{r[-1][1]:.2f}/{r[-1][2]:.2f}" for fac, r in res.items()), flush=True)
+    for fac, r in res.items():
+        m = np.mean(r, axis=0)
+        print(f"helper_agreement={fac}: static {m[0]:.2f} dB, moved object {m[1]:.2f} dB, in the object {m[2]:.2f} dB")
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("mode", choices=["quality", "speed", "tune", "strong_rs"])
+    p.add_argument("mode", choices=["quality", "speed", "tune", "strong_rs", "moving_object"])
     p.add_argument("--sessions", type=int, default=6)
     p.add_argument("--size", default="480x320")
     p.add_argument("--only", default="", help="tune: only the settings whose label contains this")
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--helpers", type=int, default=0, help="strong_rs: helper frames")
+    p.add_argument("--factors", nargs="+", default=["none", "3", "5", "8", "12"],
+                   help="moving_object: helper_agreement factors ('none': off)")
     args = p.parse_args()
-    {"quality": quality, "speed": speed, "tune": tune, "strong_rs": strong_rs}[args.mode](args)
+    {"quality": quality, "speed": speed, "tune": tune, "strong_rs": strong_rs,
+     "moving_object": moving_object}[args.mode](args)
 
 
 if __name__ == "__main__":

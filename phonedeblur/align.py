@@ -888,3 +888,42 @@ def warp_to_main(helper: np.ndarray, H: np.ndarray, shape, *, interpolation: str
     else:
         warped = warped * valid
     return warped.astype(np.float32, copy=False), valid
+
+
+def agreement_mask(main: np.ndarray, helper: np.ndarray, valid: np.ndarray, *, factor: float = 3.0,
+                   sigma_px: float = 2.0) -> np.ndarray:
+    """Where an aligned helper agrees with the main image, as a weight in [0, 1].
+
+    Parameters
+    ----------
+    main, helper : (H, W[, C]) float
+        The main frame and the helper warped onto it (:func:`warp_to_main`), in the same
+        display-referred units (e.g. both deblurred, γ applied: noise is then about even
+        across intensities).
+    valid : (H, W) bool
+        The helper's valid pixels.
+    factor : float
+        Tolerance in units of the typical local difference: the weight is 1 where the
+        local mean absolute difference ``d`` (Gaussian window ``sigma_px``) is at most
+        ``τ = factor · median(d)`` over the valid pixels, falls linearly to 0 at ``2τ``.
+        Regions that moved between the frames (an object, parallax the homography cannot
+        follow) differ far more than the noise and ringing of two deblurred frames.
+
+    Returns
+    -------
+    (H, W) float32, 0 outside ``valid``.
+    """
+    m, h = np.asarray(main, np.float32), np.asarray(helper, np.float32)
+    if m.shape != h.shape or m.shape[:2] != np.shape(valid):
+        raise ValidationError(f"agreement_mask: shapes differ: main {m.shape}, helper {h.shape}, "
+                              f"valid {np.shape(valid)}")
+    diff = np.abs(m - h)
+    if diff.ndim == 3:
+        diff = diff.mean(axis=2)
+    d = cv2.GaussianBlur(diff * valid, (0, 0), sigma_px)
+    norm = cv2.GaussianBlur(np.asarray(valid, np.float32), (0, 0), sigma_px)
+    d = np.where(norm > 1e-3, d / np.maximum(norm, 1e-3), 0)
+    if not np.any(valid):
+        return np.zeros(d.shape, np.float32)
+    tau = float(factor) * max(float(np.median(d[valid])), 1e-6)
+    return (np.clip(2.0 - d / tau, 0.0, 1.0) * valid).astype(np.float32)

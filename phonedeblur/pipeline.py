@@ -32,7 +32,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from .align import AlignConfig, align_pair, frame_gyro_homography, warp_to_main
+from .align import AlignConfig, agreement_mask, align_pair, frame_gyro_homography, warp_to_main
 from .deconv import DeconvConfig, deconvolve_tiles, estimate_noise_std
 from .deconv import DeconvCancelled
 from .errors import Cancelled, GyroCoverageError, SyncError, ValidationError
@@ -95,6 +95,10 @@ class PipelineConfig:
     align : AlignConfig
         1000 ORB features (AlignConfig's own default is 3000): on the samples the same
         PSNR and alignment to within 0.1 px of the gyro, at a quarter of the time.
+    helper_agreement : float or None
+        Leave out of each helper's mask the regions where it disagrees with the main
+        frame's single-frame result (moved objects, parallax): the tolerance ``factor`` of
+        :func:`~phonedeblur.align.agreement_mask`; ``None`` keeps every valid pixel.
     """
 
     helpers: int = 4
@@ -108,6 +112,7 @@ class PipelineConfig:
     helper_deconv: DeconvConfig | None = DeconvConfig(beta_rate=16.0)
     align: AlignConfig = AlignConfig(n_features=1000)
     sync_config: object = None  # phonedeblur.sync.SyncConfig; None: its defaults
+    helper_agreement: float | None = 8.0
 
     def __post_init__(self):
         for name, allowed in (("sync", SYNC_MODES), ("rectify", RECTIFY_MODES), ("alignment", ALIGN_MODES)):
@@ -418,6 +423,10 @@ def _deblur_frame(session, index, config, calibration, R_cam_imu, progress, canc
         else:
             H, method, extra = H_gyro, "gyro", {"reason": "gyro alignment requested"}
         warped, valid = warp_to_main(h_lin, H, single.shape[:2])
+        mask = valid
+        if config.helper_agreement is not None:
+            mask = agreement_mask(resp.to_display(single), resp.to_display(warped), valid,
+                                  factor=config.helper_agreement)
         timer.add("align", time.perf_counter() - t)
         w = 1.0 / np.maximum(h_tk.blurriness, 1e-6)
         records.append(HelperRecord(index=h, sequence=hf.sequence, method=method, weight_mean=float(w.mean()),
@@ -425,7 +434,7 @@ def _deblur_frame(session, index, config, calibration, R_cam_imu, progress, canc
                                     valid_fraction=float(valid.mean()), **extra))
         helpers.append(warped)
         weights.append(w)
-        masks.append(valid)
+        masks.append(mask)
     if helpers:
         step("multi-frame", total - 1, total)
         t = time.perf_counter()

@@ -316,3 +316,23 @@ def test_align_frames_uses_the_blur_extent_unless_deblurred(sharp, blurred):
     assert d.method == "features" and A.corner_error_px(d.H, blurred.H_true[1], W, H) <= 0.5
     s = A.align_frames(sharp.main, sharp.helpers[0], sharp.track, sharp.K)
     assert s.method == "features"
+
+
+def test_agreement_mask_drops_what_moved():
+    rng = np.random.default_rng(3)
+    from phonedeblur.simulate import make_canvas
+    from phonedeblur.response import GammaResponse
+    scene = GammaResponse().to_display(make_canvas("astronaut", 240, 180, GammaResponse()))
+    main = scene + rng.normal(scale=0.005, size=scene.shape).astype(np.float32)
+    helper = scene + rng.normal(scale=0.005, size=scene.shape).astype(np.float32)
+    helper[60:120, 80:160] = scene[60:120, 92:172]          # an object moved by 12 px
+    valid = np.ones(scene.shape[:2], bool)
+    valid[:, :10] = False
+    w = A.agreement_mask(main, helper, valid, factor=8.0)
+    assert w.dtype == np.float32 and np.all(w[:, :10] == 0)
+    outside = valid.copy()
+    outside[50:130, 70:170] = False
+    assert w[outside].mean() > 0.98, w[outside].mean()
+    assert w[70:110, 95:145].mean() < 0.3, w[70:110, 95:145].mean()   # flat parts may still agree
+    with pytest.raises(ValidationError, match="shapes differ"):
+        A.agreement_mask(main, helper[:-1], valid)
