@@ -917,13 +917,19 @@ def agreement_mask(main: np.ndarray, helper: np.ndarray, valid: np.ndarray, *, f
     if m.shape != h.shape or m.shape[:2] != np.shape(valid):
         raise ValidationError(f"agreement_mask: shapes differ: main {m.shape}, helper {h.shape}, "
                               f"valid {np.shape(valid)}")
-    diff = np.abs(m - h)
-    if diff.ndim == 3:
-        diff = diff.mean(axis=2)
-    d = cv2.GaussianBlur(diff * valid, (0, 0), sigma_px)
-    norm = cv2.GaussianBlur(np.asarray(valid, np.float32), (0, 0), sigma_px)
-    d = np.where(norm > 1e-3, d / np.maximum(norm, 1e-3), 0)
+    valid = np.asarray(valid, bool)
     if not np.any(valid):
-        return np.zeros(d.shape, np.float32)
-    tau = float(factor) * max(float(np.median(d[valid])), 1e-6)
-    return (np.clip(2.0 - d / tau, 0.0, 1.0) * valid).astype(np.float32)
+        return np.zeros(valid.shape, np.float32)
+    diff = cv2.absdiff(m, h)
+    if diff.ndim == 3:
+        diff = diff.mean(axis=2, dtype=np.float32) if diff.shape[2] != 3 else \
+            cv2.transform(diff, np.full((1, 3), 1 / 3, np.float32))
+    v = valid.astype(np.float32)
+    d = cv2.GaussianBlur(diff * v, (0, 0), sigma_px)
+    if not valid.all():                    # the window's mean over valid pixels only
+        d /= np.maximum(cv2.GaussianBlur(v, (0, 0), sigma_px), 1e-3)
+    typical = float(np.median(d[valid][::7]))   # every 7th valid pixel is plenty
+    tau = float(factor) * max(typical, 1e-6)
+    w = np.clip(2.0 - d * np.float32(1 / tau), 0.0, 1.0)
+    w *= v
+    return w
