@@ -235,7 +235,8 @@ def report_sections(numbers: dict, images: dict, session: Session) -> list[dict]
     if numbers["helpers"]:
         html += ["<h3>helpers</h3>", report.table(numbers["helpers"], ["index", "sequence", "method", "n_inliers",
                                                                       "gyro_disagreement_px", "weight_mean",
-                                                                      "blurriness_mean", "valid_fraction"])]
+                                                                      "blurriness_mean", "valid_fraction",
+                                                                      "used_fraction"])]
     figs = [("gyro angular rate", report.figure_png(report.gyro_figure(session)))]
     res = images["_result"]
     figs.append(("kernel grid over the main frame (kernels magnified)",

@@ -120,6 +120,8 @@ class PipelineConfig:
                 raise ValidationError(f"PipelineConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if self.helpers < 0:
             raise ValidationError(f"PipelineConfig.helpers must be >= 0, got {self.helpers}")
+        if self.helper_agreement is not None and not self.helper_agreement > 0:
+            raise ValidationError(f"PipelineConfig.helper_agreement must be > 0 or None, got {self.helper_agreement}")
 
 
 @dataclass
@@ -135,6 +137,7 @@ class HelperRecord:
     gyro_disagreement_px: float = float("nan")
     valid_fraction: float = 0.0
     reason: str = ""
+    used_fraction: float = 0.0      # of the frame, after the agreement mask (weights summed)
 
 
 @dataclass
@@ -410,6 +413,7 @@ def _deblur_frame(session, index, config, calibration, R_cam_imu, progress, canc
     single_u8 = resp.to_display_u8(single)
     final = single
     records, helpers, weights, masks = [], [], [], []
+    single_display = resp.to_display(single) if config.helper_agreement is not None else None
     for n, h in enumerate(helper_ids):
         step("helper frames", 1 + 2 * n, total)
         hf = session.frames[h]
@@ -425,13 +429,12 @@ def _deblur_frame(session, index, config, calibration, R_cam_imu, progress, canc
         warped, valid = warp_to_main(h_lin, H, single.shape[:2])
         mask = valid
         if config.helper_agreement is not None:
-            mask = agreement_mask(resp.to_display(single), resp.to_display(warped), valid,
-                                  factor=config.helper_agreement)
+            mask = agreement_mask(single_display, resp.to_display(warped), valid, factor=config.helper_agreement)
         timer.add("align", time.perf_counter() - t)
         w = 1.0 / np.maximum(h_tk.blurriness, 1e-6)
         records.append(HelperRecord(index=h, sequence=hf.sequence, method=method, weight_mean=float(w.mean()),
                                     blurriness_mean=float(h_tk.blurriness.mean()),
-                                    valid_fraction=float(valid.mean()), **extra))
+                                    valid_fraction=float(valid.mean()), used_fraction=float(np.mean(mask)), **extra))
         helpers.append(warped)
         weights.append(w)
         masks.append(mask)

@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from phonedeblur.errors import GyroCoverageError, SyncError
+from phonedeblur.errors import GyroCoverageError, SyncError, ValidationError
 from phonedeblur.metrics import psnr
 from phonedeblur.model import GyroSeries
 from phonedeblur.motion import orientation_track
@@ -46,6 +46,10 @@ def test_multi_frame_beats_single_frame_beats_blurred(session, results):
     assert est.sync is not None and est.sync["verdict"] == "good"
     assert abs(est.calibration.td_ns - CFG.td_ns) < 2e6
     assert len(est.helpers) == 4 and all(h.method in ("features", "gyro") for h in est.helpers)
+    # static scene: the agreement mask keeps nearly all of each helper's valid area
+    assert all(0.8 < h.used_fraction <= h.valid_fraction + 1e-6 for h in est.helpers), est.helpers
+    with pytest.raises(ValidationError, match="helper_agreement"):
+        PipelineConfig(helper_agreement=0.0)
     assert set(est.timings_s) >= {"sync", "kernels", "deconv_main", "deconv_helpers", "align", "multiframe", "total"}
 
 

@@ -135,9 +135,9 @@ def _print_summary(results, sync_summary, report) -> None:
     if len(results) > 5:
         console.print(f"... {len(results)} frames in all")
     if r.helpers:
-        t = Table("helper", "seq", "alignment", "inliers", "Δgyro px", "weight", "blur px")
+        t = Table("helper", "seq", "alignment", "inliers", "Δgyro px", "weight", "blur px", "used")
         for h in r.helpers:
             t.add_row(str(h.index), str(h.sequence), h.method, str(h.n_inliers), f"{h.gyro_disagreement_px:.2f}",
-                      f"{h.weight_mean:.3f}", f"{h.blurriness_mean:.1f}")
+                      f"{h.weight_mean:.3f}", f"{h.blurriness_mean:.1f}", f"{h.used_fraction:.0%}")
         console.print(t)
     console.print("time      " + ", ".join(f"{k} {v:.2f} s" for k, v in r.timings_s.items()))
