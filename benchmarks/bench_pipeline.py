@@ -41,8 +41,8 @@ from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session  # noq
 SCENES = ["rocket", "chelsea", "camera", "immunohistochemistry", "coins", "hubble_deep_field", "clock", "brick"]
 
 
-def sessions(n: int, width: int, height: int, frames: int = 20, jpeg_quality: int | None = None):
-    """(name, session, main index) for n fresh simulated sessions (seeds 100+)."""
+def sessions(n: int, width: int, height: int, frames: int = 20, jpeg_quality: int | None = None, seed: int = 100):
+    """(name, session, main index) for n fresh simulated sessions (seeds ``seed``, ``seed`` + 1, ...)."""
     for k in range(n):
         scene = SCENES[k % len(SCENES)]
         cfg = replace(SimConfig(), width=width, height=height, focal_px=width * 0.97, n_frames=frames,
@@ -50,8 +50,8 @@ def sessions(n: int, width: int, height: int, frames: int = 20, jpeg_quality: in
                       readout_ns=int((10 + (k * 7) % 23) * 1e6), noise_std=(0.005, 0.01, 0.02)[k % 3])
         if jpeg_quality is not None:
             cfg = replace(cfg, jpeg_quality=jpeg_quality)
-        s, _ = simulate_session(scene, cfg, rng=100 + k)
-        yield f"{scene}/seed{100 + k}", s, frames // 2
+        s, _ = simulate_session(scene, cfg, rng=seed + k)
+        yield f"{scene}/seed{seed + k}", s, frames // 2
 
 
 def quality(args):
@@ -100,9 +100,9 @@ def speed(args):
 
 def tune(args):
     w, h = map(int, args.size.split("x"))
-    data = list(sessions(args.sessions, w, h, jpeg_quality=args.jpeg))
+    data = list(sessions(args.sessions, w, h, jpeg_quality=args.jpeg, seed=args.seed))
     for label, cfg in [(f"lambda_per_noise={c}", PipelineConfig(helpers=0, lambda_per_noise=c))
-                       for c in (1.5, 3.0, 4.0, 5.0, 6.0, None)] + \
+                       for c in (1.5, 3.0, 4.0, 5.0, 6.0, "auto", None)] + \
                       [(f"tolerance_px={t}", PipelineConfig(helpers=0, kernels=replace(KernelConfig(), tolerance_px=t)))
                        for t in (0.5, 1.0, 2.0)] + \
                       [(f"rectify={m} (2 helpers)", PipelineConfig(helpers=2, rectify=m)) for m in ("none", "auto")] + \
@@ -184,6 +184,7 @@ def main():
     p.add_argument("--only", default="", help="tune: only the settings whose label contains this")
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--helpers", type=int, default=0, help="strong_rs: helper frames")
+    p.add_argument("--seed", type=int, default=100, help="tune: first simulator seed")
     p.add_argument("--jpeg", type=int, default=None, help="tune: JPEG quality of the sessions (default: the simulator's)")
     p.add_argument("--factors", nargs="+", default=["none", "3", "5", "8", "12"],
                    help="moving_object: helper_agreement factors ('none': off)")

@@ -44,6 +44,7 @@ from .recording import (
     RecordingWriter,
     batch_to_arrays,
     decode_image,
+    jpeg_quality,
     msg_to_calibration,
     msg_to_camera,
 )
@@ -305,7 +306,8 @@ class LiveState:
             raise PhonedeblurError(f"live: frame {e.info.sequence} (index {index}) is older than the "
                                    f"{self.keep_frames} frames kept")
         img = decode_image(e.jpeg, f"live frame {e.info.sequence}")
-        f = Frame(img, e.info.sequence, e.info.timestamp_ns, e.info.exposure_ns, e.info.readout_ns)
+        f = Frame(img, e.info.sequence, e.info.timestamp_ns, e.info.exposure_ns, e.info.readout_ns,
+                  jpeg_quality(e.jpeg))
         self._decoded[index] = f
         if len(self._decoded) > self._decoded_cache:
             self._decoded.popitem(last=False)

@@ -191,6 +191,11 @@ class Frame:
         Exposure time of each row.
     readout_ns : int
         Readout time reported by the device for this frame (0: global shutter).
+    jpeg_quality : int or None
+        IJG-equivalent quality of the JPEG the image was decoded from
+        (:func:`phonedeblur.recording.jpeg_quality`); None if not JPEG or unknown. JPEG
+        removes much of the noise the deconvolution's noise estimate sees, by an amount
+        that depends on the quality (docs/pipeline.md).
     """
 
     image: np.ndarray
@@ -198,6 +203,7 @@ class Frame:
     timestamp_ns: int
     exposure_ns: int
     readout_ns: int = 0
+    jpeg_quality: int | None = None
 
     def __post_init__(self):
         _check_image(self.image, f"frame {self.sequence}")
@@ -207,6 +213,8 @@ class Frame:
             raise ValidationError(f"frame {self.sequence}: exposure_ns must be > 0, got {self.exposure_ns}")
         if self.readout_ns < 0:
             raise ValidationError(f"frame {self.sequence}: readout_ns must be >= 0, got {self.readout_ns}")
+        if self.jpeg_quality is not None and not 1 <= int(self.jpeg_quality) <= 100:
+            raise ValidationError(f"frame {self.sequence}: jpeg_quality must be in 1..100, got {self.jpeg_quality}")
 
     @property
     def height(self) -> int:

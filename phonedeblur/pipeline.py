@@ -74,14 +74,16 @@ class PipelineConfig:
         the gyro homography alone.
     gamma : float
         Camera response (gamma curve) undone before and re-applied after deconvolution.
-    lambda_per_noise : float or None
+    lambda_per_noise : float, "auto" or None
         Data weight ``λ = lambda_per_noise / σ`` with ``σ`` the noise std that
-        :func:`~phonedeblur.deconv.estimate_noise_std` reads off the linearised frame
-        (3.0, measured over simulated sessions of several scenes, noise levels and seeds:
-        ``benchmarks/bench_pipeline.py tune``). JPEG removes much of the high-frequency
-        noise the estimator sees while keeping its own artefacts, so phone frames need a
-        smaller λ than :func:`~phonedeblur.deconv.default_lambda`'s (tuned on PNG data);
-        ``None`` uses that default. Ignored when ``deconv.lam`` is set.
+        :func:`~phonedeblur.deconv.estimate_noise_std` reads off the linearised frame.
+        JPEG removes much of the high-frequency noise the estimator sees, the more the
+        lower its quality, so the best coefficient grows with the quality: ``"auto"``
+        (default) takes it from :data:`LAMBDA_PER_NOISE_BY_JPEG` at the main frame's
+        ``jpeg_quality`` (measured over simulated sessions of several scenes, noise levels
+        and seeds: ``benchmarks/bench_pipeline.py tune --jpeg Q``); a number fixes it;
+        ``None`` uses :func:`~phonedeblur.deconv.default_lambda` (tuned on PNG data with
+        the true kernels). Ignored when ``deconv.lam`` is set.
     kernels : KernelConfig
         Tile grid tolerance 1.0 px (KernelConfig's own default is 0.5): over 8 simulated
         sessions it costs 0.18 dB and halves the deconvolution time
@@ -106,7 +108,7 @@ class PipelineConfig:
     rectify: str = "auto"
     alignment: str = "features"
     gamma: float = 2.2
-    lambda_per_noise: float | None = 3.0
+    lambda_per_noise: float | str | None = "auto"
     kernels: KernelConfig = KernelConfig(tolerance_px=1.0)
     deconv: DeconvConfig = DeconvConfig()
     helper_deconv: DeconvConfig | None = DeconvConfig(beta_rate=16.0)
@@ -120,6 +122,9 @@ class PipelineConfig:
                 raise ValidationError(f"PipelineConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if self.helpers < 0:
             raise ValidationError(f"PipelineConfig.helpers must be >= 0, got {self.helpers}")
+        lpn = self.lambda_per_noise
+        if not (lpn is None or lpn == "auto" or (isinstance(lpn, (int, float)) and lpn > 0)):
+            raise ValidationError(f"PipelineConfig.lambda_per_noise must be > 0, 'auto' or None, got {lpn!r}")
         if self.helper_agreement is not None and not self.helper_agreement > 0:
             raise ValidationError(f"PipelineConfig.helper_agreement must be > 0 or None, got {self.helper_agreement}")
 
@@ -303,11 +308,25 @@ def _rectify(lin, track, K, frame, cal, backend):
     return out, valid
 
 
-def _deconv_config(config: PipelineConfig, noise_std: float, *, helper: bool = False) -> DeconvConfig:
+#: Best ``lambda_per_noise`` by JPEG quality, interpolated between and held beyond the ends
+#: (``bench_pipeline.py tune --only lambda_per_noise --jpeg Q --sessions 8 --size 720x480``:
+#: 80 → 3, 92 → 4, 95 → 5, 98 → 6, 100 → 6; docs/pipeline.md). Frames that are not JPEG
+#: get the last value (measured at quality 100, the nearest to lossless).
+LAMBDA_PER_NOISE_BY_JPEG = ((80, 3.0), (92, 4.0), (95, 5.0), (98, 6.0))
+
+
+def lambda_per_noise_for(jpeg_quality: int | None) -> float:
+    """The ``"auto"`` coefficient of :attr:`PipelineConfig.lambda_per_noise` for a frame."""
+    q, c = zip(*LAMBDA_PER_NOISE_BY_JPEG)
+    return float(c[-1] if jpeg_quality is None else np.interp(jpeg_quality, q, c))
+
+
+def _deconv_config(config: PipelineConfig, noise_std: float, frame: Frame, *, helper: bool = False) -> DeconvConfig:
     base = config.helper_deconv if helper and config.helper_deconv is not None else config.deconv
     if base.lam is not None or config.lambda_per_noise is None:
         return base
-    return replace(base, lam=config.lambda_per_noise / max(noise_std, 1e-4))
+    coef = lambda_per_noise_for(frame.jpeg_quality) if config.lambda_per_noise == "auto" else config.lambda_per_noise
+    return replace(base, lam=float(coef) / max(noise_std, 1e-4))
 
 
 class _Single(NamedTuple):
@@ -339,7 +358,7 @@ def _single(session, index, track, K, cal, config, timer, *, grid=None, noise_st
     if noise_std is None:
         noise_std = estimate_noise_std(lin)
     t = time.perf_counter()
-    out = deconvolve_tiles(lin, tk.grid, tk.kernels, _deconv_config(config, noise_std, helper=grid is not None),
+    out = deconvolve_tiles(lin, tk.grid, tk.kernels, _deconv_config(config, noise_std, f, helper=grid is not None),
                            noise_std=noise_std, data_mask=observed, cancel=cancel)
     timer.add("deconv_main" if grid is None else "deconv_helpers", time.perf_counter() - t)
     return _Single(out, tk, noise_std, lin, observed)
@@ -441,7 +460,7 @@ def _deblur_frame(session, index, config, calibration, R_cam_imu, progress, canc
     if helpers:
         step("multi-frame", total - 1, total)
         t = time.perf_counter()
-        final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, _deconv_config(config, noise), helpers=helpers, helper_weights=weights,
+        final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, _deconv_config(config, noise, main), helpers=helpers, helper_weights=weights,
                                  helper_masks=masks, noise_std=noise, main_estimate=single, data_mask=first.observed,
                                  cancel=cancel)
         timer.add("multiframe", time.perf_counter() - t)

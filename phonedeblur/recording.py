@@ -104,6 +104,43 @@ def encode_image(image: np.ndarray, encoding: str = "jpeg", quality: int = 95) -
     return buf.tobytes()
 
 
+#: JPEG Annex K luminance quantisation table (IJG quality 50), natural order.
+_JPEG_LUMA_Q50 = np.array([
+    16, 11, 10, 16, 24, 40, 51, 61, 12, 12, 14, 19, 26, 58, 60, 55, 14, 13, 16, 24, 40, 57, 69, 56,
+    14, 17, 22, 29, 51, 87, 80, 62, 18, 22, 37, 56, 68, 109, 103, 77, 24, 35, 55, 64, 81, 104, 113, 92,
+    49, 64, 78, 87, 103, 121, 120, 101, 72, 92, 95, 98, 112, 100, 103, 99], np.float64)
+
+
+def jpeg_quality(data: bytes) -> int | None:
+    """IJG-equivalent quality (1–100) of JPEG bytes, from their luminance quantisation
+    table (the scale of table 0 against the Annex K table); None for anything that is not
+    a baseline JPEG with such a table (PNG, truncated data). Encoders with their own tables
+    get the IJG quality whose table has the same sum."""
+    b = bytes(data[:65536])
+    if b[:2] != b"\xff\xd8":
+        return None
+    i = 2
+    while i + 4 <= len(b) and b[i] == 0xFF:
+        marker, length = b[i + 1], int.from_bytes(b[i + 2:i + 4], "big")
+        if marker == 0xDB:                                   # DQT: one or more tables
+            j, end = i + 4, min(i + 2 + length, len(b))
+            while j < end:
+                precision, table_id = b[j] >> 4, b[j] & 15
+                n = 128 if precision else 64
+                if j + 1 + n > end:
+                    return None
+                vals = np.frombuffer(b[j + 1:j + 1 + n], np.dtype(">u2") if precision else np.uint8)
+                if table_id == 0:
+                    scale = 100.0 * vals.astype(np.float64).sum() / _JPEG_LUMA_Q50.sum()
+                    q = 5000.0 / scale if scale > 100 else (200.0 - scale) / 2.0
+                    return int(np.clip(round(q), 1, 100))
+                j += 1 + n
+        if marker == 0xDA:                                   # start of scan: no table found
+            return None
+        i += 2 + length
+    return None
+
+
 def decode_image(data: bytes, where: str) -> np.ndarray:
     """Decode JPEG/PNG bytes to an RGB (or grey) uint8/uint16 array."""
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
@@ -603,11 +640,12 @@ def read_session(path: str | Path) -> tuple[Session, ReadReport]:
             report.problems.append(f"{where}: frame_info without image; skipped")
             continue
         try:
-            img = decode_image(images.pop(ts), where)
+            data = images.pop(ts)
+            img = decode_image(data, where)
             if img.shape[:2] != (info.height, info.width) or img.shape[:2] != (cam.height, cam.width):
                 raise RecordingError(f"{where}: image is {img.shape[1]}x{img.shape[0]}, frame_info says "
                                      f"{info.width}x{info.height}, camera {cam.width}x{cam.height}")
-            frames.append(Frame(img, info.sequence, ts, info.exposure_ns, info.readout_ns))
+            frames.append(Frame(img, info.sequence, ts, info.exposure_ns, info.readout_ns, jpeg_quality(data)))
         except (RecordingError, ValidationError) as e:
             report.problems.append(f"{e}; skipped")
     for ts in sorted(images):

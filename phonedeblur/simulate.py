@@ -30,7 +30,7 @@ from scipy import signal
 from .errors import ValidationError
 from .model import Calibration, CameraModel, DeviceInfo, Frame, GroundTruth, GyroSeries, Session
 from .motion import orientation_track
-from .recording import decode_image, encode_image
+from .recording import decode_image, encode_image, jpeg_quality
 from .response import GammaResponse
 
 #: Largest scene-pixel displacement between two consecutive rendering sub-steps.
@@ -303,7 +303,8 @@ def simulate_session(scene: str = "astronaut", config: SimConfig = SimConfig(), 
         lin = lin + c.noise_std * rng.standard_normal(lin.shape).astype(np.float32)
         img8 = response.to_display_u8(lin)
         jpg = encode_image(img8, "jpeg", c.jpeg_quality)
-        frame = Frame(decode_image(jpg, f"simulated frame {i}"), i, int(tf), c.exposure_ns, c.readout_ns)
+        frame = Frame(decode_image(jpg, f"simulated frame {i}"), i, int(tf), c.exposure_ns, c.readout_ns,
+                      jpeg_quality(jpg))
         frames.append(frame)
         encoded.append(jpg)
         if c.latent_frames and abs(i - (c.n_frames - 1) / 2) > c.latent_frames / 2:

@@ -53,6 +53,17 @@ def test_multi_frame_beats_single_frame_beats_blurred(session, results):
     assert set(est.timings_s) >= {"sync", "kernels", "deconv_main", "deconv_helpers", "align", "multiframe", "total"}
 
 
+def test_lambda_follows_the_jpeg_quality():
+    from phonedeblur.pipeline import LAMBDA_PER_NOISE_BY_JPEG, lambda_per_noise_for
+    (q0, c0), (q1, c1) = LAMBDA_PER_NOISE_BY_JPEG[:2]
+    assert lambda_per_noise_for(q0 - 20) == c0 and lambda_per_noise_for(100) == LAMBDA_PER_NOISE_BY_JPEG[-1][1]
+    assert lambda_per_noise_for((q0 + q1) / 2) == pytest.approx((c0 + c1) / 2)
+    assert lambda_per_noise_for(None) == LAMBDA_PER_NOISE_BY_JPEG[-1][1]
+    for bad in (0.0, -1.0, "fast"):
+        with pytest.raises(ValidationError, match="lambda_per_noise"):
+            PipelineConfig(lambda_per_noise=bad)
+
+
 def test_refuses_a_failed_sync(session):
     short = replace(session, frames=session.frames[:3])
     with pytest.raises(SyncError, match="Refusing"):

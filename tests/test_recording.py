@@ -21,6 +21,7 @@ from phonedeblur.recording import (
     RecordingWriter,
     ReadReport,
     iter_raw_messages,
+    jpeg_quality,
     read_session,
     write_session,
 )
@@ -68,6 +69,22 @@ def test_jpeg_round_trip_keeps_the_encoded_bytes(small_sim, small_recording):
         assert np.array_equal(a.image, b.image)  # the session holds the decoded JPEG
     blobs = small_recording.read_bytes()
     assert all(e in blobs for e in encoded)
+
+
+def test_jpeg_quality_is_read_from_the_quantisation_table(small_sim, small_recording, tmp_path, small_session):
+    import cv2
+    img = np.random.default_rng(0).integers(0, 255, (40, 48, 3), dtype=np.uint8)
+    for q in (30, 50, 75, 80, 90, 92, 95, 98):
+        data = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, q])[1].tobytes()
+        assert abs(jpeg_quality(data) - q) <= 1, q
+        assert jpeg_quality(data[:12]) is None                     # cut before the table
+    assert jpeg_quality(cv2.imencode(".png", img)[1].tobytes()) is None
+    session, _ = small_sim
+    s2, _ = read_session(small_recording)
+    assert all(f.jpeg_quality == session.frames[0].jpeg_quality is not None for f in s2.frames)
+    path = tmp_path / "png.mcap"
+    write_session(path, small_session, encoding="png")
+    assert all(f.jpeg_quality is None for f in read_session(path)[0].frames)
 
 
 @pytest.mark.parametrize("fraction", [0.05, 0.3, 0.5, 0.77, 0.999])
