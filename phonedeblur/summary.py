@@ -45,6 +45,7 @@ def summarize(session: Session, report: ReadReport) -> dict:
             "dropped": dropped,
             "exposure_ms": sorted({round(f.exposure_ns * 1e-6, 3) for f in session.frames})[:8],
             "readout_ms": sorted({round(f.readout_ns * 1e-6, 3) for f in session.frames})[:8],
+            "jpeg_quality": sorted({f.jpeg_quality for f in session.frames if f.jpeg_quality is not None})[:8],
         },
         "gyro": {
             "count": len(session.gyro),

@@ -37,7 +37,8 @@ def run(args) -> int:
     console.print(f"camera    {cam['width']}x{cam['height']}  fx={cam['K'][0][0]:.2f} fy={cam['K'][1][1]:.2f} "
                   f"cx={cam['K'][0][2]:.2f} cy={cam['K'][1][2]:.2f}")
     console.print(f"frames    {f['count']} at {f['rate_hz']:.2f} Hz over {f['duration_s']:.3f} s, "
-                  f"{f['dropped']} dropped, exposure {f['exposure_ms']} ms, readout {f['readout_ms']} ms")
+                  f"{f['dropped']} dropped, exposure {f['exposure_ms']} ms, readout {f['readout_ms']} ms, "
+                  f"JPEG quality {f['jpeg_quality'] or 'n/a (not JPEG)'}")
     console.print(f"gyro      {g['count']} samples at {g['rate_hz']:.1f} Hz over {g['duration_s']:.3f} s, "
                   f"{len(g['gaps'])} gap(s)")
     console.print(f"calib     {c['source']}: td {c['td_ms']:.3f} ms, focal {c['focal_px']:.2f} px, "
