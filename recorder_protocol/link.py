@@ -241,11 +241,9 @@ class Link:
         """A consistent copy of the counters."""
         with self._cond:
             m, f = self.decoder.stats, self.decoder.frame_stats
-            s = LinkStats(**{k: v for k, v in asdict(self._counters).items()})
-            s.bytes, s.frames = f.bytes_in, f.frames
-            s.header_crc_errors, s.payload_crc_errors = f.header_crc_errors, f.payload_crc_errors
-            s.bad_length, s.bad_version = f.bad_length, f.bad_version
-            s.resyncs, s.skipped_bytes = f.resyncs, f.skipped_bytes
+            s = LinkStats(**asdict(self._counters))
+            for name, value in asdict(f).items():       # the decoder's counters, bytes_in as bytes
+                setattr(s, "bytes" if name == "bytes_in" else name, value)
             s.messages = {_type_name(t): n for t, n in m.messages.items()}
             s.lost_frames = {_type_name(t): n for t, n in m.lost_frames.items()}
             s.gap_events, s.incomplete_messages, s.malformed = m.gap_events, m.incomplete_messages, m.malformed
