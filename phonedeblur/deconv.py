@@ -95,14 +95,14 @@ import cv2
 import numpy as np
 import scipy.fft as sfft
 
-from .errors import PhonedeblurError, ValidationError
+from .errors import ValidationError
+from .job import Job, as_job
 from .tiles import TileGrid, blend_tiles, tile_region
 
 log = logging.getLogger(__name__)
 
 __all__ = [
     "DeconvConfig",
-    "DeconvCancelled",
     "deconvolve",
     "deconvolve_tiles",
     "estimate_noise_std",
@@ -115,10 +115,6 @@ __all__ = [
 #: Orthonormal opponent colour transform (rows: luma, red-green, yellow-blue); ``O @ rgb``.
 OPPONENT = np.array([[1, 1, 1], [1, -1, 0], [1, 1, -2]], dtype=np.float64)
 OPPONENT = (OPPONENT / np.linalg.norm(OPPONENT, axis=1, keepdims=True)).astype(np.float32)
-
-
-class DeconvCancelled(PhonedeblurError):
-    """A tiled deconvolution was cancelled through its ``cancel`` callback."""
 
 
 @dataclass(frozen=True)
@@ -1139,7 +1135,7 @@ def _helper_target(B, helpers, weights, masks, colour):
 
 def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: DeconvConfig = DeconvConfig(), *,
                      helpers=None, helper_weights=None, helper_masks=None, noise_std: float | None = None,
-                     main_estimate=None, data_mask=None, progress=None, cancel=None) -> np.ndarray:
+                     main_estimate=None, data_mask=None, job: Job | None = None) -> np.ndarray:
     """Deconvolve each tile with its own kernel and blend the tiles with smooth windows.
 
     Each tile ``(i, j)`` is solved on its extent (core + ``grid.overlap_px``) enlarged by the
@@ -1167,9 +1163,9 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
         uncovered (see :func:`deconvolve`).
     data_mask : (H, W) array, optional
         Observed pixels of ``blurred`` (see :func:`deconvolve`), cut per tile like it.
-    progress : callable(done, total), optional
-    cancel : callable() -> bool, optional
-        Polled before each tile; True raises :class:`DeconvCancelled`.
+    job : Job, optional
+        Progress ``("tiles", done, ny·nx)`` after each tile; cancellation is checked before
+        each tile and raises :class:`~phonedeblur.errors.Cancelled` naming it.
 
     Returns
     -------
@@ -1195,10 +1191,10 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
         noise_std = estimate_noise_std(B)
     total = ny * nx
     outs = [[None] * nx for _ in range(ny)]
+    job = as_job(job)
 
     def solve(i, j):
-        if cancel is not None and cancel():
-            raise DeconvCancelled(f"deconvolution cancelled before tile ({i}, {j}) of {ny}x{nx}")
+        job.check(f"before deconvolving tile ({i}, {j}) of {ny}x{nx}")
         k = _check_kernel(kernels[i][j], f"deconvolve_tiles tile ({i}, {j})")
         margin = (k.shape[0] // 2 + config.pad_px, k.shape[1] // 2 + config.pad_px)
         region, inner = tile_region(grid, i, j, margin)
@@ -1225,13 +1221,11 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
             futures = [pool.submit(solve, i, j) for i, j in order]
             for n, fut in enumerate(futures):
                 fut.result()
-                if progress is not None:
-                    progress(n + 1, total)
+                job.progress("tiles", n + 1, total)
     else:
         for n, (i, j) in enumerate(order):
             solve(i, j)
-            if progress is not None:
-                progress(n + 1, total)
+            job.progress("tiles", n + 1, total)
     return blend_tiles(outs, grid)
 
 

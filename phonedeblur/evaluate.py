@@ -17,12 +17,12 @@ turns them, with figures, into HTML sections.
 from __future__ import annotations
 
 import logging
-import time
 from dataclasses import dataclass, replace
 
 import numpy as np
 
 from .errors import PhonedeblurError, SyncError
+from .job import Job, as_job
 from .metrics import psnr, sharpness, ssim
 from .model import Session
 from .pipeline import DeblurResult, PipelineConfig, deblur_frame, resolve_calibration
@@ -102,8 +102,12 @@ def _sync_errors(cal, truth) -> dict:
 
 
 def evaluate_session(session: Session, config: EvalConfig = EvalConfig(), *, name: str = "session",
-                     progress=None) -> tuple[dict, dict]:
+                     job: Job | None = None) -> tuple[dict, dict]:
     """Evaluate one session.
+
+    ``job``: progress and cancellation (stages ``sync``, ``pipeline``, ``oracle``,
+    ``richardson_lucy``, ``wiener`` and the pipeline's own); the seconds reported are
+    those stages' times.
 
     Returns
     -------
@@ -133,30 +137,26 @@ def evaluate_session(session: Session, config: EvalConfig = EvalConfig(), *, nam
     images = {"blurred": main.image}
     numbers["methods"]["blurred"] = _scores(main.image, ref, b)
 
-    def note(stage):
-        if progress is not None:
-            progress(f"{name}: {stage}")
-
-    note("sync")
-    t = time.perf_counter()
-    try:
-        cal, R, sync_result = resolve_calibration(session, config.pipeline)
-        failure = None
-    except SyncError as e:
-        # an evaluation reports a failed sync and goes on with the recording's calibration
-        failure = str(e)
-        cal, R, sync_result = session.calibration, session.device.R_cam_imu, None
-        log.warning("%s: %s; evaluating with the recording's calibration", name, e)
+    job = as_job(job).child()
+    with job.stage("sync"):
+        try:
+            cal, R, sync_result = resolve_calibration(session, config.pipeline, job=job)
+            failure = None
+        except SyncError as e:
+            # an evaluation reports a failed sync and goes on with the recording's calibration
+            failure = str(e)
+            cal, R, sync_result = session.calibration, session.device.R_cam_imu, None
+            log.warning("%s: %s; evaluating with the recording's calibration", name, e)
     images["_sync"] = sync_result
-    numbers["sync"] = {"seconds": time.perf_counter() - t, "failed": failure,
+    numbers["sync"] = {"seconds": job.timings_s["sync"], "failed": failure,
                        "summary": None if sync_result is None else sync_result.summary(),
                        "calibration": {"source": cal.source, "td_ms": cal.td_ns / 1e6, "focal_px": cal.focal_px,
                                        "readout_ms": cal.readout_ns / 1e6, "bias_rad_s": cal.bias_rad_s.tolist()}}
     if has_truth:
         numbers["sync"]["errors"] = _sync_errors(cal, truth.calibration)
 
-    note("pipeline")
-    res = deblur_frame(session, idx, config.pipeline, calibration=cal, R_cam_imu=R)
+    with job.stage("pipeline"):
+        res = deblur_frame(session, idx, config.pipeline, calibration=cal, R_cam_imu=R, job=job)
     numbers["timings_s"] = res.timings_s
     numbers["helpers"] = [vars(h) for h in res.helpers]
     numbers["tiles"] = list(res.kernels.grid.shape)
@@ -167,24 +167,23 @@ def evaluate_session(session: Session, config: EvalConfig = EvalConfig(), *, nam
     images["_result"] = res
 
     if has_truth and truth.gyro is not None:
-        note("oracle")
         oracle_session = replace(session, gyro=truth.gyro)
         ocfg = replace(config.pipeline, alignment="gyro")
-        t = time.perf_counter()
-        o = deblur_frame(oracle_session, idx, ocfg, calibration=truth.calibration, R_cam_imu=session.device.R_cam_imu)
+        with job.stage("oracle"):
+            o = deblur_frame(oracle_session, idx, ocfg, calibration=truth.calibration,
+                             R_cam_imu=session.device.R_cam_imu, job=job)
         images["oracle_single"], images["oracle_multi"] = o.single_image, o.image
         numbers["methods"]["oracle_single"] = _scores(o.single_image, ref, b)
-        numbers["methods"]["oracle_multi"] = {**_scores(o.image, ref, b), "seconds": time.perf_counter() - t}
+        numbers["methods"]["oracle_multi"] = {**_scores(o.image, ref, b), "seconds": job.timings_s["oracle"]}
 
     if config.baselines:
         resp = GammaResponse(config.pipeline.gamma)
         lin = resp.to_linear(main.image)
         for m in ("richardson_lucy", "wiener"):
-            note(m)
-            t = time.perf_counter()
-            out = resp.to_display_u8(baseline_tiles(m, lin, res, config))
+            with job.stage(m):
+                out = resp.to_display_u8(baseline_tiles(m, lin, res, config))
             images[m] = out
-            numbers["methods"][m] = {**_scores(out, ref, b), "seconds": time.perf_counter() - t}
+            numbers["methods"][m] = {**_scores(out, ref, b), "seconds": job.timings_s[m]}
     if ref is not None:
         images["truth"] = ref
     return numbers, images

@@ -18,14 +18,14 @@ Stages (DESIGN.md, seed 001's algorithm outline), each a function of another mod
    weighted by the inverse of the helper's blurriness there (seed 001);
 7. the camera response is re-applied.
 
-Every stage is timed (``DeblurResult.timings_s``). Long work takes ``progress(stage,
-done, total)`` and ``cancel() -> bool``.
+Every stage is timed (``DeblurResult.timings_s``) as a stage of the caller's
+:class:`~phonedeblur.job.Job` (``job=``), which also carries progress — the sync's and
+the deconvolution's included — and cancellation (:class:`~phonedeblur.errors.Cancelled`).
 """
 
 from __future__ import annotations
 
 import logging
-import time
 from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
@@ -34,8 +34,8 @@ import numpy as np
 
 from .align import AlignConfig, agreement_mask, align_pair, frame_gyro_homography, warp_to_main
 from .deconv import DeconvConfig, deconvolve_tiles, estimate_noise_std
-from .deconv import DeconvCancelled
-from .errors import Cancelled, GyroCoverageError, SyncError, ValidationError
+from .errors import Cancelled, GyroCoverageError, SyncError, ValidationError  # noqa: F401 (Cancelled: re-export)
+from .job import Job, as_job
 from .kernels import KernelConfig, TileKernels, blurriness, frame_kernels, render_kernels
 from .model import Calibration, Frame, Session
 from .motion import OrientationTrack, orientation_track
@@ -179,16 +179,8 @@ class DeblurResult:
     R_cam_imu: np.ndarray | None = None
 
 
-class _Timer:
-    def __init__(self):
-        self.t = {}
-
-    def add(self, stage: str, seconds: float):
-        self.t[stage] = self.t.get(stage, 0.0) + seconds
-
-
-def resolve_calibration(session: Session, config: PipelineConfig = PipelineConfig(), *, progress=None,
-                        cancel=None) -> tuple[Calibration, np.ndarray, object]:
+def resolve_calibration(session: Session, config: PipelineConfig = PipelineConfig(), *,
+                        job: Job | None = None) -> tuple[Calibration, np.ndarray, object]:
     """The calibration and ``R_cam_imu`` to deblur with, running the sync if needed.
 
     Returns ``(calibration, R_cam_imu, SyncResult or None)`` (None: the recording's
@@ -201,7 +193,7 @@ def resolve_calibration(session: Session, config: PipelineConfig = PipelineConfi
         return session.calibration, session.device.R_cam_imu, None
     from .sync import SyncConfig, synchronise
 
-    result = synchronise(session, config.sync_config or SyncConfig(), progress=progress, cancel=cancel)
+    result = synchronise(session, config.sync_config or SyncConfig(), job=job)
     if result.verdict != "good":
         raise SyncError(f"gyro-camera sync {result.verdict}: {result.reason}. Refusing to deblur with an "
                         f"unreliable calibration (use --sync recording to force the recording's calibration)")
@@ -339,34 +331,32 @@ class _Single(NamedTuple):
     observed: np.ndarray | None  # its observed-pixel mask (None: every pixel)
 
 
-def _single(session, index, track, K, cal, config, timer, *, grid=None, noise_std=None, cancel=None) -> _Single:
-    """Single-frame deconvolution of frame ``index``."""
+def _single(session, index, track, K, cal, config, job: Job, *, grid=None, noise_std=None) -> _Single:
+    """Single-frame deconvolution of frame ``index`` (stages ``kernels``, ``rectify``,
+    ``deconv_main`` or, with the main frame's ``grid``, ``deconv_helpers``)."""
     f = session.frames[index]
     resp = GammaResponse(config.gamma)
     lin = resp.to_linear(f.image)
-    t = time.perf_counter()
-    if config.rectify == "none":
-        tk = frame_kernels(track, f, cal, K, config=config.kernels, grid=grid)
-    else:
-        tk = _centred_kernels(track, K, f, cal, config.kernels, grid)
-    timer.add("kernels", time.perf_counter() - t)
+    with job.stage("kernels"):
+        if config.rectify == "none":
+            tk = frame_kernels(track, f, cal, K, config=config.kernels, grid=grid)
+        else:
+            tk = _centred_kernels(track, K, f, cal, config.kernels, grid)
     observed = None
     if config.rectify != "none":
-        t = time.perf_counter()
-        lin, observed = _rectify(lin, track, K, f, cal, config.rectify)
-        timer.add("rectify", time.perf_counter() - t)
+        with job.stage("rectify"):
+            lin, observed = _rectify(lin, track, K, f, cal, config.rectify)
     if noise_std is None:
         noise_std = estimate_noise_std(lin)
-    t = time.perf_counter()
-    out = deconvolve_tiles(lin, tk.grid, tk.kernels, _deconv_config(config, noise_std, f, helper=grid is not None),
-                           noise_std=noise_std, data_mask=observed, cancel=cancel)
-    timer.add("deconv_main" if grid is None else "deconv_helpers", time.perf_counter() - t)
+    with job.stage("deconv_main" if grid is None else "deconv_helpers"):
+        out = deconvolve_tiles(lin, tk.grid, tk.kernels, _deconv_config(config, noise_std, f, helper=grid is not None),
+                               noise_std=noise_std, data_mask=observed, job=job)
     return _Single(out, tk, noise_std, lin, observed)
 
 
 def deblur_frame(session: Session, index: int | None = None, config: PipelineConfig = PipelineConfig(), *,
                  calibration: Calibration | None = None, R_cam_imu: np.ndarray | None = None,
-                 progress=None, cancel=None) -> DeblurResult:
+                 job: Job | None = None) -> DeblurResult:
     """Deblur one frame of ``session`` with the gyro and (optionally) its neighbours.
 
     Parameters
@@ -378,8 +368,11 @@ def deblur_frame(session: Session, index: int | None = None, config: PipelineCon
     calibration, R_cam_imu : optional
         Use these instead of resolving them (:func:`resolve_calibration`), e.g. the
         ground truth for an oracle run.
-    progress : callable(stage: str, done: int, total: int), optional
-    cancel : callable() -> bool, optional
+    job : Job, optional
+        Progress (this function's ``"main frame"``, ``"helper frames"``, ``"multi-frame"``
+        steps, each stage's start and end, the sync's and the deconvolution's own) and
+        cancellation. The stage times of this frame are ``DeblurResult.timings_s`` and are
+        also added to ``job.timings_s``.
 
     Returns
     -------
@@ -391,31 +384,23 @@ def deblur_frame(session: Session, index: int | None = None, config: PipelineCon
         The sync ran and failed (nothing is deblurred with a bad calibration).
     GyroCoverageError
         The gyro does not cover the main frame's exposure.
+    Cancelled
+        The job was cancelled.
     """
-    try:
-        return _deblur_frame(session, index, config, calibration, R_cam_imu, progress, cancel)
-    except DeconvCancelled as e:
-        raise Cancelled(str(e)) from e
+    job = as_job(job).child()
+    with job.stage("total"):
+        result = _deblur_frame(session, index, config, calibration, R_cam_imu, job)
+    result.timings_s = dict(job.timings_s)
+    return result
 
 
-def _deblur_frame(session, index, config, calibration, R_cam_imu, progress, cancel) -> DeblurResult:
-    t_start = time.perf_counter()
-    timer = _Timer()
-
-    def step(stage, done, total):
-        if cancel is not None and cancel():
-            raise Cancelled(f"cancelled during {stage}")
-        if progress is not None:
-            progress(stage, done, total)
-
+def _deblur_frame(session, index, config, calibration, R_cam_imu, job: Job) -> DeblurResult:
     sync_summary = None
     if calibration is None:
-        t = time.perf_counter()
-        step("sync", 0, 1)
-        calibration, R_auto, sync_result = resolve_calibration(session, config, cancel=cancel)
+        with job.stage("sync"):
+            calibration, R_auto, sync_result = resolve_calibration(session, config, job=job)
         sync_summary = None if sync_result is None else sync_result.summary()
         R_cam_imu = R_auto if R_cam_imu is None else R_cam_imu
-        timer.add("sync", time.perf_counter() - t)
     R_cam_imu = session.device.R_cam_imu if R_cam_imu is None else np.asarray(R_cam_imu)
     index = choose_frame(session, index=index)
     main = session.frames[index]
@@ -426,30 +411,29 @@ def _deblur_frame(session, index, config, calibration, R_cam_imu, progress, canc
 
     helper_ids = choose_helpers(session, index, config.helpers, track, calibration)
     total = 2 + 2 * len(helper_ids)
-    step("main frame", 0, total)
-    first = _single(session, index, track, K, calibration, config, timer, cancel=cancel)
+    job.progress("main frame", 0, total)
+    first = _single(session, index, track, K, calibration, config, job)
     single, tk, noise = first.image, first.kernels, first.noise_std
     single_u8 = resp.to_display_u8(single)
     final = single
     records, helpers, weights, masks = [], [], [], []
     single_display = resp.to_display(single) if config.helper_agreement is not None else None
     for n, h in enumerate(helper_ids):
-        step("helper frames", 1 + 2 * n, total)
+        job.progress("helper frames", 1 + 2 * n, total)
         hf = session.frames[h]
-        h_lin, h_tk = _single(session, h, track, K, calibration, config, timer, grid=tk.grid, cancel=cancel)[:2]
-        t = time.perf_counter()
-        H_gyro = frame_gyro_homography(track, K, main, hf, calibration.readout_ns)
-        if config.alignment == "features":
-            al = align_pair(single_u8, resp.to_display_u8(h_lin), H_gyro, config.align)
-            H, method = al.H, al.method
-            extra = dict(n_inliers=al.n_inliers, gyro_disagreement_px=al.gyro_disagreement_px, reason=al.reason)
-        else:
-            H, method, extra = H_gyro, "gyro", {"reason": "gyro alignment requested"}
-        warped, valid = warp_to_main(h_lin, H, single.shape[:2])
-        mask = valid
-        if config.helper_agreement is not None:
-            mask = agreement_mask(single_display, resp.to_display(warped), valid, factor=config.helper_agreement)
-        timer.add("align", time.perf_counter() - t)
+        h_lin, h_tk = _single(session, h, track, K, calibration, config, job, grid=tk.grid)[:2]
+        with job.stage("align"):
+            H_gyro = frame_gyro_homography(track, K, main, hf, calibration.readout_ns)
+            if config.alignment == "features":
+                al = align_pair(single_u8, resp.to_display_u8(h_lin), H_gyro, config.align)
+                H, method = al.H, al.method
+                extra = dict(n_inliers=al.n_inliers, gyro_disagreement_px=al.gyro_disagreement_px, reason=al.reason)
+            else:
+                H, method, extra = H_gyro, "gyro", {"reason": "gyro alignment requested"}
+            warped, valid = warp_to_main(h_lin, H, single.shape[:2])
+            mask = valid
+            if config.helper_agreement is not None:
+                mask = agreement_mask(single_display, resp.to_display(warped), valid, factor=config.helper_agreement)
         w = 1.0 / np.maximum(h_tk.blurriness, 1e-6)
         records.append(HelperRecord(index=h, sequence=hf.sequence, method=method, weight_mean=float(w.mean()),
                                     blurriness_mean=float(h_tk.blurriness.mean()),
@@ -458,14 +442,12 @@ def _deblur_frame(session, index, config, calibration, R_cam_imu, progress, canc
         weights.append(w)
         masks.append(mask)
     if helpers:
-        step("multi-frame", total - 1, total)
-        t = time.perf_counter()
-        final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, _deconv_config(config, noise, main), helpers=helpers, helper_weights=weights,
-                                 helper_masks=masks, noise_std=noise, main_estimate=single, data_mask=first.observed,
-                                 cancel=cancel)
-        timer.add("multiframe", time.perf_counter() - t)
-    step("done", total, total)
-    timer.add("total", time.perf_counter() - t_start)
+        job.progress("multi-frame", total - 1, total)
+        with job.stage("multiframe"):
+            final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, _deconv_config(config, noise, main),
+                                     helpers=helpers, helper_weights=weights, helper_masks=masks, noise_std=noise,
+                                     main_estimate=single, data_mask=first.observed, job=job)
+    job.progress("done", total, total)
     return DeblurResult(image=resp.to_display_u8(final), single_image=single_u8, frame_index=index,
                         sequence=main.sequence, calibration=calibration, kernels=tk, helpers=records,
-                        timings_s=timer.t, sync=sync_summary, noise_std=float(noise), R_cam_imu=R_cam_imu)
+                        sync=sync_summary, noise_std=float(noise), R_cam_imu=R_cam_imu)

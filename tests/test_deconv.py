@@ -7,9 +7,10 @@ from hypothesis import strategies as st
 from scipy.signal import fftconvolve
 
 from phonedeblur import deconv as D
-from phonedeblur.deconv import (DeconvCancelled, DeconvConfig, default_lambda, deconvolve, deconvolve_display,
+from phonedeblur.deconv import (DeconvConfig, default_lambda, deconvolve, deconvolve_display,
                                 deconvolve_tiles, estimate_noise_std, kernel_blurriness, shrink)
-from phonedeblur.errors import ValidationError
+from phonedeblur.errors import Cancelled, ValidationError
+from phonedeblur.job import Job
 from phonedeblur.response import GammaResponse
 from phonedeblur.simulate import make_canvas
 from phonedeblur.tiles import TileGrid
@@ -243,9 +244,9 @@ def test_tiles_single_tile_equals_deconvolve_and_cancel(case):
                                deconvolve(obs, k, noise_std=0.01), atol=1e-5)
     grid2 = TileGrid.uniform(*obs.shape, 2, 2, overlap_px=8)
     calls = []
-    with pytest.raises(DeconvCancelled, match=r"tile \(0, 1\)"):
-        deconvolve_tiles(obs, grid2, [[k, k], [k, k]], noise_std=0.01,
-                         cancel=lambda: calls.append(1) or len(calls) > 1)
+    job = Job(cancel=lambda: calls.append(1) or len(calls) > 1)
+    with pytest.raises(Cancelled, match=r"tile"):
+        deconvolve_tiles(obs, grid2, [[k, k], [k, k]], noise_std=0.01, job=job)
     with pytest.raises(ValidationError, match="kernels"):
         deconvolve_tiles(obs, grid2, [[k]])
 

@@ -11,6 +11,7 @@ from phonedeblur.errors import GyroCoverageError, SyncError, ValidationError
 from phonedeblur.metrics import psnr
 from phonedeblur.model import GyroSeries
 from phonedeblur.motion import orientation_track
+from phonedeblur.job import Job
 from phonedeblur.pipeline import Cancelled, PipelineConfig, _rectify, choose_frame, deblur_frame
 from phonedeblur.response import GammaResponse
 from phonedeblur.rolling_shutter import rectify_frame
@@ -82,10 +83,13 @@ def test_refuses_when_the_gyro_does_not_cover_the_exposure(session):
 
 def test_cancel_and_progress(session):
     seen = []
-    with pytest.raises(Cancelled):
-        deblur_frame(session, 8, PipelineConfig(helpers=2), calibration=session.truth.calibration,
-                     progress=lambda stage, d, t: seen.append(stage), cancel=lambda: len(seen) >= 2)
-    assert seen[:2] == ["main frame", "helper frames"]
+    job = Job(progress=lambda stage, d, t: seen.append(stage), cancel=lambda: "helper frames" in seen)
+    with pytest.raises(Cancelled, match="helper frames"):
+        deblur_frame(session, 8, PipelineConfig(helpers=2), calibration=session.truth.calibration, job=job)
+    steps = [s for s in seen if s in ("main frame", "helper frames", "multi-frame")]
+    assert steps == ["main frame", "helper frames"]
+    # the main frame's stages ran (and were timed) before the cancel; the deconvolution's own progress came through
+    assert {"kernels", "deconv_main"} <= set(job.timings_s) and "tiles" in seen
 
 
 def test_choose_frame(session):

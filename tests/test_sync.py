@@ -139,8 +139,11 @@ def test_too_little_motion_is_not_good():
 
 
 def test_cancel_raises(session):
-    with pytest.raises(SyncError, match="cancelled"):
-        synchronise(session, cancel=lambda: True)
+    from phonedeblur.errors import Cancelled
+    from phonedeblur.job import Job
+
+    with pytest.raises(Cancelled, match="tracking frame 0"):
+        synchronise(session, job=Job(cancel=lambda: True))
 
 
 def test_cli_writes_a_new_file_and_refuses_in_place(session, tmp_path, capsys):

@@ -7,6 +7,7 @@ from scipy.signal import fftconvolve
 
 from phonedeblur.deconv import DeconvConfig, deconvolve_tiles
 from phonedeblur.errors import ValidationError
+from phonedeblur.job import Job
 from phonedeblur.tiles import TileGrid, blend_tiles, split_tiles, tile_region, tile_window
 
 
@@ -97,8 +98,8 @@ def test_tiled_deconvolution_has_no_seams_on_smooth_image():
     blurred += rng.normal(scale=0.002, size=blurred.shape).astype(np.float32)
     cfg = DeconvConfig(lam=3000.0)
     done = []
-    out = deconvolve_tiles(blurred, grid, kernels, cfg, progress=lambda d, t: done.append((d, t)))
-    assert done[-1] == (6, 6) and len(done) == 6
+    out = deconvolve_tiles(blurred, grid, kernels, cfg, job=Job(progress=lambda s, d, t: done.append((s, d, t))))
+    assert done[-1] == ("tiles", 6, 6) and len(done) == 6
     ratio = _grad_energy_ratio(out, grid)
     assert 0.9 < ratio < 1.1, ratio
     # the ratio is sensitive: hard-pasting the tiles' own results creates seams

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -11,7 +10,8 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from ..align import AlignConfig, available_detectors
-from ..errors import PhonedeblurError
+from ..errors import Cancelled, PhonedeblurError
+from ..job import Job
 from ..pipeline import ALIGN_MODES, RECTIFY_MODES, SYNC_MODES, PipelineConfig, choose_frame, deblur_frame, resolve_calibration
 from ..recording import read_session
 from ._common import add_json_flag, console, err_console, print_json
@@ -66,11 +66,15 @@ def run(args) -> int:
     with Progress(TextColumn("{task.description:<14}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                   TimeElapsedColumn(), console=err_console, transient=True, disable=args.json) as bar:
         task = bar.add_task("sync", total=1)
-        t0 = time.perf_counter()
-        calibration, R, sync_result = resolve_calibration(session, config)
+        prefix = ""
+
+        def show(stage, done, total):
+            bar.update(task, description=f"{prefix}{stage}"[:40], completed=done, total=total)
+
+        job = Job(progress=show)
+        with job.stage("sync"):
+            calibration, R, sync_result = resolve_calibration(session, config, job=job)
         sync_summary = None if sync_result is None else sync_result.summary()
-        sync_s = time.perf_counter() - t0
-        bar.update(task, completed=1)
         if args.all:
             indices = list(range(len(session.frames)))
         else:
@@ -78,19 +82,17 @@ def run(args) -> int:
                                     time_ns=None if args.time is None else int(round(args.time * 1e9)),
                                     sharpest=args.sharpest, calibration=calibration, R_cam_imu=R)]
         for n, idx in enumerate(indices):
-            def progress(stage, done, total, n=n):
-                bar.update(task, description=f"frame {n + 1}/{len(indices)}: {stage}"[:40],
-                           completed=done, total=total)
+            prefix = f"frame {n + 1}/{len(indices)}: "
             try:
-                r = deblur_frame(session, idx, config, calibration=calibration, R_cam_imu=R, progress=progress)
+                r = deblur_frame(session, idx, config, calibration=calibration, R_cam_imu=R, job=job)
             except PhonedeblurError as e:
-                if not args.all:
+                if not args.all or isinstance(e, Cancelled):
                     raise
                 err_console.print(f"[yellow]frame {idx}: skipped: {e}[/]")
                 continue
             r.sync = sync_summary
             if sync_summary is not None:
-                r.timings_s = {"sync": sync_s, **r.timings_s}
+                r.timings_s = {"sync": job.timings_s["sync"], **r.timings_s}
             out = str(Path(args.output) / f"frame_{r.sequence:06d}.png") if args.all else args.output
             _write(out, r.image)
             if args.single_out and not args.all:

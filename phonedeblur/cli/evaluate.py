@@ -9,6 +9,7 @@ from pathlib import Path
 from rich.table import Table
 
 from ..evaluate import METHODS, EvalConfig, evaluate_session, overall, report_sections
+from ..job import Job
 from ..pipeline import PipelineConfig
 from ..recording import read_session
 from ..report import render_html, table
@@ -39,8 +40,9 @@ def run(args) -> int:
     for path in args.recordings:
         session, _ = read_session(path)
         with console.status(f"evaluating {path}") as status:
-            numbers, images = evaluate_session(session, config, name=Path(path).name,
-                                               progress=lambda s: status.update(f"evaluating {s}"))
+            def show(stage, done, total, name=Path(path).name):
+                status.update(f"evaluating {name}: {stage} {done}/{total}")
+            numbers, images = evaluate_session(session, config, name=Path(path).name, job=Job(progress=show))
         per.append(numbers)
         sections += report_sections(numbers, images, session)
     summary = overall(per)

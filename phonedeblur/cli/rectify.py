@@ -9,6 +9,7 @@ import cv2
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
 from ..errors import PhonedeblurError
+from ..job import Job
 from ..recording import read_session, write_session
 from ..rolling_shutter import BACKENDS, rectify_session
 from ._common import add_json_flag, console, err_console, print_json
@@ -67,7 +68,7 @@ def run(args) -> int:
         task = bar.add_task("rectify", total=total)
         rectified, report = rectify_session(
             session, calibration=calibration, gyro=gyro, backend=args.backend, frames=args.frame,
-            progress=lambda done, _total: bar.update(task, completed=done))
+            job=Job(progress=lambda _stage, done, _total: bar.update(task, completed=done)))
     if not rectified.frames:
         raise PhonedeblurError(f"{args.recording}: no frame could be rectified: "
                                + "; ".join(f"{k}: {v}" for k, v in report.skipped.items()))

@@ -27,6 +27,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from ..errors import ImportFormatError
+from ..job import Job
 from ..model import Session
 from ._common import Imported, write_imported
 
@@ -105,7 +106,7 @@ def load(src: str | Path, fmt: str | None = None, **options) -> Imported:
     return imported
 
 
-def import_recording(src: str | Path, fmt: str | None = None, **options) -> Session:
+def import_recording(src: str | Path, fmt: str | None = None, *, job: Job | None = None, **options) -> Session:
     """Import a third-party recording as a :class:`~phonedeblur.model.Session`.
 
     Parameters
@@ -117,19 +118,21 @@ def import_recording(src: str | Path, fmt: str | None = None, **options) -> Sess
     **options
         ``first``/``stop``/``step`` select frames; the rest are the format's options
         (see each module's ``load``).
+    job : Job, optional
+        Progress ``("import", done, total)`` per decoded frame; cancellable.
 
     All frames are decoded into memory; for long videos select frames, or use
     :func:`convert`, which streams.
     """
-    session, _ = load(src, fmt, **options).to_session()
+    session, _ = load(src, fmt, **options).to_session(job)
     return session
 
 
 def convert(src: str | Path, output: str | Path, fmt: str | None = None, *, quality: int = 95,
-            **options) -> dict:
+            job: Job | None = None, **options) -> dict:
     """Import ``src`` and write it as a phonedeblur recording at ``output``; returns counts."""
     imported = load(src, fmt, **options)
-    counts = write_imported(imported, output, quality=quality)
+    counts = write_imported(imported, output, quality=quality, job=job)
     counts["format"] = imported.metadata.get("import.format", fmt or "?")
     return counts
 

@@ -28,6 +28,7 @@ import numpy as np
 
 from .. import __version__
 from ..errors import ImportFormatError, ValidationError
+from ..job import Job, as_job
 from ..model import Calibration, CameraModel, DeviceInfo, Frame, GyroSeries, Session
 from ..recording import GYRO_BATCH, RecordingWriter
 
@@ -107,8 +108,12 @@ class Imported:
         meta["import.gyro_trimmed"] = f"kept {len(g)} of {len(self.gyro)} samples within {margin_s} s of the frames"
         return replace(self, gyro=g, metadata=meta)
 
-    def iter_frames(self) -> Iterator[tuple[Frame, "bytes | None"]]:
-        """Decode the frames in order: ``(Frame, original encoded bytes or None)``."""
+    def iter_frames(self, job: Job | None = None) -> Iterator[tuple[Frame, "bytes | None"]]:
+        """Decode the frames in order: ``(Frame, original encoded bytes or None)``.
+
+        ``job``: progress ``("import", done, total)`` per frame; a cancel raises
+        :class:`~phonedeblur.errors.Cancelled`."""
+        job = as_job(job)
         n = 0
         for spec, (img, enc) in zip(self.frames, self.images(self.frames)):
             if (img.shape[1], img.shape[0]) != (self.camera.width, self.camera.height):
@@ -118,14 +123,15 @@ class Imported:
                     f"{self.camera.width}x{self.camera.height}")
             yield Frame(img, spec.sequence, spec.timestamp_ns, spec.exposure_ns, spec.readout_ns), enc
             n += 1
+            job.progress("import", n, len(self.frames))
         if n != len(self.frames):
             raise ImportFormatError(f"{self.metadata.get('import.source', '?')}: only {n} of "
                                     f"{len(self.frames)} frames could be decoded")
 
-    def to_session(self) -> tuple[Session, list]:
+    def to_session(self, job: Job | None = None) -> tuple[Session, list]:
         """Materialise a :class:`Session` and the per-frame original bytes (None: re-encode)."""
         frames, encoded = [], []
-        for f, enc in self.iter_frames():
+        for f, enc in self.iter_frames(job):
             frames.append(f)
             encoded.append(enc)
         session = Session(camera=self.camera, device=self.device, calibration=self.calibration,
@@ -516,7 +522,7 @@ def _median_flow(a: np.ndarray, b: np.ndarray) -> float:
 
 
 # --------------------------------------------------------------------------- writing
-def write_imported(imported: Imported, output: str | Path, *, quality: int = 95) -> dict:
+def write_imported(imported: Imported, output: str | Path, *, quality: int = 95, job: Job | None = None) -> dict:
     """Stream an :class:`Imported` into a recording with bounded memory.
 
     The same layout as :func:`phonedeblur.recording.write_session` (camera and calibration
@@ -543,7 +549,7 @@ def write_imported(imported: Imported, output: str | Path, *, quality: int = 95)
             w.add_gyro(GyroSeries(gt[gi:j], imported.gyro.omega_rad_s[gi:j]))
             gi = j
 
-    for frame, enc in imported.iter_frames():
+    for frame, enc in imported.iter_frames(job):
         flush_gyro(frame.timestamp_ns)
         w.add_frame(frame, quality=quality, encoded=enc)
         n_frames += 1

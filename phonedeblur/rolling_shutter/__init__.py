@@ -33,6 +33,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ..errors import GyroCoverageError, ValidationError
+from ..job import Job, as_job
 from ..model import Calibration, Frame, GyroSeries, Session
 from ..motion import OrientationTrack, orientation_track
 from . import cpu
@@ -231,8 +232,8 @@ def _to_dtype(img: np.ndarray, dtype) -> np.ndarray:
 
 
 def rectify_session(session: Session, *, calibration: Calibration | None = None,
-                    gyro: GyroSeries | None = None, backend: str = "auto", frames=None, progress=None,
-                    cancel: threading.Event | None = None) -> tuple[Session, RectifyReport]:
+                    gyro: GyroSeries | None = None, backend: str = "auto", frames=None,
+                    job: Job | None = None) -> tuple[Session, RectifyReport]:
     """Rectify the frames of a session; the result is a global-shutter session.
 
     Parameters
@@ -248,10 +249,10 @@ def rectify_session(session: Session, *, calibration: Calibration | None = None,
         (use :func:`rectify_frame` to bring frames to a common reference).
     frames : iterable of int, optional
         Frame indices to rectify (default all).
-    progress : callable(done, total), optional
-        Called after each frame.
-    cancel : threading.Event, optional
-        When set, stops after the current frame; the frames done so far are returned.
+    job : Job, optional
+        Progress ``("rectify", done, total)`` after each frame; cancellation is checked
+        before each frame and raises :class:`~phonedeblur.errors.Cancelled` (nothing is
+        returned: a partial session is never mistaken for the whole one).
 
     Returns
     -------
@@ -272,10 +273,9 @@ def rectify_session(session: Session, *, calibration: Calibration | None = None,
     report = RectifyReport(backend=used, readout_ns=cal.readout_ns)
     out_frames = []
     total = len(want)
+    job = as_job(job)
     for n, i in enumerate(want):
-        if cancel is not None and cancel.is_set():
-            log.info("rectify_session: cancelled after %d of %d frames", n, total)
-            break
+        job.check(f"while rectifying frame {n} of {total}")
         f = session.frames[i]
         t_ref = f.mid_exposure_ns(cal.readout_ns)
         try:
@@ -288,8 +288,7 @@ def rectify_session(session: Session, *, calibration: Calibration | None = None,
         out_frames.append(Frame(_to_dtype(img, f.image.dtype), f.sequence,
                                 t_ref - f.exposure_ns // 2, f.exposure_ns, 0))
         report.masks[f.sequence] = valid
-        if progress is not None:
-            progress(n + 1, total)
+        job.progress("rectify", n + 1, total)
     out_frames.sort(key=lambda fr: fr.timestamp_ns)
     truth = session.truth
     if truth is not None:

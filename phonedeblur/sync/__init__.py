@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import SyncError
+from ..job import Job, as_job
 from ..model import Calibration, CameraModel, Frame, GyroSeries, Session
 from .coarse import CoarseResult, coarse_sync, signed_permutations
 from .ekf import STATE_NAMES, CalibrationEKF, EKFConfig, UpdateInfo, calibration_from_state
@@ -271,14 +271,14 @@ def _motion_rms(track: RawGyroTrack, pairs, td_ns: float, bias) -> float:
     return float(np.sqrt(np.mean(np.sum(w ** 2, axis=1))))
 
 
-def _run_pass(ekf: CalibrationEKF, pairs, track: RawGyroTrack, cancel=None, progress=None,
-              base: float = 0.0, span: float = 1.0) -> tuple[int, int, int]:
+def _run_pass(ekf: CalibrationEKF, pairs, track: RawGyroTrack, job: Job | None = None,
+              stage: str = "ekf") -> tuple[int, int, int]:
     """One EKF pass over ``pairs``; returns (updates, offered, accepted)."""
+    job = as_job(job)
     n_up = n_off = n_acc = 0
     prev_t = None
     for k, p in enumerate(pairs):
-        if cancel is not None and cancel():
-            raise SyncError(f"sync cancelled in the EKF at frame pair {k} of {len(pairs)}")
+        job.check(f"in the EKF at frame pair {k} of {len(pairs)}")
         if not ekf.covers(p, track, margin_ms=2.0):
             continue
         dt = 0.0 if prev_t is None else (p.t1_ns - prev_t) * 1e-9
@@ -288,8 +288,8 @@ def _run_pass(ekf: CalibrationEKF, pairs, track: RawGyroTrack, cancel=None, prog
         n_off += info.n_offered
         n_acc += info.n_accepted
         n_up += info.n_accepted > 0 and not info.skipped
-        if progress is not None and k % 10 == 0:
-            progress(base + span * (k + 1) / len(pairs), "ekf")
+        if k % 10 == 0:
+            job.progress(stage, k + 1, len(pairs))
     return n_up, n_off, n_acc
 
 
@@ -405,7 +405,7 @@ def _coarse(config: SyncConfig, pairs, track, camera: CameraModel, nominal: Cali
 
 
 # --------------------------------------------------------------------------- offline
-def synchronise(session: Session, config: SyncConfig = SyncConfig(), *, progress=None, cancel=None) -> SyncResult:
+def synchronise(session: Session, config: SyncConfig = SyncConfig(), *, job: Job | None = None) -> SyncResult:
     """Estimate td, focal, readout and gyro bias (and the axis mapping) of a session.
 
     Parameters
@@ -415,10 +415,10 @@ def synchronise(session: Session, config: SyncConfig = SyncConfig(), *, progress
         the readout guess and the principal point are used directly; td and focal come
         from the coarse search).
     config : SyncConfig
-    progress : callable(fraction: float, stage: str) or None
-        Called as work advances (stages ``"tracking"``, ``"coarse"``, ``"ekf"``).
-    cancel : callable() -> bool, or None
-        Polled once per frame; returning True raises :class:`~phonedeblur.errors.SyncError`.
+    job : Job, optional
+        Progress as ``(stage, done, total)`` with stages ``"tracking"`` (frames),
+        ``"coarse"`` (0 or 1) and ``"ekf pass k/n"`` (frame pairs); cancellation is checked
+        once per frame and per frame pair and raises :class:`~phonedeblur.errors.Cancelled`.
 
     Returns
     -------
@@ -444,19 +444,16 @@ def synchronise(session: Session, config: SyncConfig = SyncConfig(), *, progress
     if len(session.frames) < 3:
         return _failed(f"the session has {len(session.frames)} frames (need at least 3)", nominal, C)
 
-    def prog(frac, stage):
-        if progress is not None:
-            progress(float(frac), stage)
-
-    pairs = track_frames(session.frames, config.tracking, cancel=cancel,
-                         progress=(lambda d, n: prog(0.6 * d / n, "tracking")) if progress else None)
+    job = as_job(job)
+    pairs = track_frames(session.frames, config.tracking, job=job)
     pairs = [p for p in pairs if len(p) >= config.ekf.min_features]
     track = RawGyroTrack.from_gyro(session.gyro)
     if len(pairs) < config.min_pairs:
         return _failed(f"only {len(pairs)} frame pairs with at least {config.ekf.min_features} tracked "
                        f"features (need {config.min_pairs}): blur, no texture or no overlap", nominal, C, pairs)
+    job.progress("coarse", 0, 1)
     coarse = _coarse(config, pairs, track, cam, nominal, C)
-    prog(0.65, "coarse")
+    job.progress("coarse", 1, 1)
     if not np.isfinite(coarse.score) or coarse.score < config.min_coarse_score:
         r = _failed(f"image motion does not match the gyro for any td in ±{config.search_ms:.0f} ms and axis "
                     f"mapping (best explained fraction {coarse.score:.2f} < {config.min_coarse_score})",
@@ -472,14 +469,12 @@ def synchronise(session: Session, config: SyncConfig = SyncConfig(), *, progress
     for k in range(passes):
         ekf = CalibrationEKF(x0, std0, coarse.R_cam_imu, cx, cy, config.ekf)
         use = pairs if k == passes - 1 else pairs[::stride]
-        n_up, off, acc = _run_pass(ekf, use, track, cancel, prog if progress else None,
-                                   0.65 + 0.35 * k / passes, 0.35 / passes)
+        n_up, off, acc = _run_pass(ekf, use, track, job, f"ekf pass {k + 1}/{passes}")
         x0 = ekf.x
         if not config.estimate_readout:
             x0[2] = nominal.readout_ns / 1e6
         log.info("EKF pass %d: x = %s", k + 1, np.array2string(ekf.x, precision=5))
     res = _finish(config, coarse, ekf, pairs, track, nominal, C, cx, cy, n_up, off, acc, coarse.axes_detected)
-    prog(1.0, "done")
     return res
 
 

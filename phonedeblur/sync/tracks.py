@@ -305,27 +305,26 @@ class FrameTracker:
         return out
 
 
-def track_frames(frames, config: TrackConfig = TrackConfig(), *, progress=None, cancel=None) -> list[PairTracks]:
+def track_frames(frames, config: TrackConfig = TrackConfig(), *, job=None) -> list[PairTracks]:
     """Tracks between each pair of consecutive frames of a sequence.
 
     Parameters
     ----------
     frames : sequence of Frame
-    progress : callable(done: int, total: int) or None
-    cancel : callable() -> bool, or None
-        Checked once per frame; when it returns True, :class:`SyncError` is raised.
+    job : phonedeblur.job.Job, optional
+        Progress ``("tracking", done, total)`` after each frame; cancellation is checked
+        once per frame and raises :class:`~phonedeblur.errors.Cancelled`.
     """
-    from ..errors import SyncError
+    from ..job import as_job
 
+    job = as_job(job)
     tracker = FrameTracker(config)
     pairs = []
     n = len(frames)
     for i, f in enumerate(frames):
-        if cancel is not None and cancel():
-            raise SyncError(f"sync cancelled while tracking frame {i} of {n}")
+        job.check(f"while tracking frame {i} of {n}")
         p = tracker.push(f, i)
         if p is not None:
             pairs.append(p)
-        if progress is not None:
-            progress(i + 1, n)
+        job.progress("tracking", i + 1, n)
     return pairs
