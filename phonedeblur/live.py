@@ -399,10 +399,28 @@ class SyncHook(FrameHook):
         self.estimate = None
         self.failures = 0
         self.seconds = 0.0
+        #: (frames received, newest frame's timestamp ns) when the filter first initialised
+        self.initialised_at: tuple[int, int] | None = None
+
+    def _note(self, state) -> None:
+        self.estimate = self.filter.estimate()
+        if self.initialised_at is None and self.estimate.initialised and state.frames:
+            self.initialised_at = (state.n_frames, state.frames[-1].info.timestamp_ns)
+            log.info("live sync: initialised with %d frames received", state.n_frames)
 
     def on_gyro(self, state, gyro):
         if self.filter is not None:
-            self.filter.add_gyro(gyro)
+            t = time.perf_counter()
+            try:
+                was = self.filter.initialised
+                self.filter.add_gyro(gyro)   # may initialise: the pairs waited for this gyro
+                if not was and self.filter.initialised:
+                    self._note(state)
+            except PhonedeblurError as e:
+                self.failures += 1
+                log.warning("live sync: gyro: %s", e)
+            finally:
+                self.seconds += time.perf_counter() - t
 
     def on_frame(self, state, index):
         t = time.perf_counter()
@@ -417,9 +435,10 @@ class SyncHook(FrameHook):
                     self.filter.add_gyro(g)
             # a converged filter tracks one frame in a few: skip the JPEG decode of the others
             if self.filter.wants_frame():
-                self.estimate = self.filter.add_frame(state.frame(index))
+                self.filter.add_frame(state.frame(index))
             else:
-                self.estimate = self.filter.skip_frame()
+                self.filter.skip_frame()
+            self._note(state)
         except PhonedeblurError as e:
             self.failures += 1
             log.warning("live sync: frame %d: %s", index, e)
@@ -447,7 +466,8 @@ class SyncHook(FrameHook):
         return e.R_cam_imu if e is not None and e.initialised else None
 
     def close(self, state):
-        out = {"sync_seconds": self.seconds, "sync_failures": self.failures}
+        out = {"sync_seconds": self.seconds, "sync_failures": self.failures,
+               "sync_initialised_at_frame": None if self.initialised_at is None else self.initialised_at[0]}
         if self.filter is not None:
             try:
                 r = self.filter.result()

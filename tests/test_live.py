@@ -226,3 +226,84 @@ def test_kill_9_leaves_a_readable_recording(longer_recording, tmp_path):
     print(f"\nkill -9: {len(got)} of ~{sent_at_kill} messages sent before the kill are in the file; "
           f"last recorded message {lost_s * 1e3:.0f} ms of stream before the kill")
     assert lost_s < 2.0
+
+
+# --------------------------------------------------------------------------- live sync (#23.1)
+@pytest.fixture(scope="module")
+def stream150(tmp_path_factory):
+    """A 150-frame (5 s at 30 fps) simulated session: enough for the live sync to start
+    (``SyncConfig.live_init_s`` = 3 s of pairs, plus the ±300 ms td search window)."""
+    cfg = replace(SimConfig(), width=160, height=120, n_frames=150, focal_px=160.0, exposure_ns=10_000_000,
+                  readout_ns=15_000_000, latent_frames=1)
+    session, encoded = simulate_session("astronaut", cfg, rng=3)
+    path = tmp_path_factory.mktemp("s150") / "s150.mcap"
+    write_session(path, session, encoded_frames=encoded)
+    return path, session.truth.calibration
+
+
+def _good_live_sync(sync_out: dict, truth) -> None:
+    assert sync_out["verdict"] == "good", sync_out["reason"]
+    assert abs(sync_out["td_ms"] - truth.td_ns / 1e6) < 1.0
+    assert abs(sync_out["focal_px"] / truth.focal_px - 1) < 0.02
+    assert abs(sync_out["readout_ms"] - truth.readout_ns / 1e6) < 1.5
+
+
+def test_live_sync_initialises_while_streaming_over_a_socket(stream150):
+    """Was: 'not initialised: 150 frames, 149 pairs buffered' (the init waited for the gyro
+    to pass the newest frame by 300 ms, which a stream never does). Now it starts from the
+    covered prefix while frames still come, and the end-of-stream deblur uses its estimate
+    with the default ``allow_unsynced=False``."""
+    from phonedeblur.live import SyncHook
+
+    path, truth = stream150
+    hello, msgs = device_messages(path)
+    sink = TcpServerSink("127.0.0.1", 0)
+    _, th = stream_in_thread(sink, hello, msgs, rate=3.0)   # paced: 5 s of stream in ~1.7 s
+    hook = SyncHook()
+    got = []
+    summary = run_live(LinkSource(f"socket://127.0.0.1:{sink.address[1]}", FAST, max_duration_s=60), hooks=[hook],
+                       config=LiveConfig(deblur_at_end=True), on_deblur=lambda r, f: got.append((r, f)))
+    th.join(10)
+    assert summary.ended_by == "goodbye" and summary.frames >= 140
+    n_init, _ = hook.initialised_at
+    assert n_init < summary.frames - 10, f"initialised only at frame {n_init} of {summary.frames}"
+    _good_live_sync(summary.hooks["sync"], truth)
+    assert summary.deblurred and "error" not in summary.deblurred[0], summary.deblurred
+    assert summary.deblurred[0]["calibration"] == "sync estimate"
+    assert got and got[0][0].image.shape == got[0][1].image.shape
+
+
+def test_live_cli_over_a_pty_syncs_and_deblurs_on_shutter_without_allow_unsynced(stream150, tmp_path):
+    """``phonedeblur live`` (a subprocess) over a real pty: the device's shutter after frame
+    130 names frame 125; the frame is deblurred with the live sync's estimate, no
+    ``--allow-unsynced``."""
+    import json
+
+    path, truth = stream150
+    hello, msgs = device_messages(path)
+    frame_t = [t for ty, t, _ in msgs if ty == 3]
+    t130 = frame_t[130]
+    i = max(k for k, (ty, t, _) in enumerate(msgs) if t <= t130 + 40_000_000)
+    msgs = msgs[:i + 1] + [(8, t130, Shutter(timestamp_ns=t130, frame_sequence=125).SerializeToString())] \
+        + msgs[i + 1:]
+    sink = PtySink()
+    out_dir = tmp_path / "deblurred"
+    proc = subprocess.Popen([sys.executable, "-m", "phonedeblur", "live", "--port", sink.slave_path, "--json",
+                             "--deblur-dir", str(out_dir), "--duration", "60"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sim = DeviceSimulator(hello, rate=3.0)
+    th = threading.Thread(target=lambda: (sim.run(sink, msgs, wait_host_s=30), sink.close()), daemon=True)
+    th.start()
+    try:
+        out, err = proc.communicate(timeout=90)
+    finally:
+        proc.kill()
+        th.join(10)
+    assert proc.returncode == 0, err
+    s = json.loads(out)
+    assert s["ended_by"] == "goodbye"
+    _good_live_sync(s["hooks"]["sync"], truth)
+    assert s["hooks"]["sync_initialised_at_frame"] < 125
+    assert [d.get("sequence") for d in s["deblurred"]] == [125], s["deblurred"]
+    assert s["deblurred"][0]["calibration"] == "sync estimate"
+    assert (out_dir / "deblurred_000125.png").is_file()

@@ -531,6 +531,7 @@ class SyncFilter:
         self._last: UpdateInfo | None = None
         self._converged_at: int | None = None   # frame count when the converged policy started
         self._skipped = 0
+        self._failed_init: tuple | None = None  # (t0, t1) of the pairs a failed coarse search used
 
     @classmethod
     def for_session(cls, session: Session, config: SyncConfig = SyncConfig()) -> "SyncFilter":
@@ -542,8 +543,13 @@ class SyncFilter:
         return self.ekf is not None
 
     def add_gyro(self, gyro: GyroSeries) -> None:
-        """Append gyro samples (gyro clock; samples not after the last one are ignored)."""
+        """Append gyro samples (gyro clock; samples not after the last one are ignored).
+
+        Before initialisation the new gyro may be what the buffered pairs waited for, so
+        initialisation is tried here too, not only when a frame arrives."""
         self.track.extend(gyro)
+        if self.ekf is None:
+            self._try_init()
         self._drain()
 
     @property
@@ -613,19 +619,26 @@ class SyncFilter:
                             self._converged_at is not None)
 
     def _try_init(self) -> None:
+        """Start the EKF from the coarse search on the buffered pairs whose whole td search
+        window (``t1 + search_ms``) the gyro already covers.
+
+        Only that covered prefix is used: while streaming, the gyro leads the newest frame
+        by far less than ``search_ms`` (the live pipeline hands a frame over once the gyro
+        is ~50 ms past it), so waiting for the gyro to pass the *newest* pair never ends.
+        The later pairs stay buffered and update the EKF once it exists."""
         if len(self._pending) < 4:
             return
-        span = (self._pending[-1].t1_ns - self._pending[0].t0_ns) * 1e-9
-        if span < self.config.live_init_s:
+        reach = self.track.end_ns - self.config.search_ms * 1e6
+        pairs = [p for p in self._pending if p.t1_ns <= reach]
+        if len(pairs) < 4 or (pairs[-1].t1_ns - pairs[0].t0_ns) * 1e-9 < self.config.live_init_s:
             return
-        last = self._pending[-1]
-        if self.track.end_ns < last.t1_ns + self.config.search_ms * 1e6:
-            # wait for the gyro to cover the whole search window of the buffered frames
-            return
-        pairs = list(self._pending)
+        key = (pairs[0].t0_ns, pairs[-1].t1_ns)
+        if key == self._failed_init:
+            return  # the coarse search already failed on exactly these pairs
         coarse = _coarse(self.config, pairs, self.track, self.camera, self.nominal, self.C_given)
         if not np.isfinite(coarse.score) or coarse.score < self.config.min_coarse_score:
             log.warning("live sync: coarse search failed (score %.2f); retrying with the next frames", coarse.score)
+            self._failed_init = key
             # keep a sliding window so that a bad start (no motion yet) does not block forever
             while len(self._pending) > 4 and (self._pending[-1].t1_ns - self._pending[0].t0_ns) * 1e-9 > \
                     self.config.live_init_s * 0.5:
