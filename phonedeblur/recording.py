@@ -181,9 +181,16 @@ def msg_to_calibration(m: SyncCalibration) -> Calibration:
                        source=m.source or "nominal", std=dict(m.std))
 
 
+def distortion_model_name(distortion) -> str:
+    """The ROS/Foxglove name of OpenCV coefficients ``(k1, k2, p1, p2[, k3[, k4, k5, k6]])``:
+    ``plumb_bob`` for up to 5, ``rational_polynomial`` for 8 (more are OpenCV-only)."""
+    n = 0 if distortion is None else len(distortion)
+    return "plumb_bob" if n <= 5 else "rational_polynomial"
+
+
 def camera_to_msg(cam: CameraModel, timestamp_ns: int, frame_id: str = "camera") -> CameraCalibration:
     msg = CameraCalibration(frame_id=frame_id, width=cam.width, height=cam.height,
-                            distortion_model="plumb_bob",
+                            distortion_model=distortion_model_name(cam.distortion),
                             D=[] if cam.distortion is None else cam.distortion.tolist(),
                             K=cam.K.ravel().tolist(), R=np.eye(3).ravel().tolist(),
                             P=np.hstack([cam.K, np.zeros((3, 1))]).ravel().tolist())
@@ -221,14 +228,20 @@ class RecordingWriter:
     output : path or binary stream
     chunk_size : int
         Chunk size in bytes (uncompressed chunks).
+    frame_id : str
+        The camera's coordinate frame name in the image and calibration messages (an
+        imported ROS bag keeps its source ``frame_id``).
     """
 
-    def __init__(self, output: str | Path | BinaryIO, *, chunk_size: int = DEFAULT_CHUNK_SIZE):
+    def __init__(self, output: str | Path | BinaryIO, *, chunk_size: int = DEFAULT_CHUNK_SIZE,
+                 frame_id: str = "camera"):
+        self.frame_id = frame_id or "camera"
         self._own = isinstance(output, (str, Path))
         self._stream = open(output, "wb") if self._own else output
         self.path = str(output) if self._own else getattr(output, "name", "<stream>")
         self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.NONE,
-                              index_types=IndexType.CHUNK | IndexType.MESSAGE | IndexType.METADATA)
+                              index_types=IndexType.CHUNK | IndexType.MESSAGE | IndexType.METADATA,
+                              enable_data_crcs=True)
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
         self._seq: dict[str, int] = {}
@@ -275,7 +288,7 @@ class RecordingWriter:
         self.write_raw(topic, message.SerializeToString(), log_time_ns)
 
     def add_camera(self, camera: CameraModel, timestamp_ns: int) -> None:
-        self.write(TOPIC_CAMERA_CALIBRATION, camera_to_msg(camera, timestamp_ns), timestamp_ns)
+        self.write(TOPIC_CAMERA_CALIBRATION, camera_to_msg(camera, timestamp_ns, self.frame_id), timestamp_ns)
 
     def add_calibration(self, calibration: Calibration, timestamp_ns: int, *, truth: bool = False) -> None:
         topic = TOPIC_TRUTH_CALIBRATION if truth else TOPIC_SYNC_CALIBRATION
@@ -296,7 +309,7 @@ class RecordingWriter:
 
     def _image(self, topic, image, timestamp_ns, encoding, quality, encoded):
         data = encoded if encoded is not None else encode_image(image, encoding, quality)
-        msg = CompressedImage(frame_id="camera", data=data, format=encoding)
+        msg = CompressedImage(frame_id=self.frame_id, data=data, format=encoding)
         msg.timestamp.FromNanoseconds(int(timestamp_ns))
         self.write(topic, msg, timestamp_ns)
 

@@ -229,6 +229,108 @@ def test_ros2_raw_images_and_topic_choice(tmp_path):
         import_recording(bag, imu_topic="/imu", image_topic="/imu2")
 
 
+
+# --------------------------------------------------------------------------- rosbag2 directories
+def _calibration_msg(path):
+    """The foxglove.CameraCalibration written into a recording (decoded with its schema)."""
+    from phonedeblur.recording import TOPIC_CAMERA_CALIBRATION, iter_raw_messages
+    from recorder_protocol import CameraCalibration
+    for m in iter_raw_messages(path):
+        if m.topic == TOPIC_CAMERA_CALIBRATION:
+            return CameraCalibration.FromString(m.data)
+    raise AssertionError("no calibration message")
+
+
+@pytest.mark.parametrize("encoding", ["jpeg", "rgb8", "bgr8", "mono8"])
+def test_rosbag2_directory_split_files_tf_and_images(tmp_path, encoding):
+    bag = MF.make_rosbag2(tmp_path / "rosbag2_2026_12_15-06_00_00", encoding=encoding, split=3)
+    assert sorted(f.name for f in bag.iterdir()) == ["metadata.yaml"] + [f"{bag.name}_{i}.mcap" for i in range(3)]
+    assert detect_format(bag) == "ros2"
+    imp = load(bag)
+    s, encoded = imp.to_session()
+    frame_ns, images, gyro_ns, w_cam = MF.truth()
+    # split files joined: every frame and every gyro sample, across the three files
+    np.testing.assert_array_equal([f.timestamp_ns for f in s.frames], frame_ns)
+    np.testing.assert_array_equal(s.gyro.timestamps_ns, gyro_ns)
+    # axes from /tf_static (base_link -> camera_link -> camera_optical_frame, base_link -> imu_link)
+    np.testing.assert_allclose(s.device.R_cam_imu, MF.R_ROS_CAM_IMU_TF, atol=1e-12)
+    np.testing.assert_allclose(gyro_cam(s), w_cam, atol=1e-12)
+    assert s.metadata["provenance.R_cam_imu"].startswith("recorder: /tf_static from 'imu_link' to "
+                                                         "'camera_optical_frame'")
+    assert s.metadata["import.camera_frame_id"] == "camera_optical_frame"
+    if encoding == "jpeg":
+        assert all(e is not None and e[:3] == b"\xff\xd8\xff" for e in encoded)
+    elif encoding == "mono8":
+        np.testing.assert_array_equal(s.frames[4].image, cv2.cvtColor(images[4], cv2.COLOR_RGB2GRAY))
+    else:
+        np.testing.assert_array_equal(s.frames[4].image, images[4])  # rgb8 and bgr8 both give RGB
+
+
+def test_rosbag2_distortion_and_frame_id_reach_the_recording(tmp_path):
+    bag = MF.make_rosbag2(tmp_path / "bag8", encoding="rgb8", split=2, distortion_model="rational_polynomial")
+    s = import_recording(bag)
+    np.testing.assert_allclose(s.camera.distortion, MF.ROS_K8)
+    out = tmp_path / "out.mcap"
+    convert(bag, out)
+    msg = _calibration_msg(out)
+    assert msg.distortion_model == "rational_polynomial"
+    np.testing.assert_allclose(list(msg.D), MF.ROS_K8)
+    assert msg.frame_id == "camera_optical_frame"
+    back, report = read_session(out)
+    np.testing.assert_allclose(back.camera.distortion, MF.ROS_K8)
+    np.testing.assert_allclose(back.device.R_cam_imu, MF.R_ROS_CAM_IMU_TF, atol=1e-12)
+    assert doctor(out).returncode == 0
+    # plumb_bob (5 coefficients) is written as plumb_bob
+    bag5 = MF.make_rosbag2(tmp_path / "bag5", encoding="rgb8", split=1)
+    convert(bag5, tmp_path / "out5.mcap")
+    msg5 = _calibration_msg(tmp_path / "out5.mcap")
+    assert msg5.distortion_model == "plumb_bob" and list(msg5.D) == pytest.approx([0.01, -0.002, 0, 0, 0])
+
+
+def test_rosbag2_axis_map_overrides_tf_and_no_tf_is_assumed(tmp_path):
+    bag = MF.make_rosbag2(tmp_path / "b", encoding="rgb8", split=1)
+    s = import_recording(bag, axis_map="x,y,z")
+    np.testing.assert_array_equal(s.device.R_cam_imu, np.eye(3))
+    assert s.metadata["provenance.R_cam_imu"].startswith("assumed: axis_map x,y,z (given); /tf_static has")
+    no_tf = MF.make_rosbag2(tmp_path / "n", encoding="rgb8", split=1, tf=False)
+    s = import_recording(no_tf)
+    assert s.metadata["provenance.R_cam_imu"] == "assumed: axis_map x,y,z (no /tf_static topic)"
+
+
+def test_rosbag2_without_metadata_yaml_joins_files_by_split_index(tmp_path):
+    bag = MF.make_rosbag2(tmp_path / "raw", encoding="rgb8", split=3, metadata=False)
+    (bag / "raw_2.mcap").rename(bag / "raw_10.mcap")  # _10 sorts after _1 by number, before it by name
+    s = import_recording(bag, fmt="ros2")
+    np.testing.assert_array_equal(s.gyro.timestamps_ns, MF.truth()[2])
+
+
+def test_rosbag2_sqlite_and_zero_stamps_say_what_to_do(tmp_path):
+    db = MF.make_rosbag2(tmp_path / "old", encoding="rgb8", split=1, storage="sqlite3")
+    assert detect_format(db) == "ros2"
+    with pytest.raises(ImportFormatError, match=r"(?s)SQLite.*ros2 bag convert -i .*old -o convert.yaml"):
+        import_recording(db)
+    with pytest.raises(ImportFormatError, match=r"(?s)a SQLite \(.db3\) ROS 2 bag.*storage_id: mcap"):
+        import_recording(db / "old_0.db3", fmt="ros2")
+    z = MF.make_rosbag2(tmp_path / "z", encoding="rgb8", split=1, zero_stamps=True)
+    with pytest.raises(ImportFormatError, match=r"header.stamp is 0 in all \d+ Imu messages on /imu/data.*"
+                                                r"--set time_source=log"):
+        import_recording(z)
+    s = import_recording(z, time_source="log")
+    np.testing.assert_array_equal(s.gyro.timestamps_ns, MF.truth()[2] + 3_000_000)
+
+
+def test_cli_imports_rosbag2_directory_without_traceback(tmp_path, capsys):
+    from phonedeblur.cli import main
+    bag = MF.make_rosbag2(tmp_path / "bag", encoding="jpeg", split=2)
+    out = tmp_path / "o.mcap"
+    assert main(["import", str(bag), "-o", str(out), "--format", "ros2"]) == 0
+    assert doctor(out).returncode == 0
+    db = MF.make_rosbag2(tmp_path / "old", encoding="rgb8", split=1, storage="sqlite3")
+    rc = main(["import", str(db), "-o", str(tmp_path / "x.mcap")])
+    err = capsys.readouterr().err
+    assert rc != 0 and "ros2 bag convert" in err and "Traceback" not in err
+
+
 def test_cli_import_then_info_and_mcap_doctor(tmp_path):
     from phonedeblur.cli import main
     out = tmp_path / "oc.mcap"

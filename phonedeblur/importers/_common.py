@@ -530,7 +530,7 @@ def write_imported(imported: Imported, output: str | Path, *, quality: int = 95)
     if t0 < 0:
         raise ImportFormatError(f"{imported.metadata.get('import.source', '?')}: times before 0 ns ({t0} ns) "
                                 f"cannot be written (MCAP log times are unsigned)")
-    w = RecordingWriter(output)
+    w = RecordingWriter(output, frame_id=meta.get("import.camera_frame_id", "camera"))
     w.start(imported.device, extra_metadata=meta)
     w.add_camera(imported.camera, t0)
     w.add_calibration(imported.calibration, t0)
