@@ -2,16 +2,17 @@
 
 Run from the repository root::
 
-    /work/venv/bin/python benchmarks/bench_deconv.py quality      # PSNR table + RL/Wiener ratios
-    /work/venv/bin/python benchmarks/bench_deconv.py speed        # 720x480 RGB, 1080p, 12 MP vs FFT floor
-    /work/venv/bin/python benchmarks/bench_deconv.py colour       # per-channel RGB vs opponent space
-    /work/venv/bin/python benchmarks/bench_deconv.py boundary     # full-frame vs interior PSNR
-    /work/venv/bin/python benchmarks/bench_deconv.py boundary --size 256 --variants "" "inner_iters=4"
-    /work/venv/bin/python benchmarks/bench_deconv.py boundary --size 480 --variants "" "completion_steps=20" --oracle
-    /work/venv/bin/python benchmarks/bench_deconv.py boundary --size 384 --canvas 512 --crops 2 \
+    python benchmarks/bench_deconv.py quality      # PSNR table + RL/Wiener ratios
+    python benchmarks/bench_deconv.py speed        # 720x480 RGB, 1080p, 12 MP vs FFT floor
+    python benchmarks/bench_deconv.py boundary     # full-frame vs interior PSNR
+    python benchmarks/bench_deconv.py boundary --size 256 --variants "" "inner_iters=4"
+    python benchmarks/bench_deconv.py boundary --size 480 --variants "" "boundary_momentum=1.0" --oracle
+    python benchmarks/bench_deconv.py boundary --size 384 --canvas 512 --crops 2 \
         --scenes camera astronaut coffee rocket chelsea brick immunohistochemistry gravel \
         --variants "" --helpers 4 --helper-shift 16      # random framing; multi-frame border
-    /work/venv/bin/python benchmarks/bench_deconv.py tune         # λ, α, μ sweeps
+    python benchmarks/bench_deconv.py tune         # λ, α, μ sweeps
+
+(with the package installed, ``pip install -e .``, or ``PYTHONPATH=.`` from the root)
 
 Test data: a simulator scene canvas (``phonedeblur.simulate.make_canvas``, linear) larger
 than the frame by the kernel radius is blurred with a random smooth motion-path kernel
@@ -35,7 +36,8 @@ import numpy as np
 import scipy.fft as sfft
 from scipy.signal import fftconvolve
 
-from phonedeblur.deconv import DeconvConfig, deconvolve, estimate_noise_std, kernel_blurriness
+from phonedeblur.deconv import DeconvConfig, deconvolve, estimate_noise_std
+from phonedeblur.kernels import blurriness
 from phonedeblur.response import GammaResponse
 from phonedeblur.simulate import make_canvas
 
@@ -152,7 +154,7 @@ def multi_frame(main, k, helpers, config, sigma=None):
         aligned[dst], mask[dst] = d[src], 1
         deb.append(aligned)
         masks.append(mask)
-    mu = [1.0 / kernel_blurriness(hk) for _, hk, _ in helpers]
+    mu = [1.0 / blurriness(hk) for _, hk, _ in helpers]
     shifted = any(shift != (0, 0) for _, _, shift in helpers)
     return deconvolve(main, k, config, helpers=deb, helper_weights=mu, noise_std=sigma,
                       helper_masks=masks if shifted else None)
@@ -314,24 +316,6 @@ def cmd_tune(args):
         print(f"  default (lam=None, estimated sigma): {p:6.2f}")
 
 
-def cmd_colour(args):
-    rng = np.random.default_rng(args.seed)
-    shape = (args.size, args.size)
-    res = {"rgb": [], "opponent": []}
-    for scene in args.scenes:
-        for size in args.sizes:
-            k = motion_kernel(size, rng)
-            truth, B, _ = make_case(scene, k, shape, args.sigma, rng, gray=False)
-            for mode in res:
-                out, t = timed(deconvolve, B, k, DeconvConfig(colour=mode))
-                res[mode].append((psnr(disp(out), truth), t))
-    for mode, v in res.items():
-        v = np.array(v)
-        print(f"colour={mode:9s} PSNR {v[:, 0].mean():6.2f} dB  time {v[:, 1].sum():.2f} s")
-    d = np.array(res["opponent"])[:, 0] - np.array(res["rgb"])[:, 0]
-    print(f"opponent - rgb: mean {d.mean():+.3f} dB, min {d.min():+.3f}, max {d.max():+.3f}")
-
-
 def fft_floor(shape, n_fft, n_ifft, workers, repeat=3):
     """Time of ``n_fft`` rfft2 + ``n_ifft`` irfft2 at ``shape`` (best of ``repeat``)."""
     x = np.random.default_rng(0).random(shape, dtype=np.float32)
@@ -382,7 +366,7 @@ def cmd_speed(args):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("command", choices=("quality", "speed", "colour", "boundary", "tune"))
+    p.add_argument("command", choices=("quality", "speed", "boundary", "tune"))
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--size", type=int, default=256, help="square test image side (px)")
     p.add_argument("--sigma", type=float, default=0.01)
@@ -410,8 +394,7 @@ def main(argv=None):
                    help="boundary: helpers see the scene shifted by up to this many px (moved back exactly)")
     p.add_argument("--frames", nargs="+", default=["720x480 RGB", "1080p gray", "1080p RGB", "12MP gray", "12MP RGB"])
     args = p.parse_args(argv)
-    {"quality": cmd_quality, "speed": cmd_speed, "colour": cmd_colour, "boundary": cmd_boundary,
-     "tune": cmd_tune}[args.command](args)
+    {"quality": cmd_quality, "speed": cmd_speed, "boundary": cmd_boundary, "tune": cmd_tune}[args.command](args)
 
 
 if __name__ == "__main__":

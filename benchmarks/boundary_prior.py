@@ -10,7 +10,7 @@ whose I-steps are solved *exactly* (preconditioned conjugate gradients, the circ
 * on the unobserved margin of the solver's domain (``--margin-rho``).
 
 ρ = 1 everywhere is the exact minimiser of the default objective: the bound that the fast
-solver's ``completion_steps`` approach. Cases as in ``bench_deconv.py boundary --canvas``.
+solver's (since removed, see docs/deconvolution.md) ``completion_steps`` approach. Cases as in ``bench_deconv.py boundary --canvas``.
 
     python benchmarks/boundary_prior.py --edge-rho 0.5 2 --margin-rho 0.25 0.5 2
 """

@@ -6,9 +6,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.signal import fftconvolve
 
-from phonedeblur import deconv as D
-from phonedeblur.deconv import (DeconvConfig, default_lambda, deconvolve, deconvolve_display,
-                                deconvolve_tiles, estimate_noise_std, kernel_blurriness, shrink)
+from phonedeblur.deconv import (DeconvConfig, default_lambda, deconvolve, deconvolve_display, deconvolve_tiles,
+                                estimate_noise_std, shrink)
+from phonedeblur.deconv import prior as P
+from phonedeblur.deconv.boundary import BandCompletion, FFTCompletion
+from phonedeblur.deconv.solver import Solver
+from phonedeblur.kernels import blurriness
 from phonedeblur.errors import Cancelled, ValidationError
 from phonedeblur.job import Job
 from phonedeblur.response import GammaResponse
@@ -90,7 +93,7 @@ def test_closed_forms_agree_with_lookup_table():
     s = np.linspace(-30, 30, 100001).astype(np.float32)
     for alpha in (0.5, 2 / 3):
         a, b = shrink(s, 1.0, alpha, "exact"), shrink(s, 1.0, alpha, "lut")
-        thr = D._threshold(alpha)
+        thr = P._threshold(alpha)
         away = np.abs(np.abs(s) - thr) > 1e-2            # the jump at the threshold
         np.testing.assert_allclose(a[away], b[away], atol=2e-4)
 
@@ -120,38 +123,34 @@ def test_masked_boundary_beats_replicate_and_circular(case):
     assert p["masked"] > p["replicate"] + 0.5 and p["masked"] > p["circular"] + 1.0, p
 
 
-def test_spatial_completion_equals_fft_reference(case):
+def test_band_completion_equals_fft_reference(case):
+    """The two boundary-completion variants solve the same problem (the FFT one is the reference)."""
     _, obs, k = case
     cfg = DeconvConfig(lam=1500.0)
-    a = D._Solver(obs.shape, k, cfg, 1500.0, 0.0, spatial=True)
-    b = D._Solver(obs.shape, k, cfg, 1500.0, 0.0, spatial=False)
-    assert a.spatial and not b.spatial
+    a = Solver(obs.shape, k, cfg, 1500.0, 0.0, completion="band")
+    b = Solver(obs.shape, k, cfg, 1500.0, 0.0, completion="fft")
+    assert isinstance(a.completion, BandCompletion) and isinstance(b.completion, FFTCompletion)
     ia, ib = a.solve(obs[None])[0], b.solve(obs[None])[0]
     assert np.abs(ia - ib).mean() < 1e-4 and np.abs(ia - ib).max() < 0.02
-
-
-def test_completion_steps_same_on_both_routes_and_lower_masked_objective(case):
-    """Extra completion-only MM steps (w fixed) agree between the strip and FFT routes and
-    lower the masked data + coupling energy they minimise (full-frame error too)."""
-    truth, obs, k = case
-    cfg = DeconvConfig(lam=1500.0, completion_steps=3)
-    a = D._Solver(obs.shape, k, cfg, 1500.0, 0.0, spatial=True)
-    b = D._Solver(obs.shape, k, cfg, 1500.0, 0.0, spatial=False)
-    ia, ib = a.solve(obs[None])[0], b.solve(obs[None])[0]
-    assert np.abs(ia - ib).mean() < 1e-4 and np.abs(ia - ib).max() < 0.02
-    i0 = D._Solver(obs.shape, k, DeconvConfig(lam=1500.0), 1500.0, 0.0, spatial=True).solve(obs[None])[0]
-    err = {n: np.mean((np.clip(x, 0, 1) - truth) ** 2) for n, x in (("plain", i0), ("steps", ia))}
-    assert err["steps"] < err["plain"], err
-    with pytest.raises(ValidationError, match="completion_steps"):
-        DeconvConfig(completion_steps=-1)
+    # a data mask (holes inside the frame) needs the FFT variant whatever is asked
+    hole = np.ones(obs.shape, np.float32)
+    hole[10:20, 10:20] = 0
+    assert isinstance(Solver(obs.shape, k, cfg, 1500.0, 0.0, completion="band", data_mask=hole).completion,
+                      FFTCompletion)
+    assert Solver(obs.shape, k, DeconvConfig(boundary="circular"), 1500.0, 0.0).completion is None
+    with pytest.raises(ValidationError, match="completion"):
+        deconvolve(obs, k, completion="spatial")
 
 
 def test_stats_count_transforms(case):
     _, obs, k = case
-    st_ = {}
-    deconvolve(obs, k, DeconvConfig(completion="spatial"), noise_std=0.01, stats=st_)
     n = len(DeconvConfig().betas())
+    st_ = {}
+    deconvolve(obs, k, noise_std=0.01, completion="band", stats=st_)
     assert st_["n_fft"] == 2 + n and st_["n_ifft"] == n
+    st_ = {}
+    deconvolve(obs, k, noise_std=0.01, completion="fft", stats=st_)   # two more transforms per β
+    assert st_["n_fft"] == 3 + 2 * n and st_["n_ifft"] == 2 * n
     assert st_["domain_shape"][0] >= obs.shape[0] + k.shape[0] - 1
 
 
@@ -163,8 +162,6 @@ def test_colour_batched_equals_per_channel():
     rgb = deconvolve(obs, k, cfg)
     for c in range(3):
         np.testing.assert_allclose(rgb[..., c], deconvolve(obs[..., c], k, cfg), atol=1e-4)
-    opp = deconvolve(obs, k, DeconvConfig(lam=1500.0, colour="opponent"))
-    assert opp.shape == obs.shape and np.abs(opp - rgb).mean() < 0.02
 
 
 def test_helpers_improve_and_masks_exclude_bad_data():
@@ -176,7 +173,7 @@ def test_helpers_improve_and_masks_exclude_bad_data():
         kh = motion_kernel(21, rng)
         _, hobs = physical_case((80, 96), kh, 0.01, rng, scene="coffee")
         helpers.append(deconvolve(hobs, kh, noise_std=0.01))
-        mus.append(1 / kernel_blurriness(kh))
+        mus.append(1 / blurriness(kh))
     single = psnr(deconvolve(obs, k, noise_std=0.01), truth)
     multi = psnr(deconvolve(obs, k, helpers=helpers, helper_weights=mus, noise_std=0.01), truth)
     assert multi > single + 0.5, (single, multi)
@@ -211,14 +208,6 @@ def test_noise_estimate_and_default_lambda():
     assert np.isfinite(default_lambda(0.0))
     with pytest.raises(ValidationError):
         default_lambda(float("nan"))
-
-
-def test_kernel_blurriness_orders_kernels():
-    delta = np.ones((1, 1), np.float32)
-    line = np.zeros((21, 21), np.float32)
-    line[10, :] = 1
-    assert kernel_blurriness(delta) == pytest.approx(0.5)
-    assert kernel_blurriness(line) == pytest.approx(np.sqrt(np.mean((np.arange(21) - 10.0) ** 2)) + 0.5, rel=1e-5)
 
 
 def test_validation_errors(case):
@@ -281,11 +270,11 @@ def test_w_table_matches_exact_shrink(alpha):
     rng = np.random.default_rng(0)
     v = (rng.standard_normal(20000) * 0.05).astype(np.float32)
     for beta in (4.0, 90.5, 4096.0):
-        table, inv_h, n = D._w_table(alpha, beta, 1.0, "auto")
+        table, inv_h, n = P.w_table(alpha, beta, 1.0)
         j = np.clip(np.rint(v * inv_h) + n, 0, 2 * n).astype(np.int64)
         w_tab = table[j] / beta
         w_ref = shrink(v, beta, alpha)
-        thr = D._threshold(alpha) / beta ** (1 / (2 - alpha))
+        thr = P._threshold(alpha) / beta ** (1 / (2 - alpha))
         away = np.abs(np.abs(v) - thr) > 2 / inv_h
         assert away.mean() > 0.9
         np.testing.assert_allclose(w_tab[away], w_ref[away], atol=2 / inv_h)
@@ -296,58 +285,51 @@ def test_w_div_rows_equals_reference_divergence():
     rng = np.random.default_rng(1)
     I = np.cumsum(rng.normal(size=(37, 53)).astype(np.float32) * 0.05, 1)
     beta, alpha = 90.5, 2 / 3
-    table, inv_h, n = D._w_table(alpha, beta, D._table_vmax(I.min(), I.max()), "auto")
+    table, inv_h, n = P.w_table(alpha, beta, P.table_vmax(I.min(), I.max()))
     vx = np.roll(I, -1, 1) - I
     vy = np.roll(I, -1, 0) - I
     q = lambda g: table[np.clip(np.rint(g * inv_h) + n, 0, 2 * n).astype(np.int64)]
     wx, wy = q(vx), q(vy)
     ref = (np.roll(wx, 1, 1) - wx) + (np.roll(wy, 1, 0) - wy)
-    old = D._CHUNK_ELEMS
-    try:
-        for chunk in (53, 5 * 53, 10 ** 6):
-            D._CHUNK_ELEMS = chunk
-            out = np.full_like(I, np.nan)
-            sc = {}
-            D._w_div_rows(I, out, 0, 20, table, inv_h, n, sc)
-            D._w_div_rows(I, out, 20, 37, table, inv_h, n, sc)
-            # rounding of the index may differ by one entry on exact ties
-            assert np.abs(out - ref).max() < 4 * beta / inv_h
-    finally:
-        D._CHUNK_ELEMS = old
+    for chunk in (53, 5 * 53, 10 ** 6):
+        out = np.full_like(I, np.nan)
+        sc = {}
+        P.w_div_rows(I, out, 0, 20, table, inv_h, n, sc, chunk_elems=chunk)
+        P.w_div_rows(I, out, 20, 37, table, inv_h, n, sc, chunk_elems=chunk)
+        # rounding of the index may differ by one entry on exact ties
+        assert np.abs(out - ref).max() < 4 * beta / inv_h
 
 
 def test_threaded_solve_equals_serial():
     rng = np.random.default_rng(3)
     k = motion_kernel(13, rng)
     _, obs = physical_case((160, 200), k, 0.01, rng, scene="astronaut", colour=True)
-    old = D._THREAD_MIN_PIXELS
-    try:
-        D._THREAD_MIN_PIXELS = 1
-        a = deconvolve(obs, k, DeconvConfig(workers=2), noise_std=0.01)
-        b = deconvolve(obs, k, DeconvConfig(workers=1), noise_std=0.01)
-    finally:
-        D._THREAD_MIN_PIXELS = old
-    np.testing.assert_allclose(a, b, atol=1e-4)
+    planes = np.ascontiguousarray(np.moveaxis(obs, 2, 0))
+    k = k / k.sum()
+    a = Solver(obs.shape[:2], k, DeconvConfig(workers=2), 1500.0, 0.0, thread_min_pixels=1)
+    b = Solver(obs.shape[:2], k, DeconvConfig(workers=1), 1500.0, 0.0, thread_min_pixels=1)
+    np.testing.assert_allclose(a.solve(planes), b.solve(planes), atol=1e-4)
 
 
 def test_initial_completion_strips_match_fft():
     """The zero-phase initial completion kᵀ⋆k⊛I on the band strips equals the FFT version."""
     rng = np.random.default_rng(4)
     k = motion_kernel(9, rng)
-    S = D._Solver((60, 70), k, DeconvConfig(), 100.0, 0.0)
+    S = Solver((60, 70), k, DeconvConfig(), 100.0, 0.0, completion="band")
+    band = S.completion
     I = rng.random((2,) + S.shape).astype(np.float32)
     full = S._ifft(S.K2_lam / np.float32(100.0) * S._fft(I))
-    h, v = S._band_blur(I, S.kk)
-    np.testing.assert_allclose(h, full[:, S.h_rows][:, :, S.all_cols], atol=1e-5)
-    np.testing.assert_allclose(v, full[:, S.v_rows][:, :, S.v_cols], atol=1e-5)
+    h, v = band.band_blur(I, S.kk)
+    np.testing.assert_allclose(h, full[:, band.h_rows][:, :, band.all_cols], atol=1e-5)
+    np.testing.assert_allclose(v, full[:, band.v_rows][:, :, band.v_cols], atol=1e-5)
 
 
 def test_table_range_follows_the_iterate():
-    assert D._table_vmax(0.0, 0.7) == 1.0
-    assert D._table_vmax(-0.5, 1.2) == 2.0
-    assert D._table_vmax(0.0, 100.0) == 128.0
+    assert P.table_vmax(0.0, 0.7) == 1.0
+    assert P.table_vmax(-0.5, 1.2) == 2.0
+    assert P.table_vmax(0.0, 100.0) == 128.0
     with pytest.raises(ValidationError, match="non-finite"):
-        D._table_vmax(0.0, float("nan"))
+        P.table_vmax(0.0, float("nan"))
     # a bright (HDR-like) image still deconvolves: the table widens, entries stay bounded
     rng = np.random.default_rng(5)
     k = motion_kernel(7, rng)

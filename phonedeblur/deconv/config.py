@@ -1,0 +1,91 @@
+"""Settings of the deconvolution (defaults chosen by measurement, docs/deconvolution.md)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from ..errors import ValidationError
+
+BOUNDARIES = ("masked", "replicate", "circular")
+
+
+@dataclass(frozen=True)
+class DeconvConfig:
+    """Settings of :func:`deconvolve` (defaults chosen by measurement, docs/deconvolution.md).
+
+    Attributes
+    ----------
+    alpha : float
+        Exponent of the gradient prior ``|∇I|^α``, in (0, 1]. 2/3 and 1/2 use closed-form
+        w-solvers, 1 soft-thresholding, others a lookup table.
+    lam : float or None
+        Data-term weight λ. ``None``: :func:`default_lambda` of the noise std (given or
+        estimated by :func:`estimate_noise_std`).
+    beta0, beta_rate, beta_max : float
+        Continuation schedule of the splitting weight β: ``beta0 · beta_rate**n ≤ beta_max``.
+    inner_iters : int
+        Alternations (w-step then I-step) per β value.
+    mu : float
+        Multi-frame penalty weight relative to λ (the objective has ``λμ/2 · Σ w_i‖I − I_i‖²``
+        with ``w_i = μ_i/Σμ_j``). Used only when helpers are given.
+    pad_px : int
+        Extra unobserved margin beyond the kernel radius on each side of the periodic
+        domain (the domain is then rounded up to a fast FFT length). 2 measured equal to
+        4 (0 loses 0.05 dB) and it shrinks many domains to a smaller fast length.
+    boundary : {"masked", "replicate", "circular"}
+        ``"masked"``: exact non-circular model (majorise–minimise, see module docs).
+        ``"replicate"``: pad with edge values, treat them as data (cheaper, loses dB).
+        ``"circular"``: no padding (only for synthetic circular blur).
+    workers : int or None
+        ``scipy.fft`` worker threads, also the threads that share the w-step and the
+        spectral division of large images; ``None``: all CPUs (one per tile when tiles run
+        in parallel).
+    tile_threads : int or None
+        Threads solving tiles of :func:`deconvolve_tiles` in parallel; ``None``: all CPUs.
+    boundary_momentum : float
+        Extrapolation ``γ`` of the boundary completion, ``C_t = k⊛(I_t + γ(I_t − I_{t−1}))``
+        on the unobserved band (speeds up the slow majorise–minimise convergence there;
+        0 is plain MM). 1.5 measured best with one step per β (2 is worse); when β
+        repeats (``inner_iters`` > 1) it is capped at 1 there, where more diverges
+        (docs/deconvolution.md).
+
+    Which variant computes the boundary completion (band strips or domain FFTs, the same
+    minimiser) is an argument of :func:`deconvolve`, not a setting: it changes the time
+    only.
+    """
+
+    alpha: float = 2.0 / 3.0
+    lam: float | None = None
+    beta0: float = 4.0
+    beta_rate: float = 2.0 * math.sqrt(2.0)
+    beta_max: float = 4096.0
+    inner_iters: int = 1
+    mu: float = 0.3
+    pad_px: int = 2
+    boundary: str = "masked"
+    workers: int | None = None
+    tile_threads: int | None = None
+    boundary_momentum: float = 1.5
+
+    def __post_init__(self):
+        if not 0.0 < self.alpha <= 1.0:
+            raise ValidationError(f"DeconvConfig.alpha must be in (0, 1], got {self.alpha}")
+        if self.lam is not None and not self.lam > 0:
+            raise ValidationError(f"DeconvConfig.lam must be > 0 or None, got {self.lam}")
+        if not (self.beta0 > 0 and self.beta_rate > 1 and self.beta_max >= self.beta0):
+            raise ValidationError(f"DeconvConfig beta schedule invalid: beta0={self.beta0}, "
+                                  f"beta_rate={self.beta_rate}, beta_max={self.beta_max}")
+        if self.inner_iters < 1 or self.pad_px < 0 or self.mu < 0:
+            raise ValidationError(f"DeconvConfig: inner_iters={self.inner_iters} must be >= 1, "
+                                  f"pad_px={self.pad_px} and mu={self.mu} >= 0")
+        if self.boundary not in BOUNDARIES:
+            raise ValidationError(f"DeconvConfig.boundary must be one of {BOUNDARIES}, got {self.boundary!r}")
+
+    def betas(self) -> list[float]:
+        """The β continuation schedule, one entry per alternation."""
+        out, b = [], float(self.beta0)
+        while b <= self.beta_max * (1 + 1e-9):
+            out.extend([b] * self.inner_iters)
+            b *= self.beta_rate
+        return out

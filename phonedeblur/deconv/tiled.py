@@ -1,0 +1,129 @@
+"""Spatially varying blur: each tile deconvolved with its own kernel, tiles blended without seams."""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
+
+import numpy as np
+
+from ..errors import ValidationError
+from ..job import Job, as_job
+from ..tiles import TileGrid, blend_tiles, tile_region
+from .config import DeconvConfig
+from .noise import estimate_noise_std
+from .solver import check_data_mask, deconvolve
+from .spectral import check_kernel
+
+
+def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: DeconvConfig = DeconvConfig(), *,
+                     helpers=None, helper_weights=None, helper_masks=None, noise_std: float | None = None,
+                     main_estimate=None, data_mask=None, job: Job | None = None) -> np.ndarray:
+    """Deconvolve each tile with its own kernel and blend the tiles with smooth windows.
+
+    Each tile ``(i, j)`` is solved on its extent (core + ``grid.overlap_px``) enlarged by the
+    kernel radius plus ``config.pad_px`` on every side, clipped to the image (beyond the
+    image the masked boundary model takes over), cropped back to its extent and blended
+    with :func:`phonedeblur.tiles.blend_tiles` (raised-cosine partition of unity across the
+    overlaps, so no seams).
+
+    Parameters
+    ----------
+    blurred : (H, W[, 3]) float32, linear intensity
+    grid : TileGrid of the image (``grid.height, grid.width == H, W``)
+    kernels : list of ny lists of nx kernels
+    config : DeconvConfig
+    helpers : list of (H, W[, 3]) arrays, optional
+        Aligned deblurred helper images.
+    helper_weights : list of (ny, nx) arrays, optional
+        Per-tile ``μ_i`` of each helper (default 1).
+    helper_masks : list of (H, W) arrays, optional
+        Valid-pixel masks of the helpers.
+    noise_std : float, optional
+        Noise std for the default λ; estimated once on the whole image if None.
+    main_estimate : (H, W[, 3]) array, optional
+        Single-frame result for the main image, used where helper masks leave pixels
+        uncovered (see :func:`deconvolve`).
+    data_mask : (H, W) array, optional
+        Observed pixels of ``blurred`` (see :func:`deconvolve`), cut per tile like it.
+    job : Job, optional
+        Progress ``("tiles", done, ny·nx)`` after each tile; cancellation is checked before
+        each tile and raises :class:`~phonedeblur.errors.Cancelled` naming it.
+
+    Returns
+    -------
+    (H, W[, 3]) float32
+    """
+    B = np.asarray(blurred, dtype=np.float32)
+    if B.ndim not in (2, 3) or B.shape[:2] != (grid.height, grid.width):
+        raise ValidationError(f"deconvolve_tiles: image shape {B.shape} does not match grid "
+                              f"{grid.height}x{grid.width}")
+    ny, nx = grid.shape
+    if len(kernels) != ny or any(len(row) != nx for row in kernels):
+        raise ValidationError(f"deconvolve_tiles: kernels must be {ny} lists of {nx} kernels")
+    nh = 0 if helpers is None else len(helpers)
+    if helper_weights is not None:
+        if len(helper_weights) != nh:
+            raise ValidationError(f"helper_weights has {len(helper_weights)} entries for {nh} helpers")
+        helper_weights = [np.asarray(w, dtype=np.float64) for w in helper_weights]
+        for h, w in enumerate(helper_weights):
+            if w.shape != (ny, nx):
+                raise ValidationError(f"helper_weights[{h}] has shape {w.shape}, expected {(ny, nx)}")
+    mask = check_data_mask(data_mask, B.shape[:2], config.boundary)
+    if config.lam is None and noise_std is None:
+        noise_std = estimate_noise_std(B)
+    total = ny * nx
+    outs = [[None] * nx for _ in range(ny)]
+    job = as_job(job)
+
+    def solve(i, j):
+        job.check(f"before deconvolving tile ({i}, {j}) of {ny}x{nx}")
+        k = check_kernel(kernels[i][j], f"deconvolve_tiles tile ({i}, {j})")
+        margin = (k.shape[0] // 2 + config.pad_px, k.shape[1] // 2 + config.pad_px)
+        region, inner = tile_region(grid, i, j, margin)
+        kw = {}
+        if mask is not None:
+            kw["data_mask"] = mask[region]
+        if nh:
+            kw["helpers"] = [np.asarray(h)[region] for h in helpers]
+            if helper_weights is not None:
+                kw["helper_weights"] = [w[i, j] for w in helper_weights]
+            if helper_masks is not None:
+                kw["helper_masks"] = [np.asarray(m)[region] for m in helper_masks]
+            if main_estimate is not None:
+                kw["main_estimate"] = np.asarray(main_estimate)[region]
+        outs[i][j] = deconvolve(B[region], k, tile_config, noise_std=noise_std, **kw)[inner]
+
+    # Tiles are independent: solve them on a thread pool (numpy and scipy.fft release the
+    # GIL), each tile's FFTs single-threaded so the pool does not oversubscribe the cores.
+    threads = config.tile_threads or (os.cpu_count() or 1)
+    tile_config = replace(config, workers=1) if threads > 1 and config.workers is None else config
+    order = [(i, j) for i in range(ny) for j in range(nx)]
+    if threads > 1 and total > 1:
+        with ThreadPoolExecutor(max_workers=min(threads, total)) as pool:
+            futures = [pool.submit(solve, i, j) for i, j in order]
+            for n, fut in enumerate(futures):
+                fut.result()
+                job.progress("tiles", n + 1, total)
+    else:
+        for n, (i, j) in enumerate(order):
+            solve(i, j)
+            job.progress("tiles", n + 1, total)
+    return blend_tiles(outs, grid)
+
+
+def deconvolve_display(image: np.ndarray, grid: TileGrid, kernels, config: DeconvConfig = DeconvConfig(), *,
+                       response=None, **kwargs) -> np.ndarray:
+    """Display-referred image in, display-referred uint8 out: undo the camera response,
+    :func:`deconvolve_tiles` in linear intensity, re-apply the response.
+
+    ``response`` defaults to :class:`phonedeblur.response.GammaResponse` (γ = 2.2); any
+    object with ``to_linear`` and ``to_display_u8`` works. Helpers in ``kwargs`` must already
+    be linear.
+    """
+    from ..response import GammaResponse
+    resp = GammaResponse() if response is None else response
+    lin = resp.to_linear(image)
+    return resp.to_display_u8(deconvolve_tiles(lin, grid, kernels, config, **kwargs))
+
