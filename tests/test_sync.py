@@ -301,3 +301,55 @@ def test_video_offset_is_the_one_the_gyro_explains():
             flows[v] = (Om[r1] - Om[r0]) @ G + rng.normal(0, 0.5, 2)
     c, scores = choose_video_offset(flows, set(), rec_mid, t, w, range(0, 3))
     assert c == true_c and scores[1] > 0.9 and scores[1] > max(scores[0], scores[2]) + 0.1, scores
+
+
+def test_gyro_covering_some_frames_is_said_in_frame_indices(session):
+    # the gyro stops at frame 40 of 75: the rest is left out, the reason says which (frame indices)
+    cut = dataclasses.replace(session, gyro=session.gyro.slice_ns(0, session.frames[40].timestamp_ns + 53_000_000))
+    r = synchronise(cut, SyncConfig(passes=1))
+    assert "frame indices" in r.reason and "of 75" in r.reason, r.reason
+    assert "of 75" in r.coverage
+    assert abs(r.calibration.td_ns - session.truth.calibration.td_ns) < 1e6, r.reason
+    # covering only two frames: refused with the frame indices, not raw ns
+    tiny = dataclasses.replace(session, gyro=session.gyro.slice_ns(0, session.frames[1].timestamp_ns + 80_000_000))
+    r = synchronise(tiny)
+    assert r.verdict == "failed" and "covers frame 0 of 75 (frame indices" in r.reason, r.reason
+    assert " ns" not in r.reason
+
+
+def test_gyro_coverage_error_never_escapes(session, monkeypatch):
+    from phonedeblur.errors import GyroCoverageError
+    from phonedeblur.sync import ekf as E
+    real = E.CalibrationEKF.update
+    calls = {"n": 0}
+
+    def flaky(self, pair, track):   # every 5th pair's window "leaves the gyro span"
+        calls["n"] += 1
+        if calls["n"] % 5 == 0:
+            raise GyroCoverageError("outside the gyro span")
+        return real(self, pair, track)
+
+    monkeypatch.setattr(E.CalibrationEKF, "update", flaky)
+    r = synchronise(session, SyncConfig(passes=1))
+    assert r.verdict == "good", r.reason     # those pairs are skipped
+    import phonedeblur.sync as S
+
+    def broken(*a, **k):
+        raise GyroCoverageError("times [1, 2] ns outside")
+    monkeypatch.setattr(S, "_synchronise", broken)
+    r = synchronise(session)
+    assert r.verdict == "failed" and "frames" in r.reason
+
+
+def test_short_burst_says_what_is_missing_and_min_pairs_is_an_option():
+    s, _ = simulate_session("astronaut", SimConfig(width=320, height=240, n_frames=7, focal_px=300,
+                                                   exposure_ns=8_000_000, nominal_td_ns=0), rng=5)
+    s = dataclasses.replace(s, metadata={**s.metadata, "provenance.exposure": "assumed: 8 ms (test)",
+                                         "provenance.td": "assumed: 0 ms"})
+    r = synchronise(s)
+    assert r.verdict == "failed" and "every pair of the 7 frames tracked" in r.reason and "min-pairs" in r.reason
+    r = synchronise(s, SyncConfig(min_pairs=4))
+    assert r.verdict in ("good", "weak_motion"), r.reason
+    assert any(a.startswith("exposure time: 8 ms") for a in r.assumptions)
+    assert any("estimated here" in a for a in r.assumptions if a.startswith("gyro-camera clock offset"))
+    assert r.summary()["assumptions"] == list(r.assumptions)

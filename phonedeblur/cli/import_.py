@@ -43,6 +43,11 @@ def add_parser(sub) -> None:
                    help="video formats: image rotation (auto: make the readout run along rows)")
     p.add_argument("--td-ms", type=float, default=None, help="assumed clock offset t_gyro - t_cam")
     p.add_argument("--readout-ms", type=float, default=None, help="assumed readout where the source has none")
+    p.add_argument("--exposure-ms", type=float, default=None,
+                   help="exposure time of every frame (ms), over whatever the source says (marked 'given')")
+    p.add_argument("--focal-px", type=float, default=None,
+                   help="focal length in pixels of the imported images, over whatever the source says "
+                        "(marked 'given'; same as --set focal_px=...)")
     p.add_argument("--axis-map", default=None, help="R_cam_imu as signed IMU axes of camera x,y,z, e.g. -y,-x,-z")
     p.add_argument("--set", dest="options", action="append", type=_kv, default=[], metavar="KEY=VALUE",
                    help="any other option of the format's importer (repeatable), e.g. --set timestamp_unit=ms")
@@ -55,7 +60,8 @@ def run(args) -> int:
     opts = dict(args.options)
     named = {"imu_topic": args.imu_topic, "image_topic": args.image_topic,
              "camera_info_topic": args.camera_info_topic, "video_offset": args.video_offset,
-             "rotate": args.rotate, "td_ms": args.td_ms, "readout_ms": args.readout_ms, "axis_map": args.axis_map}
+             "rotate": args.rotate, "td_ms": args.td_ms, "readout_ms": args.readout_ms, "axis_map": args.axis_map,
+             "exposure_ms": args.exposure_ms, "focal_px": args.focal_px}
     opts.update({k: v for k, v in named.items() if v is not None})
     counts = convert(args.src, args.output, fmt, quality=args.quality, first=args.first, stop=args.stop,
                      step=args.step, gyro_margin_s=args.gyro_margin_s, license=args.license, **opts)
@@ -66,4 +72,8 @@ def run(args) -> int:
         console.print(f"wrote {args.output}: {counts['format']}, {counts['frames']} frames "
                       f"({counts['frames_original_jpeg']} with their original JPEG bytes), "
                       f"{counts['gyro_samples']} gyro samples")
+        for line in counts.get("assumed", []):
+            console.print(f"[yellow]assumed:[/] {line}")
+        for line in counts.get("warnings", []):
+            console.print(f"[yellow]warning:[/] {line}")
     return 0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from rich.table import Table
 
+from ..provenance import describe
 from ..recording import read_session
 from ..summary import summarize
 from ._common import add_json_flag, console, print_json
@@ -20,6 +21,7 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     session, report = read_session(args.recording)
     s = summarize(session, report)
+    s["provenance"] = describe(session)   # gyro coverage, assumed values, warnings
     if args.json:
         print_json(s)
         return 0
@@ -48,6 +50,8 @@ def run(args) -> int:
         console.print(f"truth     td {gt['td_ms']:.3f} ms, focal {gt['focal_px']:.2f} px, readout "
                       f"{gt['readout_ms']:.3f} ms, bias {[round(b, 5) for b in gt['bias_rad_s']]} rad/s, "
                       f"{gt['latent_images']} latent images")
+    for line in s["provenance"]:
+        console.print(f"[yellow]{line}[/]" if line.startswith(("assumed", "warning")) or "not" in line else line)
     for p in s["problems"]:
         console.print(f"[yellow]problem:[/] {p}")
     return 0

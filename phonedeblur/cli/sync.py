@@ -7,6 +7,7 @@ import os
 from pathlib import Path
 
 from ..errors import PhonedeblurError
+from ..provenance import mark
 from ..recording import read_session, write_session
 from ..sync import SyncConfig, synchronise
 from ._common import add_json_flag, console, print_json
@@ -26,6 +27,9 @@ def add_parser(sub) -> None:
                    help="td search range ± (ms, default %(default)s)")
     p.add_argument("--axes", choices=("auto", "always", "never"), default="auto",
                    help="detect the IMU-camera axis mapping (default auto)")
+    p.add_argument("--min-pairs", type=int, default=SyncConfig.min_pairs,
+                   help="fewest usable frame pairs to attempt a sync (default %(default)s; a short burst has "
+                        "fewer: the uncertainties then decide the verdict)")
     p.add_argument("--fixed-readout", action="store_true", help="keep the recording's readout time")
     p.add_argument("--force", action="store_true", help="write -o even when the verdict is not good")
     add_json_flag(p)
@@ -40,12 +44,25 @@ def run(args) -> int:
             raise PhonedeblurError(f"{args.output}: refusing to write over the input recording; "
                                    "choose another output path")
     session, report = read_session(src)
-    cfg = SyncConfig(search_ms=args.search_ms, detect_axes=args.axes, estimate_readout=not args.fixed_readout)
+    if args.min_pairs < 2:
+        raise PhonedeblurError(f"--min-pairs {args.min_pairs}: need at least 2")
+    cfg = SyncConfig(search_ms=args.search_ms, detect_axes=args.axes, estimate_readout=not args.fixed_readout,
+                     min_pairs=args.min_pairs)
     result = synchronise(session, cfg)
     written = None
     if args.output is not None and (result.verdict == "good" or args.force):
         device = dataclasses.replace(session.device, R_cam_imu=result.R_cam_imu)
-        new = dataclasses.replace(session, calibration=result.calibration, device=device,
+        meta = dict(session.metadata)
+        c = result.calibration
+        how = f"phonedeblur sync, verdict {result.verdict}"
+        mark(meta, "td", "estimated", f"{c.td_ns / 1e6:.3f} ms ({how})")
+        mark(meta, "focal_px", "estimated", f"{c.focal_px:.2f} px ({how})")
+        if not args.fixed_readout:
+            mark(meta, "readout", "estimated", f"{c.readout_ns / 1e6:.3f} ms ({how})")
+        mark(meta, "bias", "estimated", f"{[round(b, 5) for b in c.bias_rad_s]} rad/s ({how})")
+        if result.axes_detected:
+            mark(meta, "R_cam_imu", "estimated", f"detected from image motion vs gyro ({how})")
+        new = dataclasses.replace(session, calibration=result.calibration, device=device, metadata=meta,
                                   camera=session.camera.with_focal(result.calibration.focal_px))
         write_session(args.output, new)
         written = args.output
@@ -77,6 +94,9 @@ def run(args) -> int:
                                                        if s["axes_detected"] else ""))
         console.print(f"transfer RMS  nominal {s['residual_before_px']:.3f} px → estimated "
                       f"{s['residual_after_px']:.3f} px  ({s['n_pairs']} frame pairs)")
+        console.print(f"coverage {s['coverage']}")
+        for a in s["assumptions"]:
+            console.print(f"[yellow]assumed:[/] {a}")
         if s["truth"]:
             t = s["truth"]
             console.print(f"truth    td {t['td_ms']:.3f} ms, focal {t['focal_px']:.2f} px, readout "

@@ -22,13 +22,15 @@ records in ``session.metadata`` where each value came from (``provenance.*``: "r
 from __future__ import annotations
 
 import importlib
+import inspect
 import logging
 from dataclasses import replace
 from pathlib import Path
 
 from ..errors import ImportFormatError
 from ..model import Session
-from ._common import Imported, write_imported
+from ..provenance import assumption_lines, warnings
+from ._common import OVERRIDES, Imported, apply_overrides, write_imported
 
 log = logging.getLogger(__name__)
 
@@ -84,18 +86,30 @@ def load(src: str | Path, fmt: str | None = None, **options) -> Imported:
 
     ``first``, ``stop``, ``step`` select frames (``frames[first:stop:step]``),
     ``gyro_margin_s`` keeps only the gyro within that many seconds of the kept frames,
-    ``license`` is stored as ``import.license``; other options go to the format's ``load``.
+    ``license`` is stored as ``import.license``; ``focal_px`` (px) and ``exposure_ms`` are
+    set over whatever the format found (:func:`~._common.apply_overrides`, marked
+    ``given``; ``exposure_ms`` also reaches a format that takes it, for its timestamp
+    conversion); other options go to the format's ``load``.
     """
     fmt = fmt or detect_format(src)
     first, stop, step = options.pop("first", None), options.pop("stop", None), options.pop("step", 1)
     margin = options.pop("gyro_margin_s", None)
     notice = options.pop("license", None)
     mod_opts = dict(FORMATS[fmt][1] if fmt in FORMATS else {})
+    overrides = {k: options.pop(k) for k in OVERRIDES if options.get(k) is not None}
+    options = {k: v for k, v in options.items() if k not in OVERRIDES}
     mod_opts.update({k: v for k, v in options.items() if v is not None})
+    mod = _module(fmt)
+    if "exposure_ms" in overrides:
+        params = inspect.signature(mod.load).parameters
+        if "exposure_ms" in params or any(p.kind is p.VAR_KEYWORD for p in params.values()):
+            mod_opts["exposure_ms"] = overrides["exposure_ms"]
     try:
-        imported = _module(fmt).load(src, **mod_opts)
+        imported = mod.load(src, **mod_opts)
     except TypeError as e:
         raise ImportFormatError(f"format {fmt}: bad option(s): {e}") from None
+    if overrides:
+        imported = apply_overrides(imported, **overrides)
     if first is not None or stop is not None or step != 1:
         imported = imported.select(first, stop, step)
     if margin is not None:
@@ -131,6 +145,8 @@ def convert(src: str | Path, output: str | Path, fmt: str | None = None, *, qual
     imported = load(src, fmt, **options)
     counts = write_imported(imported, output, quality=quality)
     counts["format"] = imported.metadata.get("import.format", fmt or "?")
+    counts["assumed"] = assumption_lines(imported.metadata)
+    counts["warnings"] = [f"{k}: {v}" for k, v in warnings(imported.metadata).items()]
     return counts
 
 

@@ -10,8 +10,11 @@ into MCAP with bounded memory (:func:`write_imported`) while
 Conventions are those of :mod:`phonedeblur.model`: int64 ns, a frame's timestamp is the
 start of exposure of its top row (camera clock), gyro in rad/s in the IMU frame with
 ``ω_cam = R_cam_imu · ω_imu``. Where a source says something else, the importer converts
-and records in ``metadata`` (``provenance.*`` keys) whether each value was measured by the
-recorder or assumed by us.
+and records in ``metadata`` (``provenance.*`` keys, see :mod:`phonedeblur.provenance`)
+whether each value was measured by the recorder, assumed by us or given by the user:
+importers write them with :func:`mark` (the one mechanism; ``info`` and the sync report
+show every ``assumed`` one), and :func:`apply_overrides` applies what the user sets
+(``focal_px``, ``exposure_ms``) over whatever the importer found, recorder values included.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import numpy as np
 from .. import __version__
 from ..errors import ImportFormatError, ValidationError
 from ..model import Calibration, CameraModel, DeviceInfo, Frame, GyroSeries, Session
+from ..provenance import assumptions, focal_check, mark, parse, provenance, warn  # noqa: F401 (importers use these)
 from ..recording import GYRO_BATCH, RecordingWriter
 
 log = logging.getLogger(__name__)
@@ -131,6 +135,54 @@ class Imported:
         session = Session(camera=self.camera, device=self.device, calibration=self.calibration,
                           frames=tuple(frames), gyro=self.gyro, metadata=dict(self.metadata))
         return session, encoded
+
+
+#: Values the user can set on any import (``--set NAME=VALUE``), overriding the recorder.
+OVERRIDES = ("focal_px", "exposure_ms")
+
+
+def apply_overrides(imported: "Imported", *, focal_px: float | None = None,
+                    exposure_ms: float | None = None) -> "Imported":
+    """Set the focal length (px, at the imported image size) and/or the exposure (ms) of
+    every frame, whatever the importer found, and mark them ``given`` in the provenance.
+
+    Overriding a recorder value is logged as a warning and recorded in the provenance
+    entry ("given: 600 px (overrides recorder: ...)"). The frames' start-of-exposure
+    timestamps are kept as the importer computed them. The given focal is checked with
+    :func:`~phonedeblur.provenance.focal_check` (field of view), a warning recorded as
+    ``warning.focal_px``.
+    """
+    meta = dict(imported.metadata)
+    camera, cal, frames = imported.camera, imported.calibration, imported.frames
+    where = meta.get("import.source", "?")
+    if focal_px is not None:
+        f = float(focal_px)
+        if not np.isfinite(f) or f <= 0:
+            raise ImportFormatError(f"focal_px={focal_px!r}: must be a positive number of pixels")
+        src, detail = parse(meta.get("provenance.focal_px", "assumed: (unknown)"))
+        was = f"{camera.focal_px:g} px, {src}: {detail}"
+        if src == "recorder":
+            log.warning("%s: focal_px %g px given; overrides the recorder's %g px", where, f, camera.focal_px)
+        camera = camera.with_focal(f)
+        cal = replace(cal, focal_px=camera.focal_px)
+        mark(meta, "focal_px", "given", f"{f:g} px (import option; was {was})")
+        meta.pop("warning.focal_px", None)
+        for w in focal_check(f, camera.width, camera.height):
+            warn(meta, "focal_px", w)
+    if exposure_ms is not None:
+        e = int(round(float(exposure_ms) * 1e6))
+        if e <= 0:
+            raise ImportFormatError(f"exposure_ms={exposure_ms!r}: must be > 0")
+        src, detail = parse(meta.get("provenance.exposure", "assumed: (unknown)"))
+        old = sorted({s.exposure_ns for s in frames})
+        old_txt = (f"{old[0] / 1e6:g} ms" if len(old) == 1 else
+                   f"{old[0] / 1e6:g}–{old[-1] / 1e6:g} ms") if old else "none"
+        if src == "recorder":
+            log.warning("%s: exposure %g ms given; overrides the recorder's %s", where, exposure_ms, old_txt)
+        frames = tuple(replace(s, exposure_ns=e) for s in frames)
+        was = "" if (old == [e] and src == "assumed") else f"; was {old_txt}, {src}: {detail}"
+        mark(meta, "exposure", "given", f"{float(exposure_ms):g} ms (import option{was})")
+    return replace(imported, camera=camera, calibration=cal, frames=frames, metadata=meta)
 
 
 def base_metadata(fmt: str, src: Path, **extra: str) -> dict:

@@ -108,6 +108,7 @@ def load(src: str | Path, *, sensor_orientation_deg: int = 90, rotate: str = "au
         "provenance.readout_direction": f"assumed: sensor rows, sensor_orientation {sensor_orientation_deg} deg, "
                                         f"video rotated '{rotation}'",
         "provenance.focal_px": f"assumed: {f:g} px" + ("" if focal_px else " (max(W, H))"),
+        "provenance.distortion": "assumed: none (not logged by the app)",
         "provenance.td": f"assumed: {td_ms} ms",
         "provenance.bias": "assumed: 0",
         "provenance.R_cam_imu": f"assumed: Android device axes, rear camera: {format_axis_map(R)}",

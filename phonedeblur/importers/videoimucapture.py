@@ -56,15 +56,18 @@ from ._common import (
     FrameSpec,
     Imported,
     base_metadata,
+    focal_check,
     format_axis_map,
     frames_from_specs,
     iter_video,
     make_gyro,
+    mark,
     repeated_video_frames,
     rotate_camera,
     rotation_camera_frame,
     video_images,
     video_info,
+    warn,
 )
 
 log = logging.getLogger(__name__)
@@ -426,17 +429,30 @@ def load(src: str | Path, *, video: str | None = None, video_offset: int | None 
                 log.warning("%s: tangential distortion is not rotated with the image; dropped", meta_path)
                 dist[2:4] = 0
             camera = CameraModel(K=camera.K, width=camera.width, height=camera.height, distortion=dist)
-        meta["provenance.focal_px"] = (f"recorder: camera_meta.intrinsic_params (LENS_INTRINSIC_CALIBRATION scaled "
-                                       f"to {res[0]}x{res[1]}, focus_calibration "
-                                       f"{_FOCUS_CALIBRATION.get(cam.focus_calibration, cam.focus_calibration)}), "
-                                       f"in {where} orientation, rotated '{rotation}'")
+            mark(meta, "distortion", "recorder", f"camera_meta.distortion_params {np.round(d, 6).tolist()} "
+                                                 f"(LENS_DISTORTION) as OpenCV {np.round(dist, 6).tolist()}")
+        else:
+            mark(meta, "distortion", "assumed", "none (camera_meta.distortion_params absent or zero)")
+        mark(meta, "focal_px", "recorder", f"camera_meta.intrinsic_params (LENS_INTRINSIC_CALIBRATION scaled "
+                                           f"to {res[0]}x{res[1]}, focus_calibration "
+                                           f"{_FOCUS_CALIBRATION.get(cam.focus_calibration, cam.focus_calibration)}), "
+                                           f"in {where} orientation, rotated '{rotation}'")
+        op = list(cam.original_intrinsic_params)
+        arr = (cam.pre_correction_active_array_size.width, cam.pre_correction_active_array_size.height)
+        problems = focal_check(camera.focal_px, camera.width, camera.height,
+                               reference_focal_px=0.5 * (op[0] + op[1]) if len(op) >= 2 and op[0] > 0 else None,
+                               reference_size=arr if min(arr) > 0 else None)
+        for w in problems:
+            log.warning("%s: %s", meta_path, w)
+            warn(meta, "focal_px", w)
         focal_measured = True
     else:
         f0 = float(np.median([r.est_focal_length_pix for r in records])) if records else 0.0
         if f0 <= 0:
             f0 = float(max(W, H))
         camera = rotate_camera(CameraModel.from_focal(f0, W, H), rotation)
-        meta["provenance.focal_px"] = f"assumed: {f0:g} px (no intrinsics in the metadata)"
+        mark(meta, "focal_px", "assumed", f"{f0:g} px (no intrinsics in the metadata)")
+        mark(meta, "distortion", "assumed", "none (no intrinsics in the metadata)")
         focal_measured = False
     R = rotation_camera_frame(rotation) @ R_UPRIGHT_DEVICE
 

@@ -28,8 +28,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import SyncError
+from ..errors import GyroCoverageError, SyncError
 from ..model import Calibration, CameraModel, Frame, GyroSeries, Session
+from ..provenance import NAMES as PROVENANCE_NAMES
+from ..provenance import SYNC_ESTIMATES, assumptions, gyro_coverage
 from .coarse import CoarseResult, coarse_sync, signed_permutations
 from .ekf import STATE_NAMES, CalibrationEKF, EKFConfig, UpdateInfo, calibration_from_state
 from .tracks import FrameTracker, PairTracks, TrackConfig, track_frames
@@ -178,6 +180,12 @@ class SyncResult:
         Median transfer errors (robust companions of the RMS values).
     pairs : tuple of PairTracks
         The tracks used (for plots and diagnostics).
+    assumptions : tuple of str
+        The session's assumed values the estimate rests on (``provenance.*`` marked
+        ``assumed``, see :mod:`phonedeblur.provenance`), those the sync estimates itself
+        said so.
+    coverage : str
+        Which frames the gyro covers (frame indices); frames it does not cover are left out.
     """
 
     calibration: Calibration
@@ -197,6 +205,8 @@ class SyncResult:
     median_before_px: float = float("nan")
     median_after_px: float = float("nan")
     pairs: tuple = field(default=(), repr=False, compare=False)
+    assumptions: tuple = ()
+    coverage: str = ""
 
     @property
     def ok(self) -> bool:
@@ -217,7 +227,8 @@ class SyncResult:
                 "n_pairs": self.n_pairs, "n_updates": self.n_updates, "accept_fraction": self.accept_fraction,
                 "motion_rms_rad_s": self.motion_rms_rad_s,
                 "coarse_score": None if self.coarse is None else self.coarse.score,
-                "coarse_runner_up_score": None if self.coarse is None else self.coarse.runner_up_score}
+                "coarse_runner_up_score": None if self.coarse is None else self.coarse.runner_up_score,
+                "assumptions": list(self.assumptions), "coverage": self.coverage}
 
 
 @dataclass(frozen=True)
@@ -284,7 +295,10 @@ def _run_pass(ekf: CalibrationEKF, pairs, track: RawGyroTrack, cancel=None, prog
         dt = 0.0 if prev_t is None else (p.t1_ns - prev_t) * 1e-9
         prev_t = p.t1_ns
         ekf.predict(dt)
-        info = ekf.update(p, track)
+        try:
+            info = ekf.update(p, track)
+        except GyroCoverageError:   # a finite-difference step left the gyro span: skip the pair
+            continue
         n_off += info.n_offered
         n_acc += info.n_accepted
         n_up += info.n_accepted > 0 and not info.skipped
@@ -424,7 +438,11 @@ def synchronise(session: Session, config: SyncConfig = SyncConfig(), *, progress
     -------
     SyncResult
         Never raises for bad data: an unusable session gives ``verdict="failed"`` and
-        the reason (a session with no gyro at all, too few frames...).
+        the reason (a session with no gyro at all, too few frames, a gyro that covers too
+        few frames — said in frame indices). Frames outside the gyro's span (at the
+        nominal td) are left out and the reason says which. ``assumptions`` lists the
+        session's assumed values the estimate rests on, ``coverage`` the frames the gyro
+        covers.
 
     Examples
     --------
@@ -435,6 +453,33 @@ def synchronise(session: Session, config: SyncConfig = SyncConfig(), *, progress
     >>> r.verdict, abs(r.calibration.td_ns - s.truth.calibration.td_ns) < 2_000_000
     ('good', True)
     """
+    notes = _assumption_notes(session.metadata)
+    try:
+        res = _synchronise(session, config, progress, cancel)
+    except GyroCoverageError as e:
+        # a pair window left the gyro span (td or readout moved far): say where, in frames
+        cov = gyro_coverage(session)
+        res = _failed(f"the gyro does not cover the frames the estimate needs ({cov.describe()}): {e}",
+                      session.calibration, session.device.R_cam_imu)
+    from dataclasses import replace
+    if not res.coverage:
+        res = replace(res, coverage=gyro_coverage(session).describe())
+    return replace(res, assumptions=notes)
+
+
+def _assumption_notes(metadata: dict) -> tuple:
+    """The assumed values a sync rests on, as text (estimated ones said so)."""
+    out = []
+    for name, detail in assumptions(metadata).items():
+        label = PROVENANCE_NAMES.get(name, name)
+        if name in SYNC_ESTIMATES:
+            out.append(f"{label}: {detail} (only the starting point: estimated here)")
+        else:
+            out.append(f"{label}: {detail}")
+    return tuple(out)
+
+
+def _synchronise(session: Session, config: SyncConfig, progress, cancel) -> SyncResult:
     C = session.device.R_cam_imu
     cam = session.camera
     cx, cy = cam.K[0, 2], cam.K[1, 2]
@@ -443,18 +488,34 @@ def synchronise(session: Session, config: SyncConfig = SyncConfig(), *, progress
         return _failed(f"the session has {len(session.gyro)} gyro samples", nominal, C)
     if len(session.frames) < 3:
         return _failed(f"the session has {len(session.frames)} frames (need at least 3)", nominal, C)
+    cov = gyro_coverage(session)
+    frames = session.frames
+    if not cov.complete:
+        if cov.n_covered < 3:
+            return _failed(f"{cov.describe()}: need at least 3 frames inside the gyro's span "
+                           f"(record the gyro over the whole video, or check the clocks: the nominal td is "
+                           f"{nominal.td_ns / 1e6:.1f} ms)", nominal, C)
+        frames = tuple(f for f, ok in zip(frames, cov.covered) if ok)
+        log.warning("sync: %s; the others are left out", cov.describe())
 
     def prog(frac, stage):
         if progress is not None:
             progress(float(frac), stage)
 
-    pairs = track_frames(session.frames, config.tracking, cancel=cancel,
+    pairs = track_frames(frames, config.tracking, cancel=cancel,
                          progress=(lambda d, n: prog(0.6 * d / n, "tracking")) if progress else None)
+    n_tracked = len(pairs)
     pairs = [p for p in pairs if len(p) >= config.ekf.min_features]
     track = RawGyroTrack.from_gyro(session.gyro)
     if len(pairs) < config.min_pairs:
-        return _failed(f"only {len(pairs)} frame pairs with at least {config.ekf.min_features} tracked "
-                       f"features (need {config.min_pairs}): blur, no texture or no overlap", nominal, C, pairs)
+        if len(pairs) == len(frames) - 1:
+            why = (f"every pair of the {len(frames)} frames tracked, but the sync needs {config.min_pairs} "
+                   f"pairs (SyncConfig.min_pairs, `sync --min-pairs`): calibrate on a longer recording of the "
+                   f"same phone, or lower min_pairs and let the uncertainties decide")
+        else:
+            why = (f"{n_tracked - len(pairs)} of {n_tracked} pairs had fewer than {config.ekf.min_features} "
+                   f"tracked features (need {config.min_pairs} pairs): blur, no texture or no overlap")
+        return _failed(f"only {len(pairs)} usable frame pairs: {why}", nominal, C, pairs)
     coarse = _coarse(config, pairs, track, cam, nominal, C)
     prog(0.65, "coarse")
     if not np.isfinite(coarse.score) or coarse.score < config.min_coarse_score:
@@ -479,6 +540,9 @@ def synchronise(session: Session, config: SyncConfig = SyncConfig(), *, progress
             x0[2] = nominal.readout_ns / 1e6
         log.info("EKF pass %d: x = %s", k + 1, np.array2string(ekf.x, precision=5))
     res = _finish(config, coarse, ekf, pairs, track, nominal, C, cx, cy, n_up, off, acc, coarse.axes_detected)
+    if not cov.complete:
+        from dataclasses import replace
+        res = replace(res, reason=f"{res.reason}; {cov.describe()}, the others left out")
     prog(1.0, "done")
     return res
 
@@ -651,7 +715,10 @@ class SyncFilter:
             dt = 0.0 if self._prev_t is None else (p.t1_ns - self._prev_t) * 1e-9
             self._prev_t = p.t1_ns
             self.ekf.predict(dt)
-            info = self.ekf.update(p, self.track)
+            try:
+                info = self.ekf.update(p, self.track)
+            except GyroCoverageError:   # a finite-difference step left the gyro span
+                continue
             self._last = info
             self._offered += info.n_offered
             self._accepted += info.n_accepted
