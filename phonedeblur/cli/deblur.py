@@ -42,7 +42,8 @@ def add_parser(sub) -> None:
     p.add_argument("--rectify", choices=RECTIFY_MODES, default="auto",
                    help="rectify rolling shutter first: auto (GL on EGL if available, else CPU), gl, cpu; "
                         "none: the kernels carry the row shifts and the deconvolution undoes them")
-    p.add_argument("--alignment", choices=ALIGN_MODES, default="features")
+    p.add_argument("--alignment", choices=ALIGN_MODES, default="features",
+                   help="how helper frames are registered to the main frame")
     p.add_argument("--detector", default="orb", help=f"feature detector ({', '.join(available_detectors())})")
     p.add_argument("--gamma", type=float, default=2.2, help="camera response gamma (1: linear)")
     p.add_argument("--single-out", help="also write the single-frame result here")

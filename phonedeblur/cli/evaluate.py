@@ -26,7 +26,7 @@ def add_parser(sub) -> None:
     p.add_argument("--report", default="report.html", help="HTML report to write (default report.html)")
     p.add_argument("--numbers", help="JSON of the numbers (default: the report's name with .json)")
     p.add_argument("--frame", type=int, help="main frame index (default: the middle frame with ground truth)")
-    p.add_argument("--helpers", type=int, default=4)
+    p.add_argument("--helpers", type=int, default=4, help="neighbouring frames used with the main frame")
     p.add_argument("--no-baselines", action="store_true", help="skip Richardson-Lucy and Wiener")
     add_json_flag(p)
     p.set_defaults(func=run)
