@@ -21,11 +21,12 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .errors import PhonedeblurError, SyncError
+from .errors import PhonedeblurError
 from .job import Job, as_job
 from .metrics import psnr, sharpness, ssim
 from .model import Session
-from .pipeline import DeblurResult, PipelineConfig, deblur_frame, resolve_calibration
+from .pipeline import DeblurResult, PipelineConfig, deblur_frame
+from .prepare import prepare
 from .response import GammaResponse
 from .tiles import blend_tiles, tile_region
 
@@ -138,25 +139,21 @@ def evaluate_session(session: Session, config: EvalConfig = EvalConfig(), *, nam
     numbers["methods"]["blurred"] = _scores(main.image, ref, b)
 
     job = as_job(job).child()
-    with job.stage("sync"):
-        try:
-            cal, R, sync_result = resolve_calibration(session, config.pipeline, job=job)
-            failure = None
-        except SyncError as e:
-            # an evaluation reports a failed sync and goes on with the recording's calibration
-            failure = str(e)
-            cal, R, sync_result = session.calibration, session.device.R_cam_imu, None
-            log.warning("%s: %s; evaluating with the recording's calibration", name, e)
-    images["_sync"] = sync_result
-    numbers["sync"] = {"seconds": job.timings_s["sync"], "failed": failure,
-                       "summary": None if sync_result is None else sync_result.summary(),
+    # an evaluation reports a failed sync and goes on with the recording's calibration
+    prep = prepare(session, config.pipeline, job, allow_unsynced=True)
+    cal = prep.calibration
+    if prep.sync_failure:
+        log.warning("%s: %s; evaluating with the recording's calibration", name, prep.sync_failure)
+    images["_sync"] = prep.sync if prep.sync_failure is None else None
+    numbers["sync"] = {"seconds": prep.timings_s.get("sync", 0.0), "failed": prep.sync_failure,
+                       "summary": None if prep.sync_failure else prep.sync_summary(), "how": prep.how,
                        "calibration": {"source": cal.source, "td_ms": cal.td_ns / 1e6, "focal_px": cal.focal_px,
                                        "readout_ms": cal.readout_ns / 1e6, "bias_rad_s": cal.bias_rad_s.tolist()}}
     if has_truth:
         numbers["sync"]["errors"] = _sync_errors(cal, truth.calibration)
 
     with job.stage("pipeline"):
-        res = deblur_frame(session, idx, config.pipeline, calibration=cal, R_cam_imu=R, job=job)
+        res = deblur_frame(session, idx, config.pipeline, prepared=prep, job=job)
     numbers["timings_s"] = res.timings_s
     numbers["helpers"] = [vars(h) for h in res.helpers]
     numbers["tiles"] = list(res.kernels.grid.shape)

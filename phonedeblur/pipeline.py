@@ -2,8 +2,10 @@
 
 Stages (DESIGN.md, seed 001's algorithm outline), each a function of another module:
 
-1. **calibration** — the recording's estimate, or :func:`phonedeblur.sync.synchronise`
-   (refuses, :class:`~phonedeblur.errors.SyncError`, unless the verdict is ``good``);
+1. **calibration** — :func:`phonedeblur.prepare.prepare`, the one calibration policy: the
+   recording's estimate, or :func:`phonedeblur.sync.synchronise` (refuses,
+   :class:`~phonedeblur.errors.SyncError`, unless the verdict is ``good``), and the
+   orientation track;
 2. **kernels** — per-tile kernels from the gyro (:func:`phonedeblur.kernels.frame_kernels`);
 3. **rolling shutter** — frames are first warped to their reference pose
    (:func:`phonedeblur.rolling_shutter.rectify_frame`, GL or CPU) and the kernels are
@@ -34,11 +36,12 @@ import numpy as np
 
 from .align import AlignConfig, agreement_mask, align_pair, frame_gyro_homography, warp_to_main
 from .deconv import DeconvConfig, deconvolve_tiles, estimate_noise_std
-from .errors import Cancelled, GyroCoverageError, SyncError, ValidationError  # noqa: F401 (Cancelled: re-export)
+from .errors import Cancelled, GyroCoverageError, SyncError, ValidationError  # noqa: F401 (Cancelled, SyncError: re-exported)
 from .job import Job, as_job
 from .kernels import KernelConfig, TileKernels, blurriness, frame_kernels, render_kernels
 from .model import Calibration, Frame, Session
-from .motion import OrientationTrack, orientation_track
+from .motion import OrientationTrack
+from .prepare import Prepared, prepare
 from .response import GammaResponse
 from .tiles import TileGrid
 
@@ -158,12 +161,17 @@ class DeblurResult:
     frame_index, sequence : int
     calibration : Calibration
         What was used; ``sync`` holds the sync summary when the sync ran.
+    prepared : Prepared
+        The calibration decision (:func:`phonedeblur.prepare.prepare`): ``how``, ``reason``.
     kernels : TileKernels
         The main frame's tile grid and kernels.
     helpers : list of HelperRecord
     timings_s : dict
         Seconds per stage (``sync``, ``kernels``, ``rectify``, ``deconv_main``,
-        ``deconv_helpers``, ``align``, ``multiframe``, ``total``).
+        ``deconv_helpers``, ``align``, ``multiframe``, ``total``). ``sync`` is the time of
+        the sync that made the calibration (run by this call or by the :class:`Prepared`
+        it was given, then shared by every frame deblurred with it); ``total`` is this
+        call's own time.
     """
 
     image: np.ndarray
@@ -177,36 +185,26 @@ class DeblurResult:
     sync: dict | None = None
     noise_std: float = float("nan")
     R_cam_imu: np.ndarray | None = None
+    prepared: Prepared | None = None
 
 
 def resolve_calibration(session: Session, config: PipelineConfig = PipelineConfig(), *,
                         job: Job | None = None) -> tuple[Calibration, np.ndarray, object]:
-    """The calibration and ``R_cam_imu`` to deblur with, running the sync if needed.
-
-    Returns ``(calibration, R_cam_imu, SyncResult or None)`` (None: the recording's
-    calibration was used). Raises
-    :class:`SyncError` when the sync ran and its verdict is not ``good``.
-    """
-    use_recording = config.sync == "recording" or (
-        config.sync == "auto" and session.calibration.source in ("estimated", "truth"))
-    if use_recording:
-        return session.calibration, session.device.R_cam_imu, None
-    from .sync import SyncConfig, synchronise
-
-    result = synchronise(session, config.sync_config or SyncConfig(), job=job)
-    if result.verdict != "good":
-        raise SyncError(f"gyro-camera sync {result.verdict}: {result.reason}. Refusing to deblur with an "
-                        f"unreliable calibration (use --sync recording to force the recording's calibration)")
-    return result.calibration, result.R_cam_imu, result
+    """``(calibration, R_cam_imu, SyncResult or None)`` of :func:`phonedeblur.prepare.prepare`
+    (the same policy; kept for callers that want the tuple)."""
+    p = prepare(session, config, job)
+    return p.calibration, p.R_cam_imu, p.sync
 
 
 def choose_frame(session: Session, *, index: int | None = None, time_ns: int | None = None,
-                 sharpest: bool = False, calibration: Calibration | None = None,
-                 R_cam_imu: np.ndarray | None = None) -> int:
+                 sharpest: bool = False, prepared: Prepared | None = None,
+                 calibration: Calibration | None = None, R_cam_imu: np.ndarray | None = None) -> int:
     """Index of the main frame: given, nearest to a camera-clock time, or the sharpest.
 
     "Sharpest" is the frame whose gyro-predicted blur (mean kernel blurriness on a 3×3
-    grid) is least among the frames the gyro covers. Default: the middle frame.
+    grid) is least among the frames the gyro covers, with ``prepared``'s calibration and
+    track (default: :func:`~phonedeblur.prepare.prepare` with ``calibration`` /
+    ``R_cam_imu`` given, else the recording's calibration). Default: the middle frame.
     """
     n = len(session.frames)
     if n == 0:
@@ -220,10 +218,9 @@ def choose_frame(session: Session, *, index: int | None = None, time_ns: int | N
         return int(np.argmin(np.abs(mids - time_ns)))
     if not sharpest:
         return n // 2
-    cal = calibration or session.calibration
-    R = session.device.R_cam_imu if R_cam_imu is None else R_cam_imu
-    track = orientation_track(session.gyro, cal, R)
-    K = session.camera_for(cal).K
+    if prepared is None:
+        prepared = prepare(session, calibration=calibration or session.calibration, R_cam_imu=R_cam_imu)
+    cal, track, K = prepared.calibration, prepared.track, prepared.camera.K
     blur = np.full(n, np.inf)
     for i, f in enumerate(session.frames):
         try:
@@ -355,8 +352,8 @@ def _single(session, index, track, K, cal, config, job: Job, *, grid=None, noise
 
 
 def deblur_frame(session: Session, index: int | None = None, config: PipelineConfig = PipelineConfig(), *,
-                 calibration: Calibration | None = None, R_cam_imu: np.ndarray | None = None,
-                 job: Job | None = None) -> DeblurResult:
+                 prepared: Prepared | None = None, calibration: Calibration | None = None,
+                 R_cam_imu: np.ndarray | None = None, job: Job | None = None) -> DeblurResult:
     """Deblur one frame of ``session`` with the gyro and (optionally) its neighbours.
 
     Parameters
@@ -365,8 +362,11 @@ def deblur_frame(session: Session, index: int | None = None, config: PipelineCon
     index : int, optional
         Main frame index (default: :func:`choose_frame`'s default, the middle frame).
     config : PipelineConfig
+    prepared : Prepared, optional
+        The calibration decision, camera and track (:func:`phonedeblur.prepare.prepare`);
+        made here (with ``calibration`` / ``R_cam_imu`` if given) when None.
     calibration, R_cam_imu : optional
-        Use these instead of resolving them (:func:`resolve_calibration`), e.g. the
+        Passed to :func:`~phonedeblur.prepare.prepare` when ``prepared`` is None, e.g. the
         ground truth for an oracle run.
     job : Job, optional
         Progress (this function's ``"main frame"``, ``"helper frames"``, ``"multi-frame"``
@@ -388,25 +388,20 @@ def deblur_frame(session: Session, index: int | None = None, config: PipelineCon
         The job was cancelled.
     """
     job = as_job(job).child()
+    given = prepared is not None
     with job.stage("total"):
-        result = _deblur_frame(session, index, config, calibration, R_cam_imu, job)
-    result.timings_s = dict(job.timings_s)
+        if prepared is None:
+            prepared = prepare(session, config, job, calibration=calibration, R_cam_imu=R_cam_imu)
+        result = _deblur_frame(session, index, config, prepared, job)
+    result.timings_s = {**(prepared.timings_s if given else {}), **job.timings_s}
     return result
 
 
-def _deblur_frame(session, index, config, calibration, R_cam_imu, job: Job) -> DeblurResult:
-    sync_summary = None
-    if calibration is None:
-        with job.stage("sync"):
-            calibration, R_auto, sync_result = resolve_calibration(session, config, job=job)
-        sync_summary = None if sync_result is None else sync_result.summary()
-        R_cam_imu = R_auto if R_cam_imu is None else R_cam_imu
-    R_cam_imu = session.device.R_cam_imu if R_cam_imu is None else np.asarray(R_cam_imu)
+def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> DeblurResult:
+    calibration, R_cam_imu, track, K = prepared.calibration, prepared.R_cam_imu, prepared.track, prepared.camera.K
     index = choose_frame(session, index=index)
     main = session.frames[index]
-    track = orientation_track(session.gyro, calibration, R_cam_imu)
     track.check_window(main.timestamp_ns, main.timestamp_ns + calibration.readout_ns + main.exposure_ns)
-    K = session.camera_for(calibration).K
     resp = GammaResponse(config.gamma)
 
     helper_ids = choose_helpers(session, index, config.helpers, track, calibration)
@@ -450,4 +445,5 @@ def _deblur_frame(session, index, config, calibration, R_cam_imu, job: Job) -> D
     job.progress("done", total, total)
     return DeblurResult(image=resp.to_display_u8(final), single_image=single_u8, frame_index=index,
                         sequence=main.sequence, calibration=calibration, kernels=tk, helpers=records,
-                        sync=sync_summary, noise_std=float(noise), R_cam_imu=R_cam_imu)
+                        sync=prepared.sync_summary(), noise_std=float(noise), R_cam_imu=R_cam_imu,
+                        prepared=prepared)

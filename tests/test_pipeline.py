@@ -45,6 +45,7 @@ def test_multi_frame_beats_single_frame_beats_blurred(session, results):
     assert p_multi > p_single + 0.5
     assert p_multi > p_oracle - 1.0  # within 1 dB of the oracle with the true kernels
     assert est.sync is not None and est.sync["verdict"] == "good"
+    assert est.prepared.how == "estimated" and oracle.prepared.how == "given"
     assert abs(est.calibration.td_ns - CFG.td_ns) < 2e6
     assert len(est.helpers) == 4 and all(h.method in ("features", "gyro") for h in est.helpers)
     # static scene: the agreement mask keeps nearly all of each helper's valid area

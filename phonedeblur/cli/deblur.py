@@ -12,7 +12,8 @@ from rich.table import Table
 from ..align import AlignConfig, available_detectors
 from ..errors import Cancelled, PhonedeblurError
 from ..job import Job
-from ..pipeline import ALIGN_MODES, RECTIFY_MODES, SYNC_MODES, PipelineConfig, choose_frame, deblur_frame, resolve_calibration
+from ..pipeline import ALIGN_MODES, RECTIFY_MODES, SYNC_MODES, PipelineConfig, choose_frame, deblur_frame
+from ..prepare import prepare
 from ..recording import read_session
 from ._common import add_json_flag, console, err_console, print_json
 
@@ -73,27 +74,22 @@ def run(args) -> int:
             bar.update(task, description=f"{prefix}{stage}"[:40], completed=done, total=total)
 
         job = Job(progress=show)
-        with job.stage("sync"):
-            calibration, R, sync_result = resolve_calibration(session, config, job=job)
-        sync_summary = None if sync_result is None else sync_result.summary()
+        prepared = prepare(session, config, job)
         if args.all:
             indices = list(range(len(session.frames)))
         else:
             indices = [choose_frame(session, index=args.frame,
                                     time_ns=None if args.time is None else int(round(args.time * 1e9)),
-                                    sharpest=args.sharpest, calibration=calibration, R_cam_imu=R)]
+                                    sharpest=args.sharpest, prepared=prepared)]
         for n, idx in enumerate(indices):
             prefix = f"frame {n + 1}/{len(indices)}: "
             try:
-                r = deblur_frame(session, idx, config, calibration=calibration, R_cam_imu=R, job=job)
+                r = deblur_frame(session, idx, config, prepared=prepared, job=job)
             except PhonedeblurError as e:
                 if not args.all or isinstance(e, Cancelled):
                     raise
                 err_console.print(f"[yellow]frame {idx}: skipped: {e}[/]")
                 continue
-            r.sync = sync_summary
-            if sync_summary is not None:
-                r.timings_s = {"sync": job.timings_s["sync"], **r.timings_s}
             out = str(Path(args.output) / f"frame_{r.sequence:06d}.png") if args.all else args.output
             _write(out, r.image)
             if args.single_out and not args.all:
@@ -105,7 +101,7 @@ def run(args) -> int:
     if args.json:
         print_json(summary if args.all else summary[0])
         return 0
-    _print_summary(results, sync_summary, report)
+    _print_summary(results, prepared, report)
     return 0
 
 
