@@ -17,7 +17,7 @@ from ..errors import PhonedeblurError
 from ._common import err_console
 
 #: Subcommand modules of this package, in the order ``--help`` lists them.
-SUBCOMMANDS = ["simulate", "info", "deblur", "evaluate", "sync", "rectify", "import_", "stream", "replay", "live"]
+SUBCOMMANDS = ["simulate", "info", "deblur", "evaluate", "sync", "rectify", "import_", "stream", "replay", "live", "batch"]
 
 EXIT_ERROR = 2
 EXIT_USAGE = 64
