@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from phonedeblur import batch
-from phonedeblur.cli import main
+from phonedeblur.cli import EXIT_USAGE, main
 from phonedeblur.errors import PhonedeblurError, ValidationError
 from phonedeblur.evaluate import EvalConfig, evaluate_session
 from phonedeblur.metrics import psnr, sharpness
@@ -251,7 +251,7 @@ def test_bad_arguments_exit_2_with_a_message(recs, tmp_path, capsys, argv, messa
 def test_bad_options_are_usage_errors(recs, tmp_path, capsys, argv):
     with pytest.raises(SystemExit) as e:
         main(["batch", str(recs["good"][0]), "-o", str(tmp_path / "o")] + argv)
-    assert e.value.code == 2
+    assert e.value.code == EXIT_USAGE
     assert "Traceback" not in capsys.readouterr().err
 
 

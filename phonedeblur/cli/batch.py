@@ -31,13 +31,13 @@ def add_parser(sub) -> None:
     frames = ("all", "sharpest", "middle")
     p = sub.add_parser(
         "batch", help="process many recordings on Dask (embedded local cluster or an existing one)",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Run deblur, evaluate, sync or import over many inputs as Dask tasks: one task per "
                     "(recording, frame) for deblur/evaluate (after one planning task per recording that "
                     "resolves its calibration), one per recording for sync/import. Writes the images, "
                     "OUTDIR/table.csv and OUTDIR/summary.html. A re-run skips what is done with the same "
                     "settings; a task that crashes is retried once, a data error is recorded at once; "
-                    "neither stops the others. Exit 0: every row ok or skipped; 1: some rows are errors.\n"
+                    "neither stops the others. Exit 0: every row ok or skipped; 1: some rows are errors; "
+                    "2: bad input or an unreachable scheduler (nothing run).\n"
                     "  phonedeblur batch recs/*.mcap -o out/                       # this machine, all cores\n"
                     "  phonedeblur batch recs/*.mcap -o out/ --frames all --workers 2\n"
                     "  phonedeblur batch recs/*.mcap -o out/ --scheduler tcp://10.0.0.5:8786\n"
@@ -77,7 +77,7 @@ def run(args) -> int:
     # distributed, which configures its loggers when imported)
     import distributed  # noqa: F401
 
-    verbose = getattr(args, "verbose", 0)
+    verbose = int(getattr(args, "verbose", 0) or 0) + int(getattr(args, "verbose_sub", 0) or 0)
     logging.getLogger("distributed").setLevel(logging.WARNING - 10 * min(verbose, 2) if verbose else logging.ERROR)
     if args.helpers < 0:
         raise ValidationError(f"--helpers must be >= 0, got {args.helpers}")
