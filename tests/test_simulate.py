@@ -126,3 +126,90 @@ def test_every_listed_scene_loads_offline():
     for name in SKIMAGE_SCENES:
         img = load_scene_image(name)
         assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3, name
+
+
+# --------------------------------------------------------------------------- what real phones add (#15.6)
+def _still(t):
+    return np.zeros((t.size, 3))
+
+
+def _sharp_cfg(**kw):
+    base = dict(width=W, height=H, focal_px=F, n_frames=5, exposure_ns=200_000, readout_ns=0, noise_std=0.0,
+                gyro_noise_rad_s=0.0, jpeg_quality=100)
+    return replace(SimConfig(), **{**base, **kw})
+
+
+def _shift(a, b, region):
+    """Median displacement of the dots of ``a`` inside ``region`` (u0, v0, u1, v1) to their nearest in ``b``."""
+    pa, pb = _dot_centroids(a), _dot_centroids(b)
+    u0, v0, u1, v1 = region
+    sel = pa[(pa[:, 0] > u0) & (pa[:, 0] < u1) & (pa[:, 1] > v0) & (pa[:, 1] < v1)]
+    d = np.array([pb[np.argmin(np.linalg.norm(pb - p, axis=1))] - p for p in sel])
+    return np.median(d, axis=0), len(sel)
+
+
+def test_translation_gives_depth_dependent_parallax():
+    from phonedeblur.simulate import Layer
+    vx, depth = 0.3, 2.0
+    cfg = _sharp_cfg(camera_velocity_m_s=(vx, 0.0, 0.0), layers=(Layer(depth, (0.05, 0.1, 0.45, 0.9), "dots"),))
+    s, _ = simulate_session("dots", cfg, rng=1, motion=_still)
+    f0, f4 = s.frames[0], s.frames[4]
+    dt = (f4.timestamp_ns - f0.timestamp_ns) * 1e-9
+    # the near plane moves by -f·vx·Δt/d; the background at infinity does not move
+    near, n_near = _shift(f0.image, f4.image, (0.1 * W, 0.15 * H, 0.35 * W, 0.85 * H))
+    far, n_far = _shift(f0.image, f4.image, (0.6 * W, 0.1 * H, 0.95 * W, 0.9 * H))
+    assert n_near >= 6 and n_far >= 6
+    assert near[0] == pytest.approx(-F * vx * dt / depth, abs=0.15) and abs(near[1]) < 0.15
+    assert np.abs(far).max() < 0.1
+    assert "simulator_translation" in s.metadata
+
+
+def test_moving_object_moves_by_its_own_velocity_and_background_depth_counts():
+    from phonedeblur.simulate import Layer
+    vy, depth = 0.2, 3.0
+    cfg = _sharp_cfg(background_depth_m=6.0, camera_velocity_m_s=(0.0, 0.1, 0.0),
+                     layers=(Layer(depth, (0.55, 0.1, 0.95, 0.9), "dots", velocity_m_s=(0.0, vy, 0.0)),))
+    s, _ = simulate_session("dots", cfg, rng=2, motion=_still)
+    f0, f4 = s.frames[0], s.frames[4]
+    dt = (f4.timestamp_ns - f0.timestamp_ns) * 1e-9
+    obj, n_obj = _shift(f0.image, f4.image, (0.6 * W, 0.2 * H, 0.9 * W, 0.8 * H))
+    bg, n_bg = _shift(f0.image, f4.image, (0.05 * W, 0.2 * H, 0.45 * W, 0.8 * H))
+    assert n_obj >= 6 and n_bg >= 6
+    # object: seen from c − o, relative velocity 0.1 − 0.2 m/s; background plane at 6 m: camera 0.1 m/s
+    assert obj[1] == pytest.approx(-F * (0.1 - vy) * dt / depth, abs=0.15)
+    assert bg[1] == pytest.approx(-F * 0.1 * dt / 6.0, abs=0.1)
+
+
+def test_lens_distortion_moves_pixels_as_opencv_projects_them():
+    import cv2
+    k = (-0.12, 0.03)
+    cfg = _sharp_cfg(n_frames=2)
+    plain, _ = simulate_session("dots", cfg, rng=3, motion=_still)
+    dist, _ = simulate_session("dots", replace(cfg, distortion=k), rng=3, motion=_still)
+    K = plain.camera.K
+    ideal = _dot_centroids(plain.frames[0].image)
+    seen = _dot_centroids(dist.frames[0].image)
+    rays = np.column_stack([(ideal - K[:2, 2]) / F, np.ones(len(ideal))])
+    pred, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), K, np.array([*k, 0, 0, 0]))
+    pred = pred.reshape(-1, 2)
+    inside = (pred[:, 0] > 6) & (pred[:, 0] < W - 6) & (pred[:, 1] > 6) & (pred[:, 1] < H - 6)
+    err = np.array([np.linalg.norm(seen - p, axis=1).min() for p in pred[inside]])
+    moved = np.linalg.norm(pred[inside] - ideal[inside], axis=1)
+    assert inside.sum() > 20 and moved.max() > 3          # the distortion is visible
+    assert np.median(err) < 0.1 and err.max() < 0.3
+    np.testing.assert_allclose(dist.camera.distortion, [*k])
+    hidden, _ = simulate_session("dots", replace(cfg, distortion=k, distortion_in_metadata=False), rng=3,
+                                 motion=_still)
+    assert hidden.camera.distortion is None and hidden.metadata["provenance.distortion"].startswith("assumed")
+
+
+def test_misstated_exposure_is_what_the_frames_say_and_marked_assumed():
+    cfg = replace(SimConfig(), width=64, height=48, focal_px=60.0, n_frames=2, exposure_ns=30_000_000,
+                  nominal_exposure_ns=10_000_000)
+    s, _ = simulate_session("coffee", cfg, rng=4)
+    assert {f.exposure_ns for f in s.frames} == {10_000_000}
+    assert s.metadata["provenance.exposure"].startswith("assumed: 10 ms")
+    assert int(s.metadata["simulator_true_exposure_ns"]) == 30_000_000
+    # the blur is the true exposure's: the same session with the true exposure stated has the same pixels
+    t, _ = simulate_session("coffee", replace(cfg, nominal_exposure_ns=None), rng=4)
+    assert all(np.array_equal(a.image, b.image) for a, b in zip(s.frames, t.frames))
