@@ -29,6 +29,9 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.writer import CompressionType, IndexType, Writer
 
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
+
 from recorder_protocol import (
     CameraCalibration,
     CompressedImage,
@@ -64,6 +67,14 @@ TOPIC_SYNC_CALIBRATION = "/calibration/sync"
 TOPIC_TRUTH_LATENT = "/truth/latent"
 TOPIC_TRUTH_GYRO = "/truth/gyro"
 TOPIC_TRUTH_CALIBRATION = "/truth/calibration"
+#: Views for Foxglove, derived from the topics above and not read back: one
+#: ``foxglove.Vector3`` per gyro sample (rad/s, IMU frame, log time = sample time) so the
+#: Plot panel draws ``/imu/gyro_sample.x`` as a line, and the ``foxglove.FrameTransform``
+#: of ``R_cam_imu`` (parent ``imu``, child the camera frame) for the 3D panel.
+TOPIC_GYRO_SAMPLE = "/imu/gyro_sample"
+TOPIC_TF = "/tf"
+#: Parent frame of :data:`TOPIC_TF`.
+IMU_FRAME_ID = "imu"
 
 META_RECORDING = "phonedeblur.recording"
 META_DEVICE = "phonedeblur.device"
@@ -78,6 +89,8 @@ TOPICS = {
     TOPIC_TRUTH_LATENT: CompressedImage,
     TOPIC_TRUTH_GYRO: GyroBatch,
     TOPIC_TRUTH_CALIBRATION: SyncCalibration,
+    TOPIC_GYRO_SAMPLE: Vector3,
+    TOPIC_TF: FrameTransform,
 }
 REQUIRED_TOPICS = (TOPIC_IMAGE, TOPIC_FRAME_INFO, TOPIC_CAMERA_CALIBRATION, TOPIC_GYRO)
 
@@ -205,6 +218,42 @@ def msg_to_camera(m: CameraCalibration) -> CameraModel:
                        distortion=np.array(m.D) if len(m.D) else None)
 
 
+def quaternion_from_matrix(R: np.ndarray) -> tuple[float, float, float, float]:
+    """Unit quaternion ``(x, y, z, w)`` (Hamilton) of a rotation matrix, ``w >= 0``
+    (Shepperd's method: the largest of the four squared components first)."""
+    R = np.asarray(R, dtype=np.float64)
+    tr = np.trace(R)
+    cands = np.array([1 + tr, 1 + 2 * R[0, 0] - tr, 1 + 2 * R[1, 1] - tr, 1 + 2 * R[2, 2] - tr])
+    k = int(np.argmax(cands))
+    r = np.sqrt(max(cands[k], 0.0))
+    if k == 0:
+        q = [(R[2, 1] - R[1, 2]) / (2 * r), (R[0, 2] - R[2, 0]) / (2 * r), (R[1, 0] - R[0, 1]) / (2 * r), r / 2]
+    elif k == 1:
+        q = [r / 2, (R[0, 1] + R[1, 0]) / (2 * r), (R[0, 2] + R[2, 0]) / (2 * r), (R[2, 1] - R[1, 2]) / (2 * r)]
+    elif k == 2:
+        q = [(R[0, 1] + R[1, 0]) / (2 * r), r / 2, (R[1, 2] + R[2, 1]) / (2 * r), (R[0, 2] - R[2, 0]) / (2 * r)]
+    else:
+        q = [(R[0, 2] + R[2, 0]) / (2 * r), (R[1, 2] + R[2, 1]) / (2 * r), r / 2, (R[1, 0] - R[0, 1]) / (2 * r)]
+    q = np.array(q) / np.linalg.norm(q)
+    if q[3] < 0:
+        q = -q
+    return tuple(float(v) for v in q)
+
+
+def frame_transform(R_cam_imu: np.ndarray, timestamp_ns: int, camera_frame_id: str) -> FrameTransform:
+    """``foxglove.FrameTransform`` from the IMU frame (parent) to the camera frame (child).
+
+    Foxglove (like ROS TF) gives the child's pose in the parent frame, ``p_parent = R p_child
+    + t``, so the rotation is ``R_imu_cam = R_cam_imuᵀ``; the translation is unknown to the
+    recording and written as 0.
+    """
+    x, y, z, w = quaternion_from_matrix(np.asarray(R_cam_imu).T)
+    msg = FrameTransform(parent_frame_id=IMU_FRAME_ID, child_frame_id=camera_frame_id)
+    msg.rotation.x, msg.rotation.y, msg.rotation.z, msg.rotation.w = x, y, z, w
+    msg.timestamp.FromNanoseconds(int(timestamp_ns))
+    return msg
+
+
 def device_to_metadata(device: DeviceInfo) -> dict[str, str]:
     return {"model": device.model, "clock_source": device.clock_source,
             "r_cam_imu": json.dumps(device.R_cam_imu.ravel().tolist())}
@@ -231,11 +280,19 @@ class RecordingWriter:
     frame_id : str
         The camera's coordinate frame name in the image and calibration messages (an
         imported ROS bag keeps its source ``frame_id``).
+    gyro_samples : bool
+        Also write :data:`TOPIC_GYRO_SAMPLE` (one message per gyro sample, for Foxglove's
+        Plot panel). Each sample is written just before the first later-stamped message,
+        so a file written in log-time order stays in log-time order.
     """
 
     def __init__(self, output: str | Path | BinaryIO, *, chunk_size: int = DEFAULT_CHUNK_SIZE,
-                 frame_id: str = "camera"):
+                 frame_id: str = "camera", gyro_samples: bool = True):
         self.frame_id = frame_id or "camera"
+        self.gyro_samples = gyro_samples
+        self._pending_samples: list[tuple[int, float, float, float]] = []
+        self._device: DeviceInfo | None = None
+        self._tf_written = False
         self._own = isinstance(output, (str, Path))
         self._stream = open(output, "wb") if self._own else output
         self.path = str(output) if self._own else getattr(output, "name", "<stream>")
@@ -256,6 +313,7 @@ class RecordingWriter:
         meta.update(extra_metadata or {})
         self._writer.add_metadata(META_RECORDING, meta)
         self._writer.add_metadata(META_DEVICE, device_to_metadata(device))
+        self._device = device
         self._started = True
 
     def _channel(self, topic: str) -> int:
@@ -275,11 +333,40 @@ class RecordingWriter:
             raise RecordingError(f"{self.path}: write before start()")
         if topic not in TOPICS:
             raise RecordingError(f"{self.path}: {topic!r} is not a topic of the recording format")
+        if self._pending_samples:
+            self._write_samples(int(log_time_ns))
         seq = self._seq.get(topic, 0)
         self._seq[topic] = seq + 1
         self._writer.add_message(self._channel(topic), log_time=int(log_time_ns), data=data,
                                  publish_time=int(log_time_ns if publish_time_ns is None else publish_time_ns),
                                  sequence=seq)
+        if topic == TOPIC_CAMERA_CALIBRATION and self._device is not None and not self._tf_written:
+            self._tf_written = True
+            self.write(TOPIC_TF, frame_transform(self._device.R_cam_imu, log_time_ns, self.frame_id), log_time_ns)
+        if topic == TOPIC_GYRO and self.gyro_samples:
+            try:
+                t, w = batch_to_arrays(GyroBatch.FromString(data), f"{self.path}: {topic}")
+            except Exception:  # noqa: BLE001 - a damaged batch is the reader's to report; no view of it
+                return
+            self._pending_samples.extend(zip(t.tolist(), *w.T.tolist()))
+
+    def _write_samples(self, until_ns: int | None = None) -> None:
+        """Write the pending per-sample gyro messages stamped ``<= until_ns`` (all: None)."""
+        pending = self._pending_samples
+        n = len(pending) if until_ns is None else next((i for i, s in enumerate(pending) if s[0] > until_ns),
+                                                       len(pending))
+        if not n:
+            return
+        ch = self._channel(TOPIC_GYRO_SAMPLE)
+        seq = self._seq.get(TOPIC_GYRO_SAMPLE, 0)
+        for t, x, y, z in pending[:n]:
+            if t < 0:  # MCAP log times are unsigned; the batch itself carries it
+                continue
+            self._writer.add_message(ch, log_time=int(t), publish_time=int(t), sequence=seq,
+                                     data=Vector3(x=x, y=y, z=z).SerializeToString())
+            seq += 1
+        self._seq[TOPIC_GYRO_SAMPLE] = seq
+        del pending[:n]
 
     def write(self, topic: str, message, log_time_ns: int) -> None:
         """Write one protobuf message on a format topic."""
@@ -288,6 +375,8 @@ class RecordingWriter:
         self.write_raw(topic, message.SerializeToString(), log_time_ns)
 
     def add_camera(self, camera: CameraModel, timestamp_ns: int) -> None:
+        """The intrinsics (followed, the first time, by the device's ``R_cam_imu`` as a
+        :data:`TOPIC_TF` transform)."""
         self.write(TOPIC_CAMERA_CALIBRATION, camera_to_msg(camera, timestamp_ns, self.frame_id), timestamp_ns)
 
     def add_calibration(self, calibration: Calibration, timestamp_ns: int, *, truth: bool = False) -> None:
@@ -329,6 +418,7 @@ class RecordingWriter:
         asks the OS to put it on disk (survives power loss; slow). Each flush ends a chunk,
         so flushing more often than every few hundred ms makes many small chunks.
         """
+        self._write_samples()
         self._writer.flush()
         if fsync and hasattr(self._stream, "fileno"):
             import os
@@ -337,6 +427,7 @@ class RecordingWriter:
 
     def finish(self) -> None:
         """Write the summary and close (the stream too, if this writer opened it)."""
+        self._write_samples()
         self._writer.finish()
         if self._own:
             self._stream.close()
@@ -358,8 +449,11 @@ def write_session(path: str | Path, session: Session, *, encoding: str = "jpeg",
     re-encoding ``frame.image``.
     """
     starts = [f.timestamp_ns for f in session.frames[:1]] + [int(t) for t in session.gyro.timestamps_ns[:1]]
+    if session.truth is not None and session.truth.gyro is not None and len(session.truth.gyro):
+        starts.append(int(session.truth.gyro.timestamps_ns[0]))  # the calibrations precede every message
     t0 = min(starts, default=0)
-    w = RecordingWriter(path, chunk_size=chunk_size)
+    w = RecordingWriter(path, chunk_size=chunk_size,
+                        frame_id=str(session.metadata.get("import.camera_frame_id", "camera")))
     w.start(session.device, extra_metadata={k: str(v) for k, v in session.metadata.items()
                                             if isinstance(v, (str, int, float))})
     w.add_camera(session.camera, t0)
