@@ -89,6 +89,10 @@ TOPICS = {
     TOPIC_TRUTH_LATENT: CompressedImage,
     TOPIC_TRUTH_GYRO: GyroBatch,
     TOPIC_TRUTH_CALIBRATION: SyncCalibration,
+}
+#: topic → message class of the views for Foxglove (written by :class:`RecordingWriter`,
+#: counted but never decoded by :func:`read_session`; not part of the live link).
+VIEW_TOPICS = {
     TOPIC_GYRO_SAMPLE: Vector3,
     TOPIC_TF: FrameTransform,
 }
@@ -318,7 +322,7 @@ class RecordingWriter:
 
     def _channel(self, topic: str) -> int:
         if topic not in self._channels:
-            cls = TOPICS[topic]
+            cls = TOPICS[topic] if topic in TOPICS else VIEW_TOPICS[topic]
             name = cls.DESCRIPTOR.full_name
             if name not in self._schemas:
                 self._schemas[name] = self._writer.register_schema(
@@ -342,7 +346,9 @@ class RecordingWriter:
                                  sequence=seq)
         if topic == TOPIC_CAMERA_CALIBRATION and self._device is not None and not self._tf_written:
             self._tf_written = True
-            self.write(TOPIC_TF, frame_transform(self._device.R_cam_imu, log_time_ns, self.frame_id), log_time_ns)
+            tf = frame_transform(self._device.R_cam_imu, log_time_ns, self.frame_id)
+            self._writer.add_message(self._channel(TOPIC_TF), log_time=int(log_time_ns), data=tf.SerializeToString(),
+                                     publish_time=int(log_time_ns), sequence=0)
         if topic == TOPIC_GYRO and self.gyro_samples:
             try:
                 t, w = batch_to_arrays(GyroBatch.FromString(data), f"{self.path}: {topic}")
@@ -691,6 +697,9 @@ def read_session(path: str | Path) -> tuple[Session, ReadReport]:
     camera = calib = truth_calib = None
     for m in iter_raw_messages(path, report):
         cls = TOPICS.get(m.topic)
+        if m.topic in VIEW_TOPICS:  # derived for Foxglove; the data come from the topics above
+            report.counts[m.topic] = report.counts.get(m.topic, 0) + 1
+            continue
         if cls is None:
             report.ignored_topics[m.topic] = report.ignored_topics.get(m.topic, 0) + 1
             continue

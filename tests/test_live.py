@@ -18,7 +18,7 @@ from dataclasses import replace
 import pytest
 
 from phonedeblur.live import FrameHook, IncrementalRecorder, LiveConfig, LivePipeline, run_live
-from phonedeblur.recording import iter_raw_messages, read_session, write_session
+from phonedeblur.recording import VIEW_TOPICS, iter_raw_messages, read_session, write_session
 from phonedeblur.simulate import SimConfig, simulate_session
 from phonedeblur.source import LinkSource, McapSource, check_topic_map
 from recorder_protocol.device_sim import DeviceSimulator, PtySink, TcpServerSink
@@ -29,7 +29,10 @@ FAST = LinkConfig(read_timeout_s=0.01, reconnect_interval_s=0.05, reconnect_time
 
 
 def raw(path):
-    return [(m.topic, m.log_time_ns, m.publish_time_ns, m.sequence, m.data) for m in iter_raw_messages(path)]
+    """The recording-format messages of a file (the derived Foxglove views left out: each
+    writer derives them itself)."""
+    return [(m.topic, m.log_time_ns, m.publish_time_ns, m.sequence, m.data) for m in iter_raw_messages(path)
+            if m.topic not in VIEW_TOPICS]
 
 
 def device_messages(path):

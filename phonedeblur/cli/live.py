@@ -9,6 +9,7 @@ from pathlib import Path
 
 from recorder_protocol.link import LinkConfig
 
+from ..foxglove_server import DEFAULT_HOST, DEFAULT_PORT, FoxgloveServer, parse_address
 from ..live import LiveConfig, LivePipeline, default_hooks, run_live
 from ..source import LinkSource, MessageSource
 from ._common import add_json_flag, console, err_console, print_json
@@ -26,6 +27,9 @@ def add_pipeline_args(p) -> None:
                         "(default: refuse, and say so)")
     p.add_argument("--no-sync", action="store_true", help="do not run the gyro-camera sync EKF")
     p.add_argument("--quiet", action="store_true", help="no status line")
+    p.add_argument("--foxglove", nargs="?", const=f"{DEFAULT_HOST}:{DEFAULT_PORT}", default=None, type=parse_address,
+                   metavar="HOST:PORT", help="serve the session to Foxglove Studio over WebSocket as it arrives "
+                   f"(alone: {DEFAULT_HOST}:{DEFAULT_PORT}, loopback; docs/foxglove.md)")
     add_json_flag(p)
 
 
@@ -98,6 +102,11 @@ def run_pipeline(args, source: MessageSource) -> int:
     stop = getattr(source, "stop", None)
     if stop is not None:
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    server = None
+    if getattr(args, "foxglove", None):
+        server = FoxgloveServer(*args.foxglove)
+        source.subscribe(server)
+        err_console.print(f"serving to Foxglove at {server.url}", highlight=False)
     try:
         summary = run_live(source, record=args.record, hooks=hooks, config=config,
                            flush_interval_s=args.flush_interval, on_status=status_printer(args),
@@ -105,6 +114,9 @@ def run_pipeline(args, source: MessageSource) -> int:
     except KeyboardInterrupt:
         err_console.print("interrupted; the recording was finished")
         return 130
+    finally:
+        if server is not None:
+            server.close()
     d = vars(summary)
     if args.json:
         print_json(d)
