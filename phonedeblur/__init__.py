@@ -5,3 +5,6 @@ docstrings of :mod:`phonedeblur.model`.
 """
 
 __version__ = "0.1.0"
+
+
+__all__ = ["__version__"]

@@ -933,3 +933,12 @@ def agreement_mask(main: np.ndarray, helper: np.ndarray, valid: np.ndarray, *, f
     w = np.clip(2.0 - d * np.float32(1 / tau), 0.0, 1.0)
     w *= v
     return w
+
+
+__all__ = [
+    "AlignConfig", "Alignment", "HomographyFit", "KNOWN_DETECTORS", "METHOD_FEATURES", "METHOD_GYRO",
+    "Matches", "agreement_mask", "align_frames", "align_pair", "align_points", "apply_homography",
+    "available_detectors", "corner_error_px", "decide", "detect", "fit_homography", "frame_blur_extent_px",
+    "frame_gyro_homography", "gyro_homography", "image_corners", "match_features", "normalize_homography",
+    "resolve_detector", "to_gray_u8", "warp_to_main"
+]

@@ -42,3 +42,9 @@ class AlignmentError(PhonedeblurError):
 
 class Cancelled(PhonedeblurError):
     """A long operation was cancelled by its caller's ``cancel()`` callback."""
+
+
+__all__ = [
+    "AlignmentError", "Cancelled", "GyroCoverageError", "ImportFormatError", "LinkError", "PhonedeblurError",
+    "RecordingError", "SyncError", "UnsupportedVersionError", "ValidationError"
+]

@@ -265,3 +265,6 @@ def report_sections(numbers: dict, images: dict, session: Session) -> list[dict]
     html += ["<h3>full-resolution crops (the most textured 200×200 region of the main frame)</h3>",
              report.crops_html(crops, best, bs)]
     return [{"title": numbers["name"], "html": "\n".join(html), "figures": figs}]
+
+
+__all__ = ["EvalConfig", "METHODS", "baseline_tiles", "evaluate_session", "overall", "report_sections"]

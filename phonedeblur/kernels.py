@@ -727,3 +727,10 @@ def match_dots(observed: np.ndarray, latent: np.ndarray, track: OrientationTrack
         ext.append(float(max(nz_r[-1] - nz_r[0], nz_c[-1] - nz_c[0])))
         keep.append(d)
     return DotMatch(uv=uv[keep], ncc=np.array(ncc), centroid_err_px=np.array(cerr), extent_px=np.array(ext))
+
+
+__all__ = [
+    "DotMatch", "KernelConfig", "ROW_WINDOWS", "TileKernels", "WEIGHTINGS", "blurriness", "choose_tile_grid",
+    "find_dots", "frame_kernels", "kernel_spread_px", "kernel_trajectories", "match_dots", "max_block_rows",
+    "pose_overlap", "render_kernel", "render_kernels"
+]

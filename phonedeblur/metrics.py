@@ -56,3 +56,6 @@ def sharpness(image: np.ndarray, *, border_px: int = 0, percentile: float = 99.0
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8.0
     gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8.0
     return float(100.0 * np.percentile(np.hypot(gx, gy), percentile))
+
+
+__all__ = ["psnr", "sharpness", "ssim"]

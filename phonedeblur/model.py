@@ -359,3 +359,9 @@ class Session:
         """The camera model with the focal length of ``calibration`` (default: the session's)."""
         c = calibration or self.calibration
         return self.camera.with_focal(c.focal_px)
+
+
+__all__ = [
+    "Calibration", "CalibrationSource", "CameraModel", "DeviceInfo", "Frame", "GroundTruth", "GyroSeries",
+    "Session"
+]

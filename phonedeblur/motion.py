@@ -241,3 +241,10 @@ def rotation_homography(K: np.ndarray, R_rel: np.ndarray) -> np.ndarray:
     """``K · R_rel · K⁻¹`` (..., 3, 3): the pixel map of a pure camera rotation."""
     K = np.asarray(K, dtype=np.float64)
     return K @ np.asarray(R_rel) @ np.linalg.inv(K)
+
+
+__all__ = [
+    "MAX_GAP_PERIODS", "OrientationTrack", "integrate_rates", "orientation_track", "quat_conjugate",
+    "quat_from_matrix", "quat_from_rotvec", "quat_multiply", "quat_to_matrix", "quat_to_rotvec",
+    "rotation_homography", "slerp"
+]

@@ -451,3 +451,10 @@ def _deblur_frame(session, index, config, calibration, R_cam_imu, job: Job) -> D
     return DeblurResult(image=resp.to_display_u8(final), single_image=single_u8, frame_index=index,
                         sequence=main.sequence, calibration=calibration, kernels=tk, helpers=records,
                         sync=sync_summary, noise_std=float(noise), R_cam_imu=R_cam_imu)
+
+
+__all__ = [
+    "ALIGN_MODES", "DeblurResult", "HelperRecord", "LAMBDA_PER_NOISE_BY_JPEG", "PipelineConfig",
+    "RECTIFY_MODES", "SYNC_MODES", "choose_frame", "choose_helpers", "deblur_frame", "lambda_per_noise_for",
+    "resolve_calibration"
+]

@@ -123,3 +123,6 @@ def plot_kernel(kernel: np.ndarray, ax=None, *, cmap: str = "magma", title: str 
     if title:
         ax.set_title(title, fontsize=9)
     return fig
+
+
+__all__ = ["plot_kernel", "plot_kernel_grid"]

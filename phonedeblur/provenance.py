@@ -233,3 +233,10 @@ def focal_check(focal_px: float, width: int, height: int, *, reference_focal_px:
             out.append(f"focal {focal_px:.1f} px at {width}x{height} is {r:.2f}x the {f_exp:.1f} px that "
                        f"{what} implies for an uncropped output{hint}")
     return out
+
+
+__all__ = [
+    "FOV_RANGE_DEG", "GyroCoverage", "NAMES", "PREFIX", "SOURCES", "SYNC_ESTIMATES", "WARNING_PREFIX",
+    "assumption_lines", "assumptions", "describe", "focal_check", "gyro_coverage", "mark", "parse",
+    "provenance", "warn", "warnings"
+]

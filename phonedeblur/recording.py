@@ -836,3 +836,15 @@ def _merge_gyro(parts, report: ReadReport, topic: str) -> GyroSeries:
         report.problems.append(f"{report.path}: {topic}: {int((~keep).sum())} samples with repeated "
                                f"timestamps dropped")
     return GyroSeries(t[keep], w[keep])
+
+
+__all__ = [
+    "DEFAULT_CHUNK_SIZE", "FORMAT_NAME", "FORMAT_VERSION", "GYRO_BATCH", "IMU_FRAME_ID", "MCAP_MAGIC",
+    "META_DEVICE", "META_RECORDING", "REQUIRED_TOPICS", "RawMessage", "ReadReport", "RecordingWriter",
+    "TOPICS", "TOPIC_CAMERA_CALIBRATION", "TOPIC_FRAME_INFO", "TOPIC_GYRO", "TOPIC_GYRO_SAMPLE",
+    "TOPIC_IMAGE", "TOPIC_SYNC_CALIBRATION", "TOPIC_TF", "TOPIC_TRUTH_CALIBRATION", "TOPIC_TRUTH_GYRO",
+    "TOPIC_TRUTH_LATENT", "VIEW_TOPICS", "batch_to_arrays", "calibration_to_msg", "camera_to_msg",
+    "decode_image", "device_to_metadata", "distortion_model_name", "encode_image", "frame_transform",
+    "gyro_to_batch", "iter_raw_messages", "jpeg_quality", "metadata_to_device", "msg_to_calibration",
+    "msg_to_camera", "quaternion_from_matrix", "read_session", "write_session"
+]

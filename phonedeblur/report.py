@@ -112,3 +112,6 @@ def crops_html(images: dict, centre_uv: tuple[int, int], size: int = 200) -> str
                      f"alt='{html.escape(name)}' src='data:image/png;base64,{png}'>"
                      f"<figcaption class='note'>{html.escape(name)}</figcaption></figure>")
     return f"<div class='crops'>{''.join(cells)}</div>"
+
+
+__all__ = ["crops_html", "figure_png", "gyro_figure", "image_png", "render_html", "table"]

@@ -37,3 +37,6 @@ class GammaResponse:
     def to_display_u8(self, linear: np.ndarray) -> np.ndarray:
         """Linear float → display uint8 (rounded)."""
         return np.round(self.to_display(linear) * 255.0).astype(np.uint8)
+
+
+__all__ = ["GammaResponse"]

@@ -324,3 +324,10 @@ def simulate_session(scene: str = "astronaut", config: SimConfig = SimConfig(), 
                       metadata={"simulator_scene": scene, "simulator_gamma": c.gamma,
                                 "simulator_noise_std": c.noise_std})
     return session, encoded
+
+
+__all__ = [
+    "MAX_SUBSTEP_PX", "PHONE_R_CAM_IMU", "SKIMAGE_SCENES", "ShakeConfig", "SimConfig", "TRUTH_RATE_HZ",
+    "checker_scene", "dots_scene", "hand_shake", "load_scene_image", "make_canvas", "render_blurred",
+    "render_rows", "simulate_session"
+]

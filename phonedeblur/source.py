@@ -306,3 +306,9 @@ def check_topic_map() -> None:
     unmapped = set(TOPICS) - set(TYPE_FOR_TOPIC)
     if unmapped:
         raise LinkError(f"recording topics with no link message type: {sorted(unmapped)}")
+
+
+__all__ = [
+    "LinkSource", "McapSource", "MessageSource", "RESERVED_METADATA", "SourceEvent", "check_topic_map",
+    "event_from_wire", "hello_device", "hello_metadata"
+]

@@ -66,3 +66,6 @@ def summarize(session: Session, report: ReadReport) -> dict:
                                "bias_rad_s": t.bias_rad_s.tolist(), "latent_images": len(session.truth.latent),
                                "truth_gyro_samples": 0 if session.truth.gyro is None else len(session.truth.gyro)}
     return out
+
+
+__all__ = ["summarize"]

@@ -183,3 +183,6 @@ def blend_tiles(tiles, grid: TileGrid) -> np.ndarray:
     if np.any(wsum <= 0):
         raise ValidationError("blend_tiles: some pixels are covered by no tile window")
     return acc / (wsum[..., None] if extra else wsum)
+
+
+__all__ = ["TileGrid", "blend_tiles", "split_tiles", "tile_region", "tile_window"]

@@ -26,3 +26,7 @@ from .messages import (  # noqa: F401
     SyncCalibration,
     file_descriptor_set,
 )
+
+__all__ = ["LINK_MESSAGE_TYPES", "MESSAGE_TYPES", "CameraCalibration", "Chunk", "CompressedImage", "DeviceInfo",
+           "FrameInfo", "Goodbye", "GyroBatch", "Heartbeat", "Hello", "Shutter", "SyncCalibration",
+           "file_descriptor_set"]

@@ -277,3 +277,10 @@ class SequenceTracker:
     @property
     def total_lost(self) -> int:
         return sum(self.lost.values())
+
+
+__all__ = [
+    "DecoderStats", "FrameDecoder", "HEADER_BYTES", "MAX_FRAME_BYTES", "MAX_PAYLOAD", "MsgType",
+    "OVERHEAD_BYTES", "PROTOCOL_MAJOR", "PROTOCOL_MINOR", "Packet", "SYNC", "SequenceTracker",
+    "TRAILER_BYTES", "encode_frame"
+]

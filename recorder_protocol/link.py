@@ -375,3 +375,6 @@ class Link:
                 with self._cond:
                     self._done = True
                     self._cond.notify_all()
+
+
+__all__ = ["Link", "LinkClosed", "LinkConfig", "LinkStats", "open_port"]

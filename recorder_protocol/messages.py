@@ -41,3 +41,6 @@ def file_descriptor_set(descriptor: Descriptor) -> bytes:
 
     add(descriptor.file)
     return fds.SerializeToString()
+
+
+__all__ = ["LINK_MESSAGE_TYPES", "MESSAGE_TYPES", "file_descriptor_set"]

@@ -318,3 +318,9 @@ class MessageDecoder:
         self.stats.incomplete_messages += len(self._partial)
         self._partial.clear()
         return out
+
+
+__all__ = [
+    "DEFAULT_CHUNK_BYTES", "FRAME_TYPES", "MAX_MESSAGE_BYTES", "MessageDecoder", "MessageEncoder",
+    "MessageStats", "ProtocolVersionError", "TOPIC_FOR_TYPE", "TYPE_FOR_TOPIC", "WireMessage"
+]

@@ -291,7 +291,7 @@ def test_rosbag2_axis_map_overrides_tf_and_no_tf_is_assumed(tmp_path):
     bag = MF.make_rosbag2(tmp_path / "b", encoding="rgb8", split=1)
     s = import_recording(bag, axis_map="x,y,z")
     np.testing.assert_array_equal(s.device.R_cam_imu, np.eye(3))
-    assert s.metadata["provenance.R_cam_imu"].startswith("assumed: axis_map x,y,z (given); /tf_static has")
+    assert s.metadata["provenance.R_cam_imu"].startswith("given: axis_map x,y,z (given); /tf_static has")
     no_tf = MF.make_rosbag2(tmp_path / "n", encoding="rgb8", split=1, tf=False)
     s = import_recording(no_tf)
     assert s.metadata["provenance.R_cam_imu"] == "assumed: axis_map x,y,z (no /tf_static topic)"

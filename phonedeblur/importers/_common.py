@@ -653,3 +653,14 @@ def android_orientation(width: int, height: int, sensor_orientation_deg: int,
     base = R_UPRIGHT_DEVICE if portrait or so in (0, 180) else rotation_camera_frame(undo) @ R_UPRIGHT_DEVICE
     return rotate, rotation_camera_frame(rotate) @ base
 
+
+
+__all__ = [
+    "FrameSpec", "ImageSource", "Imported", "OVERRIDES", "RATE_UNITS", "ROTATIONS", "R_UPRIGHT_DEVICE",
+    "Row", "TIMESTAMP_REFS", "TIME_UNITS_NS", "UNDO_SENSOR_ORIENTATION", "android_orientation",
+    "apply_overrides", "base_metadata", "check_rotation", "decode_jpeg_file", "field_float", "field_ns",
+    "file_images", "format_axis_map", "frames_from_specs", "iter_video", "make_gyro", "open_video",
+    "parse_axis_map", "read_rows", "readout_rotation", "repeated_video_frames", "rotate_camera",
+    "rotate_image", "rotation_camera_frame", "to_ns", "to_top_row_start", "video_images", "video_info",
+    "write_imported"
+]

@@ -278,3 +278,6 @@ def load(src: str | Path, preset: str | None = None, **options) -> Imported:
     })
     return Imported(camera=camera, device=device, calibration=calibration, gyro=gyro, frames=frames,
                     images=file_images([p for _, p in numbered]), metadata=meta)
+
+
+__all__ = ["CC9", "FramesCsvOptions", "IMAGE_SUFFIXES", "PRESETS", "detect_cc9", "load", "options_from"]

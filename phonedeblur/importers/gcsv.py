@@ -226,3 +226,8 @@ def _isnum(s: str) -> bool:
         return True
     except Exception:
         return False
+
+
+__all__ = [
+    "MAGIC", "READOUT_DIRECTIONS", "R_CV_GYROFLOW", "detect", "load", "orientation_matrix", "parse_gcsv"
+]

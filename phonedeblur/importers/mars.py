@@ -205,3 +205,6 @@ def load(src: str | Path, *, video: str | None = None, video_offset: int | None 
             if ln.strip() and not ln.startswith("#"))
     return Imported(camera=camera, device=device, calibration=calibration, gyro=gyro, frames=frames,
                     images=video_images(video_path, rotation), metadata=meta)
+
+
+__all__ = ["detect", "load"]

@@ -116,3 +116,6 @@ def load(src: str | Path, *, sensor_orientation_deg: int = 90, rotate: str = "au
     })
     return Imported(camera=camera, device=device, calibration=calibration, gyro=gyro, frames=frames,
                     images=video_images(video, rotation), metadata=meta)
+
+
+__all__ = ["detect", "load"]

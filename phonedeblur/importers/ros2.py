@@ -51,6 +51,7 @@ import numpy as np
 
 from ..errors import ImportFormatError
 from ..model import CameraModel, Calibration, DeviceInfo
+from ..provenance import mark
 from ._common import (
     FrameSpec,
     Imported,
@@ -465,18 +466,25 @@ def load(src: str | Path, *, imu_topic: str | None = None, image_topic: str | No
         meta["import.camera_frame_id"] = cam_frame
     if imu_frame:
         meta["import.imu_frame_id"] = imu_frame
-    meta.update({
-        "provenance.timestamps": f"recorder: {'header.stamp' if time_source == 'header' else 'log time'}, marks "
-                                 f"'{timestamp_ref}' of exposure (assumed), converted to the top row's start",
-        "provenance.frame_mapping": f"one frame per {img_t} message ({img_schema})",
-        "provenance.exposure": f"assumed: {exposure_ms} ms (ROS image messages carry none)",
-        "provenance.readout": f"assumed: {readout_ms} ms",
-        "provenance.td": f"assumed: {td_ms} ms",
-        "provenance.bias": "assumed: 0",
-        "provenance.R_cam_imu": r_prov,
-        "provenance.gyro": f"recorder: {imu_t} angular_velocity (rad/s)",
-    })
+    mark(meta, "timestamps", "recorder", f"{'header.stamp' if time_source == 'header' else 'log time'}, marks "
+                                         f"'{timestamp_ref}' of exposure (assumed), converted to the top row's start")
+    mark(meta, "frame_mapping", "recorder", f"one frame per {img_t} message ({img_schema})")
+    mark(meta, "exposure", "assumed", f"{exposure_ms} ms (ROS image messages carry none)")
+    mark(meta, "readout", "assumed", f"{readout_ms} ms (ROS image messages carry none)")
+    mark(meta, "readout_direction", "assumed", "top-bottom (rows of the image as stored)")
+    mark(meta, "td", "assumed", f"{td_ms} ms")
+    mark(meta, "bias", "assumed", "0")
+    src, _, detail = r_prov.partition(": ")
+    mark(meta, "R_cam_imu", src if src != "assumed" or "(given)" not in detail else "given", detail)
+    mark(meta, "gyro", "recorder", f"{imu_t} angular_velocity (rad/s)")
     if focal_measured:
         meta["provenance.calibration_source"] = "assumed (readout and td are not in a bag)"
     return Imported(camera=camera, device=device, calibration=calibration, gyro=gyro, frames=frames,
                     images=images, metadata=meta)
+
+
+__all__ = [
+    "CAMERA_INFO", "COMPRESSED", "IMAGE", "IMU", "MCAP_MAGIC", "OPENCV_DISTORTION_MODELS", "SQLITE_MAGIC",
+    "TF", "bag_files", "convert_hint", "decode_ros_image", "detect", "load", "quaternion_matrix",
+    "tf_rotation"
+]

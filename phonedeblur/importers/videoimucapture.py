@@ -506,3 +506,9 @@ def load(src: str | Path, *, video: str | None = None, video_offset: int | None 
     })
     return Imported(camera=camera, device=device, calibration=calibration, gyro=gyro, frames=frames,
                     images=video_images(video_path, rotation), metadata=meta)
+
+
+__all__ = [
+    "META_NAMES", "R_UPRIGHT_DEVICE", "UNDO_SENSOR_ORIENTATION", "choose_video_offset", "detect",
+    "find_files", "load", "read_metadata", "video_flows"
+]

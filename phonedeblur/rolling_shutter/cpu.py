@@ -127,3 +127,6 @@ def rectify(image: np.ndarray, warp: RowWarp, *, tol_px: float = TOL_PX,
     """
     map_u, map_v, valid = inverse_map(warp, tol_px=tol_px, max_iter=max_iter)
     return remap(image, map_u, map_v, valid), valid
+
+
+__all__ = ["MAX_ITER", "TOL_PX", "inverse_map", "rectify", "remap", "table_rows"]

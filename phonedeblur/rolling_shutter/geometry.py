@@ -130,3 +130,6 @@ def apply_homographies(M: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.
     Y = M[..., 1, 0] * u + M[..., 1, 1] * v + M[..., 1, 2]
     Z = M[..., 2, 0] * u + M[..., 2, 1] * v + M[..., 2, 2]
     return X / Z, Y / Z
+
+
+__all__ = ["RowWarp", "apply_homographies", "row_times_ns", "row_warp"]

@@ -312,3 +312,6 @@ class GLRectifier:
         """Rectify one frame (see :func:`phonedeblur.rolling_shutter.rectify_frame`)."""
         t_ref = frame.mid_exposure_ns(readout_ns) if t_ref_ns is None else int(t_ref_ns)
         return self.rectify_warp(image, self.warp_for(track, K, frame, readout_ns=readout_ns, t_ref_ns=t_ref))
+
+
+__all__ = ["COL_STEP_PX", "GLRectifier", "GLUnavailableError", "ROW_STEP_PX", "mesh_axis"]

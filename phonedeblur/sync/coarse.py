@@ -313,3 +313,6 @@ def coarse_sync(pairs: list[PairTracks], track: RawGyroTrack, *, cx: float, cy: 
              td / 1e6, f_td[0], s_td[0], runner, given_score, K)
     return CoarseResult(float(td), float(f_td[0]), bias_imu, C, float(s_td[0]), float(runner), float(given_score),
                         ci != 0 and not np.allclose(C, given, atol=1e-6), K, grid, curve)
+
+
+__all__ = ["CoarseResult", "PairMotion", "coarse_sync", "pair_motion", "signed_permutations"]

@@ -216,3 +216,6 @@ class CalibrationEKF:
         self.n_updates += 1
         self.n_accepted += m
         return UpdateInfo(n, m, float(np.sqrt(np.mean(y[keep] ** 2))))
+
+
+__all__ = ["CalibrationEKF", "EKFConfig", "STATE_NAMES", "UpdateInfo", "calibration_from_state"]

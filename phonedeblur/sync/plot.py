@@ -57,3 +57,6 @@ def plot_sync(session: Session, result, path: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+__all__ = ["plot_sync"]

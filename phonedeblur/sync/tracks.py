@@ -328,3 +328,9 @@ def track_frames(frames, config: TrackConfig = TrackConfig(), *, job=None) -> li
             pairs.append(p)
         job.progress("tracking", i + 1, n)
     return pairs
+
+
+__all__ = [
+    "FrameTracker", "PairTracks", "TrackConfig", "detect_corners", "to_grey", "track_frames", "track_points",
+    "tracking_image"
+]

@@ -421,3 +421,9 @@ def transfer_errors(track: RawGyroTrack, pairs, td_ns: float, focal_px: float, r
     """Transfer error norms (px) of every feature of every pair the gyro covers, concatenated."""
     pred, obs, _ = predict_pairs(track, pairs, td_ns, focal_px, readout_ns, bias_rad_s, C, cx, cy, margin_ns)
     return np.linalg.norm(pred - obs, axis=1)
+
+
+__all__ = [
+    "RawGyroTrack", "camera_rotations", "covered_pairs", "exp_so3", "predict_pairs", "project_rays",
+    "project_transfer", "rotated_rays", "skew", "transfer_errors", "transfer_jacobian"
+]
