@@ -34,7 +34,7 @@ def test_module_declares_all_and_every_name_exists(name):
     if name.endswith(".rolling_shutter.gl"):
         pytest.importorskip("moderngl")
     mod = importlib.import_module(name)
-    assert hasattr(mod, "__all__"), f"{name} has no __all__"
+    assert hasattr(mod, "__all__"), f"{name} has no __all__: list its public names (tests/test_packaging.py)"
     assert len(set(mod.__all__)) == len(mod.__all__)
     missing = [n for n in mod.__all__ if not hasattr(mod, n)]
     assert missing == []

@@ -248,3 +248,9 @@ class BandCompletion:
                 x = conv_valid(get_block(c, self.cv_in), s.k, s.ry, s.rx)
                 x *= f
                 put_block(d, self.cv_out, x, add=True)
+
+
+__all__ = [
+    "BandCompletion", "COMPLETIONS", "FFTCompletion", "SPATIAL_STRIP_FRACTION", "band_is_small",
+    "conv_valid", "get_block", "pieces", "put_block", "wrap"
+]

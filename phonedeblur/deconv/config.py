@@ -89,3 +89,6 @@ class DeconvConfig:
             out.extend([b] * self.inner_iters)
             b *= self.beta_rate
         return out
+
+
+__all__ = ["BOUNDARIES", "DeconvConfig"]

@@ -58,3 +58,6 @@ def default_lambda(noise_std: float) -> float:
     if not np.isfinite(s) or s < 0:
         raise ValidationError(f"default_lambda: noise_std must be finite and >= 0, got {noise_std}")
     return LAMBDA_COEF * max(s, NOISE_FLOOR) ** (-LAMBDA_EXP)
+
+
+__all__ = ["LAMBDA_COEF", "LAMBDA_EXP", "NOISE_FLOOR", "default_lambda", "estimate_noise_std"]

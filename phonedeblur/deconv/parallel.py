@@ -30,3 +30,6 @@ def min_max(I: np.ndarray, pool, nthreads: int) -> tuple[float, float]:
     if res is None:
         return cv2.minMaxLoc(flat)[:2]
     return min(r[0] for r in res), max(r[1] for r in res)
+
+
+__all__ = ["CHUNK_ELEMS", "THREAD_MIN_PIXELS", "min_max", "run_rows"]

@@ -295,3 +295,6 @@ def w_div_rows(I: np.ndarray, D: np.ndarray, r0: int, r1: int, table: np.ndarray
             d += extra[0][a:b] * extra[1][a:b]
 
 
+
+
+__all__ = ["TABLE_STEP", "shrink", "table_vmax", "w_div_rows", "w_table"]

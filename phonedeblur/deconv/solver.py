@@ -362,3 +362,6 @@ def _helper_target(B, helpers, weights, masks):
         cover += np.float32(wts[i]) * m
     full = bool(np.all(cover >= 1 - 1e-6))
     return target, (None if full else cover)
+
+
+__all__ = ["BATCH_PIXELS", "Solver", "check_data_mask", "deconvolve"]

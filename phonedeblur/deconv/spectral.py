@@ -76,3 +76,6 @@ def spectral_rows(FD, N0, num, Kc, base_den, fy, fx, beta: float, r0: int, r1: i
                 np.multiply(num[c, a:b], Kc[a:b], out=tmp[:m])
                 f += tmp[:m]
             scale_complex(f, iv)
+
+
+__all__ = ["check_kernel", "otf", "scale_complex", "spectral_rows"]

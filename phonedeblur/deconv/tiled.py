@@ -127,3 +127,6 @@ def deconvolve_display(image: np.ndarray, grid: TileGrid, kernels, config: Decon
     lin = resp.to_linear(image)
     return resp.to_display_u8(deconvolve_tiles(lin, grid, kernels, config, **kwargs))
 
+
+
+__all__ = ["deconvolve_display", "deconvolve_tiles"]
