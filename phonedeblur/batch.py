@@ -1027,3 +1027,10 @@ def comparable(rows: list[dict]) -> list[dict]:
     drop = set(RUN_COLUMNS) | {"read"}
     return [{k: v for k, v in r.items() if not k.startswith("t_") and k not in drop} for r in rows]
 
+
+
+__all__ = [
+    "BatchConfig", "BatchResult", "COLUMNS", "FRAMES", "RECORD_DIR", "RUN_COLUMNS", "WHAT", "columns",
+    "comparable", "default_workers", "read_frame_window", "read_table", "run", "start_cluster",
+    "summary_html", "write_table"
+]
