@@ -447,3 +447,10 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
                         sequence=main.sequence, calibration=calibration, kernels=tk, helpers=records,
                         sync=prepared.sync_summary(), noise_std=float(noise), R_cam_imu=R_cam_imu,
                         prepared=prepared)
+
+
+__all__ = [
+    "ALIGN_MODES", "DeblurResult", "HelperRecord", "LAMBDA_PER_NOISE_BY_JPEG", "PipelineConfig",
+    "RECTIFY_MODES", "SYNC_MODES", "choose_frame", "choose_helpers", "deblur_frame", "lambda_per_noise_for",
+    "resolve_calibration"
+]
