@@ -24,31 +24,17 @@ import collections
 import logging
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from recorder_protocol import FrameInfo, GyroBatch
-
-from .errors import PhonedeblurError, RecordingError, ValidationError
-from .model import Calibration, CameraModel, DeviceInfo, Frame, GyroSeries, Session
-from .recording import (
-    DEFAULT_CHUNK_SIZE,
-    TOPIC_CAMERA_CALIBRATION,
-    TOPIC_FRAME_INFO,
-    TOPIC_GYRO,
-    TOPIC_IMAGE,
-    TOPIC_SYNC_CALIBRATION,
-    RecordingWriter,
-    batch_to_arrays,
-    decode_image,
-    jpeg_quality,
-    msg_to_calibration,
-    msg_to_camera,
-)
-from .source import MessageSource, SourceEvent, hello_device, hello_metadata
+from .errors import PhonedeblurError
+from .model import Calibration, DeviceInfo, GyroSeries, Session
+from .ingest import IngestLimits, SessionAssembler
+from .recording import DEFAULT_CHUNK_SIZE, RecordingWriter
+from .source import MessageSource, SourceEvent, hello_device, hello_device_metadata, hello_metadata
 
 log = logging.getLogger(__name__)
 
@@ -158,15 +144,10 @@ class IncrementalRecorder:
 
 
 # --------------------------------------------------------------------------- state
-@dataclass
-class _FrameEntry:
-    info: FrameInfo
-    jpeg: bytes | None
-    arrival_s: float
-
-
-class LiveState:
-    """The session accumulated from the events so far.
+class LiveState(SessionAssembler):
+    """The session accumulated from the events so far: the one ingest
+    (:class:`phonedeblur.ingest.SessionAssembler`, the same checks as reading a file)
+    fed by a source's events, keeping the newest ``keep_frames`` encoded images.
 
     Parameters
     ----------
@@ -174,144 +155,36 @@ class LiveState:
         Encoded images kept (older frames keep their metadata only).
     decoded_cache : int
         Decoded images kept.
+    limits : IngestLimits, optional
+        Other bounds (``keep_images`` is set from ``keep_frames``; truth is not kept).
     """
 
-    def __init__(self, *, keep_frames: int = 300, decoded_cache: int = 8):
+    def __init__(self, *, keep_frames: int = 300, decoded_cache: int = 8, limits: IngestLimits | None = None,
+                 where: str = "live"):
+        base = limits or IngestLimits()
+        super().__init__(where, replace(base, keep_images=keep_frames, keep_truth=False))
         self.keep_frames = keep_frames
-        self.device = DeviceInfo()
-        self.metadata: dict = {}
+        self.decoded_cache = decoded_cache
         self.hello = None
-        self.camera: CameraModel | None = None
-        self.calibration: Calibration | None = None
-        self.frames: list[_FrameEntry] = []
-        self._info_by_t: dict[int, FrameInfo] = {}
-        self._image_by_t: dict[int, bytes] = {}
-        self._gyro_t: list[np.ndarray] = []
-        self._gyro_w: list[np.ndarray] = []
-        self._gyro_cache: GyroSeries | None = None
-        self.gyro_samples = 0
-        self.gyro_end_ns: int | None = None
-        self._decoded: collections.OrderedDict = collections.OrderedDict()
-        self._decoded_cache = decoded_cache
-        self.problems: collections.Counter = collections.Counter()
         self.events = collections.Counter()
 
     # -- feeding
     def add_hello(self, hello) -> None:
+        """A device's hello: its device info (a rotation off by rounding is
+        re-orthonormalised, noted) and metadata (nominal intrinsics among them)."""
         self.hello = hello
-        self.device = hello_device(hello)
         self.metadata = hello_metadata(hello)
+        self.set_device(hello_device_metadata(hello), f"{self.where}: hello")
 
     def add_message(self, ev: SourceEvent):
         """Take one message event; returns a :class:`GyroSeries` for new gyro, the index of a
         completed frame, or ``None``."""
         self.events[ev.topic] += 1
-        try:
-            msg = ev.decode()
-        except Exception as e:  # protobuf DecodeError and relatives
-            self.problems[f"undecodable {ev.topic}"] += 1
-            log.debug("live: %s at %d ns undecodable: %s", ev.topic, ev.log_time_ns, e)
-            return None
-        if ev.topic == TOPIC_GYRO:
-            return self._add_gyro(msg, ev)
-        if ev.topic == TOPIC_FRAME_INFO:
-            self._info_by_t[msg.timestamp_ns] = msg
-            return self._complete(msg.timestamp_ns)
-        if ev.topic == TOPIC_IMAGE:
-            t = msg.timestamp.ToNanoseconds()
-            self._image_by_t[t] = msg.data
-            return self._complete(t)
-        if ev.topic == TOPIC_CAMERA_CALIBRATION and self.camera is None:
-            try:
-                self.camera = msg_to_camera(msg)
-            except (RecordingError, ValidationError) as e:
-                self.problems[f"camera calibration: {e}"] += 1
-        elif ev.topic == TOPIC_SYNC_CALIBRATION:
-            try:
-                self.calibration = msg_to_calibration(msg)
-            except ValidationError as e:
-                self.problems[f"sync calibration: {e}"] += 1
-        return None
-
-    def _add_gyro(self, msg: GyroBatch, ev: SourceEvent) -> GyroSeries | None:
-        try:
-            t, w = batch_to_arrays(msg, f"live {TOPIC_GYRO} at {ev.log_time_ns} ns")
-        except RecordingError:
-            self.problems["bad gyro batch"] += 1
-            return None
-        keep = np.all(np.isfinite(w), axis=1)
-        if self.gyro_end_ns is not None:
-            keep &= t > self.gyro_end_ns
-        if t.size > 1:
-            keep[1:] &= np.diff(t) > 0
-        if not keep.all():
-            self.problems["gyro samples out of order or repeated"] += int((~keep).sum())
-            t, w = t[keep], w[keep]
-        if not t.size:
-            return None
-        self._gyro_t.append(t)
-        self._gyro_w.append(w)
-        self._gyro_cache = None
-        self.gyro_samples += int(t.size)
-        self.gyro_end_ns = int(t[-1])
-        return GyroSeries(t, w)
-
-    def _complete(self, t: int) -> int | None:
-        if t not in self._info_by_t or t not in self._image_by_t:
-            return None
-        info = self._info_by_t.pop(t)
-        jpeg = self._image_by_t.pop(t)
-        if self.frames and t <= self.frames[-1].info.timestamp_ns:
-            self.problems["frame out of order"] += 1
-            return None
-        self.frames.append(_FrameEntry(info, jpeg, time.monotonic()))
-        if len(self.frames) > self.keep_frames:
-            self.frames[-self.keep_frames - 1].jpeg = None
-        # orphans (a lost image or info) must not pile up
-        for d in (self._info_by_t, self._image_by_t):
-            for old in [k for k in d if k < t]:
-                del d[old]
-                self.problems["frame with a missing part"] += 1
-        return len(self.frames) - 1
+        return self.add(ev.topic, ev.data, ev.log_time_ns)
 
     # -- views
-    @property
-    def n_frames(self) -> int:
-        return len(self.frames)
-
-    def gyro(self) -> GyroSeries:
-        """All gyro samples so far (gyro clock, IMU frame)."""
-        if self._gyro_cache is None:
-            if len(self._gyro_t) > 1:  # compact
-                self._gyro_t = [np.concatenate(self._gyro_t)]
-                self._gyro_w = [np.concatenate(self._gyro_w)]
-            self._gyro_cache = (GyroSeries(self._gyro_t[0], self._gyro_w[0]) if self._gyro_t
-                                else GyroSeries(np.zeros(0, np.int64), np.zeros((0, 3))))
-        return self._gyro_cache
-
     def current_calibration(self) -> Calibration:
-        if self.calibration is not None:
-            return self.calibration
-        focal = self.camera.focal_px if self.camera is not None else 1.0
-        ro = self.frames[0].info.readout_ns if self.frames else 0
-        return Calibration(focal_px=focal, readout_ns=max(int(ro), 0), source="nominal")
-
-    def frame(self, index: int) -> Frame:
-        """Frame ``index`` decoded (raises :class:`PhonedeblurError` if its image was released)."""
-        if index in self._decoded:
-            self._decoded.move_to_end(index)
-            return self._decoded[index]
-        e = self.frames[index]
-        if e.jpeg is None:
-            raise PhonedeblurError(f"live: frame {e.info.sequence} (index {index}) is older than the "
-                                   f"{self.keep_frames} frames kept")
-        img = decode_image(e.jpeg, f"live frame {e.info.sequence}")
-        f = Frame(img, e.info.sequence, e.info.timestamp_ns, e.info.exposure_ns, e.info.readout_ns,
-                  jpeg_quality(e.jpeg))
-        self._decoded[index] = f
-        if len(self._decoded) > self._decoded_cache:
-            self._decoded.popitem(last=False)
-        return f
+        return self.calibration()
 
     def frame_end_gyro_ns(self, index: int, calibration: Calibration | None = None) -> int:
         """Gyro-clock time at which the last row of frame ``index`` ends its exposure."""
@@ -330,22 +203,15 @@ class LiveState:
         """A :class:`Session` of the frames within ``window`` of ``index`` (default: the
         newest), with all gyro so far; returns it and ``index``'s position in it."""
         if not self.frames:
-            raise PhonedeblurError("live: no complete frame received yet")
-        if self.camera is None:
-            raise PhonedeblurError(f"live: no {TOPIC_CAMERA_CALIBRATION} message received yet")
+            raise PhonedeblurError(f"{self.where}: no complete frame received yet")
         index = len(self.frames) - 1 if index is None else index
         lo, hi = max(0, index - window), min(len(self.frames), index + window + 1)
-        frames = []
-        pos = 0
-        for i in range(lo, hi):
-            if self.frames[i].jpeg is None:
-                continue
-            if i == index:
-                pos = len(frames)
-            frames.append(self.frame(i))
-        cal = calibration or self.current_calibration()
-        s = Session(camera=self.camera, device=self.device, calibration=cal, frames=tuple(frames),
-                    gyro=self.gyro(), metadata=dict(self.metadata))
+        kept = [i for i in range(lo, hi) if self.frames[i].data is not None]
+        s = self.window_session(kept, calibration)
+        seq = self.frames[index].info.sequence
+        pos = next((k for k, f in enumerate(s.frames) if f.sequence == seq), None)
+        if pos is None:
+            raise PhonedeblurError(f"{self.where}: frame {seq} is not available (image released or refused)")
         return s, pos
 
 
@@ -733,11 +599,17 @@ class LivePipeline:
                             self._call(h, "on_gyro", st, r)
                     elif r is not None:
                         self._pending.append(r)
-                elif ev.kind == "hello":
-                    st.add_hello(ev.decode())
-                elif ev.kind == "shutter":
-                    sh = ev.decode()
-                    self.request_deblur(sh.frame_sequence if sh.HasField("frame_sequence") else None)
+                elif ev.kind in ("hello", "shutter"):
+                    try:
+                        msg = ev.decode()
+                    except Exception as e:  # protobuf DecodeError: a device's malformed payload
+                        st.problem(f"undecodable {ev.kind}", f"{source.name}: {ev.kind} at {ev.log_time_ns} ns "
+                                                             f"undecodable ({e}); ignored")
+                        msg = None
+                    if msg is not None and ev.kind == "hello":
+                        st.add_hello(msg)
+                    elif msg is not None:
+                        self.request_deblur(msg.frame_sequence if msg.HasField("frame_sequence") else None)
                 self._run_hooks()
                 self._serve_requests()
                 now = time.monotonic()

@@ -15,6 +15,7 @@ from __future__ import annotations
 import io
 import json
 import logging
+import os
 import struct
 import zlib
 from dataclasses import dataclass, field
@@ -26,7 +27,7 @@ import numpy as np
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.records import Channel, Message, Metadata, Schema
+from mcap.records import Channel, Metadata, Schema
 from mcap.writer import CompressionType, IndexType, Writer
 
 from recorder_protocol import (
@@ -141,11 +142,97 @@ def jpeg_quality(data: bytes) -> int | None:
     return None
 
 
-def decode_image(data: bytes, where: str) -> np.ndarray:
-    """Decode JPEG/PNG bytes to an RGB (or grey) uint8/uint16 array."""
+#: Largest image (pixels) decoded by default: 50 MP, a phone's full-resolution still
+#: (8192×6144 = 50.3 MP). Anything larger is refused from its header, before decoding.
+MAX_IMAGE_PIXELS = 50_331_648
+
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}
+_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+
+
+@dataclass(frozen=True)
+class ImageHeader:
+    """What an encoded image's header says: ``format`` (``"jpeg"``/``"png"``), size in
+    pixels, channels and bytes per sample of the decoded array."""
+
+    format: str
+    width: int
+    height: int
+    channels: int
+    bytes_per_sample: int = 1
+
+    @property
+    def decoded_bytes(self) -> int:
+        return self.width * self.height * self.channels * self.bytes_per_sample
+
+
+def image_header(data: bytes) -> ImageHeader | None:
+    """Parse the size of JPEG (the SOF segment) or PNG (IHDR) bytes without decoding;
+    ``None`` for anything else or a header cut short."""
+    b = bytes(data[:8]) if len(data) >= 8 else bytes(data)
+    if b.startswith(_PNG_MAGIC):
+        if len(data) < 26 or bytes(data[12:16]) != b"IHDR":
+            return None
+        w, h = struct.unpack_from(">II", data, 16)
+        depth, colour = data[24], data[25]
+        return ImageHeader("png", w, h, _PNG_CHANNELS.get(colour, 4), 2 if depth == 16 else 1)
+    if not b.startswith(b"\xff\xd8"):
+        return None
+    i, n = 2, min(len(data), 1 << 20)  # the SOF comes before the scan, in the first segments
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0x01,) or 0xD0 <= marker <= 0xD7:  # standalone markers
+            i += 2
+            continue
+        length = int.from_bytes(data[i + 2:i + 4], "big")
+        if marker in _JPEG_SOF:
+            if i + 10 > len(data):
+                return None
+            h, w = struct.unpack_from(">HH", data, i + 5)
+            return ImageHeader("jpeg", w, h, data[i + 9], 1)
+        if marker == 0xDA or length < 2:
+            return None
+        i += 2 + length
+    return None
+
+
+def check_image_header(data: bytes, where: str, *, max_pixels: int = MAX_IMAGE_PIXELS,
+                       size: tuple[int, int] | None = None) -> ImageHeader:
+    """The header of encoded image bytes, checked before any decoding: JPEG or PNG, at
+    most ``max_pixels``, and ``size`` = (width, height) if given. Raises
+    :class:`RecordingError` naming ``where``."""
+    head = image_header(data)
+    if head is None:
+        raise RecordingError(f"{where}: image data is not a JPEG or PNG with a readable header "
+                             f"({len(data)} bytes)")
+    if head.width * head.height > max_pixels or not head.width or not head.height:
+        raise RecordingError(f"{where}: image header says {head.width}x{head.height} "
+                             f"(limit {max_pixels} pixels); not decoded")
+    if size is not None and (head.width, head.height) != tuple(size):
+        raise RecordingError(f"{where}: image is {head.width}x{head.height}, expected {size[0]}x{size[1]}")
+    return head
+
+
+def decode_image(data: bytes, where: str, *, max_pixels: int = MAX_IMAGE_PIXELS,
+                 size: tuple[int, int] | None = None) -> np.ndarray:
+    """Decode JPEG/PNG bytes to an RGB (or grey) uint8/uint16 array.
+
+    The size is read from the header and checked first (:func:`check_image_header`), so
+    a decompression bomb (a small file announcing a huge image) is refused without
+    allocating it."""
+    head = check_image_header(data, where, max_pixels=max_pixels, size=size)
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise RecordingError(f"{where}: image data could not be decoded ({len(data)} bytes)")
+    if img.shape[:2] != (head.height, head.width):
+        raise RecordingError(f"{where}: decoded {img.shape[1]}x{img.shape[0]}, header said "
+                             f"{head.width}x{head.height}")
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
     return img
@@ -403,7 +490,7 @@ class ReadReport:
     ignored_topics : dict
         Topics outside the format (counted, not read).
     counts : dict
-        Messages read per format topic.
+        Messages that decoded, per format topic.
     metadata : dict
         MCAP metadata records by name.
     library : str
@@ -417,34 +504,55 @@ class ReadReport:
     counts: dict = field(default_factory=dict)
     metadata: dict = field(default_factory=dict)
     library: str = ""
+    #: problems counted by kind (``report.problems`` lists the first descriptions)
+    problem_counts: dict = field(default_factory=dict)
+    #: the complete frames read (:class:`phonedeblur.ingest.FrameRecord`: info, image header, quality)
+    frames: list = field(default_factory=list)
+    #: ground-truth latent images that belong to a frame
+    latent_images: int = 0
 
 
 _U64 = struct.Struct("<Q")
+_MSG_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+
+#: Largest record the reader loads (a chunk, its decompressed records, a message or a
+#: metadata record): 64 MiB. Our writer's chunks are 256 KiB; larger records are skipped
+#: and reported, so a file can never make the reader allocate more than this at once.
+MAX_RECORD_BYTES = 64 * 1024 * 1024
+#: Top-level records the reader does not need (indexes, statistics, attachments): seeked over.
+_SKIP_OPCODES = frozenset({Opcode.MESSAGE_INDEX, Opcode.CHUNK_INDEX, Opcode.ATTACHMENT, Opcode.ATTACHMENT_INDEX,
+                           Opcode.STATISTICS, Opcode.METADATA_INDEX, Opcode.SUMMARY_OFFSET, Opcode.DATA_END})
+#: The only records a chunk may hold (MCAP specification).
+_CHUNK_OPCODES = frozenset({Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE})
 
 
-def _parse_records(buf: memoryview, base: int, report: ReadReport, *, in_chunk: bool) -> Iterator:
-    """Yield ``(opcode, body, offset)`` for every complete record in ``buf``.
+def _parse_chunk_records(buf: memoryview, base: int, report: ReadReport, where: str, *,
+                         partial: bool) -> Iterator:
+    """Yield ``(opcode, body, offset)`` for the records inside a chunk.
 
-    A partial record at the end sets ``report.truncated``; a partial uncompressed chunk is
-    opened and its complete records are yielded too.
-    """
+    A record that a chunk may not hold (anything but schema, channel, message) or a record
+    cut short ends the chunk with a problem (or, for ``partial`` chunks salvaged from a cut
+    file, silently: the cut is already reported as truncation)."""
     pos, n = 0, len(buf)
     while pos < n:
         if pos + 9 > n:
-            report.truncated = True
+            if not partial:
+                report.problems.append(f"{where}: {n - pos} stray bytes at the end of the chunk")
             return
         opcode = buf[pos]
         length = _U64.unpack_from(buf, pos + 1)[0]
         end = pos + 9 + length
+        if opcode not in _CHUNK_OPCODES:
+            report.problems.append(f"{where}: record with opcode 0x{opcode:02x} at offset {base + pos} "
+                                   f"cannot be in a chunk; the rest of the chunk was skipped")
+            return
         if end > n:
-            report.truncated = True
-            if opcode == Opcode.CHUNK and not in_chunk:
-                yield from _salvage_chunk(buf[pos + 9:], base + pos, report)
+            if not partial:
+                report.problems.append(f"{where}: record at offset {base + pos} runs past the chunk's end; "
+                                       f"the rest of the chunk was skipped")
             return
         yield opcode, buf[pos + 9:end], base + pos
         pos = end
-        if opcode == Opcode.FOOTER and not in_chunk:
-            return
 
 
 def _chunk_header(body: memoryview):
@@ -453,102 +561,184 @@ def _chunk_header(body: memoryview):
     clen = struct.unpack_from("<I", body, 28)[0]
     compression = bytes(body[32:32 + clen]).decode("utf-8", "replace")
     rlen = _U64.unpack_from(body, 32 + clen)[0]
-    return crc, compression, rlen, 40 + clen
+    return crc, compression, usize, rlen, 40 + clen
 
 
-def _salvage_chunk(body: memoryview, offset: int, report: ReadReport) -> Iterator:
+def _decompress(compression: str, data: memoryview, usize: int) -> bytes:
+    """Decompress a chunk's records to at most ``usize`` bytes (the size its header
+    declares, already checked against :data:`MAX_RECORD_BYTES`); raises ``ValueError``
+    for an unknown compression, garbage, or output of another size."""
+    if compression == "zstd":
+        import zstandard
+
+        try:
+            with zstandard.ZstdDecompressor().stream_reader(io.BytesIO(bytes(data))) as r:
+                out = r.read(usize + 1)
+        except zstandard.ZstdError as e:
+            raise ValueError(f"zstd: {e}") from None
+    elif compression == "lz4":
+        import lz4.frame
+
+        try:
+            out = lz4.frame.LZ4FrameDecompressor().decompress(bytes(data), max_length=usize + 1)
+        except RuntimeError as e:
+            raise ValueError(f"lz4: {e}") from None
+    else:
+        raise ValueError(f"unknown compression {compression!r}")
+    if len(out) != usize:
+        raise ValueError(f"{compression} data decompresses to {'more than ' if len(out) > usize else ''}"
+                         f"{min(len(out), usize + 1) - (len(out) > usize)} bytes, the chunk declares {usize}")
+    return out
+
+
+def _open_chunk(body: memoryview, offset: int, report: ReadReport, *, partial: bool = False):
+    """``(records, damaged)`` of a chunk; ``damaged`` when its CRC does not match. A chunk
+    that cannot be opened (header, size bound, decompression) gives no records and a problem."""
+    where = f"chunk at offset {offset}"
     try:
-        crc, compression, rlen, hdr = _chunk_header(body)
+        crc, compression, usize, rlen, hdr = _chunk_header(body)
     except struct.error:
-        return
-    if compression:
-        report.problems.append(f"offset {offset}: truncated {compression} chunk cannot be salvaged")
-        return
-    yield from _parse_records(body[hdr:hdr + rlen], offset + hdr, report, in_chunk=True)
-
-
-def _open_chunk(body: memoryview, offset: int, report: ReadReport):
-    """``(records, damaged)`` of a complete chunk; ``damaged`` when its CRC does not match."""
-    crc, compression, rlen, hdr = _chunk_header(body)
+        if not partial:
+            report.problems.append(f"{where}: malformed chunk header; chunk skipped")
+        return iter(()), False
     data = body[hdr:hdr + rlen]
     if compression == "":
         raw = data
+    elif partial:
+        report.problems.append(f"{where}: truncated {compression} chunk cannot be salvaged")
+        return iter(()), False
+    elif usize > MAX_RECORD_BYTES:
+        report.problems.append(f"{where}: declares {usize} bytes uncompressed (limit {MAX_RECORD_BYTES}); "
+                               f"chunk skipped")
+        return iter(()), False
     else:
-        from mcap.records import Chunk
-        from mcap.stream_reader import get_chunk_data_stream
+        try:
+            raw = memoryview(_decompress(compression, data, usize))
+        except ValueError as e:
+            report.problems.append(f"{where}: cannot decompress: {e}; chunk skipped")
+            return iter(()), False
+    damaged = bool(crc) and not partial and zlib.crc32(raw) != crc
+    return _parse_chunk_records(raw, offset + hdr, report, where, partial=partial), damaged
 
-        chunk = Chunk.read(ReadDataStream(io.BytesIO(bytes(body))))
-        stream, length = get_chunk_data_stream(chunk)
-        raw = memoryview(stream.read(length))
-    damaged = bool(crc) and zlib.crc32(raw) != crc
-    return _parse_records(raw, offset + hdr, report, in_chunk=True), damaged
+
+def _top_records(f: BinaryIO, size: int, report: ReadReport) -> Iterator:
+    """Yield ``(opcode, body, offset, partial)`` for the top-level records of an open MCAP
+    file positioned after its magic, reading one record at a time (memory: one record,
+    at most :data:`MAX_RECORD_BYTES`). A cut sets ``report.truncated``; a chunk cut short
+    is yielded with ``partial=True`` so that its complete records can be salvaged."""
+    pos = len(MCAP_MAGIC)
+    while True:
+        head = f.read(9)
+        if len(head) < 9:
+            report.truncated = True
+            return
+        opcode, length = head[0], _U64.unpack_from(head, 1)[0]
+        end = pos + 9 + length
+        if opcode in _SKIP_OPCODES or opcode > Opcode.DATA_END or opcode == 0:
+            if end > size:
+                report.truncated = True
+                return
+            f.seek(end)
+            pos = end
+            continue
+        if length > MAX_RECORD_BYTES:
+            report.problems.append(f"offset {pos}: record (opcode 0x{opcode:02x}) of {length} bytes exceeds the "
+                                   f"reader's limit of {MAX_RECORD_BYTES}; skipped")
+            if end > size:
+                report.truncated = True
+                return
+            f.seek(end)
+            pos = end
+            continue
+        body = f.read(length)
+        if len(body) < length:
+            report.truncated = True
+            if opcode == Opcode.CHUNK:
+                yield opcode, memoryview(body), pos, True
+            return
+        yield opcode, memoryview(body), pos, False
+        pos = end
+        if opcode == Opcode.FOOTER:
+            if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+                report.truncated = True  # the closing magic is cut
+            return
 
 
 def iter_raw_messages(path: str | Path, report: ReadReport | None = None) -> Iterator[RawMessage]:
     """Yield every complete message of an MCAP file in file order, lazily.
 
-    Fills ``report`` (truncation, problems, metadata, header library). Raises
-    :class:`RecordingError` if the file is not an MCAP file at all.
+    The file is read record by record (memory: one chunk, at most
+    :data:`MAX_RECORD_BYTES`), never whole. Fills ``report`` (truncation, problems,
+    metadata, header library). Raises :class:`RecordingError` if the file is not an MCAP
+    file at all.
     """
     path = str(path)
     report = report if report is not None else ReadReport(path)
     try:
-        with open(path, "rb") as f:
-            data = f.read()
+        f = open(path, "rb")
     except OSError as e:
         raise RecordingError(f"{path}: cannot open: {e.strerror}") from e
-    if data[:8] != MCAP_MAGIC:
-        raise RecordingError(f"{path}: not an MCAP file (starts with {data[:8]!r})")
-    schemas: dict[int, str] = {}
-    channels: dict[int, tuple[str, str]] = {}
+    with f:
+        try:
+            size = os.fstat(f.fileno()).st_size
+            magic = f.read(len(MCAP_MAGIC))
+        except OSError as e:
+            raise RecordingError(f"{path}: cannot read: {e.strerror}") from e
+        if magic != MCAP_MAGIC:
+            raise RecordingError(f"{path}: not an MCAP file (starts with {magic!r})")
+        schemas: dict[int, str] = {}
+        channels: dict[int, tuple[str, str]] = {}
 
-    def walk(records, damaged=False, chunk_offset=0):
-        dropped: dict[str, int] = {}
-        for opcode, body, offset in records:
-            try:
-                if opcode == Opcode.CHUNK:
-                    yield from walk(*_open_chunk(body, offset, report), offset)
-                elif opcode == Opcode.HEADER:
-                    s = ReadDataStream(io.BytesIO(bytes(body)))
-                    s.read_prefixed_string()
-                    report.library = s.read_prefixed_string()
-                elif opcode == Opcode.SCHEMA:
-                    sch = Schema.read(ReadDataStream(io.BytesIO(bytes(body))))
-                    schemas[sch.id] = sch.name
-                elif opcode == Opcode.CHANNEL:
-                    ch = Channel.read(ReadDataStream(io.BytesIO(bytes(body))))
-                    channels[ch.id] = (ch.topic, schemas.get(ch.schema_id, ""))
-                elif opcode == Opcode.METADATA:
-                    md = Metadata.read(ReadDataStream(io.BytesIO(bytes(body))))
-                    report.metadata[md.name] = dict(md.metadata)
-                elif opcode == Opcode.MESSAGE:
-                    m = Message.read(ReadDataStream(io.BytesIO(bytes(body))), len(body))
-                    if m.channel_id not in channels:
-                        report.problems.append(f"offset {offset}: message on unknown channel {m.channel_id}")
-                        continue
-                    topic, schema_name = channels[m.channel_id]
-                    if damaged:
-                        dropped[topic] = dropped.get(topic, 0) + 1
-                        continue
-                    yield RawMessage(topic, schema_name, m.log_time, m.publish_time, m.sequence, m.data)
-            except (struct.error, UnicodeDecodeError, ValueError, EOFError, IndexError, McapError) as e:
-                report.problems.append(f"offset {offset}: malformed record (opcode 0x{opcode:02x}): {e}")
-        if damaged:
-            report.problems.append(
-                f"chunk at offset {chunk_offset}: CRC mismatch; its messages "
-                f"were dropped ({', '.join(f'{t}: {n}' for t, n in dropped.items()) or 'none'}), "
-                f"its schema/channel records kept")
+        def walk(records, damaged=False, chunk_offset=0):
+            dropped: dict[str, int] = {}
+            for opcode, body, offset in records:
+                try:
+                    if opcode == Opcode.HEADER:
+                        s = ReadDataStream(io.BytesIO(bytes(body)))
+                        s.read_prefixed_string()
+                        report.library = s.read_prefixed_string()
+                    elif opcode == Opcode.SCHEMA:
+                        sch = Schema.read(ReadDataStream(io.BytesIO(bytes(body))))
+                        schemas[sch.id] = sch.name
+                    elif opcode == Opcode.CHANNEL:
+                        ch = Channel.read(ReadDataStream(io.BytesIO(bytes(body))))
+                        channels[ch.id] = (ch.topic, schemas.get(ch.schema_id, ""))
+                    elif opcode == Opcode.METADATA:
+                        md = Metadata.read(ReadDataStream(io.BytesIO(bytes(body))))
+                        report.metadata[md.name] = dict(md.metadata)
+                    elif opcode == Opcode.MESSAGE:
+                        channel_id, seq, log_time, publish_time = _MSG_HEAD.unpack_from(body, 0)
+                        if channel_id not in channels:
+                            report.problems.append(f"offset {offset}: message on unknown channel {channel_id}")
+                            continue
+                        topic, schema_name = channels[channel_id]
+                        if damaged:
+                            dropped[topic] = dropped.get(topic, 0) + 1
+                            continue
+                        yield RawMessage(topic, schema_name, log_time, publish_time, seq,
+                                         bytes(body[_MSG_HEAD.size:]))
+                except (struct.error, UnicodeDecodeError, ValueError, EOFError, IndexError, McapError) as e:
+                    report.problems.append(f"offset {offset}: malformed record (opcode 0x{opcode:02x}): {e}")
+            if damaged:
+                report.problems.append(
+                    f"chunk at offset {chunk_offset}: CRC mismatch; its messages "
+                    f"were dropped ({', '.join(f'{t}: {n}' for t, n in dropped.items()) or 'none'}), "
+                    f"its schema/channel records kept")
 
-    yield from walk(_parse_records(memoryview(data)[8:], 8, report, in_chunk=False))
-    if not report.truncated and not data.endswith(MCAP_MAGIC):
-        report.truncated = True
+        for opcode, body, offset, partial in _top_records(f, size, report):
+            if opcode == Opcode.CHUNK:
+                records, damaged = _open_chunk(body, offset, report, partial=partial)
+                yield from walk(records, damaged, offset)
+            elif opcode != Opcode.FOOTER:
+                yield from walk([(opcode, body, offset)])
 
 
 def _check_format(report: ReadReport) -> None:
     meta = report.metadata.get(META_RECORDING)
     if meta is None:
         if report.truncated and not report.counts:
-            raise RecordingError(f"{report.path}: truncated before any phonedeblur content")
+            why = f" ({report.problems[0]})" if report.problems else ""
+            raise RecordingError(f"{report.path}: truncated before any phonedeblur content{why}")
         raise RecordingError(
             f"{report.path}: an MCAP file, but not a phonedeblur recording (no '{META_RECORDING}' "
             f"metadata; written by {report.library or 'an unknown library'}). "
@@ -567,156 +757,42 @@ def _check_format(report: ReadReport) -> None:
                                f"fields added since are ignored")
 
 
-def read_session(path: str | Path) -> tuple[Session, ReadReport]:
+def read_session(path: str | Path, *, limits=None, decode: bool = True) -> tuple[Session, ReadReport]:
     """Read a recording into a :class:`Session` and a :class:`ReadReport`.
 
-    Complete, truncated and partly damaged files are read; what was skipped is listed in
-    ``report.problems`` and a cut is flagged by ``report.truncated``. Unknown topics are
-    counted in ``report.ignored_topics``. Raises :class:`RecordingError` for a file that is
-    not MCAP, not a phonedeblur recording, lacks a required topic, or has an unsupported
-    major version (:class:`UnsupportedVersionError`).
+    The messages go through the one ingest (:class:`phonedeblur.ingest.SessionAssembler`),
+    the same rules as the live link. Complete, truncated and partly damaged files are
+    read; what was skipped is listed in ``report.problems`` and a cut is flagged by
+    ``report.truncated``. Unknown topics are counted in ``report.ignored_topics``. Raises
+    :class:`RecordingError` for a file that is not MCAP, not a phonedeblur recording,
+    lacks a required topic, or has an unsupported major version
+    (:class:`UnsupportedVersionError`). ``decode=False``: frames are checked from their
+    headers but not decoded (``session.frames`` is empty; ``phonedeblur info``).
     """
+    from .ingest import IngestLimits, SessionAssembler
+
     report = ReadReport(str(path))
-    infos: dict[int, FrameInfo] = {}
-    images: dict[int, bytes] = {}
-    latents: dict[int, bytes] = {}
-    gyro_parts, truth_parts = [], []
-    camera = calib = truth_calib = None
+    limits = limits or IngestLimits(keep_image_data=decode)
+    asm = SessionAssembler(report.path, limits, report)
+    seen: set[str] = set()
+
+    def new_metadata():
+        for name in [n for n in report.metadata if n not in seen]:
+            seen.add(name)
+            asm.add_metadata(name, report.metadata[name])
+
     for m in iter_raw_messages(path, report):
-        cls = TOPICS.get(m.topic)
-        if cls is None:
-            report.ignored_topics[m.topic] = report.ignored_topics.get(m.topic, 0) + 1
-            continue
-        where = f"{report.path}: {m.topic} message at log time {m.log_time_ns} ns"
-        if m.schema_name != cls.DESCRIPTOR.full_name:
-            report.problems.append(f"{where}: schema {m.schema_name!r}, expected "
-                                   f"{cls.DESCRIPTOR.full_name!r}; skipped")
-            continue
-        try:
-            msg = cls.FromString(m.data)
-        except Exception as e:  # protobuf raises DecodeError and others
-            report.problems.append(f"{where}: undecodable ({e}); skipped")
-            continue
-        report.counts[m.topic] = report.counts.get(m.topic, 0) + 1
-        if m.topic == TOPIC_IMAGE:
-            images[msg.timestamp.ToNanoseconds()] = msg.data
-        elif m.topic == TOPIC_TRUTH_LATENT:
-            latents[msg.timestamp.ToNanoseconds()] = msg.data
-        elif m.topic == TOPIC_FRAME_INFO:
-            infos[msg.timestamp_ns] = msg
-        elif m.topic in (TOPIC_GYRO, TOPIC_TRUTH_GYRO):
-            try:
-                (gyro_parts if m.topic == TOPIC_GYRO else truth_parts).append(batch_to_arrays(msg, where))
-            except RecordingError as e:
-                report.problems.append(str(e))
-        elif m.topic == TOPIC_CAMERA_CALIBRATION and camera is None:
-            camera = msg
-        elif m.topic == TOPIC_SYNC_CALIBRATION:
-            calib = msg  # the last one wins: later estimates supersede earlier ones
-        elif m.topic == TOPIC_TRUTH_CALIBRATION:
-            truth_calib = msg
+        if len(report.metadata) != len(seen):  # metadata records precede the messages in our files
+            new_metadata()
+        asm.add(m.topic, m.data, m.log_time_ns, m.schema_name)
+    new_metadata()
     _check_format(report)
-    if camera is None:
-        camera = _nominal_camera(report)
-    missing = [t for t in REQUIRED_TOPICS if not report.counts.get(t)
-               and not (t == TOPIC_CAMERA_CALIBRATION and camera is not None)]
-    if missing:
-        cut = " (the file is truncated)" if report.truncated else ""
-        raise RecordingError(f"{report.path}: required topic(s) missing: {', '.join(missing)}{cut}")
-    try:
-        cam = msg_to_camera(camera)
-    except ValidationError as e:
-        raise RecordingError(f"{report.path}: {TOPIC_CAMERA_CALIBRATION}: {e}") from e
-    try:
-        device = metadata_to_device(report.metadata.get(META_DEVICE, {}))
-    except ValidationError as e:
-        raise RecordingError(f"{report.path}: metadata {META_DEVICE}: {e}") from e
-
-    frames = []
-    for ts in sorted(infos):
-        info = infos[ts]
-        where = f"{report.path}: frame {info.sequence} (t={ts} ns)"
-        if ts not in images:
-            report.problems.append(f"{where}: frame_info without image; skipped")
-            continue
-        try:
-            data = images.pop(ts)
-            img = decode_image(data, where)
-            if img.shape[:2] != (info.height, info.width) or img.shape[:2] != (cam.height, cam.width):
-                raise RecordingError(f"{where}: image is {img.shape[1]}x{img.shape[0]}, frame_info says "
-                                     f"{info.width}x{info.height}, camera {cam.width}x{cam.height}")
-            frames.append(Frame(img, info.sequence, ts, info.exposure_ns, info.readout_ns, jpeg_quality(data)))
-        except (RecordingError, ValidationError) as e:
-            report.problems.append(f"{e}; skipped")
-    for ts in sorted(images):
-        report.problems.append(f"{report.path}: image at t={ts} ns without frame_info; skipped")
-
-    gyro = _merge_gyro(gyro_parts, report, TOPIC_GYRO)
-    calibration = Calibration(focal_px=cam.focal_px, readout_ns=frames[0].readout_ns if frames else 0,
-                              source="nominal")
-    if calib is not None:
-        try:
-            calibration = msg_to_calibration(calib)
-        except ValidationError as e:
-            report.problems.append(f"{report.path}: {TOPIC_SYNC_CALIBRATION}: {e}; using the nominal camera")
-    truth = None
-    if truth_calib is not None:
-        try:
-            msg_to_calibration(truth_calib)
-        except ValidationError as e:
-            report.problems.append(f"{report.path}: {TOPIC_TRUTH_CALIBRATION}: {e}; ground truth dropped")
-            truth_calib = None
-    if truth_calib is not None:
-        by_ts = {f.timestamp_ns: f.sequence for f in frames}
-        latent = {}
-        for ts, data in latents.items():
-            if ts in by_ts:
-                try:
-                    latent[by_ts[ts]] = decode_image(data, f"{report.path}: latent at t={ts} ns")
-                except RecordingError as e:
-                    report.problems.append(str(e))
-        truth = GroundTruth(calibration=msg_to_calibration(truth_calib), latent=latent,
-                            gyro=_merge_gyro(truth_parts, report, TOPIC_TRUTH_GYRO) if truth_parts else None)
-    meta = dict(report.metadata.get(META_RECORDING, {}))
-    session = Session(camera=cam, device=device, calibration=calibration, frames=tuple(frames),
-                      gyro=gyro, truth=truth, metadata=meta)
+    session = asm.finish(decode=decode)
     if report.truncated:
         log.warning("%s is truncated: read %d frames and %d gyro samples before the cut",
-                    report.path, len(frames), len(gyro))
+                    report.path, asm.n_frames, len(session.gyro))
     for p in report.problems:
         log.warning("%s", p)
+    report.frames = asm.frames
+    report.problem_counts = dict(asm.problems)
     return session, report
-
-
-def _nominal_camera(report: ReadReport) -> CameraCalibration | None:
-    """The device's nominal intrinsics from the recording metadata, if the topic was lost."""
-    meta = report.metadata.get(META_RECORDING, {})
-    try:
-        k = json.loads(meta["nominal_k"])
-        msg = CameraCalibration(width=int(meta["nominal_width"]), height=int(meta["nominal_height"]), K=k)
-    except (KeyError, ValueError, TypeError):
-        return None
-    report.problems.append(f"{report.path}: no {TOPIC_CAMERA_CALIBRATION} message; using the device's nominal "
-                           f"intrinsics from the metadata (nominal_k)")
-    return msg
-
-
-def _merge_gyro(parts, report: ReadReport, topic: str) -> GyroSeries:
-    """Concatenate gyro batches, sort by time, drop exact duplicates and non-finite samples."""
-    if not parts:
-        return GyroSeries(np.zeros(0, np.int64), np.zeros((0, 3)))
-    t = np.concatenate([p[0] for p in parts])
-    w = np.concatenate([p[1] for p in parts])
-    finite = np.all(np.isfinite(w), axis=1)
-    if not finite.all():
-        bad = np.flatnonzero(~finite)
-        report.problems.append(f"{report.path}: {topic}: {bad.size} non-finite samples dropped, "
-                               f"first at t={t[bad[0]]} ns")
-        t, w = t[finite], w[finite]
-    order = np.argsort(t, kind="stable")
-    t, w = t[order], w[order]
-    keep = np.concatenate([[True], np.diff(t) > 0])
-    if not keep.all():
-        report.problems.append(f"{report.path}: {topic}: {int((~keep).sum())} samples with repeated "
-                               f"timestamps dropped")
-    return GyroSeries(t[keep], w[keep])

@@ -32,8 +32,7 @@ from recorder_protocol.protocol import TOPIC_FOR_TYPE, TYPE_FOR_TOPIC, WireMessa
 
 from .errors import LinkError
 from .model import DeviceInfo
-from .recording import (META_DEVICE, META_RECORDING, TOPIC_CAMERA_CALIBRATION, TOPICS, ReadReport, iter_raw_messages,
-                        metadata_to_device)
+from .recording import META_DEVICE, META_RECORDING, TOPIC_CAMERA_CALIBRATION, TOPICS, ReadReport, iter_raw_messages
 
 log = logging.getLogger(__name__)
 
@@ -78,13 +77,28 @@ class SourceEvent:
         return TYPE_FOR_TOPIC[self.topic] if self.kind == "message" else _KIND_TYPE[self.kind]
 
 
-def hello_device(hello: Hello) -> DeviceInfo:
-    """The model's :class:`DeviceInfo` from a hello (identity ``R_cam_imu`` if absent)."""
+def hello_device_metadata(hello: Hello) -> dict[str, str]:
+    """A hello's device fields as recording device metadata (``model``, ``clock_source``,
+    ``r_cam_imu`` when it has 9 values)."""
     d = hello.device
     meta = {"model": d.model or "unknown", "clock_source": d.clock_source or "unknown"}
     if len(d.r_cam_imu) == 9:
         meta["r_cam_imu"] = json.dumps(list(d.r_cam_imu))
-    return metadata_to_device(meta)
+    return meta
+
+
+def hello_device(hello: Hello, problems: list | None = None) -> DeviceInfo:
+    """The model's :class:`DeviceInfo` from a hello (identity ``R_cam_imu`` if absent).
+
+    A rotation off by rounding (``0.7071``) is re-orthonormalised; one that is no
+    rotation at all is replaced by the identity. Either is described in ``problems``."""
+    from .ingest import SessionAssembler
+
+    asm = SessionAssembler("hello")
+    asm.set_device(hello_device_metadata(hello), "hello")
+    if problems is not None:
+        problems.extend(asm.report.problems)
+    return asm.device
 
 
 def hello_metadata(hello: Hello) -> dict[str, str]:
@@ -174,11 +188,14 @@ class McapSource(MessageSource):
         """The hello: device metadata, and the nominal intrinsics when the file's first
         message is its camera calibration (as in files we write)."""
         dev = self.report.metadata.get(META_DEVICE, {})
-        device = metadata_to_device(dev)
         meta = {k: v for k, v in self.report.metadata.get(META_RECORDING, {}).items()
                 if k not in RESERVED_METADATA}
-        msg = DeviceInfoMsg(model=device.model, clock_source=device.clock_source,
-                            r_cam_imu=device.R_cam_imu.ravel().tolist(), software=self.report.library)
+        try:  # passed on as the file has it: the consumer's ingest checks it
+            r = [float(x) for x in json.loads(dev.get("r_cam_imu", "[]"))]
+        except (ValueError, TypeError):
+            r = []
+        msg = DeviceInfoMsg(model=dev.get("model", "unknown"), clock_source=dev.get("clock_source", "unknown"),
+                            r_cam_imu=r if len(r) == 9 else [], software=self.report.library)
         if first_message is not None and first_message.topic == TOPIC_CAMERA_CALIBRATION:
             try:
                 cam = CameraCalibration.FromString(first_message.data)

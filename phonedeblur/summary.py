@@ -13,15 +13,19 @@ def _rate(times_ns: np.ndarray) -> float:
 
 
 def summarize(session: Session, report: ReadReport) -> dict:
-    """Everything ``phonedeblur info`` shows, as JSON-ready plain data (times in s, rates Hz)."""
-    ft = np.array([f.timestamp_ns for f in session.frames], dtype=np.int64)
+    """Everything ``phonedeblur info`` shows, as JSON-ready plain data (times in s, rates Hz).
+
+    Frames are described from ``report.frames`` (their metadata and image headers), so a
+    session read with ``read_session(..., decode=False)`` (no image decoded) suffices."""
+    frames = report.frames if report.frames or not session.frames else session.frames
+    ft = np.array([f.timestamp_ns for f in frames], dtype=np.int64)
     gt = session.gyro.timestamps_ns
     gyro_gaps = []
     if len(gt) > 1:
         d = np.diff(gt)
         big = np.flatnonzero(d > 4 * np.median(d))
         gyro_gaps = [{"start_s": float(gt[i] * 1e-9), "length_ms": float(d[i] * 1e-6)} for i in big[:20]]
-    seqs = np.array([f.sequence for f in session.frames])
+    seqs = np.array([f.sequence for f in frames])
     dropped = int(np.sum(np.diff(seqs) - 1)) if seqs.size > 1 else 0
     c = session.calibration
     out = {
@@ -30,6 +34,7 @@ def summarize(session: Session, report: ReadReport) -> dict:
         "writer": session.metadata.get("writer", report.library),
         "truncated": report.truncated,
         "problems": list(report.problems),
+        "problem_counts": dict(report.problem_counts),
         "topics": dict(sorted(report.counts.items())),
         "ignored_topics": dict(report.ignored_topics),
         "device": {"model": session.device.model, "clock_source": session.device.clock_source,
@@ -38,14 +43,14 @@ def summarize(session: Session, report: ReadReport) -> dict:
                    "K": session.camera.K.tolist(),
                    "distortion": None if session.camera.distortion is None else session.camera.distortion.tolist()},
         "frames": {
-            "count": len(session.frames),
+            "count": len(frames),
             "rate_hz": _rate(ft),
             "duration_s": float((ft[-1] - ft[0]) * 1e-9) if ft.size > 1 else 0.0,
             "first_s": float(ft[0] * 1e-9) if ft.size else None,
             "dropped": dropped,
-            "exposure_ms": sorted({round(f.exposure_ns * 1e-6, 3) for f in session.frames})[:8],
-            "readout_ms": sorted({round(f.readout_ns * 1e-6, 3) for f in session.frames})[:8],
-            "jpeg_quality": sorted({f.jpeg_quality for f in session.frames if f.jpeg_quality is not None})[:8],
+            "exposure_ms": sorted({round(f.exposure_ns * 1e-6, 3) for f in frames})[:8],
+            "readout_ms": sorted({round(f.readout_ns * 1e-6, 3) for f in frames})[:8],
+            "jpeg_quality": sorted({f.jpeg_quality for f in frames if f.jpeg_quality is not None})[:8],
         },
         "gyro": {
             "count": len(session.gyro),
@@ -63,6 +68,6 @@ def summarize(session: Session, report: ReadReport) -> dict:
     if session.truth is not None:
         t = session.truth.calibration
         out["ground_truth"] = {"td_ms": t.td_ns * 1e-6, "focal_px": t.focal_px, "readout_ms": t.readout_ns * 1e-6,
-                               "bias_rad_s": t.bias_rad_s.tolist(), "latent_images": len(session.truth.latent),
+                               "bias_rad_s": t.bias_rad_s.tolist(), "latent_images": max(len(session.truth.latent), report.latent_images),
                                "truth_gyro_samples": 0 if session.truth.gyro is None else len(session.truth.gyro)}
     return out

@@ -239,3 +239,132 @@ def test_lost_camera_calibration_falls_back_to_nominal_metadata(small_session, t
     s, report = read_session(path)
     assert np.array_equal(s.camera.K, small_session.camera.K)
     assert any("nominal intrinsics" in p for p in report.problems)
+
+
+# --------------------------------------------------------------------------- bombs (#23.3)
+def _png_bomb(width: int, height: int) -> bytes:
+    """A real PNG of ``width`` x ``height`` grey zeros, a few KB on disk (compressed row by row)."""
+    import struct as _s
+    import zlib as _z
+
+    def chunk(kind, body):
+        return _s.pack(">I", len(body)) + kind + body + _s.pack(">I", _z.crc32(kind + body))
+
+    comp = _z.compressobj(9)
+    row = b"\0" * (width + 1)
+    idat = b"".join(comp.compress(row) for _ in range(height)) + comp.flush()
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", _s.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0))
+            + chunk(b"IDAT", idat) + chunk(b"IEND", b""))
+
+
+def _chunk_record(compression: str, records: bytes, usize: int, crc: int = 0) -> bytes:
+    import struct as _s
+
+    c = compression.encode()
+    body = _s.pack("<QQQI", 0, 0, usize, crc) + _s.pack("<I", len(c)) + c + _s.pack("<Q", len(records)) + records
+    return b"\x06" + _s.pack("<Q", len(body)) + body
+
+
+def _insert_after_header(path: Path, out: Path, record: bytes) -> None:
+    import struct as _s
+
+    data = path.read_bytes()
+    end = 8 + 9 + _s.unpack_from("<Q", data, 9)[0]
+    out.write_bytes(data[:end] + record + data[end:])
+
+
+def _read_bounded(path):
+    import time as _t
+    import tracemalloc
+
+    tracemalloc.start()
+    t = _t.perf_counter()
+    try:
+        session, report = read_session(path)
+    finally:
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+    return session, report, peak, _t.perf_counter() - t
+
+
+@pytest.fixture(scope="module")
+def bomb_corpus(small_sim, tmp_path_factory):
+    """Files that claim or unpack to far more than they hold; each must read with a problem
+    reported, the small session's frames intact, and Python allocations far below the claim."""
+    import zstandard
+
+    d = tmp_path_factory.mktemp("bombs")
+    src = d / "src.mcap"
+    write_session(src, small_sim[0], encoded_frames=small_sim[1])
+    corpus = {}
+    zeros = zstandard.ZstdCompressor(level=19).compress(b"\0" * (32 << 20))     # 32 MiB of opcode-0 records
+    corpus["zstd_bomb"] = _chunk_record("zstd", zeros, 32 << 20)
+    corpus["zstd_claims_64GiB"] = _chunk_record("zstd", zeros, 64 << 30)
+    corpus["zstd_garbage"] = _chunk_record("zstd", os.urandom(4096), 1 << 20)
+    corpus["lz4_garbage"] = _chunk_record("lz4", os.urandom(4096), 1 << 20)
+    corpus["brotli_unknown"] = _chunk_record("brotli", b"x" * 100, 100)
+    corpus["record_claims_1TiB"] = b"\x0c" + (1 << 40).to_bytes(8, "little")   # a metadata record
+    paths = {}
+    for name, rec in corpus.items():
+        paths[name] = d / f"{name}.mcap"
+        _insert_after_header(src, paths[name], rec)
+    return paths
+
+
+@pytest.mark.parametrize("name", ["zstd_bomb", "zstd_claims_64GiB", "zstd_garbage", "lz4_garbage", "brotli_unknown"])
+def test_chunk_bombs_are_reported_not_unpacked_without_bound(bomb_corpus, small_session, name):
+    session, report, peak, seconds = _read_bounded(bomb_corpus[name])
+    print(f"\n{name}: {seconds * 1e3:.0f} ms, peak Python allocation {peak / 1e6:.1f} MB; {report.problems[:1]}")
+    assert len(session.frames) == len(small_session.frames)
+    assert any("chunk" in p for p in report.problems)
+    # the stated bound: one chunk (at most MAX_RECORD_BYTES = 64 MiB) plus the session itself
+    assert peak < 40e6 + (64 << 20 if name == "zstd_bomb" else 0)
+
+
+def test_a_record_claiming_a_terabyte_is_a_clear_error_without_allocating_it(bomb_corpus):
+    import tracemalloc
+
+    tracemalloc.start()
+    with pytest.raises(RecordingError, match="truncated before any phonedeblur content.*exceeds"):
+        read_session(bomb_corpus["record_claims_1TiB"])
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 10e6
+
+
+def _recording_with_image(small_session, path, image_bytes, size):
+    from recorder_protocol import CompressedImage, FrameInfo
+
+    from phonedeblur.recording import TOPIC_FRAME_INFO, TOPIC_IMAGE
+
+    w = RecordingWriter(path)
+    w.start(small_session.device)
+    w.add_camera(small_session.camera, 0)
+    w.add_gyro(small_session.gyro)
+    for f in small_session.frames:
+        w.add_frame(f)
+    t = small_session.frames[-1].timestamp_ns + 33_000_000
+    w.write(TOPIC_FRAME_INFO, FrameInfo(sequence=99, timestamp_ns=t, exposure_ns=1, width=size[0], height=size[1]), t)
+    msg = CompressedImage(frame_id="camera", data=image_bytes, format="png")
+    msg.timestamp.FromNanoseconds(t)
+    w.write(TOPIC_IMAGE, msg, t)
+    w.finish()
+
+
+def test_png_bomb_is_refused_from_its_header_without_decoding(small_session, tmp_path):
+    """Was: a 389 KB 20000x20000 PNG was decoded (918 MB) before its size was compared.
+    Now the header's size is checked first: an 8000x8000 bomb (64 MP, above the 50 MP
+    limit) costs nothing; so does one of the right pixel count but the wrong size."""
+    bomb = _png_bomb(8000, 8000)
+    path = tmp_path / "bomb.mcap"
+    _recording_with_image(small_session, path, bomb, (8000, 8000))
+    session, report, peak, seconds = _read_bounded(path)
+    print(f"\nPNG bomb {len(bomb)} B claiming 8000x8000: {seconds * 1e3:.0f} ms, peak {peak / 1e6:.1f} MB")
+    assert len(session.frames) == len(small_session.frames)
+    assert any("8000x8000" in p and "not decoded" in p for p in report.problems)
+    assert peak < 30e6
+    path2 = tmp_path / "wrongsize.mcap"
+    _recording_with_image(small_session, path2, _png_bomb(320, 240), (320, 240))
+    session, report = read_session(path2)
+    assert len(session.frames) == len(small_session.frames)
+    assert report.problem_counts == {"image size disagrees": 1}

@@ -11,14 +11,16 @@ from ._common import add_json_flag, console, print_json
 
 def add_parser(sub) -> None:
     p = sub.add_parser("info", help="show topics, counts, rates, durations and calibration of a recording",
-                       description="Read a recording (also a truncated or damaged one) and show what it holds.")
+                       description="Read a recording (also a truncated or damaged one) and show what it holds. "
+                                   "Images are checked from their headers, not decoded.")
     p.add_argument("recording", help="a phonedeblur .mcap recording")
     add_json_flag(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    session, report = read_session(args.recording)
+    # frames are checked from their image headers, not decoded: info reads one chunk at a time
+    session, report = read_session(args.recording, decode=False)
     s = summarize(session, report)
     if args.json:
         print_json(s)
