@@ -28,8 +28,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import SyncError
+from ..errors import GyroCoverageError
+from ..job import Job, as_job
 from ..model import Calibration, CameraModel, Frame, GyroSeries, Session
+from ..provenance import NAMES as PROVENANCE_NAMES
+from ..provenance import SYNC_ESTIMATES, assumptions, gyro_coverage
 from .coarse import CoarseResult, coarse_sync, signed_permutations
 from .ekf import STATE_NAMES, CalibrationEKF, EKFConfig, UpdateInfo, calibration_from_state
 from .tracks import FrameTracker, PairTracks, TrackConfig, track_frames
@@ -178,6 +181,12 @@ class SyncResult:
         Median transfer errors (robust companions of the RMS values).
     pairs : tuple of PairTracks
         The tracks used (for plots and diagnostics).
+    assumptions : tuple of str
+        The session's assumed values the estimate rests on (``provenance.*`` marked
+        ``assumed``, see :mod:`phonedeblur.provenance`), those the sync estimates itself
+        said so.
+    coverage : str
+        Which frames the gyro covers (frame indices); frames it does not cover are left out.
     """
 
     calibration: Calibration
@@ -197,6 +206,8 @@ class SyncResult:
     median_before_px: float = float("nan")
     median_after_px: float = float("nan")
     pairs: tuple = field(default=(), repr=False, compare=False)
+    assumptions: tuple = ()
+    coverage: str = ""
 
     @property
     def ok(self) -> bool:
@@ -217,7 +228,8 @@ class SyncResult:
                 "n_pairs": self.n_pairs, "n_updates": self.n_updates, "accept_fraction": self.accept_fraction,
                 "motion_rms_rad_s": self.motion_rms_rad_s,
                 "coarse_score": None if self.coarse is None else self.coarse.score,
-                "coarse_runner_up_score": None if self.coarse is None else self.coarse.runner_up_score}
+                "coarse_runner_up_score": None if self.coarse is None else self.coarse.runner_up_score,
+                "assumptions": list(self.assumptions), "coverage": self.coverage}
 
 
 @dataclass(frozen=True)
@@ -271,25 +283,28 @@ def _motion_rms(track: RawGyroTrack, pairs, td_ns: float, bias) -> float:
     return float(np.sqrt(np.mean(np.sum(w ** 2, axis=1))))
 
 
-def _run_pass(ekf: CalibrationEKF, pairs, track: RawGyroTrack, cancel=None, progress=None,
-              base: float = 0.0, span: float = 1.0) -> tuple[int, int, int]:
+def _run_pass(ekf: CalibrationEKF, pairs, track: RawGyroTrack, job: Job | None = None,
+              stage: str = "ekf") -> tuple[int, int, int]:
     """One EKF pass over ``pairs``; returns (updates, offered, accepted)."""
+    job = as_job(job)
     n_up = n_off = n_acc = 0
     prev_t = None
     for k, p in enumerate(pairs):
-        if cancel is not None and cancel():
-            raise SyncError(f"sync cancelled in the EKF at frame pair {k} of {len(pairs)}")
+        job.check(f"in the EKF at frame pair {k} of {len(pairs)}")
         if not ekf.covers(p, track, margin_ms=2.0):
             continue
         dt = 0.0 if prev_t is None else (p.t1_ns - prev_t) * 1e-9
         prev_t = p.t1_ns
         ekf.predict(dt)
-        info = ekf.update(p, track)
+        try:
+            info = ekf.update(p, track)
+        except GyroCoverageError:   # a finite-difference step left the gyro span: skip the pair
+            continue
         n_off += info.n_offered
         n_acc += info.n_accepted
         n_up += info.n_accepted > 0 and not info.skipped
-        if progress is not None and k % 10 == 0:
-            progress(base + span * (k + 1) / len(pairs), "ekf")
+        if k % 10 == 0:
+            job.progress(stage, k + 1, len(pairs))
     return n_up, n_off, n_acc
 
 
@@ -405,7 +420,7 @@ def _coarse(config: SyncConfig, pairs, track, camera: CameraModel, nominal: Cali
 
 
 # --------------------------------------------------------------------------- offline
-def synchronise(session: Session, config: SyncConfig = SyncConfig(), *, progress=None, cancel=None) -> SyncResult:
+def synchronise(session: Session, config: SyncConfig = SyncConfig(), *, job: Job | None = None) -> SyncResult:
     """Estimate td, focal, readout and gyro bias (and the axis mapping) of a session.
 
     Parameters
@@ -415,16 +430,20 @@ def synchronise(session: Session, config: SyncConfig = SyncConfig(), *, progress
         the readout guess and the principal point are used directly; td and focal come
         from the coarse search).
     config : SyncConfig
-    progress : callable(fraction: float, stage: str) or None
-        Called as work advances (stages ``"tracking"``, ``"coarse"``, ``"ekf"``).
-    cancel : callable() -> bool, or None
-        Polled once per frame; returning True raises :class:`~phonedeblur.errors.SyncError`.
+    job : Job, optional
+        Progress as ``(stage, done, total)`` with stages ``"tracking"`` (frames),
+        ``"coarse"`` (0 or 1) and ``"ekf pass k/n"`` (frame pairs); cancellation is checked
+        once per frame and per frame pair and raises :class:`~phonedeblur.errors.Cancelled`.
 
     Returns
     -------
     SyncResult
         Never raises for bad data: an unusable session gives ``verdict="failed"`` and
-        the reason (a session with no gyro at all, too few frames...).
+        the reason (a session with no gyro at all, too few frames, a gyro that covers too
+        few frames — said in frame indices). Frames outside the gyro's span (at the
+        nominal td) are left out and the reason says which. ``assumptions`` lists the
+        session's assumed values the estimate rests on, ``coverage`` the frames the gyro
+        covers.
 
     Examples
     --------
@@ -435,6 +454,33 @@ def synchronise(session: Session, config: SyncConfig = SyncConfig(), *, progress
     >>> r.verdict, abs(r.calibration.td_ns - s.truth.calibration.td_ns) < 2_000_000
     ('good', True)
     """
+    notes = _assumption_notes(session.metadata)
+    try:
+        res = _synchronise(session, config, job)
+    except GyroCoverageError as e:
+        # a pair window left the gyro span (td or readout moved far): say where, in frames
+        cov = gyro_coverage(session)
+        res = _failed(f"the gyro does not cover the frames the estimate needs ({cov.describe()}): {e}",
+                      session.calibration, session.device.R_cam_imu)
+    from dataclasses import replace
+    if not res.coverage:
+        res = replace(res, coverage=gyro_coverage(session).describe())
+    return replace(res, assumptions=notes)
+
+
+def _assumption_notes(metadata: dict) -> tuple:
+    """The assumed values a sync rests on, as text (estimated ones said so)."""
+    out = []
+    for name, detail in assumptions(metadata).items():
+        label = PROVENANCE_NAMES.get(name, name)
+        if name in SYNC_ESTIMATES:
+            out.append(f"{label}: {detail} (only the starting point: estimated here)")
+        else:
+            out.append(f"{label}: {detail}")
+    return tuple(out)
+
+
+def _synchronise(session: Session, config: SyncConfig, job: Job | None) -> SyncResult:
     C = session.device.R_cam_imu
     cam = session.camera
     cx, cy = cam.K[0, 2], cam.K[1, 2]
@@ -443,20 +489,33 @@ def synchronise(session: Session, config: SyncConfig = SyncConfig(), *, progress
         return _failed(f"the session has {len(session.gyro)} gyro samples", nominal, C)
     if len(session.frames) < 3:
         return _failed(f"the session has {len(session.frames)} frames (need at least 3)", nominal, C)
+    cov = gyro_coverage(session)
+    frames = session.frames
+    if not cov.complete:
+        if cov.n_covered < 3:
+            return _failed(f"{cov.describe()}: need at least 3 frames inside the gyro's span "
+                           f"(record the gyro over the whole video, or check the clocks: the nominal td is "
+                           f"{nominal.td_ns / 1e6:.1f} ms)", nominal, C)
+        frames = tuple(f for f, ok in zip(frames, cov.covered) if ok)
+        log.warning("sync: %s; the others are left out", cov.describe())
 
-    def prog(frac, stage):
-        if progress is not None:
-            progress(float(frac), stage)
-
-    pairs = track_frames(session.frames, config.tracking, cancel=cancel,
-                         progress=(lambda d, n: prog(0.6 * d / n, "tracking")) if progress else None)
+    job = as_job(job)
+    pairs = track_frames(frames, config.tracking, job=job)
+    n_tracked = len(pairs)
     pairs = [p for p in pairs if len(p) >= config.ekf.min_features]
     track = RawGyroTrack.from_gyro(session.gyro)
     if len(pairs) < config.min_pairs:
-        return _failed(f"only {len(pairs)} frame pairs with at least {config.ekf.min_features} tracked "
-                       f"features (need {config.min_pairs}): blur, no texture or no overlap", nominal, C, pairs)
+        if len(pairs) == len(frames) - 1:
+            why = (f"every pair of the {len(frames)} frames tracked, but the sync needs {config.min_pairs} "
+                   f"pairs (SyncConfig.min_pairs, `sync --min-pairs`): calibrate on a longer recording of the "
+                   f"same phone, or lower min_pairs and let the uncertainties decide")
+        else:
+            why = (f"{n_tracked - len(pairs)} of {n_tracked} pairs had fewer than {config.ekf.min_features} "
+                   f"tracked features (need {config.min_pairs} pairs): blur, no texture or no overlap")
+        return _failed(f"only {len(pairs)} usable frame pairs: {why}", nominal, C, pairs)
+    job.progress("coarse", 0, 1)
     coarse = _coarse(config, pairs, track, cam, nominal, C)
-    prog(0.65, "coarse")
+    job.progress("coarse", 1, 1)
     if not np.isfinite(coarse.score) or coarse.score < config.min_coarse_score:
         r = _failed(f"image motion does not match the gyro for any td in ±{config.search_ms:.0f} ms and axis "
                     f"mapping (best explained fraction {coarse.score:.2f} < {config.min_coarse_score})",
@@ -472,14 +531,15 @@ def synchronise(session: Session, config: SyncConfig = SyncConfig(), *, progress
     for k in range(passes):
         ekf = CalibrationEKF(x0, std0, coarse.R_cam_imu, cx, cy, config.ekf)
         use = pairs if k == passes - 1 else pairs[::stride]
-        n_up, off, acc = _run_pass(ekf, use, track, cancel, prog if progress else None,
-                                   0.65 + 0.35 * k / passes, 0.35 / passes)
+        n_up, off, acc = _run_pass(ekf, use, track, job, f"ekf pass {k + 1}/{passes}")
         x0 = ekf.x
         if not config.estimate_readout:
             x0[2] = nominal.readout_ns / 1e6
         log.info("EKF pass %d: x = %s", k + 1, np.array2string(ekf.x, precision=5))
     res = _finish(config, coarse, ekf, pairs, track, nominal, C, cx, cy, n_up, off, acc, coarse.axes_detected)
-    prog(1.0, "done")
+    if not cov.complete:
+        from dataclasses import replace
+        res = replace(res, reason=f"{res.reason}; {cov.describe()}, the others left out")
     return res
 
 
@@ -664,7 +724,10 @@ class SyncFilter:
             dt = 0.0 if self._prev_t is None else (p.t1_ns - self._prev_t) * 1e-9
             self._prev_t = p.t1_ns
             self.ekf.predict(dt)
-            info = self.ekf.update(p, self.track)
+            try:
+                info = self.ekf.update(p, self.track)
+            except GyroCoverageError:   # a finite-difference step left the gyro span
+                continue
             self._last = info
             self._offered += info.n_offered
             self._accepted += info.n_accepted
