@@ -53,6 +53,7 @@ from .recording import (
     TOPIC_TRUTH_GYRO,
     TOPIC_TRUTH_LATENT,
     TOPICS,
+    VIEW_TOPICS,
     ImageHeader,
     ReadReport,
     batch_to_arrays,
@@ -266,6 +267,9 @@ class SessionAssembler:
         """Take one message. Returns the :class:`GyroSeries` of new (main) gyro samples,
         the index of a frame it completed, or ``None``."""
         cls = TOPICS.get(topic)
+        if topic in VIEW_TOPICS:  # derived for Foxglove; the data come from the format topics
+            self.report.counts[topic] = self.report.counts.get(topic, 0) + 1
+            return None
         if cls is None:
             self.report.ignored_topics[topic] = self.report.ignored_topics.get(topic, 0) + 1
             return None
