@@ -43,6 +43,7 @@ from .model import Calibration, Frame, Session
 from .motion import OrientationTrack
 from .prepare import Prepared, prepare
 from .response import GammaResponse
+from .saturation import SaturationConfig, combine_weights, kernel_radius, saturated_config, saturation_weight
 from .tiles import TileGrid
 
 log = logging.getLogger(__name__)
@@ -104,6 +105,11 @@ class PipelineConfig:
         Leave out of each helper's mask the regions where it disagrees with the main
         frame's single-frame result (moved objects, parallax): the tolerance ``factor`` of
         :func:`~phonedeblur.align.agreement_mask`; ``None`` keeps every valid pixel.
+    saturation : SaturationConfig or None
+        Clipped pixels (linear ≥ 0.98, any channel, grown 1 px) are left out of the data
+        term of every deconvolution of the frame, with more alternations per β
+        (:mod:`phonedeblur.saturation`; highlights stay highlights, no halos:
+        ``benchmarks/bench_robust.py saturation``). ``None`` treats them as linear data.
     """
 
     helpers: int = 4
@@ -118,6 +124,7 @@ class PipelineConfig:
     align: AlignConfig = AlignConfig(n_features=1000)
     sync_config: object = None  # phonedeblur.sync.SyncConfig; None: its defaults
     helper_agreement: float | None = 8.0
+    saturation: SaturationConfig | None = SaturationConfig()
 
     def __post_init__(self):
         for name, allowed in (("sync", SYNC_MODES), ("rectify", RECTIFY_MODES), ("alignment", ALIGN_MODES)):
@@ -318,6 +325,11 @@ def _deconv_config(config: PipelineConfig, noise_std: float, frame: Frame, *, he
     return replace(base, lam=float(coef) / max(noise_std, 1e-4))
 
 
+def _main_config(config: PipelineConfig, noise_std: float, frame: Frame, first) -> DeconvConfig:
+    dc = _deconv_config(config, noise_std, frame)
+    return saturated_config(dc, config.saturation) if first.saturated else dc
+
+
 class _Single(NamedTuple):
     """One frame deconvolved alone, and the (rectified) linear input it was solved from."""
 
@@ -325,7 +337,8 @@ class _Single(NamedTuple):
     kernels: TileKernels
     noise_std: float
     observed_image: np.ndarray  # the linear input (rectified unless rectify="none")
-    observed: np.ndarray | None  # its observed-pixel mask (None: every pixel)
+    observed: np.ndarray | None  # its data weight: observed and not clipped (None: every pixel)
+    saturated: bool = False      # clipped pixels were excluded (phonedeblur.saturation)
 
 
 def _single(session, index, track, K, cal, config, job: Job, *, grid=None, noise_std=None) -> _Single:
@@ -345,10 +358,14 @@ def _single(session, index, track, K, cal, config, job: Job, *, grid=None, noise
             lin, observed = _rectify(lin, track, K, f, cal, config.rectify)
     if noise_std is None:
         noise_std = estimate_noise_std(lin)
+    dc = _deconv_config(config, noise_std, f, helper=grid is not None)
+    clipped = None if config.saturation is None else saturation_weight(lin, config.saturation,
+                                                                             kernel_radius_px=kernel_radius(tk.kernels))
+    if clipped is not None:
+        observed, dc = combine_weights(observed, clipped), saturated_config(dc, config.saturation)
     with job.stage("deconv_main" if grid is None else "deconv_helpers"):
-        out = deconvolve_tiles(lin, tk.grid, tk.kernels, _deconv_config(config, noise_std, f, helper=grid is not None),
-                               noise_std=noise_std, data_mask=observed, job=job)
-    return _Single(out, tk, noise_std, lin, observed)
+        out = deconvolve_tiles(lin, tk.grid, tk.kernels, dc, noise_std=noise_std, data_mask=observed, job=job)
+    return _Single(out, tk, noise_std, lin, observed, clipped is not None)
 
 
 def deblur_frame(session: Session, index: int | None = None, config: PipelineConfig = PipelineConfig(), *,
@@ -439,7 +456,7 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
     if helpers:
         job.progress("multi-frame", total - 1, total)
         with job.stage("multiframe"):
-            final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, _deconv_config(config, noise, main),
+            final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, _main_config(config, noise, main, first),
                                      helpers=helpers, helper_weights=weights, helper_masks=masks, noise_std=noise,
                                      main_estimate=single, data_mask=first.observed, job=job)
     job.progress("done", total, total)

@@ -1,0 +1,100 @@
+"""Robustness to real-world errors (issue 16): saturated highlights kept out of the data term."""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from phonedeblur.deconv import DeconvConfig, deconvolve
+from phonedeblur.errors import ValidationError
+from phonedeblur.pipeline import PipelineConfig, deblur_frame
+from phonedeblur.response import GammaResponse
+from phonedeblur.saturation import (SaturationConfig, clipped_pixels, combine_weights, deconvolve_saturated,
+                                    saturated_config, saturation_weight)
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from bench_robust import saturation_case, scores  # noqa: E402
+
+RESP = GammaResponse(2.2)
+
+
+def test_saturation_weight_marks_clipped_pixels_and_grows_them():
+    img = np.full((40, 50, 3), 0.3, np.float32)
+    img[10:14, 20:25, 1] = 1.0                       # one channel clipped is enough
+    w = saturation_weight(img, SaturationConfig(grow_px=1, min_fraction=0.0))
+    assert w.dtype == np.float32 and w.shape == (40, 50)
+    assert np.all(w[9:15, 19:26] == 0) and w.sum() == 40 * 50 - 6 * 7
+    w0 = saturation_weight(img, SaturationConfig(grow_px=0, min_fraction=0.0))
+    assert np.array_equal(w0 == 0, clipped_pixels(img))
+    assert saturation_weight(img, SaturationConfig(min_fraction=0.05)) is None     # 1 % clipped < 5 %
+    assert saturation_weight(np.full((8, 8), 0.5, np.float32)) is None
+    with pytest.raises(ValidationError, match="every pixel is clipped"):
+        saturation_weight(np.ones((8, 8), np.float32))
+    for bad in (dict(threshold=0.0), dict(threshold=1.5), dict(grow_px=-1), dict(min_fraction=1.0),
+                dict(inner_iters=0)):
+        with pytest.raises(ValidationError):
+            SaturationConfig(**bad)
+
+
+def test_combine_weights_and_saturated_config():
+    a = np.array([[1, 0.5]], np.float32)
+    assert combine_weights(None, None) is None
+    assert np.array_equal(combine_weights(None, a), a)
+    assert np.array_equal(combine_weights(a, a), a * a)
+    assert saturated_config(DeconvConfig(), SaturationConfig(inner_iters=16)).inner_iters == 16
+    assert saturated_config(DeconvConfig(inner_iters=20), SaturationConfig(inner_iters=16)).inner_iters == 20
+
+
+def test_without_clipped_pixels_nothing_changes():
+    truth, obs, obs_nc, k, hl = saturation_case("camera", 3, 96)
+    dim = obs * 0.5
+    assert saturation_weight(dim) is None
+    assert np.array_equal(deconvolve_saturated(dim, k, noise_std=0.01), deconvolve(dim, k, noise_std=0.01))
+
+
+def test_clipped_highlights_deblur_like_the_unclipped_scene():
+    """A 128 px scene with point lights and windows above white, blurred 20–60 px, clipped:
+    as data the clipped pixels cost ≥ 3 dB near the highlights (and a halo); excluded, the
+    result is within 1 dB of the same scene observed without clipping and the halo ring's
+    error no larger than the unclipped one's (×1.1)."""
+    got = []
+    for seed in (1, 4):
+        truth, obs, obs_nc, k, hl = saturation_case("camera", seed, 128)
+        assert (obs >= 0.98).mean() >= 0.02
+        ref = scores(deconvolve(obs_nc, k, noise_std=0.01), truth, hl)
+        plain = scores(deconvolve(obs, k, noise_std=0.01), truth, hl)
+        sat = scores(deconvolve_saturated(obs, k, noise_std=0.01), truth, hl)
+        got.append((ref, plain, sat))
+        assert plain["near"] < ref["near"] - 3, got
+        assert sat["near"] > ref["near"] - 1, got
+        assert sat["halo"] < 1.1 * ref["halo"], got
+
+
+def test_the_pipeline_excludes_clipped_pixels(small_session):
+    """Overexposed frames (display ×1.8, a quarter of the pixels at 255): with the default
+    ``saturation`` the clipped areas stay white and the result differs from treating them
+    as data; a frame without clipping (display ×0.8) gives the identical result either way."""
+    idx = 3
+    base = dict(helpers=0, rectify="none")
+    cal = small_session.truth.calibration
+    scaled = lambda f, g: replace(f, image=np.clip(f.image.astype(np.float32) * g, 0, 255).astype(np.uint8))  # noqa: E731
+    s = replace(small_session, frames=[scaled(f, 0.8) for f in small_session.frames])
+    same = [deblur_frame(s, idx, PipelineConfig(**base, saturation=sat), calibration=cal).image
+            for sat in (SaturationConfig(), None)]
+    assert saturation_weight(RESP.to_linear(s.frames[idx].image)) is None
+    assert np.array_equal(same[0], same[1])
+    bright = [scaled(f, 1.8) for f in small_session.frames]
+    sb = replace(small_session, frames=bright)
+    clipped = np.all(bright[idx].image >= 251, axis=2)
+    assert clipped.mean() > 0.05
+    out = {name: deblur_frame(sb, idx, PipelineConfig(**base, saturation=sat), calibration=cal).image
+           for name, sat in (("excluded", SaturationConfig()), ("data", None))}
+    assert not np.array_equal(out["excluded"], out["data"])
+    core = ~np.asarray(__import__("cv2").dilate(~clipped * np.uint8(1), np.ones((7, 7), np.uint8)), bool)
+    assert core.sum() > 50
+    assert out["excluded"][core].mean() >= out["data"][core].mean() - 1.0
+    assert out["excluded"][core].mean() > 240
