@@ -222,6 +222,8 @@ class SessionAssembler:
         self.truth_gyro_store = _GyroStore()
         self._decoded: collections.OrderedDict = collections.OrderedDict()
         self.decoded_cache = 8
+        self._nominal: CameraModel | None = None
+        self._refused: collections.deque = collections.deque(maxlen=64)  # times of refused images
 
     # ------------------------------------------------------------------ problems
     def problem(self, kind: str, detail: str) -> None:
@@ -335,12 +337,16 @@ class SessionAssembler:
                                                f"frame's; skipped")
             return None
         if info is not None:
+            if t in self._refused:
+                return None  # its image was refused (counted once, there)
             self._info_by_t[t] = info
         else:
             try:
                 head = check_image_header(image, where, max_pixels=self.limits.max_image_pixels)
             except RecordingError as e:
-                self.problem("image refused from its header", f"{e}; skipped")
+                self.problem("image refused from its header", f"{e}; skipped (with its frame_info)")
+                self._info_by_t.pop(t, None)
+                self._refused.append(t)
                 return None
             q = jpeg_quality(image) if head.format == "jpeg" else None
             self._image_by_t[t] = (image if self.limits.keep_image_data else None, head, q)
@@ -392,21 +398,28 @@ class SessionAssembler:
         return self.gyro_store.series()
 
     def nominal_camera(self) -> CameraModel | None:
-        """The camera, or the device's nominal intrinsics from the metadata/hello when the
-        calibration topic was lost (noted as a problem once)."""
+        """The camera, or (until a calibration message comes, if ever) the device's nominal
+        intrinsics from the metadata/hello; their use is noted as a problem once."""
         if self.camera is not None:
             return self.camera
-        meta = self.metadata
-        try:
-            msg = CameraCalibration(width=int(meta["nominal_width"]), height=int(meta["nominal_height"]),
-                                    K=json.loads(meta["nominal_k"]))
-        except (KeyError, ValueError, TypeError):
-            return None
-        if self._set_camera(msg, f"{self.where}: metadata nominal_k"):
+        if self._nominal is None:
+            meta = self.metadata
+            try:
+                cam = msg_to_camera(CameraCalibration(width=int(meta["nominal_width"]),
+                                                      height=int(meta["nominal_height"]),
+                                                      K=json.loads(meta["nominal_k"])))
+            except (KeyError, ValueError, TypeError, RecordingError, ValidationError):
+                return None
+            if cam.width * cam.height > self.limits.max_image_pixels:
+                return None
+            self._nominal = cam
+        return self._nominal
+
+    def _note_nominal_camera(self) -> None:
+        if self.camera is None and self._nominal is not None:
             self.problem("camera from nominal metadata", f"{self.where}: no {TOPIC_CAMERA_CALIBRATION} message; "
                                                          f"using the device's nominal intrinsics from the "
                                                          f"metadata (nominal_k)")
-        return self.camera
 
     def calibration(self) -> Calibration:
         """The recorded sync calibration (the last), else the nominal one: the camera's
@@ -462,6 +475,8 @@ class SessionAssembler:
         cam = self.nominal_camera()
         if cam is None:
             raise PhonedeblurError(f"{self.where}: no {TOPIC_CAMERA_CALIBRATION} message received yet")
+        if self.camera is None and not self.problems["camera from nominal metadata"]:
+            self._note_nominal_camera()
         frames = tuple(self.frame(i) for i in indices
                        if (self.frames[i].header.width, self.frames[i].header.height) == (cam.width, cam.height))
         return Session(camera=cam, device=self.device, calibration=calibration or self.calibration(),
@@ -487,6 +502,7 @@ class SessionAssembler:
             lost = f"; {len(damaged)} damaged chunk(s) were dropped and may have held it" if damaged else ""
             raise RecordingError(f"{self.where}: required topic(s) missing: {', '.join(missing)}{cut}{lost}")
         cam = self._check_camera()
+        self._note_nominal_camera()
         frames = []
         if decode:
             for i in range(len(self.frames)):

@@ -77,6 +77,7 @@ class IncrementalRecorder:
         self.messages = 0
         self.flushes = 0
         self.last_log_time_ns: int | None = None
+        self.error: str | None = None
 
     def _start(self, device: DeviceInfo, metadata: dict) -> None:
         meta = dict(metadata)
@@ -88,30 +89,44 @@ class IncrementalRecorder:
         self._early.clear()
         self._flush()
 
+    @property
+    def negative_times(self) -> int:
+        """Messages with a negative time, recorded with log time 0 (MCAP times are unsigned)."""
+        return self._writer.negative_times
+
     def __call__(self, event: SourceEvent) -> None:
+        """Record one event. Never raises (it runs in the link's reader thread): a write
+        that fails (disk full, ...) stops the recording and is kept in :attr:`error`."""
         with self._lock:
-            if self._closed:
+            if self._closed or self.error is not None:
                 return
-            if event.kind == "hello":
-                if not self._started:
-                    hello = event.decode()
-                    self._start(hello_device(hello), hello_metadata(hello))
-                return
-            if event.kind != "message":
-                return
+            try:
+                self._record(event)
+            except Exception as e:  # noqa: BLE001  (reported in the summary, the ingest goes on)
+                self.error = f"{type(e).__name__}: {e}"
+                log.error("%s: recording stopped: %s", self.path, self.error)
+
+    def _record(self, event: SourceEvent) -> None:
+        if event.kind == "hello":
             if not self._started:
-                self._early.append(event)
-                if len(self._early) >= self.max_early_messages:
-                    log.warning("%s: no hello after %d messages; recording with an unknown device",
-                                self.path, len(self._early))
-                    self._start(DeviceInfo(), {"device_unknown": "no hello received"})
-                return
-            self._write(event)
-            now = time.monotonic()
-            if self._dirty_since is None:
-                self._dirty_since = now
-            elif now - self._dirty_since >= self.flush_interval_s:
-                self._flush()
+                hello = event.decode()
+                self._start(hello_device(hello), hello_metadata(hello))
+            return
+        if event.kind != "message":
+            return
+        if not self._started:
+            self._early.append(event)
+            if len(self._early) >= self.max_early_messages:
+                log.warning("%s: no hello after %d messages; recording with an unknown device",
+                            self.path, len(self._early))
+                self._start(DeviceInfo(), {"device_unknown": "no hello received"})
+            return
+        self._write(event)
+        now = time.monotonic()
+        if self._dirty_since is None:
+            self._dirty_since = now
+        elif now - self._dirty_since >= self.flush_interval_s:
+            self._flush()
 
     def _write(self, ev: SourceEvent) -> None:
         self._writer.write_raw(ev.topic, ev.data, ev.log_time_ns)
@@ -128,19 +143,26 @@ class IncrementalRecorder:
     def maybe_flush(self) -> None:
         """Flush if something has waited for ``flush_interval_s`` (call this periodically)."""
         with self._lock:
-            if (self._started and not self._closed and self._dirty_since is not None
+            if (self._started and not self._closed and self.error is None and self._dirty_since is not None
                     and time.monotonic() - self._dirty_since >= self.flush_interval_s):
-                self._flush()
+                try:
+                    self._flush()
+                except Exception as e:  # noqa: BLE001
+                    self.error = f"{type(e).__name__}: {e}"
 
     def close(self) -> None:
-        """Finish the file (summary and footer). Safe to call twice."""
+        """Finish the file (summary and footer). Safe to call twice; a failure is kept in
+        :attr:`error`."""
         with self._lock:
             if self._closed:
                 return
-            if not self._started:
-                self._start(DeviceInfo(), {"device_unknown": "no hello received"})
             self._closed = True
-            self._writer.finish()
+            try:
+                if not self._started:
+                    self._start(DeviceInfo(), {"device_unknown": "no hello received"})
+                self._writer.finish()
+            except Exception as e:  # noqa: BLE001
+                self.error = self.error or f"{type(e).__name__}: {e}"
 
 
 # --------------------------------------------------------------------------- state
@@ -658,11 +680,19 @@ def run_live(source: MessageSource, *, record: str | Path | None = None, hooks=N
     if pipeline_cb is not None:
         pipeline_cb(pipe)
     try:
-        return pipe.run(source)
+        summary = pipe.run(source)
     finally:
         source.close()
         if recorder is not None:
             recorder.close()
+    if recorder is not None:  # counted after close: messages held for a lost hello are written then
+        summary.recorded_messages = recorder.messages
+        if recorder.error:
+            summary.problems[f"recording failed: {recorder.error}"] = 1
+        if recorder.negative_times:
+            summary.problems["negative message time recorded as log time 0 (MCAP times are unsigned)"] = \
+                recorder.negative_times
+    return summary
 
 
 __all__ = ["IncrementalRecorder", "LiveState", "FrameHook", "SyncHook", "LiveConfig", "LiveStatus",

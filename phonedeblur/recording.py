@@ -384,6 +384,8 @@ class RecordingWriter:
         self._pending_samples: list[tuple[int, float, float, float]] = []
         self._device: DeviceInfo | None = None
         self._tf_written = False
+        #: messages whose (negative) log time was written as 0: MCAP times are unsigned
+        self.negative_times = 0
         self._own = isinstance(output, (str, Path))
         self._stream = open(output, "wb") if self._own else output
         self.path = str(output) if self._own else getattr(output, "name", "<stream>")
@@ -424,6 +426,11 @@ class RecordingWriter:
             raise RecordingError(f"{self.path}: write before start()")
         if topic not in TOPICS:
             raise RecordingError(f"{self.path}: {topic!r} is not a topic of the recording format")
+        if log_time_ns < 0:
+            # MCAP log times are unsigned; the message keeps its own (signed) timestamps
+            self.negative_times += 1
+            log_time_ns = 0
+            publish_time_ns = None
         if self._pending_samples:
             self._write_samples(int(log_time_ns))
         seq = self._seq.get(topic, 0)

@@ -89,7 +89,8 @@ class LinkStats:
     ``payload_crc_errors``, ``bad_length``, ``bad_version``, ``resyncs``,
     ``skipped_bytes``. Messages: ``messages`` (by type name), ``lost_frames`` (sequence
     gaps, by type name), ``gap_events``, ``incomplete_messages`` (chunked messages with a
-    missing piece), ``malformed``. Link: ``queue_dropped_frames``, ``connects``,
+    missing piece), ``malformed``, ``unknown_types`` (frames of a reserved type, skipped),
+    ``hellos``, ``sequence_restarts``. Link: ``queue_dropped_frames``, ``connects``,
     ``disconnects``, ``queued``, ``connected``, ``last_error``.
     """
 
@@ -106,6 +107,9 @@ class LinkStats:
     gap_events: int = 0
     incomplete_messages: int = 0
     malformed: int = 0
+    unknown_types: int = 0
+    hellos: int = 0
+    sequence_restarts: int = 0
     queue_dropped_frames: int = 0
     connects: int = 0
     disconnects: int = 0
@@ -246,7 +250,9 @@ class Link:
                 setattr(s, "bytes" if name == "bytes_in" else name, value)
             s.messages = {_type_name(t): n for t, n in m.messages.items()}
             s.lost_frames = {_type_name(t): n for t, n in m.lost_frames.items()}
-            s.gap_events, s.incomplete_messages, s.malformed = m.gap_events, m.incomplete_messages, m.malformed
+            for name in ("gap_events", "incomplete_messages", "malformed", "unknown_types", "hellos",
+                         "sequence_restarts"):
+                setattr(s, name, getattr(m, name))
             s.queued = len(self._queue)
             return s
 

@@ -27,7 +27,7 @@ from .framing import (
     SequenceTracker,
     encode_frame,
 )
-from .phonedeblur_pb2 import Chunk, Goodbye, Heartbeat, Hello
+from .phonedeblur_pb2 import Chunk, Goodbye, Heartbeat, Hello, Shutter
 
 log = logging.getLogger(__name__)
 
@@ -49,8 +49,12 @@ FRAME_TYPES = frozenset({MsgType.IMAGE, MsgType.FRAME_INFO, MsgType.TRUTH_LATENT
 
 #: Default bytes of data per Chunk (a chunk frame is then ~16.4 KiB on the wire).
 DEFAULT_CHUNK_BYTES = 16384
-#: Largest message the decoder reassembles from chunks.
+#: Largest message the decoder reassembles from chunks, and the most bytes of partial
+#: chunked messages it holds in all (the oldest partial is dropped to stay below).
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+#: Types a Chunk may carry: the protocol's message types (a chunk of a reserved or
+#: unknown type is malformed, never buffered).
+CHUNKABLE_TYPES = frozenset(t for t in MsgType if t not in (MsgType.CHUNK, MsgType.HOST_READY))
 # Chunk framing overhead inside the payload: five protobuf fields, generously.
 _CHUNK_OVERHEAD = 40
 
@@ -165,9 +169,11 @@ class MessageDecoder:
 
     Notes
     -----
-    Memory bound: the frame decoder's (:attr:`FrameDecoder.bound`) plus, per message type,
-    at most one partly reassembled message of at most ``max_message_bytes``, grown only
-    by verified chunk data (nothing is allocated from an announced ``total_size``).
+    Memory bound: the frame decoder's (:attr:`FrameDecoder.bound`) plus at most
+    ``max_message_bytes`` of partly reassembled messages in all (one per protocol type at
+    most, the oldest dropped to stay within the bound), grown only by verified chunk data
+    (nothing is allocated from an announced ``total_size``). Heartbeat/Goodbye counters
+    are taken for protocol types only, so the sequence state holds at most 256 entries.
     """
 
     def __init__(self, max_message_bytes: int = MAX_MESSAGE_BYTES):
@@ -187,7 +193,7 @@ class MessageDecoder:
     @property
     def bound(self) -> int:
         """Most bytes the decoder may hold between calls (all partial messages at their limit)."""
-        return self.frames.bound + len(MsgType) * self.max_message_bytes
+        return self.frames.bound + self.max_message_bytes + MAX_PAYLOAD
 
     @property
     def buffered(self) -> int:
@@ -234,6 +240,12 @@ class MessageDecoder:
         if msg.type not in MsgType._value2member_map_:
             self.stats.unknown_types += 1
             return False
+        if msg.type == MsgType.SHUTTER:
+            try:
+                Shutter.FromString(msg.payload)
+            except DecodeError:
+                self.stats.malformed += 1
+                return False
         if msg.type in (MsgType.HEARTBEAT, MsgType.GOODBYE):
             try:
                 counts = (Heartbeat if msg.type == MsgType.HEARTBEAT else Goodbye).FromString(msg.payload)
@@ -246,8 +258,8 @@ class MessageDecoder:
     def _close_books(self, own_type: int, next_sequence) -> None:
         """Count frames that the device sent (by its counters) and that never arrived."""
         for t, nxt in next_sequence.items():
-            if t == own_type:
-                continue
+            if t == own_type or t not in MsgType._value2member_map_:
+                continue  # a device's counter of a type it cannot send: ignored (bounded state)
             exp = self._seq.expected.get(t, 0 if self._seq.from_zero else None)
             if exp is None:
                 continue
@@ -264,7 +276,7 @@ class MessageDecoder:
             self.stats.malformed += 1
             return None
         t = c.message_type
-        if (t == MsgType.CHUNK or t > 255 or c.total_size > self.max_message_bytes
+        if (t not in CHUNKABLE_TYPES or c.total_size > self.max_message_bytes
                 or c.offset + len(c.data) > c.total_size or not c.data):
             self.stats.malformed += 1
             return None
@@ -279,6 +291,12 @@ class MessageDecoder:
                     self._drop_partial(t, c.message_id)
                 return None
             p = self._partial[t] = _Partial(c.message_id, c.total_size, pkt.time_ns, bytearray())
+        # all partial messages together stay within max_message_bytes: drop the others, oldest first
+        while sum(len(q.data) for q in self._partial.values()) + len(c.data) > self.max_message_bytes:
+            other = next((k for k in self._partial if k != t), None)
+            if other is None:
+                break
+            self._drop_partial(other, self._partial[other].message_id)
         p.data += c.data
         if len(p.data) < p.total:
             return None
