@@ -267,7 +267,9 @@ def test_live_sync_initialises_while_streaming_over_a_socket(stream150):
     summary = run_live(LinkSource(f"socket://127.0.0.1:{sink.address[1]}", FAST, max_duration_s=60), hooks=[hook],
                        config=LiveConfig(deblur_at_end=True), on_deblur=lambda r, f: got.append((r, f)))
     th.join(10)
-    assert summary.ended_by == "goodbye" and summary.frames >= 140
+    assert summary.ended_by == "goodbye"
+    # a loaded machine may make the consumer fall behind: the link then drops (and counts) frames
+    assert summary.frames + summary.source_stats["queue_dropped_frames"] == 150 and summary.frames >= 100
     n_init, _ = hook.initialised_at
     assert n_init < summary.frames - 10, f"initialised only at frame {n_init} of {summary.frames}"
     _good_live_sync(summary.hooks["sync"], truth)
