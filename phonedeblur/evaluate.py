@@ -46,10 +46,17 @@ class EvalConfig:
     baselines : bool
         Run the Richardson–Lucy and Wiener baselines.
     rl_iters : int
-        Richardson–Lucy iterations (30, scikit-image's default).
+        Richardson–Lucy iterations (30, scikit-image's default) where the baselines are not
+        tuned.
     wiener_balance : float
-        Wiener regularisation (scikit-image's ``balance``), 0.05: chosen on the samples among
-        0.005–0.5 for its PSNR.
+        Wiener regularisation (scikit-image's ``balance``), 0.05, where not tuned.
+    tune_baselines : bool
+        With ground truth, run each baseline for every value of its grid and report the best
+        (highest interior PSNR) with its parameter: the baseline's best case, an upper bound
+        (tuned on each session's truth, which the pipeline's parameters are not). Without
+        ground truth, or False: the fixed ``rl_iters`` / ``wiener_balance``.
+    rl_iters_grid, wiener_balance_grid : tuple
+        The values tried: iterations 1–50, balance 0.005–5 (log-spaced).
     frame : int or None
         Main frame index; default the frame with ground truth closest to the middle.
     """
@@ -59,6 +66,9 @@ class EvalConfig:
     baselines: bool = True
     rl_iters: int = 30
     wiener_balance: float = 0.05
+    tune_baselines: bool = True
+    rl_iters_grid: tuple = (1, 2, 3, 5, 10, 20, 30, 50)
+    wiener_balance_grid: tuple = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
     frame: int | None = None
 
 
@@ -70,8 +80,15 @@ def _scores(img: np.ndarray, ref: np.ndarray | None, border: int) -> dict:
     return out
 
 
-def baseline_tiles(method: str, linear: np.ndarray, result: DeblurResult, config: EvalConfig) -> np.ndarray:
-    """scikit-image's ``richardson_lucy`` or ``wiener``, tile by tile with ``result``'s kernels."""
+def baseline_tiles(method: str, linear: np.ndarray, result: DeblurResult, config: EvalConfig,
+                   parameter: float | None = None) -> np.ndarray:
+    """scikit-image's ``richardson_lucy`` or ``wiener``, tile by tile with ``result``'s kernels.
+
+    ``parameter``: the iterations (Richardson–Lucy) or ``balance`` (Wiener); default the
+    config's ``rl_iters`` / ``wiener_balance``.
+    """
+    if parameter is None:
+        parameter = config.rl_iters if method == "richardson_lucy" else config.wiener_balance
     from skimage.restoration import richardson_lucy, wiener
 
     tk = result.kernels
@@ -86,9 +103,9 @@ def baseline_tiles(method: str, linear: np.ndarray, result: DeblurResult, config
             res = np.empty_like(tile)
             for c in range(tile.shape[2]):
                 if method == "richardson_lucy":
-                    res[..., c] = richardson_lucy(tile[..., c], k, num_iter=config.rl_iters, clip=False)
+                    res[..., c] = richardson_lucy(tile[..., c], k, num_iter=int(parameter), clip=False)
                 else:
-                    res[..., c] = wiener(tile[..., c], k, balance=config.wiener_balance, clip=False)
+                    res[..., c] = wiener(tile[..., c], k, balance=float(parameter), clip=False)
             outs[i][j] = res[inner].astype(np.float32)
     out = blend_tiles(outs, tk.grid)
     return out[..., 0] if linear.ndim == 2 else out
@@ -179,11 +196,24 @@ def evaluate_session(session: Session, config: EvalConfig = EvalConfig(), *, nam
     if config.baselines:
         resp = GammaResponse(config.pipeline.gamma)
         lin = resp.to_linear(main.image)
+        tune = config.tune_baselines and ref is not None
         for m in ("richardson_lucy", "wiener"):
+            rl = m == "richardson_lucy"
+            grid = (config.rl_iters_grid if rl else config.wiener_balance_grid) if tune else \
+                (config.rl_iters if rl else config.wiener_balance,)
+            best, tried = None, []
             with job.stage(m):
-                out = resp.to_display_u8(baseline_tiles(m, lin, res, config))
-            images[m] = out
-            numbers["methods"][m] = {**_scores(out, ref, b), "seconds": job.timings_s[m]}
+                for prm in grid:
+                    out = resp.to_display_u8(baseline_tiles(m, lin, res, config, prm))
+                    sc = _scores(out, ref, b)
+                    tried.append({"parameter": prm, "psnr_interior": sc.get("psnr_interior")})
+                    if best is None or (tune and sc["psnr_interior"] > best[1]["psnr_interior"]):
+                        best = (out, sc, prm)
+            images[m] = best[0]
+            numbers["methods"][m] = {**best[1], "seconds": job.timings_s[m] / len(grid), "parameter": best[2],
+                                     "parameter_name": "iterations" if rl else "balance",
+                                     "tuning": "best of grid on the ground truth" if tune else "fixed",
+                                     "grid": tried}
     if ref is not None:
         images["truth"] = ref
     return numbers, images
@@ -210,11 +240,18 @@ def report_sections(numbers: dict, images: dict, session: Session) -> list[dict]
     for m in METHODS:
         if m in numbers["methods"]:
             rows.append({"method": m, **numbers["methods"][m]})
-    cols = ["method", "psnr", "psnr_interior", "ssim", "sharpness", "seconds"] if numbers["has_truth"] else \
-        ["method", "sharpness", "seconds"]
+    cols = ["method", "psnr", "psnr_interior", "ssim", "sharpness", "seconds", "parameter"] if numbers["has_truth"] \
+        else ["method", "sharpness", "seconds", "parameter"]
+    for r in rows:
+        if "parameter_name" in r:
+            r["parameter"] = f"{r['parameter_name']} {r['parameter']:g} ({r['tuning']})"
     html = [f"<p>frame {numbers['frame_index']} (sequence {numbers['sequence']}), "
             f"{numbers['width']}×{numbers['height']}, {numbers['tiles'][0]}×{numbers['tiles'][1]} tiles. "
-            f"Interior: {numbers.get('border_px', 24)} px border excluded.</p>", report.table(rows, cols)]
+            f"Interior: {numbers.get('border_px', 24)} px border excluded. Seconds: wall time of the method "
+            f"(a baseline's: one run of its grid). Baselines (scikit-image, the pipeline's own kernels, tile by "
+            f"tile): with ground truth each is run over its parameter grid and its best interior PSNR shown, an "
+            f"upper bound tuned on the truth; the pipeline's parameters are its defaults.</p>",
+            report.table(rows, cols)]
     sync = numbers["sync"]
     c = sync["calibration"]
     srow = {"source": c["source"], "td_ms": c["td_ms"], "focal_px": c["focal_px"], "readout_ms": c["readout_ms"],
@@ -236,10 +273,19 @@ def report_sections(numbers: dict, images: dict, session: Session) -> list[dict]
                                                                       "gyro_disagreement_px", "weight_mean",
                                                                       "blurriness_mean", "valid_fraction",
                                                                       "used_fraction"])]
-    figs = [("gyro angular rate", report.figure_png(report.gyro_figure(session)))]
     res = images["_result"]
-    figs.append(("kernel grid over the main frame (kernels magnified)",
-                 report.figure_png(plot_kernel_grid(session.frames[numbers["frame_index"]].image, res.kernels))))
+    idx = numbers["frame_index"]
+    cal_used = resolve_used_calibration(session, numbers)
+    figs = [("gyro angular rate (rad/s) with the frames' exposures, the main frame in orange",
+             report.figure_png(report.gyro_figure(session, idx, cal_used)))]
+    t0 = session.frames[0].timestamp_ns
+    kt = (res.kernels.t_ref_ns - t0) * 1e-9
+    figs.append((f"blur kernels of the main frame from the gyro and the {cal_used.source} calibration",
+                 report.figure_png(plot_kernel_grid(
+                     session.frames[idx].image, res.kernels,
+                     title=f"blur kernels of frame {idx} (sequence {numbers['sequence']}): "
+                           f"{numbers['tiles'][0]}×{numbers['tiles'][1]} tiles, latent orientation at "
+                           f"{kt:.4f} s after the first frame"))))
     sync_result = images.get("_sync")
     if sync_result is not None and getattr(sync_result, "pairs", None):
         import os
@@ -262,9 +308,26 @@ def report_sections(numbers: dict, images: dict, session: Session) -> list[dict]
     h, w = g.shape
     best = max(((e[y:y + bs, x:x + bs].sum(), (x + bs // 2, y + bs // 2))
                 for y in range(0, max(h - bs, 1), 40) for x in range(0, max(w - bs, 1), 40)), key=lambda t: t[0])[1]
+    ref = images.get("truth")
     html += ["<h3>full-resolution crops (the most textured 200×200 region of the main frame)</h3>",
-             report.crops_html(crops, best, bs)]
+             report.crops_html(crops, best, bs, reference=ref)]
+    if ref is not None:
+        html += ["<p class='note'>PSNR of each crop against the same crop of the ground truth (dB).</p>"]
+        figs.append(("error maps: |method − ground truth| per pixel, one colour scale for all",
+                     report.figure_png(report.error_map_figure({k: v for k, v in crops.items() if k != "truth"},
+                                                               ref))))
+    html += ["<h3>full frames</h3>", report.full_frames_html(crops, reference=ref)]
     return [{"title": numbers["name"], "html": "\n".join(html), "figures": figs}]
 
 
-__all__ = ["EvalConfig", "METHODS", "baseline_tiles", "evaluate_session", "overall", "report_sections"]
+def resolve_used_calibration(session: Session, numbers: dict):
+    """The calibration the evaluation used (the sync's estimate, or the recording's), from
+    ``numbers["sync"]["calibration"]``, as a :class:`~phonedeblur.model.Calibration`."""
+    c = numbers["sync"]["calibration"]
+    return replace(session.calibration, td_ns=int(round(c["td_ms"] * 1e6)), focal_px=float(c["focal_px"]),
+                   readout_ns=int(round(c["readout_ms"] * 1e6)), bias_rad_s=np.asarray(c["bias_rad_s"], float),
+                   source=c["source"])
+
+
+__all__ = ["EvalConfig", "METHODS", "baseline_tiles", "evaluate_session", "overall", "report_sections",
+           "resolve_used_calibration"]

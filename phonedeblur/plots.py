@@ -83,6 +83,7 @@ def plot_kernel_grid(image: np.ndarray, tile_kernels, ax=None, *, true_scale: bo
         ax.axvline(e - 0.5, color="cyan", lw=0.8, alpha=0.8)
     colours = colormaps[cmap]
     ny, nx = grid.shape
+    scales = []
     for i in range(ny):
         for j in range(nx):
             k = np.asarray(tile_kernels.kernels[i][j], dtype=np.float64)
@@ -94,6 +95,7 @@ def plot_kernel_grid(image: np.ndarray, tile_kernels, ax=None, *, true_scale: bo
                 rows, cols = grid.core(i, j)
                 side = kernel_fill * min(rows.stop - rows.start, cols.stop - cols.start)
                 s = side / max(kh, kw)
+                scales.append(s)
                 half_w, half_h = 0.5 * kw * s, 0.5 * kh * s
             rgba = colours(k / max(k.max(), 1e-12))
             rgba[..., 3] = np.clip(k / max(k.max(), 1e-12) * 1.5, 0.0, 1.0)
@@ -107,7 +109,13 @@ def plot_kernel_grid(image: np.ndarray, tile_kernels, ax=None, *, true_scale: bo
     ax.set_ylim(H - 0.5, -0.5)
     ax.set_xticks([])
     ax.set_yticks([])
-    ax.set_title(title or f"{ny}×{nx} tiles, t_ref = {tile_kernels.t_ref_ns} ns", fontsize=9)
+    size = "true size (1 kernel pixel = 1 image pixel)" if true_scale else (
+        f"magnified ×{min(scales):.1f}" + (f"–{max(scales):.1f}" if max(scales) > min(scales) * 1.01 else ""))
+    ax.set_title(title or f"blur kernel of each of {ny}×{nx} tiles ({size}); latent orientation at "
+                          f"t_ref = {tile_kernels.t_ref_ns * 1e-9:.6f} s (camera clock)", fontsize=9)
+    ax.set_xlabel(f"cyan: tile edges; kernels {size}, drawn at their tile's centre"
+                  + ("; yellow: blurriness 1/Σk² (px, the kernel's effective support)" if show_blurriness else ""),
+                  fontsize=8)
     return fig
 
 
@@ -120,8 +128,9 @@ def plot_kernel(kernel: np.ndarray, ax=None, *, cmap: str = "magma", title: str 
     ax.plot([0], [0], "+", color="cyan")
     ax.set_xlabel("dx (px)")
     ax.set_ylabel("dy (px)")
-    if title:
-        ax.set_title(title, fontsize=9)
+    cb = fig.colorbar(ax.images[0], ax=ax, shrink=0.8)
+    cb.set_label("kernel weight (sums to 1)", fontsize=8)
+    ax.set_title(title or f"blur kernel {k.shape[1]}×{k.shape[0]} px; +: zero offset", fontsize=9)
     return fig
 
 

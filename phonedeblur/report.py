@@ -10,6 +10,15 @@ from __future__ import annotations
 import base64
 import html
 import io
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+from dataclasses import asdict, is_dataclass
+from datetime import datetime, timezone
+from pathlib import Path
 
 import numpy as np
 
@@ -20,7 +29,18 @@ th{background:#f2f2f2}td:first-child,th:first-child{text-align:left}
 img{max-width:100%;border:1px solid #ddd;margin:4px 0}.note{color:#666;font-size:90%}
 .crops{display:flex;flex-wrap:wrap;gap:6px}.crop{margin:0}img.native{max-width:none;image-rendering:pixelated}
 h2{border-bottom:2px solid #444;padding-bottom:2px;margin-top:2em}
+.frames{display:grid;grid-template-columns:repeat(auto-fill,minmax(320px,1fr));gap:8px}
+.frames figure{margin:0}pre{background:#f7f7f7;padding:6px;font-size:85%;overflow:auto}
 """
+
+#: Unit of each number a report table shows (column name → unit), used in the headers.
+UNITS = {
+    "psnr": "dB", "psnr_interior": "dB", "psnr_crop": "dB", "ssim": "", "ssim_interior": "",
+    "sharpness": "% grey/px", "seconds": "s", "td_ms": "ms", "focal_px": "px", "readout_ms": "ms",
+    "td_error_ms": "ms", "focal_error_pct": "%", "readout_error_ms": "ms", "bias_error_rad_s": "rad/s",
+    "gyro_disagreement_px": "px", "blurriness_mean": "px", "weight_mean": "", "valid_fraction": "",
+    "used_fraction": "", "n_inliers": "", "parameter": "",
+}
 
 
 def figure_png(fig) -> bytes:
@@ -54,9 +74,19 @@ def _fmt(v) -> str:
     return html.escape(str(v))
 
 
-def table(rows: list[dict], columns: list[str], headers: list[str] | None = None) -> str:
-    """An HTML table of ``rows`` (dicts) showing ``columns``."""
-    head = "".join(f"<th>{html.escape(h)}</th>" for h in (headers or columns))
+def header(column: str, units: dict | None = None) -> str:
+    """``"psnr (dB)"``: a column name with its unit from :data:`UNITS` (a timing column of a
+    stage, not listed, is in seconds when ``units`` says so)."""
+    u = (units or UNITS).get(column, "")
+    return f"{column} ({u})" if u else column
+
+
+def table(rows: list[dict], columns: list[str], headers: list[str] | None = None,
+          units: dict | None = None) -> str:
+    """An HTML table of ``rows`` (dicts) showing ``columns``; headers carry the units of
+    :data:`UNITS` (or ``units``) unless ``headers`` are given."""
+    head = "".join(f"<th>{html.escape(h)}</th>"
+                   for h in (headers or [header(c, {**UNITS, **(units or {})}) for c in columns]))
     body = "".join("<tr>" + "".join(f"<td>{_fmt(r.get(c))}</td>" for c in columns) + "</tr>" for r in rows)
     return f"<table><tr>{head}</tr>{body}</table>"
 
@@ -75,43 +105,198 @@ def render_html(title: str, sections: list[dict]) -> str:
     return "\n".join(parts)
 
 
-def gyro_figure(session):
-    """Figure: the gyro's angular rate (IMU axes) against time, frame exposures shaded."""
+def gyro_figure(session, main_index: int | None = None, calibration=None):
+    """Figure: the gyro's angular rate (IMU axes, rad/s) against time since the first
+    sample, each frame's exposure (first row's start to last row's end, on the gyro clock
+    with the calibration's td and readout) shaded grey and the main frame's in orange."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     g = session.gyro
+    cal = calibration or session.calibration
     t0 = g.timestamps_ns[0]
     fig, ax = plt.subplots(figsize=(10, 3))
     for k, name in enumerate("xyz"):
         ax.plot((g.timestamps_ns - t0) * 1e-9, g.omega_rad_s[:, k], lw=0.8, label=f"ω_{name}")
-    td = session.calibration.td_ns
-    for f in session.frames:
+    td = cal.td_ns
+    for i, f in enumerate(session.frames):
         a = (f.timestamp_ns + td - t0) * 1e-9
-        ax.axvspan(a, a + (f.exposure_ns + session.calibration.readout_ns) * 1e-9, color="0.85", lw=0)
-    ax.set_xlabel("gyro time since first sample (s)")
-    ax.set_ylabel("rad/s")
-    ax.legend(loc="upper right", ncol=3)
-    ax.set_title("gyro angular rate (IMU frame); shaded: frame exposures (calibrated clock)")
+        b = a + (f.exposure_ns + cal.readout_ns) * 1e-9
+        if i == main_index:
+            ax.axvspan(a, b, color="tab:orange", alpha=0.35, lw=0, label=f"main frame {i} exposure")
+        else:
+            ax.axvspan(a, b, color="0.85", lw=0)
+    ax.set_xlabel("gyro time since the first sample (s)")
+    ax.set_ylabel("angular rate (rad/s)")
+    ax.legend(loc="upper right", ncol=4, fontsize=8)
+    ax.set_title(f"gyro angular rate (IMU frame); shaded: frame exposures, first row start to last row end "
+                 f"(td {td / 1e6:.2f} ms, readout {cal.readout_ns / 1e6:.2f} ms, {cal.source} calibration)",
+                 fontsize=9)
     return fig
 
 
-def crops_html(images: dict, centre_uv: tuple[int, int], size: int = 200) -> str:
-    """The same crop of several images side by side, embedded at full resolution (1:1 pixels)."""
+def _crop(img: np.ndarray, centre_uv, size: int) -> np.ndarray:
     u, v = centre_uv
+    h, w = img.shape[:2]
+    y0 = int(np.clip(v - size // 2, 0, max(h - size, 0)))
+    x0 = int(np.clip(u - size // 2, 0, max(w - size, 0)))
+    return np.ascontiguousarray(img[y0:y0 + size, x0:x0 + size])
+
+
+def crops_html(images: dict, centre_uv: tuple[int, int], size: int = 200,
+               reference: np.ndarray | None = None) -> str:
+    """The same crop of several images side by side, embedded at full resolution (1:1
+    pixels); with ``reference`` each caption gives the crop's PSNR (dB) against the same
+    crop of the reference."""
+    from .metrics import psnr
+
+    ref = None if reference is None else _crop(reference, centre_uv, size)
     cells = []
     for name, img in images.items():
-        h, w = img.shape[:2]
-        y0 = int(np.clip(v - size // 2, 0, max(h - size, 0)))
-        x0 = int(np.clip(u - size // 2, 0, max(w - size, 0)))
-        crop = np.ascontiguousarray(img[y0:y0 + size, x0:x0 + size])
+        crop = _crop(img, centre_uv, size)
+        label = name
+        if ref is not None and crop.shape == ref.shape and img is not reference:
+            label = f"{name}: {psnr(crop, ref):.2f} dB"
         png = base64.b64encode(image_png(crop)).decode()
         cells.append(f"<figure class='crop'><img class='native' width='{crop.shape[1]}' height='{crop.shape[0]}' "
                      f"alt='{html.escape(name)}' src='data:image/png;base64,{png}'>"
-                     f"<figcaption class='note'>{html.escape(name)}</figcaption></figure>")
+                     f"<figcaption class='note'>{html.escape(label)}</figcaption></figure>")
     return f"<div class='crops'>{''.join(cells)}</div>"
 
 
-__all__ = ["crops_html", "figure_png", "gyro_figure", "image_png", "render_html", "table"]
+def full_frames_html(images: dict, reference: np.ndarray | None = None) -> str:
+    """Every image whole (scaled to the page), captioned with its PSNR (dB) against
+    ``reference`` where given."""
+    from .metrics import psnr
+
+    cells = []
+    for name, img in images.items():
+        label = name if reference is None or img is reference or img.shape != reference.shape else \
+            f"{name}: {psnr(img, reference):.2f} dB"
+        cells.append(f"<figure>{_img_tag(image_png(img), name)}<figcaption class='note'>{html.escape(label)}"
+                     f"</figcaption></figure>")
+    return f"<div class='frames'>{''.join(cells)}</div>"
+
+
+def error_map_figure(images: dict, reference: np.ndarray, *, vmax: float | None = None):
+    """Figure: ``|image − reference|`` per method (mean over colour channels, 8-bit grey
+    levels), one shared colour scale (``vmax``: default the 99th percentile of the largest
+    map, so the maps compare), with each map's mean absolute error in its title."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ref = reference.astype(np.float64)
+    maps = {}
+    for name, img in images.items():
+        if img.shape != reference.shape:
+            continue
+        e = np.abs(img.astype(np.float64) - ref)
+        maps[name] = e.mean(axis=2) if e.ndim == 3 else e
+    if not maps:
+        raise ValueError("error_map_figure: no image of the reference's size")
+    top = vmax if vmax is not None else max(float(np.percentile(m, 99)) for m in maps.values()) or 1.0
+    n = len(maps)
+    cols = min(n, 3)
+    rows = -(-n // cols)
+    h, w = reference.shape[:2]
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 4.2 * rows * h / w + 0.6), squeeze=False)
+    im = None
+    for ax, (name, m) in zip(axes.ravel(), maps.items()):
+        im = ax.imshow(m, cmap="inferno", vmin=0, vmax=top, interpolation="nearest")
+        ax.set_title(f"{name}: mean |error| {m.mean():.2f}", fontsize=9)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    for ax in axes.ravel()[n:]:
+        ax.axis("off")
+    cb = fig.colorbar(im, ax=axes.ravel().tolist(), shrink=0.8)
+    cb.set_label("|error| against the ground truth (8-bit grey levels)")
+    return fig
+
+
+def mean_std_table(per_session: list[dict], methods, columns: list[str]) -> str:
+    """HTML table of each method's scores over sessions as ``mean ± std (n)`` (sample
+    standard deviation; a single session shows its value)."""
+    head = "".join(f"<th>{html.escape(header(c))}</th>" for c in ["method", "sessions"] + columns)
+    body = []
+    for m in methods:
+        rows = [s["methods"][m] for s in per_session if m in s.get("methods", {})]
+        if not rows:
+            continue
+        cells = [f"<td>{html.escape(m)}</td>", f"<td>{len(rows)}</td>"]
+        for c in columns:
+            v = np.array([r[c] for r in rows if isinstance(r.get(c), (int, float)) and r.get(c) is not None], float)
+            v = v[np.isfinite(v)]
+            if v.size == 0:
+                cells.append("<td>—</td>")
+            elif v.size == 1:
+                cells.append(f"<td>{_fmt(float(v[0]))}</td>")
+            else:
+                cells.append(f"<td>{_fmt(float(v.mean()))} ± {_fmt(float(v.std(ddof=1)))}</td>")
+        body.append("<tr>" + "".join(cells) + "</tr>")
+    return f"<table><tr>{head}</tr>{''.join(body)}</table>"
+
+
+# --------------------------------------------------------------------------- provenance
+def git_commit(path: str | Path | None = None) -> str | None:
+    """The git commit of the code (``+dirty`` with uncommitted changes), or None outside a
+    git checkout (an installed package)."""
+    where = Path(path) if path is not None else Path(__file__).resolve().parent
+    try:
+        head = subprocess.run(["git", "-C", str(where), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=10)
+        if head.returncode != 0:
+            return None
+        dirty = subprocess.run(["git", "-C", str(where), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+
+
+def provenance(*, command: list[str] | None = None, config=None) -> dict:
+    """Where a report came from: phonedeblur version and commit, the command line, the
+    configuration (a dataclass or dict), the date (UTC, ISO 8601) and the machine (host,
+    OS, CPU count, Python and the numerical libraries' versions). JSON-ready."""
+    from . import __version__
+
+    def version(mod):
+        try:
+            return __import__(mod).__version__
+        except Exception:  # noqa: BLE001 - absent or without a version
+            return None
+
+    cfg = asdict(config) if is_dataclass(config) else (dict(config) if config is not None else None)
+    return {
+        "phonedeblur": __version__,
+        "commit": git_commit(),
+        "command": shlex.join(["phonedeblur", *(sys.argv[1:] if command is None else command)]),
+        "date_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "machine": {"host": platform.node(), "platform": platform.platform(), "processor": platform.machine(),
+                    "cpu_count": os.cpu_count(), "python": platform.python_version(),
+                    "numpy": version("numpy"), "opencv": version("cv2"), "scipy": version("scipy"),
+                    "scikit-image": version("skimage")},
+        "config": cfg,
+    }
+
+
+def provenance_html(prov: dict) -> str:
+    """The provenance as a key/value table and the configuration as JSON."""
+    m = prov.get("machine", {})
+    rows = [("phonedeblur", prov.get("phonedeblur")), ("commit", prov.get("commit") or "unknown (not a git checkout)"),
+            ("command", prov.get("command")), ("date (UTC)", prov.get("date_utc")),
+            ("machine", f"{m.get('host')}: {m.get('platform')}, {m.get('cpu_count')} CPUs"),
+            ("software", ", ".join(f"{k} {m.get(k)}" for k in ("python", "numpy", "opencv", "scipy", "scikit-image")))]
+    body = "".join(f"<tr><td>{html.escape(k)}</td><td style='text-align:left'>{html.escape(str(v))}</td></tr>"
+                   for k, v in rows)
+    cfg = prov.get("config")
+    cfg_html = "" if cfg is None else \
+        f"<details><summary>configuration</summary><pre>{html.escape(json.dumps(cfg, indent=1, default=str))}</pre></details>"
+    return f"<table>{body}</table>{cfg_html}"
+
+
+__all__ = ["UNITS", "crops_html", "error_map_figure", "figure_png", "full_frames_html", "git_commit", "gyro_figure",
+           "header", "image_png", "mean_std_table", "provenance", "provenance_html", "render_html", "table"]

@@ -490,3 +490,34 @@ def test_videoimucapture_metadata_garbage_fails_cleanly(tmp_path_factory, data):
         V.read_metadata(p)
     except ImportFormatError as e:
         assert "video_meta.pb3" in str(e)
+
+
+# --------------------------------------------------------------------------- gcsv videofilename (#23.8)
+@pytest.mark.parametrize("name", ["../outside.mp4", "ABSOLUTE", "sub/../../outside.mp4", "link.mp4"])
+def test_gcsv_videofilename_must_stay_in_the_recordings_folder(tmp_path, name):
+    rec = MF.make_gcsv(tmp_path / "rec")
+    outside = tmp_path / "outside.mp4"
+    shutil.copy(rec / "clip.mp4", outside)  # a readable video elsewhere on the disk
+    (rec / "clip.mp4").unlink()
+    if name == "ABSOLUTE":
+        name = str(outside)
+    if name == "link.mp4":
+        (rec / "link.mp4").symlink_to(outside)
+    g = rec / "clip.gcsv"
+    g.write_text(g.read_text().replace("videofilename,clip.mp4", f"videofilename,{name}"))
+    with pytest.raises(ImportFormatError, match=r"points outside the recording's folder.*--set video=PATH"):
+        import_recording(g)
+    # explicitly given, the same video is used
+    s = import_recording(g, video=str(outside))
+    assert len(s.frames) == MF.N and s.metadata["import.video"] == "outside.mp4"
+
+
+def test_gcsv_videofilename_inside_the_folder_still_works(tmp_path):
+    rec = MF.make_gcsv(tmp_path / "rec")
+    (rec / "media").mkdir()
+    (rec / "clip.mp4").rename(rec / "media" / "take1.mp4")
+    g = rec / "clip.gcsv"
+    g.write_text(g.read_text().replace("videofilename,clip.mp4", "videofilename,media/../media/take1.mp4"))
+    assert len(import_recording(g).frames) == MF.N
+    with pytest.raises(ImportFormatError, match="video nope.mp4: no such file"):
+        import_recording(g, video="nope.mp4")

@@ -40,6 +40,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "stream": ("stream", "play a recording over a serial/pty/socket link, as a phone would"),
     "replay": ("replay", "run the live pipeline on a recording as if it arrived over the link"),
     "live": ("live", "receive a phone's link, record it, synchronise and deblur as it arrives"),
+    "kernels": ("kernels", "plot or dump the per-tile blur kernels of a frame (from the gyro)"),
     "batch": ("batch", "process many recordings as Dask tasks (local cluster or --scheduler): images, table, summary"),
 }
 #: Subcommand modules in ``--help`` order (kept for callers of the old list).
@@ -190,6 +191,7 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     finally:
         _ARGV = None
+    args.argv = list(argv)
     verbose = int(getattr(args, "verbose", 0) or 0) + int(getattr(args, "verbose_sub", 0) or 0)
     logging.basicConfig(level=logging.WARNING - 10 * min(verbose, 2),
                         format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)

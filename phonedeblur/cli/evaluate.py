@@ -12,7 +12,7 @@ from ..evaluate import METHODS, EvalConfig, evaluate_session, overall, report_se
 from ..job import Job
 from ..pipeline import PipelineConfig
 from ..recording import read_session
-from ..report import render_html, table
+from ..report import mean_std_table, provenance, provenance_html, render_html
 from ._common import _default, add_json_flag, console, print_json
 
 
@@ -48,12 +48,17 @@ def run(args) -> int:
     summary = overall(per)
     rows = [{"method": m, **summary[m]} for m in METHODS if m in summary]
     cols = ["method", "sessions", "psnr", "psnr_interior", "ssim", "sharpness", "seconds"]
-    sections.insert(0, {"title": "overall (mean over sessions)", "html": table(rows, cols)})
+    prov = provenance(command=getattr(args, "argv", None), config=config)
+    sections.insert(0, {"title": f"overall: mean ± standard deviation over {len(per)} session(s)",
+                        "html": mean_std_table(per, METHODS, cols[2:])})
+    sections.insert(0, {"title": "provenance", "html": provenance_html(prov)})
     Path(args.report).write_text(render_html("phonedeblur evaluation", sections), encoding="utf-8")
     numbers_path = args.numbers or str(Path(args.report).with_suffix(".json"))
-    Path(numbers_path).write_text(json.dumps({"overall": summary, "sessions": per}, indent=2, default=_default))
+    Path(numbers_path).write_text(json.dumps({"provenance": prov, "overall": summary, "sessions": per}, indent=2,
+                                             default=_default))
     if args.json:
-        print_json({"overall": summary, "sessions": per, "report": args.report, "numbers": numbers_path})
+        print_json({"provenance": prov, "overall": summary, "sessions": per, "report": args.report,
+                    "numbers": numbers_path})
         return 0
     t = Table(*cols, title="overall")
     for r in rows:

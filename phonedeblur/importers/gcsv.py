@@ -110,6 +110,19 @@ def _files(src: Path) -> tuple[Path, Path]:
     return None, src
 
 
+def _inside(g_path: Path, name: str) -> Path:
+    """The file a log's ``videofilename`` names, which must lie in the log's own folder (an
+    absolute path, ``..`` or a link leading out would let a shared .gcsv make ``import``
+    read any video on the disk); the user can still pass any video explicitly."""
+    folder = g_path.parent.resolve()
+    cand = (g_path.parent / name).resolve()
+    if Path(name).is_absolute() or not cand.is_relative_to(folder) or cand == folder:
+        raise ImportFormatError(
+            f"{g_path}: videofilename {name!r} points outside the recording's folder {g_path.parent}; "
+            f"pass the video explicitly to use it (`phonedeblur import ... --set video=PATH`, video=PATH in Python)")
+    return cand
+
+
 def detect(path: str | Path) -> bool:
     try:
         _, g = _files(Path(path))
@@ -129,10 +142,12 @@ def load(src: str | Path, *, video: str | None = None, exposure_ms: float = 10.0
                                                 "import.gcsv_version": header.get("version", ("?", 0))[0],
                                                 "import.gcsv_id": header.get("id", ("?", 0))[0]})
     if video:
-        vid = g_path.parent / video
+        vid = Path(video) if Path(video).is_absolute() else g_path.parent / video  # the user's choice: any path
+        if not vid.is_file():
+            raise ImportFormatError(f"video {video}: no such file (looked for {vid})")
     elif vid is None:
         name = header.get("videofilename", (None, 0))[0]
-        cand = [g_path.parent / name] if name else []
+        cand = [_inside(g_path, name)] if name else []
         cand += [g_path.with_suffix(e) for e in (".mp4", ".MP4", ".mov", ".MOV")]
         vid = next((c for c in cand if c.is_file()), None)
         if vid is None:
