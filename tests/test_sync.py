@@ -356,3 +356,49 @@ def test_short_burst_says_what_is_missing_and_min_pairs_is_an_option():
     assert any(a.startswith("exposure time: 8 ms") for a in r.assumptions)
     assert any("estimated here" in a for a in r.assumptions if a.startswith("gyro-camera clock offset"))
     assert r.summary()["assumptions"] == list(r.assumptions)
+
+
+@pytest.fixture(scope="module")
+def long_exposure_session():
+    """True exposure 30 ms, the recording states 10 ms (assumed, as a ROS bag import would)."""
+    cfg = SimConfig(width=320, height=240, n_frames=75, focal_px=300, exposure_ns=30_000_000,
+                    nominal_exposure_ns=10_000_000, nominal_td_ns=0, nominal_focal_px=330)
+    s, _ = simulate_session("astronaut", cfg, rng=1)
+    return s
+
+
+def test_assumed_exposure_is_scanned_and_a_wrong_one_never_passes(long_exposure_session):
+    s = long_exposure_session
+    tr = s.truth.calibration
+    assert s.metadata["provenance.exposure"].startswith("assumed")
+    # trusting the assumption reproduces the issue's worst failure: a 'good' 10 ms off
+    blind = synchronise(s, SyncConfig(estimate_exposure="never"))
+    assert abs(blind.calibration.td_ns - tr.td_ns) > 5e6
+    r = synchronise(s)
+    assert r.verdict != "good", r.reason
+    assert "exposure is assumed" in r.reason and "--exposure-ms" in r.reason
+    assert r.exposure_ms == pytest.approx(30.0, rel=0.15), r.exposure_note
+    assert any(a.startswith("exposure time") for a in r.assumptions)
+    # with the exposure given, the same session syncs good and right
+    given = dataclasses.replace(s, frames=tuple(dataclasses.replace(f, exposure_ns=30_000_000) for f in s.frames),
+                                metadata={**s.metadata, "provenance.exposure": "given: 30 ms"})
+    g = synchronise(given)
+    assert g.verdict == "good", g.reason
+    assert abs(g.calibration.td_ns - tr.td_ns) < 0.5e6 and abs(g.calibration.focal_px / tr.focal_px - 1) < 0.01
+
+
+def test_cross_validation_halves_agree_or_refuse(session, result):
+    cv = result.cross_validation
+    assert cv["pairs"][0] >= 30 and abs(cv["td_ms"][0] - cv["td_ms"][1]) < 0.5 and "disagree" not in cv
+    assert cv["heldout_median_px"] < 0.5 * cv["nominal_median_px"]
+    # a clock that jumps by 8 ms in the middle: each half fits, together they disagree
+    g = session.gyro
+    mid = session.frames[len(session.frames) // 2].timestamp_ns + session.truth.calibration.td_ns
+    t = g.timestamps_ns.copy()
+    later = t > mid
+    t[later] += 8_000_000
+    keep = np.concatenate([[True], np.diff(t) > 0])
+    jumped = dataclasses.replace(session, gyro=GyroSeries(t[keep], g.omega_rad_s[keep]))
+    r = synchronise(jumped)
+    assert r.verdict == "failed" and "first and the second half" in r.reason, r.reason
+    assert abs(r.cross_validation["td_ms"][1] - r.cross_validation["td_ms"][0] - 8.0) < 1.0

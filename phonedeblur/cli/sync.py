@@ -94,6 +94,14 @@ def run(args) -> int:
                                                        if s["axes_detected"] else ""))
         console.print(f"transfer RMS  nominal {s['residual_before_px']:.3f} px → estimated "
                       f"{s['residual_after_px']:.3f} px  ({s['n_pairs']} frame pairs)")
+        console.print(f"exposure {s['exposure_ms']:.3g} ms ({s['exposure_note']})")
+        cv = s["cross_validation"]
+        if cv.get("td_ms"):
+            console.print(f"cross-validation  halves td {cv['td_ms'][0]:.2f} / {cv['td_ms'][1]:.2f} ms, focal "
+                          f"{cv['focal_px'][0]:.1f} / {cv['focal_px'][1]:.1f} px; held-out transfer median "
+                          f"{cv['heldout_median_px']:.3f} px (nominal {cv['nominal_median_px']:.3f} px)")
+        elif cv.get("skipped"):
+            console.print(f"cross-validation  skipped: {cv['skipped']}")
         console.print(f"coverage {s['coverage']}")
         for a in s["assumptions"]:
             console.print(f"[yellow]assumed:[/] {a}")

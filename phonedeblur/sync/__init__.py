@@ -117,6 +117,18 @@ class SyncConfig:
         ``min_accept_fraction`` of its features (the motion or the scene changed).
     live_converged_updates : int
         See ``live_converged_fraction`` (default 30, one second at 30 fps).
+    estimate_exposure : {"auto", "always", "never"}
+        Offline: scan the exposure (a factor on every frame's stated exposure, see
+        :func:`_exposure_scan`) when the session's exposure is *assumed* in its provenance
+        (``"auto"``, default), always, or never.
+    exposure_factors : tuple
+        The factors scanned (default 0.25 … 4, clipped to 0.3 ms … the frame period).
+    cross_validate : bool
+        Offline: a ``good`` verdict also needs the estimates from the first and the second
+        half of the pairs to agree (default True; see :func:`_cross_validate`).
+    cv_max_td_ms, cv_max_focal_rel : float
+        The halves must agree within ``max(this, 4σ)`` in td (default 1 ms) and focal
+        (default 1.5 %).
     """
 
     search_ms: float = 300.0
@@ -141,12 +153,22 @@ class SyncConfig:
     live_converged_stride: int = 3
     live_converged_fraction: float = 0.5
     live_converged_updates: int = 30
+    estimate_exposure: str = "auto"
+    exposure_factors: tuple = (0.25, 0.4, 0.6, 0.8, 1.0, 1.25, 1.6, 2.0, 2.5, 3.2, 4.0)
+    cross_validate: bool = True
+    cv_max_td_ms: float = 1.0
+    cv_max_focal_rel: float = 0.015
 
     def __post_init__(self):
         if self.detect_axes not in ("auto", "always", "never"):
             raise ValueError(f"SyncConfig.detect_axes must be auto, always or never, got {self.detect_axes!r}")
         if self.search_ms <= 0 or self.search_step_ms <= 0:
             raise ValueError("SyncConfig.search_ms and search_step_ms must be > 0")
+        if self.estimate_exposure not in ("auto", "always", "never"):
+            raise ValueError(f"SyncConfig.estimate_exposure must be auto, always or never, "
+                             f"got {self.estimate_exposure!r}")
+        if int(self.min_pairs) < 2:
+            raise ValueError(f"SyncConfig.min_pairs must be >= 2, got {self.min_pairs}")
 
 
 @dataclass(frozen=True)
@@ -187,6 +209,12 @@ class SyncResult:
         said so.
     coverage : str
         Which frames the gyro covers (frame indices); frames it does not cover are left out.
+    exposure_ms, exposure_note : float, str
+        The (median) exposure the estimate used and how it was obtained (stated, or
+        estimated by the exposure scan when assumed).
+    cross_validation : dict
+        The split-half check (:func:`_cross_validate`): both halves' td/focal, the
+        held-out transfer medians, and whether they agree.
     """
 
     calibration: Calibration
@@ -208,6 +236,9 @@ class SyncResult:
     pairs: tuple = field(default=(), repr=False, compare=False)
     assumptions: tuple = ()
     coverage: str = ""
+    exposure_ms: float = float("nan")
+    exposure_note: str = ""
+    cross_validation: dict = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -229,7 +260,9 @@ class SyncResult:
                 "motion_rms_rad_s": self.motion_rms_rad_s,
                 "coarse_score": None if self.coarse is None else self.coarse.score,
                 "coarse_runner_up_score": None if self.coarse is None else self.coarse.runner_up_score,
-                "assumptions": list(self.assumptions), "coverage": self.coverage}
+                "assumptions": list(self.assumptions), "coverage": self.coverage,
+                "exposure_ms": self.exposure_ms, "exposure_note": self.exposure_note,
+                "cross_validation": dict(self.cross_validation)}
 
 
 @dataclass(frozen=True)
@@ -536,12 +569,157 @@ def _synchronise(session: Session, config: SyncConfig, job: Job | None) -> SyncR
         if not config.estimate_readout:
             x0[2] = nominal.readout_ns / 1e6
         log.info("EKF pass %d: x = %s", k + 1, np.array2string(ekf.x, precision=5))
+    from dataclasses import replace
+    stated_ms = float(np.median([f.exposure_ns for f in frames])) / 1e6
+    exp_note, exp_problem, factor = f"stated {stated_ms:.3g} ms", "", 1.0
+    assumed_exposure = "exposure" in assumptions(session.metadata)
+    if config.estimate_exposure == "always" or (config.estimate_exposure == "auto" and assumed_exposure):
+        factor, exp_note, exp_problem, best = _exposure_scan(config, ekf, pairs, track, cx, cy, std0, job, stated_ms)
+        if best is not None:
+            ekf, n_up, off, acc = best
+            pairs = _with_exposure(pairs, factor)
     res = _finish(config, coarse, ekf, pairs, track, nominal, C, cx, cy, n_up, off, acc, coarse.axes_detected)
+    res = replace(res, exposure_ms=stated_ms * factor, exposure_note=exp_note)
+    if exp_problem and res.verdict == "good":
+        res = replace(res, verdict="weak_motion", reason=exp_problem)
+    if config.cross_validate and res.verdict != "failed":
+        cv = _cross_validate(config, ekf, pairs, track, nominal, C, cx, cy, std0, job)
+        res = replace(res, cross_validation=cv)
+        if cv.get("disagree") and res.verdict == "good":
+            res = replace(res, verdict="failed", reason=cv["disagree"])
     if not cov.complete:
         from dataclasses import replace
         res = replace(res, reason=f"{res.reason}; {cov.describe()}, the others left out")
     return res
 
+
+
+# --------------------------------------------------------------------------- exposure, cross-validation
+def _with_exposure(pairs, factor: float) -> list:
+    """The pairs with every stated exposure multiplied by ``factor``."""
+    if factor == 1.0:
+        return list(pairs)
+    from dataclasses import replace
+    return [replace(p, exposure0_ns=max(int(round(p.exposure0_ns * factor)), 1),
+                    exposure1_ns=max(int(round(p.exposure1_ns * factor)), 1)) for p in pairs]
+
+
+def _pass_from(config: SyncConfig, x0, std0, C, cx, cy, pairs, track, job, stage):
+    ekf = CalibrationEKF(np.asarray(x0, float).copy(), std0, C, cx, cy, config.ekf)
+    n_up, off, acc = _run_pass(ekf, pairs, track, job, stage)
+    return ekf, n_up, off, acc
+
+
+def _robust_cost(config: SyncConfig, ekf: CalibrationEKF, pairs, track, cx, cy) -> tuple[float, int]:
+    """Mean squared transfer error (px²), each error truncated at 3 px: outliers count as 9."""
+    x = ekf.x
+    pred, obs, _ = predict_pairs(track, pairs, x[0] * 1e6, x[1], max(x[2], 0.0) * 1e6, x[3:6], ekf.C, cx, cy)
+    e2 = np.minimum(np.sum((pred - obs) ** 2, axis=1), 9.0)
+    return (float(np.mean(e2)) if e2.size else float("inf")), int(e2.size)
+
+
+def _exposure_scan(config: SyncConfig, ekf: CalibrationEKF, pairs, track, cx, cy, std0, job, stated_ms: float):
+    """Scan the exposure when it is assumed: the orientation is averaged over each row's
+    exposure (:meth:`~.transfer.RawGyroTrack.window_mean`), so the exposure shifts the
+    effective observation time by half its error (td absorbs it) and low-passes the
+    tremor (the focal absorbs that). For every factor of ``config.exposure_factors``
+    (exposures within 0.3 ms … the frame period) one EKF pass from the current estimate
+    gives a truncated mean squared transfer error; the best factor (parabola in log
+    factor) is used. If factors whose cost is within the statistical noise of the best
+    (``max(1 %, 3·√(2/N))``) give td spread > ``max_std["td_ms"]`` or focal spread >
+    ``max_std["focal_rel"]``, the exposure is not determined by the data: the estimate
+    rests on the assumption and the verdict cannot be ``good``.
+
+    Returns ``(factor, note, problem, (ekf, n_up, off, acc) or None)``.
+    """
+    steps = [(p.t1_ns - p.t0_ns) / (p.index1 - p.index0) for p in pairs if p.index1 > p.index0]
+    period_ms = float(np.median(steps)) / 1e6 if steps else 33.0
+    cands = sorted({f for f in config.exposure_factors if 0.3 <= stated_ms * f <= period_ms} | {1.0})
+    x0 = ekf.x
+    runs = []
+    for f in cands:
+        pf = _with_exposure(pairs, f)
+        r = _pass_from(config, x0, std0, ekf.C, cx, cy, pf, track, job, f"exposure scan x{f:g}")
+        cost, n = _robust_cost(config, r[0], pf, track, cx, cy)
+        runs.append((f, cost, n, r))
+    costs = np.array([c for _, c, _, _ in runs])
+    k = int(np.argmin(costs))
+    f_best = runs[k][0]
+    if 0 < k < len(runs) - 1:        # parabola through the neighbours in log factor
+        lx = np.log([runs[k - 1][0], runs[k][0], runs[k + 1][0]])
+        a, b, _ = np.polyfit(lx, costs[k - 1:k + 2], 2)
+        if a > 0:
+            f_best = float(np.exp(np.clip(-b / (2 * a), lx[0], lx[2])))
+    n = runs[k][2]
+    tol = max(0.01, 3.0 * np.sqrt(2.0 / max(n, 1)))
+    near = [r for r in runs if r[1] <= costs[k] * (1 + tol)]
+    tds = [r[3][0].x[0] for r in near]
+    fs = [r[3][0].x[1] for r in near]
+    td_spread, f_spread = max(tds) - min(tds), (max(fs) - min(fs)) / float(np.median(fs))
+    e_lo, e_hi = stated_ms * min(r[0] for r in near), stated_ms * max(r[0] for r in near)
+    problem = ""
+    if td_spread > config.max_std["td_ms"] or f_spread > config.max_std["focal_rel"]:
+        problem = (f"the exposure is assumed ({stated_ms:.3g} ms) and the tracks do not pin it down: exposures "
+                   f"{e_lo:.3g}–{e_hi:.3g} ms fit equally well and move td by {td_spread:.2f} ms and the focal by "
+                   f"{100 * f_spread:.1f} %; give the exposure (import --exposure-ms) or use a recorder that logs it")
+    best = _pass_from(config, x0, std0, ekf.C, cx, cy, _with_exposure(pairs, f_best), track, job,
+                      "exposure scan best") if f_best != 1.0 else None
+    note = (f"assumed {stated_ms:.3g} ms; estimated {stated_ms * f_best:.3g} ms from the tracks "
+            f"(fits within noise: {e_lo:.3g}–{e_hi:.3g} ms)")
+    log.info("exposure scan: %s", note)
+    return f_best, note, problem, best
+
+
+def _cross_validate(config: SyncConfig, ekf: CalibrationEKF, pairs, track, nominal: Calibration, C, cx, cy,
+                    std0, job) -> dict:
+    """Split-half cross-validation of the estimate.
+
+    The pairs are split into the first and the second half in time (A, B: no frame pair
+    in common); one EKF pass from the estimate over each half gives ``x_A``, ``x_B``. They must agree in td within
+    ``max(cv_max_td_ms, 4σ)`` and in focal within ``max(cv_max_focal_rel, 4σ)`` (σ of the
+    difference): a model that absorbs something else (parallax, moving objects, a wrong
+    assumption that acts differently over the recording) fits each half differently.
+    Also reported: the held-out transfer median (A's estimate on B's features and B's on
+    A's) against the nominal calibration's median on the same features.
+    """
+    if not pairs:
+        return {}
+    h = len(pairs) // 2
+    A, B = list(pairs[:h]), list(pairs[h:])
+    if len(A) < 3 or len(B) < 3:
+        return {"skipped": f"too few pairs to cross-validate ({len(A)} + {len(B)})"}
+    x0 = ekf.x
+    ea = _pass_from(config, x0, std0, ekf.C, cx, cy, A, track, job, "cross-validation A")[0]
+    eb = _pass_from(config, x0, std0, ekf.C, cx, cy, B, track, job, "cross-validation B")[0]
+    xa, xb = ea.x, eb.x
+    sa, sb = np.sqrt(np.maximum(np.diag(ea.P), 0)), np.sqrt(np.maximum(np.diag(eb.P), 0))
+
+    def med(x, half):
+        e = transfer_errors(track, half, x[0] * 1e6, x[1], max(x[2], 0.0) * 1e6, x[3:6], ekf.C, cx, cy)
+        return e
+
+    held = np.concatenate([med(xa, B), med(xb, A)])
+    nom = np.concatenate([transfer_errors(track, h, nominal.td_ns, nominal.focal_px, nominal.readout_ns,
+                                          nominal.bias_rad_s, np.asarray(C), cx, cy) for h in (A, B)])
+    d_td = abs(xa[0] - xb[0])
+    d_f = abs(xa[1] - xb[1]) / float(0.5 * (xa[1] + xb[1]))
+    lim_td = max(config.cv_max_td_ms, 4 * float(np.hypot(sa[0], sb[0])))
+    lim_f = max(config.cv_max_focal_rel, 4 * float(np.hypot(sa[1], sb[1])) / float(xa[1]))
+    out = {"pairs": [len(A), len(B)], "td_ms": [float(xa[0]), float(xb[0])], "focal_px": [float(xa[1]), float(xb[1])],
+           "readout_ms": [float(xa[2]), float(xb[2])],
+           "heldout_median_px": float(np.median(held)) if held.size else float("nan"),
+           "nominal_median_px": float(np.median(nom)) if nom.size else float("nan")}
+    bad = []
+    if d_td > lim_td:
+        bad.append(f"td {xa[0]:.2f} vs {xb[0]:.2f} ms (limit {lim_td:.2f})")
+    if d_f > lim_f:
+        bad.append(f"focal {xa[1]:.1f} vs {xb[1]:.1f} px ({100 * d_f:.1f} % > {100 * lim_f:.1f} %)")
+    if bad:
+        out["disagree"] = ("cross-validation: the first and the second half of the recording disagree: "
+                           + "; ".join(bad) +
+                           ": the rotation-only model fits each half differently (a clock that jumps or drifts, "
+                           "parallax, moving objects or a wrong assumption)")
+    return out
 
 # --------------------------------------------------------------------------- live
 class SyncFilter:
