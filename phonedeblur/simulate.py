@@ -583,3 +583,10 @@ def simulate_session(scene: str = "astronaut", config: SimConfig = SimConfig(), 
     session = Session(camera=camera, device=DeviceInfo("phonedeblur-simulator", R_cam_imu, "simulated"),
                       calibration=nominal, frames=tuple(frames), gyro=gyro, truth=truth, metadata=meta)
     return session, encoded
+
+
+__all__ = [
+    "MAX_SUBSTEP_PX", "PHONE_R_CAM_IMU", "SKIMAGE_SCENES", "ShakeConfig", "SimConfig", "TRUTH_RATE_HZ",
+    "checker_scene", "dots_scene", "hand_shake", "load_scene_image", "make_canvas", "render_blurred",
+    "render_rows", "simulate_session"
+]

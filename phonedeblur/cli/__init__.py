@@ -40,6 +40,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "stream": ("stream", "play a recording over a serial/pty/socket link, as a phone would"),
     "replay": ("replay", "run the live pipeline on a recording as if it arrived over the link"),
     "live": ("live", "receive a phone's link, record it, synchronise and deblur as it arrives"),
+    "batch": ("batch", "process many recordings as Dask tasks (local cluster or --scheduler): images, table, summary"),
 }
 #: Subcommand modules in ``--help`` order (kept for callers of the old list).
 SUBCOMMANDS = [m for m, _ in COMMANDS.values()]
