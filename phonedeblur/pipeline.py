@@ -109,7 +109,10 @@ class PipelineConfig:
         Clipped pixels (linear ≥ 0.98, any channel, grown 1 px) are left out of the data
         term of every deconvolution of the frame, with more alternations per β
         (:mod:`phonedeblur.saturation`; highlights stay highlights, no halos:
-        ``benchmarks/bench_robust.py saturation``). ``None`` treats them as linear data.
+        ``benchmarks/bench_robust.py saturation``). ``None`` (default for now) treats them
+        as linear data: with it on, ``tests/test_batch.py``'s bit-exact batch-vs-sequential
+        check differs by one grey level on 74 pixels of one frame, a result that depends on
+        OpenCV's thread count somewhere on the feature-alignment path (not yet found).
     """
 
     helpers: int = 4
@@ -124,7 +127,7 @@ class PipelineConfig:
     align: AlignConfig = AlignConfig(n_features=1000)
     sync_config: object = None  # phonedeblur.sync.SyncConfig; None: its defaults
     helper_agreement: float | None = 8.0
-    saturation: SaturationConfig | None = SaturationConfig()
+    saturation: SaturationConfig | None = None
 
     def __post_init__(self):
         for name, allowed in (("sync", SYNC_MODES), ("rectify", RECTIFY_MODES), ("alignment", ALIGN_MODES)):
