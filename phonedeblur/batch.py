@@ -62,6 +62,7 @@ from distributed.diagnostics.plugin import WorkerPlugin
 from . import __version__
 from .errors import PhonedeblurError, SyncError, ValidationError
 from .evaluate import EvalConfig
+from .job import Job, as_job
 from .model import Calibration, Frame, GroundTruth, Session
 from .pipeline import PipelineConfig
 
@@ -669,7 +670,7 @@ class _Records:
 
 def run(inputs, outdir, *, what: str = "deblur", frames: str = "middle", config: BatchConfig | None = None,
         scheduler: str | None = None, workers: int | None = None, client=None, processes: bool = True,
-        dashboard: bool = True, progress: Callable | None = None, on_cluster: Callable | None = None,
+        dashboard: bool = True, job: Job | None = None, on_cluster: Callable | None = None,
         connect_timeout_s: float = 10.0) -> BatchResult:
     """Run a batch and return its table (also written to ``OUTDIR/table.csv``).
 
@@ -692,8 +693,12 @@ def run(inputs, outdir, *, what: str = "deblur", frames: str = "middle", config:
         Embedded cluster of worker processes (default) or of threads in this process.
     dashboard : bool
         Start the embedded cluster's dashboard (needs bokeh) on a free port.
-    progress : callable(stage: str, done: int, total: int), optional
-        Called as tasks finish (``stage`` names the task and its status).
+    job : phonedeblur.job.Job, optional
+        ``job.progress(stage, done, total)`` as tasks finish (``stage`` names the task and
+        its status; ``done`` of ``total`` rows); cancelling the job (from a callback or
+        another thread) cancels the outstanding tasks and raises
+        :class:`~phonedeblur.errors.Cancelled`: what finished is recorded, so a re-run goes on
+        from there.
     on_cluster : callable(dashboard: str | None, workers: int), optional
         Called once the cluster is up (not at all when every row is already done).
     connect_timeout_s : float
@@ -706,6 +711,8 @@ def run(inputs, outdir, *, what: str = "deblur", frames: str = "middle", config:
         scheduler address, workers < 1), before any work.
     PhonedeblurError
         The scheduler cannot be reached.
+    Cancelled
+        ``job`` was cancelled.
     """
     config = config or BatchConfig(what=what, frames=frames)
     if scheduler is not None and (workers is not None or client is not None):
@@ -741,7 +748,7 @@ def run(inputs, outdir, *, what: str = "deblur", frames: str = "middle", config:
         return state["client"]
 
     try:
-        rows, ran, reused, elapsed = _drive(get_client, items, outdir, config, records, progress)
+        rows, ran, reused, elapsed = _drive(get_client, items, outdir, config, records, as_job(job))
     finally:
         if state.get("own"):
             state["client"].close()
@@ -767,8 +774,10 @@ def _frame_task_name(index: int, seq: int) -> str:
     return f"frame_{index:05d}_seq{seq}"
 
 
-def _drive(get_client, items: list[_Input], outdir: Path, config: BatchConfig, records: _Records, progress):
+def _drive(get_client, items: list[_Input], outdir: Path, config: BatchConfig, records: _Records, job: Job):
     """Submit the tasks, follow them to the end, retry crashes once; returns the rows."""
+    import threading
+
     from distributed import as_completed
 
     chash = config.hash()
@@ -776,6 +785,7 @@ def _drive(get_client, items: list[_Input], outdir: Path, config: BatchConfig, r
     pending = None                           # as_completed, made with the first submission
     meta: dict = {}                          # future key -> (kind, input idx, frame, attempt, fn, args)
     plans: dict[int, dict] = {}              # input idx -> plan record
+    futs: dict = {}                          # future key -> the outstanding future
     counter = {"ran": 0, "reused": 0, "done": 0, "total": 0}
     t_start = time.perf_counter()
 
@@ -783,8 +793,7 @@ def _drive(get_client, items: list[_Input], outdir: Path, config: BatchConfig, r
         return {"recording": inp.name, "what": config.what, "config_hash": chash, "input": inp.path}
 
     def note(stage):
-        if progress is not None:
-            progress(stage, counter["done"], counter["total"])
+        job.progress(stage, counter["done"], counter["total"])      # raises Cancelled when cancelled
 
     def submit(kind, k, frame, attempt, fn, *args):
         nonlocal pending, t_start
@@ -792,6 +801,7 @@ def _drive(get_client, items: list[_Input], outdir: Path, config: BatchConfig, r
         fut = client.submit(_guard, fn, *args, pure=False,
                             key=f"{kind}-{items[k].name}-{frame}-{chash}-{attempt}-{time.monotonic_ns()}")
         meta[fut.key] = (kind, k, frame, attempt, fn, args)
+        futs[fut.key] = fut
         if pending is None:
             t_start = time.perf_counter()      # the cluster is up: time the work, not its start
             pending = as_completed([fut])
@@ -852,67 +862,89 @@ def _drive(get_client, items: list[_Input], outdir: Path, config: BatchConfig, r
         counter["total"] += 1
         submit("plan", k, -1, 1, _plan, inp.path, config, known)
     note("submitted")
+    if pending is None:
+        return [rows[key] for key in sorted(rows)], 0, counter["reused"], 0.0
 
-    for fut in pending if pending is not None else ():
-        kind, k, frame, attempt, fn, args = meta.pop(fut.key)
-        inp = items[k]
-        if fut.status != "finished":
-            try:
-                exc = fut.exception()
-                err = f"{type(exc).__name__}: {exc}"
-            except Exception as e:  # noqa: BLE001 - a cancelled future, a lost connection
-                err = f"{type(e).__name__}: {e}"
-            if attempt == 1:
-                log.warning("%s %s %s failed (%s); retrying once", inp.name, kind, frame, err)
-                submit(kind, k, frame, 2, fn, *args)
-                continue
-            out = {"ok": False, "error": err, "crash": True, "task_s": None, "worker": None}
-        else:
-            out = fut.result()
-        counter["ran"] += 1
-        status = "ok" if out["ok"] else ("failed" if out.get("crash") else "error")
-        common = {"attempts": attempt, "worker": out.get("worker")}
-        if kind == "plan" and out["ok"]:
-            plan_rec = out["value"]["record"]
-            plans[k] = plan_rec
-            records.save(inp, "plan", {"plan": plan_rec, "task_s": out["task_s"], "worker": out.get("worker")})
-            counter["done"] += 1
-            for idx_s, (seq, why) in plan_rec["skipped"].items():
-                counter["total"] += 1
-                row = _plan_row(base(inp), plan_rec, int(idx_s), seq)
-                row.update(status="skipped", error=why, attempts=0, worker=None)
-                finish_row(k, int(idx_s), row, _frame_task_name(int(idx_s), seq))
-            task_fn = _evaluate_task if config.what == "evaluate" else _deblur_task
-            for idx_s, fr in plan_rec["frames"].items():
-                idx = int(idx_s)
-                row = cached(k, _frame_task_name(idx, fr["sequence"]))
-                if row is not None:
-                    take(k, idx, row)
+    # a cancel from another thread (a GUI's button) while this one waits on the cluster
+    stop = threading.Event()
+
+    def watch():
+        while not stop.wait(0.2):
+            if job.cancelled:
+                futures = list(futs.values())
+                if futures:
+                    get_client().cancel(futures)
+                return
+
+    watcher = threading.Thread(target=watch, name="batch-cancel-watch", daemon=True)
+    watcher.start()
+    try:
+        for fut in pending:
+            job.check("while the batch ran")
+            kind, k, frame, attempt, fn, args = meta.pop(fut.key)
+            futs.pop(fut.key, None)
+            inp = items[k]
+            if fut.status != "finished":
+                try:
+                    exc = fut.exception()
+                    err = f"{type(exc).__name__}: {exc}"
+                except Exception as e:  # noqa: BLE001 - a cancelled future, a lost connection
+                    err = f"{type(e).__name__}: {e}"
+                if attempt == 1:
+                    log.warning("%s %s %s failed (%s); retrying once", inp.name, kind, frame, err)
+                    submit(kind, k, frame, 2, fn, *args)
                     continue
-                counter["total"] += 1
-                img = outdir / "images" / inp.name / f"frame_{fr['sequence']:06d}.png"
-                # the plan's future, not its value: the scheduler moves it worker to worker
-                submit("frame", k, idx, 1, task_fn, inp.path, fut, idx, config, str(img))
-            note(f"{inp.name}: planned")
-        elif kind == "frame":
-            plan_rec = plans[k]
-            fr = plan_rec["frames"][str(frame)]
-            row = _plan_row(base(inp), plan_rec, frame, fr["sequence"])
-            row.update(status=status, error=None if out["ok"] else out["error"], **common)
-            if out["ok"]:
-                row.update(out["value"])
-                row["output"] = f"images/{inp.name}/frame_{fr['sequence']:06d}.png"
-            row["t_task_s"] = out["task_s"]
-            finish_row(k, frame, row, _frame_task_name(frame, fr["sequence"]))
-        else:  # sync, import, or a plan that failed: one row for the recording
-            row = {**base(inp), "frame": None, "sequence": None, "status": status,
-                   "error": None if out["ok"] else out["error"], **common}
-            if out["ok"]:
-                row.update(out["value"])
-                if kind == "import":
-                    row["output"] = f"recordings/{inp.name}.mcap"
-            row["t_task_s"] = out["task_s"]
-            finish_row(k, -1, row, "plan_error" if kind == "plan" else kind)
+                out = {"ok": False, "error": err, "crash": True, "task_s": None, "worker": None}
+            else:
+                out = fut.result()
+            counter["ran"] += 1
+            status = "ok" if out["ok"] else ("failed" if out.get("crash") else "error")
+            common = {"attempts": attempt, "worker": out.get("worker")}
+            if kind == "plan" and out["ok"]:
+                plan_rec = out["value"]["record"]
+                plans[k] = plan_rec
+                records.save(inp, "plan", {"plan": plan_rec, "task_s": out["task_s"], "worker": out.get("worker")})
+                counter["done"] += 1
+                for idx_s, (seq, why) in plan_rec["skipped"].items():
+                    counter["total"] += 1
+                    row = _plan_row(base(inp), plan_rec, int(idx_s), seq)
+                    row.update(status="skipped", error=why, attempts=0, worker=None)
+                    finish_row(k, int(idx_s), row, _frame_task_name(int(idx_s), seq))
+                task_fn = _evaluate_task if config.what == "evaluate" else _deblur_task
+                for idx_s, fr in plan_rec["frames"].items():
+                    idx = int(idx_s)
+                    row = cached(k, _frame_task_name(idx, fr["sequence"]))
+                    if row is not None:
+                        take(k, idx, row)
+                        continue
+                    counter["total"] += 1
+                    img = outdir / "images" / inp.name / f"frame_{fr['sequence']:06d}.png"
+                    # the plan's future, not its value: the scheduler moves it worker to worker
+                    submit("frame", k, idx, 1, task_fn, inp.path, fut, idx, config, str(img))
+                note(f"{inp.name}: planned")
+            elif kind == "frame":
+                plan_rec = plans[k]
+                fr = plan_rec["frames"][str(frame)]
+                row = _plan_row(base(inp), plan_rec, frame, fr["sequence"])
+                row.update(status=status, error=None if out["ok"] else out["error"], **common)
+                if out["ok"]:
+                    row.update(out["value"])
+                    row["output"] = f"images/{inp.name}/frame_{fr['sequence']:06d}.png"
+                row["t_task_s"] = out["task_s"]
+                finish_row(k, frame, row, _frame_task_name(frame, fr["sequence"]))
+            else:  # sync, import, or a plan that failed: one row for the recording
+                row = {**base(inp), "frame": None, "sequence": None, "status": status,
+                       "error": None if out["ok"] else out["error"], **common}
+                if out["ok"]:
+                    row.update(out["value"])
+                    if kind == "import":
+                        row["output"] = f"recordings/{inp.name}.mcap"
+                row["t_task_s"] = out["task_s"]
+                finish_row(k, -1, row, "plan_error" if kind == "plan" else kind)
+    finally:
+        stop.set()
+        if job.cancelled and futs:
+            get_client().cancel(list(futs.values()))
     elapsed = time.perf_counter() - t_start
     ordered = [rows[key] for key in sorted(rows)]
     return ordered, counter["ran"], counter["reused"], elapsed

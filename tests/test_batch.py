@@ -155,6 +155,29 @@ def test_crash_is_retried_once_then_recorded_and_retried_next_run(recs, tmp_path
     assert again.ran == 2 and again.counts() == {"ok": 6}           # the plan and frame 5
 
 
+def test_cancel_stops_the_batch_and_a_rerun_goes_on(recs, client, tmp_path):
+    from phonedeblur.errors import Cancelled
+    from phonedeblur.job import Job
+
+    out = tmp_path / "out"
+    seen = []
+
+    def progress(stage, done, total):
+        seen.append(stage)
+        if stage.endswith(": ok"):
+            job.cancel()          # at the first finished frame: progress raises Cancelled there
+
+    job = Job(progress=progress)
+    cfg = batch.BatchConfig(frames="all", pipeline=replace(PipelineConfig(), helpers=1))
+    with pytest.raises(Cancelled):
+        batch.run([recs["good"][1]], out, config=cfg, client=client, job=job)
+    assert "coffee: planned" in seen and not (out / "table.csv").exists()
+    done = len(list((out / ".batch" / "coffee").glob("frame_*.json")))
+    assert done == 1                      # records are written as results arrive: that one is kept
+    again = batch.run([recs["good"][1]], out, config=cfg, client=client)
+    assert again.counts() == {"ok": 6} and again.reused == done and again.ran == 1 + 6 - done
+
+
 def test_sync_and_evaluate_rows_equal_the_library(recs, client, tmp_path):
     path = recs["good"][0]
     session, _ = read_session(path)

@@ -71,6 +71,7 @@ def run(args) -> int:
     from .. import batch
     from ..errors import ValidationError
     from ..evaluate import EvalConfig
+    from ..job import Job
     from ..pipeline import PipelineConfig
 
     # dask's loggers say INFO about every worker; show them only with -v (set after importing
@@ -102,7 +103,7 @@ def run(args) -> int:
             bar.update(task, description=stage[:36], completed=done, total=total or None)
 
         result = batch.run(args.inputs, args.output, config=config, scheduler=args.scheduler, workers=args.workers,
-                           dashboard=not args.no_dashboard, progress=progress, on_cluster=on_cluster)
+                           dashboard=not args.no_dashboard, job=Job(progress=progress), on_cluster=on_cluster)
     counts = result.counts()
     bad = [r for r in result.rows if r["status"] in ("error", "failed")]
     if args.json:
