@@ -141,8 +141,8 @@ def test_crash_is_retried_once_then_recorded_and_retried_next_run(recs, tmp_path
     monkeypatch.setattr(pl, "deblur_frame", flaky)
     cfg = batch.BatchConfig(frames="all", pipeline=replace(PipelineConfig(), helpers=1))
     out = tmp_path / "out"
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=":0") as c, \
-            distributed.Client(c) as cl:
+    cl, cluster = batch.start_cluster(2, processes=False, dashboard=False)
+    with cluster, cl:
         res = batch.run([recs["good"][1]], out, config=cfg, client=cl)
         rows = {r["sequence"]: r for r in res.rows}
         assert rows[5]["status"] == "failed" and rows[5]["attempts"] == 2
