@@ -10,7 +10,7 @@ Tasks
 -----
 ``deblur`` / ``evaluate``
     One *plan* task per recording (read it, resolve the calibration — the sync runs there
-    if needed, :func:`phonedeblur.pipeline.resolve_calibration` — and choose the frames),
+    if needed, :func:`phonedeblur.prepare.prepare` — and choose the frames),
     then one task per (recording, frame). A frame task gets the plan (camera, gyro,
     calibration: a few hundred kB) and reads from the file only the frames it needs — the
     main frame and its helpers — through the MCAP chunk index
@@ -60,7 +60,7 @@ import numpy as np
 from distributed.diagnostics.plugin import WorkerPlugin
 
 from . import __version__
-from .errors import PhonedeblurError, SyncError, ValidationError
+from .errors import PhonedeblurError, ValidationError
 from .evaluate import EvalConfig
 from .job import Job, as_job
 from .model import Calibration, Frame, GroundTruth, Session
@@ -72,7 +72,7 @@ WHAT = ("deblur", "evaluate", "sync", "import")
 FRAMES = ("all", "sharpest", "middle")
 #: Row columns, in this order first (stage-specific columns follow, then the timings).
 COLUMNS = ["recording", "what", "frame", "sequence", "status", "error", "output",
-           "calibration_source", "sync_verdict", "td_ms", "focal_px", "readout_ms",
+           "calibration", "calibration_source", "sync_verdict", "td_ms", "focal_px", "readout_ms",
            "psnr", "psnr_input", "sharpness", "sharpness_input", "blur_px", "helpers",
            "read", "attempts", "worker", "config_hash", "input"]
 #: Columns that depend on the run, not on the data (left out when comparing tables).
@@ -352,48 +352,72 @@ def _covered(session: Session, i: int, cal: Calibration, track) -> bool:
         return False
 
 
+def _needs_sync(session: Session, config: PipelineConfig) -> bool:
+    """Whether :func:`phonedeblur.prepare.prepare` would run the sync on this session."""
+    return not (config.sync == "recording"
+                or (config.sync == "auto" and session.calibration.source in ("estimated", "truth")))
+
+
+def _placeholder_frames(report) -> tuple:
+    """Frames with their timing and size but no pixels (a zero-stride view): for planning."""
+    out = []
+    for r in report.frames:
+        h, w = r.header.height, r.header.width
+        shape = (h, w) if r.header.channels == 1 else (h, w, 3)       # decode_image gives RGB or grey
+        dtype = np.uint16 if r.header.bytes_per_sample == 2 else np.uint8
+        out.append(Frame(np.broadcast_to(np.zeros((), dtype), shape), r.sequence, r.timestamp_ns,
+                         r.exposure_ns, r.readout_ns, r.jpeg_quality))
+    return tuple(out)
+
+
 def _plan(path: str, config: BatchConfig, known: dict | None) -> dict:
-    """Read a recording, resolve its calibration (unless ``known``), choose its frames.
+    """Read a recording, decide its calibration (unless ``known``), choose its frames.
+
+    The calibration is :func:`phonedeblur.prepare.prepare`'s decision (an evaluation goes on
+    with the recording's calibration when the sync fails, as ``evaluate`` does). For
+    ``deblur``, frames are decoded only when the sync must run (it tracks features through
+    all of them); otherwise the recording is read without decoding
+    (``read_session(decode=False)``: headers checked) and the frames are planned from their
+    headers and timing, so a plan's memory does not grow with the frames' pixels.
 
     Returns what the frame tasks need (camera, device, gyro, truth without images) and the
     plan's own record (calibration, frames chosen or skipped with why)."""
     from .motion import orientation_track
-    from .pipeline import choose_frame, choose_helpers, resolve_calibration
+    from .pipeline import choose_frame, choose_helpers
+    from .prepare import prepare
     from .recording import read_session
 
+    pc = config.pipeline
     t0 = time.perf_counter()
-    session, report = read_session(path)
+    session, report = read_session(path, decode=False)
+    light = config.what == "deblur" and (known is not None or not _needs_sync(session, pc))
+    if light:
+        session = replace(session, frames=_placeholder_frames(report))
+    else:
+        session, report = read_session(path)
     t_read = time.perf_counter() - t0
     if not session.frames:
         raise ValidationError(f"{path}: no frames")
-    pc = config.pipeline
-    sync_failed = None
     t0 = time.perf_counter()
     if known is not None:
-        cal, R, verdict = _cal_from_json(known["calibration"]), np.array(known["R_cam_imu"]), known["sync_verdict"]
-        sync_failed = known.get("sync_failed")
+        cal, R = _cal_from_json(known["calibration"]), np.array(known["R_cam_imu"])
+        how, verdict, sync_failed = known.get("calibration_how"), known["sync_verdict"], known.get("sync_failed")
     else:
-        try:
-            cal, R, res = resolve_calibration(session, pc)
-            verdict = None if res is None else res.verdict
-        except SyncError as e:
-            if config.what != "evaluate":
-                raise
-            # an evaluation reports a failed sync and goes on with the recording's calibration
-            sync_failed, verdict = str(e), "failed"
-            cal, R = session.calibration, session.device.R_cam_imu
+        p = prepare(session, pc, allow_unsynced=config.what == "evaluate")
+        cal, R, how, sync_failed = p.calibration, p.R_cam_imu, p.how, p.sync_failure
+        verdict = None if p.sync is None else p.sync.verdict
     t_sync = time.perf_counter() - t0
     track = orientation_track(session.gyro, cal, R)
     n = len(session.frames)
     truth = session.truth
-    has_truth = truth is not None and bool(truth.latent)
+    with_truth = [] if truth is None or light else \
+        [i for i, f in enumerate(session.frames) if f.sequence in truth.latent]
     skipped = {}
     if config.frames == "all":
         chosen = list(range(n))
     elif config.frames == "sharpest":
         chosen = [choose_frame(session, sharpest=True, calibration=cal, R_cam_imu=R)]
-    elif config.what == "evaluate" and has_truth:
-        with_truth = [i for i, f in enumerate(session.frames) if f.sequence in truth.latent]
+    elif config.what == "evaluate" and with_truth:
         chosen = [min(with_truth, key=lambda i: abs(i - (n - 1) / 2))]
     else:
         chosen = [n // 2]
@@ -402,18 +426,18 @@ def _plan(path: str, config: BatchConfig, known: dict | None) -> dict:
         if not _covered(session, i, cal, track):
             skipped[i] = "the gyro does not cover this frame's exposure"
             continue
-        if config.what == "evaluate" and has_truth and session.frames[i].sequence not in truth.latent:
+        if config.what == "evaluate" and with_truth and i not in with_truth:
             skipped[i] = "no ground-truth latent image for this frame"
             continue
         helpers = choose_helpers(session, i, pc.helpers, track, cal)
         lo, hi = min([i] + helpers), max([i] + helpers)
         frames[i] = {"sequence": session.frames[i].sequence, "first": lo,
                      "timestamps_ns": [session.frames[k].timestamp_ns for k in range(lo, hi + 1)]}
-    record = {"calibration": _cal_to_json(cal), "R_cam_imu": np.asarray(R).tolist(), "sync_verdict": verdict,
-              "sync_failed": sync_failed, "n_frames": n,
+    record = {"calibration": _cal_to_json(cal), "R_cam_imu": np.asarray(R).tolist(), "calibration_how": how,
+              "sync_verdict": verdict, "sync_failed": sync_failed, "n_frames": n,
               "frames": {str(k): v for k, v in frames.items()},
               "skipped": {str(k): [session.frames[k].sequence, v] for k, v in skipped.items()},
-              "truncated": report.truncated, "t_read_s": t_read, "t_sync_s": t_sync}
+              "truncated": report.truncated, "decoded": not light, "t_read_s": t_read, "t_sync_s": t_sync}
     meta = {"camera": session.camera, "device": session.device, "calibration": session.calibration,
             "gyro": session.gyro, "metadata": session.metadata,
             "truth_calibration": None if truth is None else truth.calibration,
@@ -952,7 +976,8 @@ def _drive(get_client, items: list[_Input], outdir: Path, config: BatchConfig, r
 
 def _plan_row(b: dict, plan_rec: dict, index: int, seq: int) -> dict:
     cal = _cal_from_json(plan_rec["calibration"])
-    row = {**b, "frame": index, "sequence": seq, **_cal_row(cal), "sync_verdict": plan_rec["sync_verdict"]}
+    row = {**b, "frame": index, "sequence": seq, "calibration": plan_rec.get("calibration_how"), **_cal_row(cal),
+           "sync_verdict": plan_rec["sync_verdict"]}
     if plan_rec.get("sync_failed"):
         row["sync_failed"] = plan_rec["sync_failed"]
     return row

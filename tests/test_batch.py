@@ -4,7 +4,7 @@ failures reported without stopping the rest, re-runs that do nothing, clear argu
 from __future__ import annotations
 
 import hashlib
-import importlib.util
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -17,7 +17,8 @@ from phonedeblur.cli import EXIT_USAGE, main
 from phonedeblur.errors import PhonedeblurError, ValidationError
 from phonedeblur.evaluate import EvalConfig, evaluate_session
 from phonedeblur.metrics import psnr, sharpness
-from phonedeblur.pipeline import PipelineConfig, deblur_frame, resolve_calibration
+from phonedeblur.pipeline import PipelineConfig, deblur_frame
+from phonedeblur.prepare import prepare
 from phonedeblur.recording import read_session, write_session
 from phonedeblur.simulate import SimConfig, simulate_session
 from phonedeblur.sync import SyncConfig, synchronise
@@ -68,14 +69,19 @@ def test_table_equals_sequential_results_exactly(recs, client, tmp_path):
     res = batch.run(recs["good"], out, config=batch.BatchConfig(frames="all", pipeline=cfg), client=client)
     assert res.counts() == {"ok": 18} and res.ran == 2 + 18
     assert {r["read"] for r in res.rows} == {"index"}        # frames came from the MCAP index
-    for path, sync_ran in zip(recs["good"], (True, False)):
+    for path, how in zip(recs["good"], ("estimated", "recording")):
         session, _ = read_session(path)
-        cal, R, sync = resolve_calibration(session, cfg)
-        assert (sync is not None and sync.verdict == "good") if sync_ran else sync is None
+        p = prepare(session, cfg)                       # as `deblur --all` does: once, then each frame
+        cal = p.calibration
+        assert p.how == how
         rows = [r for r in res.rows if r["input"] == str(path)]
         assert [r["frame"] for r in rows] == list(range(len(session.frames)))
+        # the plan decoded the frames only where the sync had to track them
+        plan = json.loads((out / ".batch" / path.stem / "plan.json").read_text())["plan"]
+        assert plan["decoded"] == (how == "estimated")
         for r in rows:
-            d = deblur_frame(session, r["frame"], cfg, calibration=cal, R_cam_imu=R)
+            assert r["calibration"] == how
+            d = deblur_frame(session, r["frame"], cfg, prepared=p)
             ref = session.truth.latent[d.sequence]
             assert (r["td_ms"], r["focal_px"], r["readout_ms"]) == (cal.td_ns / 1e6, cal.focal_px, cal.readout_ns / 1e6)
             assert r["sequence"] == d.sequence and r["helpers"] == len(d.helpers)
