@@ -21,7 +21,7 @@ Tasks
 Resumable
     Every finished task leaves a record ``OUTDIR/.batch/<recording>/<task>.json`` holding
     its row, the *config hash* (what, frame choice, every pipeline setting, the phonedeblur
-    version) and the input's identity (path, size, mtime). A re-run skips every task whose
+    version and a hash of its code) and the input's identity (path, size, mtime). A re-run skips every task whose
     record matches; it re-runs what changed or never finished. Images and records are
     written to a temporary name and renamed, so an interrupted run leaves no half-written
     output that a re-run would trust.
@@ -46,6 +46,7 @@ Nothing here prints: progress goes to the ``progress(stage, done, total)`` callb
 from __future__ import annotations
 
 import csv
+import functools
 import hashlib
 import json
 import logging
@@ -113,12 +114,27 @@ class BatchConfig:
             raise ValidationError(f"batch: --frames must be one of {', '.join(FRAMES)}, got {self.frames!r}")
 
     def hash(self) -> str:
-        """12 hex digits of SHA-256 over every setting and the phonedeblur version."""
-        text = repr((__version__, self.what, self.frames if self.what in ("deblur", "evaluate") else None,
+        """12 hex digits of SHA-256 over every setting, the phonedeblur version and its code
+        (:func:`code_hash`: results depend on the code too, so an edited pipeline redoes them)."""
+        text = repr((__version__, code_hash(), self.what,
+                     self.frames if self.what in ("deblur", "evaluate") else None,
                      self.pipeline if self.what != "import" else None,
                      replace(self.evaluation, pipeline=None, frame=None) if self.what == "evaluate" else None,
                      sorted(self.import_options.items()) if self.what == "import" else None))
         return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+@functools.lru_cache(maxsize=1)
+def code_hash() -> str:
+    """SHA-256 (16 hex digits) over the source of the phonedeblur and recorder_protocol packages."""
+    import recorder_protocol
+
+    h = hashlib.sha256()
+    for pkg in (Path(__file__).resolve().parent, Path(recorder_protocol.__file__).resolve().parent):
+        for p in sorted(pkg.rglob("*.py")):
+            h.update(str(p.relative_to(pkg.parent)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()[:16]
 
 
 @dataclass
@@ -1088,6 +1104,6 @@ def comparable(rows: list[dict]) -> list[dict]:
 
 __all__ = [
     "BatchConfig", "BatchResult", "COLUMNS", "FRAMES", "RECORD_DIR", "RUN_COLUMNS", "WHAT", "columns",
-    "comparable", "default_workers", "read_frame_window", "read_table", "run", "start_cluster",
+    "code_hash", "comparable", "default_workers", "read_frame_window", "read_table", "run", "start_cluster",
     "summary_html", "write_table"
 ]

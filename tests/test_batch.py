@@ -284,6 +284,17 @@ def test_bad_options_are_usage_errors(recs, tmp_path, capsys, argv):
     assert "Traceback" not in capsys.readouterr().err
 
 
+def test_scheduler_address_runs_on_that_cluster(recs, client, tmp_path):
+    """--scheduler tcp://HOST:PORT: the same code on an existing cluster (here the module's)."""
+    address = client.scheduler.address
+    assert address.startswith("tcp://")
+    seen = []
+    res = batch.run([recs["good"][1]], tmp_path / "out", scheduler=address, on_cluster=lambda d, n: seen.append(n))
+    assert res.counts() == {"ok": 1} and seen == [2]
+    assert {r["worker"] for r in res.rows} <= set(client.scheduler_info()["workers"])
+    assert client.status == "running"          # the existing cluster is left running
+
+
 def test_unreachable_scheduler_is_a_clear_error(recs, tmp_path):
     with pytest.raises(PhonedeblurError, match="cannot reach the Dask scheduler at tcp://127.0.0.1:9"):
         batch.run([recs["good"][0]], tmp_path / "out", scheduler="tcp://127.0.0.1:9", connect_timeout_s=1)
