@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import tempfile
 import time
 from dataclasses import replace
@@ -42,6 +43,14 @@ def main() -> None:
     ap.add_argument("--json", help="also write the numbers here")
     args = ap.parse_args()
 
+    tmp = Path(tempfile.mkdtemp(prefix="bench_batch_"))
+    try:
+        _run(args, tmp)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _run(args, tmp: Path) -> None:
     from phonedeblur import batch
     from phonedeblur.pipeline import PipelineConfig
     from phonedeblur.recording import write_session
@@ -50,7 +59,6 @@ def main() -> None:
     w, h = (int(v) for v in args.size.split("x"))
     sim = replace(SimConfig(), width=w, height=h, n_frames=args.frames, focal_px=w * 0.9,
                   exposure_ns=20_000_000, readout_ns=20_000_000)
-    tmp = Path(tempfile.mkdtemp(prefix="bench_batch_"))
     recs = []
     for i in range(args.recordings):
         s, enc = simulate_session(("astronaut", "coffee", "rocket", "chelsea")[i % 4], sim, rng=100 + i)
