@@ -36,7 +36,7 @@ Images may be ``uint8``, ``uint16`` or float (taken as values in ``[0, 1]``), gr
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import cv2
@@ -205,6 +205,14 @@ class AlignConfig:
         0.4–8 px, with 4 px of blur by 0.15–0.35 px. Pass blur extents only for frames
         that have not been deblurred (deblurred frames are referred to their latent
         orientation already).
+    max_deblurred_blur_px : float
+        The same gate for frames that *were* deblurred (``deblurred_blur_extent_px`` of
+        :func:`align_pair`: their blur extents before deblurring): features are skipped
+        above it (15 px). Deconvolving 30–70 px of blur leaves ringing and
+        kernel-error artefacts that features lock on to: on simulated strong-blur sessions
+        with the true calibration, feature homographies of deblurred 30–45 px frames
+        passed every check 0.5–5.4 px off while the gyro's were 0.1–0.5 px off
+        (``benchmarks/bench_multi.py align``).
     """
 
     detector: str = "orb"
@@ -223,6 +231,7 @@ class AlignConfig:
     gyro_search_radius_px: float = 24.0
     refine: str = "lk"
     max_blur_px: float = 4.0
+    max_deblurred_blur_px: float = 15.0
 
     def __post_init__(self):
         if str(self.detector).lower() not in KNOWN_DETECTORS:
@@ -236,7 +245,7 @@ class AlignConfig:
             raise ValidationError("AlignConfig.max_inlier_rms_px must be > 0 or None, "
                                   f"got {self.max_inlier_rms_px}")
         for name in ("ransac_reproj_px", "max_gyro_disagreement_px",
-                     "gyro_search_radius_px", "max_blur_px"):
+                     "gyro_search_radius_px", "max_blur_px", "max_deblurred_blur_px"):
             if not getattr(self, name) > 0:
                 raise ValidationError(f"AlignConfig.{name} must be > 0, got {getattr(self, name)}")
         if self.min_inliers < 4 or self.min_matches < 4:
@@ -742,7 +751,7 @@ def align_points(pts_helper: np.ndarray, pts_main: np.ndarray, width: int, heigh
 
 def align_pair(main: np.ndarray, helper: np.ndarray, H_gyro: np.ndarray | None = None,
                config: AlignConfig = AlignConfig(), *, mask=None, helper_mask=None,
-               blur_extent_px=None) -> Alignment:
+               blur_extent_px=None, deblurred_blur_extent_px=None) -> Alignment:
     """Register a helper frame to the main frame.
 
     Parameters
@@ -759,6 +768,9 @@ def align_pair(main: np.ndarray, helper: np.ndarray, H_gyro: np.ndarray | None =
     blur_extent_px : float or (float, float), optional
         Blur extent of the main and helper frames (e.g. the length of their gyro kernels);
         above ``config.max_blur_px`` features are not tried.
+    deblurred_blur_extent_px : float or (float, float), optional
+        The same for images that were deblurred (their blur before deblurring), against
+        ``config.max_deblurred_blur_px``.
 
     Returns
     -------
@@ -789,6 +801,12 @@ def align_pair(main: np.ndarray, helper: np.ndarray, H_gyro: np.ndarray | None =
             return decide(None, 0, Hg, hw, hh, config,
                           skip_reason=f"frames too blurred for features (blur {b.max():.1f} px > "
                                       f"{config.max_blur_px} px)")
+    if deblurred_blur_extent_px is not None:
+        b = np.atleast_1d(np.asarray(deblurred_blur_extent_px, dtype=np.float64))
+        if np.any(b > config.max_deblurred_blur_px):
+            return decide(None, 0, Hg, hw, hh, config,
+                          skip_reason=f"frames too blurred for features after deblurring (blur {b.max():.1f} px > "
+                                      f"{config.max_deblurred_blur_px} px)")
     m = match_features(g_main, g_help, config, Hg, mask=mask, helper_mask=helper_mask)
     mh, mw = g_main.shape
     fit = fit_homography(m.pts_helper, m.pts_main, mw, mh, config, main_gray=g_main, helper_gray=g_help)
@@ -933,3 +951,408 @@ def agreement_mask(main: np.ndarray, helper: np.ndarray, valid: np.ndarray, *, f
     w = np.clip(2.0 - d * np.float32(1 / tau), 0.0, 1.0)
     w *= v
     return w
+
+
+# --------------------------------------------------------------------------- photometric refinement
+METHOD_PHOTOMETRIC = "photometric"
+
+
+@dataclass(frozen=True)
+class PhotometricConfig:
+    """Photometric (direct, intensity-based) refinement of a homography. Lengths in pixels
+    of the full-resolution target image.
+
+    Attributes
+    ----------
+    levels : int
+        Pyramid levels (3: factors 4, 2, 1), coarse to fine.
+    iterations : int
+        Gauss–Newton iterations per level at most (12).
+    max_points : int
+        Target pixels sampled per level at most (a regular sub-grid; 30000).
+    prior_sigma_px : float
+        Assumed standard deviation of the prior's corner positions (the gyro or feature
+        homography), 1.0 px: the Gaussian prior ``Σ_c ‖c − c_prior‖² / (2σ²)`` on the four
+        mapped corners. An assumed value (with the true calibration the gyro homography was
+        measured 0.1–0.5 px off over 66–120 ms frame gaps, ``benchmarks/bench_multi.py
+        align``); settable.
+    huber : float
+        Huber threshold of the residual weights, in robust residual standard deviations
+        (1.345, 95 % efficiency for Gaussian noise); regions that moved are down-weighted.
+    max_shift_px : float
+        A refinement that moves a corner further than this from the prior is refused (the
+        prior is kept): 4 px, four prior σ.
+    max_sigma_px : float
+        A refinement whose measured uncertainty exceeds this is refused (1.0 px).
+    min_texture : float
+        Refused when the sampled points' mean squared gradient (intensity per pixel, of the
+        finest level's source) is below this fraction of the residual variance: nothing to
+        register on (texture-less). 0.05.
+    """
+
+    levels: int = 3
+    iterations: int = 12
+    max_points: int = 30000
+    prior_sigma_px: float = 1.0
+    huber: float = 1.345
+    max_shift_px: float = 4.0
+    max_sigma_px: float = 1.0
+    min_texture: float = 0.05
+
+    def __post_init__(self):
+        if self.levels < 1 or self.iterations < 1 or self.max_points < 100:
+            raise ValidationError(f"PhotometricConfig: levels {self.levels}, iterations {self.iterations} must be "
+                                  f">= 1 and max_points {self.max_points} >= 100")
+        for name in ("prior_sigma_px", "huber", "max_shift_px", "max_sigma_px"):
+            if not getattr(self, name) > 0:
+                raise ValidationError(f"PhotometricConfig.{name} must be > 0, got {getattr(self, name)}")
+        if not self.min_texture >= 0:
+            raise ValidationError(f"PhotometricConfig.min_texture must be >= 0, got {self.min_texture}")
+
+
+@dataclass(frozen=True)
+class PhotometricFit:
+    """Result of :func:`refine_photometric`.
+
+    Attributes
+    ----------
+    H : (3, 3) float64
+        Source → target homography (the refined one, or the prior when ``accepted`` is False).
+    accepted : bool
+        Whether the refinement was kept.
+    sigma_px : float
+        Measured uncertainty of the corners (RMS over the four corners of the standard
+        deviation of their position, target pixels): half the distance between the fits on
+        two disjoint halves of the pixels, combined with the Gauss–Newton posterior
+        (the larger of the two); the prior's σ when refused.
+    shift_px : float
+        :func:`corner_error_px` (mean) between the refined and the prior homography.
+    residual_rms : float
+        Robust RMS of the final intensity residual (target units).
+    n_points : int
+        Pixels used at the finest level.
+    gain, bias : float
+        Photometric nuisance parameters: ``target ≈ gain · source∘H⁻¹ + bias``.
+    reason : str
+        Why the refinement was refused ("" if accepted).
+    """
+
+    H: np.ndarray
+    accepted: bool
+    sigma_px: float
+    shift_px: float = float("nan")
+    residual_rms: float = float("nan")
+    n_points: int = 0
+    gain: float = 1.0
+    bias: float = 0.0
+    reason: str = ""
+
+
+def _grey_f32(img, where):
+    a = np.asarray(img)
+    if a.ndim == 3:
+        if a.shape[2] == 3:
+            a = a.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
+        else:
+            a = a[..., 0]
+    a = np.asarray(a, np.float32)
+    if a.ndim != 2 or min(a.shape) < 16:
+        raise ValidationError(f"{where}: must be a (H, W[, 3]) image of at least 16x16, got {np.shape(img)}")
+    if not np.all(np.isfinite(a)):
+        raise ValidationError(f"{where}: has non-finite pixels")
+    return np.ascontiguousarray(a)
+
+
+def _homography_from_corners(src_corners: np.ndarray, dst_corners: np.ndarray) -> np.ndarray:
+    H = cv2.getPerspectiveTransform(src_corners.astype(np.float32), dst_corners.astype(np.float32))
+    # getPerspectiveTransform works in float32 input but solves in double; refine in float64
+    A_ = []
+    for (x, y), (u, v) in zip(src_corners, dst_corners):
+        A_.append([x, y, 1, 0, 0, 0, -u * x, -u * y])
+        A_.append([0, 0, 0, x, y, 1, -v * x, -v * y])
+    try:
+        h = np.linalg.solve(np.asarray(A_, np.float64), dst_corners.reshape(-1).astype(np.float64))
+        H = np.append(h, 1.0).reshape(3, 3)
+    except np.linalg.LinAlgError:
+        H = H / H[2, 2]
+    return H
+
+
+def _pyramid(img, mask, levels):
+    imgs, masks = [img], [mask]
+    for _ in range(levels - 1):
+        imgs.append(cv2.pyrDown(imgs[-1]))
+        m = masks[-1]
+        # a coarse pixel is valid only if its whole 5x5 support was
+        m = cv2.erode(m, np.ones((5, 5), np.uint8))
+        masks.append(np.ascontiguousarray(m[::2, ::2][:imgs[-1].shape[0], :imgs[-1].shape[1]]))
+    return imgs, masks
+
+
+def _gn_fit(T_pts, x_pts, S, Sx, Sy, S_mask, scale, src_corners, c_prior, delta, gain, bias, config,
+            iterations, P):
+    """Gauss–Newton with Huber weights on one level; returns (delta, gain, bias, A, r_rms, n)."""
+    hs, ws = S.shape
+    D = np.diag([1.0 / scale, 1.0 / scale, 1.0])
+    Dinv = np.diag([scale, scale, 1.0])
+    eps = 0.25  # full-resolution px, numerical derivative of the source position
+    A_mat, rms, n_ok = None, float("nan"), 0
+    for _ in range(iterations):
+        c = c_prior + delta.reshape(4, 2)
+        G = D @ np.linalg.inv(_homography_from_corners(src_corners, c)) @ Dinv
+        y = apply_homography(G, x_pts)
+        dy = np.empty((8,) + y.shape)
+        for k in range(8):
+            d2 = delta.copy()
+            d2[k] += eps
+            Gk = D @ np.linalg.inv(_homography_from_corners(src_corners, c_prior + d2.reshape(4, 2))) @ Dinv
+            dy[k] = (apply_homography(Gk, x_pts) - y) / eps
+        mx = y[:, 0].astype(np.float32).reshape(-1, 1)
+        my = y[:, 1].astype(np.float32).reshape(-1, 1)
+        inside = (y[:, 0] >= 0) & (y[:, 0] <= ws - 1) & (y[:, 1] >= 0) & (y[:, 1] <= hs - 1)
+        sv = cv2.remap(S, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel()
+        gx = cv2.remap(Sx, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel()
+        gy = cv2.remap(Sy, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel()
+        mv = cv2.remap(S_mask, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0).ravel()
+        ok = inside & (mv > 0)
+        n_ok = int(ok.sum())
+        if n_ok < 64:
+            return delta, gain, bias, None, rms, n_ok
+        t, sv, gx, gy = T_pts[ok], sv[ok], gx[ok], gy[ok]
+        r = t - (gain * sv + bias)
+        sigma = max(1.4826 * float(np.median(np.abs(r - np.median(r)))), 1e-6)
+        rms = sigma
+        w = np.minimum(1.0, config.huber * sigma / np.maximum(np.abs(r), 1e-12))
+        J = np.empty((n_ok, 10))
+        J[:, :8] = gain * (gx[:, None] * dy[:, ok, 0].T + gy[:, None] * dy[:, ok, 1].T)
+        J[:, 8] = sv
+        J[:, 9] = 1.0
+        Jw = J * (w / sigma ** 2)[:, None]
+        A_mat = J.T @ Jw
+        A_mat[:8, :8] += P
+        g = Jw.T @ r
+        g[:8] -= P @ delta
+        try:
+            step = np.linalg.solve(A_mat + 1e-9 * np.eye(10), g)
+        except np.linalg.LinAlgError:
+            return delta, gain, bias, None, rms, n_ok
+        step[:8] = np.clip(step[:8], -2.0 * scale, 2.0 * scale)   # a few px per iteration at most
+        delta = delta + step[:8]
+        gain, bias = gain + float(step[8]), bias + float(step[9])
+        if np.max(np.abs(step[:8])) < 0.003:
+            break
+    return delta, gain, bias, A_mat, rms, n_ok
+
+
+def refine_photometric(target: np.ndarray, source: np.ndarray, H_init: np.ndarray,
+                       config: PhotometricConfig = PhotometricConfig(), *, H_prior: np.ndarray | None = None,
+                       target_mask: np.ndarray | None = None, source_mask: np.ndarray | None = None
+                       ) -> PhotometricFit:
+    """Refine a source → target homography on image intensities, with a Gaussian prior.
+
+    Minimises, over the homography ``H`` (parametrised by where it puts the source image's
+    four corners, ``c = c_prior + δ``) and a gain and bias,
+
+    ``E = Σ_x ρ( T(x) − a · S(π(H⁻¹ x)) − b ) / σ_r² + ‖δ‖² / σ_p²``
+
+    with ``ρ`` Huber's loss (scale ``σ_r``, the robust residual std, re-estimated each
+    iteration), by Gauss–Newton (forward-additive Lucas–Kanade, Baker & Matthews 2004,
+    with the prior of a MAP estimate) from ``H_init`` on a Gaussian pyramid, coarse to fine.
+    ``σ_p = config.prior_sigma_px`` is the prior on the corners of ``H_prior`` (default
+    ``H_init``). The gain and bias make it insensitive to exposure differences (as ECC is,
+    Evangelidis & Psarakis 2008).
+
+    The uncertainty is **measured**: at the finest level the fit is repeated on two
+    disjoint halves of the pixels (a checkerboard of 32-px blocks); for two independent
+    halves the difference of their corners has twice the variance of each, i.e. four times
+    that of the full fit, so ``σ ≈ ‖c_A − c_B‖ / 2`` (RMS over corners). It is combined with
+    the Gauss–Newton posterior (which ignores the correlation of neighbouring residuals,
+    so it is a lower bound) by taking the larger.
+
+    Parameters
+    ----------
+    target, source : (H, W[, 3]) float
+        Images in the same photometric units (e.g. both linear). Colour is reduced to grey.
+    H_init : (3, 3)
+        Source → target homography to start from (and prior centre unless ``H_prior``).
+    config : PhotometricConfig
+    target_mask, source_mask : (H, W) bool, optional
+        Pixels that may be used (e.g. observed, inside the rectified frame).
+
+    Returns
+    -------
+    PhotometricFit
+        With ``accepted=False`` and ``H = H_prior`` when the refinement failed or is not
+        trustworthy (see :class:`PhotometricConfig`), and ``reason`` saying why.
+    """
+    T = _grey_f32(target, "refine_photometric target")
+    S = _grey_f32(source, "refine_photometric source")
+    H0 = normalize_homography(H_init, "refine_photometric H_init")
+    Hp = H0 if H_prior is None else normalize_homography(H_prior, "refine_photometric H_prior")
+    hs, ws = S.shape
+    src_corners = image_corners(ws, hs)
+    c_prior = apply_homography(Hp, src_corners)
+    delta = (apply_homography(H0, src_corners) - c_prior).ravel()
+    tm = np.ones(T.shape, np.uint8) if target_mask is None else (np.asarray(target_mask) > 0).astype(np.uint8)
+    sm = np.ones(S.shape, np.uint8) if source_mask is None else (np.asarray(source_mask) > 0).astype(np.uint8)
+    if tm.shape != T.shape or sm.shape != S.shape:
+        raise ValidationError(f"refine_photometric: masks {tm.shape}, {sm.shape} do not match images "
+                              f"{T.shape}, {S.shape}")
+    levels = max(1, min(config.levels, int(np.log2(min(T.shape + S.shape) / 16)) + 1))
+    Tp, Tm = _pyramid(T, tm, levels)
+    Sp, Sm = _pyramid(S, sm, levels)
+    P = np.eye(8) / config.prior_sigma_px ** 2
+    gain, bias = 1.0, 0.0
+    refused = PhotometricFit(H=Hp, accepted=False, sigma_px=float(config.prior_sigma_px))
+    A_mat, rms, n_ok, fine = None, float("nan"), 0, None
+    for lev in reversed(range(levels)):
+        scale = 2.0 ** lev
+        Tl, Sl = Tp[lev], Sp[lev]
+        Sx = cv2.Sobel(Sl, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+        Sy = cv2.Sobel(Sl, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+        ys, xs = np.nonzero(Tm[lev])
+        step = max(1, int(np.ceil(np.sqrt(ys.size / config.max_points))))
+        keep = ((ys % step) == 0) & ((xs % step) == 0)
+        ys, xs = ys[keep], xs[keep]
+        if ys.size < 100:
+            continue
+        x_pts = np.stack([xs, ys], axis=1).astype(np.float64)
+        T_pts = Tl[ys, xs]
+        # prior at this level's resolution: δ is in full-resolution px, so P is unchanged
+        delta, gain, bias, A_mat, rms, n_ok = _gn_fit(T_pts, x_pts, Sl, Sx, Sy, Sm[lev], scale, src_corners,
+                                                      c_prior, delta, gain, bias, config, config.iterations, P)
+        fine = (T_pts, x_pts, Sl, Sx, Sy, Sm[lev], scale, xs, ys)
+    if A_mat is None or fine is None:
+        return replace(refused, reason="too few overlapping pixels to register")
+    T_pts, x_pts, Sl, Sx, Sy, Sml, scale, xs, ys = fine
+    texture = float(np.mean(Sx[ys, xs] ** 2 + Sy[ys, xs] ** 2))
+    if texture < config.min_texture * rms ** 2:
+        return replace(refused, reason=f"texture-less (mean squared gradient {texture:.3g} < "
+                                       f"{config.min_texture} x residual variance {rms ** 2:.3g})")
+    # Gauss–Newton posterior of the corners (lower bound: residuals are correlated)
+    try:
+        cov = np.linalg.inv(A_mat)[:8, :8]
+        sigma_gn = float(np.sqrt(max(np.trace(cov), 0.0) / 4.0))
+    except np.linalg.LinAlgError:
+        sigma_gn = float("inf")
+    # split halves: 32-px blocks of the finest level, checkerboard
+    block = ((xs * scale // 32).astype(np.int64) + (ys * scale // 32).astype(np.int64)) % 2 == 0
+    halves = []
+    for sel in (block, ~block):
+        if sel.sum() < 64:
+            halves.append(None)
+            continue
+        d_h = _gn_fit(T_pts[sel], x_pts[sel], Sl, Sx, Sy, Sml, scale, src_corners, c_prior, delta.copy(),
+                      gain, bias, config, max(4, config.iterations // 2), P)[0]
+        halves.append(d_h)
+    if halves[0] is None or halves[1] is None:
+        sigma_split = float("inf")
+    else:
+        diff = (halves[0] - halves[1]).reshape(4, 2)
+        sigma_split = float(np.sqrt(np.mean(np.sum(diff ** 2, axis=1)))) / 2.0
+    sigma = max(sigma_gn, sigma_split)
+    H = _homography_from_corners(src_corners, c_prior + delta.reshape(4, 2))
+    shift = corner_error_px(H, Hp, ws, hs)
+    shift_max = corner_error_px(H, Hp, ws, hs, reduce="max")
+    common = dict(shift_px=shift, residual_rms=rms, n_points=n_ok, gain=gain, bias=bias)
+    reason = ""
+    if not np.all(np.isfinite(H)) or _is_degenerate(H, ws, hs):
+        reason = "refined homography is degenerate"
+    elif not shift_max <= config.max_shift_px:
+        reason = f"refinement moved a corner {shift_max:.1f} px from the prior (> {config.max_shift_px} px)"
+    elif not sigma <= config.max_sigma_px:
+        reason = f"refinement uncertain (sigma {sigma:.2f} px > {config.max_sigma_px} px)"
+    elif not (0.5 < gain < 2.0):
+        reason = f"photometric gain {gain:.2f} outside (0.5, 2)"
+    if reason:
+        return replace(refused, reason=reason, **common)
+    return PhotometricFit(H=H, accepted=True, sigma_px=sigma, **common)
+
+
+def alignment_confidence(sigma_px, scale_px: float = 0.5) -> float:
+    """Weight factor of a helper for its alignment uncertainty: ``1 / (1 + (σ / s)²)``.
+
+    ``σ`` the measured corner uncertainty (:attr:`PhotometricFit.sigma_px`), ``s`` the
+    uncertainty at which the helper's weight halves (0.5 px: beyond about half a pixel of
+    misregistration a helper adds more error than detail at the finest scales). ``nan`` or
+    ``None`` (not measured) gives 1.
+    """
+    if sigma_px is None or not np.isfinite(sigma_px):
+        return 1.0
+    return float(1.0 / (1.0 + (float(sigma_px) / float(scale_px)) ** 2))
+
+
+def refine_helper(main_latent: np.ndarray, helper_observed: np.ndarray, helper_kernels, H_init: np.ndarray,
+                  config: PhotometricConfig = PhotometricConfig(), *, H_prior: np.ndarray | None = None,
+                  helper_mask=None, rounds: int = 2) -> PhotometricFit:
+    """Register a blurred helper by comparing like with like: the main estimate re-blurred.
+
+    The helper's observation ``B_h`` (linear, rolling-shutter rectified) is
+    ``k_h ⊛ L_h + n`` with ``L_h`` its latent image (at its reference orientation) and
+    ``k_h`` its gyro kernels (tile-wise, in the helper's geometry), and
+    ``L_h(y) = L_main(π(H y))`` for the true helper → main homography ``H``. So the main
+    frame's single-frame latent estimate carried into the helper's geometry by the current
+    ``H₀`` and re-blurred with the helper's kernels,
+    ``T(y) = [k_h ⊛ (Î_main ∘ H₀)](y)`` (:func:`phonedeblur.reblur.reblur`), is what the
+    helper saw, blurred the same way, up to the small correction ``C = H₀⁻¹ H``:
+    ``B_h(y) ≈ T(π(C y))``. :func:`refine_photometric` fits ``C`` (target ``T``, source
+    ``B_h``, prior at ``H₀⁻¹ H_prior``), and ``H = H₀ C``; this is repeated ``rounds``
+    times with the template re-rendered at the new ``H₀``. The blur shifts both images
+    alike, so the fit finds the latent-to-latent homography even where the helper is
+    blurred by tens of pixels and features register the blurred content (shifted by each
+    frame's kernel centroid) or fail. The helper's kernels vary over the image, which is
+    why the template is rendered in the helper's geometry (rendering it in the main
+    frame's would put each kernel where the inter-frame motion moved its tile).
+
+    Parameters
+    ----------
+    main_latent : (H, W[, 3]) float32
+        Single-frame deconvolution of the main frame, linear.
+    helper_observed : (h, w[, 3]) float32
+        The helper's linear (rectified) observation.
+    helper_kernels : TileKernels
+        The helper's kernels on a tile grid of the helper's size.
+    H_init : (3, 3)
+        Helper → main homography to start from (features or gyro); the prior's centre unless
+        ``H_prior`` (e.g. the gyro homography) is given.
+    config : PhotometricConfig
+    helper_mask : (h, w) bool, optional
+        Observed pixels of the helper.
+    rounds : int
+        Template re-renderings (2).
+
+    Returns
+    -------
+    PhotometricFit
+        ``H`` helper → main; ``shift_px`` against ``H_prior`` (or ``H_init``).
+    """
+    from .reblur import reblur
+
+    B = np.asarray(helper_observed, np.float32)
+    grid = helper_kernels.grid
+    if (grid.height, grid.width) != B.shape[:2]:
+        raise ValidationError(f"refine_helper: kernels' grid {grid.height}x{grid.width} does not match the "
+                              f"helper image {B.shape[:2]}")
+    H0 = normalize_homography(H_init, "refine_helper H_init")
+    Hp = H0 if H_prior is None else normalize_homography(H_prior, "refine_helper H_prior")
+    ry = max(k.shape[0] for row in helper_kernels.kernels for k in row) // 2
+    rx = max(k.shape[1] for row in helper_kernels.kernels for k in row) // 2
+    h, w = B.shape[:2]
+    fit = None
+    for _ in range(max(1, int(rounds))):
+        # the main latent in the helper's geometry: x_main = H0 · y
+        lat, valid = warp_to_main(main_latent, np.linalg.inv(H0), B.shape[:2])
+        T = reblur(lat, grid, helper_kernels.kernels)
+        # the template is wrong within a kernel radius of where the latent had no data
+        tm = cv2.erode(valid.astype(np.uint8), np.ones((2 * ry + 1, 2 * rx + 1), np.uint8),
+                       borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+        if not tm.any():
+            return PhotometricFit(H=Hp, accepted=False, sigma_px=float(config.prior_sigma_px),
+                                  reason="no helper pixel is a kernel radius inside the main frame")
+        fit = refine_photometric(T, B, np.eye(3), config, H_prior=np.linalg.inv(H0) @ Hp, target_mask=tm,
+                                 source_mask=helper_mask)
+        if not fit.accepted:
+            break
+        H0 = normalize_homography(H0 @ fit.H)
+    H = H0 if fit.accepted else Hp
+    return replace(fit, H=H, shift_px=corner_error_px(H, Hp, w, h))

@@ -32,8 +32,11 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from .align import AlignConfig, agreement_mask, align_pair, frame_gyro_homography, warp_to_main
+from .align import (AlignConfig, PhotometricConfig, agreement_mask, align_pair, alignment_confidence,
+                    frame_blur_extent_px,
+                    frame_gyro_homography, refine_helper, warp_to_main)
 from .deconv import DeconvConfig, deconvolve_tiles, estimate_noise_std
+from .guard import GuardConfig, guard as consistency_guard
 from .errors import Cancelled, GyroCoverageError, SyncError, ValidationError  # noqa: F401 (Cancelled: re-export)
 from .job import Job, as_job
 from .kernels import KernelConfig, TileKernels, blurriness, frame_kernels, render_kernels
@@ -101,6 +104,15 @@ class PipelineConfig:
         Leave out of each helper's mask the regions where it disagrees with the main
         frame's single-frame result (moved objects, parallax): the tolerance ``factor`` of
         :func:`~phonedeblur.align.agreement_mask`; ``None`` keeps every valid pixel.
+    photometric : PhotometricConfig or None
+        Refine each helper's homography on intensities, the main estimate re-blurred with
+        the helper's kernels against the helper's observation
+        (:func:`~phonedeblur.align.refine_helper`, the gyro homography as prior); ``None``
+        (default) skips it (measured in docs/alignment.md, *Heavy blur*).
+    guard : GuardConfig or None
+        Consistency guard (:func:`phonedeblur.guard.guard`): where the multi-frame result
+        explains the main observation worse than the single-frame one, fall back to it
+        (smooth blend). ``None`` turns it off.
     """
 
     helpers: int = 4
@@ -115,6 +127,8 @@ class PipelineConfig:
     align: AlignConfig = AlignConfig(n_features=1000)
     sync_config: object = None  # phonedeblur.sync.SyncConfig; None: its defaults
     helper_agreement: float | None = 8.0
+    photometric: PhotometricConfig | None = None
+    guard: GuardConfig | None = GuardConfig()
 
     def __post_init__(self):
         for name, allowed in (("sync", SYNC_MODES), ("rectify", RECTIFY_MODES), ("alignment", ALIGN_MODES)):
@@ -143,6 +157,7 @@ class HelperRecord:
     valid_fraction: float = 0.0
     reason: str = ""
     used_fraction: float = 0.0      # of the frame, after the agreement mask (weights summed)
+    align_sigma_px: float = float("nan")  # measured alignment uncertainty (photometric), corners
 
 
 @dataclass
@@ -177,6 +192,7 @@ class DeblurResult:
     sync: dict | None = None
     noise_std: float = float("nan")
     R_cam_imu: np.ndarray | None = None
+    guard_fallback_fraction: float = 0.0  # of the frame given back to the single-frame result
 
 
 def resolve_calibration(session: Session, config: PipelineConfig = PipelineConfig(), *,
@@ -416,25 +432,37 @@ def _deblur_frame(session, index, config, calibration, R_cam_imu, job: Job) -> D
     single, tk, noise = first.image, first.kernels, first.noise_std
     single_u8 = resp.to_display_u8(single)
     final = single
+    fallback = 0.0
     records, helpers, weights, masks = [], [], [], []
     single_display = resp.to_display(single) if config.helper_agreement is not None else None
     for n, h in enumerate(helper_ids):
         job.progress("helper frames", 1 + 2 * n, total)
         hf = session.frames[h]
-        h_lin, h_tk = _single(session, h, track, K, calibration, config, job, grid=tk.grid)[:2]
+        h_single = _single(session, h, track, K, calibration, config, job, grid=tk.grid)
+        h_lin, h_tk = h_single.image, h_single.kernels
         with job.stage("align"):
             H_gyro = frame_gyro_homography(track, K, main, hf, calibration.readout_ns)
             if config.alignment == "features":
-                al = align_pair(single_u8, resp.to_display_u8(h_lin), H_gyro, config.align)
+                blur = (frame_blur_extent_px(track, K, main, calibration.readout_ns),
+                        frame_blur_extent_px(track, K, hf, calibration.readout_ns))
+                al = align_pair(single_u8, resp.to_display_u8(h_lin), H_gyro, config.align,
+                                deblurred_blur_extent_px=blur)
                 H, method = al.H, al.method
                 extra = dict(n_inliers=al.n_inliers, gyro_disagreement_px=al.gyro_disagreement_px, reason=al.reason)
             else:
                 H, method, extra = H_gyro, "gyro", {"reason": "gyro alignment requested"}
+            if config.photometric is not None:
+                ph = refine_helper(single, h_single.observed_image, h_tk, H, config.photometric, H_prior=H_gyro,
+                                   helper_mask=h_single.observed)
+                if ph.accepted:
+                    H, method = ph.H, method + "+photometric"
+                extra["align_sigma_px"] = ph.sigma_px
             warped, valid = warp_to_main(h_lin, H, single.shape[:2])
             mask = valid
             if config.helper_agreement is not None:
                 mask = agreement_mask(single_display, resp.to_display(warped), valid, factor=config.helper_agreement)
-        w = 1.0 / np.maximum(h_tk.blurriness, 1e-6)
+        # weight: inverse blurriness (seed 001) times the alignment confidence
+        w = alignment_confidence(extra.get("align_sigma_px")) / np.maximum(h_tk.blurriness, 1e-6)
         records.append(HelperRecord(index=h, sequence=hf.sequence, method=method, weight_mean=float(w.mean()),
                                     blurriness_mean=float(h_tk.blurriness.mean()),
                                     valid_fraction=float(valid.mean()), used_fraction=float(np.mean(mask)), **extra))
@@ -447,7 +475,13 @@ def _deblur_frame(session, index, config, calibration, R_cam_imu, job: Job) -> D
             final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, _deconv_config(config, noise, main),
                                      helpers=helpers, helper_weights=weights, helper_masks=masks, noise_std=noise,
                                      main_estimate=single, data_mask=first.observed, job=job)
+        if config.guard is not None:
+            with job.stage("guard"):
+                g = consistency_guard(final, single, first.observed_image, tk.grid, tk.kernels, noise, config.guard,
+                                      data_mask=first.observed)
+            final, fallback = g.image, g.fallback_fraction
     job.progress("done", total, total)
     return DeblurResult(image=resp.to_display_u8(final), single_image=single_u8, frame_index=index,
                         sequence=main.sequence, calibration=calibration, kernels=tk, helpers=records,
-                        sync=sync_summary, noise_std=float(noise), R_cam_imu=R_cam_imu)
+                        sync=sync_summary, noise_std=float(noise), R_cam_imu=R_cam_imu,
+                        guard_fallback_fraction=float(fallback))

@@ -336,3 +336,95 @@ def test_agreement_mask_drops_what_moved():
     assert w[70:110, 95:145].mean() < 0.3, w[70:110, 95:145].mean()   # flat parts may still agree
     with pytest.raises(ValidationError, match="shapes differ"):
         A.agreement_mask(main, helper[:-1], valid)
+
+
+# --------------------------------------------------------------------------- photometric refinement
+def _smooth_scene(seed=0):
+    """A band-limited random scene, sampled exactly (bicubic on a smooth canvas) in any geometry."""
+    rng = np.random.default_rng(seed)
+    canvas = cv2.GaussianBlur(rng.random((450, 600)).astype(np.float32), (0, 0), 3.0)
+    canvas = (canvas - canvas.min()) / (canvas.max() - canvas.min())
+
+    def view(Hm, shape=(240, 320)):
+        yy, xx = np.mgrid[0:shape[0], 0:shape[1]].astype(np.float64)
+        p = A.apply_homography(Hm, np.stack([xx.ravel(), yy.ravel()], 1)) + [140.0, 105.0]
+        return cv2.remap(canvas, p[:, 0].astype(np.float32).reshape(shape), p[:, 1].astype(np.float32).reshape(shape),
+                         cv2.INTER_CUBIC)
+    return view
+
+
+T_TRUE = np.array([[1.0, 0.01, 3.3], [-0.01, 1.0, -2.2], [2e-5, -1e-5, 1.0]])
+
+
+def test_photometric_refinement_recovers_the_homography_and_measures_its_uncertainty():
+    view = _smooth_scene()
+    target, source = view(np.eye(3)), view(T_TRUE)          # source(y) = scene(T y): H = T
+    H0 = T_TRUE.copy()
+    H0[0, 2] += 1.5
+    H0[1, 2] -= 1.0
+    assert A.corner_error_px(H0, T_TRUE, W, H) > 1.5
+    fit = A.refine_photometric(target, 0.8 * source + 0.05, H0)   # gain and bias differ too
+    assert fit.accepted, fit.reason
+    assert A.corner_error_px(fit.H, T_TRUE, W, H) < 0.1
+    assert 0 < fit.sigma_px < 0.2 and fit.gain == pytest.approx(1.25, rel=0.02)
+    # a strong prior at the wrong place holds the estimate back (MAP, not a free fit)
+    tight = A.refine_photometric(target, source, H0, A.PhotometricConfig(prior_sigma_px=1e-3))
+    assert A.corner_error_px(tight.H, H0, W, H) < 0.05
+
+
+def test_photometric_refinement_refuses_a_flat_image_and_keeps_the_prior():
+    rng = np.random.default_rng(1)
+    flat = [np.full((240, 320), 0.4, np.float32) + 0.01 * rng.standard_normal((240, 320)).astype(np.float32)
+            for _ in range(2)]                            # independent noise: nothing to register
+    H0 = np.array([[1.0, 0, 2.0], [0, 1.0, 1.0], [0, 0, 1]])
+    fit = A.refine_photometric(flat[0], flat[1], H0)
+    assert not fit.accepted and fit.reason and np.allclose(fit.H, H0)
+    assert fit.sigma_px == A.PhotometricConfig().prior_sigma_px
+
+
+def test_refine_helper_registers_a_heavily_blurred_helper_like_with_like():
+    """A 41-px motion blur: the main latent re-blurred with the helper's kernel against the
+    helper's observation gives the latent-to-latent homography."""
+    from types import SimpleNamespace
+
+    from phonedeblur.reblur import convolve
+    from phonedeblur.tiles import TileGrid
+
+    view = _smooth_scene(2)
+    k = np.zeros((41, 41), np.float32)
+    for t in np.linspace(0, 1, 200):                     # a curved 40-px trail, off-centre
+        k[int(round(20 + 12 * np.sin(3 * t))), int(round(t * 40))] += 1
+    k /= k.sum()
+    main_latent = view(np.eye(3))
+    helper_obs = convolve(view(T_TRUE), k)
+    kernels = SimpleNamespace(grid=TileGrid.uniform(H, W, 1, 1), kernels=[[k]])
+    H0 = T_TRUE.copy()
+    H0[0, 2] -= 1.2
+    H0[1, 2] += 0.9
+    fit = A.refine_helper(main_latent, helper_obs, kernels, H0)
+    assert fit.accepted, fit.reason
+    assert A.corner_error_px(fit.H, T_TRUE, W, H) < 0.3 < A.corner_error_px(H0, T_TRUE, W, H)
+    # features on the blurred pair would register the blurred content: the kernel's
+    # centroid is far off its centre, so comparing the blurred helper with the sharp main
+    # directly is off by about that much
+    direct = A.refine_photometric(main_latent, helper_obs, H0, A.PhotometricConfig(max_shift_px=50))
+    assert A.corner_error_px(direct.H, T_TRUE, W, H) > 1.0
+
+
+def test_alignment_confidence():
+    assert A.alignment_confidence(None) == 1.0 and A.alignment_confidence(float("nan")) == 1.0
+    assert A.alignment_confidence(0.5) == pytest.approx(0.5)
+    assert A.alignment_confidence(0.05) > 0.98 > A.alignment_confidence(0.2) > A.alignment_confidence(2.0)
+
+
+def test_features_are_skipped_on_deblurred_frames_that_were_heavily_blurred(sharp):
+    f = sharp.helpers[0]
+    img_m, img_h = sharp.main.image, f.image
+    a = A.align_pair(img_m, img_h, sharp.H_gyro[0], deblurred_blur_extent_px=(3.0, 40.0))
+    assert a.method == "gyro" and "after deblurring" in a.reason
+    b = A.align_pair(img_m, img_h, sharp.H_gyro[0], deblurred_blur_extent_px=(3.0, 5.0))
+    assert b.method == "features"
+    with pytest.raises(ValidationError):
+        A.AlignConfig(max_deblurred_blur_px=0)
+    with pytest.raises(ValidationError):
+        A.PhotometricConfig(prior_sigma_px=0)

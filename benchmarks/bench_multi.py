@@ -1,0 +1,223 @@
+"""Multi-frame under strong blur (issue #19): quality against single-frame, alignment, video.
+
+    python benchmarks/bench_multi.py quality [--sessions 40] [--size 400x300]
+    python benchmarks/bench_multi.py align   [--sessions 40] [--size 400x300]
+    python benchmarks/bench_multi.py video   [--sessions 3] [--frames 7]
+    python benchmarks/bench_multi.py real    [recordings/real/cc9_frames99-122.mcap ...]
+
+Strong-blur sessions (:func:`strong_sessions`) are built here from the simulator's own
+parameters: exposures drawn in 66–120 ms, readout 10–25 ms, a frame rate that fits the
+exposure (``fps = 1 / (exposure + readout + 8 ms)``), the simulator's hand-shake model
+(drift + 8–12 Hz tremor) scaled so that the main (middle) frame's blur extent is a target
+drawn in 20–65 px (the shake scale is found from a cheap probe run with the same seed: the
+shake is linear in its scale), noise 0.005/0.01/0.02, JPEG 92, eight scenes. Every session
+is deblurred with the TRUE calibration (truth ``td``, focal, readout, bias; the measured,
+noisy gyro), so only the multi-frame machinery differs.
+
+``quality``: per session PSNR of single-frame, multi-frame as before issue #19 (features on
+deblurred frames at any blur, no guard) and now (blur gate on features + consistency
+guard), and the multi − single differences; the summary checks multi ≥ single − 0.05 dB
+on every session and the mean gain.
+``align``: every helper of every session: its blur extent, the corner error
+(:func:`phonedeblur.align.corner_error_px`, mean of the four corners, against the
+noise-free truth gyro's homography) of the gyro homography, of the feature homography on
+the deblurred pair (when one was found and accepted), and of the photometric refinement
+(:func:`phonedeblur.align.refine_helper`) with its measured σ; summarised for helpers with
+40–100 px blur. ``--perturb-td-ms`` deblurs with a wrong ``td`` (the gyro prior is then off
+by pixels) to show what the refinement corrects.
+``video``: every frame of a session deblurred (each with up to 4 helpers); flicker =
+mean over consecutive frames of the mean absolute difference of the outputs, against the
+same of the true latent frames (ratio 1 = the truth's own frame-to-frame change), and PSNR
+per frame of single and multi.
+``real``: the real recordings with the recording's calibration: sharpness (p99 edge
+slope, :func:`phonedeblur.metrics.sharpness`) of blurred, single, multi, and what the
+guard gave back.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from phonedeblur import align as A  # noqa: E402
+from phonedeblur.metrics import psnr, sharpness  # noqa: E402
+from phonedeblur.model import CameraModel, Frame  # noqa: E402
+from phonedeblur.motion import orientation_track  # noqa: E402
+from phonedeblur.pipeline import PipelineConfig, deblur_frame  # noqa: E402
+from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session  # noqa: E402
+
+SCENES = ["rocket", "chelsea", "camera", "immunohistochemistry", "coins", "hubble_deep_field", "clock", "brick"]
+
+#: The pipeline before issue #19: features on deblurred frames whatever their blur, no guard.
+BEFORE = PipelineConfig(align=replace(PipelineConfig().align, max_deblurred_blur_px=1e9), guard=None)
+NOW = PipelineConfig()
+
+
+def strong_session(k: int, width: int = 400, height: int = 300, n_frames: int = 5, seed: int = 500):
+    """Session ``k`` of the strong-blur set: (session, info dict). Deterministic in ``k``."""
+    rs = np.random.default_rng(10_000 + k)
+    exp_ms, ro_ms, target = rs.uniform(66, 120), rs.uniform(10, 25), rs.uniform(20, 65)
+    base = replace(SimConfig(), width=width, height=height, focal_px=width * 0.97, n_frames=n_frames,
+                   fps=1e3 / (exp_ms + ro_ms + 8), exposure_ns=int(exp_ms * 1e6), readout_ns=int(ro_ms * 1e6),
+                   latent_frames=0, noise_std=(0.005, 0.01, 0.02)[k % 3], td_ns=int((k * 37 % 81 - 40) * 1e6))
+    # probe: the same seed gives the same shake (hand_shake draws first); blur ∝ shake scale
+    probe, _ = simulate_session("flat", replace(base, width=32, height=24), rng=seed + k)
+    track = orientation_track(probe.truth.gyro, probe.truth.calibration, probe.device.R_cam_imu)
+    K = CameraModel.from_focal(base.focal_px, width, height).K
+    f0 = probe.frames[n_frames // 2]
+    fake = Frame(np.zeros((height, width), np.uint8), f0.sequence, f0.timestamp_ns, f0.exposure_ns, f0.readout_ns)
+    scale = target / max(A.frame_blur_extent_px(track, K, fake), 1e-6)
+    scene = SCENES[k % len(SCENES)]
+    s, _ = simulate_session(scene, replace(base, shake=ShakeConfig(shake_scale=scale)), rng=seed + k)
+    return s, dict(name=f"{scene}/k{k}", exposure_ms=exp_ms, shake_scale=scale)
+
+
+def _blur(s, track, K, i):
+    return A.frame_blur_extent_px(track, K, s.frames[i])
+
+
+def quality(args):
+    w, h = map(int, args.size.split("x"))
+    rows = []
+    print(f"{'session':26s} {'exp_ms':>6s} {'blur':>5s} {'single':>7s} {'before':>7s} {'now':>7s} "
+          f"{'bef-1':>6s} {'now-1':>6s} {'guard%':>6s}  methods")
+    for k in range(args.first, args.first + args.sessions):
+        s, info = strong_session(k, w, h)
+        cal, R = s.truth.calibration, s.device.R_cam_imu
+        K = s.camera_for(cal).K
+        track = orientation_track(s.gyro, cal, R)
+        idx = len(s.frames) // 2
+        ref = s.truth.latent[s.frames[idx].sequence]
+        b = deblur_frame(s, idx, BEFORE, calibration=cal, R_cam_imu=R)
+        n = deblur_frame(s, idx, NOW, calibration=cal, R_cam_imu=R)
+        p1, pb, pn = psnr(n.single_image, ref), psnr(b.image, ref), psnr(n.image, ref)
+        rows.append((p1, pb, pn))
+        meth = "".join(r.method[0] for r in b.helpers) + "/" + "".join(r.method[0] for r in n.helpers)
+        print(f"{info['name']:26s} {info['exposure_ms']:6.0f} {_blur(s, track, K, idx):5.0f} {p1:7.2f} {pb:7.2f} "
+              f"{pn:7.2f} {pb - p1:+6.2f} {pn - p1:+6.2f} {100 * n.guard_fallback_fraction:6.1f}  {meth}", flush=True)
+    r = np.array(rows)
+    d_b, d_n = r[:, 1] - r[:, 0], r[:, 2] - r[:, 0]
+    print(f"{len(r)} sessions: mean single {r[:, 0].mean():.2f}, before {r[:, 1].mean():.2f}, now {r[:, 2].mean():.2f} dB")
+    print(f"multi - single: before mean {d_b.mean():+.2f} (min {d_b.min():+.2f}, {np.sum(d_b < -0.05)} sessions "
+          f"< -0.05 dB); now mean {d_n.mean():+.2f} (min {d_n.min():+.2f}, {np.sum(d_n < -0.05)} sessions < -0.05 dB)")
+    print(f"target multi >= single - 0.05 dB on every session: {'met' if np.all(d_n >= -0.05) else 'NOT met'}; "
+          f"mean multi - single >= +2.5 dB: {'met' if d_n.mean() >= 2.5 else 'NOT met'}")
+
+
+def align(args):
+    from phonedeblur.job import Job
+    from phonedeblur.pipeline import _single
+    from phonedeblur.response import GammaResponse
+
+    w, h = map(int, args.size.split("x"))
+    resp = GammaResponse(2.2)
+    cfg = PipelineConfig()
+    out = []
+    print(f"{'session':26s} {'helper':>6s} {'blur':>5s} {'gyro':>6s} {'feat':>6s} {'photo':>6s} {'sigma':>6s} "
+          f"{'t_s':>5s}  notes")
+    for k in range(args.first, args.first + args.sessions):
+        s, info = strong_session(k, w, h)
+        cal = s.truth.calibration
+        if args.perturb_td_ms:
+            cal = replace(cal, td_ns=cal.td_ns + int(args.perturb_td_ms * 1e6))
+        R = s.device.R_cam_imu
+        K = s.camera_for(cal).K
+        truth = orientation_track(s.truth.gyro, s.truth.calibration, R)
+        track = orientation_track(s.gyro, cal, R)
+        idx = len(s.frames) // 2
+        main = s.frames[idx]
+        m = _single(s, idx, track, K, cal, cfg, Job())
+        for j, hf in enumerate(s.frames):
+            if j == idx:
+                continue
+            hs = _single(s, j, track, K, cal, cfg, Job(), grid=m.kernels.grid)
+            Ht = A.frame_gyro_homography(truth, K, main, hf, s.truth.calibration.readout_ns)
+            Hg = A.frame_gyro_homography(track, K, main, hf, cal.readout_ns)
+            al = A.align_pair(resp.to_display_u8(m.image), resp.to_display_u8(hs.image), Hg, cfg.align)
+            t = time.perf_counter()
+            ph = A.refine_helper(m.image, hs.observed_image, hs.kernels, Hg, A.PhotometricConfig(),
+                                 helper_mask=hs.observed)
+            dt = time.perf_counter() - t
+            e = lambda H: A.corner_error_px(H, Ht, w, h)  # noqa: E731
+            blur = A.frame_blur_extent_px(truth, K, hf)
+            fe = e(al.H) if al.method == "features" else float("nan")
+            out.append((blur, e(Hg), fe, e(ph.H), ph.sigma_px, ph.accepted))
+            print(f"{info['name']:26s} {j:6d} {blur:5.0f} {e(Hg):6.2f} {fe:6.2f} {e(ph.H):6.2f} {ph.sigma_px:6.2f} "
+                  f"{dt:5.2f}  {al.reason[:40] or 'features accepted'}; {ph.reason[:50] or 'refined'}", flush=True)
+    a = np.array(out, dtype=float)
+    for lo, hi in ((20, 40), (40, 100)):
+        sel = (a[:, 0] >= lo) & (a[:, 0] < hi)
+        if not sel.any():
+            continue
+        b = a[sel]
+        f = b[:, 2][np.isfinite(b[:, 2])]
+        print(f"helpers with {lo}-{hi} px blur: {sel.sum()}; corner error median / p90 / max px: "
+              f"gyro {np.median(b[:, 1]):.2f} / {np.percentile(b[:, 1], 90):.2f} / {b[:, 1].max():.2f}; "
+              f"photometric {np.median(b[:, 3]):.2f} / {np.percentile(b[:, 3], 90):.2f} / {b[:, 3].max():.2f} "
+              f"({int(b[:, 5].sum())} accepted); features accepted on {f.size}: "
+              + (f"{np.median(f):.2f} / {np.percentile(f, 90):.2f} / {f.max():.2f}" if f.size else "-"))
+        acc = b[b[:, 5] > 0]
+        if len(acc):
+            print(f"   accepted refinements: error <= 2 sigma on {np.mean(acc[:, 3] <= 2 * acc[:, 4]):.0%}; "
+                  f"share with error <= 0.3 px: refined {np.mean(acc[:, 3] <= 0.3):.0%}, gyro {np.mean(acc[:, 1] <= 0.3):.0%}")
+
+
+def video(args):
+    w, h = map(int, args.size.split("x"))
+    for k in range(args.first, args.first + args.sessions):
+        s, info = strong_session(k, w, h, n_frames=args.frames)
+        cal, R = s.truth.calibration, s.device.R_cam_imu
+        outs, singles, truths = [], [], []
+        for i in range(len(s.frames)):
+            r = deblur_frame(s, i, NOW, calibration=cal, R_cam_imu=R)
+            outs.append(r.image.astype(np.float64))
+            singles.append(r.single_image.astype(np.float64))
+            truths.append(s.truth.latent[s.frames[i].sequence].astype(np.float64))
+        flick = lambda seq: np.mean([np.abs(a - b).mean() for a, b in zip(seq[1:], seq[:-1])])  # noqa: E731
+        ft, fo, fs = flick(truths), flick(outs), flick(singles)
+        p_m = [psnr(o.astype(np.uint8), t.astype(np.uint8)) for o, t in zip(outs, truths)]
+        p_s = [psnr(o.astype(np.uint8), t.astype(np.uint8)) for o, t in zip(singles, truths)]
+        print(f"{info['name']}: flicker truth {ft:.2f}, multi {fo:.2f} ({fo / ft - 1:+.1%}), single {fs:.2f} "
+              f"({fs / ft - 1:+.1%}) grey levels; PSNR per frame multi " + " ".join(f"{p:.2f}" for p in p_m)
+              + "; single " + " ".join(f"{p:.2f}" for p in p_s)
+              + f"; multi >= single on {sum(a >= b for a, b in zip(p_m, p_s))}/{len(p_m)} frames", flush=True)
+
+
+def real(args):
+    from phonedeblur.recording import read_recording
+
+    for path in args.paths or ["recordings/real/cc9_frames99-122.mcap"]:
+        s = read_recording(path)
+        idx = len(s.frames) // 2
+        for label, cfg in (("before", BEFORE), ("now", NOW)):
+            r = deblur_frame(s, idx, replace(cfg, sync="recording"))
+            print(f"{path} frame {idx} [{label}]: sharpness blurred {sharpness(s.frames[idx].image):.1f}, single "
+                  f"{sharpness(r.single_image):.1f}, multi {sharpness(r.image):.1f}; guard gave back "
+                  f"{100 * r.guard_fallback_fraction:.1f} %; helpers "
+                  + ", ".join(f"{x.method}({x.reason[:30]})" for x in r.helpers), flush=True)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("mode", choices=["quality", "align", "video", "real"])
+    p.add_argument("paths", nargs="*", help="real: recordings")
+    p.add_argument("--sessions", type=int, default=None)
+    p.add_argument("--first", type=int, default=0, help="index of the first strong-blur session")
+    p.add_argument("--size", default="400x300")
+    p.add_argument("--frames", type=int, default=7, help="video: frames per session")
+    p.add_argument("--perturb-td-ms", type=float, default=0.0, help="align: deblur with td off by this")
+    args = p.parse_args()
+    if args.sessions is None:
+        args.sessions = {"quality": 40, "align": 40, "video": 3, "real": 0}[args.mode]
+    {"quality": quality, "align": align, "video": video, "real": real}[args.mode](args)
+
+
+if __name__ == "__main__":
+    main()
