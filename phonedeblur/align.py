@@ -1356,3 +1356,13 @@ def refine_helper(main_latent: np.ndarray, helper_observed: np.ndarray, helper_k
         H0 = normalize_homography(H0 @ fit.H)
     H = H0 if fit.accepted else Hp
     return replace(fit, H=H, shift_px=corner_error_px(H, Hp, w, h))
+
+
+__all__ = [
+    "AlignConfig", "Alignment", "HomographyFit", "KNOWN_DETECTORS", "METHOD_FEATURES", "METHOD_GYRO",
+    "METHOD_PHOTOMETRIC", "Matches", "PhotometricConfig", "PhotometricFit", "agreement_mask", "align_frames",
+    "align_pair", "align_points", "alignment_confidence", "apply_homography",
+    "available_detectors", "corner_error_px", "decide", "detect", "fit_homography", "frame_blur_extent_px",
+    "frame_gyro_homography", "gyro_homography", "image_corners", "match_features", "normalize_homography",
+    "refine_helper", "refine_photometric", "resolve_detector", "to_gray_u8", "warp_to_main"
+]

@@ -179,3 +179,6 @@ def guard(multi: np.ndarray, single: np.ndarray, blurred: np.ndarray, grid: Tile
     out = M + a * (S - M)
     return GuardResult(image=out.astype(np.float32), fallback=alpha, fallback_fraction=float(alpha.mean()),
                        excess=excess.astype(np.float32))
+
+
+__all__ = ["GuardConfig", "GuardResult", "guard", "residual_energy"]

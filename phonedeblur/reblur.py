@@ -61,3 +61,6 @@ def reblur(image: np.ndarray, grid: TileGrid, kernels) -> np.ndarray:
             region, inner = tile_region(grid, i, j, (k.shape[0] // 2, k.shape[1] // 2))
             outs[i][j] = convolve(img[region], k)[inner]
     return blend_tiles(outs, grid)
+
+
+__all__ = ["convolve", "reblur"]

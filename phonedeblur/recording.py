@@ -15,6 +15,7 @@ from __future__ import annotations
 import io
 import json
 import logging
+import os
 import struct
 import zlib
 from dataclasses import dataclass, field
@@ -26,8 +27,11 @@ import numpy as np
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.records import Channel, Message, Metadata, Schema
+from mcap.records import Channel, Metadata, Schema
 from mcap.writer import CompressionType, IndexType, Writer
+
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 
 from recorder_protocol import (
     CameraCalibration,
@@ -64,6 +68,14 @@ TOPIC_SYNC_CALIBRATION = "/calibration/sync"
 TOPIC_TRUTH_LATENT = "/truth/latent"
 TOPIC_TRUTH_GYRO = "/truth/gyro"
 TOPIC_TRUTH_CALIBRATION = "/truth/calibration"
+#: Views for Foxglove, derived from the topics above and not read back: one
+#: ``foxglove.Vector3`` per gyro sample (rad/s, IMU frame, log time = sample time) so the
+#: Plot panel draws ``/imu/gyro_sample.x`` as a line, and the ``foxglove.FrameTransform``
+#: of ``R_cam_imu`` (parent ``imu``, child the camera frame) for the 3D panel.
+TOPIC_GYRO_SAMPLE = "/imu/gyro_sample"
+TOPIC_TF = "/tf"
+#: Parent frame of :data:`TOPIC_TF`.
+IMU_FRAME_ID = "imu"
 
 META_RECORDING = "phonedeblur.recording"
 META_DEVICE = "phonedeblur.device"
@@ -78,6 +90,12 @@ TOPICS = {
     TOPIC_TRUTH_LATENT: CompressedImage,
     TOPIC_TRUTH_GYRO: GyroBatch,
     TOPIC_TRUTH_CALIBRATION: SyncCalibration,
+}
+#: topic → message class of the views for Foxglove (written by :class:`RecordingWriter`,
+#: counted but never decoded by :func:`read_session`; not part of the live link).
+VIEW_TOPICS = {
+    TOPIC_GYRO_SAMPLE: Vector3,
+    TOPIC_TF: FrameTransform,
 }
 REQUIRED_TOPICS = (TOPIC_IMAGE, TOPIC_FRAME_INFO, TOPIC_CAMERA_CALIBRATION, TOPIC_GYRO)
 
@@ -141,11 +159,97 @@ def jpeg_quality(data: bytes) -> int | None:
     return None
 
 
-def decode_image(data: bytes, where: str) -> np.ndarray:
-    """Decode JPEG/PNG bytes to an RGB (or grey) uint8/uint16 array."""
+#: Largest image (pixels) decoded by default: 50 MP, a phone's full-resolution still
+#: (8192×6144 = 50.3 MP). Anything larger is refused from its header, before decoding.
+MAX_IMAGE_PIXELS = 50_331_648
+
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}
+_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+
+
+@dataclass(frozen=True)
+class ImageHeader:
+    """What an encoded image's header says: ``format`` (``"jpeg"``/``"png"``), size in
+    pixels, channels and bytes per sample of the decoded array."""
+
+    format: str
+    width: int
+    height: int
+    channels: int
+    bytes_per_sample: int = 1
+
+    @property
+    def decoded_bytes(self) -> int:
+        return self.width * self.height * self.channels * self.bytes_per_sample
+
+
+def image_header(data: bytes) -> ImageHeader | None:
+    """Parse the size of JPEG (the SOF segment) or PNG (IHDR) bytes without decoding;
+    ``None`` for anything else or a header cut short."""
+    b = bytes(data[:8]) if len(data) >= 8 else bytes(data)
+    if b.startswith(_PNG_MAGIC):
+        if len(data) < 26 or bytes(data[12:16]) != b"IHDR":
+            return None
+        w, h = struct.unpack_from(">II", data, 16)
+        depth, colour = data[24], data[25]
+        return ImageHeader("png", w, h, _PNG_CHANNELS.get(colour, 4), 2 if depth == 16 else 1)
+    if not b.startswith(b"\xff\xd8"):
+        return None
+    i, n = 2, min(len(data), 1 << 20)  # the SOF comes before the scan, in the first segments
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0x01,) or 0xD0 <= marker <= 0xD7:  # standalone markers
+            i += 2
+            continue
+        length = int.from_bytes(data[i + 2:i + 4], "big")
+        if marker in _JPEG_SOF:
+            if i + 10 > len(data):
+                return None
+            h, w = struct.unpack_from(">HH", data, i + 5)
+            return ImageHeader("jpeg", w, h, data[i + 9], 1)
+        if marker == 0xDA or length < 2:
+            return None
+        i += 2 + length
+    return None
+
+
+def check_image_header(data: bytes, where: str, *, max_pixels: int = MAX_IMAGE_PIXELS,
+                       size: tuple[int, int] | None = None) -> ImageHeader:
+    """The header of encoded image bytes, checked before any decoding: JPEG or PNG, at
+    most ``max_pixels``, and ``size`` = (width, height) if given. Raises
+    :class:`RecordingError` naming ``where``."""
+    head = image_header(data)
+    if head is None:
+        raise RecordingError(f"{where}: image data is not a JPEG or PNG with a readable header "
+                             f"({len(data)} bytes)")
+    if head.width * head.height > max_pixels or not head.width or not head.height:
+        raise RecordingError(f"{where}: image header says {head.width}x{head.height} "
+                             f"(limit {max_pixels} pixels); not decoded")
+    if size is not None and (head.width, head.height) != tuple(size):
+        raise RecordingError(f"{where}: image is {head.width}x{head.height}, expected {size[0]}x{size[1]}")
+    return head
+
+
+def decode_image(data: bytes, where: str, *, max_pixels: int = MAX_IMAGE_PIXELS,
+                 size: tuple[int, int] | None = None) -> np.ndarray:
+    """Decode JPEG/PNG bytes to an RGB (or grey) uint8/uint16 array.
+
+    The size is read from the header and checked first (:func:`check_image_header`), so
+    a decompression bomb (a small file announcing a huge image) is refused without
+    allocating it."""
+    head = check_image_header(data, where, max_pixels=max_pixels, size=size)
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise RecordingError(f"{where}: image data could not be decoded ({len(data)} bytes)")
+    if img.shape[:2] != (head.height, head.width):
+        raise RecordingError(f"{where}: decoded {img.shape[1]}x{img.shape[0]}, header said "
+                             f"{head.width}x{head.height}")
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
     return img
@@ -205,6 +309,42 @@ def msg_to_camera(m: CameraCalibration) -> CameraModel:
                        distortion=np.array(m.D) if len(m.D) else None)
 
 
+def quaternion_from_matrix(R: np.ndarray) -> tuple[float, float, float, float]:
+    """Unit quaternion ``(x, y, z, w)`` (Hamilton) of a rotation matrix, ``w >= 0``
+    (Shepperd's method: the largest of the four squared components first)."""
+    R = np.asarray(R, dtype=np.float64)
+    tr = np.trace(R)
+    cands = np.array([1 + tr, 1 + 2 * R[0, 0] - tr, 1 + 2 * R[1, 1] - tr, 1 + 2 * R[2, 2] - tr])
+    k = int(np.argmax(cands))
+    r = np.sqrt(max(cands[k], 0.0))
+    if k == 0:
+        q = [(R[2, 1] - R[1, 2]) / (2 * r), (R[0, 2] - R[2, 0]) / (2 * r), (R[1, 0] - R[0, 1]) / (2 * r), r / 2]
+    elif k == 1:
+        q = [r / 2, (R[0, 1] + R[1, 0]) / (2 * r), (R[0, 2] + R[2, 0]) / (2 * r), (R[2, 1] - R[1, 2]) / (2 * r)]
+    elif k == 2:
+        q = [(R[0, 1] + R[1, 0]) / (2 * r), r / 2, (R[1, 2] + R[2, 1]) / (2 * r), (R[0, 2] - R[2, 0]) / (2 * r)]
+    else:
+        q = [(R[0, 2] + R[2, 0]) / (2 * r), (R[1, 2] + R[2, 1]) / (2 * r), r / 2, (R[1, 0] - R[0, 1]) / (2 * r)]
+    q = np.array(q) / np.linalg.norm(q)
+    if q[3] < 0:
+        q = -q
+    return tuple(float(v) for v in q)
+
+
+def frame_transform(R_cam_imu: np.ndarray, timestamp_ns: int, camera_frame_id: str) -> FrameTransform:
+    """``foxglove.FrameTransform`` from the IMU frame (parent) to the camera frame (child).
+
+    Foxglove (like ROS TF) gives the child's pose in the parent frame, ``p_parent = R p_child
+    + t``, so the rotation is ``R_imu_cam = R_cam_imuᵀ``; the translation is unknown to the
+    recording and written as 0.
+    """
+    x, y, z, w = quaternion_from_matrix(np.asarray(R_cam_imu).T)
+    msg = FrameTransform(parent_frame_id=IMU_FRAME_ID, child_frame_id=camera_frame_id)
+    msg.rotation.x, msg.rotation.y, msg.rotation.z, msg.rotation.w = x, y, z, w
+    msg.timestamp.FromNanoseconds(int(timestamp_ns))
+    return msg
+
+
 def device_to_metadata(device: DeviceInfo) -> dict[str, str]:
     return {"model": device.model, "clock_source": device.clock_source,
             "r_cam_imu": json.dumps(device.R_cam_imu.ravel().tolist())}
@@ -231,11 +371,19 @@ class RecordingWriter:
     frame_id : str
         The camera's coordinate frame name in the image and calibration messages (an
         imported ROS bag keeps its source ``frame_id``).
+    gyro_samples : bool
+        Also write :data:`TOPIC_GYRO_SAMPLE` (one message per gyro sample, for Foxglove's
+        Plot panel). Each sample is written just before the first later-stamped message,
+        so a file written in log-time order stays in log-time order.
     """
 
     def __init__(self, output: str | Path | BinaryIO, *, chunk_size: int = DEFAULT_CHUNK_SIZE,
-                 frame_id: str = "camera"):
+                 frame_id: str = "camera", gyro_samples: bool = True):
         self.frame_id = frame_id or "camera"
+        self.gyro_samples = gyro_samples
+        self._pending_samples: list[tuple[int, float, float, float]] = []
+        self._device: DeviceInfo | None = None
+        self._tf_written = False
         self._own = isinstance(output, (str, Path))
         self._stream = open(output, "wb") if self._own else output
         self.path = str(output) if self._own else getattr(output, "name", "<stream>")
@@ -256,11 +404,12 @@ class RecordingWriter:
         meta.update(extra_metadata or {})
         self._writer.add_metadata(META_RECORDING, meta)
         self._writer.add_metadata(META_DEVICE, device_to_metadata(device))
+        self._device = device
         self._started = True
 
     def _channel(self, topic: str) -> int:
         if topic not in self._channels:
-            cls = TOPICS[topic]
+            cls = TOPICS[topic] if topic in TOPICS else VIEW_TOPICS[topic]
             name = cls.DESCRIPTOR.full_name
             if name not in self._schemas:
                 self._schemas[name] = self._writer.register_schema(
@@ -275,11 +424,42 @@ class RecordingWriter:
             raise RecordingError(f"{self.path}: write before start()")
         if topic not in TOPICS:
             raise RecordingError(f"{self.path}: {topic!r} is not a topic of the recording format")
+        if self._pending_samples:
+            self._write_samples(int(log_time_ns))
         seq = self._seq.get(topic, 0)
         self._seq[topic] = seq + 1
         self._writer.add_message(self._channel(topic), log_time=int(log_time_ns), data=data,
                                  publish_time=int(log_time_ns if publish_time_ns is None else publish_time_ns),
                                  sequence=seq)
+        if topic == TOPIC_CAMERA_CALIBRATION and self._device is not None and not self._tf_written:
+            self._tf_written = True
+            tf = frame_transform(self._device.R_cam_imu, log_time_ns, self.frame_id)
+            self._writer.add_message(self._channel(TOPIC_TF), log_time=int(log_time_ns), data=tf.SerializeToString(),
+                                     publish_time=int(log_time_ns), sequence=0)
+        if topic == TOPIC_GYRO and self.gyro_samples:
+            try:
+                t, w = batch_to_arrays(GyroBatch.FromString(data), f"{self.path}: {topic}")
+            except Exception:  # noqa: BLE001 - a damaged batch is the reader's to report; no view of it
+                return
+            self._pending_samples.extend(zip(t.tolist(), *w.T.tolist()))
+
+    def _write_samples(self, until_ns: int | None = None) -> None:
+        """Write the pending per-sample gyro messages stamped ``<= until_ns`` (all: None)."""
+        pending = self._pending_samples
+        n = len(pending) if until_ns is None else next((i for i, s in enumerate(pending) if s[0] > until_ns),
+                                                       len(pending))
+        if not n:
+            return
+        ch = self._channel(TOPIC_GYRO_SAMPLE)
+        seq = self._seq.get(TOPIC_GYRO_SAMPLE, 0)
+        for t, x, y, z in pending[:n]:
+            if t < 0:  # MCAP log times are unsigned; the batch itself carries it
+                continue
+            self._writer.add_message(ch, log_time=int(t), publish_time=int(t), sequence=seq,
+                                     data=Vector3(x=x, y=y, z=z).SerializeToString())
+            seq += 1
+        self._seq[TOPIC_GYRO_SAMPLE] = seq
+        del pending[:n]
 
     def write(self, topic: str, message, log_time_ns: int) -> None:
         """Write one protobuf message on a format topic."""
@@ -288,6 +468,8 @@ class RecordingWriter:
         self.write_raw(topic, message.SerializeToString(), log_time_ns)
 
     def add_camera(self, camera: CameraModel, timestamp_ns: int) -> None:
+        """The intrinsics (followed, the first time, by the device's ``R_cam_imu`` as a
+        :data:`TOPIC_TF` transform)."""
         self.write(TOPIC_CAMERA_CALIBRATION, camera_to_msg(camera, timestamp_ns, self.frame_id), timestamp_ns)
 
     def add_calibration(self, calibration: Calibration, timestamp_ns: int, *, truth: bool = False) -> None:
@@ -329,6 +511,7 @@ class RecordingWriter:
         asks the OS to put it on disk (survives power loss; slow). Each flush ends a chunk,
         so flushing more often than every few hundred ms makes many small chunks.
         """
+        self._write_samples()
         self._writer.flush()
         if fsync and hasattr(self._stream, "fileno"):
             import os
@@ -337,6 +520,7 @@ class RecordingWriter:
 
     def finish(self) -> None:
         """Write the summary and close (the stream too, if this writer opened it)."""
+        self._write_samples()
         self._writer.finish()
         if self._own:
             self._stream.close()
@@ -358,8 +542,11 @@ def write_session(path: str | Path, session: Session, *, encoding: str = "jpeg",
     re-encoding ``frame.image``.
     """
     starts = [f.timestamp_ns for f in session.frames[:1]] + [int(t) for t in session.gyro.timestamps_ns[:1]]
+    if session.truth is not None and session.truth.gyro is not None and len(session.truth.gyro):
+        starts.append(int(session.truth.gyro.timestamps_ns[0]))  # the calibrations precede every message
     t0 = min(starts, default=0)
-    w = RecordingWriter(path, chunk_size=chunk_size)
+    w = RecordingWriter(path, chunk_size=chunk_size,
+                        frame_id=str(session.metadata.get("import.camera_frame_id", "camera")))
     w.start(session.device, extra_metadata={k: str(v) for k, v in session.metadata.items()
                                             if isinstance(v, (str, int, float))})
     w.add_camera(session.camera, t0)
@@ -416,7 +603,7 @@ class ReadReport:
     ignored_topics : dict
         Topics outside the format (counted, not read).
     counts : dict
-        Messages read per format topic.
+        Messages that decoded, per format topic.
     metadata : dict
         MCAP metadata records by name.
     library : str
@@ -430,34 +617,55 @@ class ReadReport:
     counts: dict = field(default_factory=dict)
     metadata: dict = field(default_factory=dict)
     library: str = ""
+    #: problems counted by kind (``report.problems`` lists the first descriptions)
+    problem_counts: dict = field(default_factory=dict)
+    #: the complete frames read (:class:`phonedeblur.ingest.FrameRecord`: info, image header, quality)
+    frames: list = field(default_factory=list)
+    #: ground-truth latent images that belong to a frame
+    latent_images: int = 0
 
 
 _U64 = struct.Struct("<Q")
+_MSG_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+
+#: Largest record the reader loads (a chunk, its decompressed records, a message or a
+#: metadata record): 64 MiB. Our writer's chunks are 256 KiB; larger records are skipped
+#: and reported, so a file can never make the reader allocate more than this at once.
+MAX_RECORD_BYTES = 64 * 1024 * 1024
+#: Top-level records the reader does not need (indexes, statistics, attachments): seeked over.
+_SKIP_OPCODES = frozenset({Opcode.MESSAGE_INDEX, Opcode.CHUNK_INDEX, Opcode.ATTACHMENT, Opcode.ATTACHMENT_INDEX,
+                           Opcode.STATISTICS, Opcode.METADATA_INDEX, Opcode.SUMMARY_OFFSET, Opcode.DATA_END})
+#: The only records a chunk may hold (MCAP specification).
+_CHUNK_OPCODES = frozenset({Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE})
 
 
-def _parse_records(buf: memoryview, base: int, report: ReadReport, *, in_chunk: bool) -> Iterator:
-    """Yield ``(opcode, body, offset)`` for every complete record in ``buf``.
+def _parse_chunk_records(buf: memoryview, base: int, report: ReadReport, where: str, *,
+                         partial: bool) -> Iterator:
+    """Yield ``(opcode, body, offset)`` for the records inside a chunk.
 
-    A partial record at the end sets ``report.truncated``; a partial uncompressed chunk is
-    opened and its complete records are yielded too.
-    """
+    A record that a chunk may not hold (anything but schema, channel, message) or a record
+    cut short ends the chunk with a problem (or, for ``partial`` chunks salvaged from a cut
+    file, silently: the cut is already reported as truncation)."""
     pos, n = 0, len(buf)
     while pos < n:
         if pos + 9 > n:
-            report.truncated = True
+            if not partial:
+                report.problems.append(f"{where}: {n - pos} stray bytes at the end of the chunk")
             return
         opcode = buf[pos]
         length = _U64.unpack_from(buf, pos + 1)[0]
         end = pos + 9 + length
+        if opcode not in _CHUNK_OPCODES:
+            report.problems.append(f"{where}: record with opcode 0x{opcode:02x} at offset {base + pos} "
+                                   f"cannot be in a chunk; the rest of the chunk was skipped")
+            return
         if end > n:
-            report.truncated = True
-            if opcode == Opcode.CHUNK and not in_chunk:
-                yield from _salvage_chunk(buf[pos + 9:], base + pos, report)
+            if not partial:
+                report.problems.append(f"{where}: record at offset {base + pos} runs past the chunk's end; "
+                                       f"the rest of the chunk was skipped")
             return
         yield opcode, buf[pos + 9:end], base + pos
         pos = end
-        if opcode == Opcode.FOOTER and not in_chunk:
-            return
 
 
 def _chunk_header(body: memoryview):
@@ -466,102 +674,184 @@ def _chunk_header(body: memoryview):
     clen = struct.unpack_from("<I", body, 28)[0]
     compression = bytes(body[32:32 + clen]).decode("utf-8", "replace")
     rlen = _U64.unpack_from(body, 32 + clen)[0]
-    return crc, compression, rlen, 40 + clen
+    return crc, compression, usize, rlen, 40 + clen
 
 
-def _salvage_chunk(body: memoryview, offset: int, report: ReadReport) -> Iterator:
+def _decompress(compression: str, data: memoryview, usize: int) -> bytes:
+    """Decompress a chunk's records to at most ``usize`` bytes (the size its header
+    declares, already checked against :data:`MAX_RECORD_BYTES`); raises ``ValueError``
+    for an unknown compression, garbage, or output of another size."""
+    if compression == "zstd":
+        import zstandard
+
+        try:
+            with zstandard.ZstdDecompressor().stream_reader(io.BytesIO(bytes(data))) as r:
+                out = r.read(usize + 1)
+        except zstandard.ZstdError as e:
+            raise ValueError(f"zstd: {e}") from None
+    elif compression == "lz4":
+        import lz4.frame
+
+        try:
+            out = lz4.frame.LZ4FrameDecompressor().decompress(bytes(data), max_length=usize + 1)
+        except RuntimeError as e:
+            raise ValueError(f"lz4: {e}") from None
+    else:
+        raise ValueError(f"unknown compression {compression!r}")
+    if len(out) != usize:
+        raise ValueError(f"{compression} data decompresses to {'more than ' if len(out) > usize else ''}"
+                         f"{min(len(out), usize + 1) - (len(out) > usize)} bytes, the chunk declares {usize}")
+    return out
+
+
+def _open_chunk(body: memoryview, offset: int, report: ReadReport, *, partial: bool = False):
+    """``(records, damaged)`` of a chunk; ``damaged`` when its CRC does not match. A chunk
+    that cannot be opened (header, size bound, decompression) gives no records and a problem."""
+    where = f"chunk at offset {offset}"
     try:
-        crc, compression, rlen, hdr = _chunk_header(body)
+        crc, compression, usize, rlen, hdr = _chunk_header(body)
     except struct.error:
-        return
-    if compression:
-        report.problems.append(f"offset {offset}: truncated {compression} chunk cannot be salvaged")
-        return
-    yield from _parse_records(body[hdr:hdr + rlen], offset + hdr, report, in_chunk=True)
-
-
-def _open_chunk(body: memoryview, offset: int, report: ReadReport):
-    """``(records, damaged)`` of a complete chunk; ``damaged`` when its CRC does not match."""
-    crc, compression, rlen, hdr = _chunk_header(body)
+        if not partial:
+            report.problems.append(f"{where}: malformed chunk header; chunk skipped")
+        return iter(()), False
     data = body[hdr:hdr + rlen]
     if compression == "":
         raw = data
+    elif partial:
+        report.problems.append(f"{where}: truncated {compression} chunk cannot be salvaged")
+        return iter(()), False
+    elif usize > MAX_RECORD_BYTES:
+        report.problems.append(f"{where}: declares {usize} bytes uncompressed (limit {MAX_RECORD_BYTES}); "
+                               f"chunk skipped")
+        return iter(()), False
     else:
-        from mcap.records import Chunk
-        from mcap.stream_reader import get_chunk_data_stream
+        try:
+            raw = memoryview(_decompress(compression, data, usize))
+        except ValueError as e:
+            report.problems.append(f"{where}: cannot decompress: {e}; chunk skipped")
+            return iter(()), False
+    damaged = bool(crc) and not partial and zlib.crc32(raw) != crc
+    return _parse_chunk_records(raw, offset + hdr, report, where, partial=partial), damaged
 
-        chunk = Chunk.read(ReadDataStream(io.BytesIO(bytes(body))))
-        stream, length = get_chunk_data_stream(chunk)
-        raw = memoryview(stream.read(length))
-    damaged = bool(crc) and zlib.crc32(raw) != crc
-    return _parse_records(raw, offset + hdr, report, in_chunk=True), damaged
+
+def _top_records(f: BinaryIO, size: int, report: ReadReport) -> Iterator:
+    """Yield ``(opcode, body, offset, partial)`` for the top-level records of an open MCAP
+    file positioned after its magic, reading one record at a time (memory: one record,
+    at most :data:`MAX_RECORD_BYTES`). A cut sets ``report.truncated``; a chunk cut short
+    is yielded with ``partial=True`` so that its complete records can be salvaged."""
+    pos = len(MCAP_MAGIC)
+    while True:
+        head = f.read(9)
+        if len(head) < 9:
+            report.truncated = True
+            return
+        opcode, length = head[0], _U64.unpack_from(head, 1)[0]
+        end = pos + 9 + length
+        if opcode in _SKIP_OPCODES or opcode > Opcode.DATA_END or opcode == 0:
+            if end > size:
+                report.truncated = True
+                return
+            f.seek(end)
+            pos = end
+            continue
+        if length > MAX_RECORD_BYTES:
+            report.problems.append(f"offset {pos}: record (opcode 0x{opcode:02x}) of {length} bytes exceeds the "
+                                   f"reader's limit of {MAX_RECORD_BYTES}; skipped")
+            if end > size:
+                report.truncated = True
+                return
+            f.seek(end)
+            pos = end
+            continue
+        body = f.read(length)
+        if len(body) < length:
+            report.truncated = True
+            if opcode == Opcode.CHUNK:
+                yield opcode, memoryview(body), pos, True
+            return
+        yield opcode, memoryview(body), pos, False
+        pos = end
+        if opcode == Opcode.FOOTER:
+            if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+                report.truncated = True  # the closing magic is cut
+            return
 
 
 def iter_raw_messages(path: str | Path, report: ReadReport | None = None) -> Iterator[RawMessage]:
     """Yield every complete message of an MCAP file in file order, lazily.
 
-    Fills ``report`` (truncation, problems, metadata, header library). Raises
-    :class:`RecordingError` if the file is not an MCAP file at all.
+    The file is read record by record (memory: one chunk, at most
+    :data:`MAX_RECORD_BYTES`), never whole. Fills ``report`` (truncation, problems,
+    metadata, header library). Raises :class:`RecordingError` if the file is not an MCAP
+    file at all.
     """
     path = str(path)
     report = report if report is not None else ReadReport(path)
     try:
-        with open(path, "rb") as f:
-            data = f.read()
+        f = open(path, "rb")
     except OSError as e:
         raise RecordingError(f"{path}: cannot open: {e.strerror}") from e
-    if data[:8] != MCAP_MAGIC:
-        raise RecordingError(f"{path}: not an MCAP file (starts with {data[:8]!r})")
-    schemas: dict[int, str] = {}
-    channels: dict[int, tuple[str, str]] = {}
+    with f:
+        try:
+            size = os.fstat(f.fileno()).st_size
+            magic = f.read(len(MCAP_MAGIC))
+        except OSError as e:
+            raise RecordingError(f"{path}: cannot read: {e.strerror}") from e
+        if magic != MCAP_MAGIC:
+            raise RecordingError(f"{path}: not an MCAP file (starts with {magic!r})")
+        schemas: dict[int, str] = {}
+        channels: dict[int, tuple[str, str]] = {}
 
-    def walk(records, damaged=False, chunk_offset=0):
-        dropped: dict[str, int] = {}
-        for opcode, body, offset in records:
-            try:
-                if opcode == Opcode.CHUNK:
-                    yield from walk(*_open_chunk(body, offset, report), offset)
-                elif opcode == Opcode.HEADER:
-                    s = ReadDataStream(io.BytesIO(bytes(body)))
-                    s.read_prefixed_string()
-                    report.library = s.read_prefixed_string()
-                elif opcode == Opcode.SCHEMA:
-                    sch = Schema.read(ReadDataStream(io.BytesIO(bytes(body))))
-                    schemas[sch.id] = sch.name
-                elif opcode == Opcode.CHANNEL:
-                    ch = Channel.read(ReadDataStream(io.BytesIO(bytes(body))))
-                    channels[ch.id] = (ch.topic, schemas.get(ch.schema_id, ""))
-                elif opcode == Opcode.METADATA:
-                    md = Metadata.read(ReadDataStream(io.BytesIO(bytes(body))))
-                    report.metadata[md.name] = dict(md.metadata)
-                elif opcode == Opcode.MESSAGE:
-                    m = Message.read(ReadDataStream(io.BytesIO(bytes(body))), len(body))
-                    if m.channel_id not in channels:
-                        report.problems.append(f"offset {offset}: message on unknown channel {m.channel_id}")
-                        continue
-                    topic, schema_name = channels[m.channel_id]
-                    if damaged:
-                        dropped[topic] = dropped.get(topic, 0) + 1
-                        continue
-                    yield RawMessage(topic, schema_name, m.log_time, m.publish_time, m.sequence, m.data)
-            except (struct.error, UnicodeDecodeError, ValueError, EOFError, IndexError, McapError) as e:
-                report.problems.append(f"offset {offset}: malformed record (opcode 0x{opcode:02x}): {e}")
-        if damaged:
-            report.problems.append(
-                f"chunk at offset {chunk_offset}: CRC mismatch; its messages "
-                f"were dropped ({', '.join(f'{t}: {n}' for t, n in dropped.items()) or 'none'}), "
-                f"its schema/channel records kept")
+        def walk(records, damaged=False, chunk_offset=0):
+            dropped: dict[str, int] = {}
+            for opcode, body, offset in records:
+                try:
+                    if opcode == Opcode.HEADER:
+                        s = ReadDataStream(io.BytesIO(bytes(body)))
+                        s.read_prefixed_string()
+                        report.library = s.read_prefixed_string()
+                    elif opcode == Opcode.SCHEMA:
+                        sch = Schema.read(ReadDataStream(io.BytesIO(bytes(body))))
+                        schemas[sch.id] = sch.name
+                    elif opcode == Opcode.CHANNEL:
+                        ch = Channel.read(ReadDataStream(io.BytesIO(bytes(body))))
+                        channels[ch.id] = (ch.topic, schemas.get(ch.schema_id, ""))
+                    elif opcode == Opcode.METADATA:
+                        md = Metadata.read(ReadDataStream(io.BytesIO(bytes(body))))
+                        report.metadata[md.name] = dict(md.metadata)
+                    elif opcode == Opcode.MESSAGE:
+                        channel_id, seq, log_time, publish_time = _MSG_HEAD.unpack_from(body, 0)
+                        if channel_id not in channels:
+                            report.problems.append(f"offset {offset}: message on unknown channel {channel_id}")
+                            continue
+                        topic, schema_name = channels[channel_id]
+                        if damaged:
+                            dropped[topic] = dropped.get(topic, 0) + 1
+                            continue
+                        yield RawMessage(topic, schema_name, log_time, publish_time, seq,
+                                         bytes(body[_MSG_HEAD.size:]))
+                except (struct.error, UnicodeDecodeError, ValueError, EOFError, IndexError, McapError) as e:
+                    report.problems.append(f"offset {offset}: malformed record (opcode 0x{opcode:02x}): {e}")
+            if damaged:
+                report.problems.append(
+                    f"chunk at offset {chunk_offset}: CRC mismatch; its messages "
+                    f"were dropped ({', '.join(f'{t}: {n}' for t, n in dropped.items()) or 'none'}), "
+                    f"its schema/channel records kept")
 
-    yield from walk(_parse_records(memoryview(data)[8:], 8, report, in_chunk=False))
-    if not report.truncated and not data.endswith(MCAP_MAGIC):
-        report.truncated = True
+        for opcode, body, offset, partial in _top_records(f, size, report):
+            if opcode == Opcode.CHUNK:
+                records, damaged = _open_chunk(body, offset, report, partial=partial)
+                yield from walk(records, damaged, offset)
+            elif opcode != Opcode.FOOTER:
+                yield from walk([(opcode, body, offset)])
 
 
 def _check_format(report: ReadReport) -> None:
     meta = report.metadata.get(META_RECORDING)
     if meta is None:
         if report.truncated and not report.counts:
-            raise RecordingError(f"{report.path}: truncated before any phonedeblur content")
+            why = f" ({report.problems[0]})" if report.problems else ""
+            raise RecordingError(f"{report.path}: truncated before any phonedeblur content{why}")
         raise RecordingError(
             f"{report.path}: an MCAP file, but not a phonedeblur recording (no '{META_RECORDING}' "
             f"metadata; written by {report.library or 'an unknown library'}). "
@@ -580,156 +870,55 @@ def _check_format(report: ReadReport) -> None:
                                f"fields added since are ignored")
 
 
-def read_session(path: str | Path) -> tuple[Session, ReadReport]:
+def read_session(path: str | Path, *, limits=None, decode: bool = True) -> tuple[Session, ReadReport]:
     """Read a recording into a :class:`Session` and a :class:`ReadReport`.
 
-    Complete, truncated and partly damaged files are read; what was skipped is listed in
-    ``report.problems`` and a cut is flagged by ``report.truncated``. Unknown topics are
-    counted in ``report.ignored_topics``. Raises :class:`RecordingError` for a file that is
-    not MCAP, not a phonedeblur recording, lacks a required topic, or has an unsupported
-    major version (:class:`UnsupportedVersionError`).
+    The messages go through the one ingest (:class:`phonedeblur.ingest.SessionAssembler`),
+    the same rules as the live link. Complete, truncated and partly damaged files are
+    read; what was skipped is listed in ``report.problems`` and a cut is flagged by
+    ``report.truncated``. Unknown topics are counted in ``report.ignored_topics``. Raises
+    :class:`RecordingError` for a file that is not MCAP, not a phonedeblur recording,
+    lacks a required topic, or has an unsupported major version
+    (:class:`UnsupportedVersionError`). ``decode=False``: frames are checked from their
+    headers but not decoded (``session.frames`` is empty; ``phonedeblur info``).
     """
+    from .ingest import IngestLimits, SessionAssembler
+
     report = ReadReport(str(path))
-    infos: dict[int, FrameInfo] = {}
-    images: dict[int, bytes] = {}
-    latents: dict[int, bytes] = {}
-    gyro_parts, truth_parts = [], []
-    camera = calib = truth_calib = None
+    limits = limits or IngestLimits(keep_image_data=decode)
+    asm = SessionAssembler(report.path, limits, report)
+    seen: set[str] = set()
+
+    def new_metadata():
+        for name in [n for n in report.metadata if n not in seen]:
+            seen.add(name)
+            asm.add_metadata(name, report.metadata[name])
+
     for m in iter_raw_messages(path, report):
-        cls = TOPICS.get(m.topic)
-        if cls is None:
-            report.ignored_topics[m.topic] = report.ignored_topics.get(m.topic, 0) + 1
-            continue
-        where = f"{report.path}: {m.topic} message at log time {m.log_time_ns} ns"
-        if m.schema_name != cls.DESCRIPTOR.full_name:
-            report.problems.append(f"{where}: schema {m.schema_name!r}, expected "
-                                   f"{cls.DESCRIPTOR.full_name!r}; skipped")
-            continue
-        try:
-            msg = cls.FromString(m.data)
-        except Exception as e:  # protobuf raises DecodeError and others
-            report.problems.append(f"{where}: undecodable ({e}); skipped")
-            continue
-        report.counts[m.topic] = report.counts.get(m.topic, 0) + 1
-        if m.topic == TOPIC_IMAGE:
-            images[msg.timestamp.ToNanoseconds()] = msg.data
-        elif m.topic == TOPIC_TRUTH_LATENT:
-            latents[msg.timestamp.ToNanoseconds()] = msg.data
-        elif m.topic == TOPIC_FRAME_INFO:
-            infos[msg.timestamp_ns] = msg
-        elif m.topic in (TOPIC_GYRO, TOPIC_TRUTH_GYRO):
-            try:
-                (gyro_parts if m.topic == TOPIC_GYRO else truth_parts).append(batch_to_arrays(msg, where))
-            except RecordingError as e:
-                report.problems.append(str(e))
-        elif m.topic == TOPIC_CAMERA_CALIBRATION and camera is None:
-            camera = msg
-        elif m.topic == TOPIC_SYNC_CALIBRATION:
-            calib = msg  # the last one wins: later estimates supersede earlier ones
-        elif m.topic == TOPIC_TRUTH_CALIBRATION:
-            truth_calib = msg
+        if len(report.metadata) != len(seen):  # metadata records precede the messages in our files
+            new_metadata()
+        asm.add(m.topic, m.data, m.log_time_ns, m.schema_name)
+    new_metadata()
     _check_format(report)
-    if camera is None:
-        camera = _nominal_camera(report)
-    missing = [t for t in REQUIRED_TOPICS if not report.counts.get(t)
-               and not (t == TOPIC_CAMERA_CALIBRATION and camera is not None)]
-    if missing:
-        cut = " (the file is truncated)" if report.truncated else ""
-        raise RecordingError(f"{report.path}: required topic(s) missing: {', '.join(missing)}{cut}")
-    try:
-        cam = msg_to_camera(camera)
-    except ValidationError as e:
-        raise RecordingError(f"{report.path}: {TOPIC_CAMERA_CALIBRATION}: {e}") from e
-    try:
-        device = metadata_to_device(report.metadata.get(META_DEVICE, {}))
-    except ValidationError as e:
-        raise RecordingError(f"{report.path}: metadata {META_DEVICE}: {e}") from e
-
-    frames = []
-    for ts in sorted(infos):
-        info = infos[ts]
-        where = f"{report.path}: frame {info.sequence} (t={ts} ns)"
-        if ts not in images:
-            report.problems.append(f"{where}: frame_info without image; skipped")
-            continue
-        try:
-            data = images.pop(ts)
-            img = decode_image(data, where)
-            if img.shape[:2] != (info.height, info.width) or img.shape[:2] != (cam.height, cam.width):
-                raise RecordingError(f"{where}: image is {img.shape[1]}x{img.shape[0]}, frame_info says "
-                                     f"{info.width}x{info.height}, camera {cam.width}x{cam.height}")
-            frames.append(Frame(img, info.sequence, ts, info.exposure_ns, info.readout_ns, jpeg_quality(data)))
-        except (RecordingError, ValidationError) as e:
-            report.problems.append(f"{e}; skipped")
-    for ts in sorted(images):
-        report.problems.append(f"{report.path}: image at t={ts} ns without frame_info; skipped")
-
-    gyro = _merge_gyro(gyro_parts, report, TOPIC_GYRO)
-    calibration = Calibration(focal_px=cam.focal_px, readout_ns=frames[0].readout_ns if frames else 0,
-                              source="nominal")
-    if calib is not None:
-        try:
-            calibration = msg_to_calibration(calib)
-        except ValidationError as e:
-            report.problems.append(f"{report.path}: {TOPIC_SYNC_CALIBRATION}: {e}; using the nominal camera")
-    truth = None
-    if truth_calib is not None:
-        try:
-            msg_to_calibration(truth_calib)
-        except ValidationError as e:
-            report.problems.append(f"{report.path}: {TOPIC_TRUTH_CALIBRATION}: {e}; ground truth dropped")
-            truth_calib = None
-    if truth_calib is not None:
-        by_ts = {f.timestamp_ns: f.sequence for f in frames}
-        latent = {}
-        for ts, data in latents.items():
-            if ts in by_ts:
-                try:
-                    latent[by_ts[ts]] = decode_image(data, f"{report.path}: latent at t={ts} ns")
-                except RecordingError as e:
-                    report.problems.append(str(e))
-        truth = GroundTruth(calibration=msg_to_calibration(truth_calib), latent=latent,
-                            gyro=_merge_gyro(truth_parts, report, TOPIC_TRUTH_GYRO) if truth_parts else None)
-    meta = dict(report.metadata.get(META_RECORDING, {}))
-    session = Session(camera=cam, device=device, calibration=calibration, frames=tuple(frames),
-                      gyro=gyro, truth=truth, metadata=meta)
+    session = asm.finish(decode=decode)
     if report.truncated:
         log.warning("%s is truncated: read %d frames and %d gyro samples before the cut",
-                    report.path, len(frames), len(gyro))
+                    report.path, asm.n_frames, len(session.gyro))
     for p in report.problems:
         log.warning("%s", p)
+    report.frames = asm.frames
+    report.problem_counts = dict(asm.problems)
     return session, report
 
 
-def _nominal_camera(report: ReadReport) -> CameraCalibration | None:
-    """The device's nominal intrinsics from the recording metadata, if the topic was lost."""
-    meta = report.metadata.get(META_RECORDING, {})
-    try:
-        k = json.loads(meta["nominal_k"])
-        msg = CameraCalibration(width=int(meta["nominal_width"]), height=int(meta["nominal_height"]), K=k)
-    except (KeyError, ValueError, TypeError):
-        return None
-    report.problems.append(f"{report.path}: no {TOPIC_CAMERA_CALIBRATION} message; using the device's nominal "
-                           f"intrinsics from the metadata (nominal_k)")
-    return msg
-
-
-def _merge_gyro(parts, report: ReadReport, topic: str) -> GyroSeries:
-    """Concatenate gyro batches, sort by time, drop exact duplicates and non-finite samples."""
-    if not parts:
-        return GyroSeries(np.zeros(0, np.int64), np.zeros((0, 3)))
-    t = np.concatenate([p[0] for p in parts])
-    w = np.concatenate([p[1] for p in parts])
-    finite = np.all(np.isfinite(w), axis=1)
-    if not finite.all():
-        bad = np.flatnonzero(~finite)
-        report.problems.append(f"{report.path}: {topic}: {bad.size} non-finite samples dropped, "
-                               f"first at t={t[bad[0]]} ns")
-        t, w = t[finite], w[finite]
-    order = np.argsort(t, kind="stable")
-    t, w = t[order], w[order]
-    keep = np.concatenate([[True], np.diff(t) > 0])
-    if not keep.all():
-        report.problems.append(f"{report.path}: {topic}: {int((~keep).sum())} samples with repeated "
-                               f"timestamps dropped")
-    return GyroSeries(t[keep], w[keep])
+__all__ = [
+    "DEFAULT_CHUNK_SIZE", "ImageHeader", "MAX_IMAGE_PIXELS", "MAX_RECORD_BYTES", "check_image_header",
+    "image_header", "FORMAT_NAME", "FORMAT_VERSION", "GYRO_BATCH", "IMU_FRAME_ID", "MCAP_MAGIC",
+    "META_DEVICE", "META_RECORDING", "REQUIRED_TOPICS", "RawMessage", "ReadReport", "RecordingWriter",
+    "TOPICS", "TOPIC_CAMERA_CALIBRATION", "TOPIC_FRAME_INFO", "TOPIC_GYRO", "TOPIC_GYRO_SAMPLE",
+    "TOPIC_IMAGE", "TOPIC_SYNC_CALIBRATION", "TOPIC_TF", "TOPIC_TRUTH_CALIBRATION", "TOPIC_TRUTH_GYRO",
+    "TOPIC_TRUTH_LATENT", "VIEW_TOPICS", "batch_to_arrays", "calibration_to_msg", "camera_to_msg",
+    "decode_image", "device_to_metadata", "distortion_model_name", "encode_image", "frame_transform",
+    "gyro_to_batch", "iter_raw_messages", "jpeg_quality", "metadata_to_device", "msg_to_calibration",
+    "msg_to_camera", "quaternion_from_matrix", "read_session", "write_session"
+]
