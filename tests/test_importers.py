@@ -521,3 +521,86 @@ def test_gcsv_videofilename_inside_the_folder_still_works(tmp_path):
     assert len(import_recording(g).frames) == MF.N
     with pytest.raises(ImportFormatError, match="video nope.mp4: no such file"):
         import_recording(g, video="nope.mp4")
+
+
+# --------------------------------------------------------------------------- Android mixed-sensor logs
+def test_frames_csv_android_mixed_sensor_log_reads_type_4_rows(tmp_path):
+    """One table of sensor events ``timestamp_ns,type,v0,v1,v2[,...]`` as Android sensor
+    dumps write it: accelerometer (1), magnetometer (2), gyroscope (4), light (5, one
+    value), uncalibrated gyro (16, six values); only type 4 is the gyro."""
+    frame_ns, images, gyro_ns, w_cam = MF.truth()
+    R = C.parse_axis_map("-y,-x,-z")
+    w_imu = w_cam @ R
+    events = []
+    for t, w in zip(gyro_ns, w_imu):
+        events.append((int(t) - 1500, f"{int(t) - 1500},1,0.1,9.8,0.3"))
+        events.append((int(t), f"{int(t)},4,{w[0]:.12f},{w[1]:.12f},{w[2]:.12f}"))
+        events.append((int(t) + 700, f"{int(t) + 700},16,{w[0] + 0.5:.6f},0,0,0.01,0.02,0.03"))
+    events += [(int(gyro_ns[k]) + 300, f"{int(gyro_ns[k]) + 300},5,312.0") for k in range(0, len(gyro_ns), 7)]
+    events += [(int(gyro_ns[k]) + 900, f"{int(gyro_ns[k]) + 900},2,12.0,-3.0,40.0") for k in range(0, len(gyro_ns), 3)]
+    lines = ["timestamp_ns,type,v0,v1,v2"] + [line for _, line in sorted(events)]
+    root = _csv_recording(tmp_path / "rec", lines)
+    s = import_recording(root, "frames_csv", timestamp_unit="us", exposure_ms=8.0, gyro_columns="0,2,3,4",
+                         gyro_type_column=1, gyro_type="4", axis_map="-y,-x,-z")
+    np.testing.assert_array_equal(s.gyro.timestamps_ns, gyro_ns)
+    np.testing.assert_allclose(gyro_cam(s), w_cam, atol=1e-9)
+    assert s.metadata["import.gyro_rows_by_type"].startswith("1: ")
+    assert "rows of type 4 (column 1)" in s.metadata["provenance.gyro"]
+    # the uncalibrated gyro (16) is another choice; an absent type lists what is there
+    s16 = import_recording(root, "frames_csv", timestamp_unit="us", exposure_ms=8.0, gyro_columns="0,2,3,4",
+                           gyro_type_column=1, gyro_type="16.0")
+    assert len(s16.gyro) == len(gyro_ns)
+    with pytest.raises(ImportFormatError, match=r"no rows of type '9' in column 1; types found: '1' \(\d+ rows\)"):
+        import_recording(root, "frames_csv", timestamp_unit="us", exposure_ms=8.0, gyro_columns="0,2,3,4",
+                         gyro_type_column=1, gyro_type="9")
+    with pytest.raises(ImportFormatError, match=r"gyro.csv:\d+: gyro row \(type 5\) has 3 field\(s\)"):
+        import_recording(root, "frames_csv", timestamp_unit="us", exposure_ms=8.0, gyro_columns="0,2,3,4",
+                         gyro_type_column=1, gyro_type="5")
+
+
+# --------------------------------------------------------------------------- exact video timestamps (PyAV)
+def test_video_times_are_the_containers_exact_pts(tmp_path):
+    """A variable-frame-rate video with a 1/90000 s time base: the frame times are the
+    container's pts exactly (int ns), from PyAV, not a float from OpenCV."""
+    av = pytest.importorskip("av")
+    from fractions import Fraction
+    pts = [0, 2999, 6007, 9000, 12071, 15013, 18000]  # 1/90000 s ticks, uneven
+    path = tmp_path / "vfr.mp4"
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("libx264" if "libx264" in av.codecs_available else "mpeg4")
+        s.width, s.height, s.pix_fmt = 64, 48, "yuv420p"
+        s.codec_context.time_base = s.time_base = Fraction(1, 90000)
+        for i, t in enumerate(pts):
+            f = av.VideoFrame.from_ndarray(np.full((48, 64, 3), 30 * i, np.uint8), format="rgb24")
+            f.pts, f.time_base = t, Fraction(1, 90000)
+            for p in s.encode(f):
+                c.mux(p)
+        for p in s.encode():
+            c.mux(p)
+    info = C.video_info(path)
+    assert info["pts_source"] == "container pts (PyAV)" and info["count"] == len(pts)
+    with av.open(str(path)) as c:
+        tb = Fraction(c.streams.video[0].time_base)
+        got_ticks = [f.pts for f in c.decode(video=0)]
+    want = [int(round(t * tb * 10**9)) for t in got_ticks]
+    np.testing.assert_array_equal(info["pts_ns"], want)
+    assert info["pts_ns"].dtype == np.int64
+    # and within a microsecond of the times written (the muxer may rescale the time base)
+    np.testing.assert_allclose(info["pts_ns"], np.array(pts) * 1e9 / 90000, atol=1e3)
+
+
+def test_lossless_import_keeps_raw_pixels_exactly(tmp_path):
+    from phonedeblur.cli import main
+    bag = MF.make_rosbag2(tmp_path / "raw", encoding="rgb8", split=1)
+    _, images, _, _ = MF.truth()
+    out = tmp_path / "png.mcap"
+    assert main(["import", str(bag), "-o", str(out), "--lossless"]) == 0
+    s, _ = read_session(out)
+    np.testing.assert_array_equal(np.stack([f.image for f in s.frames]), images)  # bit-exact
+    assert all(f.jpeg_quality is None for f in s.frames)
+    lossy = convert(bag, tmp_path / "jpg.mcap", quality=90)
+    assert lossy["frames_png"] == 0
+    s2, _ = read_session(tmp_path / "jpg.mcap")
+    assert not np.array_equal(s2.frames[0].image, images[0]) and s2.frames[0].jpeg_quality == 90
+    # frames that come as JPEG keep their bytes either way
+    assert convert(MF.make_rosbag2(tmp_path / "j", split=1), tmp_path / "j.mcap", lossless=True)["frames_png"] == 0

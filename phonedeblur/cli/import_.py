@@ -34,6 +34,9 @@ def add_parser(sub) -> None:
                    help="keep only the gyro within this many seconds of the kept frames")
     p.add_argument("--license", default=None, help="licence notice of the source, stored in the metadata")
     p.add_argument("--quality", type=int, default=95, help="JPEG quality where frames are re-encoded")
+    p.add_argument("--lossless", action="store_true",
+                   help="frames that are not JPEG already (raw ROS images, PNG frames, decoded video) are written "
+                        "as PNG instead of JPEG")
     p.add_argument("--imu-topic", default=None, help="ros2: the sensor_msgs/msg/Imu topic")
     p.add_argument("--image-topic", default=None, help="ros2: the Image or CompressedImage topic")
     p.add_argument("--camera-info-topic", default=None, help="ros2: the CameraInfo topic")
@@ -63,7 +66,7 @@ def run(args) -> int:
              "rotate": args.rotate, "td_ms": args.td_ms, "readout_ms": args.readout_ms, "axis_map": args.axis_map,
              "exposure_ms": args.exposure_ms, "focal_px": args.focal_px}
     opts.update({k: v for k, v in named.items() if v is not None})
-    counts = convert(args.src, args.output, fmt, quality=args.quality, first=args.first, stop=args.stop,
+    counts = convert(args.src, args.output, fmt, quality=args.quality, lossless=args.lossless, first=args.first, stop=args.stop,
                      step=args.step, gyro_margin_s=args.gyro_margin_s, license=args.license, **opts)
     counts["output"] = args.output
     if args.json:

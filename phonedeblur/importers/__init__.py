@@ -143,10 +143,13 @@ def import_recording(src: str | Path, fmt: str | None = None, *, job: Job | None
 
 
 def convert(src: str | Path, output: str | Path, fmt: str | None = None, *, quality: int = 95,
-            job: Job | None = None, **options) -> dict:
-    """Import ``src`` and write it as a phonedeblur recording at ``output``; returns counts."""
+            job: Job | None = None, lossless: bool = False, **options) -> dict:
+    """Import ``src`` and write it as a phonedeblur recording at ``output``; returns counts.
+
+    Frames that come as JPEG keep their bytes; the others are encoded as JPEG at
+    ``quality``, or as PNG with ``lossless`` (no loss beyond the source's own)."""
     imported = load(src, fmt, **options)
-    counts = write_imported(imported, output, quality=quality, job=job)
+    counts = write_imported(imported, output, quality=quality, job=job, lossless=lossless)
     counts["format"] = imported.metadata.get("import.format", fmt or "?")
     counts["assumed"] = assumption_lines(imported.metadata)
     counts["warnings"] = [f"{k}: {v}" for k, v in warnings(imported.metadata).items()]

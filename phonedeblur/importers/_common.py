@@ -470,15 +470,60 @@ def open_video(path: Path) -> cv2.VideoCapture:
     return cap
 
 
+def video_pts_ns(path: Path) -> np.ndarray | None:
+    """Every frame's presentation time in ns from the container (PyAV), exactly:
+    ``(pts − stream start) · time_base`` in rational arithmetic, rounded once to ns.
+
+    OpenCV's ``CAP_PROP_POS_MSEC`` is a float in ms derived by the backend (frame index ×
+    average rate where a stream lacks timestamps); the container's own timestamps are what
+    the recorder wrote. None when PyAV is not installed, cannot read the file, or a frame
+    has no pts.
+    """
+    try:
+        import av
+    except ImportError:
+        return None
+    from fractions import Fraction
+
+    try:
+        with av.open(str(path)) as c:
+            if not c.streams.video:
+                return None
+            s = c.streams.video[0]
+            s.thread_type = "AUTO"
+            tb = Fraction(s.time_base)
+            start = s.start_time or 0
+            out = []
+            for frame in c.decode(s):
+                if frame.pts is None:
+                    return None
+                out.append(int(round((frame.pts - start) * tb * 1_000_000_000)))
+    except (av.FFmpegError, OSError, ValueError) as e:
+        log.debug("%s: PyAV cannot read the timestamps: %s", path, e)
+        return None
+    return np.array(out, dtype=np.int64)
+
+
 def video_info(path: Path) -> dict:
-    """Frame count (by decoding timestamps, not the container's guess), size and pts (ms)."""
+    """Frame count (by decoding, not the container's guess), size, and presentation times:
+    ``pts_ns`` (int64) from the container via PyAV where it reads them and agrees on the
+    frame count, else from OpenCV's ``CAP_PROP_POS_MSEC``; ``pts_source`` says which;
+    ``pts_ms`` (float) as before."""
     cap = open_video(path)
     pts = []
     while cap.grab():
         pts.append(cap.get(cv2.CAP_PROP_POS_MSEC))
     w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
     cap.release()
-    return {"count": len(pts), "width": w, "height": h, "pts_ms": np.array(pts)}
+    exact = video_pts_ns(path)
+    if exact is not None and len(exact) == len(pts):
+        pts_ns, source = exact, "container pts (PyAV)"
+    else:
+        if exact is not None:
+            log.warning("%s: PyAV decodes %d frames, OpenCV %d; using OpenCV's times", path, len(exact), len(pts))
+        pts_ns, source = np.round(np.array(pts, float) * 1e6).astype(np.int64), "OpenCV CAP_PROP_POS_MSEC"
+    return {"count": len(pts), "width": w, "height": h, "pts_ms": pts_ns / 1e6, "pts_ns": pts_ns,
+            "pts_source": source}
 
 
 def iter_video(path: Path, *, gray_small: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
@@ -574,12 +619,14 @@ def _median_flow(a: np.ndarray, b: np.ndarray) -> float:
 
 
 # --------------------------------------------------------------------------- writing
-def write_imported(imported: Imported, output: str | Path, *, quality: int = 95, job: Job | None = None) -> dict:
+def write_imported(imported: Imported, output: str | Path, *, quality: int = 95, job: Job | None = None,
+                   lossless: bool = False) -> dict:
     """Stream an :class:`Imported` into a recording with bounded memory.
 
     The same layout as :func:`phonedeblur.recording.write_session` (camera and calibration
     first, then frames and gyro batches interleaved by time). Frames whose source is JPEG
-    are written with their original bytes. Returns counts.
+    are written with their original bytes; the others are encoded as JPEG at ``quality``,
+    or as PNG (lossless, 8 or 16 bit) with ``lossless``. Returns counts.
     """
     meta = {k: str(v) for k, v in imported.metadata.items()}
     gt = imported.gyro.timestamps_ns
@@ -592,7 +639,7 @@ def write_imported(imported: Imported, output: str | Path, *, quality: int = 95,
     w.start(imported.device, extra_metadata=meta)
     w.add_camera(imported.camera, t0)
     w.add_calibration(imported.calibration, t0)
-    gi, n_frames, n_orig = 0, 0, 0
+    gi, n_frames, n_orig, n_png = 0, 0, 0, 0
 
     def flush_gyro(until_ns):
         nonlocal gi
@@ -603,12 +650,13 @@ def write_imported(imported: Imported, output: str | Path, *, quality: int = 95,
 
     for frame, enc in imported.iter_frames(job):
         flush_gyro(frame.timestamp_ns)
-        w.add_frame(frame, quality=quality, encoded=enc)
+        w.add_frame(frame, encoding="png" if lossless and enc is None else "jpeg", quality=quality, encoded=enc)
         n_frames += 1
         n_orig += enc is not None
+        n_png += lossless and enc is None
     flush_gyro(np.iinfo(np.int64).max)
     w.finish()
-    return {"frames": n_frames, "frames_original_jpeg": n_orig, "gyro_samples": int(len(gt))}
+    return {"frames": n_frames, "frames_original_jpeg": n_orig, "frames_png": int(n_png), "gyro_samples": int(len(gt))}
 
 
 def frames_from_specs(specs: Iterable[FrameSpec]) -> tuple:
@@ -661,6 +709,6 @@ __all__ = [
     "apply_overrides", "base_metadata", "check_rotation", "decode_jpeg_file", "field_float", "field_ns",
     "file_images", "format_axis_map", "frames_from_specs", "iter_video", "make_gyro", "open_video",
     "parse_axis_map", "read_rows", "readout_rotation", "repeated_video_frames", "rotate_camera",
-    "rotate_image", "rotation_camera_frame", "to_ns", "to_top_row_start", "video_images", "video_info",
+    "rotate_image", "rotation_camera_frame", "to_ns", "to_top_row_start", "video_images", "video_info", "video_pts_ns",
     "write_imported"
 ]

@@ -80,6 +80,14 @@ class FramesCsvOptions:
         Constant exposure when no column gives it (then "assumed").
     gyro : str
         Gyro table; ``gyro_columns`` = indices of (t, wx, wy, wz).
+    gyro_type_column : int or None
+        For a log that mixes sensors in one table (Android sensor dumps: one row per event
+        with the sensor type in a column), the column of the type; only rows whose type is
+        ``gyro_type`` are read (others may have any number of fields).
+    gyro_type : str
+        The gyroscope's type value: ``"4"``, Android's ``Sensor.TYPE_GYROSCOPE`` (``"16"`` is
+        TYPE_GYROSCOPE_UNCALIBRATED, whose extra bias columns are ignored); compared as
+        numbers when both are numeric, else as text (e.g. ``"gyro"``).
     gyro_time_unit, gyro_rate_unit : str
         ``s``/``ms``/``us``/``ns`` and ``rad/s``/``deg/s``.
     axis_map : str
@@ -105,6 +113,8 @@ class FramesCsvOptions:
     exposure_ms: float | None = None
     gyro: str = "gyro.csv"
     gyro_columns: tuple = (0, 1, 2, 3)
+    gyro_type_column: int | None = None
+    gyro_type: str = "4"
     gyro_time_unit: str = "ns"
     gyro_rate_unit: str = "rad/s"
     axis_map: str = "x,y,z"
@@ -161,6 +171,26 @@ def _dump_exposures(path: Path) -> dict[int, int]:
                 raise ImportFormatError(f"{path}:{lineno}: SOF line not understood: {line.strip()[:80]!r}")
             out[int(m.group(2))] = int(round(float(m.group(3)) * 1e9))
     return out
+
+
+def select_type_rows(rows, column: int, wanted: str):
+    """The rows whose field ``column`` equals ``wanted`` (numerically when both are
+    numbers: ``4``, ``4.0``), and the row count of every type found."""
+    def key(v):
+        try:
+            return float(v)
+        except ValueError:
+            return v.strip().lower()
+
+    w = key(wanted)
+    types: dict[str, int] = {}
+    out = []
+    for r in rows:
+        t = r.fields[column]
+        types[t] = types.get(t, 0) + 1
+        if key(t) == w:
+            out.append(r)
+    return out, types
 
 
 def load(src: str | Path, preset: str | None = None, **options) -> Imported:
@@ -235,7 +265,20 @@ def load(src: str | Path, preset: str | None = None, **options) -> Imported:
     if o.gyro_rate_unit not in RATE_UNITS:
         raise ImportFormatError(f"gyro_rate_unit {o.gyro_rate_unit!r} is not one of {', '.join(RATE_UNITS)}")
     ct, cx_, cy_, cz_ = o.gyro_columns
-    _, grows = read_rows(g_path, min_fields=max(o.gyro_columns) + 1)
+    if o.gyro_type_column is None:
+        _, grows = read_rows(g_path, min_fields=max(o.gyro_columns) + 1)
+    else:
+        _, all_rows = read_rows(g_path, min_fields=int(o.gyro_type_column) + 1)
+        grows, types = select_type_rows(all_rows, int(o.gyro_type_column), str(o.gyro_type))
+        if not grows:
+            raise ImportFormatError(
+                f"{g_path}: no rows of type {o.gyro_type!r} in column {o.gyro_type_column}; types found: "
+                + ", ".join(f"{t!r} ({n} rows)" for t, n in sorted(types.items())))
+        short = next((r for r in grows if len(r.fields) <= max(o.gyro_columns)), None)
+        if short is not None:
+            raise ImportFormatError(f"{g_path}:{short.line}: gyro row (type {o.gyro_type}) has {len(short.fields)} "
+                                    f"field(s), gyro_columns need {max(o.gyro_columns) + 1}")
+        meta["import.gyro_rows_by_type"] = ", ".join(f"{t}: {n}" for t, n in sorted(types.items()))
     t = [field_ns(g_path, r, ct, o.gyro_time_unit, "gyro time") for r in grows]
     scale = RATE_UNITS[o.gyro_rate_unit]
     w = np.array([[field_float(g_path, r, c, n) for c, n in ((cx_, "wx"), (cy_, "wy"), (cz_, "wz"))]
@@ -274,10 +317,12 @@ def load(src: str | Path, preset: str | None = None, **options) -> Imported:
         "provenance.R_cam_imu": f"{'measured from image motion vs gyro' if preset == 'cc9' else 'given'}: "
                                 f"{format_axis_map(R)}",
         "provenance.gyro": f"recorder: {o.gyro} columns t,wx,wy,wz = {','.join(map(str, o.gyro_columns))} "
-                           f"({o.gyro_time_unit}, {o.gyro_rate_unit})",
+                           f"({o.gyro_time_unit}, {o.gyro_rate_unit})"
+                           + (f", rows of type {o.gyro_type} (column {o.gyro_type_column})"
+                              if o.gyro_type_column is not None else ""),
     })
     return Imported(camera=camera, device=device, calibration=calibration, gyro=gyro, frames=frames,
                     images=file_images([p for _, p in numbered]), metadata=meta)
 
 
-__all__ = ["CC9", "FramesCsvOptions", "IMAGE_SUFFIXES", "PRESETS", "detect_cc9", "load", "options_from"]
+__all__ = ["CC9", "select_type_rows", "FramesCsvOptions", "IMAGE_SUFFIXES", "PRESETS", "detect_cc9", "load", "options_from"]

@@ -199,7 +199,7 @@ def load(src: str | Path, *, video: str | None = None, exposure_ms: float = 10.0
         ro_src = f"assumed: {readout_ms or 0.0} ms"
 
     info = video_info(vid)
-    pts = np.round(info["pts_ms"] * 1e6).astype(np.int64)
+    pts = info["pts_ns"]
     exposure_ns = int(round(exposure_ms * 1e6))
     if exposure_ns <= 0:
         raise ImportFormatError(f"exposure_ms must be > 0, got {exposure_ms}")
@@ -219,7 +219,8 @@ def load(src: str | Path, *, video: str | None = None, exposure_ms: float = 10.0
     calibration = Calibration(td_ns=int(round(td_ms * 1e6)), focal_px=camera.focal_px, readout_ns=readout_ns,
                               source="assumed")
     meta.update({
-        "provenance.timestamps": "assumed: video presentation times as start of exposure, gcsv t on the same clock",
+        "provenance.timestamps": f"assumed: video presentation times ({info['pts_source']}) as start of exposure, "
+                                 f"gcsv t on the same clock",
         "provenance.frame_mapping": "one frame per decoded video frame",
         "provenance.exposure": f"assumed: {exposure_ms} ms (not in a gcsv)",
         "provenance.readout": ro_src,
