@@ -62,8 +62,17 @@ def image_png(image: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def _img_tag(png: bytes, alt: str) -> str:
-    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{base64.b64encode(png).decode()}">'
+def image_jpeg(image: np.ndarray, quality: int = 92) -> bytes:
+    """JPEG bytes of an RGB or grey uint8 image (for whole frames shown scaled down)."""
+    import cv2
+
+    img = image[..., ::-1] if image.ndim == 3 else image
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(img), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    return buf.tobytes()
+
+
+def _img_tag(data: bytes, alt: str, mime: str = "image/png") -> str:
+    return f'<img alt="{html.escape(alt)}" src="data:{mime};base64,{base64.b64encode(data).decode()}">'
 
 
 def _fmt(v) -> str:
@@ -166,18 +175,23 @@ def crops_html(images: dict, centre_uv: tuple[int, int], size: int = 200,
     return f"<div class='crops'>{''.join(cells)}</div>"
 
 
-def full_frames_html(images: dict, reference: np.ndarray | None = None) -> str:
+def full_frames_html(images: dict, reference: np.ndarray | None = None, *, jpeg_quality: int | None = 92) -> str:
     """Every image whole (scaled to the page), captioned with its PSNR (dB) against
-    ``reference`` where given."""
+    ``reference`` where given (computed on the images, not on their display copies).
+    Shown as JPEG at ``jpeg_quality`` to keep the report small (None: PNG); the 1:1 crops
+    are PNG."""
     from .metrics import psnr
 
     cells = []
     for name, img in images.items():
         label = name if reference is None or img is reference or img.shape != reference.shape else \
             f"{name}: {psnr(img, reference):.2f} dB"
-        cells.append(f"<figure>{_img_tag(image_png(img), name)}<figcaption class='note'>{html.escape(label)}"
-                     f"</figcaption></figure>")
-    return f"<div class='frames'>{''.join(cells)}</div>"
+        tag = _img_tag(image_png(img), name) if jpeg_quality is None else \
+            _img_tag(image_jpeg(img, jpeg_quality), name, "image/jpeg")
+        cells.append(f"<figure>{tag}<figcaption class='note'>{html.escape(label)}</figcaption></figure>")
+    note = "" if jpeg_quality is None else \
+        f"<p class='note'>Whole frames shown as JPEG (quality {jpeg_quality}); PSNR computed on the frames themselves.</p>"
+    return f"<div class='frames'>{''.join(cells)}</div>{note}"
 
 
 def error_map_figure(images: dict, reference: np.ndarray, *, vmax: float | None = None):
@@ -299,4 +313,4 @@ def provenance_html(prov: dict) -> str:
 
 
 __all__ = ["UNITS", "crops_html", "error_map_figure", "figure_png", "full_frames_html", "git_commit", "gyro_figure",
-           "header", "image_png", "mean_std_table", "provenance", "provenance_html", "render_html", "table"]
+           "header", "image_jpeg", "image_png", "mean_std_table", "provenance", "provenance_html", "render_html", "table"]

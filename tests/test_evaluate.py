@@ -50,7 +50,8 @@ def test_evaluate_cli_writes_a_self_contained_report(recording, tmp_path, capsys
     html = report.read_text()
     assert "<img" in html and "http://" not in html and "https://" not in html  # opens offline
     imgs = re.findall(r"base64,([A-Za-z0-9+/=]+)", html)
-    assert len(imgs) >= 4 and all(base64.b64decode(b)[:4] == b"\x89PNG" for b in imgs)
+    assert len(imgs) >= 4 and all(base64.b64decode(b)[:4] == b"\x89PNG" or base64.b64decode(b)[:3] == b"\xff\xd8\xff"
+                                  for b in imgs)
     data = json.loads(report.with_suffix(".json").read_text())
     assert data["overall"]["multi"]["sessions"] == 1
     assert "time per stage" in html and "oracle_multi" in html
