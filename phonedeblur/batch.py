@@ -10,7 +10,7 @@ Tasks
 -----
 ``deblur`` / ``evaluate``
     One *plan* task per recording (read it, resolve the calibration — the sync runs there
-    if needed, :func:`phonedeblur.pipeline.resolve_calibration` — and choose the frames),
+    if needed, :func:`phonedeblur.prepare.prepare` — and choose the frames),
     then one task per (recording, frame). A frame task gets the plan (camera, gyro,
     calibration: a few hundred kB) and reads from the file only the frames it needs — the
     main frame and its helpers — through the MCAP chunk index
@@ -60,8 +60,9 @@ import numpy as np
 from distributed.diagnostics.plugin import WorkerPlugin
 
 from . import __version__
-from .errors import PhonedeblurError, SyncError, ValidationError
+from .errors import PhonedeblurError, ValidationError
 from .evaluate import EvalConfig
+from .job import Job, as_job
 from .model import Calibration, Frame, GroundTruth, Session
 from .pipeline import PipelineConfig
 
@@ -71,7 +72,7 @@ WHAT = ("deblur", "evaluate", "sync", "import")
 FRAMES = ("all", "sharpest", "middle")
 #: Row columns, in this order first (stage-specific columns follow, then the timings).
 COLUMNS = ["recording", "what", "frame", "sequence", "status", "error", "output",
-           "calibration_source", "sync_verdict", "td_ms", "focal_px", "readout_ms",
+           "calibration", "calibration_source", "sync_verdict", "td_ms", "focal_px", "readout_ms",
            "psnr", "psnr_input", "sharpness", "sharpness_input", "blur_px", "helpers",
            "read", "attempts", "worker", "config_hash", "input"]
 #: Columns that depend on the run, not on the data (left out when comparing tables).
@@ -351,48 +352,72 @@ def _covered(session: Session, i: int, cal: Calibration, track) -> bool:
         return False
 
 
+def _needs_sync(session: Session, config: PipelineConfig) -> bool:
+    """Whether :func:`phonedeblur.prepare.prepare` would run the sync on this session."""
+    return not (config.sync == "recording"
+                or (config.sync == "auto" and session.calibration.source in ("estimated", "truth")))
+
+
+def _placeholder_frames(report) -> tuple:
+    """Frames with their timing and size but no pixels (a zero-stride view): for planning."""
+    out = []
+    for r in report.frames:
+        h, w = r.header.height, r.header.width
+        shape = (h, w) if r.header.channels == 1 else (h, w, 3)       # decode_image gives RGB or grey
+        dtype = np.uint16 if r.header.bytes_per_sample == 2 else np.uint8
+        out.append(Frame(np.broadcast_to(np.zeros((), dtype), shape), r.sequence, r.timestamp_ns,
+                         r.exposure_ns, r.readout_ns, r.jpeg_quality))
+    return tuple(out)
+
+
 def _plan(path: str, config: BatchConfig, known: dict | None) -> dict:
-    """Read a recording, resolve its calibration (unless ``known``), choose its frames.
+    """Read a recording, decide its calibration (unless ``known``), choose its frames.
+
+    The calibration is :func:`phonedeblur.prepare.prepare`'s decision (an evaluation goes on
+    with the recording's calibration when the sync fails, as ``evaluate`` does). For
+    ``deblur``, frames are decoded only when the sync must run (it tracks features through
+    all of them); otherwise the recording is read without decoding
+    (``read_session(decode=False)``: headers checked) and the frames are planned from their
+    headers and timing, so a plan's memory does not grow with the frames' pixels.
 
     Returns what the frame tasks need (camera, device, gyro, truth without images) and the
     plan's own record (calibration, frames chosen or skipped with why)."""
     from .motion import orientation_track
-    from .pipeline import choose_frame, choose_helpers, resolve_calibration
+    from .pipeline import choose_frame, choose_helpers
+    from .prepare import prepare
     from .recording import read_session
 
+    pc = config.pipeline
     t0 = time.perf_counter()
-    session, report = read_session(path)
+    session, report = read_session(path, decode=False)
+    light = config.what == "deblur" and (known is not None or not _needs_sync(session, pc))
+    if light:
+        session = replace(session, frames=_placeholder_frames(report))
+    else:
+        session, report = read_session(path)
     t_read = time.perf_counter() - t0
     if not session.frames:
         raise ValidationError(f"{path}: no frames")
-    pc = config.pipeline
-    sync_failed = None
     t0 = time.perf_counter()
     if known is not None:
-        cal, R, verdict = _cal_from_json(known["calibration"]), np.array(known["R_cam_imu"]), known["sync_verdict"]
-        sync_failed = known.get("sync_failed")
+        cal, R = _cal_from_json(known["calibration"]), np.array(known["R_cam_imu"])
+        how, verdict, sync_failed = known.get("calibration_how"), known["sync_verdict"], known.get("sync_failed")
     else:
-        try:
-            cal, R, res = resolve_calibration(session, pc)
-            verdict = None if res is None else res.verdict
-        except SyncError as e:
-            if config.what != "evaluate":
-                raise
-            # an evaluation reports a failed sync and goes on with the recording's calibration
-            sync_failed, verdict = str(e), "failed"
-            cal, R = session.calibration, session.device.R_cam_imu
+        p = prepare(session, pc, allow_unsynced=config.what == "evaluate")
+        cal, R, how, sync_failed = p.calibration, p.R_cam_imu, p.how, p.sync_failure
+        verdict = None if p.sync is None else p.sync.verdict
     t_sync = time.perf_counter() - t0
     track = orientation_track(session.gyro, cal, R)
     n = len(session.frames)
     truth = session.truth
-    has_truth = truth is not None and bool(truth.latent)
+    with_truth = [] if truth is None or light else \
+        [i for i, f in enumerate(session.frames) if f.sequence in truth.latent]
     skipped = {}
     if config.frames == "all":
         chosen = list(range(n))
     elif config.frames == "sharpest":
         chosen = [choose_frame(session, sharpest=True, calibration=cal, R_cam_imu=R)]
-    elif config.what == "evaluate" and has_truth:
-        with_truth = [i for i, f in enumerate(session.frames) if f.sequence in truth.latent]
+    elif config.what == "evaluate" and with_truth:
         chosen = [min(with_truth, key=lambda i: abs(i - (n - 1) / 2))]
     else:
         chosen = [n // 2]
@@ -401,18 +426,18 @@ def _plan(path: str, config: BatchConfig, known: dict | None) -> dict:
         if not _covered(session, i, cal, track):
             skipped[i] = "the gyro does not cover this frame's exposure"
             continue
-        if config.what == "evaluate" and has_truth and session.frames[i].sequence not in truth.latent:
+        if config.what == "evaluate" and with_truth and i not in with_truth:
             skipped[i] = "no ground-truth latent image for this frame"
             continue
         helpers = choose_helpers(session, i, pc.helpers, track, cal)
         lo, hi = min([i] + helpers), max([i] + helpers)
         frames[i] = {"sequence": session.frames[i].sequence, "first": lo,
                      "timestamps_ns": [session.frames[k].timestamp_ns for k in range(lo, hi + 1)]}
-    record = {"calibration": _cal_to_json(cal), "R_cam_imu": np.asarray(R).tolist(), "sync_verdict": verdict,
-              "sync_failed": sync_failed, "n_frames": n,
+    record = {"calibration": _cal_to_json(cal), "R_cam_imu": np.asarray(R).tolist(), "calibration_how": how,
+              "sync_verdict": verdict, "sync_failed": sync_failed, "n_frames": n,
               "frames": {str(k): v for k, v in frames.items()},
               "skipped": {str(k): [session.frames[k].sequence, v] for k, v in skipped.items()},
-              "truncated": report.truncated, "t_read_s": t_read, "t_sync_s": t_sync}
+              "truncated": report.truncated, "decoded": not light, "t_read_s": t_read, "t_sync_s": t_sync}
     meta = {"camera": session.camera, "device": session.device, "calibration": session.calibration,
             "gyro": session.gyro, "metadata": session.metadata,
             "truth_calibration": None if truth is None else truth.calibration,
@@ -669,7 +694,7 @@ class _Records:
 
 def run(inputs, outdir, *, what: str = "deblur", frames: str = "middle", config: BatchConfig | None = None,
         scheduler: str | None = None, workers: int | None = None, client=None, processes: bool = True,
-        dashboard: bool = True, progress: Callable | None = None, on_cluster: Callable | None = None,
+        dashboard: bool = True, job: Job | None = None, on_cluster: Callable | None = None,
         connect_timeout_s: float = 10.0) -> BatchResult:
     """Run a batch and return its table (also written to ``OUTDIR/table.csv``).
 
@@ -692,8 +717,12 @@ def run(inputs, outdir, *, what: str = "deblur", frames: str = "middle", config:
         Embedded cluster of worker processes (default) or of threads in this process.
     dashboard : bool
         Start the embedded cluster's dashboard (needs bokeh) on a free port.
-    progress : callable(stage: str, done: int, total: int), optional
-        Called as tasks finish (``stage`` names the task and its status).
+    job : phonedeblur.job.Job, optional
+        ``job.progress(stage, done, total)`` as tasks finish (``stage`` names the task and
+        its status; ``done`` of ``total`` rows); cancelling the job (from a callback or
+        another thread) cancels the outstanding tasks and raises
+        :class:`~phonedeblur.errors.Cancelled`: what finished is recorded, so a re-run goes on
+        from there.
     on_cluster : callable(dashboard: str | None, workers: int), optional
         Called once the cluster is up (not at all when every row is already done).
     connect_timeout_s : float
@@ -706,6 +735,8 @@ def run(inputs, outdir, *, what: str = "deblur", frames: str = "middle", config:
         scheduler address, workers < 1), before any work.
     PhonedeblurError
         The scheduler cannot be reached.
+    Cancelled
+        ``job`` was cancelled.
     """
     config = config or BatchConfig(what=what, frames=frames)
     if scheduler is not None and (workers is not None or client is not None):
@@ -741,7 +772,7 @@ def run(inputs, outdir, *, what: str = "deblur", frames: str = "middle", config:
         return state["client"]
 
     try:
-        rows, ran, reused, elapsed = _drive(get_client, items, outdir, config, records, progress)
+        rows, ran, reused, elapsed = _drive(get_client, items, outdir, config, records, as_job(job))
     finally:
         if state.get("own"):
             state["client"].close()
@@ -767,8 +798,10 @@ def _frame_task_name(index: int, seq: int) -> str:
     return f"frame_{index:05d}_seq{seq}"
 
 
-def _drive(get_client, items: list[_Input], outdir: Path, config: BatchConfig, records: _Records, progress):
+def _drive(get_client, items: list[_Input], outdir: Path, config: BatchConfig, records: _Records, job: Job):
     """Submit the tasks, follow them to the end, retry crashes once; returns the rows."""
+    import threading
+
     from distributed import as_completed
 
     chash = config.hash()
@@ -776,6 +809,7 @@ def _drive(get_client, items: list[_Input], outdir: Path, config: BatchConfig, r
     pending = None                           # as_completed, made with the first submission
     meta: dict = {}                          # future key -> (kind, input idx, frame, attempt, fn, args)
     plans: dict[int, dict] = {}              # input idx -> plan record
+    futs: dict = {}                          # future key -> the outstanding future
     counter = {"ran": 0, "reused": 0, "done": 0, "total": 0}
     t_start = time.perf_counter()
 
@@ -783,8 +817,7 @@ def _drive(get_client, items: list[_Input], outdir: Path, config: BatchConfig, r
         return {"recording": inp.name, "what": config.what, "config_hash": chash, "input": inp.path}
 
     def note(stage):
-        if progress is not None:
-            progress(stage, counter["done"], counter["total"])
+        job.progress(stage, counter["done"], counter["total"])      # raises Cancelled when cancelled
 
     def submit(kind, k, frame, attempt, fn, *args):
         nonlocal pending, t_start
@@ -792,6 +825,7 @@ def _drive(get_client, items: list[_Input], outdir: Path, config: BatchConfig, r
         fut = client.submit(_guard, fn, *args, pure=False,
                             key=f"{kind}-{items[k].name}-{frame}-{chash}-{attempt}-{time.monotonic_ns()}")
         meta[fut.key] = (kind, k, frame, attempt, fn, args)
+        futs[fut.key] = fut
         if pending is None:
             t_start = time.perf_counter()      # the cluster is up: time the work, not its start
             pending = as_completed([fut])
@@ -852,67 +886,89 @@ def _drive(get_client, items: list[_Input], outdir: Path, config: BatchConfig, r
         counter["total"] += 1
         submit("plan", k, -1, 1, _plan, inp.path, config, known)
     note("submitted")
+    if pending is None:
+        return [rows[key] for key in sorted(rows)], 0, counter["reused"], 0.0
 
-    for fut in pending if pending is not None else ():
-        kind, k, frame, attempt, fn, args = meta.pop(fut.key)
-        inp = items[k]
-        if fut.status != "finished":
-            try:
-                exc = fut.exception()
-                err = f"{type(exc).__name__}: {exc}"
-            except Exception as e:  # noqa: BLE001 - a cancelled future, a lost connection
-                err = f"{type(e).__name__}: {e}"
-            if attempt == 1:
-                log.warning("%s %s %s failed (%s); retrying once", inp.name, kind, frame, err)
-                submit(kind, k, frame, 2, fn, *args)
-                continue
-            out = {"ok": False, "error": err, "crash": True, "task_s": None, "worker": None}
-        else:
-            out = fut.result()
-        counter["ran"] += 1
-        status = "ok" if out["ok"] else ("failed" if out.get("crash") else "error")
-        common = {"attempts": attempt, "worker": out.get("worker")}
-        if kind == "plan" and out["ok"]:
-            plan_rec = out["value"]["record"]
-            plans[k] = plan_rec
-            records.save(inp, "plan", {"plan": plan_rec, "task_s": out["task_s"], "worker": out.get("worker")})
-            counter["done"] += 1
-            for idx_s, (seq, why) in plan_rec["skipped"].items():
-                counter["total"] += 1
-                row = _plan_row(base(inp), plan_rec, int(idx_s), seq)
-                row.update(status="skipped", error=why, attempts=0, worker=None)
-                finish_row(k, int(idx_s), row, _frame_task_name(int(idx_s), seq))
-            task_fn = _evaluate_task if config.what == "evaluate" else _deblur_task
-            for idx_s, fr in plan_rec["frames"].items():
-                idx = int(idx_s)
-                row = cached(k, _frame_task_name(idx, fr["sequence"]))
-                if row is not None:
-                    take(k, idx, row)
+    # a cancel from another thread (a GUI's button) while this one waits on the cluster
+    stop = threading.Event()
+
+    def watch():
+        while not stop.wait(0.2):
+            if job.cancelled:
+                futures = list(futs.values())
+                if futures:
+                    get_client().cancel(futures)
+                return
+
+    watcher = threading.Thread(target=watch, name="batch-cancel-watch", daemon=True)
+    watcher.start()
+    try:
+        for fut in pending:
+            job.check("while the batch ran")
+            kind, k, frame, attempt, fn, args = meta.pop(fut.key)
+            futs.pop(fut.key, None)
+            inp = items[k]
+            if fut.status != "finished":
+                try:
+                    exc = fut.exception()
+                    err = f"{type(exc).__name__}: {exc}"
+                except Exception as e:  # noqa: BLE001 - a cancelled future, a lost connection
+                    err = f"{type(e).__name__}: {e}"
+                if attempt == 1:
+                    log.warning("%s %s %s failed (%s); retrying once", inp.name, kind, frame, err)
+                    submit(kind, k, frame, 2, fn, *args)
                     continue
-                counter["total"] += 1
-                img = outdir / "images" / inp.name / f"frame_{fr['sequence']:06d}.png"
-                # the plan's future, not its value: the scheduler moves it worker to worker
-                submit("frame", k, idx, 1, task_fn, inp.path, fut, idx, config, str(img))
-            note(f"{inp.name}: planned")
-        elif kind == "frame":
-            plan_rec = plans[k]
-            fr = plan_rec["frames"][str(frame)]
-            row = _plan_row(base(inp), plan_rec, frame, fr["sequence"])
-            row.update(status=status, error=None if out["ok"] else out["error"], **common)
-            if out["ok"]:
-                row.update(out["value"])
-                row["output"] = f"images/{inp.name}/frame_{fr['sequence']:06d}.png"
-            row["t_task_s"] = out["task_s"]
-            finish_row(k, frame, row, _frame_task_name(frame, fr["sequence"]))
-        else:  # sync, import, or a plan that failed: one row for the recording
-            row = {**base(inp), "frame": None, "sequence": None, "status": status,
-                   "error": None if out["ok"] else out["error"], **common}
-            if out["ok"]:
-                row.update(out["value"])
-                if kind == "import":
-                    row["output"] = f"recordings/{inp.name}.mcap"
-            row["t_task_s"] = out["task_s"]
-            finish_row(k, -1, row, "plan_error" if kind == "plan" else kind)
+                out = {"ok": False, "error": err, "crash": True, "task_s": None, "worker": None}
+            else:
+                out = fut.result()
+            counter["ran"] += 1
+            status = "ok" if out["ok"] else ("failed" if out.get("crash") else "error")
+            common = {"attempts": attempt, "worker": out.get("worker")}
+            if kind == "plan" and out["ok"]:
+                plan_rec = out["value"]["record"]
+                plans[k] = plan_rec
+                records.save(inp, "plan", {"plan": plan_rec, "task_s": out["task_s"], "worker": out.get("worker")})
+                counter["done"] += 1
+                for idx_s, (seq, why) in plan_rec["skipped"].items():
+                    counter["total"] += 1
+                    row = _plan_row(base(inp), plan_rec, int(idx_s), seq)
+                    row.update(status="skipped", error=why, attempts=0, worker=None)
+                    finish_row(k, int(idx_s), row, _frame_task_name(int(idx_s), seq))
+                task_fn = _evaluate_task if config.what == "evaluate" else _deblur_task
+                for idx_s, fr in plan_rec["frames"].items():
+                    idx = int(idx_s)
+                    row = cached(k, _frame_task_name(idx, fr["sequence"]))
+                    if row is not None:
+                        take(k, idx, row)
+                        continue
+                    counter["total"] += 1
+                    img = outdir / "images" / inp.name / f"frame_{fr['sequence']:06d}.png"
+                    # the plan's future, not its value: the scheduler moves it worker to worker
+                    submit("frame", k, idx, 1, task_fn, inp.path, fut, idx, config, str(img))
+                note(f"{inp.name}: planned")
+            elif kind == "frame":
+                plan_rec = plans[k]
+                fr = plan_rec["frames"][str(frame)]
+                row = _plan_row(base(inp), plan_rec, frame, fr["sequence"])
+                row.update(status=status, error=None if out["ok"] else out["error"], **common)
+                if out["ok"]:
+                    row.update(out["value"])
+                    row["output"] = f"images/{inp.name}/frame_{fr['sequence']:06d}.png"
+                row["t_task_s"] = out["task_s"]
+                finish_row(k, frame, row, _frame_task_name(frame, fr["sequence"]))
+            else:  # sync, import, or a plan that failed: one row for the recording
+                row = {**base(inp), "frame": None, "sequence": None, "status": status,
+                       "error": None if out["ok"] else out["error"], **common}
+                if out["ok"]:
+                    row.update(out["value"])
+                    if kind == "import":
+                        row["output"] = f"recordings/{inp.name}.mcap"
+                row["t_task_s"] = out["task_s"]
+                finish_row(k, -1, row, "plan_error" if kind == "plan" else kind)
+    finally:
+        stop.set()
+        if job.cancelled and futs:
+            get_client().cancel(list(futs.values()))
     elapsed = time.perf_counter() - t_start
     ordered = [rows[key] for key in sorted(rows)]
     return ordered, counter["ran"], counter["reused"], elapsed
@@ -920,7 +976,8 @@ def _drive(get_client, items: list[_Input], outdir: Path, config: BatchConfig, r
 
 def _plan_row(b: dict, plan_rec: dict, index: int, seq: int) -> dict:
     cal = _cal_from_json(plan_rec["calibration"])
-    row = {**b, "frame": index, "sequence": seq, **_cal_row(cal), "sync_verdict": plan_rec["sync_verdict"]}
+    row = {**b, "frame": index, "sequence": seq, "calibration": plan_rec.get("calibration_how"), **_cal_row(cal),
+           "sync_verdict": plan_rec["sync_verdict"]}
     if plan_rec.get("sync_failed"):
         row["sync_failed"] = plan_rec["sync_failed"]
     return row

@@ -4,7 +4,7 @@ failures reported without stopping the rest, re-runs that do nothing, clear argu
 from __future__ import annotations
 
 import hashlib
-import importlib.util
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -17,7 +17,8 @@ from phonedeblur.cli import EXIT_USAGE, main
 from phonedeblur.errors import PhonedeblurError, ValidationError
 from phonedeblur.evaluate import EvalConfig, evaluate_session
 from phonedeblur.metrics import psnr, sharpness
-from phonedeblur.pipeline import PipelineConfig, deblur_frame, resolve_calibration
+from phonedeblur.pipeline import PipelineConfig, deblur_frame
+from phonedeblur.prepare import prepare
 from phonedeblur.recording import read_session, write_session
 from phonedeblur.simulate import SimConfig, simulate_session
 from phonedeblur.sync import SyncConfig, synchronise
@@ -68,14 +69,19 @@ def test_table_equals_sequential_results_exactly(recs, client, tmp_path):
     res = batch.run(recs["good"], out, config=batch.BatchConfig(frames="all", pipeline=cfg), client=client)
     assert res.counts() == {"ok": 18} and res.ran == 2 + 18
     assert {r["read"] for r in res.rows} == {"index"}        # frames came from the MCAP index
-    for path, sync_ran in zip(recs["good"], (True, False)):
+    for path, how in zip(recs["good"], ("estimated", "recording")):
         session, _ = read_session(path)
-        cal, R, sync = resolve_calibration(session, cfg)
-        assert (sync is not None and sync.verdict == "good") if sync_ran else sync is None
+        p = prepare(session, cfg)                       # as `deblur --all` does: once, then each frame
+        cal = p.calibration
+        assert p.how == how
         rows = [r for r in res.rows if r["input"] == str(path)]
         assert [r["frame"] for r in rows] == list(range(len(session.frames)))
+        # the plan decoded the frames only where the sync had to track them
+        plan = json.loads((out / ".batch" / path.stem / "plan.json").read_text())["plan"]
+        assert plan["decoded"] == (how == "estimated")
         for r in rows:
-            d = deblur_frame(session, r["frame"], cfg, calibration=cal, R_cam_imu=R)
+            assert r["calibration"] == how
+            d = deblur_frame(session, r["frame"], cfg, prepared=p)
             ref = session.truth.latent[d.sequence]
             assert (r["td_ms"], r["focal_px"], r["readout_ms"]) == (cal.td_ns / 1e6, cal.focal_px, cal.readout_ns / 1e6)
             assert r["sequence"] == d.sequence and r["helpers"] == len(d.helpers)
@@ -141,8 +147,8 @@ def test_crash_is_retried_once_then_recorded_and_retried_next_run(recs, tmp_path
     monkeypatch.setattr(pl, "deblur_frame", flaky)
     cfg = batch.BatchConfig(frames="all", pipeline=replace(PipelineConfig(), helpers=1))
     out = tmp_path / "out"
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=":0") as c, \
-            distributed.Client(c) as cl:
+    cl, cluster = batch.start_cluster(2, processes=False, dashboard=False)
+    with cluster, cl:
         res = batch.run([recs["good"][1]], out, config=cfg, client=cl)
         rows = {r["sequence"]: r for r in res.rows}
         assert rows[5]["status"] == "failed" and rows[5]["attempts"] == 2
@@ -153,6 +159,29 @@ def test_crash_is_retried_once_then_recorded_and_retried_next_run(recs, tmp_path
         monkeypatch.setattr(pl, "deblur_frame", real)
         again = batch.run([recs["good"][1]], out, config=cfg, client=cl)
     assert again.ran == 2 and again.counts() == {"ok": 6}           # the plan and frame 5
+
+
+def test_cancel_stops_the_batch_and_a_rerun_goes_on(recs, client, tmp_path):
+    from phonedeblur.errors import Cancelled
+    from phonedeblur.job import Job
+
+    out = tmp_path / "out"
+    seen = []
+
+    def progress(stage, done, total):
+        seen.append(stage)
+        if stage.endswith(": ok"):
+            job.cancel()          # at the first finished frame: progress raises Cancelled there
+
+    job = Job(progress=progress)
+    cfg = batch.BatchConfig(frames="all", pipeline=replace(PipelineConfig(), helpers=1))
+    with pytest.raises(Cancelled):
+        batch.run([recs["good"][1]], out, config=cfg, client=client, job=job)
+    assert "coffee: planned" in seen and not (out / "table.csv").exists()
+    done = len(list((out / ".batch" / "coffee").glob("frame_*.json")))
+    assert done == 1                      # records are written as results arrive: that one is kept
+    again = batch.run([recs["good"][1]], out, config=cfg, client=client)
+    assert again.counts() == {"ok": 6} and again.reused == done and again.ran == 1 + 6 - done
 
 
 def test_sync_and_evaluate_rows_equal_the_library(recs, client, tmp_path):
