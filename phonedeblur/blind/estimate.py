@@ -1,0 +1,534 @@
+"""Blind rolling-shutter deblurring: block-wise MDFs tied by the Γ prior (seed 000, ICCV 2017).
+
+The image splits into blocks of rows that share at least ``Γ(r) ≥ 0.8`` of their poses
+(:func:`~phonedeblur.blind.mdf.block_rows`); each block ``b`` has an MDF ``w_b`` on one
+rotation grid and all blocks share one latent image ``L`` (:mod:`phonedeblur.blind.mdf`).
+We alternate, coarse to fine over an image pyramid,
+
+* **latent step**: ``L = argmin Σ_b ‖k_b ⊛ L − B‖²_{block b} + |∇L|^α`` with the per-tile
+  kernels the MDFs give (efficient filter flow) — the project's fast hyper-Laplacian
+  solver, :func:`phonedeblur.deconv.deconvolve_tiles` (FFTs and per-pixel solves; this is
+  where the seed gains its speed over Su & Heidrich's per-row model);
+* **MDF step** (non-negative, sparse), for every block jointly::
+
+      min_{w ≥ 0}  Σ_b Σ_{c ∈ patches(b)} ‖(P_{b,c} w_b) ⊛ ∇L − ∇B‖²_{Ω_{b,c}}
+                   + γ_Γ Σ_i Σ_{j>i} ‖Γ(r_b (j−i+1)) (w_i − w_j)‖²          (seed 000 eq. 6)
+                   + γ₂ ‖w‖² + γ₁ ‖w‖₁
+
+  ``P_{b,c}`` splats the poses into the kernel at patch ``c``'s centre (bilinear, exact
+  homography offsets), so each patch of a block sees its own kernel of the one MDF (wide
+  field of view and roll). The data term is in the gradient domain on tapered patches,
+  circular in Fourier (Cho & Lee, "Fast motion deblurring", SIGGRAPH Asia 2009): its
+  gradient costs one real FFT pair per patch. It is solved by accelerated projected
+  gradient (FISTA, Beck & Teboulle 2009) with the step from a power-iteration Lipschitz
+  bound; the ℓ₁ term on a non-negative MDF is linear. After each solve, weights below
+  ``prune`` of a block's maximum are dropped (sparsity, as in Fergus et al. 2006 and
+  Cho & Lee) and each block is renormalised to sum 1.
+
+The prior is convex (it is ``‖G w‖²``, seed 000 *Claim 2*); ``prior_weight = 0`` gives
+the seed's ablation, block-wise global-shutter deblurring, whose blocks may each settle on
+a shifted MDF with a shifted latent (seed 000 eq. 4–5, the block ambiguity).
+
+Gauge: the whole problem is invariant to one rotation of every MDF and the latent
+together; after each MDF step the grid is re-centred (whole cells) on the centre block's
+mean pose, and the final latent is referred to the centre block's mean pose (close to the
+mid-exposure of the centre row, DESIGN.md's reference, when the motion is smooth).
+
+Assumed values (settable, reported in :attr:`BlindResult.assumed`): the focal length
+(the session's nominal camera when no calibration is known), the readout time (the frame's
+own ``readout_ns``, else the session calibration's), the camera response (gamma 2.2), the
+largest motion the pose grid holds (``max_blur_px``, ``max_roll_px``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field, replace
+
+import cv2
+import numpy as np
+import scipy.fft as sfft
+from scipy import ndimage
+
+from ..deconv import DeconvConfig, deconvolve_tiles, estimate_noise_std
+from ..errors import Cancelled, ValidationError
+from ..response import GammaResponse
+from .mdf import MDF, block_overlap_weights, block_rows, grid_indices, pose_offsets, pose_steps, splat_matrix, \
+    tile_grid_for, tile_kernels
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class BlindConfig:
+    """Settings of the blind estimation. Lengths in pixels of the full-resolution image.
+
+    Attributes
+    ----------
+    threshold : float
+        Γ every block must keep (0.8, seed 000).
+    max_blur_px : float
+        Half size of the pose box in θx, θy (pixels of motion at the image centre) — it
+        must hold the blur *and* the rolling-shutter drift of the top and bottom blocks
+        relative to the centre (40).
+    max_roll_px : float
+        Half size in θz, pixels of motion at the farthest corner (12).
+    prior_weight : float
+        ``γ_Γ`` of seed 000's prior relative to the data term's curvature (see
+        :func:`refine_mdf`); 0: block-wise estimation without the prior (the ablation).
+    l2_weight, l1_weight : float
+        ``γ₂``, ``γ₁`` relative to the data term's curvature.
+    prune : float
+        After each MDF step, weights below ``prune`` × the block's maximum are dropped.
+    level_ratio : float
+        Pyramid scale ratio between levels (√2).
+    coarse_blur_px : float
+        The coarsest level is where ``max_blur_px`` shrinks to about this (5).
+    min_level_px : int
+        Smallest image side of a level (48).
+    max_levels : int
+        At most this many levels (8).
+    alternations : int
+        Latent/MDF alternations per level (3; the finest level takes ``final_alternations``).
+    final_alternations : int
+        Alternations at the finest level (2).
+    mdf_iters : int
+        FISTA iterations per MDF step (40).
+    patch_px : int
+        Width of the column patches of a block, pixels of the level (128).
+    min_block_rows : int
+        At a level where blocks are shorter than this, neighbouring blocks share one MDF
+        (the limit of an infinitely strong prior; off when ``prior_weight`` is 0) (32).
+    min_roll_cells : float
+        Roll (θz) is estimated only at levels where ``max_roll_px`` spans at least this many
+        cells (2); coarser levels fix θz = 0.
+    latent_lam_per_noise : float
+        Data weight of the intermediate latent steps, ``λ = latent_lam_per_noise / σ``
+        (σ: noise std of the full-resolution linear grey image) — a stronger prior than
+        the final deconvolution's, whose sparse edges drive the MDF step (1.0).
+    latent_alpha : float
+        Exponent of the intermediate latent's prior (0.5).
+    edge_fraction : float
+        The MDF step sees only the strongest ``edge_fraction`` of the latent's gradients
+        (Cho & Lee's salient-edge selection; 1: all) (0.15).
+    shock_iters : int
+        Shock-filter iterations of the edge prediction before the MDF step (2; 0: none).
+    final_lambda_per_noise : float or None
+        Final deconvolution ``λ = final_lambda_per_noise / σ``; None: the pipeline's
+        JPEG-quality rule (:func:`phonedeblur.pipeline.lambda_per_noise_for`).
+    tile_overlap_px : int
+        Overlap of the final deconvolution's tiles (16).
+    final_cols_px : int
+        Column width of the final deconvolution's tiles (160).
+    refine_levels : int
+        Levels used when started from an initial MDF (:func:`refine_mdf`): the finest
+        ``refine_levels`` of the pyramid (1).
+    gamma : float
+        Camera response undone before estimation (2.2, assumed).
+    """
+
+    threshold: float = 0.8
+    max_blur_px: float = 40.0
+    max_roll_px: float = 12.0
+    prior_weight: float = 0.1
+    l2_weight: float = 1e-3
+    l1_weight: float = 0.0
+    prune: float = 0.05
+    level_ratio: float = math.sqrt(2.0)
+    coarse_blur_px: float = 5.0
+    min_level_px: int = 48
+    max_levels: int = 8
+    alternations: int = 3
+    final_alternations: int = 2
+    mdf_iters: int = 40
+    patch_px: int = 128
+    min_block_rows: int = 32
+    min_roll_cells: float = 2.0
+    latent_lam_per_noise: float = 1.0
+    latent_alpha: float = 0.5
+    edge_fraction: float = 0.15
+    shock_iters: int = 2
+    final_lambda_per_noise: float | None = None
+    tile_overlap_px: int = 16
+    final_cols_px: int = 160
+    refine_levels: int = 1
+    gamma: float = 2.2
+
+    def __post_init__(self):
+        if not 0.0 <= self.threshold < 1.0:
+            raise ValidationError(f"BlindConfig.threshold must be in [0, 1), got {self.threshold}")
+        for name in ("max_blur_px", "coarse_blur_px", "latent_lam_per_noise", "latent_alpha", "gamma"):
+            if not getattr(self, name) > 0:
+                raise ValidationError(f"BlindConfig.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("max_roll_px", "prior_weight", "l2_weight", "l1_weight", "prune"):
+            if not getattr(self, name) >= 0:
+                raise ValidationError(f"BlindConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if not self.level_ratio > 1:
+            raise ValidationError(f"BlindConfig.level_ratio must be > 1, got {self.level_ratio}")
+        for name in ("alternations", "final_alternations", "mdf_iters", "max_levels", "refine_levels",
+                     "patch_px", "min_level_px", "final_cols_px"):
+            if getattr(self, name) < 1:
+                raise ValidationError(f"BlindConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+
+@dataclass
+class BlindEstimate:
+    """The estimated MDF, the intermediate latent and how long it took."""
+
+    mdf: MDF
+    latent_grey: np.ndarray
+    levels: list = field(default_factory=list)
+    seconds: float = 0.0
+
+
+# --------------------------------------------------------------------------- helpers
+def _grey(lin: np.ndarray) -> np.ndarray:
+    return (lin.mean(axis=2) if lin.ndim == 3 else lin).astype(np.float32)
+
+
+def _scaled_K(K: np.ndarray, s: float) -> np.ndarray:
+    """Intrinsics of an image resized by ``s`` (pixel centres: ``u' = (u + ½) s − ½``)."""
+    Ks = np.array(K, dtype=np.float64)
+    Ks[0, 0] *= s
+    Ks[1, 1] *= s
+    Ks[0, 2] = (K[0, 2] + 0.5) * s - 0.5
+    Ks[1, 2] = (K[1, 2] + 0.5) * s - 0.5
+    return Ks
+
+
+def _scaled_blocks(blocks: np.ndarray, height: int, s: float, hs: int) -> np.ndarray:
+    edges = np.concatenate([blocks[:, 0], blocks[-1:, 1]]).astype(np.float64)
+    e = np.round(edges * hs / height).astype(np.int64)
+    for i in range(1, len(e)):                       # keep at least one row per block
+        e[i] = max(e[i], e[i - 1] + 1)
+    e[-1] = hs
+    for i in range(len(e) - 2, 0, -1):
+        e[i] = min(e[i], e[i + 1] - 1)
+    return np.stack([e[:-1], e[1:]], axis=1)
+
+
+def _levels(width: int, height: int, config: BlindConfig) -> list[float]:
+    """Scales of the pyramid, coarse to fine (the last is 1)."""
+    s_min = max(config.coarse_blur_px / config.max_blur_px, config.min_level_px / min(width, height))
+    n = 1
+    while n < config.max_levels and 1.0 / config.level_ratio ** n >= s_min:
+        n += 1
+    return [1.0 / config.level_ratio ** k for k in range(n - 1, -1, -1)]
+
+
+def _resample_weights(w_old: np.ndarray, step_old, half_old, step_new, half_new) -> np.ndarray:
+    """MDF weights moved to another grid by trilinear interpolation of their density."""
+    idx = grid_indices(half_new).astype(np.float64)
+    pos = idx * (np.asarray(step_new) / np.asarray(step_old)) + np.asarray(half_old)
+    out = np.empty((w_old.shape[0], *(2 * np.asarray(half_new) + 1)))
+    for b in range(w_old.shape[0]):
+        out[b] = ndimage.map_coordinates(w_old[b], pos.T, order=1, mode="constant", cval=0.0).reshape(out.shape[1:])
+    s = out.reshape(len(out), -1).sum(axis=1)
+    for b in range(len(out)):
+        if s[b] <= 0:          # lost: start that block from a delta
+            out[b][tuple(np.asarray(half_new))] = 1.0
+        else:
+            out[b] /= s[b]
+    return out
+
+
+class _Patch:
+    """One column patch of one block at one level: its Fourier data term."""
+
+    __slots__ = ("block", "S", "T", "map", "P", "shape", "energy")
+
+    def __init__(self, block, S, T, idx_map, P, shape):
+        self.block, self.S, self.T, self.map, self.P, self.shape = block, S, T, idx_map, P, shape
+
+
+def _taper(n: int, m: int) -> np.ndarray:
+    w = np.ones(n)
+    m = min(m, n // 2)
+    if m > 0:
+        ramp = 0.5 - 0.5 * np.cos(np.pi * (np.arange(m) + 0.5) / m)
+        w[:m] = ramp
+        w[n - m:] = ramp[::-1]
+    return w
+
+
+def _patches(B: np.ndarray, L: np.ndarray, blocks: np.ndarray, K: np.ndarray, rotvecs: np.ndarray,
+             patch_px: int, edge_fraction: float = 1.0) -> tuple[list[_Patch], int]:
+    """Fourier data terms of every patch for the active poses ``rotvecs``."""
+    H, W = B.shape
+    gx = lambda a: np.diff(a, axis=1, append=a[:, -1:])  # noqa: E731 (forward differences)
+    gy = lambda a: np.diff(a, axis=0, append=a[-1:, :])  # noqa: E731
+    Lx, Ly, Bx, By = gx(L), gy(L), gx(B), gy(B)
+    if edge_fraction < 1.0:
+        mag = np.hypot(Lx, Ly)
+        keep = mag >= np.quantile(mag, 1.0 - edge_fraction)
+        Lx, Ly = Lx * keep, Ly * keep
+    n_cols = int(np.clip(round(W / patch_px), 1, 8))
+    cols = np.round(np.linspace(0, W, n_cols + 1)).astype(np.int64)
+    # kernel half size: the box the active poses reach anywhere
+    corners = np.array([[0, 0], [W - 1, 0], [0, H - 1], [W - 1, H - 1], [W / 2, H / 2]])
+    r = int(np.ceil(np.abs(pose_offsets(rotvecs, K, corners)).max(initial=1.0))) + 1
+    out = []
+    for b, (r0, r1) in enumerate(blocks):
+        for c in range(n_cols):
+            c0, c1 = cols[c], cols[c + 1]
+            y0, y1 = max(r0 - r, 0), min(r1 + r, H)
+            x0, x1 = max(c0 - r, 0), min(c1 + r, W)
+            h, w = y1 - y0, x1 - x0
+            win = np.outer(_taper(h, min(r, h // 4) + 1), _taper(w, min(r, w // 4) + 1)).astype(np.float32)
+            Dh, Dw = sfft.next_fast_len(h + 2 * r + 1, real=True), sfft.next_fast_len(w + 2 * r + 1, real=True)
+            S = 0.0
+            T = 0.0
+            for La, Ba in ((Lx, Bx), (Ly, By)):
+                FL = sfft.rfft2(La[y0:y1, x0:x1] * win, s=(Dh, Dw))
+                FB = sfft.rfft2(Ba[y0:y1, x0:x1] * win, s=(Dh, Dw))
+                S = S + (FL.real ** 2 + FL.imag ** 2)
+                T = T + np.conj(FL) * FB
+            centre = (0.5 * (c0 + c1 - 1), 0.5 * (r0 + r1 - 1))
+            off = pose_offsets(rotvecs, K, [centre])[0]
+            P = splat_matrix(off, (2 * r + 1, 2 * r + 1), (r, r))
+            ky, kx = np.divmod(np.arange((2 * r + 1) ** 2), 2 * r + 1)
+            idx_map = ((ky - r) % Dh) * Dw + ((kx - r) % Dw)
+            out.append(_Patch(b, S.astype(np.float64), T.astype(np.complex128), idx_map, P, (Dh, Dw)))
+    return out, r
+
+
+def _data_grad(patches: list[_Patch], w: np.ndarray) -> np.ndarray:
+    """Gradient of ``Σ ‖(P w_b) ⊛ ∇L − ∇B‖²`` (circular Fourier model), same shape as ``w``."""
+    g = np.zeros_like(w)
+    for p in patches:
+        k = np.zeros(p.shape[0] * p.shape[1])
+        k[p.map] = p.P @ w[p.block]
+        Kf = sfft.rfft2(k.reshape(p.shape))
+        G = sfft.irfft2(p.S * Kf - p.T, s=p.shape).ravel()
+        g[p.block] += 2.0 * (p.P.T @ G[p.map])
+    return g
+
+
+def _data_hess_apply(patches, w):
+    g = np.zeros_like(w)
+    for p in patches:
+        k = np.zeros(p.shape[0] * p.shape[1])
+        k[p.map] = p.P @ w[p.block]
+        G = sfft.irfft2(p.S * sfft.rfft2(k.reshape(p.shape)), s=p.shape).ravel()
+        g[p.block] += 2.0 * (p.P.T @ G[p.map])
+    return g
+
+
+def _lipschitz(patches, shape, rng, iters: int = 8) -> float:
+    v = rng.random(shape)
+    v /= np.linalg.norm(v)
+    lam = 1.0
+    for _ in range(iters):
+        u = _data_hess_apply(patches, v)
+        lam = float(np.linalg.norm(u))
+        if lam <= 0:
+            return 1.0
+        v = u / lam
+    return 1.1 * lam
+
+
+def _prior_matrix(G: np.ndarray) -> np.ndarray:
+    """``Q`` with ``Σ_{i<j} G_ij² ‖w_i − w_j‖² = Σ_ij Q_ij ⟨w_i, w_j⟩`` (a graph Laplacian)."""
+    A = G ** 2
+    A = A + A.T
+    return np.diag(A.sum(axis=1)) - A
+
+
+def _mdf_step(patches, w0: np.ndarray, Q: np.ndarray, config: BlindConfig, rng) -> tuple[np.ndarray, dict]:
+    """FISTA on the active poses (``w0``: (n_b, n_active))."""
+    L_data = _lipschitz(patches, w0.shape, rng)
+    gp = config.prior_weight * L_data
+    g2 = config.l2_weight * L_data
+    g1 = config.l1_weight * L_data / max(w0.shape[1], 1)
+    L = L_data + 2 * gp * max(np.abs(np.linalg.eigvalsh(Q)).max(initial=0.0), 0.0) + 2 * g2
+    x = w0.copy()
+    y = x.copy()
+    t = 1.0
+    for _ in range(config.mdf_iters):
+        grad = _data_grad(patches, y) + 2 * gp * (Q @ y) + 2 * g2 * y + g1
+        x_new = np.maximum(y - grad / L, 0.0)
+        t_new = 0.5 * (1 + math.sqrt(1 + 4 * t * t))
+        y = x_new + ((t - 1) / t_new) * (x_new - x)
+        x, t = x_new, t_new
+    return x, {"lipschitz": L_data}
+
+
+def _prune_normalise(w: np.ndarray, prune: float) -> np.ndarray:
+    w = w.copy()
+    for b in range(len(w)):
+        m = w[b].max(initial=0.0)
+        if m <= 0:
+            continue
+        w[b][w[b] < prune * m] = 0.0
+        w[b] /= w[b].sum()
+    return w
+
+
+def _recentre(w: np.ndarray, half: np.ndarray, centre_block: int) -> np.ndarray:
+    """Shift every block by the whole cells of the centre block's mean pose (the gauge)."""
+    idx = grid_indices(half)
+    wc = w[centre_block].ravel()
+    if wc.sum() <= 0:
+        return w
+    shift = np.round((idx * wc[:, None]).sum(axis=0) / wc.sum()).astype(np.int64)
+    if not shift.any():
+        return w
+    out = np.zeros_like(w)
+    src = [slice(max(s, 0), n - max(-s, 0)) for s, n in zip(shift, w.shape[1:])]
+    dst = [slice(max(-s, 0), n - max(s, 0)) for s, n in zip(shift, w.shape[1:])]
+    out[(slice(None), *dst)] = w[(slice(None), *src)]
+    return out
+
+
+def _shock(I: np.ndarray, iters: int, dt: float = 0.5) -> np.ndarray:
+    """Osher–Rudin shock filter ``I ← I − dt · sign(ΔI) · |∇I|`` after a bilateral filter
+    (Cho & Lee 2009's edge prediction: restores step edges the MDF step can lock on to)."""
+    if iters <= 0:
+        return I
+    rng_ = float(np.percentile(I, 99) - np.percentile(I, 1)) or 1.0
+    J = cv2.bilateralFilter(I.astype(np.float32), 5, 0.2 * rng_, 2.0)
+    for _ in range(iters):
+        gy, gx = np.gradient(J)
+        lap = cv2.Laplacian(J, cv2.CV_32F)
+        J = J - dt * np.sign(lap) * np.hypot(gx, gy).astype(np.float32)
+    return J
+
+
+def _groups(blocks: np.ndarray, min_rows: int) -> list[list[int]]:
+    """Contiguous groups of blocks, each at least ``min_rows`` high (0: every block alone)."""
+    n = len(blocks)
+    if min_rows <= 0:
+        return [[b] for b in range(n)]
+    total = int(blocks[-1, 1] - blocks[0, 0])
+    k = int(np.clip(total // max(min_rows, 1), 1, n))
+    edges = np.round(np.linspace(0, n, k + 1)).astype(int)
+    return [list(range(edges[i], edges[i + 1])) for i in range(k)]
+
+
+def _latent(B: np.ndarray, mdf: MDF, lam: float, alpha: float, patch_px: int, overlap: int) -> np.ndarray:
+    n_cols = int(np.clip(round(mdf.width / patch_px), 1, 8))
+    grid = tile_grid_for(mdf, n_cols, overlap_px=min(overlap, max(1, int(np.diff(mdf.blocks).min()) // 2)))
+    kern = tile_kernels(mdf, grid)
+    cfg = DeconvConfig(alpha=alpha, lam=lam, beta_rate=4.0)
+    return deconvolve_tiles(B, grid, kern, cfg)
+
+
+# --------------------------------------------------------------------------- estimation
+def estimate_mdf(image_linear: np.ndarray, K: np.ndarray, exposure_ns: int, readout_ns: int,
+                 config: BlindConfig = BlindConfig(), *, initial: MDF | None = None, progress=None,
+                 cancel=None, rng: int = 0, on_level=None) -> BlindEstimate:
+    """Estimate per-block MDFs of a rolling-shutter blurred image (module docstring).
+
+    Parameters
+    ----------
+    image_linear : (H, W[, 3]) float32
+        Linear intensity (inverse camera response applied).
+    K : (3, 3)
+        Intrinsics, pixels (assumed by the caller where no calibration is known).
+    exposure_ns, readout_ns : int
+        Row exposure and readout time (first row start to last row start); they fix the
+        blocks (Γ rule) and the prior's weights.
+    config : BlindConfig
+    initial : MDF, optional
+        Start from this MDF (e.g. the gyro's, :func:`~phonedeblur.blind.mdf.mdf_from_track`)
+        at the finest ``config.refine_levels`` levels; its blocks are kept.
+    progress : callable(stage: str, done: int, total: int), optional
+    cancel : callable() -> bool, optional
+    on_level : callable(scale: float, mdf: MDF, latent: ndarray), optional
+        Called after each level with that level's MDF (its own image size) and latent.
+
+    Returns
+    -------
+    BlindEstimate
+    """
+    t_start = time.perf_counter()
+    lin = np.asarray(image_linear, dtype=np.float32)
+    if lin.ndim not in (2, 3) or min(lin.shape[:2]) < 16:
+        raise ValidationError(f"estimate_mdf: image must be (H, W[, 3]) with sides >= 16, got {lin.shape}")
+    if exposure_ns <= 0 or readout_ns < 0:
+        raise ValidationError(f"estimate_mdf: exposure_ns {exposure_ns} must be > 0 and readout_ns {readout_ns} >= 0")
+    H, W = lin.shape[:2]
+    grey = _grey(lin)
+    sigma = max(estimate_noise_std(grey), 1e-3)
+    if initial is not None:
+        if (initial.width, initial.height) != (W, H):
+            raise ValidationError(f"estimate_mdf: initial MDF is for {initial.width}x{initial.height}, "
+                                  f"image is {W}x{H}")
+        blocks = initial.blocks
+    else:
+        blocks = block_rows(H, exposure_ns, readout_ns, config.threshold)
+    G = block_overlap_weights(blocks, exposure_ns, readout_ns, H)
+    Q = _prior_matrix(G)
+    scales = _levels(W, H, config)
+    if initial is not None:
+        scales = scales[-config.refine_levels:]
+    rng_ = np.random.default_rng(rng)
+    centre_block = int(np.clip(np.searchsorted(blocks[:, 1], (H - 1) / 2, side="right"), 0, len(blocks) - 1))
+    prev = None                  # (weights, step, half)
+    levels = []
+    lam = config.latent_lam_per_noise / sigma
+    L_s = None
+    for li, s in enumerate(scales):
+        hs, ws = max(int(round(H * s)), 8), max(int(round(W * s)), 8)
+        Bs = grey if s == 1.0 else cv2.resize(grey, (ws, hs), interpolation=cv2.INTER_AREA)
+        Ks = _scaled_K(K, ws / W)
+        bl = _scaled_blocks(blocks, H, s, hs)
+        step = pose_steps(Ks, ws, hs)
+        half = np.array([math.ceil(config.max_blur_px * s), math.ceil(config.max_blur_px * s),
+                         math.ceil(config.max_roll_px * s) if config.max_roll_px * s >= config.min_roll_cells else 0],
+                        dtype=np.int64)
+        if prev is None and initial is None:
+            w = np.zeros((len(blocks), *(2 * half + 1)))
+            w[:, half[0], half[1], half[2]] = 1.0
+            active = np.ones(w.shape[1:], bool)
+        else:
+            src = (initial.weights, initial.step, initial.half) if prev is None else prev
+            w = _resample_weights(*src, step, half)
+            active = ndimage.binary_dilation((w > 0).any(axis=0), structure=np.ones((3, 3, 3), bool),
+                                             iterations=1 if prev is not None else 2)
+        # blocks too short for their own MDF at this level are pooled (the limit of an
+        # infinitely strong prior), unless the prior is off (the block-wise ablation)
+        groups = _groups(bl, config.min_block_rows if config.prior_weight > 0 else 0)
+        gbl = np.array([[bl[g[0], 0], bl[g[-1], 1]] for g in groups])
+        Qg = _prior_matrix(block_overlap_weights(gbl, exposure_ns, readout_ns, hs)) if len(groups) > 1 \
+            else np.zeros((1, 1))
+        n_alt = config.final_alternations if s == 1.0 else config.alternations
+        info = {"scale": s, "size": (hs, ws), "active_poses": int(active.sum()), "groups": len(groups)}
+        for a in range(n_alt):
+            if cancel is not None and cancel():
+                raise Cancelled("cancelled during the blind MDF estimation")
+            if progress is not None:
+                progress(f"blind level {li + 1}/{len(scales)}", a, n_alt)
+            mdf_s = MDF(Ks, ws, hs, bl, step, half, w)
+            L_s = _latent(Bs, mdf_s, lam, config.latent_alpha, config.patch_px, config.tile_overlap_px)
+            L_pred = _shock(L_s, config.shock_iters)
+            act_idx = np.flatnonzero(active.ravel())
+            rotvecs = grid_indices(half)[act_idx] * step
+            patches, _ = _patches(Bs, L_pred, gbl, Ks, rotvecs, config.patch_px, config.edge_fraction)
+            flat = w.reshape(len(blocks), -1)[:, act_idx]
+            w0 = np.stack([flat[g].mean(axis=0) for g in groups])
+            wa, st = _mdf_step(patches, w0, Qg, config, rng_)
+            full = np.zeros((len(blocks), active.size))
+            for gi, g in enumerate(groups):
+                full[np.ix_(g, act_idx)] = wa[gi]
+            w = _prune_normalise(full.reshape(w.shape), config.prune)
+            w = _recentre(w, half, centre_block)
+            info.setdefault("lipschitz", []).append(st["lipschitz"])
+        prev = (w, step, half)
+        levels.append(info)
+        if on_level is not None:
+            on_level(s, MDF(Ks, ws, hs, bl, step, half, w), L_s)
+    w, step, half = prev
+    mdf = MDF(K, W, H, blocks, step, half, w, source="blind" if initial is None else f"refined {initial.source}",
+              info={"levels": levels, "prior_weight": config.prior_weight, "noise_std": sigma})
+    return BlindEstimate(mdf=mdf, latent_grey=L_s, levels=levels, seconds=time.perf_counter() - t_start)
+
+
+def refine_mdf(image_linear: np.ndarray, initial: MDF, exposure_ns: int, readout_ns: int,
+               config: BlindConfig = BlindConfig(), **kw) -> BlindEstimate:
+    """The same MDF machinery started from a given MDF (e.g. the gyro's): the kernel
+    refinement shared with the robust-deblurring issue. ``initial.K`` is the intrinsics;
+    the finest ``config.refine_levels`` levels run. See :func:`estimate_mdf`."""
+    return estimate_mdf(image_linear, initial.K, exposure_ns, readout_ns, config, initial=initial, **kw)
