@@ -9,6 +9,7 @@ from pathlib import Path
 from rich.table import Table
 
 from ..evaluate import METHODS, EvalConfig, evaluate_session, overall, report_sections
+from ..job import Job
 from ..pipeline import PipelineConfig
 from ..recording import read_session
 from ..report import render_html, table
@@ -26,7 +27,7 @@ def add_parser(sub) -> None:
     p.add_argument("--report", default="report.html", help="HTML report to write (default report.html)")
     p.add_argument("--numbers", help="JSON of the numbers (default: the report's name with .json)")
     p.add_argument("--frame", type=int, help="main frame index (default: the middle frame with ground truth)")
-    p.add_argument("--helpers", type=int, default=4)
+    p.add_argument("--helpers", type=int, default=4, help="neighbouring frames used with the main frame")
     p.add_argument("--no-baselines", action="store_true", help="skip Richardson-Lucy and Wiener")
     add_json_flag(p)
     p.set_defaults(func=run)
@@ -39,8 +40,9 @@ def run(args) -> int:
     for path in args.recordings:
         session, _ = read_session(path)
         with console.status(f"evaluating {path}") as status:
-            numbers, images = evaluate_session(session, config, name=Path(path).name,
-                                               progress=lambda s: status.update(f"evaluating {s}"))
+            def show(stage, done, total, name=Path(path).name):
+                status.update(f"evaluating {name}: {stage} {done}/{total}")
+            numbers, images = evaluate_session(session, config, name=Path(path).name, job=Job(progress=show))
         per.append(numbers)
         sections += report_sections(numbers, images, session)
     summary = overall(per)

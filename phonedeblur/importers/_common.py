@@ -10,8 +10,11 @@ into MCAP with bounded memory (:func:`write_imported`) while
 Conventions are those of :mod:`phonedeblur.model`: int64 ns, a frame's timestamp is the
 start of exposure of its top row (camera clock), gyro in rad/s in the IMU frame with
 ``ω_cam = R_cam_imu · ω_imu``. Where a source says something else, the importer converts
-and records in ``metadata`` (``provenance.*`` keys) whether each value was measured by the
-recorder or assumed by us.
+and records in ``metadata`` (``provenance.*`` keys, see :mod:`phonedeblur.provenance`)
+whether each value was measured by the recorder, assumed by us or given by the user:
+importers write them with :func:`mark` (the one mechanism; ``info`` and the sync report
+show every ``assumed`` one), and :func:`apply_overrides` applies what the user sets
+(``focal_px``, ``exposure_ms``) over whatever the importer found, recorder values included.
 """
 
 from __future__ import annotations
@@ -28,7 +31,9 @@ import numpy as np
 
 from .. import __version__
 from ..errors import ImportFormatError, ValidationError
+from ..job import Job, as_job
 from ..model import Calibration, CameraModel, DeviceInfo, Frame, GyroSeries, Session
+from ..provenance import assumptions, focal_check, mark, parse, provenance, warn  # noqa: F401 (importers use these)
 from ..recording import GYRO_BATCH, RecordingWriter
 
 log = logging.getLogger(__name__)
@@ -107,8 +112,12 @@ class Imported:
         meta["import.gyro_trimmed"] = f"kept {len(g)} of {len(self.gyro)} samples within {margin_s} s of the frames"
         return replace(self, gyro=g, metadata=meta)
 
-    def iter_frames(self) -> Iterator[tuple[Frame, "bytes | None"]]:
-        """Decode the frames in order: ``(Frame, original encoded bytes or None)``."""
+    def iter_frames(self, job: Job | None = None) -> Iterator[tuple[Frame, "bytes | None"]]:
+        """Decode the frames in order: ``(Frame, original encoded bytes or None)``.
+
+        ``job``: progress ``("import", done, total)`` per frame; a cancel raises
+        :class:`~phonedeblur.errors.Cancelled`."""
+        job = as_job(job)
         n = 0
         for spec, (img, enc) in zip(self.frames, self.images(self.frames)):
             if (img.shape[1], img.shape[0]) != (self.camera.width, self.camera.height):
@@ -118,19 +127,68 @@ class Imported:
                     f"{self.camera.width}x{self.camera.height}")
             yield Frame(img, spec.sequence, spec.timestamp_ns, spec.exposure_ns, spec.readout_ns), enc
             n += 1
+            job.progress("import", n, len(self.frames))
         if n != len(self.frames):
             raise ImportFormatError(f"{self.metadata.get('import.source', '?')}: only {n} of "
                                     f"{len(self.frames)} frames could be decoded")
 
-    def to_session(self) -> tuple[Session, list]:
+    def to_session(self, job: Job | None = None) -> tuple[Session, list]:
         """Materialise a :class:`Session` and the per-frame original bytes (None: re-encode)."""
         frames, encoded = [], []
-        for f, enc in self.iter_frames():
+        for f, enc in self.iter_frames(job):
             frames.append(f)
             encoded.append(enc)
         session = Session(camera=self.camera, device=self.device, calibration=self.calibration,
                           frames=tuple(frames), gyro=self.gyro, metadata=dict(self.metadata))
         return session, encoded
+
+
+#: Values the user can set on any import (``--set NAME=VALUE``), overriding the recorder.
+OVERRIDES = ("focal_px", "exposure_ms")
+
+
+def apply_overrides(imported: "Imported", *, focal_px: float | None = None,
+                    exposure_ms: float | None = None) -> "Imported":
+    """Set the focal length (px, at the imported image size) and/or the exposure (ms) of
+    every frame, whatever the importer found, and mark them ``given`` in the provenance.
+
+    Overriding a recorder value is logged as a warning and recorded in the provenance
+    entry ("given: 600 px (overrides recorder: ...)"). The frames' start-of-exposure
+    timestamps are kept as the importer computed them. The given focal is checked with
+    :func:`~phonedeblur.provenance.focal_check` (field of view), a warning recorded as
+    ``warning.focal_px``.
+    """
+    meta = dict(imported.metadata)
+    camera, cal, frames = imported.camera, imported.calibration, imported.frames
+    where = meta.get("import.source", "?")
+    if focal_px is not None:
+        f = float(focal_px)
+        if not np.isfinite(f) or f <= 0:
+            raise ImportFormatError(f"focal_px={focal_px!r}: must be a positive number of pixels")
+        src, detail = parse(meta.get("provenance.focal_px", "assumed: (unknown)"))
+        was = f"{camera.focal_px:g} px, {src}: {detail}"
+        if src == "recorder":
+            log.warning("%s: focal_px %g px given; overrides the recorder's %g px", where, f, camera.focal_px)
+        camera = camera.with_focal(f)
+        cal = replace(cal, focal_px=camera.focal_px)
+        mark(meta, "focal_px", "given", f"{f:g} px (import option; was {was})")
+        meta.pop("warning.focal_px", None)
+        for w in focal_check(f, camera.width, camera.height):
+            warn(meta, "focal_px", w)
+    if exposure_ms is not None:
+        e = int(round(float(exposure_ms) * 1e6))
+        if e <= 0:
+            raise ImportFormatError(f"exposure_ms={exposure_ms!r}: must be > 0")
+        src, detail = parse(meta.get("provenance.exposure", "assumed: (unknown)"))
+        old = sorted({s.exposure_ns for s in frames})
+        old_txt = (f"{old[0] / 1e6:g} ms" if len(old) == 1 else
+                   f"{old[0] / 1e6:g}–{old[-1] / 1e6:g} ms") if old else "none"
+        if src == "recorder":
+            log.warning("%s: exposure %g ms given; overrides the recorder's %s", where, exposure_ms, old_txt)
+        frames = tuple(replace(s, exposure_ns=e) for s in frames)
+        was = "" if (old == [e] and src == "assumed") else f"; was {old_txt}, {src}: {detail}"
+        mark(meta, "exposure", "given", f"{float(exposure_ms):g} ms (import option{was})")
+    return replace(imported, camera=camera, calibration=cal, frames=frames, metadata=meta)
 
 
 def base_metadata(fmt: str, src: Path, **extra: str) -> dict:
@@ -516,7 +574,7 @@ def _median_flow(a: np.ndarray, b: np.ndarray) -> float:
 
 
 # --------------------------------------------------------------------------- writing
-def write_imported(imported: Imported, output: str | Path, *, quality: int = 95) -> dict:
+def write_imported(imported: Imported, output: str | Path, *, quality: int = 95, job: Job | None = None) -> dict:
     """Stream an :class:`Imported` into a recording with bounded memory.
 
     The same layout as :func:`phonedeblur.recording.write_session` (camera and calibration
@@ -530,7 +588,7 @@ def write_imported(imported: Imported, output: str | Path, *, quality: int = 95)
     if t0 < 0:
         raise ImportFormatError(f"{imported.metadata.get('import.source', '?')}: times before 0 ns ({t0} ns) "
                                 f"cannot be written (MCAP log times are unsigned)")
-    w = RecordingWriter(output)
+    w = RecordingWriter(output, frame_id=meta.get("import.camera_frame_id", "camera"))
     w.start(imported.device, extra_metadata=meta)
     w.add_camera(imported.camera, t0)
     w.add_calibration(imported.calibration, t0)
@@ -543,7 +601,7 @@ def write_imported(imported: Imported, output: str | Path, *, quality: int = 95)
             w.add_gyro(GyroSeries(gt[gi:j], imported.gyro.omega_rad_s[gi:j]))
             gi = j
 
-    for frame, enc in imported.iter_frames():
+    for frame, enc in imported.iter_frames(job):
         flush_gyro(frame.timestamp_ns)
         w.add_frame(frame, quality=quality, encoded=enc)
         n_frames += 1
