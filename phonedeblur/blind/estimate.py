@@ -76,12 +76,12 @@ class BlindConfig:
     max_roll_px : float
         Half size in θz, pixels of motion at the farthest corner (12).
     prior_weight : float
-        ``γ_Γ`` of seed 000's prior relative to the data term's curvature (see
-        :func:`refine_mdf`); 0: block-wise estimation without the prior (the ablation).
+        ``γ_Γ`` of seed 000's prior relative to the data term's curvature (its
+        largest eigenvalue, by power iteration) (0.01); 0: block-wise estimation without the prior (the ablation).
     l2_weight, l1_weight : float
         ``γ₂``, ``γ₁`` relative to the data term's curvature.
     prune : float
-        After each MDF step, weights below ``prune`` × the block's maximum are dropped.
+        After each MDF step, weights below ``prune`` × the block's maximum are dropped (0.25).
     level_ratio : float
         Pyramid scale ratio between levels (√2).
     coarse_blur_px : float
@@ -93,7 +93,7 @@ class BlindConfig:
     alternations : int
         Latent/MDF alternations per level (3; the finest level takes ``final_alternations``).
     final_alternations : int
-        Alternations at the finest level (2).
+        Alternations at the finest level (1).
     mdf_iters : int
         FISTA iterations per MDF step (40).
     patch_px : int
@@ -107,7 +107,7 @@ class BlindConfig:
     latent_lam_per_noise : float
         Data weight of the intermediate latent steps, ``λ = latent_lam_per_noise / σ``
         (σ: noise std of the full-resolution linear grey image) — a stronger prior than
-        the final deconvolution's, whose sparse edges drive the MDF step (1.0).
+        the final deconvolution's, whose sparse edges drive the MDF step (2.0).
     latent_alpha : float
         Exponent of the intermediate latent's prior (0.5).
     edge_fraction : float
@@ -132,21 +132,21 @@ class BlindConfig:
     threshold: float = 0.8
     max_blur_px: float = 40.0
     max_roll_px: float = 12.0
-    prior_weight: float = 0.1
+    prior_weight: float = 0.01
     l2_weight: float = 1e-3
     l1_weight: float = 0.0
-    prune: float = 0.05
+    prune: float = 0.25
     level_ratio: float = math.sqrt(2.0)
     coarse_blur_px: float = 5.0
     min_level_px: int = 48
     max_levels: int = 8
-    alternations: int = 3
-    final_alternations: int = 2
+    alternations: int = 1
+    final_alternations: int = 1
     mdf_iters: int = 40
     patch_px: int = 128
     min_block_rows: int = 32
     min_roll_cells: float = 2.0
-    latent_lam_per_noise: float = 1.0
+    latent_lam_per_noise: float = 2.0
     latent_alpha: float = 0.5
     edge_fraction: float = 0.15
     shock_iters: int = 2

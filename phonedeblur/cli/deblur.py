@@ -10,11 +10,12 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from ..align import AlignConfig, available_detectors
-from ..errors import Cancelled, PhonedeblurError
+from ..errors import Cancelled, GyroCoverageError, PhonedeblurError, SyncError
 from ..job import Job
 from ..pipeline import ALIGN_MODES, RECTIFY_MODES, SYNC_MODES, PipelineConfig, choose_frame, deblur_frame, resolve_calibration
 from ..recording import read_session
 from ._common import add_json_flag, console, err_console, print_json
+from .deblur_blind import add_arguments as add_blind_arguments, run_blind
 
 
 def add_parser(sub) -> None:
@@ -47,6 +48,7 @@ def add_parser(sub) -> None:
     p.add_argument("--detector", default="orb", help=f"feature detector ({', '.join(available_detectors())})")
     p.add_argument("--gamma", type=float, default=2.2, help="camera response gamma (1: linear)")
     p.add_argument("--single-out", help="also write the single-frame result here")
+    add_blind_arguments(p)
     add_json_flag(p)
     p.set_defaults(func=run)
 
@@ -63,6 +65,10 @@ def run(args) -> int:
         raise PhonedeblurError(f"{args.recording}: no frames")
     config = PipelineConfig(helpers=args.helpers, sync=args.sync, rectify=args.rectify, alignment=args.alignment,
                             gamma=args.gamma, align=replace(AlignConfig(), detector=args.detector))
+    if args.blind:
+        return run_blind(args, session, "requested", _write)
+    if args.fallback == "blind" and len(session.gyro) < 2:
+        return run_blind(args, session, f"fallback: the recording has {len(session.gyro)} gyro samples", _write)
     results = []
     with Progress(TextColumn("{task.description:<14}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                   TimeElapsedColumn(), console=err_console, transient=True, disable=args.json) as bar:
@@ -73,8 +79,18 @@ def run(args) -> int:
             bar.update(task, description=f"{prefix}{stage}"[:40], completed=done, total=total)
 
         job = Job(progress=show)
-        with job.stage("sync"):
-            calibration, R, sync_result = resolve_calibration(session, config, job=job)
+        try:
+            with job.stage("sync"):
+                calibration, R, sync_result = resolve_calibration(session, config, job=job)
+        except (SyncError, GyroCoverageError) as e:
+            if args.fallback != "blind":
+                raise
+            fallback = f"fallback: {e}"
+        else:
+            fallback = None
+        if fallback is not None:
+            bar.stop()
+            return run_blind(args, session, fallback, _write)
         sync_summary = None if sync_result is None else sync_result.summary()
         if args.all:
             indices = list(range(len(session.frames)))
