@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.signal import fftconvolve
 
+__all__ = ["aligned_psnr", "kernel_ncc", "register_translation"]
+
 
 def kernel_ncc(estimate: np.ndarray, reference: np.ndarray, *, max_shift_px: int | None = None) -> float:
     """Normalised cross-correlation of two kernels, maximised over integer shifts.

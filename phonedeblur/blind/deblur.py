@@ -23,6 +23,8 @@ from ..response import GammaResponse
 from .estimate import BlindConfig, BlindEstimate, estimate_mdf
 from .mdf import MDF, tile_grid_for, tile_kernels
 
+__all__ = ["BlindResult", "deblur_frame_blind", "deblur_image_blind", "final_latent"]
+
 
 @dataclass
 class BlindResult:

@@ -58,6 +58,8 @@ from ..response import GammaResponse
 from .mdf import MDF, block_overlap_weights, block_rows, grid_indices, pose_offsets, pose_steps, splat_matrix, \
     tile_grid_for, tile_kernels
 
+__all__ = ["BlindConfig", "BlindEstimate", "estimate_mdf", "refine_mdf"]
+
 log = logging.getLogger(__name__)
 
 

@@ -52,6 +52,9 @@ from ..motion import OrientationTrack, quat_from_rotvec, quat_to_matrix, quat_to
     quat_multiply
 from ..tiles import TileGrid
 
+__all__ = ["MDF", "block_overlap_weights", "block_rows", "empty_mdf", "grid_indices", "mdf_blur", "mdf_from_track",
+           "pose_homographies", "pose_offsets", "pose_steps", "splat_matrix", "tile_grid_for", "tile_kernels"]
+
 
 # --------------------------------------------------------------------------- blocks (Γ rule)
 def block_rows(height: int, exposure_ns: float, readout_ns: float, threshold: float = 0.8) -> np.ndarray:
