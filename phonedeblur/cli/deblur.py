@@ -12,7 +12,8 @@ from rich.table import Table
 from ..align import AlignConfig, available_detectors
 from ..errors import Cancelled, GyroCoverageError, PhonedeblurError, SyncError
 from ..job import Job
-from ..pipeline import ALIGN_MODES, RECTIFY_MODES, SYNC_MODES, PipelineConfig, choose_frame, deblur_frame, resolve_calibration
+from ..pipeline import ALIGN_MODES, RECTIFY_MODES, SYNC_MODES, PipelineConfig, choose_frame, deblur_frame
+from ..prepare import prepare
 from ..recording import read_session
 from ._common import add_json_flag, console, err_console, print_json
 from .deblur_blind import add_arguments as add_blind_arguments, run_blind
@@ -80,36 +81,27 @@ def run(args) -> int:
 
         job = Job(progress=show)
         try:
-            with job.stage("sync"):
-                calibration, R, sync_result = resolve_calibration(session, config, job=job)
+            prepared = prepare(session, config, job)
         except (SyncError, GyroCoverageError) as e:
             if args.fallback != "blind":
                 raise
-            fallback = f"fallback: {e}"
-        else:
-            fallback = None
-        if fallback is not None:
             bar.stop()
-            return run_blind(args, session, fallback, _write)
-        sync_summary = None if sync_result is None else sync_result.summary()
+            return run_blind(args, session, f"fallback: {e}", _write)
         if args.all:
             indices = list(range(len(session.frames)))
         else:
             indices = [choose_frame(session, index=args.frame,
                                     time_ns=None if args.time is None else int(round(args.time * 1e9)),
-                                    sharpest=args.sharpest, calibration=calibration, R_cam_imu=R)]
+                                    sharpest=args.sharpest, prepared=prepared)]
         for n, idx in enumerate(indices):
             prefix = f"frame {n + 1}/{len(indices)}: "
             try:
-                r = deblur_frame(session, idx, config, calibration=calibration, R_cam_imu=R, job=job)
+                r = deblur_frame(session, idx, config, prepared=prepared, job=job)
             except PhonedeblurError as e:
                 if not args.all or isinstance(e, Cancelled):
                     raise
                 err_console.print(f"[yellow]frame {idx}: skipped: {e}[/]")
                 continue
-            r.sync = sync_summary
-            if sync_summary is not None:
-                r.timings_s = {"sync": job.timings_s["sync"], **r.timings_s}
             out = str(Path(args.output) / f"frame_{r.sequence:06d}.png") if args.all else args.output
             _write(out, r.image)
             if args.single_out and not args.all:
@@ -121,7 +113,7 @@ def run(args) -> int:
     if args.json:
         print_json(summary if args.all else summary[0])
         return 0
-    _print_summary(results, sync_summary, report)
+    _print_summary(results, prepared, report)
     return 0
 
 
