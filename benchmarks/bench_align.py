@@ -9,7 +9,7 @@ methods chosen, the median / max corner error (px, :func:`corner_error_px`) of t
 homography and of the feature homography alone, and the time per pair as a ratio to the
 baseline variant (ORB, gyro-guided, LK-refined: the default) timed in the same run.
 
-Run: ``/work/venv/bin/python benchmarks/bench_align.py [--small] [--repeat N]``.
+Run: ``python benchmarks/bench_align.py [--small] [--repeat N]``.
 """
 
 from __future__ import annotations

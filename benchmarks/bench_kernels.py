@@ -2,9 +2,9 @@
 
 Run::
 
-    /work/venv/bin/python benchmarks/bench_kernels.py            # both parts
-    /work/venv/bin/python benchmarks/bench_kernels.py --timing   # speed only
-    /work/venv/bin/python benchmarks/bench_kernels.py --accuracy [--seeds 3]
+    python benchmarks/bench_kernels.py            # both parts
+    python benchmarks/bench_kernels.py --timing   # speed only
+    python benchmarks/bench_kernels.py --accuracy [--seeds 3]
 
 Timing: all tile kernels of a 720×480 frame (grid choice + rendering, ``frame_kernels``),
 and rendering alone on a given grid, as a ratio to one ``numpy.fft.rfft2`` of the same

@@ -23,20 +23,17 @@ frames (static PSNR, full-frame PSNR with the moved block, PSNR inside the block
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from phonedeblur.deconv import DeconvConfig  # noqa: E402
-from phonedeblur.kernels import KernelConfig  # noqa: E402
-from phonedeblur.metrics import psnr  # noqa: E402
-from phonedeblur.pipeline import PipelineConfig, deblur_frame, resolve_calibration  # noqa: E402
-from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session  # noqa: E402
+from phonedeblur.deconv import DeconvConfig
+from phonedeblur.kernels import KernelConfig
+from phonedeblur.metrics import psnr
+from phonedeblur.pipeline import PipelineConfig, deblur_frame
+from phonedeblur.prepare import prepare
+from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session
 
 SCENES = ["rocket", "chelsea", "camera", "immunohistochemistry", "coins", "hubble_deep_field", "clock", "brick"]
 
@@ -61,9 +58,10 @@ def quality(args):
           f"{'gap1':>6s} {'gapM':>6s}  td_err_ms  tiles")
     for name, s, idx in sessions(args.sessions, w, h):
         ref = s.truth.latent[s.frames[idx].sequence]
-        cal, R, _ = resolve_calibration(s, PipelineConfig())
-        est = deblur_frame(s, idx, PipelineConfig(), calibration=cal, R_cam_imu=R)
-        o = deblur_frame(replace(s, gyro=s.truth.gyro), idx, PipelineConfig(alignment="gyro"),
+        p = prepare(s, PipelineConfig())
+        cal = p.calibration
+        est = deblur_frame(s, idx, PipelineConfig(), calibration=cal, R_cam_imu=p.R_cam_imu)
+        o = deblur_frame(replace(s, gyro=s.truth.gyro), idx, PipelineConfig(align_mode="gyro"),
                          calibration=s.truth.calibration, R_cam_imu=s.device.R_cam_imu)
         # border gap: interior PSNR (crop = the largest kernel's size) minus full-frame PSNR
         crop = max(max(k.shape) for row in est.kernels.kernels for k in row)
@@ -82,7 +80,8 @@ def quality(args):
 
 def speed(args):
     name, s, idx = next(sessions(1, 720, 480))
-    cal, R, _ = resolve_calibration(s, PipelineConfig())
+    p = prepare(s, PipelineConfig())
+    cal, R = p.calibration, p.R_cam_imu
     single, multi = [], []
     for _ in range(args.repeat):
         t = time.perf_counter()

@@ -7,9 +7,9 @@ map and remap for CPU), and prints the ratio CPU/GL (> 1: GL is faster). The one
 set-up (context, shaders, mesh for the size) is reported separately, as is the agreement
 of the two outputs.
 
-    /work/venv/bin/python benchmarks/bench_rectify.py            # 720x480 and 1080p
-    /work/venv/bin/python benchmarks/bench_rectify.py --quick    # fewer repetitions
-    /work/venv/bin/python benchmarks/bench_rectify.py --json
+    python benchmarks/bench_rectify.py            # 720x480 and 1080p
+    python benchmarks/bench_rectify.py --quick    # fewer repetitions
+    python benchmarks/bench_rectify.py --json
 """
 
 from __future__ import annotations

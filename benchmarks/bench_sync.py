@@ -205,12 +205,12 @@ def _half(session):
     return dataclasses.replace(session, frames=frames, camera=cam, calibration=cal)
 
 
-def real() -> int:
+def real(data: Path = REAL) -> int:
     from phonedeblur.importers import import_recording
 
     cases = [("videoimucapture_sevivi", "videoimucapture", {}), ("lhaippp_cc9_gyro_video", "cc9", {})]
     for name, fmt, opts in cases:
-        src = REAL / name
+        src = data / name
         t = time.perf_counter()
         s = import_recording(src, fmt, **opts)
         t_imp = time.perf_counter() - t
@@ -250,6 +250,7 @@ def main(argv=None) -> int:
     p.add_argument("what", choices=("table", "throughput", "live", "real"))
     p.add_argument("--seeds", type=int, default=10)
     p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--data", type=Path, default=REAL, help="real: the folder of the real sample recordings")
     a = p.parse_args(argv)
     if a.what == "table":
         return table(a.seeds, a.seconds)
@@ -257,7 +258,7 @@ def main(argv=None) -> int:
         return throughput(a.seconds)
     if a.what == "live":
         return live(a.seconds)
-    return real()
+    return real(a.data)
 
 
 if __name__ == "__main__":

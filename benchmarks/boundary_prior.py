@@ -20,16 +20,13 @@ import argparse
 import itertools
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import scipy.fft as sfft
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from bench_deconv import disp, make_case, motion_kernel, psnr  # noqa: E402
-from phonedeblur.deconv import DeconvConfig, default_lambda, shrink  # noqa: E402
+# bench_deconv is a sibling: Python puts the script's own folder first on the path
+from bench_deconv import disp, make_case, motion_kernel, psnr
+from phonedeblur.deconv import DeconvConfig, default_lambda, shrink
 
 
 def exact_masked(B: np.ndarray, k: np.ndarray, lam: float, *, edge_rho: float = 1.0,

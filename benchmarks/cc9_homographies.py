@@ -26,7 +26,7 @@ importer (``phonedeblur.importers``, format ``cc9``) when it exists, else (or wi
    upstream (band 5, the band holding the centre row, and each band), plus the full
    :func:`align_pair` decision per pair.
 
-Run: ``/work/venv/bin/python benchmarks/cc9_homographies.py [--data DIR] [--json OUT]``.
+Run: ``python benchmarks/cc9_homographies.py [--data DIR] [--json OUT]``.
 """
 
 from __future__ import annotations
@@ -48,9 +48,12 @@ from phonedeblur.model import Calibration, GyroSeries
 from phonedeblur.motion import orientation_track
 from phonedeblur.sync.coarse import signed_permutations
 
-DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "lhaippp_cc9_gyro_video"
-if not DEFAULT_DATA.exists():
-    DEFAULT_DATA = Path("/work/shared/data/real/lhaippp_cc9_gyro_video")
+#: Default ``--data``: ``../shared/data/real`` beside the repository root (the team's shared
+#: folder), else ``shared/data/real`` inside it.
+_ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_DATA = next((p / "lhaippp_cc9_gyro_video" for p in (_ROOT.parent / "shared" / "data" / "real",
+                                                           _ROOT / "shared" / "data" / "real") if p.is_dir()),
+                    _ROOT.parent / "shared" / "data" / "real" / "lhaippp_cc9_gyro_video")
 
 #: Upstream intrinsics at 800x600 (README; upstream's K also has a skew of -0.6974 px).
 K_CC9 = np.array([[573.8534, 0.0, 406.0101], [0.0, 575.0448, 309.0112], [0.0, 0.0, 1.0]])

@@ -1,17 +1,17 @@
 #!/usr/bin/env bash
 # Short, prepared check of the GL rolling-shutter path on a machine with a real GPU.
 # Not used by the tests. Takes ~1 minute; needs the package importable by $PYTHON
-# (default: /work/venv/bin/python if present, else python3) and an EGL-capable driver.
+# (default: python3) and an EGL-capable driver.
 #
-#   bash benchmarks/gpu_check.sh            # results on stdout, JSON in ${OUT:-/tmp}/gpu_check
+#   bash benchmarks/gpu_check.sh            # results on stdout, JSON in ${OUT:-.}/gpu_check
 #
 # It reports (1) which GL renderer the headless EGL context got, (2) GL == CPU on real-sized
 # frames and the mesh exactness (the GL tests of tests/test_rolling_shutter.py), and (3) the
 # GL vs CPU benchmark run side by side on this machine (bench_rectify.py).
 set -u
 cd "$(dirname "$0")/.."
-PY=${PYTHON:-$( [ -x /work/venv/bin/python ] && echo /work/venv/bin/python || echo python3 )}
-DEST=${OUT:-/tmp}/gpu_check
+PY=${PYTHON:-python3}
+DEST=${OUT:-.}/gpu_check
 mkdir -p "$DEST"
 status=0
 

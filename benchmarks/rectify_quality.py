@@ -6,7 +6,7 @@ the valid interior, next to the unrectified frame's (the baseline); mesh exactne
 the GL warp (interpolated source position vs the fixed-point inverse) for several mesh
 spacings; GL vs CPU pixel differences.
 
-    /work/venv/bin/python benchmarks/rectify_quality.py
+    python benchmarks/rectify_quality.py
 """
 
 from __future__ import annotations

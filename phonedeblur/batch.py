@@ -475,7 +475,7 @@ def _evaluate_task(path: str, plan: dict, index: int, config: BatchConfig, image
     # the plan's calibration, used as the recording's (the sync ran once, in the plan)
     session = replace(session, calibration=_cal_from_json(rec["calibration"]),
                       device=replace(session.device, R_cam_imu=np.array(rec["R_cam_imu"])))
-    ecfg = replace(config.evaluation, pipeline=replace(_task_pipeline(config.pipeline), sync="recording"), frame=local)
+    ecfg = replace(config.evaluation, pipeline=replace(_task_pipeline(config.pipeline), sync_mode="recording"), frame=local)
     numbers, images = evaluate_session(session, ecfg, name=Path(path).name)
     _write_png(Path(image_path), images["multi"])
     methods = numbers["methods"]

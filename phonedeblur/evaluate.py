@@ -147,8 +147,7 @@ def evaluate_session(session: Session, config: EvalConfig = EvalConfig(), *, nam
     images["_sync"] = prep.sync if prep.sync_failure is None else None
     numbers["sync"] = {"seconds": prep.timings_s.get("sync", 0.0), "failed": prep.sync_failure,
                        "summary": None if prep.sync_failure else prep.sync_summary(), "how": prep.how,
-                       "calibration": {"source": cal.source, "td_ms": cal.td_ns / 1e6, "focal_px": cal.focal_px,
-                                       "readout_ms": cal.readout_ns / 1e6, "bias_rad_s": cal.bias_rad_s.tolist()}}
+                       "calibration": cal.as_dict()}
     if has_truth:
         numbers["sync"]["errors"] = _sync_errors(cal, truth.calibration)
 
@@ -165,7 +164,7 @@ def evaluate_session(session: Session, config: EvalConfig = EvalConfig(), *, nam
 
     if has_truth and truth.gyro is not None:
         oracle_session = replace(session, gyro=truth.gyro)
-        ocfg = replace(config.pipeline, alignment="gyro")
+        ocfg = replace(config.pipeline, align_mode="gyro")
         with job.stage("oracle"):
             o = deblur_frame(oracle_session, idx, ocfg, calibration=truth.calibration,
                              R_cam_imu=session.device.R_cam_imu, job=job)

@@ -80,7 +80,9 @@ class KernelConfig:
         applies it to kernels that carry the rolling shutter (``rectify="none"``) only.
     tolerance_px : float
         Largest deviation, over the exposure, of a trajectory inside a tile core from the
-        trajectory at its centre, that the grid aims for (0.5 px).
+        trajectory at its centre, that the grid aims for (1.0 px, the pipeline's: over 8
+        simulated sessions 0.5 px gains 0.18 dB at twice the deconvolution time,
+        ``benchmarks/bench_pipeline.py tune``).
     probe_grid : (int, int)
         Probe points (rows, columns) over the image used to measure the blur variation
         (9, 13).
@@ -106,7 +108,7 @@ class KernelConfig:
     max_tiles: tuple = (16, 16)
     min_tile_px: int = 32
     gamma_threshold: float = 0.8
-    tolerance_px: float = 0.5
+    tolerance_px: float = 1.0
     probe_grid: tuple = (9, 13)
     probe_samples: int = 32
     row_window: str = "observed"

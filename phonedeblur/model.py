@@ -174,6 +174,13 @@ class Calibration:
             raise ValidationError(f"Calibration.bias_rad_s must be 3 finite values, got {b}")
         object.__setattr__(self, "bias_rad_s", b)
 
+    def as_dict(self) -> dict:
+        """JSON-ready ``{"source", "td_ms", "focal_px", "readout_ms", "bias_rad_s", "std"}``
+        (times in ms; ``std`` as stored, same units as the fields it names)."""
+        return {"source": self.source, "td_ms": self.td_ns / 1e6, "focal_px": self.focal_px,
+                "readout_ms": self.readout_ns / 1e6, "bias_rad_s": self.bias_rad_s.tolist(),
+                "std": {k: float(v) for k, v in self.std.items()}}
+
 
 @dataclass(frozen=True)
 class Frame:

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field, replace
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import cv2
 import numpy as np
@@ -45,11 +45,17 @@ from .prepare import Prepared, prepare
 from .response import GammaResponse
 from .tiles import TileGrid
 
+if TYPE_CHECKING:  # pragma: no cover
+    from .sync import SyncConfig
+
 log = logging.getLogger(__name__)
 
 SYNC_MODES = ("auto", "estimate", "recording")
 RECTIFY_MODES = ("auto", "gl", "cpu", "none")
 ALIGN_MODES = ("features", "gyro")
+
+#: The helper frames' deconvolution: β ×16 per step (see :attr:`PipelineConfig.helper_deconv`).
+HELPER_DECONV = DeconvConfig(beta_rate=16.0)
 
 
 @dataclass(frozen=True)
@@ -61,7 +67,7 @@ class PipelineConfig:
     helpers : int
         Neighbouring frames used as helpers (0: single-frame only). Default 4 (seed 001
         uses two before and two after).
-    sync : {"auto", "estimate", "recording"}
+    sync_mode : {"auto", "estimate", "recording"}
         ``"auto"``: use the recording's calibration if it is ``estimated`` or ``truth``,
         else run the sync; ``"estimate"``: always run it; ``"recording"``: use the
         recording's calibration as it is, whatever its source.
@@ -72,7 +78,7 @@ class PipelineConfig:
         ``"none"``: rolling shutter is undone by the deconvolution itself through kernels
         that carry each row's shift. Rectifying first measured +0.20 dB over ``"none"`` at
         the same time (8 sessions, ``benchmarks/bench_pipeline.py tune --only rectify``).
-    alignment : {"features", "gyro"}
+    align_mode : {"features", "gyro"}
         Register helpers by features (with the gyro as guess, check and fallback) or by
         the gyro homography alone.
     gamma : float
@@ -88,18 +94,20 @@ class PipelineConfig:
         ``None`` uses :func:`~phonedeblur.deconv.default_lambda` (tuned on PNG data with
         the true kernels). Ignored when ``deconv.lam`` is set.
     kernels : KernelConfig
-        Tile grid tolerance 1.0 px (KernelConfig's own default is 0.5): over 8 simulated
-        sessions it costs 0.18 dB and halves the deconvolution time
-        (``benchmarks/bench_pipeline.py tune``).
+        The stage's own defaults (a stage called directly behaves as in the pipeline).
+    deconv : DeconvConfig
+        Deconvolution of the main frame (single and multi-frame), the stage's defaults.
     helper_deconv : DeconvConfig or None
-        Deconvolution of the helper frames (``None``: the same as ``deconv``). Default:
-        β grows ×16 per step (3 steps instead of 7): over 8 sessions the multi-frame
-        result is 0.33 dB *better* than with fully deconvolved helpers (less ringing and
-        noise in the targets of the penalty) and the pipeline 25 % faster
-        (``benchmarks/bench_pipeline.py tune --only helper_deconv``).
-    align : AlignConfig
-        1000 ORB features (AlignConfig's own default is 3000): on the samples the same
-        PSNR and alignment to within 0.1 px of the gyro, at a quarter of the time.
+        Deconvolution of the helper frames (``None``: the same as ``deconv``). Default
+        :data:`HELPER_DECONV`: β grows ×16 per step (3 steps instead of 7): over 8
+        sessions the multi-frame result is 0.33 dB *better* than with fully deconvolved
+        helpers (less ringing and noise in the targets of the penalty) and the pipeline
+        25 % faster (``benchmarks/bench_pipeline.py tune --only helper_deconv``).
+    align_config : AlignConfig
+        Feature registration of the helpers, the stage's defaults.
+    sync_config : SyncConfig or None
+        Settings of :func:`phonedeblur.sync.synchronise` (None: its defaults); checked
+        when the sync runs (importing the sync module here would cost ~1.5 s).
     helper_agreement : float or None
         Leave out of each helper's mask the regions where it disagrees with the main
         frame's single-frame result (moved objects, parallax): the tolerance ``factor`` of
@@ -107,20 +115,20 @@ class PipelineConfig:
     """
 
     helpers: int = 4
-    sync: str = "auto"
+    sync_mode: str = "auto"
     rectify: str = "auto"
-    alignment: str = "features"
+    align_mode: str = "features"
     gamma: float = 2.2
     lambda_per_noise: float | str | None = "auto"
-    kernels: KernelConfig = KernelConfig(tolerance_px=1.0)
+    kernels: KernelConfig = KernelConfig()
     deconv: DeconvConfig = DeconvConfig()
-    helper_deconv: DeconvConfig | None = DeconvConfig(beta_rate=16.0)
-    align: AlignConfig = AlignConfig(n_features=1000)
-    sync_config: object = None  # phonedeblur.sync.SyncConfig; None: its defaults
+    helper_deconv: DeconvConfig | None = HELPER_DECONV
+    align_config: AlignConfig = AlignConfig()
+    sync_config: "SyncConfig | None" = None
     helper_agreement: float | None = 8.0
 
     def __post_init__(self):
-        for name, allowed in (("sync", SYNC_MODES), ("rectify", RECTIFY_MODES), ("alignment", ALIGN_MODES)):
+        for name, allowed in (("sync_mode", SYNC_MODES), ("rectify", RECTIFY_MODES), ("align_mode", ALIGN_MODES)):
             if getattr(self, name) not in allowed:
                 raise ValidationError(f"PipelineConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if self.helpers < 0:
@@ -419,8 +427,8 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
         h_lin, h_tk = _single(session, h, track, K, calibration, config, job, grid=tk.grid)[:2]
         with job.stage("align"):
             H_gyro = frame_gyro_homography(track, K, main, hf, calibration.readout_ns)
-            if config.alignment == "features":
-                al = align_pair(single_u8, resp.to_display_u8(h_lin), H_gyro, config.align)
+            if config.align_mode == "features":
+                al = align_pair(single_u8, resp.to_display_u8(h_lin), H_gyro, config.align_config)
                 H, method = al.H, al.method
                 extra = dict(n_inliers=al.n_inliers, gyro_disagreement_px=al.gyro_disagreement_px, reason=al.reason)
             else:
@@ -451,6 +459,6 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
 
 __all__ = [
     "ALIGN_MODES", "DeblurResult", "HelperRecord", "LAMBDA_PER_NOISE_BY_JPEG", "PipelineConfig",
-    "RECTIFY_MODES", "SYNC_MODES", "choose_frame", "choose_helpers", "deblur_frame", "lambda_per_noise_for",
+    "RECTIFY_MODES", "SYNC_MODES", "HELPER_DECONV", "choose_frame", "choose_helpers", "deblur_frame", "lambda_per_noise_for",
     "resolve_calibration"
 ]

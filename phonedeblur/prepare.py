@@ -13,12 +13,12 @@ The decision (``Prepared.how``), in this order:
   ``R_cam_imu=``): an oracle's truth, or an estimate made elsewhere, e.g. the live
   :class:`~phonedeblur.sync.SyncFilter`; ``how`` is ``"estimated"`` when that calibration's
   ``source`` is ``"estimated"``, else ``"given"``. No sync runs.
-* **recording** — ``config.sync == "auto"`` and the recording's calibration is an estimate
+* **recording** — ``config.sync_mode == "auto"`` and the recording's calibration is an estimate
   or the simulator's truth (``source`` ``"estimated"``/``"truth"``): used as it is.
 * **estimated** — otherwise (``"auto"`` with a nominal calibration, or ``"estimate"``) the
   offline sync (:func:`phonedeblur.sync.synchronise`) runs; its verdict must be ``good``.
 * **forced** — the recording's calibration used although it is not an estimate:
-  ``config.sync == "recording"``, or the sync failed and the caller passed
+  ``config.sync_mode == "recording"``, or the sync failed and the caller passed
   ``allow_unsynced=True`` (evaluation, a live session that allows it); ``sync_failure``
   says why.
 * **refused** — the sync failed and ``allow_unsynced`` is False: :class:`SyncError` is
@@ -136,14 +136,18 @@ def prepare(session: Session, config: "PipelineConfig | None" = None, job: Job |
         cal = calibration
         how = "estimated" if cal.source == "estimated" else "given"
         reason = f"{cal.source} calibration given by the caller"
-    elif config.sync == "recording" or (config.sync == "auto" and session.calibration.source in ("estimated", "truth")):
+    elif config.sync_mode == "recording" or (config.sync_mode == "auto" and session.calibration.source in ("estimated", "truth")):
         cal = session.calibration
         how = "recording" if cal.source in ("estimated", "truth") else "forced"
         reason = f"the recording's {cal.source} calibration" + (
             "" if how == "recording" else ", used as it is (sync 'recording')")
     else:
+        from .errors import ValidationError
         from .sync import SyncConfig, synchronise
 
+        if config.sync_config is not None and not isinstance(config.sync_config, SyncConfig):
+            raise ValidationError(f"PipelineConfig.sync_config must be a SyncConfig or None, "
+                                  f"got {type(config.sync_config).__name__}")
         sync_job = job.child()
         with sync_job.stage("sync"):
             sync = synchronise(session, config.sync_config or SyncConfig(), job=sync_job)

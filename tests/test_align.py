@@ -200,7 +200,7 @@ def test_flat_scene_takes_the_gyro():
 # --------------------------------------------------------------------------- gyro check
 def test_corrupted_match_set_is_rejected_by_the_gyro_check(sharp):
     f, Hg, Ht = sharp.helpers[0], sharp.H_gyro[0], sharp.H_true[0]
-    m = A.match_features(sharp.main.image, f.image, A.AlignConfig(), Hg)
+    m = A.match_features(sharp.main.image, f.image, A.AlignConfig(n_features=3000), Hg)   # many matches
     assert len(m) > 100
     # every match moved by the same offset: a clean, consistent, wrong homography
     wrong = m.pts_main + np.array([30.0, -20.0])

@@ -70,3 +70,15 @@ def test_deblur_all_sharpest_and_time(small_recording, tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["frame_index"] == 4
     assert main(["deblur", str(small_recording), "-o", str(tmp_path / "x.png"), "--frame", "99"] + base) == 2
     assert "out of range" in capsys.readouterr().err
+
+
+def test_deblur_human_summary_says_the_calibration_decision(small_recording, tmp_path, capsys):
+    out = tmp_path / "h.png"
+    assert main(["deblur", str(small_recording), "-o", str(out), "--frame", "2", "--sync", "recording",
+                 "--helpers", "0"]) == 0
+    text = capsys.readouterr().out
+    assert "calib     forced" in text and "used as it is" in text and out.is_file()
+    assert main(["deblur", str(small_recording), "-o", str(out), "--frame", "2", "--sync", "recording",
+                 "--helpers", "0", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["calibration_decision"].startswith("forced") and {"td_ms", "std"} <= set(summary["calibration"])

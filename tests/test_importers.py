@@ -23,9 +23,11 @@ from phonedeblur.importers import gcsv as G
 from phonedeblur.importers import videoimucapture as V
 from phonedeblur.recording import read_session
 
-REAL = Path("/work/shared/data/real")
-if not REAL.is_dir():
-    REAL = Path(__file__).resolve().parents[1] / "shared" / "data" / "real"
+# the real samples: ../shared/data/real beside the repository root, else shared/data/real in
+# it; the tests that need them skip when neither exists
+_ROOT = Path(__file__).resolve().parents[1]
+REAL = next((p for p in (_ROOT.parent / "shared" / "data" / "real", _ROOT / "shared" / "data" / "real")
+             if p.is_dir()), _ROOT / "shared" / "data" / "real")
 CC9 = REAL / "lhaippp_cc9_gyro_video"
 VIC = REAL / "videoimucapture_sevivi"
 MARS = REAL / "mars_honorv10_vio_common"

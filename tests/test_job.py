@@ -100,7 +100,7 @@ def test_cancel_from_progress_during_pipeline_sync(small_session):
 
     job, seen = cancelling_at("tracking", after=1)
     with pytest.raises(Cancelled, match="tracking"):
-        deblur_frame(small_session, 3, PipelineConfig(sync="estimate", helpers=0), job=job)
+        deblur_frame(small_session, 3, PipelineConfig(sync_mode="estimate", helpers=0), job=job)
     assert seen[0] == ("total", 0, 1) and ("sync", 0, 1) in seen and seen[-1][0] == "tracking"
     assert "sync" in job.timings_s
 

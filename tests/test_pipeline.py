@@ -30,7 +30,7 @@ def session():
 def results(session):
     idx = 8
     est = deblur_frame(session, idx, PipelineConfig())
-    oracle = deblur_frame(replace(session, gyro=session.truth.gyro), idx, PipelineConfig(alignment="gyro"),
+    oracle = deblur_frame(replace(session, gyro=session.truth.gyro), idx, PipelineConfig(align_mode="gyro"),
                           calibration=session.truth.calibration, R_cam_imu=session.device.R_cam_imu)
     return idx, est, oracle
 

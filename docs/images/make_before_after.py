@@ -1,7 +1,7 @@
 """Make docs/images/before_after.png: the README's first command's input and output, cropped.
 
-    phonedeblur deblur recordings/astronaut_shake.mcap -o /tmp/deblurred.png
-    python docs/images/make_before_after.py /tmp/deblurred.png
+    phonedeblur deblur recordings/astronaut_shake.mcap -o deblurred.png
+    python docs/images/make_before_after.py deblurred.png
 """
 
 import sys

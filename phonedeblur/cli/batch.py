@@ -81,7 +81,7 @@ def run(args) -> int:
     logging.getLogger("distributed").setLevel(logging.WARNING - 10 * min(verbose, 2) if verbose else logging.ERROR)
     if args.helpers < 0:
         raise ValidationError(f"--helpers must be >= 0, got {args.helpers}")
-    pipeline = replace(PipelineConfig(), helpers=args.helpers, sync=args.sync, rectify=args.rectify)
+    pipeline = replace(PipelineConfig(), helpers=args.helpers, sync_mode=args.sync, rectify=args.rectify)
     options = dict(args.options)
     if args.import_format:
         options["fmt"] = args.import_format

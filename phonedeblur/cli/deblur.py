@@ -62,8 +62,8 @@ def run(args) -> int:
     session, report = read_session(args.recording)
     if not session.frames:
         raise PhonedeblurError(f"{args.recording}: no frames")
-    config = PipelineConfig(helpers=args.helpers, sync=args.sync, rectify=args.rectify, alignment=args.alignment,
-                            gamma=args.gamma, align=replace(AlignConfig(), detector=args.detector))
+    config = PipelineConfig(helpers=args.helpers, sync_mode=args.sync, rectify=args.rectify, align_mode=args.alignment,
+                            gamma=args.gamma, align_config=replace(AlignConfig(), detector=args.detector))
     results = []
     with Progress(TextColumn("{task.description:<14}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                   TimeElapsedColumn(), console=err_console, transient=True, disable=args.json) as bar:
@@ -108,22 +108,17 @@ def run(args) -> int:
 def _summary(out: str, r) -> dict:
     c = r.calibration
     return {"output": out, "frame_index": r.frame_index, "sequence": r.sequence,
-            "calibration": {"source": c.source, "td_ms": c.td_ns / 1e6, "focal_px": c.focal_px,
-                            "readout_ms": c.readout_ns / 1e6, "bias_rad_s": c.bias_rad_s.tolist()},
+            "calibration": c.as_dict(), "calibration_decision": r.prepared.decision if r.prepared else None,
             "sync": r.sync, "tiles": list(r.kernels.grid.shape),
             "blurriness_mean_px": float(r.kernels.blurriness.mean()),
             "helpers": [vars(h) for h in r.helpers], "timings_s": r.timings_s}
 
 
-def _print_summary(results, sync_summary, report) -> None:
+def _print_summary(results, prepared, report) -> None:
     out, r = results[-1]
     c = r.calibration
-    if sync_summary:
-        console.print(f"sync      {sync_summary['verdict']}: td {c.td_ns / 1e6:.2f} ms, focal {c.focal_px:.1f} px, "
-                      f"readout {c.readout_ns / 1e6:.2f} ms ({sync_summary['reason']})")
-    else:
-        console.print(f"calib     {c.source} (from the recording): td {c.td_ns / 1e6:.2f} ms, "
-                      f"focal {c.focal_px:.1f} px, readout {c.readout_ns / 1e6:.2f} ms")
+    console.print(f"calib     {prepared.how}: td {c.td_ns / 1e6:.2f} ms, focal {c.focal_px:.1f} px, "
+                  f"readout {c.readout_ns / 1e6:.2f} ms ({prepared.reason})")
     if report.truncated:
         console.print("[yellow]the recording is truncated; frames before the cut were used[/]")
     for out, r in results[-5:]:

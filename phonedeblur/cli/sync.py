@@ -72,13 +72,11 @@ def run(args) -> int:
         plot_sync(session, result, args.plot)
     summary = result.summary()
     summary.update({"recording": str(src), "written": written, "plot": args.plot,
-                    "nominal": {"td_ms": session.calibration.td_ns / 1e6, "focal_px": session.calibration.focal_px,
-                                "readout_ms": session.calibration.readout_ns / 1e6},
+                    "nominal": session.calibration.as_dict(),
                     "truth": None})
     if session.truth is not None:
         t = session.truth.calibration
-        summary["truth"] = {"td_ms": t.td_ns / 1e6, "focal_px": t.focal_px, "readout_ms": t.readout_ns / 1e6,
-                            "bias_rad_s": t.bias_rad_s.tolist()}
+        summary["truth"] = t.as_dict()
     if args.json:
         print_json(summary)
     else:
