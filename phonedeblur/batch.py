@@ -65,6 +65,7 @@ from .evaluate import EvalConfig
 from .job import Job, as_job
 from .model import Calibration, Frame, GroundTruth, Session
 from .pipeline import PipelineConfig
+from .prepare import uses_recording
 
 log = logging.getLogger(__name__)
 
@@ -354,8 +355,7 @@ def _covered(session: Session, i: int, cal: Calibration, track) -> bool:
 
 def _needs_sync(session: Session, config: PipelineConfig) -> bool:
     """Whether :func:`phonedeblur.prepare.prepare` would run the sync on this session."""
-    return not (config.sync == "recording"
-                or (config.sync == "auto" and session.calibration.source in ("estimated", "truth")))
+    return not uses_recording(session, config)
 
 
 def _placeholder_frames(report) -> tuple:

@@ -99,6 +99,14 @@ class Prepared:
         return None if self.sync is None else self.sync.summary()
 
 
+def uses_recording(session: Session, config: "PipelineConfig") -> bool:
+    """Whether :func:`prepare` (given no calibration) takes the recording's calibration
+    without running the sync: ``sync_mode`` "recording", or "auto" with an estimate or
+    the truth in the recording."""
+    return config.sync_mode == "recording" or (
+        config.sync_mode == "auto" and session.calibration.source in ("estimated", "truth"))
+
+
 def prepare(session: Session, config: "PipelineConfig | None" = None, job: Job | None = None, *,
             calibration: Calibration | None = None, R_cam_imu: np.ndarray | None = None,
             allow_unsynced: bool = False) -> Prepared:
@@ -136,7 +144,7 @@ def prepare(session: Session, config: "PipelineConfig | None" = None, job: Job |
         cal = calibration
         how = "estimated" if cal.source == "estimated" else "given"
         reason = f"{cal.source} calibration given by the caller"
-    elif config.sync_mode == "recording" or (config.sync_mode == "auto" and session.calibration.source in ("estimated", "truth")):
+    elif uses_recording(session, config):
         cal = session.calibration
         how = "recording" if cal.source in ("estimated", "truth") else "forced"
         reason = f"the recording's {cal.source} calibration" + (
@@ -169,4 +177,4 @@ def prepare(session: Session, config: "PipelineConfig | None" = None, job: Job |
                     track=track, how=how, reason=reason, sync=sync, sync_failure=failure, timings_s=timings)
 
 
-__all__ = ["HOWS", "Prepared", "prepare"]
+__all__ = ["HOWS", "Prepared", "prepare", "uses_recording"]
