@@ -66,6 +66,7 @@ from .evaluate import EvalConfig
 from .job import Job, as_job
 from .model import Calibration, Frame, GroundTruth, Session
 from .pipeline import PipelineConfig
+from .prepare import uses_recording
 
 log = logging.getLogger(__name__)
 
@@ -370,8 +371,7 @@ def _covered(session: Session, i: int, cal: Calibration, track) -> bool:
 
 def _needs_sync(session: Session, config: PipelineConfig) -> bool:
     """Whether :func:`phonedeblur.prepare.prepare` would run the sync on this session."""
-    return not (config.sync == "recording"
-                or (config.sync == "auto" and session.calibration.source in ("estimated", "truth")))
+    return not uses_recording(session, config)
 
 
 def _placeholder_frames(report) -> tuple:
@@ -516,7 +516,7 @@ def _evaluate_task(path: str, plan: dict, index: int, config: BatchConfig, image
     # the plan's calibration, used as the recording's (the sync ran once, in the plan)
     session = replace(session, calibration=_cal_from_json(rec["calibration"]),
                       device=replace(session.device, R_cam_imu=np.array(rec["R_cam_imu"])))
-    ecfg = replace(config.evaluation, pipeline=replace(_task_pipeline(config.pipeline), sync="recording"), frame=local)
+    ecfg = replace(config.evaluation, pipeline=replace(_task_pipeline(config.pipeline), sync_mode="recording"), frame=local)
     numbers, images = evaluate_session(session, ecfg, name=Path(path).name)
     _write_png(Path(image_path), images["multi"])
     methods = numbers["methods"]

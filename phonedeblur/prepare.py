@@ -13,12 +13,12 @@ The decision (``Prepared.how``), in this order:
   ``R_cam_imu=``): an oracle's truth, or an estimate made elsewhere, e.g. the live
   :class:`~phonedeblur.sync.SyncFilter`; ``how`` is ``"estimated"`` when that calibration's
   ``source`` is ``"estimated"``, else ``"given"``. No sync runs.
-* **recording** — ``config.sync == "auto"`` and the recording's calibration is an estimate
+* **recording** — ``config.sync_mode == "auto"`` and the recording's calibration is an estimate
   or the simulator's truth (``source`` ``"estimated"``/``"truth"``): used as it is.
 * **estimated** — otherwise (``"auto"`` with a nominal calibration, or ``"estimate"``) the
   offline sync (:func:`phonedeblur.sync.synchronise`) runs; its verdict must be ``good``.
 * **forced** — the recording's calibration used although it is not an estimate:
-  ``config.sync == "recording"``, or the sync failed and the caller passed
+  ``config.sync_mode == "recording"``, or the sync failed and the caller passed
   ``allow_unsynced=True`` (evaluation, a live session that allows it); ``sync_failure``
   says why.
 * **refused** — the sync failed and ``allow_unsynced`` is False: :class:`SyncError` is
@@ -99,6 +99,14 @@ class Prepared:
         return None if self.sync is None else self.sync.summary()
 
 
+def uses_recording(session: Session, config: "PipelineConfig") -> bool:
+    """Whether :func:`prepare` (given no calibration) takes the recording's calibration
+    without running the sync: ``sync_mode`` "recording", or "auto" with an estimate or
+    the truth in the recording."""
+    return config.sync_mode == "recording" or (
+        config.sync_mode == "auto" and session.calibration.source in ("estimated", "truth"))
+
+
 def prepare(session: Session, config: "PipelineConfig | None" = None, job: Job | None = None, *,
             calibration: Calibration | None = None, R_cam_imu: np.ndarray | None = None,
             allow_unsynced: bool = False) -> Prepared:
@@ -136,14 +144,18 @@ def prepare(session: Session, config: "PipelineConfig | None" = None, job: Job |
         cal = calibration
         how = "estimated" if cal.source == "estimated" else "given"
         reason = f"{cal.source} calibration given by the caller"
-    elif config.sync == "recording" or (config.sync == "auto" and session.calibration.source in ("estimated", "truth")):
+    elif uses_recording(session, config):
         cal = session.calibration
         how = "recording" if cal.source in ("estimated", "truth") else "forced"
         reason = f"the recording's {cal.source} calibration" + (
             "" if how == "recording" else ", used as it is (sync 'recording')")
     else:
+        from .errors import ValidationError
         from .sync import SyncConfig, synchronise
 
+        if config.sync_config is not None and not isinstance(config.sync_config, SyncConfig):
+            raise ValidationError(f"PipelineConfig.sync_config must be a SyncConfig or None, "
+                                  f"got {type(config.sync_config).__name__}")
         sync_job = job.child()
         with sync_job.stage("sync"):
             sync = synchronise(session, config.sync_config or SyncConfig(), job=sync_job)
@@ -165,4 +177,4 @@ def prepare(session: Session, config: "PipelineConfig | None" = None, job: Job |
                     track=track, how=how, reason=reason, sync=sync, sync_failure=failure, timings_s=timings)
 
 
-__all__ = ["HOWS", "Prepared", "prepare"]
+__all__ = ["HOWS", "Prepared", "prepare", "uses_recording"]
