@@ -29,13 +29,16 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field, replace
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import cv2
 import numpy as np
 
-from .align import AlignConfig, agreement_mask, align_pair, frame_gyro_homography, warp_to_main
+from .align import (AlignConfig, PhotometricConfig, agreement_mask, align_pair, alignment_confidence,
+                    frame_blur_extent_px,
+                    frame_gyro_homography, refine_helper, warp_to_main)
 from .deconv import DeconvConfig, deconvolve_tiles, estimate_noise_std
+from .guard import GuardConfig, guard as consistency_guard
 from .errors import Cancelled, GyroCoverageError, SyncError, ValidationError  # noqa: F401 (Cancelled, SyncError: re-exported)
 from .job import Job, as_job
 from .kernels import KernelConfig, TileKernels, blurriness, frame_kernels, render_kernels
@@ -46,11 +49,17 @@ from .response import GammaResponse
 from .saturation import SaturationConfig, combine_weights, kernel_radius, saturated_config, saturation_weight
 from .tiles import TileGrid
 
+if TYPE_CHECKING:  # pragma: no cover
+    from .sync import SyncConfig
+
 log = logging.getLogger(__name__)
 
 SYNC_MODES = ("auto", "estimate", "recording")
 RECTIFY_MODES = ("auto", "gl", "cpu", "none")
 ALIGN_MODES = ("features", "gyro")
+
+#: The helper frames' deconvolution: β ×16 per step (see :attr:`PipelineConfig.helper_deconv`).
+HELPER_DECONV = DeconvConfig(beta_rate=16.0)
 
 
 @dataclass(frozen=True)
@@ -62,7 +71,7 @@ class PipelineConfig:
     helpers : int
         Neighbouring frames used as helpers (0: single-frame only). Default 4 (seed 001
         uses two before and two after).
-    sync : {"auto", "estimate", "recording"}
+    sync_mode : {"auto", "estimate", "recording"}
         ``"auto"``: use the recording's calibration if it is ``estimated`` or ``truth``,
         else run the sync; ``"estimate"``: always run it; ``"recording"``: use the
         recording's calibration as it is, whatever its source.
@@ -73,7 +82,7 @@ class PipelineConfig:
         ``"none"``: rolling shutter is undone by the deconvolution itself through kernels
         that carry each row's shift. Rectifying first measured +0.20 dB over ``"none"`` at
         the same time (8 sessions, ``benchmarks/bench_pipeline.py tune --only rectify``).
-    alignment : {"features", "gyro"}
+    align_mode : {"features", "gyro"}
         Register helpers by features (with the gyro as guess, check and fallback) or by
         the gyro homography alone.
     gamma : float
@@ -89,22 +98,33 @@ class PipelineConfig:
         ``None`` uses :func:`~phonedeblur.deconv.default_lambda` (tuned on PNG data with
         the true kernels). Ignored when ``deconv.lam`` is set.
     kernels : KernelConfig
-        Tile grid tolerance 1.0 px (KernelConfig's own default is 0.5): over 8 simulated
-        sessions it costs 0.18 dB and halves the deconvolution time
-        (``benchmarks/bench_pipeline.py tune``).
+        The stage's own defaults (a stage called directly behaves as in the pipeline).
+    deconv : DeconvConfig
+        Deconvolution of the main frame (single and multi-frame), the stage's defaults.
     helper_deconv : DeconvConfig or None
-        Deconvolution of the helper frames (``None``: the same as ``deconv``). Default:
-        β grows ×16 per step (3 steps instead of 7): over 8 sessions the multi-frame
-        result is 0.33 dB *better* than with fully deconvolved helpers (less ringing and
-        noise in the targets of the penalty) and the pipeline 25 % faster
-        (``benchmarks/bench_pipeline.py tune --only helper_deconv``).
-    align : AlignConfig
-        1000 ORB features (AlignConfig's own default is 3000): on the samples the same
-        PSNR and alignment to within 0.1 px of the gyro, at a quarter of the time.
+        Deconvolution of the helper frames (``None``: the same as ``deconv``). Default
+        :data:`HELPER_DECONV`: β grows ×16 per step (3 steps instead of 7): over 8
+        sessions the multi-frame result is 0.33 dB *better* than with fully deconvolved
+        helpers (less ringing and noise in the targets of the penalty) and the pipeline
+        25 % faster (``benchmarks/bench_pipeline.py tune --only helper_deconv``).
+    align_config : AlignConfig
+        Feature registration of the helpers, the stage's defaults.
+    sync_config : SyncConfig or None
+        Settings of :func:`phonedeblur.sync.synchronise` (None: its defaults); checked
+        when the sync runs (importing the sync module here would cost ~1.5 s).
     helper_agreement : float or None
         Leave out of each helper's mask the regions where it disagrees with the main
         frame's single-frame result (moved objects, parallax): the tolerance ``factor`` of
         :func:`~phonedeblur.align.agreement_mask`; ``None`` keeps every valid pixel.
+    photometric : PhotometricConfig or None
+        Refine each helper's homography on intensities, the main estimate re-blurred with
+        the helper's kernels against the helper's observation
+        (:func:`~phonedeblur.align.refine_helper`, the gyro homography as prior); ``None``
+        (default) skips it (measured in docs/alignment.md, *Heavy blur*).
+    guard : GuardConfig or None
+        Consistency guard (:func:`phonedeblur.guard.guard`): where the multi-frame result
+        explains the main observation worse than the single-frame one, fall back to it
+        (smooth blend). ``None`` turns it off.
     saturation : SaturationConfig or None
         Clipped pixels (linear ≥ 0.98, any channel, grown 1 px) are left out of the data
         term of every deconvolution of the frame, with more alternations per β
@@ -116,21 +136,23 @@ class PipelineConfig:
     """
 
     helpers: int = 4
-    sync: str = "auto"
+    sync_mode: str = "auto"
     rectify: str = "auto"
-    alignment: str = "features"
+    align_mode: str = "features"
     gamma: float = 2.2
     lambda_per_noise: float | str | None = "auto"
-    kernels: KernelConfig = KernelConfig(tolerance_px=1.0)
+    kernels: KernelConfig = KernelConfig()
     deconv: DeconvConfig = DeconvConfig()
-    helper_deconv: DeconvConfig | None = DeconvConfig(beta_rate=16.0)
-    align: AlignConfig = AlignConfig(n_features=1000)
-    sync_config: object = None  # phonedeblur.sync.SyncConfig; None: its defaults
+    helper_deconv: DeconvConfig | None = HELPER_DECONV
+    align_config: AlignConfig = AlignConfig()
+    sync_config: "SyncConfig | None" = None
     helper_agreement: float | None = 8.0
+    photometric: PhotometricConfig | None = None
+    guard: GuardConfig | None = GuardConfig()
     saturation: SaturationConfig | None = None
 
     def __post_init__(self):
-        for name, allowed in (("sync", SYNC_MODES), ("rectify", RECTIFY_MODES), ("alignment", ALIGN_MODES)):
+        for name, allowed in (("sync_mode", SYNC_MODES), ("rectify", RECTIFY_MODES), ("align_mode", ALIGN_MODES)):
             if getattr(self, name) not in allowed:
                 raise ValidationError(f"PipelineConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if self.helpers < 0:
@@ -156,6 +178,7 @@ class HelperRecord:
     valid_fraction: float = 0.0
     reason: str = ""
     used_fraction: float = 0.0      # of the frame, after the agreement mask (weights summed)
+    align_sigma_px: float = float("nan")  # measured alignment uncertainty (photometric), corners
 
 
 @dataclass
@@ -196,6 +219,7 @@ class DeblurResult:
     noise_std: float = float("nan")
     R_cam_imu: np.ndarray | None = None
     prepared: Prepared | None = None
+    guard_fallback_fraction: float = 0.0  # of the frame given back to the single-frame result
 
 
 def resolve_calibration(session: Session, config: PipelineConfig = PipelineConfig(), *,
@@ -431,25 +455,37 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
     single, tk, noise = first.image, first.kernels, first.noise_std
     single_u8 = resp.to_display_u8(single)
     final = single
+    fallback = 0.0
     records, helpers, weights, masks = [], [], [], []
     single_display = resp.to_display(single) if config.helper_agreement is not None else None
     for n, h in enumerate(helper_ids):
         job.progress("helper frames", 1 + 2 * n, total)
         hf = session.frames[h]
-        h_lin, h_tk = _single(session, h, track, K, calibration, config, job, grid=tk.grid)[:2]
+        h_single = _single(session, h, track, K, calibration, config, job, grid=tk.grid)
+        h_lin, h_tk = h_single.image, h_single.kernels
         with job.stage("align"):
             H_gyro = frame_gyro_homography(track, K, main, hf, calibration.readout_ns)
-            if config.alignment == "features":
-                al = align_pair(single_u8, resp.to_display_u8(h_lin), H_gyro, config.align)
+            if config.align_mode == "features":
+                blur = (frame_blur_extent_px(track, K, main, calibration.readout_ns),
+                        frame_blur_extent_px(track, K, hf, calibration.readout_ns))
+                al = align_pair(single_u8, resp.to_display_u8(h_lin), H_gyro, config.align_config,
+                                deblurred_blur_extent_px=blur)
                 H, method = al.H, al.method
                 extra = dict(n_inliers=al.n_inliers, gyro_disagreement_px=al.gyro_disagreement_px, reason=al.reason)
             else:
                 H, method, extra = H_gyro, "gyro", {"reason": "gyro alignment requested"}
+            if config.photometric is not None:
+                ph = refine_helper(single, h_single.observed_image, h_tk, H, config.photometric, H_prior=H_gyro,
+                                   helper_mask=h_single.observed)
+                if ph.accepted:
+                    H, method = ph.H, method + "+photometric"
+                extra["align_sigma_px"] = ph.sigma_px
             warped, valid = warp_to_main(h_lin, H, single.shape[:2])
             mask = valid
             if config.helper_agreement is not None:
                 mask = agreement_mask(single_display, resp.to_display(warped), valid, factor=config.helper_agreement)
-        w = 1.0 / np.maximum(h_tk.blurriness, 1e-6)
+        # weight: inverse blurriness (seed 001) times the alignment confidence
+        w = alignment_confidence(extra.get("align_sigma_px")) / np.maximum(h_tk.blurriness, 1e-6)
         records.append(HelperRecord(index=h, sequence=hf.sequence, method=method, weight_mean=float(w.mean()),
                                     blurriness_mean=float(h_tk.blurriness.mean()),
                                     valid_fraction=float(valid.mean()), used_fraction=float(np.mean(mask)), **extra))
@@ -462,15 +498,20 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
             final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, _main_config(config, noise, main, first),
                                      helpers=helpers, helper_weights=weights, helper_masks=masks, noise_std=noise,
                                      main_estimate=single, data_mask=first.observed, job=job)
+        if config.guard is not None:
+            with job.stage("guard"):
+                g = consistency_guard(final, single, first.observed_image, tk.grid, tk.kernels, noise, config.guard,
+                                      data_mask=first.observed)
+            final, fallback = g.image, g.fallback_fraction
     job.progress("done", total, total)
     return DeblurResult(image=resp.to_display_u8(final), single_image=single_u8, frame_index=index,
                         sequence=main.sequence, calibration=calibration, kernels=tk, helpers=records,
                         sync=prepared.sync_summary(), noise_std=float(noise), R_cam_imu=R_cam_imu,
-                        prepared=prepared)
+                        prepared=prepared, guard_fallback_fraction=float(fallback))
 
 
 __all__ = [
     "ALIGN_MODES", "DeblurResult", "HelperRecord", "LAMBDA_PER_NOISE_BY_JPEG", "PipelineConfig",
-    "RECTIFY_MODES", "SYNC_MODES", "choose_frame", "choose_helpers", "deblur_frame", "lambda_per_noise_for",
+    "RECTIFY_MODES", "SYNC_MODES", "HELPER_DECONV", "choose_frame", "choose_helpers", "deblur_frame", "lambda_per_noise_for",
     "resolve_calibration"
 ]
