@@ -174,3 +174,42 @@ def test_cli_replay_serves_foxglove_while_it_runs(recording):
     assert proc.returncode == 0, err
     assert f"serving to Foxglove at ws://127.0.0.1:{port}" in err
     assert len(client.on("/camera/image")) >= 5 and len(client.on("/imu/gyro_sample")) >= 50
+
+
+def test_cli_live_serves_foxglove_from_a_real_device_link(recording):
+    """`phonedeblur live --port socket://… --foxglove HOST:PORT`: a simulated device streams
+    over a real TCP socket; a WebSocket client watching the Foxglove server receives the
+    frames and the per-sample gyro while the session runs."""
+    from recorder_protocol.device_sim import DeviceSimulator, TcpServerSink
+    from recorder_protocol.phonedeblur_pb2 import Hello
+
+    it = iter(McapSource(recording))
+    hello = Hello.FromString(next(it).data)
+    msgs = [(ev.msg_type, ev.log_time_ns, ev.data) for ev in it]
+    sink = TcpServerSink("127.0.0.1", 0, accept_timeout_s=60)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        fport = s.getsockname()[1]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-m", "phonedeblur", "live", "--port",
+                             f"socket://127.0.0.1:{sink.address[1]}", "--no-sync", "--quiet", "--duration", "60",
+                             "--foxglove", f"127.0.0.1:{fport}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        client = Client(f"ws://127.0.0.1:{fport}", timeout_s=60)
+        client.wait_subscribed()
+        sim = DeviceSimulator(hello, rate=0.7)
+        th = threading.Thread(target=lambda: (sim.run(sink, msgs), sink.close()), daemon=True)
+        th.start()  # the device streams only once the Foxglove client watches
+        out, err = proc.communicate(timeout=120)
+        th.join(10)
+        time.sleep(0.2)
+        client.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    session, _ = read_session(recording)
+    imgs, samples = client.on("/camera/image"), client.on("/imu/gyro_sample")
+    assert [t for t, _ in imgs] == [f.timestamp_ns for f in session.frames]  # every frame, in order
+    np.testing.assert_array_equal([t for t, _ in samples], session.gyro.timestamps_ns)
