@@ -13,7 +13,7 @@ frame in float32, measured in the same run (median of repeats).
 Accuracy (seed 001's white dots): simulated "dots" sessions with rolling shutter (15 ms
 readout) at blur sizes of about 5, 12, 25 and 40 px; kernels from the oracle track
 (``truth.gyro`` + ``truth.calibration``) are compared with the observed dots
-(:func:`phonedeblur.kernels.match_dots`): minimum NCC and maximum centroid error over every
+(``match_dots`` of ``benchmarks/white_dots.py``): minimum NCC and maximum centroid error over every
 dot away from the border, then the same with ``td`` perturbed by ±5 and ±20 ms, with the
 readout ignored, and with the measured 200 Hz gyro (noise, true calibration).
 """
@@ -26,10 +26,11 @@ from dataclasses import replace
 
 import numpy as np
 
-from phonedeblur.kernels import KernelConfig, frame_kernels, match_dots
+from phonedeblur.kernels import KernelConfig, frame_kernels
 from phonedeblur.motion import orientation_track
 from phonedeblur.response import GammaResponse
 from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session
+from white_dots import match_dots
 
 #: name: (shake_scale, exposure_ns, first seed, dot spacing px, width px)
 CASES = {

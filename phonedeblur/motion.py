@@ -72,15 +72,6 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     ], axis=-2)
 
 
-def quat_from_matrix(R: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3, 3) → unit quaternion (4,) with w ≥ 0."""
-    from scipy.spatial.transform import Rotation
-
-    x, y, z, w = Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat()
-    q = np.array([w, x, y, z])
-    return -q if w < 0 else q
-
-
 def slerp(q0: np.ndarray, q1: np.ndarray, s: np.ndarray) -> np.ndarray:
     """Spherical linear interpolation between (..., 4) quaternions at fractions ``s`` in [0, 1]."""
     q0 = np.asarray(q0, dtype=np.float64)
@@ -245,6 +236,6 @@ def rotation_homography(K: np.ndarray, R_rel: np.ndarray) -> np.ndarray:
 
 __all__ = [
     "MAX_GAP_PERIODS", "OrientationTrack", "integrate_rates", "orientation_track", "quat_conjugate",
-    "quat_from_matrix", "quat_from_rotvec", "quat_multiply", "quat_to_matrix", "quat_to_rotvec",
+    "quat_from_rotvec", "quat_multiply", "quat_to_matrix", "quat_to_rotvec",
     "rotation_homography", "slerp"
 ]

@@ -315,17 +315,7 @@ class LinkSource(MessageSource):
         self.link.stop()
 
 
-def check_topic_map() -> None:
-    """Raise if the link's topic map and the recording format disagree (a test calls it)."""
-    missing = set(TYPE_FOR_TOPIC) - set(TOPICS)
-    if missing:
-        raise LinkError(f"link topics not in the recording format: {sorted(missing)}")
-    unmapped = set(TOPICS) - set(TYPE_FOR_TOPIC)
-    if unmapped:
-        raise LinkError(f"recording topics with no link message type: {sorted(unmapped)}")
-
-
 __all__ = [
-    "LinkSource", "McapSource", "MessageSource", "RESERVED_METADATA", "SourceEvent", "check_topic_map",
-    "event_from_wire", "hello_device", "hello_metadata"
+    "LinkSource", "McapSource", "MessageSource", "RESERVED_METADATA", "SourceEvent", "event_from_wire",
+    "hello_device", "hello_metadata"
 ]

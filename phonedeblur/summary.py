@@ -60,15 +60,13 @@ def summarize(session: Session, report: ReadReport) -> dict:
             "gaps": gyro_gaps,
             "rms_rad_s": np.sqrt(np.mean(session.gyro.omega_rad_s**2, axis=0)).tolist() if len(gt) else None,
         },
-        "calibration": {"source": c.source, "td_ms": c.td_ns * 1e-6, "focal_px": c.focal_px,
-                        "readout_ms": c.readout_ns * 1e-6, "bias_rad_s": c.bias_rad_s.tolist(),
-                        "std": dict(c.std)},
+        "calibration": c.as_dict(),
         "ground_truth": None,
     }
     if session.truth is not None:
         t = session.truth.calibration
-        out["ground_truth"] = {"td_ms": t.td_ns * 1e-6, "focal_px": t.focal_px, "readout_ms": t.readout_ns * 1e-6,
-                               "bias_rad_s": t.bias_rad_s.tolist(), "latent_images": max(len(session.truth.latent), report.latent_images),
+        truth = {k: v for k, v in t.as_dict().items() if k not in ("source", "std")}
+        out["ground_truth"] = {**truth, "latent_images": max(len(session.truth.latent), report.latent_images),
                                "truth_gyro_samples": 0 if session.truth.gyro is None else len(session.truth.gyro)}
     return out
 

@@ -11,13 +11,14 @@ import pytest
 
 from phonedeblur.errors import GyroCoverageError, ValidationError
 from phonedeblur.kernels import (KernelConfig, TileKernels, blurriness, choose_tile_grid, frame_kernels,
-                                 kernel_spread_px, match_dots, max_block_rows, pose_overlap, render_kernel,
-                                 render_kernels)
+                                 kernel_spread_px, max_block_rows, pose_overlap, render_kernel, render_kernels)
 from phonedeblur.model import Frame
 from phonedeblur.motion import OrientationTrack, integrate_rates, orientation_track
 from phonedeblur.response import GammaResponse
 from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session
 from phonedeblur.tiles import TileGrid
+
+from benchmarks.white_dots import match_dots
 
 F = 800.0
 W, H = 641, 481
@@ -121,15 +122,12 @@ def test_observed_row_window_follows_a_point_that_runs_with_the_shutter():
                                               t_ref_ns=f.timestamp_ns))[1]) == np.sign(w)
 
 
-def test_batched_projection_gives_the_same_kernels(monkeypatch):
-    import phonedeblur.kernels as kernels_module
-
+def test_batched_projection_gives_the_same_kernels():
     f = frame(20_000_000, 20_000_000)
     track = constant_track((0.4, -0.8, 0.6))
     pts = [(10, 10), (320, 240), (600, 450), (50, 400)]
     whole = render_kernels(track, K, f, pts, readout_ns=20_000_000)
-    monkeypatch.setattr(kernels_module, "_CHUNK_SAMPLES", 50)
-    parts = render_kernels(track, K, f, pts, readout_ns=20_000_000)
+    parts = render_kernels(track, K, f, pts, readout_ns=20_000_000, chunk_samples=50)
     assert all(a.shape == b.shape and np.array_equal(a, b) for a, b in zip(whole, parts))
 
 

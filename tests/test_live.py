@@ -18,12 +18,13 @@ from dataclasses import replace
 import pytest
 
 from phonedeblur.live import FrameHook, IncrementalRecorder, LiveConfig, LivePipeline, run_live
-from phonedeblur.recording import VIEW_TOPICS, iter_raw_messages, read_session, write_session
+from phonedeblur.recording import TOPICS, VIEW_TOPICS, iter_raw_messages, read_session, write_session
 from phonedeblur.simulate import SimConfig, simulate_session
-from phonedeblur.source import LinkSource, McapSource, check_topic_map
+from phonedeblur.source import LinkSource, McapSource
 from recorder_protocol.device_sim import DeviceSimulator, PtySink, TcpServerSink
 from recorder_protocol.link import LinkConfig
 from recorder_protocol.phonedeblur_pb2 import Hello, Shutter
+from recorder_protocol.protocol import TYPE_FOR_TOPIC
 
 FAST = LinkConfig(read_timeout_s=0.01, reconnect_interval_s=0.05, reconnect_timeout_s=1.0, idle_timeout_s=None)
 
@@ -67,7 +68,9 @@ class CountingHook(FrameHook):
 
 
 def test_topic_map_matches_the_recording_format():
-    check_topic_map()
+    """Every link message type has a recording topic and every recording topic a link type."""
+    assert set(TYPE_FOR_TOPIC) == set(TOPICS), (sorted(set(TYPE_FOR_TOPIC) - set(TOPICS)),
+                                                sorted(set(TOPICS) - set(TYPE_FOR_TOPIC)))
 
 
 def test_pty_end_to_end_recording_equals_source(small_recording, tmp_path):

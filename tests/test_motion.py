@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 from phonedeblur.errors import GyroCoverageError
 from phonedeblur.model import Calibration, GyroSeries
 from phonedeblur.motion import (OrientationTrack, integrate_rates, orientation_track, quat_conjugate,
-                                quat_from_matrix, quat_from_rotvec, quat_multiply, quat_to_matrix,
+                                quat_from_rotvec, quat_multiply, quat_to_matrix,
                                 quat_to_rotvec, rotation_homography, slerp)
 
 
@@ -58,7 +58,6 @@ def test_exponential_map_matches_rodrigues_and_inverts(axis, angle):
     assert np.isclose(np.linalg.norm(q), 1.0)
     assert np.allclose(quat_to_matrix(q), rodrigues(a, angle), atol=1e-10)
     assert np.allclose(quat_to_rotvec(q), a * angle, atol=1e-9)
-    assert np.allclose(quat_to_matrix(quat_from_matrix(rodrigues(a, angle))), rodrigues(a, angle), atol=1e-10)
     assert np.allclose(quat_to_matrix(quat_multiply(q, quat_conjugate(q))), np.eye(3), atol=1e-12)
 
 

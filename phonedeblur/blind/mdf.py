@@ -52,7 +52,7 @@ from ..motion import OrientationTrack, quat_from_rotvec, quat_to_matrix, quat_to
     quat_multiply
 from ..tiles import TileGrid
 
-__all__ = ["MDF", "block_overlap_weights", "block_rows", "empty_mdf", "grid_indices", "mdf_blur", "mdf_from_track",
+__all__ = ["MDF", "block_overlap_weights", "block_rows", "grid_indices", "mdf_blur", "mdf_from_track",
            "pose_homographies", "pose_offsets", "pose_steps", "splat_matrix", "tile_grid_for", "tile_kernels"]
 
 
@@ -253,14 +253,6 @@ class MDF:
         if len(rv):
             r = int(np.ceil(np.abs(pose_offsets(rv, self.K, points_uv)).max())) + 1
         return r
-
-
-def empty_mdf(K, width: int, height: int, blocks, step, half, source: str = "blind") -> MDF:
-    """An MDF whose every block is a delta at the identity pose (no motion)."""
-    half = np.asarray(half, dtype=np.int64)
-    w = np.zeros((len(blocks), *(2 * half + 1)))
-    w[:, half[0], half[1], half[2]] = 1.0
-    return MDF(K, width, height, blocks, step, half, w, source)
 
 
 def mdf_from_track(track: OrientationTrack, K: np.ndarray, frame, readout_ns: int, *, blocks=None,
