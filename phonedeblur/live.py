@@ -462,11 +462,17 @@ class LivePipeline:
         :func:`phonedeblur.pipeline.deblur_frame`.
     recorder : IncrementalRecorder, optional
         Flushed periodically by the pipeline (it records through a source tap).
+    job : phonedeblur.job.Job, optional
+        Progress and cancellation passed to the calibration policy and the deblurs.
     """
 
     def __init__(self, *, hooks=(), config: LiveConfig = LiveConfig(), on_status: Callable | None = None,
                  on_deblur: Callable | None = None, deblur: Callable | None = None,
-                 recorder: IncrementalRecorder | None = None):
+                 recorder: IncrementalRecorder | None = None, job=None):
+        from .job import as_job
+
+        #: progress and cancellation of the deblurs (:class:`phonedeblur.job.Job`)
+        self.job = as_job(job)
         self.hooks = list(hooks)
         self.config = config
         self.on_status = on_status
@@ -567,26 +573,32 @@ class LivePipeline:
             self.deblurred.append({"index": idx, "error": str(e)})
 
     def _default_deblur(self, session: Session, pos: int):
-        """:func:`phonedeblur.pipeline.deblur_frame` with the live sync's estimate if there is
-        one; else the pipeline resolves the calibration itself; if its own sync fails on
-        the short window, :class:`SyncError` (refused) unless ``allow_unsynced``, then the
-        session's (nominal or recorded) calibration is used."""
+        """:func:`phonedeblur.pipeline.deblur_frame` on the calibration that the one policy
+        (:func:`phonedeblur.prepare.prepare`) decides: the live sync's estimate when a hook
+        has one (``"estimated"``); else the offline sync on the window, refused
+        (:class:`SyncError`) when it fails unless ``allow_unsynced`` (``"forced"``: the
+        session's nominal or recorded calibration). Returns (result, label)."""
         from .errors import SyncError
-        from .pipeline import deblur_frame
+        from .pipeline import PipelineConfig, deblur_frame
+        from .prepare import prepare
 
+        est = R = name = None
         for h in self.hooks:
             if h.name not in self.hook_errors and h.calibration() is not None:
-                return deblur_frame(session, pos, calibration=h.calibration(), R_cam_imu=h.R_cam_imu()), \
-                    f"{h.name} estimate"
+                est, R, name = h.calibration(), h.R_cam_imu(), h.name
+                break
         try:
-            return deblur_frame(session, pos), "resolved by the pipeline"
+            p = prepare(session, PipelineConfig(), self.job, calibration=est, R_cam_imu=R,
+                        allow_unsynced=self.config.allow_unsynced)
         except SyncError as e:
-            if not self.config.allow_unsynced:
-                raise
-            log.warning("live: the pipeline's sync failed on the live window (%s); deblurring with the "
-                        "%s calibration", e, session.calibration.source)
-            return deblur_frame(session, pos, calibration=session.calibration), \
-                f"{session.calibration.source} (sync failed)"
+            # the policy's own hint names `deblur`'s option; live and replay have --allow-unsynced
+            msg = str(e).replace("use --sync recording to force the recording's calibration",
+                                 "live/replay: --allow-unsynced deblurs with the nominal calibration")
+            raise SyncError(msg) from None
+        if p.how == "forced":
+            log.warning("live: %s", p.decision)
+        label = f"{name} estimate" if est is not None else p.decision
+        return deblur_frame(session, pos, prepared=p, job=self.job), label
 
     def _status(self, source: MessageSource, t0: float) -> LiveStatus:
         st = self.state

@@ -49,7 +49,6 @@ from .model import (
     CameraModel,
     DeviceInfo,
     Frame,
-    GroundTruth,
     GyroSeries,
     Session,
 )

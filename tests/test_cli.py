@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import cv2
 import pytest
@@ -70,3 +71,103 @@ def test_deblur_all_sharpest_and_time(small_recording, tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["frame_index"] == 4
     assert main(["deblur", str(small_recording), "-o", str(tmp_path / "x.png"), "--frame", "99"] + base) == 2
     assert "out of range" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- boundary (#23.4, #23.5)
+def _code(argv, capsys):
+    """Exit code and stderr of ``phonedeblur ARGV`` run in-process (usage errors exit)."""
+    try:
+        code = main(argv)
+    except SystemExit as e:
+        code = e.code
+    err = capsys.readouterr().err
+    return code, err
+
+
+def _bad_cases(rec, tmp):
+    """(argv, text the message must hold) for bad arguments; each must fail before any work."""
+    missing = str(tmp / "no" / "such" / "dir" / "out.mcap")
+    return [
+        (["simulate", "-o", missing], "does not exist"),
+        (["simulate", "-o", str(tmp)], "is a directory"),
+        (["simulate", "-o", str(tmp / "x.txt")], "file type"),
+        (["simulate", "-o", str(tmp / "a.mcap"), "--frames", "0"], "--frames"),
+        (["simulate", "-o", str(tmp / "a.mcap"), "--fps", "0"], "--fps"),
+        (["simulate", "-o", str(tmp / "a.mcap"), "--fps", "nan"], "--fps"),
+        (["simulate", "-o", str(tmp / "a.mcap"), "--jpeg-quality", "500"], "--jpeg-quality"),
+        (["simulate", "-o", str(tmp / "a.mcap"), "--width", "-3"], "--width"),
+        (["deblur", rec, "-o", str(tmp / "out")], "file type"),
+        (["deblur", rec, "-o", str(tmp / "out.xyz")], "file type"),
+        (["deblur", rec, "-o", str(tmp / "o.png"), "--time", "1e30"], "--time"),
+        (["deblur", rec, "-o", str(tmp / "o.png"), "--time", "nan"], "--time"),
+        (["deblur", rec, "-o", str(tmp / "o.png"), "--gamma", "0"], "--gamma"),
+        (["deblur", rec, "-o", str(tmp / "o.png"), "--frame", "-1"], "--frame"),
+        (["deblur", rec, "-o", missing.replace(".mcap", ".png")], "does not exist"),
+        (["deblur", rec, "-o", str(tmp / "o.png"), "--single-out", str(tmp / "s.bad")], "file type"),
+        (["rectify", rec, "-o", rec], "is the input"),
+        (["rectify", rec, "-o", str(tmp / "r.mcap"), "--readout-ms", "-1"], "--readout-ms"),
+        (["rectify", rec, "-o", str(tmp / "r.mcap"), "--frame", "-1"], "--frame"),
+        (["replay", rec, "--record", rec], "is the input"),
+        (["replay", rec, "--record", str(tmp / "x.mcap"), "--flush-interval", "-1"], "--flush-interval"),
+        (["replay", rec, "--speed", "nan"], "--speed"),
+        (["replay", rec, "--deblur-dir", rec], "is the input"),
+        (["replay", rec, "--deblur-dir", str(tmp / "f.mcap"), "--record", str(tmp / "f.mcap")], "another output"),
+        (["live", "--port", "loop://", "--duration", "-1"], "--duration"),
+        (["live", "--port", "loop://", "--duration", "nan"], "--duration"),
+        (["live", "--port", "loop://", "--record", missing], "does not exist"),
+        (["stream", rec, "--port", "socket://127.0.0.1:99999"], "port must be"),
+        (["stream", rec, "--port", "pty", "--chunk-bytes", "0"], "--chunk-bytes"),
+        (["stream", rec, "--port", "loop://"], "loop://"),
+        (["import", rec, "-o", rec], "is the input"),
+        (["import", rec, "-o", str(tmp / "i.mcap"), "--quality", "500"], "--quality"),
+        (["import", rec, "-o", str(tmp / "i.mcap"), "--step", "0"], "--step"),
+        (["sync", rec, "-o", rec], "is the input"),
+        (["sync", rec, "--search-ms", "0"], "--search-ms"),
+        (["evaluate", rec, "--report", str(tmp / "r.txt")], "file type"),
+        (["evaluate", rec, "--report", missing.replace(".mcap", ".html")], "does not exist"),
+    ]
+
+
+def test_bad_arguments_fail_at_the_boundary_with_a_message(small_recording, tmp_path, capsys):
+    """Was: 28 of 86 bad-argument cases gave a traceback (some only after the whole
+    computation) and others were accepted. Each now fails before any work: a usage error
+    (64) naming the option, or a refused output (2) naming the path; nothing is written."""
+    rec = str(tmp_path / "rec.mcap")
+    shutil.copy(small_recording, rec)
+    before = open(rec, "rb").read()
+    work = tmp_path / "work"
+    work.mkdir()
+    for argv, text in _bad_cases(rec, work):
+        code, err = _code(argv, capsys)
+        assert code in (2, 64), (argv, code, err)
+        assert "Traceback" not in err and text in err, (argv, err)
+    assert open(rec, "rb").read() == before            # no input was touched
+    assert sorted(p.name for p in work.iterdir()) == []  # and nothing was written
+
+
+def test_outputs_never_overwrite_without_force_and_are_renamed_into_place(small_recording, tmp_path, capsys):
+    """Was: `replay r.mcap --record r.mcap` truncated the source, `rectify REC -o REC`
+    replaced it silently. Now an existing output needs --force, and is replaced only by a
+    complete file (temporary file + rename)."""
+    out = tmp_path / "s.mcap"
+    args = ["simulate", "-o", str(out), "--width", "64", "--height", "48", "--frames", "3", "--latent-frames", "1"]
+    assert main(args) == 0
+    first = out.read_bytes()
+    code, err = _code(args + ["--seed", "1"], capsys)
+    assert code == 2 and "--force" in err and out.read_bytes() == first
+    assert main(args + ["--seed", "1", "--force"]) == 0
+    assert out.read_bytes() != first and not list(tmp_path.glob(".*partial*"))
+    rect = tmp_path / "r.mcap"
+    assert main(["rectify", str(out), "-o", str(rect), "--backend", "cpu"]) == 0
+    code, err = _code(["rectify", str(out), "-o", str(rect), "--backend", "cpu"], capsys)
+    assert code == 2 and "exists" in err
+
+
+def test_a_symlink_to_the_input_is_the_input(small_recording, tmp_path, capsys):
+    rec = tmp_path / "rec.mcap"
+    shutil.copy(small_recording, rec)
+    link = tmp_path / "alias.mcap"
+    link.symlink_to(rec)
+    before = rec.read_bytes()
+    code, err = _code(["replay", str(rec), "--record", str(link), "--force", "--no-sync", "--quiet"], capsys)
+    assert code == 2 and "is the input" in err and rec.read_bytes() == before

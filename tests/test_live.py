@@ -160,7 +160,9 @@ def test_deblur_without_a_good_sync_is_refused_by_default(small_recording):
     pipe = LivePipeline(hooks=[], config=LiveConfig(deblur_at_end=True), on_deblur=lambda r, f: got.append(r))
     summary = pipe.run(McapSource(small_recording))  # 6 frames: too few for any sync
     assert not got
-    assert "Refusing" in summary.deblurred[0]["error"]
+    err = summary.deblurred[0]["error"]
+    # the hint names live's own option (was: `--sync recording`, which live does not have)
+    assert "Refusing" in err and "--allow-unsynced" in err and "--sync recording" not in err
 
 
 def test_failing_hook_is_switched_off_and_ingest_goes_on(small_recording, tmp_path):

@@ -15,7 +15,8 @@ from ..job import Job
 from ..pipeline import ALIGN_MODES, RECTIFY_MODES, SYNC_MODES, PipelineConfig, choose_frame, deblur_frame
 from ..prepare import prepare
 from ..recording import read_session
-from ._common import add_json_flag, console, err_console, print_json
+from ._common import (IMAGE_SUFFIXES, add_force_flag, atomic_output, check_output, non_negative_int,
+                      number, time_s, add_json_flag, console, err_console, print_json)
 
 
 def add_parser(sub) -> None:
@@ -32,11 +33,11 @@ def add_parser(sub) -> None:
     p.add_argument("-o", "--output", required=True,
                    help="output image (.png/.jpg); with --all a directory (frame_<seq>.png)")
     which = p.add_mutually_exclusive_group()
-    which.add_argument("--frame", type=int, help="frame index (default: the middle frame)")
-    which.add_argument("--time", type=float, help="camera-clock time in seconds: the nearest frame")
+    which.add_argument("--frame", type=non_negative_int, help="frame index (default: the middle frame)")
+    which.add_argument("--time", type=time_s, help="camera-clock time in seconds: the nearest frame")
     which.add_argument("--sharpest", action="store_true", help="the frame with the least gyro-predicted blur")
     which.add_argument("--all", action="store_true", help="every frame the gyro covers")
-    p.add_argument("--helpers", type=int, default=4, help="neighbouring frames to use (0: single-frame; default 4)")
+    p.add_argument("--helpers", type=non_negative_int, default=4, help="neighbouring frames to use (0: single-frame; default 4)")
     p.add_argument("--sync", choices=SYNC_MODES, default="auto",
                    help="auto: estimate unless the recording holds an estimate; estimate: always; "
                         "recording: trust the recording's calibration")
@@ -46,19 +47,27 @@ def add_parser(sub) -> None:
     p.add_argument("--alignment", choices=ALIGN_MODES, default="features",
                    help="how helper frames are registered to the main frame")
     p.add_argument("--detector", default="orb", help=f"feature detector ({', '.join(available_detectors())})")
-    p.add_argument("--gamma", type=float, default=2.2, help="camera response gamma (1: linear)")
+    p.add_argument("--gamma", type=number(0, 10, open_lo=True), default=2.2, help="camera response gamma (1: linear)")
     p.add_argument("--single-out", help="also write the single-frame result here")
+    add_force_flag(p)
     add_json_flag(p)
     p.set_defaults(func=run)
 
 
 def _write(path: str, img) -> None:
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(path, img[..., ::-1] if img.ndim == 3 else img):
-        raise PhonedeblurError(f"{path}: could not write the image (unknown extension?)")
+    with atomic_output(path) as tmp:  # checked by check_output before any work
+        if not cv2.imwrite(str(tmp), img[..., ::-1] if img.ndim == 3 else img):
+            raise PhonedeblurError(f"{path}: could not write the image")
 
 
 def run(args) -> int:
+    check_output(args.output, inputs=(args.recording,), force=args.force, directory=args.all,
+                 suffixes=None if args.all else IMAGE_SUFFIXES)
+    if args.single_out:
+        check_output(args.single_out, option="--single-out", inputs=(args.recording,), outputs=(args.output,),
+                     force=args.force, suffixes=IMAGE_SUFFIXES)
+    if args.all:
+        Path(args.output).mkdir(exist_ok=True)
     session, report = read_session(args.recording)
     if not session.frames:
         raise PhonedeblurError(f"{args.recording}: no frames")

@@ -13,7 +13,7 @@ from ..job import Job
 from ..pipeline import PipelineConfig
 from ..recording import read_session
 from ..report import mean_std_table, provenance, provenance_html, render_html
-from ._common import _default, add_json_flag, console, print_json
+from ._common import add_force_flag, check_output, non_negative_int, _default, add_json_flag, console, print_json
 
 
 def add_parser(sub) -> None:
@@ -26,14 +26,18 @@ def add_parser(sub) -> None:
     p.add_argument("recordings", nargs="+", help="phonedeblur .mcap recordings")
     p.add_argument("--report", default="report.html", help="HTML report to write (default report.html)")
     p.add_argument("--numbers", help="JSON of the numbers (default: the report's name with .json)")
-    p.add_argument("--frame", type=int, help="main frame index (default: the middle frame with ground truth)")
-    p.add_argument("--helpers", type=int, default=4, help="neighbouring frames used with the main frame")
+    p.add_argument("--frame", type=non_negative_int, help="main frame index (default: the middle frame with ground truth)")
+    p.add_argument("--helpers", type=non_negative_int, default=4, help="neighbouring frames used with the main frame")
     p.add_argument("--no-baselines", action="store_true", help="skip Richardson-Lucy and Wiener")
+    add_force_flag(p)
     add_json_flag(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    check_output(args.report, option="--report", inputs=args.recordings, force=args.force, suffixes=(".html", ".htm"))
+    check_output(args.numbers or str(Path(args.report).with_suffix(".json")), option="--numbers",
+                 inputs=list(args.recordings) + [args.report], force=args.force, suffixes=(".json",))
     config = EvalConfig(pipeline=replace(PipelineConfig(), helpers=args.helpers), baselines=not args.no_baselines,
                         frame=args.frame)
     per, sections = [], []

@@ -12,7 +12,8 @@ from ..errors import PhonedeblurError
 from ..job import Job
 from ..recording import read_session, write_session
 from ..rolling_shutter import BACKENDS, rectify_session
-from ._common import add_json_flag, console, err_console, print_json
+from ._common import (add_force_flag, atomic_output, check_output, non_negative_int, number,
+                      add_json_flag, console, err_console, print_json)
 
 
 def add_parser(sub) -> None:
@@ -28,15 +29,18 @@ def add_parser(sub) -> None:
     p.add_argument("--backend", choices=BACKENDS, default="auto", help="GL, CPU, or GL if available (default)")
     p.add_argument("--truth", action="store_true",
                    help="use the recording's ground-truth calibration and gyro (simulator recordings)")
-    p.add_argument("--readout-ms", type=float, default=None, help="override the readout time to undo")
-    p.add_argument("--frame", type=int, action="append", default=None,
+    p.add_argument("--readout-ms", type=number(0, 10000), default=None, help="override the readout time to undo")
+    p.add_argument("--frame", type=non_negative_int, action="append", default=None,
                    help="frame index to rectify (repeatable; default: all)")
     p.add_argument("--encoding", choices=("png", "jpeg"), default="png", help="image encoding in the .mcap")
     add_json_flag(p)
+    add_force_flag(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    to_mcap = Path(args.output).suffix.lower() == ".mcap"
+    out_path = check_output(args.output, inputs=(args.recording,), force=args.force, directory=not to_mcap)
     session, _report = read_session(args.recording)
     if not session.frames:
         raise PhonedeblurError(f"{args.recording}: no frames to rectify")
@@ -46,8 +50,6 @@ def run(args) -> int:
             raise PhonedeblurError(f"{args.recording}: --truth given but the recording has no ground truth")
         calibration, gyro = session.truth.calibration, session.truth.gyro
     if args.readout_ms is not None:
-        if args.readout_ms < 0:
-            raise PhonedeblurError(f"--readout-ms must be >= 0, got {args.readout_ms}")
         from dataclasses import replace
 
         calibration = replace(calibration, readout_ns=int(round(args.readout_ms * 1e6)))
@@ -57,10 +59,8 @@ def run(args) -> int:
             raise PhonedeblurError(f"{args.recording}: frame index {bad[0]} out of range "
                                    f"(0..{len(session.frames) - 1})")
 
-    out_path = Path(args.output)
-    to_mcap = out_path.suffix.lower() == ".mcap"
     if not to_mcap:
-        out_path.mkdir(parents=True, exist_ok=True)
+        out_path.mkdir(exist_ok=True)
 
     total = len(args.frame) if args.frame else len(session.frames)
     with Progress(TextColumn("rectifying"), BarColumn(), MofNCompleteColumn(), console=err_console,
@@ -74,7 +74,8 @@ def run(args) -> int:
                                + "; ".join(f"{k}: {v}" for k, v in report.skipped.items()))
     index = []
     if to_mcap:
-        write_session(out_path, rectified, encoding=args.encoding)
+        with atomic_output(out_path) as tmp:
+            write_session(tmp, rectified, encoding=args.encoding)
     for f in rectified.frames:
         mask = report.masks[f.sequence]
         entry = {"sequence": f.sequence, "timestamp_ns": f.timestamp_ns,

@@ -20,5 +20,8 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
+    from .live import check_outputs
+
+    check_outputs(args, inputs=(args.recording,))
     source = McapSource(args.recording, speed=args.speed, stop=threading.Event())
     return run_pipeline(args, source)

@@ -6,7 +6,8 @@ from dataclasses import replace
 
 from ..recording import write_session
 from ..simulate import SKIMAGE_SCENES, ShakeConfig, SimConfig, simulate_session
-from ._common import add_json_flag, console, print_json
+from ._common import (add_force_flag, add_json_flag, atomic_output, check_output, console, non_negative,
+                      non_negative_int, number, positive, positive_int, print_json)
 
 
 def add_parser(sub) -> None:
@@ -18,28 +19,30 @@ def add_parser(sub) -> None:
     p.add_argument("--scene", default="astronaut",
                    help=f"scikit-image sample ({', '.join(SKIMAGE_SCENES)}), an image file, "
                         "or dots / checker / flat")
-    p.add_argument("--seed", type=int, default=0, help="random seed of the shake, noise and scene crop")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed of the shake, noise and scene crop")
     d = SimConfig()
-    p.add_argument("--frames", type=int, default=d.n_frames, help="number of video frames")
-    p.add_argument("--width", type=int, default=d.width, help="image width (px)")
-    p.add_argument("--height", type=int, default=d.height, help="image height (px)")
-    p.add_argument("--fps", type=float, default=d.fps, help="frame rate (frames/s)")
-    p.add_argument("--exposure-ms", type=float, default=d.exposure_ns / 1e6, help="exposure time of each row (ms)")
-    p.add_argument("--readout-ms", type=float, default=d.readout_ns / 1e6, help="rolling-shutter readout, top row to bottom row (ms)")
-    p.add_argument("--td-ms", type=float, default=d.td_ns / 1e6, help="true clock offset t_gyro - t_cam")
-    p.add_argument("--focal-px", type=float, default=d.focal_px, help="true focal length (px)")
-    p.add_argument("--nominal-focal-px", type=float, default=None, help="focal the recording claims")
-    p.add_argument("--shake-scale", type=float, default=1.0, help="multiplies the hand-shake rates")
-    p.add_argument("--noise", type=float, default=d.noise_std, help="sensor noise std (linear)")
-    p.add_argument("--gyro-noise", type=float, default=d.gyro_noise_rad_s, help="rad/s")
-    p.add_argument("--jpeg-quality", type=int, default=d.jpeg_quality, help="JPEG quality of the frames (1-100)")
-    p.add_argument("--latent-frames", type=int, default=0,
+    p.add_argument("--frames", type=positive_int, default=d.n_frames, help="number of video frames")
+    p.add_argument("--width", type=number(8, 16384, integer=True), default=d.width, help="image width (px)")
+    p.add_argument("--height", type=number(8, 16384, integer=True), default=d.height, help="image height (px)")
+    p.add_argument("--fps", type=number(0, 10000, open_lo=True), default=d.fps, help="frame rate (frames/s)")
+    p.add_argument("--exposure-ms", type=number(0, 10000), default=d.exposure_ns / 1e6, help="exposure time of each row (ms)")
+    p.add_argument("--readout-ms", type=number(0, 10000), default=d.readout_ns / 1e6, help="rolling-shutter readout, top row to bottom row (ms)")
+    p.add_argument("--td-ms", type=number(-1e6, 1e6), default=d.td_ns / 1e6, help="true clock offset t_gyro - t_cam")
+    p.add_argument("--focal-px", type=positive, default=d.focal_px, help="true focal length (px)")
+    p.add_argument("--nominal-focal-px", type=positive, default=None, help="focal the recording claims")
+    p.add_argument("--shake-scale", type=non_negative, default=1.0, help="multiplies the hand-shake rates")
+    p.add_argument("--noise", type=non_negative, default=d.noise_std, help="sensor noise std (linear)")
+    p.add_argument("--gyro-noise", type=non_negative, default=d.gyro_noise_rad_s, help="rad/s")
+    p.add_argument("--jpeg-quality", type=number(1, 100, integer=True), default=d.jpeg_quality, help="JPEG quality of the frames (1-100)")
+    p.add_argument("--latent-frames", type=non_negative_int, default=0,
                    help="store sharp latent images for this many middle frames only (default 0: all)")
+    add_force_flag(p)
     add_json_flag(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    check_output(args.output, force=args.force, suffixes=(".mcap",))
     cfg = replace(SimConfig(), width=args.width, height=args.height, fps=args.fps, n_frames=args.frames,
                   exposure_ns=int(args.exposure_ms * 1e6), readout_ns=int(args.readout_ms * 1e6),
                   td_ns=int(args.td_ms * 1e6), focal_px=args.focal_px,
@@ -48,7 +51,8 @@ def run(args) -> int:
                   latent_frames=args.latent_frames,
                   shake=ShakeConfig(shake_scale=args.shake_scale))
     session, encoded = simulate_session(args.scene, cfg, rng=args.seed)
-    write_session(args.output, session, encoded_frames=encoded)
+    with atomic_output(args.output) as tmp:
+        write_session(tmp, session, encoded_frames=encoded)
     summary = {"output": args.output, "frames": len(session.frames), "gyro_samples": len(session.gyro),
                "scene": args.scene, "seed": args.seed}
     if args.json:

@@ -11,7 +11,10 @@ from recorder_protocol.phonedeblur_pb2 import Hello
 
 from ..errors import LinkError
 from ..source import McapSource
-from ._common import add_json_flag, console, err_console, print_json, speed_or_max
+from recorder_protocol.framing import MAX_PAYLOAD
+
+from ._common import (non_negative_int, number, port_url,
+                      add_json_flag, console, err_console, print_json, speed_or_max)
 
 
 def add_parser(sub) -> None:
@@ -22,14 +25,14 @@ def add_parser(sub) -> None:
                                    "`socket://HOST:PORT` listens there as a phone app behind `adb forward` "
                                    "does (connect with `phonedeblur live --port socket://HOST:PORT`).")
     p.add_argument("recording", help="a phonedeblur .mcap recording")
-    p.add_argument("--port", required=True, help="pty | socket://HOST:PORT | /dev/ttyX | pyserial URL")
+    p.add_argument("--port", required=True, type=port_url, help="pty | socket://HOST:PORT | /dev/ttyX | pyserial URL")
     p.add_argument("--rate", type=speed_or_max, default=1.0, help="playback speed (1.0 = real time) or `max`")
     p.add_argument("--faults", default="", help="e.g. ber=1e-4,drop=1e-5,disconnect=5,offline=0.5 "
                                                 "(bit error rate, dropped-byte rate, disconnect every N s "
                                                 "of stream time for `offline` s)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the fault injector")
-    p.add_argument("--chunk-bytes", type=int, default=16384, help="image chunk size (bytes)")
-    p.add_argument("--wait-host", type=float, default=30.0,
+    p.add_argument("--seed", type=non_negative_int, default=0, help="seed of the fault injector")
+    p.add_argument("--chunk-bytes", type=number(1, MAX_PAYLOAD - 40, integer=True), default=16384, help="image chunk size (bytes)")
+    p.add_argument("--wait-host", type=number(0, 86400), default=30.0,
                    help="seconds to wait for the host to open the port before sending")
     p.add_argument("--no-truth", action="store_true", help="do not send the simulator's ground-truth topics")
     add_json_flag(p)
@@ -37,6 +40,9 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
+    if args.port.startswith("loop://"):
+        raise LinkError("--port loop://: a loop port echoes to itself and nobody else can read it; use "
+                        "`pty` or socket://HOST:PORT")
     try:
         faults = Faults.parse(args.faults)
     except ValueError as e:

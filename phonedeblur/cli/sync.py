@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
-import os
 from pathlib import Path
 
 from ..errors import PhonedeblurError
 from ..provenance import mark
 from ..recording import read_session, write_session
 from ..sync import SyncConfig, synchronise
-from ._common import add_json_flag, console, print_json
+from ._common import atomic_output, check_output, number, add_json_flag, console, print_json
 
 
 def add_parser(sub) -> None:
@@ -23,15 +22,16 @@ def add_parser(sub) -> None:
     p.add_argument("recording", help="a phonedeblur .mcap recording")
     p.add_argument("-o", "--output", default=None, help="write a copy with the estimated calibration here")
     p.add_argument("--plot", default=None, help="save gyro-predicted vs measured image motion (PNG)")
-    p.add_argument("--search-ms", type=float, default=SyncConfig.search_ms,
+    p.add_argument("--search-ms", type=number(0, 60000, open_lo=True), default=SyncConfig.search_ms,
                    help="td search range ± (ms, default %(default)s)")
     p.add_argument("--axes", choices=("auto", "always", "never"), default="auto",
                    help="detect the IMU-camera axis mapping (default auto)")
-    p.add_argument("--min-pairs", type=int, default=SyncConfig.min_pairs,
+    p.add_argument("--min-pairs", type=number(2, integer=True), default=SyncConfig.min_pairs,
                    help="fewest usable frame pairs to attempt a sync (default %(default)s; a short burst has "
                         "fewer: the uncertainties then decide the verdict)")
     p.add_argument("--fixed-readout", action="store_true", help="keep the recording's readout time")
-    p.add_argument("--force", action="store_true", help="write -o even when the verdict is not good")
+    p.add_argument("--force", action="store_true",
+                   help="write -o even when the verdict is not good, and over an existing file")
     add_json_flag(p)
     p.set_defaults(func=run)
 
@@ -39,10 +39,9 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     src = Path(args.recording)
     if args.output is not None:
-        out = Path(args.output)
-        if out.resolve() == src.resolve() or (out.exists() and os.path.samefile(out, src)):
-            raise PhonedeblurError(f"{args.output}: refusing to write over the input recording; "
-                                   "choose another output path")
+        check_output(args.output, inputs=(src,), force=args.force, suffixes=(".mcap",))
+    if args.plot:
+        check_output(args.plot, option="--plot", inputs=(src, args.output), force=args.force, suffixes=(".png",))
     session, report = read_session(src)
     if args.min_pairs < 2:
         raise PhonedeblurError(f"--min-pairs {args.min_pairs}: need at least 2")
@@ -64,7 +63,8 @@ def run(args) -> int:
             mark(meta, "R_cam_imu", "estimated", f"detected from image motion vs gyro ({how})")
         new = dataclasses.replace(session, calibration=result.calibration, device=device, metadata=meta,
                                   camera=session.camera.with_focal(result.calibration.focal_px))
-        write_session(args.output, new)
+        with atomic_output(args.output) as tmp:
+            write_session(tmp, new)
         written = args.output
     if args.plot:
         from ..sync.plot import plot_sync
