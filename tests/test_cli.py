@@ -171,3 +171,15 @@ def test_a_symlink_to_the_input_is_the_input(small_recording, tmp_path, capsys):
     before = rec.read_bytes()
     code, err = _code(["replay", str(rec), "--record", str(link), "--force", "--no-sync", "--quiet"], capsys)
     assert code == 2 and "is the input" in err and rec.read_bytes() == before
+
+
+def test_deblur_human_summary_says_the_calibration_decision(small_recording, tmp_path, capsys):
+    out = tmp_path / "h.png"
+    assert main(["deblur", str(small_recording), "-o", str(out), "--frame", "2", "--sync", "recording",
+                 "--helpers", "0"]) == 0
+    text = capsys.readouterr().out
+    assert "calib     forced" in text and "used as it is" in text and out.is_file()
+    assert main(["deblur", str(small_recording), "-o", str(out), "--frame", "2", "--sync", "recording",
+                 "--helpers", "0", "--json", "--force"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["calibration_decision"].startswith("forced") and {"td_ms", "std"} <= set(summary["calibration"])

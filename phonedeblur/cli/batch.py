@@ -71,6 +71,7 @@ def run(args) -> int:
     from .. import batch
     from ..errors import ValidationError
     from ..evaluate import EvalConfig
+    from ..job import Job
     from ..pipeline import PipelineConfig
 
     # dask's loggers say INFO about every worker; show them only with -v (set after importing
@@ -81,7 +82,7 @@ def run(args) -> int:
     logging.getLogger("distributed").setLevel(logging.WARNING - 10 * min(verbose, 2) if verbose else logging.ERROR)
     if args.helpers < 0:
         raise ValidationError(f"--helpers must be >= 0, got {args.helpers}")
-    pipeline = replace(PipelineConfig(), helpers=args.helpers, sync=args.sync, rectify=args.rectify)
+    pipeline = replace(PipelineConfig(), helpers=args.helpers, sync_mode=args.sync, rectify=args.rectify)
     options = dict(args.options)
     if args.import_format:
         options["fmt"] = args.import_format
@@ -102,7 +103,7 @@ def run(args) -> int:
             bar.update(task, description=stage[:36], completed=done, total=total or None)
 
         result = batch.run(args.inputs, args.output, config=config, scheduler=args.scheduler, workers=args.workers,
-                           dashboard=not args.no_dashboard, progress=progress, on_cluster=on_cluster)
+                           dashboard=not args.no_dashboard, job=Job(progress=progress), on_cluster=on_cluster)
     counts = result.counts()
     bad = [r for r in result.rows if r["status"] in ("error", "failed")]
     if args.json:

@@ -10,13 +10,14 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from ..align import AlignConfig, available_detectors
-from ..errors import Cancelled, PhonedeblurError
+from ..errors import Cancelled, GyroCoverageError, PhonedeblurError, SyncError
 from ..job import Job
 from ..pipeline import ALIGN_MODES, RECTIFY_MODES, SYNC_MODES, PipelineConfig, choose_frame, deblur_frame
 from ..prepare import prepare
 from ..recording import read_session
 from ._common import (IMAGE_SUFFIXES, add_force_flag, atomic_output, check_output, non_negative_int,
                       number, time_s, add_json_flag, console, err_console, print_json)
+from .deblur_blind import add_arguments as add_blind_arguments, run_blind
 
 
 def add_parser(sub) -> None:
@@ -49,6 +50,7 @@ def add_parser(sub) -> None:
     p.add_argument("--detector", default="orb", help=f"feature detector ({', '.join(available_detectors())})")
     p.add_argument("--gamma", type=number(0, 10, open_lo=True), default=2.2, help="camera response gamma (1: linear)")
     p.add_argument("--single-out", help="also write the single-frame result here")
+    add_blind_arguments(p)
     add_force_flag(p)
     add_json_flag(p)
     p.set_defaults(func=run)
@@ -71,8 +73,12 @@ def run(args) -> int:
     session, report = read_session(args.recording)
     if not session.frames:
         raise PhonedeblurError(f"{args.recording}: no frames")
-    config = PipelineConfig(helpers=args.helpers, sync=args.sync, rectify=args.rectify, alignment=args.alignment,
-                            gamma=args.gamma, align=replace(AlignConfig(), detector=args.detector))
+    config = PipelineConfig(helpers=args.helpers, sync_mode=args.sync, rectify=args.rectify, align_mode=args.alignment,
+                            gamma=args.gamma, align_config=replace(AlignConfig(), detector=args.detector))
+    if args.blind:
+        return run_blind(args, session, "requested", _write)
+    if args.fallback == "blind" and len(session.gyro) < 2:
+        return run_blind(args, session, f"fallback: the recording has {len(session.gyro)} gyro samples", _write)
     results = []
     with Progress(TextColumn("{task.description:<14}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                   TimeElapsedColumn(), console=err_console, transient=True, disable=args.json) as bar:
@@ -83,7 +89,13 @@ def run(args) -> int:
             bar.update(task, description=f"{prefix}{stage}"[:40], completed=done, total=total)
 
         job = Job(progress=show)
-        prepared = prepare(session, config, job)
+        try:
+            prepared = prepare(session, config, job)
+        except (SyncError, GyroCoverageError) as e:
+            if args.fallback != "blind":
+                raise
+            bar.stop()
+            return run_blind(args, session, f"fallback: {e}", _write)
         if args.all:
             indices = list(range(len(session.frames)))
         else:
@@ -117,22 +129,17 @@ def run(args) -> int:
 def _summary(out: str, r) -> dict:
     c = r.calibration
     return {"output": out, "frame_index": r.frame_index, "sequence": r.sequence,
-            "calibration": {"source": c.source, "td_ms": c.td_ns / 1e6, "focal_px": c.focal_px,
-                            "readout_ms": c.readout_ns / 1e6, "bias_rad_s": c.bias_rad_s.tolist()},
+            "calibration": c.as_dict(), "calibration_decision": r.prepared.decision if r.prepared else None,
             "sync": r.sync, "tiles": list(r.kernels.grid.shape),
             "blurriness_mean_px": float(r.kernels.blurriness.mean()),
             "helpers": [vars(h) for h in r.helpers], "timings_s": r.timings_s}
 
 
-def _print_summary(results, sync_summary, report) -> None:
+def _print_summary(results, prepared, report) -> None:
     out, r = results[-1]
     c = r.calibration
-    if sync_summary:
-        console.print(f"sync      {sync_summary['verdict']}: td {c.td_ns / 1e6:.2f} ms, focal {c.focal_px:.1f} px, "
-                      f"readout {c.readout_ns / 1e6:.2f} ms ({sync_summary['reason']})")
-    else:
-        console.print(f"calib     {c.source} (from the recording): td {c.td_ns / 1e6:.2f} ms, "
-                      f"focal {c.focal_px:.1f} px, readout {c.readout_ns / 1e6:.2f} ms")
+    console.print(f"calib     {prepared.how}: td {c.td_ns / 1e6:.2f} ms, focal {c.focal_px:.1f} px, "
+                  f"readout {c.readout_ns / 1e6:.2f} ms ({prepared.reason})")
     if report.truncated:
         console.print("[yellow]the recording is truncated; frames before the cut were used[/]")
     for out, r in results[-5:]:
