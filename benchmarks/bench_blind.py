@@ -135,14 +135,27 @@ def quality(args) -> None:
 
 
 def speed(args) -> None:
-    print("size  ego-motion s (seed)   latent s (seed)   blocks  [this machine: 2 shared cores, noisy]")
+    from phonedeblur.deconv import DeconvConfig
+
+    print("size  ego-motion s (seed)   latent s (seed)   fast latent s (β×16)   PSNR blind / fast latent   blocks"
+          "  [this machine: 2 shared cores, noisy]")
     for size in args.sizes:
         s, meta = make_session("astronaut", 2, size, target_blur_px=20.0)
-        r = deblur_frame_blind(s, 1, BlindConfig())
+        cfg = BlindConfig()
+        r = deblur_frame_blind(s, 1, cfg)
+        f = s.frames[1]
+        lin = GammaResponse(2.2).to_linear(f.image)
+        t0 = time.perf_counter()
+        fast, *_ = final_latent(lin, r.mdf, replace(cfg, final_deconv=DeconvConfig(beta_rate=16.0)),
+                                lam=lambda_per_noise_for(f.jpeg_quality) / max(r.noise_std, 1e-4), noise_std=r.noise_std)
+        t_fast = time.perf_counter() - t0
+        ref = s.truth.latent[1]
+        p_def = aligned_psnr(r.image, ref, border_px=24)[0]
+        p_fast = aligned_psnr(GammaResponse(2.2).to_display_u8(fast), ref, border_px=24)[0]
         seed = SEED_TABLE.get(size, (float("nan"), float("nan")))
         print(f"{size:>4}  {r.timings_s['ego_motion']:6.2f} ({seed[0]:.2f})  ratio {r.timings_s['ego_motion'] / seed[0]:.2f}"
               f"   {r.timings_s['latent']:5.2f} ({seed[1]:.2f})  ratio {r.timings_s['latent'] / seed[1]:.2f}"
-              f"   {r.mdf.n_blocks}")
+              f"   {t_fast:5.2f}  ratio {t_fast / seed[1]:.2f}   {p_def:.2f} / {p_fast:.2f}   {r.mdf.n_blocks}")
 
 
 def real(args) -> None:

@@ -12,11 +12,11 @@ comes out rectified.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..deconv import DeconvConfig, deconvolve_tiles, estimate_noise_std
+from ..deconv import deconvolve_tiles, estimate_noise_std
 from ..errors import ValidationError
 from ..model import Session
 from ..response import GammaResponse
@@ -70,7 +70,8 @@ def final_latent(lin: np.ndarray, mdf: MDF, config: BlindConfig, *, lam: float |
         noise_std = estimate_noise_std(lin)
     if lam is None:
         lam = 3.0 / max(noise_std, 1e-4)
-    out = deconvolve_tiles(lin, grid, kern, DeconvConfig(lam=lam), noise_std=noise_std)
+    cfg = config.final_deconv if config.final_deconv.lam is not None else replace(config.final_deconv, lam=lam)
+    out = deconvolve_tiles(lin, grid, kern, cfg, noise_std=noise_std)
     return out, kern, grid, ref
 
 

@@ -79,11 +79,11 @@ class BlindConfig:
         Half size in θz, pixels of motion at the farthest corner (12).
     prior_weight : float
         ``γ_Γ`` of seed 000's prior relative to the data term's curvature (its
-        largest eigenvalue, by power iteration) (0.01); 0: block-wise estimation without the prior (the ablation).
+        largest eigenvalue, by power iteration) (0.1); 0: block-wise estimation without the prior (the ablation).
     l2_weight, l1_weight : float
         ``γ₂``, ``γ₁`` relative to the data term's curvature.
     prune : float
-        After each MDF step, weights below ``prune`` × the block's maximum are dropped (0.25).
+        After each MDF step, weights below ``prune`` × the block's maximum are dropped (0.15).
     level_ratio : float
         Pyramid scale ratio between levels (√2).
     coarse_blur_px : float
@@ -93,7 +93,8 @@ class BlindConfig:
     max_levels : int
         At most this many levels (8).
     alternations : int
-        Latent/MDF alternations per level (3; the finest level takes ``final_alternations``).
+        Latent/MDF alternations per level (1: measured, more let the estimate drift;
+        the finest level takes ``final_alternations``).
     final_alternations : int
         Alternations at the finest level (1).
     mdf_iters : int
@@ -109,7 +110,7 @@ class BlindConfig:
     latent_lam_per_noise : float
         Data weight of the intermediate latent steps, ``λ = latent_lam_per_noise / σ``
         (σ: noise std of the full-resolution linear grey image) — a stronger prior than
-        the final deconvolution's, whose sparse edges drive the MDF step (2.0).
+        the final deconvolution's, whose sparse edges drive the MDF step (0.5).
     latent_alpha : float
         Exponent of the intermediate latent's prior (0.5).
     edge_fraction : float
@@ -129,15 +130,18 @@ class BlindConfig:
         ``refine_levels`` of the pyramid (1).
     gamma : float
         Camera response undone before estimation (2.2, assumed).
+    final_deconv : DeconvConfig
+        The final deconvolution's settings (its ``lam`` is set from the noise unless given);
+        ``DeconvConfig(beta_rate=16.0)`` is the fast schedule (docs/blind.md, *Speed*).
     """
 
     threshold: float = 0.8
     max_blur_px: float = 40.0
     max_roll_px: float = 12.0
-    prior_weight: float = 0.01
+    prior_weight: float = 0.1
     l2_weight: float = 1e-3
     l1_weight: float = 0.0
-    prune: float = 0.25
+    prune: float = 0.15
     level_ratio: float = math.sqrt(2.0)
     coarse_blur_px: float = 5.0
     min_level_px: int = 48
@@ -148,7 +152,7 @@ class BlindConfig:
     patch_px: int = 128
     min_block_rows: int = 32
     min_roll_cells: float = 2.0
-    latent_lam_per_noise: float = 2.0
+    latent_lam_per_noise: float = 0.5
     latent_alpha: float = 0.5
     edge_fraction: float = 0.15
     shock_iters: int = 2
@@ -157,6 +161,7 @@ class BlindConfig:
     final_cols_px: int = 160
     refine_levels: int = 1
     gamma: float = 2.2
+    final_deconv: DeconvConfig = DeconvConfig()
 
     def __post_init__(self):
         if not 0.0 <= self.threshold < 1.0:
