@@ -99,7 +99,7 @@ def quality(args) -> None:
             lat, *_ = final_latent(lin, m, cfg, lam=lambda_per_noise_for(f.jpeg_quality) / max(b.noise_std, 1e-4))
             res["truth_mdf"] = score(GammaResponse(2.2).to_display_u8(lat))
             for name, h in (("oracle_single", 0), ("oracle_multi", 2)):
-                o = deblur_frame(s, 1, PipelineConfig(helpers=h, alignment="gyro"), calibration=s.truth.calibration,
+                o = deblur_frame(s, 1, PipelineConfig(helpers=h, align_mode="gyro"), calibration=s.truth.calibration,
                                  R_cam_imu=s.device.R_cam_imu)
                 res[name] = score(o.image)
             # kernel agreement (centre tile of each block) and block-offset error vs the truth

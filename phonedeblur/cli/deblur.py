@@ -15,7 +15,8 @@ from ..job import Job
 from ..pipeline import ALIGN_MODES, RECTIFY_MODES, SYNC_MODES, PipelineConfig, choose_frame, deblur_frame
 from ..prepare import prepare
 from ..recording import read_session
-from ._common import add_json_flag, console, err_console, print_json
+from ._common import (IMAGE_SUFFIXES, add_force_flag, atomic_output, check_output, non_negative_int,
+                      number, time_s, add_json_flag, console, err_console, print_json)
 from .deblur_blind import add_arguments as add_blind_arguments, run_blind
 
 
@@ -33,11 +34,11 @@ def add_parser(sub) -> None:
     p.add_argument("-o", "--output", required=True,
                    help="output image (.png/.jpg); with --all a directory (frame_<seq>.png)")
     which = p.add_mutually_exclusive_group()
-    which.add_argument("--frame", type=int, help="frame index (default: the middle frame)")
-    which.add_argument("--time", type=float, help="camera-clock time in seconds: the nearest frame")
+    which.add_argument("--frame", type=non_negative_int, help="frame index (default: the middle frame)")
+    which.add_argument("--time", type=time_s, help="camera-clock time in seconds: the nearest frame")
     which.add_argument("--sharpest", action="store_true", help="the frame with the least gyro-predicted blur")
     which.add_argument("--all", action="store_true", help="every frame the gyro covers")
-    p.add_argument("--helpers", type=int, default=4, help="neighbouring frames to use (0: single-frame; default 4)")
+    p.add_argument("--helpers", type=non_negative_int, default=4, help="neighbouring frames to use (0: single-frame; default 4)")
     p.add_argument("--sync", choices=SYNC_MODES, default="auto",
                    help="auto: estimate unless the recording holds an estimate; estimate: always; "
                         "recording: trust the recording's calibration")
@@ -47,25 +48,33 @@ def add_parser(sub) -> None:
     p.add_argument("--alignment", choices=ALIGN_MODES, default="features",
                    help="how helper frames are registered to the main frame")
     p.add_argument("--detector", default="orb", help=f"feature detector ({', '.join(available_detectors())})")
-    p.add_argument("--gamma", type=float, default=2.2, help="camera response gamma (1: linear)")
+    p.add_argument("--gamma", type=number(0, 10, open_lo=True), default=2.2, help="camera response gamma (1: linear)")
     p.add_argument("--single-out", help="also write the single-frame result here")
     add_blind_arguments(p)
+    add_force_flag(p)
     add_json_flag(p)
     p.set_defaults(func=run)
 
 
 def _write(path: str, img) -> None:
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(path, img[..., ::-1] if img.ndim == 3 else img):
-        raise PhonedeblurError(f"{path}: could not write the image (unknown extension?)")
+    with atomic_output(path) as tmp:  # checked by check_output before any work
+        if not cv2.imwrite(str(tmp), img[..., ::-1] if img.ndim == 3 else img):
+            raise PhonedeblurError(f"{path}: could not write the image")
 
 
 def run(args) -> int:
+    check_output(args.output, inputs=(args.recording,), force=args.force, directory=args.all,
+                 suffixes=None if args.all else IMAGE_SUFFIXES)
+    if args.single_out:
+        check_output(args.single_out, option="--single-out", inputs=(args.recording,), outputs=(args.output,),
+                     force=args.force, suffixes=IMAGE_SUFFIXES)
+    if args.all:
+        Path(args.output).mkdir(exist_ok=True)
     session, report = read_session(args.recording)
     if not session.frames:
         raise PhonedeblurError(f"{args.recording}: no frames")
-    config = PipelineConfig(helpers=args.helpers, sync=args.sync, rectify=args.rectify, alignment=args.alignment,
-                            gamma=args.gamma, align=replace(AlignConfig(), detector=args.detector))
+    config = PipelineConfig(helpers=args.helpers, sync_mode=args.sync, rectify=args.rectify, align_mode=args.alignment,
+                            gamma=args.gamma, align_config=replace(AlignConfig(), detector=args.detector))
     if args.blind:
         return run_blind(args, session, "requested", _write)
     if args.fallback == "blind" and len(session.gyro) < 2:
@@ -120,22 +129,17 @@ def run(args) -> int:
 def _summary(out: str, r) -> dict:
     c = r.calibration
     return {"output": out, "frame_index": r.frame_index, "sequence": r.sequence,
-            "calibration": {"source": c.source, "td_ms": c.td_ns / 1e6, "focal_px": c.focal_px,
-                            "readout_ms": c.readout_ns / 1e6, "bias_rad_s": c.bias_rad_s.tolist()},
+            "calibration": c.as_dict(), "calibration_decision": r.prepared.decision if r.prepared else None,
             "sync": r.sync, "tiles": list(r.kernels.grid.shape),
             "blurriness_mean_px": float(r.kernels.blurriness.mean()),
             "helpers": [vars(h) for h in r.helpers], "timings_s": r.timings_s}
 
 
-def _print_summary(results, sync_summary, report) -> None:
+def _print_summary(results, prepared, report) -> None:
     out, r = results[-1]
     c = r.calibration
-    if sync_summary:
-        console.print(f"sync      {sync_summary['verdict']}: td {c.td_ns / 1e6:.2f} ms, focal {c.focal_px:.1f} px, "
-                      f"readout {c.readout_ns / 1e6:.2f} ms ({sync_summary['reason']})")
-    else:
-        console.print(f"calib     {c.source} (from the recording): td {c.td_ns / 1e6:.2f} ms, "
-                      f"focal {c.focal_px:.1f} px, readout {c.readout_ns / 1e6:.2f} ms")
+    console.print(f"calib     {prepared.how}: td {c.td_ns / 1e6:.2f} ms, focal {c.focal_px:.1f} px, "
+                  f"readout {c.readout_ns / 1e6:.2f} ms ({prepared.reason})")
     if report.truncated:
         console.print("[yellow]the recording is truncated; frames before the cut were used[/]")
     for out, r in results[-5:]:
