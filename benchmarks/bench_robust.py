@@ -1,8 +1,9 @@
-"""Benchmark of the robustness pieces (issue 16): saturated highlights.
+"""Benchmark of the robustness pieces (issue 16): saturated highlights, ringing on the real recordings.
 
 Run from the repository root::
 
     python benchmarks/bench_robust.py saturation [--size 256] [--scenes camera coffee astronaut brick] [--motions 8]
+    python benchmarks/bench_robust.py real [--out DIR] [--helpers 4] [recordings/real/*.mcap]
 
 ``saturation``: a simulator scene (``phonedeblur.simulate.make_canvas``, grey, linear) gets
 highlights above white in linear light *before* the blur — 8 point lights (discs of radius
@@ -27,6 +28,13 @@ iterations from that of the exclusion), ``plain``
 alternations), ``saturated`` (:func:`phonedeblur.saturation.deconvolve_saturated`, what
 the pipeline does) and ``footprint`` (the exclusion grown by the kernel footprint).
 Small cases (256 px, grey) because the machine is shared.
+
+``real``: the pipeline (defaults; where the sync refuses, the recording's calibration,
+said so in the output) on the middle frame of each
+real recording, with clipped pixels as data and excluded (``PipelineConfig.saturation``):
+the flat-region ringing ratio (:func:`phonedeblur.ringing.flat_ringing_ratio`, target
+≤ 1.2), the clipped fraction, and with ``--out`` side-by-side crops (input | output) of the
+busiest and the flattest 256 px windows as PNG.
 """
 
 from __future__ import annotations
@@ -145,6 +153,60 @@ def cmd_saturation(args):
           f"time saturated / plain (same run, noisy on a shared machine): {np.mean([r['ratio'] for r in rows]):.1f}x")
 
 
+def cmd_real(args):
+    from phonedeblur.errors import SyncError
+    from phonedeblur.pipeline import PipelineConfig, deblur_frame
+    from phonedeblur.recording import read_session
+    from phonedeblur.ringing import flat_ringing_ratio
+    from phonedeblur.saturation import clipped_pixels
+
+    paths = args.recordings or sorted(str(p) for p in (Path(__file__).resolve().parents[1] / "recordings" / "real").glob("*.mcap"))
+    out = Path(args.out) if args.out else None
+    if out:
+        out.mkdir(parents=True, exist_ok=True)
+    print(f"{'recording':42s} {'frame':>5s} {'size':>9s} {'clip%':>5s} {'blur px':>7s} {'variant':9s} "
+          f"{'ringing':>7s} {'flat n':>6s} {'time s':>6s}")
+    for path in paths:
+        session, _ = read_session(path)
+        idx = len(session.frames) // 2
+        f = session.frames[idx]
+        clip = float(clipped_pixels(RESP.to_linear(f.image)).mean() * 100)
+        sync_mode = "auto"
+        for name, sat in (("data", None), ("excluded", SaturationConfig())):
+            t = time.perf_counter()
+            try:
+                r = deblur_frame(session, idx, PipelineConfig(helpers=args.helpers, saturation=sat, sync_mode=sync_mode))
+            except SyncError as e:
+                print(f"{Path(path).name}: {e}; using the recording's calibration (sync_mode='recording')")
+                sync_mode = "recording"
+                r = deblur_frame(session, idx, PipelineConfig(helpers=args.helpers, saturation=sat, sync_mode=sync_mode))
+            dt = time.perf_counter() - t
+            for label, img in (("single", r.single_image), ("multi", r.image)):
+                if label == "multi" and not r.helpers:
+                    continue
+                rep = flat_ringing_ratio(f.image, img)
+                print(f"{Path(path).name:42s} {idx:5d} {f.image.shape[1]}x{f.image.shape[0]:<4d} {clip:5.2f} "
+                      f"{float(r.kernels.blurriness.mean()):7.1f} {name + '/' + label:9s} {rep.ratio:7.3f} "
+                      f"{rep.n_patches:6d} {dt:6.1f}", flush=True)
+                if out:
+                    _crops(out / f"{Path(path).stem}_{name}_{label}.png", f.image, img)
+
+
+def _crops(path: Path, inp: np.ndarray, outp: np.ndarray, size: int = 256):
+    """Input | output for the window of most and of least gradient energy (display, RGB)."""
+    g = cv2.cvtColor(inp, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    e = cv2.blur(cv2.Sobel(g, cv2.CV_32F, 1, 0) ** 2 + cv2.Sobel(g, cv2.CV_32F, 0, 1) ** 2, (size, size))
+    h, w = g.shape
+    half = size // 2
+    inner = e[half:h - half, half:w - half]
+    tiles = []
+    for pick in (np.argmax, np.argmin):
+        y, x = np.unravel_index(pick(inner), inner.shape)
+        sl = (slice(y, y + size), slice(x, x + size))
+        tiles.append(np.concatenate([inp[sl], outp[sl]], axis=1))
+    cv2.imwrite(str(path), np.concatenate(tiles, axis=0)[..., ::-1])
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -158,6 +220,11 @@ def main(argv=None):
     p.add_argument("--iters", type=int, help="SaturationConfig.inner_iters")
     p.add_argument("--threshold", type=float, help="SaturationConfig.threshold")
     p.set_defaults(fn=cmd_saturation)
+    p = sub.add_parser("real")
+    p.add_argument("recordings", nargs="*")
+    p.add_argument("--out")
+    p.add_argument("--helpers", type=int, default=4)
+    p.set_defaults(fn=cmd_real)
     args = ap.parse_args(argv)
     args.fn(args)
 

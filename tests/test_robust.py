@@ -98,3 +98,27 @@ def test_the_pipeline_excludes_clipped_pixels(small_session):
     assert core.sum() > 50
     assert out["excluded"][core].mean() >= out["data"][core].mean() - 1.0
     assert out["excluded"][core].mean() > 240
+
+
+def test_flat_ringing_ratio_sees_ripples_on_flat_areas_only():
+    from phonedeblur.ringing import flat_ringing_ratio
+
+    rng = np.random.default_rng(0)
+    h, w = 160, 192
+    base = np.full((h, w), 0.5, np.float32)
+    base[:, w // 2:] = 0.3
+    base[40:120, 20:60] += 0.3 * np.sin(np.arange(40)[None, :] / 2.0)     # textured block
+    noisy = np.clip(base + rng.normal(scale=0.01, size=base.shape), 0, 1).astype(np.float32)
+    same = flat_ringing_ratio(noisy, noisy)
+    assert same.ratio == pytest.approx(1.0) and same.n_patches > 0
+    assert not same.flat_mask[40:120, 20:60].any()       # the textured block is not "flat"
+    ripples = noisy + 0.03 * np.sin(np.arange(w)[None, :] * 1.3).astype(np.float32)
+    assert flat_ringing_ratio(noisy, ripples).ratio > 2.0
+    smoother = np.clip(base + rng.normal(scale=0.005, size=base.shape), 0, 1).astype(np.float32)
+    assert flat_ringing_ratio(noisy, smoother).ratio < 0.7
+    u8 = (noisy * 255).round().astype(np.uint8)
+    assert flat_ringing_ratio(np.dstack([u8] * 3), np.dstack([u8] * 3)).ratio == pytest.approx(1.0)
+    with pytest.raises(ValidationError):
+        flat_ringing_ratio(noisy, noisy[:-1])
+    with pytest.raises(ValidationError):
+        flat_ringing_ratio(noisy[:40, :40], noisy[:40, :40])
