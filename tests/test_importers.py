@@ -606,3 +606,34 @@ def test_lossless_import_keeps_raw_pixels_exactly(tmp_path):
     assert not np.array_equal(s2.frames[0].image, images[0]) and s2.frames[0].jpeg_quality == 90
     # frames that come as JPEG keep their bytes either way
     assert convert(MF.make_rosbag2(tmp_path / "j", split=1), tmp_path / "j.mcap", lossless=True)["frames_png"] == 0
+
+
+# --------------------------------------------------------------------------- provenance of every value
+def _imports(tmp_path):
+    frame_ns, _, gyro_ns, w_cam = MF.truth()
+    lines = [f"{t / 1e6:.6f};{w[0]:.9f};{w[1]:.9f};{w[2]:.9f}" for t, w in zip(gyro_ns, w_cam)]
+    yield "frames_csv", load(_csv_recording(tmp_path / "csv", lines), "frames_csv", timestamp_unit="us",
+                             exposure_ms=8.0, gyro_time_unit="ms")
+    yield "ros2", load(MF.make_rosbag2(tmp_path / "bag", encoding="rgb8", split=1))
+    yield "ros2 (no CameraInfo, no TF)", load(MF.make_ros2_bag(tmp_path / "b.mcap", raw=True))
+    yield "gcsv", load(FIX / "gcsv")
+    yield "opencamera", load(FIX / "opencamera_sensors")
+    if MARS.is_dir():
+        yield "mars", load(MARS)
+    if CC9.is_dir():
+        yield "cc9", load(CC9, stop=2)
+
+
+def test_every_importer_names_the_source_of_every_value(tmp_path):
+    """Nothing assumed silently: each value of provenance.NAMES has an entry whose source
+    is one of provenance.SOURCES, in every importer."""
+    from phonedeblur.provenance import NAMES, SOURCES, provenance
+    seen = []
+    for fmt, imp in _imports(tmp_path):
+        prov = provenance(imp.metadata)
+        missing = sorted(set(NAMES) - set(prov))
+        assert missing == [], f"{fmt}: no provenance for {missing}"
+        bad = {n: s for n, (s, _) in prov.items() if s not in SOURCES}
+        assert bad == {}, f"{fmt}: unknown sources {bad}"
+        seen.append(fmt)
+    assert len(seen) >= 5

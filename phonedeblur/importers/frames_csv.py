@@ -294,8 +294,9 @@ def load(src: str | Path, preset: str | None = None, **options) -> Imported:
     else:
         fx = float(o.fx if o.fx is not None else o.fy)
         fy = float(o.fy if o.fy is not None else o.fx)
-        meta["provenance.focal_px"] = f"assumed: given fx={fx:g} fy={fy:g}" + (
-            " (upstream project's intrinsics)" if preset == "cc9" else "")
+        given = any(k in options for k in ("fx", "fy"))
+        meta["provenance.focal_px"] = (f"given: fx={fx:g} fy={fy:g}" if given or preset != "cc9" else
+                                       f"assumed: fx={fx:g} fy={fy:g} (upstream project's intrinsics)")
     cx = (W - 1) / 2 if o.cx is None else float(o.cx)
     cy = (H - 1) / 2 if o.cy is None else float(o.cy)
     camera = CameraModel(K=np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), width=W, height=H)
@@ -306,16 +307,21 @@ def load(src: str | Path, preset: str | None = None, **options) -> Imported:
     meta.update({
         "provenance.timestamps": f"recorder: {o.timestamps} column {o.timestamp_column} ({o.timestamp_unit}), "
                                  f"marks '{o.timestamp_ref}' of exposure (assumed), converted to the top row's start",
-        "provenance.frame_mapping": f"frame n <-> row n - {o.first_row_frame_number} of {o.timestamps}"
-                                    + (" (established by alignment, see docs/importers.md)" if preset == "cc9" else
-                                       " (given)"),
+        "provenance.frame_mapping": (f"measured: frame n <-> row n - {o.first_row_frame_number} of {o.timestamps} "
+                                     f"(established by alignment, see docs/importers.md)" if preset == "cc9" and
+                                     "first_row_frame_number" not in options else
+                                     f"{'given' if 'first_row_frame_number' in options else 'assumed'}: frame n <-> "
+                                     f"row n - {o.first_row_frame_number} of {o.timestamps}"),
         "provenance.exposure": exposure_src,
         "provenance.readout": f"assumed: {o.readout_ms} ms" + (" (upstream's assumption: the frame period)"
                                                                 if preset == "cc9" else ""),
         "provenance.td": f"assumed: {o.td_ms} ms",
         "provenance.bias": "assumed: 0",
-        "provenance.R_cam_imu": f"{'measured from image motion vs gyro' if preset == 'cc9' else 'given'}: "
-                                f"{format_axis_map(R)}",
+        "provenance.R_cam_imu": (f"given: {format_axis_map(R)}" if "axis_map" in options else
+                                 f"measured: {format_axis_map(R)} (from image motion vs gyro)" if preset == "cc9" else
+                                 f"assumed: {format_axis_map(R)} (the default axis_map)"),
+        "provenance.readout_direction": "assumed: top-bottom (rows of the stored images)",
+        "provenance.distortion": "assumed: none (frames_csv takes no distortion)",
         "provenance.gyro": f"recorder: {o.gyro} columns t,wx,wy,wz = {','.join(map(str, o.gyro_columns))} "
                            f"({o.gyro_time_unit}, {o.gyro_rate_unit})"
                            + (f", rows of type {o.gyro_type} (column {o.gyro_type_column})"

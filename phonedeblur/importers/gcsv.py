@@ -221,12 +221,13 @@ def load(src: str | Path, *, video: str | None = None, exposure_ms: float = 10.0
     meta.update({
         "provenance.timestamps": f"assumed: video presentation times ({info['pts_source']}) as start of exposure, "
                                  f"gcsv t on the same clock",
-        "provenance.frame_mapping": "one frame per decoded video frame",
+        "provenance.frame_mapping": "recorder: one frame per decoded video frame",
         "provenance.exposure": f"assumed: {exposure_ms} ms (not in a gcsv)",
         "provenance.readout": ro_src,
         "provenance.readout_direction": f"{'recorder' if 'frame_readout_direction' in header else 'assumed'}: "
                                         f"{READOUT_DIRECTIONS[direction]}, frames rotated '{rotation}'",
-        "provenance.focal_px": f"assumed: {f:g} px" + ("" if focal_px else " (max(W, H))"),
+        "provenance.focal_px": f"given: {f:g} px" if focal_px else f"assumed: {f:g} px (max(W, H))",
+        "provenance.distortion": "assumed: none (a gcsv log carries no lens model)",
         "provenance.td": f"assumed: {td_ms} ms",
         "provenance.bias": "assumed: 0",
         "provenance.R_cam_imu": f"{r_src}: {format_axis_map(R)}",

@@ -127,7 +127,7 @@ def load(src: str | Path, *, video: str | None = None, video_offset: int | None 
         vidx = [k + video_offset for k in range(n_m)]
         mapping = f"given: video index = row + {video_offset}"
     elif n_v == n_m:
-        vidx, mapping = list(range(n_m)), "one to one (equal counts)"
+        vidx, mapping = list(range(n_m)), "measured: one to one (equal counts of video frames and rows)"
     elif n_v > n_m:
         rep = set(repeated_video_frames(video_path, n_v - n_m))
         vidx = [v for v in range(n_v) if v not in rep]
@@ -176,7 +176,7 @@ def load(src: str | Path, *, video: str | None = None, video_offset: int | None 
         focal_measured = True
     else:
         fx = fy = float(focal_px) if focal_px else float(max(W, H))
-        meta["provenance.focal_px"] = f"assumed: {fx:g} px" + ("" if focal_px else " (max(W, H))")
+        meta["provenance.focal_px"] = f"given: {fx:g} px" if focal_px else f"assumed: {fx:g} px (max(W, H))"
         focal_measured = False
     # fx/fy from the sensor's intrinsics are along the sensor axes; the stored video is rotated.
     if rotation in ("cw", "ccw"):
@@ -197,6 +197,7 @@ def load(src: str | Path, *, video: str | None = None, video_offset: int | None 
         "provenance.td": f"assumed: {td_ms} ms (camera timestamp source {clock} per edge_epochs.txt)",
         "provenance.bias": "assumed: 0 (calibrated gyroscope)",
         "provenance.R_cam_imu": f"assumed: Android device axes, rear camera, then the image rotation: {format_axis_map(R)}",
+        "provenance.distortion": "assumed: none (MARS logs no lens distortion)",
         "provenance.gyro": "recorder: gyro_accel.csv gx, gy, gz (rad/s)",
     })
     if (root / "edge_epochs.txt").is_file():

@@ -102,7 +102,7 @@ def load(src: str | Path, *, sensor_orientation_deg: int = 90, rotate: str = "au
                               source="assumed")
     meta.update({
         "provenance.timestamps": f"recorder: {ts_path.name} (SENSOR_TIMESTAMP, start of exposure of the top row)",
-        "provenance.frame_mapping": "one to one, in video order",
+        "provenance.frame_mapping": "assumed: one to one, in video order",
         "provenance.exposure": f"assumed: {exposure_ms} ms (not logged by the app)",
         "provenance.readout": f"assumed: {readout_ms} ms (not logged by the app)",
         "provenance.readout_direction": f"assumed: sensor rows, sensor_orientation {sensor_orientation_deg} deg, "

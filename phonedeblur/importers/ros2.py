@@ -478,7 +478,7 @@ def load(src: str | Path, *, imu_topic: str | None = None, image_topic: str | No
     mark(meta, "R_cam_imu", src if src != "assumed" or "(given)" not in detail else "given", detail)
     mark(meta, "gyro", "recorder", f"{imu_t} angular_velocity (rad/s)")
     if focal_measured:
-        meta["provenance.calibration_source"] = "assumed (readout and td are not in a bag)"
+        meta["provenance.calibration_source"] = "assumed: readout and td (not in a bag)"
     return Imported(camera=camera, device=device, calibration=calibration, gyro=gyro, frames=frames,
                     images=images, metadata=meta)
 

@@ -359,7 +359,7 @@ def load(src: str | Path, *, video: str | None = None, video_offset: int | None 
         keep = [k for k in range(n_m) if 0 <= vidx[k] < n_v]
         mapping = f"given: video index = record + {video_offset}"
     elif n_v == n_m:
-        vidx, keep, mapping = list(range(n_m)), list(range(n_m)), "one to one (equal counts)"
+        vidx, keep, mapping = list(range(n_m)), list(range(n_m)), "measured: one to one (equal counts)"
     elif n_v > n_m and repeats == "extra":
         rep = set(repeated_video_frames(video_path, n_v - n_m))
         vidx = [v for v in range(n_v) if v not in rep]
