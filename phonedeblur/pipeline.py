@@ -131,8 +131,10 @@ class PipelineConfig:
         (:mod:`phonedeblur.saturation`; highlights stay highlights, no halos:
         ``benchmarks/bench_robust.py saturation``). ``None`` (default for now) treats them
         as linear data: with it on, ``tests/test_batch.py``'s bit-exact batch-vs-sequential
-        check differs by one grey level on 74 pixels of one frame, a result that depends on
-        OpenCV's thread count somewhere on the feature-alignment path (not yet found).
+        check differs by one grey level on 74 pixels of one frame. Cause: the warped helpers
+        (:func:`~phonedeblur.align.warp_to_main`, ``cv2.warpPerspective``) differ by up to
+        0.005 between ``cv2.setNumThreads(1)`` and ``(2)`` with identical inputs and
+        homography; the longer saturated solve turns that into one level.
     """
 
     helpers: int = 4
