@@ -4,6 +4,7 @@
     python benchmarks/bench_sync.py throughput [--seconds 10]
     python benchmarks/bench_sync.py live [--seconds 10]
     python benchmarks/bench_sync.py real
+    python benchmarks/bench_sync.py realistic [--seeds 50] [--seconds 2.5]
 
 ``table``: sessions from the simulator (480x320, 30 fps, exposure 5–10 ms) with true td
 uniform in [-80, 80] ms, focal 400 px with the nominal off by up to ±20 %, readout
@@ -22,6 +23,17 @@ gyro in batches, JPEG decoding included (as the live hook does); the process CPU
 over the stream's duration is the fraction of one core. Baseline in the same run: the
 JPEG decoding alone. Rows: every frame tracked (stride 1), the converged policy with
 every frame decoded, and with the skipped frames not decoded (:meth:`wants_frame`).
+
+``realistic``: what real phones do (#15): sessions (320x240, 30 fps) cycling through
+rotation only, walking (0.2–0.5 m/s, background 20 m, 2–3 planes at 2–15 m),
+close-range hand-held (background 0.3–1 m, 1–3 cm/s sway, a nearer plane), moving
+objects (10–30 % of the frame at 2–5 m, 0.2–1 m/s), walking with a moving object, an
+assumed (mis-stated) exposure, and stated lens distortion. True td uniform in ±60 ms
+(guess 50 ms off), focal 300 px (nominal ±15 %), readout 10–30 ms (guess 16.7 ms),
+exposure 4–12 ms, bias ±0.006 rad/s. Per session: verdict and errors; then the issue's
+two numbers: the errors where the verdict is ``good`` against |td| ≤ 0.5 ms, focal ≤ 1 %,
+readout ≤ 1 ms, bias ≤ 2e-3 rad/s, and how often the verdict is ``good`` with
+|td error| > 2 ms or focal error > 2 % (must be never).
 
 ``real``: the VideoIMUCapture and CC9 recordings of ``shared/data/real`` through
 :mod:`phonedeblur.importers` (frames halved in size for speed, intrinsics scaled, focal
@@ -245,9 +257,95 @@ def real() -> int:
     return 0
 
 
+KINDS = ("rotation", "walking", "close", "objects", "walking+object", "assumed exposure", "distortion")
+
+
+def realistic_config(seed: int, seconds: float):
+    """The session of ``realistic`` number ``seed``: (kind, SimConfig, scene)."""
+    from phonedeblur.simulate import Layer
+
+    g = np.random.default_rng(5000 + seed)
+    kind = KINDS[seed % len(KINDS)]
+    td = int(g.uniform(-60e6, 60e6))
+    base = dict(width=320, height=240, n_frames=int(round(30 * seconds)), focal_px=300.0, td_ns=td,
+                readout_ns=int(g.uniform(10e6, 30e6)), exposure_ns=int(g.uniform(4e6, 12e6)),
+                bias_rad_s=tuple(g.uniform(-0.006, 0.006, 3)),
+                nominal_focal_px=300.0 * (1 + g.uniform(-0.15, 0.15)), nominal_readout_ns=16_700_000,
+                nominal_td_ns=td + int(g.choice([-1, 1]) * 50e6))
+    sc = [s for s in SCENES if s not in ("moon", "text")]
+    tex = lambda: str(g.choice(sc))  # noqa: E731
+    extra = {}
+
+    def plane(depth, frac, speed=0.0):
+        w = np.sqrt(frac * 1.3)
+        x0, y0 = g.uniform(-0.1, 1.0 - w * 0.8), g.uniform(-0.1, 1.0 - w * 0.8)
+        v = np.zeros(3)
+        if speed:
+            a = g.uniform(0, 2 * np.pi)
+            v = speed * np.array([np.cos(a), 0.5 * np.sin(a), 0.0])
+        return Layer(float(depth), (x0, y0, x0 + w, y0 + w / 1.3), tex(), tuple(v))
+
+    if kind in ("walking", "walking+object"):
+        sp = g.uniform(0.2, 0.5)
+        a = g.uniform(-np.pi / 3, np.pi / 3)          # forward-ish, some sideways
+        extra = dict(camera_velocity_m_s=(sp * np.sin(a), 0.0, sp * np.cos(a)), sway_speed_rms_m_s=0.01,
+                     background_depth_m=20.0,
+                     layers=tuple(plane(g.uniform(2, 15), g.uniform(0.05, 0.15)) for _ in range(int(g.integers(2, 4)))))
+        if kind == "walking+object":
+            extra["layers"] += (plane(g.uniform(2, 5), g.uniform(0.1, 0.3), g.uniform(0.2, 1.0)),)
+    elif kind == "close":
+        d = g.uniform(0.3, 1.0)
+        extra = dict(sway_speed_rms_m_s=g.uniform(0.01, 0.03), background_depth_m=d,
+                     layers=(plane(0.6 * d, g.uniform(0.05, 0.2)),))
+    elif kind == "objects":
+        extra = dict(background_depth_m=float(g.choice([np.inf, 10.0])),
+                     layers=(plane(g.uniform(2, 5), g.uniform(0.1, 0.3), g.uniform(0.2, 1.0)),))
+    elif kind == "assumed exposure":
+        base["exposure_ns"] = int(g.uniform(15e6, 30e6))
+        extra = dict(nominal_exposure_ns=10_000_000)
+    elif kind == "distortion":
+        extra = dict(distortion=(g.uniform(-0.15, -0.03), g.uniform(0.0, 0.05)))
+    return kind, SimConfig(**base, **extra), SCENES[seed % len(SCENES)]
+
+
+def realistic(seeds: int, seconds: float) -> int:
+    print("| seed | kind | verdict | td err (ms) | focal err (%) | readout err (ms) | bias err (rad/s) | "
+          "exposure (ms) true/used | sync (s) | reason |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    rows = []
+    for seed in range(seeds):
+        kind, cfg, scene = realistic_config(seed, seconds)
+        s, _ = simulate_session(scene, cfg, rng=seed)
+        t = time.perf_counter()
+        r = synchronise(s)
+        el = time.perf_counter() - t
+        c, tr = r.calibration, s.truth.calibration
+        e = ((c.td_ns - tr.td_ns) / 1e6, 100 * (c.focal_px / tr.focal_px - 1), (c.readout_ns - tr.readout_ns) / 1e6,
+             float(np.abs(c.bias_rad_s - tr.bias_rad_s).max()))
+        rows.append((kind, r.verdict, e))
+        print(f"| {seed} | {kind} | {r.verdict} | {e[0]:+.3f} | {e[1]:+.2f} | {e[2]:+.2f} | {e[3]:.1e} | "
+              f"{cfg.exposure_ns / 1e6:.1f}/{r.exposure_ms:.1f} | {el:.1f} | {r.reason[:90]} |", flush=True)
+    good = [e for _, v, e in rows if v == "good"]
+    print(f"\n{len(rows)} sessions; verdicts: " + ", ".join(f"{v} {sum(1 for _, x, _ in rows if x == v)}"
+                                                        for v in ("good", "weak_motion", "failed")))
+    print("by kind (good/total): " + ", ".join(f"{k} {sum(1 for kk, v, _ in rows if kk == k and v == 'good')}/"
+                                               f"{sum(1 for kk, _, _ in rows if kk == k)}" for k in KINDS))
+    if good:
+        a = np.abs(np.array(good))
+        within = np.sum((a[:, 0] <= 0.5) & (a[:, 1] <= 1) & (a[:, 2] <= 1) & (a[:, 3] <= 2e-3))
+        print(f"where good ({len(good)}): max |td| {a[:, 0].max():.3f} ms, focal {a[:, 1].max():.2f} %, readout "
+              f"{a[:, 2].max():.2f} ms, bias {a[:, 3].max():.1e} rad/s; within all four bounds: {within}/{len(good)}")
+        print(f"  median |td| {np.median(a[:, 0]):.3f} ms, focal {np.median(a[:, 1]):.2f} %, readout "
+              f"{np.median(a[:, 2]):.2f} ms, bias {np.median(a[:, 3]):.1e} rad/s")
+    wrong = [(k, e) for k, v, e in rows if v == "good" and (abs(e[0]) > 2 or abs(e[1]) > 2)]
+    print(f"good with |td err| > 2 ms or focal err > 2 %: {len(wrong)} of {len(rows)} (target: never)"
+          + "".join(f"\n  {k}: td {e[0]:+.2f} ms, focal {e[1]:+.2f} %" for k, e in wrong))
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("what", choices=("table", "throughput", "live", "real"))
+    p.add_argument("what", choices=("table", "throughput", "live", "real", "realistic"))
     p.add_argument("--seeds", type=int, default=10)
     p.add_argument("--seconds", type=float, default=10.0)
     a = p.parse_args(argv)
@@ -257,6 +355,8 @@ def main(argv=None) -> int:
         return throughput(a.seconds)
     if a.what == "live":
         return live(a.seconds)
+    if a.what == "realistic":
+        return realistic(a.seeds, a.seconds if a.seconds != 10.0 else 2.5)
     return real()
 
 

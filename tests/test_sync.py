@@ -402,3 +402,27 @@ def test_cross_validation_halves_agree_or_refuse(session, result):
     r = synchronise(jumped)
     assert r.verdict == "failed" and "first and the second half" in r.reason, r.reason
     assert abs(r.cross_validation["td_ms"][1] - r.cross_validation["td_ms"][0] - 8.0) < 1.0
+
+
+def test_stated_lens_distortion_is_undone_before_the_fit():
+    from phonedeblur.sync import undistort_pairs
+    cfg = SimConfig(width=320, height=240, n_frames=45, focal_px=300, exposure_ns=8_000_000, nominal_td_ns=0,
+                    distortion=(-0.15, 0.04))
+    s, _ = simulate_session("astronaut", cfg, rng=6)
+    assert s.camera.distortion is not None
+    r = synchronise(s)
+    tr = s.truth.calibration
+    assert r.verdict == "good", r.reason
+    assert abs(r.calibration.focal_px / tr.focal_px - 1) < 0.01 and abs(r.calibration.td_ns - tr.td_ns) < 0.5e6
+    # the same tracks taken as pinhole pixels bias the focal
+    plain = dataclasses.replace(s, camera=dataclasses.replace(s.camera, distortion=None))
+    rp = synchronise(plain)
+    assert abs(rp.calibration.focal_px / tr.focal_px - 1) > abs(r.calibration.focal_px / tr.focal_px - 1)
+    # undistortion (barrel, k1 < 0) moves a corner point outward and keeps the centre
+    c = s.camera.K[:2, 2]
+    pts = np.array([c, [10.0, 10.0]])
+    p = dataclasses.replace(r.pairs[0], pts0=pts, pts1=pts)
+    q = undistort_pairs([p], s.camera)[0]
+    assert np.allclose(q.pts0[0], c, atol=1e-6)
+    assert np.linalg.norm(q.pts0[1] - c) > np.linalg.norm(pts[1] - c) + 2
+    assert undistort_pairs([p], plain.camera)[0] is p

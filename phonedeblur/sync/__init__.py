@@ -39,7 +39,8 @@ from .tracks import FrameTracker, PairTracks, TrackConfig, track_frames
 from .transfer import RawGyroTrack, predict_pairs, transfer_errors
 
 __all__ = ["SyncConfig", "SyncResult", "LiveEstimate", "SyncFilter", "synchronise", "TrackConfig", "EKFConfig",
-           "CoarseResult", "PairTracks", "STATE_NAMES", "signed_permutations", "feature_transfer_rms"]
+           "CoarseResult", "PairTracks", "STATE_NAMES", "signed_permutations", "feature_transfer_rms",
+           "undistort_pairs"]
 
 log = logging.getLogger(__name__)
 
@@ -533,7 +534,7 @@ def _synchronise(session: Session, config: SyncConfig, job: Job | None) -> SyncR
         log.warning("sync: %s; the others are left out", cov.describe())
 
     job = as_job(job)
-    pairs = track_frames(frames, config.tracking, job=job)
+    pairs = undistort_pairs(track_frames(frames, config.tracking, job=job), cam)
     n_tracked = len(pairs)
     pairs = [p for p in pairs if len(p) >= config.ekf.min_features]
     track = RawGyroTrack.from_gyro(session.gyro)
@@ -585,13 +586,44 @@ def _synchronise(session: Session, config: SyncConfig, job: Job | None) -> SyncR
     if config.cross_validate and res.verdict != "failed":
         cv = _cross_validate(config, ekf, pairs, track, nominal, C, cx, cy, std0, job)
         res = replace(res, cross_validation=cv)
-        if cv.get("disagree") and res.verdict == "good":
-            res = replace(res, verdict="failed", reason=cv["disagree"])
+        if cv.get("disagree"):
+            span_s = (pairs[-1].t1_ns - pairs[0].t0_ns) * 1e-9 if pairs else 0.0
+            why = cv["disagree"] + (f" ({len(pairs)} pairs over {span_s:.1f} s, camera rotation RMS "
+                                    f"{res.motion_rms_rad_s:.3f} rad/s)")
+            if res.verdict != "good":
+                why += f"; also: {res.reason}"
+            res = replace(res, verdict="failed", reason=why)
     if not cov.complete:
         from dataclasses import replace
         res = replace(res, reason=f"{res.reason}; {cov.describe()}, the others left out")
     return res
 
+
+
+def undistort_pairs(pairs, camera: CameraModel) -> list:
+    """Tracked positions moved to ideal (undistorted) pixels when the camera states a distortion.
+
+    ``cv2.undistortPoints`` with the camera's ``K`` and OpenCV coefficients, re-projected
+    with the same ``K``, so the rotation-only model (a pinhole) applies. The row times
+    then use the undistorted row, which differs from the sensor row by the distortion's
+    vertical shift (a few pixels at the corners: a few µs of readout per pixel).
+    """
+    if camera.distortion is None:
+        return list(pairs)
+    import cv2
+    from dataclasses import replace
+
+    d = np.asarray(camera.distortion, np.float64).ravel()
+    if d.size < 4:
+        d = np.concatenate([d, np.zeros(4 - d.size)])
+    K = camera.K
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-6)
+
+    def und(p):
+        if p.shape[0] == 0:
+            return p
+        return cv2.undistortPoints(p.reshape(-1, 1, 2).astype(np.float64), K, d, None, None, K, crit).reshape(-1, 2)
+    return [replace(p, pts0=und(p.pts0), pts1=und(p.pts1)) for p in pairs]
 
 
 # --------------------------------------------------------------------------- exposure, cross-validation
@@ -840,6 +872,8 @@ class SyncFilter:
         if not self.wants_frame():
             return self.skip_frame()
         pair = self.tracker.push(frame, self._frames)
+        if pair is not None and self.camera.distortion is not None:
+            pair = undistort_pairs([pair], self.camera)[0]
         self._frames += 1
         if pair is not None and len(pair) >= self.config.ekf.min_features:
             self._pending.append(pair)
