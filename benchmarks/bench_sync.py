@@ -308,13 +308,15 @@ def realistic_config(seed: int, seconds: float):
     return kind, SimConfig(**base, **extra), SCENES[seed % len(SCENES)]
 
 
-def realistic(seeds: int, seconds: float) -> int:
+def realistic(seeds: int, seconds: float, first: int = 0, kinds=None) -> int:
     print("| seed | kind | verdict | td err (ms) | focal err (%) | readout err (ms) | bias err (rad/s) | "
           "exposure (ms) true/used | sync (s) | reason |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     rows = []
-    for seed in range(seeds):
+    for seed in range(first, first + seeds):
         kind, cfg, scene = realistic_config(seed, seconds)
+        if kinds and kind not in kinds:
+            continue
         s, _ = simulate_session(scene, cfg, rng=seed)
         t = time.perf_counter()
         r = synchronise(s)
@@ -348,6 +350,8 @@ def main(argv=None) -> int:
     p.add_argument("what", choices=("table", "throughput", "live", "real", "realistic"))
     p.add_argument("--seeds", type=int, default=10)
     p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--first", type=int, default=0, help="realistic: first seed")
+    p.add_argument("--kinds", default=None, help="realistic: comma-separated kinds to keep (of KINDS)")
     a = p.parse_args(argv)
     if a.what == "table":
         return table(a.seeds, a.seconds)
@@ -356,7 +360,8 @@ def main(argv=None) -> int:
     if a.what == "live":
         return live(a.seconds)
     if a.what == "realistic":
-        return realistic(a.seeds, a.seconds if a.seconds != 10.0 else 2.5)
+        return realistic(a.seeds, a.seconds if a.seconds != 10.0 else 2.5, a.first,
+                         a.kinds.split(",") if a.kinds else None)
     return real()
 
 

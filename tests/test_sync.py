@@ -426,3 +426,50 @@ def test_stated_lens_distortion_is_undone_before_the_fit():
     assert np.allclose(q.pts0[0], c, atol=1e-6)
     assert np.linalg.norm(q.pts0[1] - c) > np.linalg.norm(pts[1] - c) + 2
     assert undistort_pairs([p], plain.camera)[0] is p
+
+
+def test_calibrate_saves_a_profile_that_calibrates_a_five_frame_burst(tmp_path, capsys):
+    from phonedeblur.cli import main
+    from phonedeblur.recording import read_session, write_session
+    from phonedeblur.sync.profile import load_profile
+
+    phone = dict(width=240, height=180, focal_px=220.0, td_ns=-23_000_000, readout_ns=21_000_000,
+                 exposure_ns=8_000_000, nominal_focal_px=250.0, nominal_td_ns=0, nominal_readout_ns=16_700_000)
+    paths = []
+    for k, scene in enumerate(("astronaut", "coffee")):
+        s, enc = simulate_session(scene, SimConfig(n_frames=50, **phone), rng=40 + k)
+        paths.append(tmp_path / f"rec{k}.mcap")
+        write_session(paths[-1], s)
+    prof_path = tmp_path / "phone.json"
+    assert main(["calibrate", *map(str, paths), "--save-profile", str(prof_path)]) == 0
+    prof = load_profile(prof_path)
+    assert abs(prof.td_ms + 23.0) < 0.5 and abs(prof.focal_px / 220.0 - 1) < 0.01
+    assert abs(prof.readout_ms - 21.0) < 1.0 and len(prof.recordings) == 2
+    burst, _ = simulate_session("chelsea", SimConfig(n_frames=5, **phone), rng=99)
+    bpath = tmp_path / "burst.mcap"
+    write_session(bpath, burst)
+    capsys.readouterr()
+    # alone: a clear refusal that says what is missing and how to get it
+    assert main(["sync", str(bpath), "-o", str(tmp_path / "x.mcap")]) == 1
+    text = capsys.readouterr().out
+    assert "failed" in text and "--save-profile" in text and not (tmp_path / "x.mcap").exists()
+    # with the profile: written with the profile's calibration, provenance says so
+    out = tmp_path / "burst_cal.mcap"
+    assert main(["sync", str(bpath), "--profile", str(prof_path), "-o", str(out)]) == 0
+    assert "profile" in capsys.readouterr().out
+    s, _ = read_session(out)
+    assert abs(s.calibration.td_ns - burst.truth.calibration.td_ns) < 0.5e6
+    assert abs(s.calibration.focal_px / 220.0 - 1) < 0.01 and abs(s.camera.focal_px / 220.0 - 1) < 0.01
+    assert s.metadata["provenance.td"].startswith("estimated: ") and "profile" in s.metadata["provenance.td"]
+    # a profile of another video mode is refused, naming why
+    other, _ = simulate_session("chelsea", SimConfig(n_frames=5, **{**phone, "width": 200}), rng=98)
+    write_session(tmp_path / "other.mcap", other)
+    assert main(["sync", str(tmp_path / "other.mcap"), "--profile", str(prof_path)]) == 2
+    (tmp_path / "bad.json").write_text('{"format": "something else"}')
+    assert main(["sync", str(bpath), "--profile", str(tmp_path / "bad.json")]) == 2
+
+
+def test_good_needs_the_rotation_to_explain_most_of_the_motion(session, result):
+    assert result.coarse.score > 0.95 and result.verdict == "good"
+    r = synchronise(session, SyncConfig(min_good_score=0.999, passes=1))
+    assert r.verdict == "failed" and "explains only" in r.reason and "parallax" in r.reason, r.reason

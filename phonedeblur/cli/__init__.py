@@ -35,6 +35,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "deblur": ("deblur", "deblur one frame (or all) of a recording with the gyro and neighbouring frames"),
     "evaluate": ("evaluate", "score the deblurring against the simulator's ground truth, write a report"),
     "sync": ("sync", "estimate the gyro-camera calibration (time offset, focal, readout, bias)"),
+    "calibrate": ("calibrate", "sync recordings of one phone and save its calibration profile (for bursts)"),
     "rectify": ("rectify", "undo the rolling-shutter distortion of frames"),
     "import": ("import_", "convert a phone-logger recording or ROS 2 bag into a phonedeblur recording"),
     "stream": ("stream", "play a recording over a serial/pty/socket link, as a phone would"),

@@ -31,6 +31,9 @@ def add_parser(sub) -> None:
                    help="fewest usable frame pairs to attempt a sync (default %(default)s; a short burst has "
                         "fewer: the uncertainties then decide the verdict)")
     p.add_argument("--fixed-readout", action="store_true", help="keep the recording's readout time")
+    p.add_argument("--profile", default=None, metavar="P.json",
+                   help="a device profile (phonedeblur calibrate --save-profile): the starting point, and what -o "
+                        "writes when this recording cannot be synced on its own (a short burst)")
     p.add_argument("--force", action="store_true", help="write -o even when the verdict is not good")
     add_json_flag(p)
     p.set_defaults(func=run)
@@ -44,6 +47,12 @@ def run(args) -> int:
             raise PhonedeblurError(f"{args.output}: refusing to write over the input recording; "
                                    "choose another output path")
     session, report = read_session(src)
+    profiled = None
+    if args.profile:
+        from ..sync.profile import apply_profile, load_profile
+
+        profiled = apply_profile(session, load_profile(args.profile), source=args.profile)
+        session = profiled
     if args.min_pairs < 2:
         raise PhonedeblurError(f"--min-pairs {args.min_pairs}: need at least 2")
     cfg = SyncConfig(search_ms=args.search_ms, detect_axes=args.axes, estimate_readout=not args.fixed_readout,
@@ -66,12 +75,15 @@ def run(args) -> int:
                                   camera=session.camera.with_focal(result.calibration.focal_px))
         write_session(args.output, new)
         written = args.output
+    elif args.output is not None and profiled is not None:
+        write_session(args.output, profiled)
+        written = args.output
     if args.plot:
         from ..sync.plot import plot_sync
 
         plot_sync(session, result, args.plot)
     summary = result.summary()
-    summary.update({"recording": str(src), "written": written, "plot": args.plot,
+    summary.update({"recording": str(src), "written": written, "plot": args.plot, "profile": args.profile,
                     "nominal": {"td_ms": session.calibration.td_ns / 1e6, "focal_px": session.calibration.focal_px,
                                 "readout_ms": session.calibration.readout_ns / 1e6},
                     "truth": None})
@@ -109,10 +121,15 @@ def run(args) -> int:
             t = s["truth"]
             console.print(f"truth    td {t['td_ms']:.3f} ms, focal {t['focal_px']:.2f} px, readout "
                           f"{t['readout_ms']:.3f} ms, bias {[round(b, 5) for b in t['bias_rad_s']]}")
-        if written:
+        if written and profiled is not None and result.verdict != "good":
+            console.print(f"wrote {written} with the calibration of the profile {args.profile} "
+                          f"(this recording: {result.verdict})")
+        elif written:
             console.print(f"wrote {written} with the estimated calibration")
         elif args.output:
             console.print(f"[yellow]not written: verdict {result.verdict} (use --force to write anyway)[/]")
         if args.plot:
             console.print(f"plot saved to {args.plot}")
+    if profiled is not None and written:
+        return 0
     return 0 if result.verdict != "failed" else 1

@@ -82,6 +82,12 @@ class SyncConfig:
         within the issue's bounds while the EKF time drops by a third.
     min_coarse_score : float
         Below this explained fraction of the image motion the sync is ``failed`` (0.5).
+    min_good_score : float
+        A ``good`` verdict also needs the rotation to explain at least this fraction of
+        the image motion (default 0.9): below, a tenth or more of the motion is something
+        else (parallax of a close scene, moving objects), which the rotation-only
+        estimate partly absorbs (measured: close-range hand-held sessions explained
+        0.88–0.90 had focal errors of 1.1–2.3 %; ``benchmarks/bench_sync.py realistic``).
     min_accept_fraction : float
         ``failed`` if fewer features than this pass the gate (0.5).
     min_rate_rad_s : float
@@ -143,6 +149,7 @@ class SyncConfig:
     passes: int = 2
     early_pass_stride: int = 3
     min_coarse_score: float = 0.5
+    min_good_score: float = 0.9
     min_accept_fraction: float = 0.5
     min_rate_rad_s: float = 0.03
     max_std: dict = field(default_factory=lambda: {"td_ms": 1.0, "focal_rel": 0.02, "readout_ms": 2.0})
@@ -541,8 +548,9 @@ def _synchronise(session: Session, config: SyncConfig, job: Job | None) -> SyncR
     if len(pairs) < config.min_pairs:
         if len(pairs) == len(frames) - 1:
             why = (f"every pair of the {len(frames)} frames tracked, but the sync needs {config.min_pairs} "
-                   f"pairs (SyncConfig.min_pairs, `sync --min-pairs`): calibrate on a longer recording of the "
-                   f"same phone, or lower min_pairs and let the uncertainties decide")
+                   f"pairs (SyncConfig.min_pairs, `sync --min-pairs`): calibrate the phone on a longer recording "
+                   f"(`phonedeblur calibrate LONG.mcap --save-profile P.json`, then `sync --profile P.json`), or "
+                   f"lower min_pairs and let the uncertainties decide")
         else:
             why = (f"{n_tracked - len(pairs)} of {n_tracked} pairs had fewer than {config.ekf.min_features} "
                    f"tracked features (need {config.min_pairs} pairs): blur, no texture or no overlap")
@@ -581,6 +589,11 @@ def _synchronise(session: Session, config: SyncConfig, job: Job | None) -> SyncR
             pairs = _with_exposure(pairs, factor)
     res = _finish(config, coarse, ekf, pairs, track, nominal, C, cx, cy, n_up, off, acc, coarse.axes_detected)
     res = replace(res, exposure_ms=stated_ms * factor, exposure_note=exp_note)
+    if res.verdict == "good" and np.isfinite(coarse.score) and coarse.score < config.min_good_score:
+        res = replace(res, verdict="failed", reason=(
+            f"the camera rotation explains only {coarse.score:.1%} of the image motion (a good calibration needs "
+            f"{config.min_good_score:.0%}): the rest is parallax of a close scene or moving objects, which the "
+            f"rotation-only estimate absorbs in part; {res.reason}"))
     if exp_problem and res.verdict == "good":
         res = replace(res, verdict="weak_motion", reason=exp_problem)
     if config.cross_validate and res.verdict != "failed":
