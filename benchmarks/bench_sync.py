@@ -217,12 +217,12 @@ def _half(session):
     return dataclasses.replace(session, frames=frames, camera=cam, calibration=cal)
 
 
-def real() -> int:
+def real(data: Path = REAL) -> int:
     from phonedeblur.importers import import_recording
 
     cases = [("videoimucapture_sevivi", "videoimucapture", {}), ("lhaippp_cc9_gyro_video", "cc9", {})]
     for name, fmt, opts in cases:
-        src = REAL / name
+        src = data / name
         t = time.perf_counter()
         s = import_recording(src, fmt, **opts)
         t_imp = time.perf_counter() - t
@@ -352,6 +352,7 @@ def main(argv=None) -> int:
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--first", type=int, default=0, help="realistic: first seed")
     p.add_argument("--kinds", default=None, help="realistic: comma-separated kinds to keep (of KINDS)")
+    p.add_argument("--data", type=Path, default=REAL, help="real: the folder of the real sample recordings")
     a = p.parse_args(argv)
     if a.what == "table":
         return table(a.seeds, a.seconds)
@@ -362,7 +363,7 @@ def main(argv=None) -> int:
     if a.what == "realistic":
         return realistic(a.seeds, a.seconds if a.seconds != 10.0 else 2.5, a.first,
                          a.kinds.split(",") if a.kinds else None)
-    return real()
+    return real(a.data)
 
 
 if __name__ == "__main__":
