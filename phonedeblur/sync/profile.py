@@ -38,6 +38,9 @@ from ..provenance import mark
 
 FORMAT = "phonedeblur-profile/1"
 
+__all__ = ["FORMAT", "DeviceProfile", "profile_from_results", "save_profile", "load_profile", "check_profile",
+           "apply_profile"]
+
 
 @dataclass(frozen=True)
 class DeviceProfile:
