@@ -131,9 +131,25 @@ class FdSink:
         self.fd = fd
         self.name = name
         self.stall_timeout_s = stall_timeout_s
+        #: monotonic time since which the host has hung up (None while it is there)
+        self.hung_up_since: float | None = None
         os.set_blocking(fd, False)
 
+    def hung_up(self) -> bool:
+        """True while the host side is closed (``POLLHUP`` on the descriptor): a write then
+        fails at once instead of stalling ``stall_timeout_s`` per message."""
+        p = select.poll()
+        p.register(self.fd, select.POLLOUT | select.POLLHUP)
+        gone = any(ev & (select.POLLHUP | select.POLLERR) for _, ev in p.poll(0))
+        if gone and self.hung_up_since is None:
+            self.hung_up_since = time.monotonic()
+        elif not gone:
+            self.hung_up_since = None
+        return gone
+
     def write(self, data: bytes) -> None:
+        if self.hung_up():
+            raise SinkUnavailable(f"{self.name}: the host hung up")
         view = memoryview(data)
         deadline = time.monotonic() + self.stall_timeout_s
         while view:
@@ -143,6 +159,8 @@ class FdSink:
                 continue
             except BlockingIOError:
                 pass
+            if self.hung_up():
+                raise SinkUnavailable(f"{self.name}: the host hung up")
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise SinkUnavailable(f"{self.name}: the host has not read for {self.stall_timeout_s} s")
@@ -379,6 +397,8 @@ class SimReport:
     dropped_bytes: int = 0
     wall_s: float = 0.0
     stream_s: float = 0.0
+    #: why the stream ended early ("" when everything was sent)
+    ended_early: str = ""
     frames: list = field(default_factory=list)
     lost: list = field(default_factory=list)
 
@@ -457,8 +477,10 @@ class DeviceSimulator:
         self._greet = False
 
     def run(self, sink, messages: Iterable[tuple[int, int, bytes]], *, stop=None,
-            max_duration_s: float | None = None, wait_host_s: float | None = 10.0) -> SimReport:
-        """Send everything (or until ``stop`` is set / ``max_duration_s`` of wall time).
+            max_duration_s: float | None = None, wait_host_s: float | None = 10.0,
+            hangup_timeout_s: float | None = 5.0) -> SimReport:
+        """Send everything (or until ``stop`` is set / ``max_duration_s`` of wall time / the
+        host has hung up a pty for ``hangup_timeout_s``: :attr:`SimReport.ended_early`).
 
         With ``wait_host_s`` it first waits that long for the host's ``HOST_READY`` (or a
         TCP connection): a host opening a tty discards whatever was sent before.
@@ -480,6 +502,12 @@ class DeviceSimulator:
         self._greet = False
         for mtype, t_ns, payload in messages:
             if stop is not None and stop.is_set():
+                break
+            since = getattr(sink, "hung_up_since", None)
+            if (since is not None and hangup_timeout_s is not None
+                    and time.monotonic() - since > hangup_timeout_s):
+                rep.ended_early = f"the host hung up and did not come back within {hangup_timeout_s:g} s"
+                log.warning("device: %s: %s", sink.name, rep.ended_early)
                 break
             if max_duration_s is not None and time.monotonic() - wall0 > max_duration_s:
                 break

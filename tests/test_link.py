@@ -207,3 +207,37 @@ def test_device_simulator_over_socket_with_disconnects():
     assert len(received) + s.lost_frames.get("gyro", 0) == 400
     assert 0 < len(lost_gyro) <= s.lost_frames["gyro"]
     assert received == sorted(received)
+
+
+def test_pty_device_notices_the_host_hanging_up(small_recording):
+    """Was: `stream --port pty` stalled 2 s per message after the host closed the pty
+    (still running 240 s into a 5.6 s stream, POLLHUP set). Now a write to a hung-up pty
+    fails at once and the device stops after ``hangup_timeout_s``."""
+    import os
+    import time
+
+    from phonedeblur.source import McapSource
+    from recorder_protocol.device_sim import DeviceSimulator, PtySink
+    from recorder_protocol.phonedeblur_pb2 import Hello
+
+    it = iter(McapSource(small_recording))
+    hello = Hello.FromString(next(it).data)
+    one = [(ev.msg_type, ev.log_time_ns, ev.data) for ev in it]
+    span = one[-1][1] - one[0][1] + 33_000_000
+    msgs = [(ty, t + k * span, d) for k in range(40) for ty, t, d in one]   # a 30 s stream, in time order
+    sink = PtySink()
+    host = os.open(sink.slave_path, os.O_RDWR | os.O_NOCTTY)
+    os.write(host, b"ready")      # the host says it listens (HOST_READY), reads a little, hangs up
+    sim = DeviceSimulator(hello, rate=1.0)
+    th = threading.Thread(target=lambda: sim.run(sink, msgs, wait_host_s=5, hangup_timeout_s=0.3), daemon=True)
+    t0 = time.monotonic()
+    th.start()
+    time.sleep(0.2)
+    os.read(host, 4096)
+    os.close(host)
+    th.join(20)
+    took = time.monotonic() - t0
+    sink.close(linger_s=0)
+    assert not th.is_alive() and took < 5, took
+    assert "hung up" in sim.report.ended_early
+    assert sim.report.messages_sent < len(msgs)

@@ -34,6 +34,8 @@ def add_parser(sub) -> None:
     p.add_argument("--chunk-bytes", type=number(1, MAX_PAYLOAD - 40, integer=True), default=16384, help="image chunk size (bytes)")
     p.add_argument("--wait-host", type=number(0, 86400), default=30.0,
                    help="seconds to wait for the host to open the port before sending")
+    p.add_argument("--hangup-timeout", type=number(0, 86400), default=5.0,
+                   help="stop when the host has hung up a pty for this many seconds")
     p.add_argument("--no-truth", action="store_true", help="do not send the simulator's ground-truth topics")
     add_json_flag(p)
     p.set_defaults(func=run)
@@ -74,7 +76,7 @@ def run(args) -> int:
 
     sim = DeviceSimulator(hello, rate=args.rate, faults=faults, rng=args.seed, chunk_bytes=args.chunk_bytes)
     try:
-        rep = sim.run(sink, messages(), stop=stop, wait_host_s=args.wait_host)
+        rep = sim.run(sink, messages(), stop=stop, wait_host_s=args.wait_host, hangup_timeout_s=args.hangup_timeout)
     except KeyboardInterrupt:
         rep = sim.report
     finally:
@@ -86,4 +88,8 @@ def run(args) -> int:
         console.print(f"sent {rep.messages_sent} messages ({rep.images_sent} images, {rep.bytes_sent} bytes) in "
                       f"{rep.wall_s:.2f} s; damaged frames {rep.damaged_frames}, dropped messages "
                       f"{rep.dropped_messages + rep.offline_messages}, disconnects {rep.disconnects}")
+    if rep.ended_early:
+        if args.json:
+            return 2
+        raise LinkError(f"--port {args.port}: stopped: {rep.ended_early}")
     return 0
