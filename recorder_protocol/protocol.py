@@ -166,6 +166,9 @@ class MessageDecoder:
     ----------
     max_message_bytes : int
         Largest message reassembled from chunks; a chunk announcing more is dropped.
+    session_start : bool
+        The bytes start at the device's session start (after ``HOST_READY``): every type's
+        sequence is expected from 0 even if the hello is lost.
 
     Notes
     -----
@@ -176,11 +179,16 @@ class MessageDecoder:
     are taken for protocol types only, so the sequence state holds at most 256 entries.
     """
 
-    def __init__(self, max_message_bytes: int = MAX_MESSAGE_BYTES):
+    def __init__(self, max_message_bytes: int = MAX_MESSAGE_BYTES, *, session_start: bool = True):
         self.frames = FrameDecoder()
         self.max_message_bytes = int(max_message_bytes)
         self.stats = MessageStats()
-        self._seq = SequenceTracker()
+        # The device starts its session (counters at 0) once the host says HOST_READY, so
+        # the first bytes are the session's start even when its hello is lost: every type
+        # is expected from 0 (else a lost hello hid every frame lost before the first one
+        # received of its type: 18 counted of 41 damaged). ``session_start=False`` for a
+        # host that joins a stream in the middle.
+        self._seq = SequenceTracker(from_zero=session_start)
         self._partial: dict[int, _Partial] = {}
         self._dropped_id: dict[int, int] = {}  # per type: id of the message last counted incomplete
         self.session_id: int | None = None

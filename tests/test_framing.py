@@ -264,3 +264,38 @@ def test_new_session_restarts_sequence_accounting():
     dec.feed(b"".join(e1.hello(Hello(session_id=1)) + [f for _ in range(5) for f in e1.encode(2, b"g")]))
     dec.feed(b"".join(e2.hello(Hello(session_id=2)) + e2.encode(2, b"g")))
     assert dec.stats.total_lost_frames == 0 and dec.stats.hellos == 2
+
+
+def test_loss_count_is_exact_when_the_hello_is_lost(small_recording):
+    """Was: a lost hello hid every frame lost before the first one received of its type
+    (59 counted of 1301 damaged in a long stream; 18 of 41 here). The device starts its
+    counters at the host's HOST_READY, so every type is expected from 0."""
+    from phonedeblur.source import McapSource
+    from recorder_protocol.device_sim import DeviceSimulator, Faults
+    from recorder_protocol.phonedeblur_pb2 import Hello
+
+    it = iter(McapSource(small_recording))
+    hello = Hello.FromString(next(it).data)
+    msgs = [(ev.msg_type, ev.log_time_ns, ev.data) for ev in it]
+
+    class Memory:
+        name = "memory"
+
+        def __init__(self):
+            self.buf = bytearray()
+
+        def write(self, data):
+            self.buf += data
+
+    checked = 0
+    for seed in range(12):
+        sim = DeviceSimulator(hello, rate=None, faults=Faults.parse("ber=2e-4"), rng=seed, record_frames=True)
+        sink = Memory()
+        rep = sim.run(sink, msgs, wait_host_s=None)
+        dec = MessageDecoder()
+        dec.feed(bytes(sink.buf))
+        dec.finish()
+        damaged = sum(d for _, _, d in rep.frames)
+        assert dec.stats.total_lost_frames == damaged, (seed, rep.frames[0][2])
+        checked += rep.frames[0][2]   # the hello itself was damaged
+    assert checked >= 3
