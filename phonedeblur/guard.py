@@ -26,10 +26,12 @@ the 320×240 session of ``tests/test_pipeline.py``): a correct multi-frame resul
 excess is −0.1 to 0.2 on 40–60 px blur but 0.8 (90th percentile 2.5) on a 4× shake with
 an estimated sync, where it is 1.3 dB better than the single frame; τ = 0.3 gave back 77 %
 of that frame (−1.05 dB), τ = 1.5 16 % (−0.21 dB), τ = 3 3 % (−0.02 dB), while on six
-strong-blur sessions τ = 0.3–1 gained up to +0.3 dB and τ = 3 ±0.02 dB. The data residual
-separates wrong content from correct detail only coarsely, so the default τ = 3 guards
-against gross inconsistency (ghosts of a misregistered helper, a moved object) and leaves
-the rest to the multi-frame weights:
+strong-blur sessions τ = 0.3–1 gained up to +0.3 dB and τ = 3 ±0.02 dB; on the first
+default session of ``bench_pipeline.py quality`` (rocket, seed 100, true calibration)
+τ = 3 gave back 2.2 % (−0.15 dB), τ = 5 (ρ = 2) 0.6 % (−0.04 dB), τ = 10 nothing. The data
+residual separates wrong content from correct detail only coarsely, so the default τ = 5
+guards against gross inconsistency (ghosts of a misregistered helper, a moved object) and
+leaves the rest to the multi-frame weights:
 
 ``α(x) = clip((Δ(x) − τ) / ρ, 0, 1)``, smoothed again by ``G_s`` (no seams), and
 
@@ -63,15 +65,15 @@ class GuardConfig:
         fallback weight, pixels (16).
     tolerance : float
         ``τ``: relative excess residual energy over the single-frame result accepted
-        without falling back (3.0; see the module docs for the measurements).
+        without falling back (5.0; see the module docs for the measurements).
     ramp : float
         ``ρ``: relative excess beyond ``τ`` over which the fallback weight rises from 0 to
-        1 (1.0).
+        1 (2.0).
     """
 
     window_px: float = 16.0
-    tolerance: float = 3.0
-    ramp: float = 1.0
+    tolerance: float = 5.0
+    ramp: float = 2.0
 
     def __post_init__(self):
         for name in ("window_px", "ramp"):
