@@ -56,7 +56,7 @@ from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session  # noq
 SCENES = ["rocket", "chelsea", "camera", "immunohistochemistry", "coins", "hubble_deep_field", "clock", "brick"]
 
 #: The pipeline before issue #19: features on deblurred frames whatever their blur, no guard.
-BEFORE = PipelineConfig(align=replace(PipelineConfig().align, max_deblurred_blur_px=1e9), guard=None)
+BEFORE = PipelineConfig(align_config=replace(PipelineConfig().align_config, max_deblurred_blur_px=1e9), guard=None)
 NOW = PipelineConfig()
 
 
@@ -140,7 +140,7 @@ def align(args):
             hs = _single(s, j, track, K, cal, cfg, Job(), grid=m.kernels.grid)
             Ht = A.frame_gyro_homography(truth, K, main, hf, s.truth.calibration.readout_ns)
             Hg = A.frame_gyro_homography(track, K, main, hf, cal.readout_ns)
-            al = A.align_pair(resp.to_display_u8(m.image), resp.to_display_u8(hs.image), Hg, cfg.align)
+            al = A.align_pair(resp.to_display_u8(m.image), resp.to_display_u8(hs.image), Hg, cfg.align_config)
             t = time.perf_counter()
             ph = A.refine_helper(m.image, hs.observed_image, hs.kernels, Hg, A.PhotometricConfig(),
                                  helper_mask=hs.observed)
@@ -197,7 +197,7 @@ def real(args):
         s = read_recording(path)
         idx = len(s.frames) // 2
         for label, cfg in (("before", BEFORE), ("now", NOW)):
-            r = deblur_frame(s, idx, replace(cfg, sync="recording"))
+            r = deblur_frame(s, idx, replace(cfg, sync_mode="recording"))
             print(f"{path} frame {idx} [{label}]: sharpness blurred {sharpness(s.frames[idx].image):.1f}, single "
                   f"{sharpness(r.single_image):.1f}, multi {sharpness(r.image):.1f}; guard gave back "
                   f"{100 * r.guard_fallback_fraction:.1f} %; helpers "
