@@ -15,8 +15,8 @@ is deblurred with the TRUE calibration (truth ``td``, focal, readout, bias; the 
 noisy gyro), so only the multi-frame machinery differs.
 
 ``quality``: per session PSNR of single-frame, multi-frame as before issue #19 (features on
-deblurred frames at any blur, no guard) and now (blur gate on features + consistency
-guard), and the multi − single differences; the summary checks multi ≥ single − 0.05 dB
+deblurred frames at any blur) and now (blur gate on features; ``--guard``: with the
+consistency guard), and the multi − single differences; the summary checks multi ≥ single − 0.05 dB
 on every session and the mean gain.
 ``align``: every helper of every session: its blur extent, the corner error
 (:func:`phonedeblur.align.corner_error_px`, mean of the four corners, against the
@@ -50,6 +50,7 @@ from phonedeblur import align as A  # noqa: E402
 from phonedeblur.metrics import psnr, sharpness  # noqa: E402
 from phonedeblur.model import CameraModel, Frame  # noqa: E402
 from phonedeblur.motion import orientation_track  # noqa: E402
+from phonedeblur.guard import GuardConfig  # noqa: E402
 from phonedeblur.pipeline import PipelineConfig, deblur_frame  # noqa: E402
 from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session  # noqa: E402
 
@@ -57,7 +58,10 @@ SCENES = ["rocket", "chelsea", "camera", "immunohistochemistry", "coins", "hubbl
 
 #: The pipeline before issue #19: features on deblurred frames whatever their blur, no guard.
 BEFORE = PipelineConfig(align_config=replace(PipelineConfig().align_config, max_deblurred_blur_px=1e9), guard=None)
+#: The default now (blur gate on features; the guard is off by default).
 NOW = PipelineConfig()
+#: With the consistency guard (``--guard``).
+GUARDED = PipelineConfig(guard=GuardConfig())
 
 
 def strong_session(k: int, width: int = 400, height: int = 300, n_frames: int = 5, seed: int = 500):
@@ -96,7 +100,7 @@ def quality(args):
         idx = len(s.frames) // 2
         ref = s.truth.latent[s.frames[idx].sequence]
         b = deblur_frame(s, idx, BEFORE, calibration=cal, R_cam_imu=R)
-        n = deblur_frame(s, idx, NOW, calibration=cal, R_cam_imu=R)
+        n = deblur_frame(s, idx, GUARDED if args.guard else NOW, calibration=cal, R_cam_imu=R)
         p1, pb, pn = psnr(n.single_image, ref), psnr(b.image, ref), psnr(n.image, ref)
         rows.append((p1, pb, pn))
         meth = "".join(r.method[0] for r in b.helpers) + "/" + "".join(r.method[0] for r in n.helpers)
@@ -191,10 +195,10 @@ def video(args):
 
 
 def real(args):
-    from phonedeblur.recording import read_recording
+    from phonedeblur.recording import read_session
 
     for path in args.paths or ["recordings/real/cc9_frames99-122.mcap"]:
-        s = read_recording(path)
+        s = read_session(path)[0]
         idx = len(s.frames) // 2
         for label, cfg in (("before", BEFORE), ("now", NOW)):
             r = deblur_frame(s, idx, replace(cfg, sync_mode="recording"))
@@ -212,6 +216,7 @@ def main():
     p.add_argument("--first", type=int, default=0, help="index of the first strong-blur session")
     p.add_argument("--size", default="400x300")
     p.add_argument("--frames", type=int, default=7, help="video: frames per session")
+    p.add_argument("--guard", action="store_true", help="quality: 'now' with the consistency guard on")
     p.add_argument("--perturb-td-ms", type=float, default=0.0, help="align: deblur with td off by this")
     args = p.parse_args()
     if args.sessions is None:

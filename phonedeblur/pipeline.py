@@ -123,7 +123,10 @@ class PipelineConfig:
     guard : GuardConfig or None
         Consistency guard (:func:`phonedeblur.guard.guard`): where the multi-frame result
         explains the main observation worse than the single-frame one, fall back to it
-        (smooth blend). ``None`` turns it off.
+        (smooth blend). ``None`` (default) turns it off: on simulated strong-blur sessions
+        its data-residual test gave back regions the multi-frame result had right in
+        high-SNR scenes (clock: −1.0 dB at τ = 3, −0.7 dB at τ = 5) and gained ≤ 0.3 dB
+        elsewhere (docs/alignment.md, *Heavy blur*).
     """
 
     helpers: int = 4
@@ -139,7 +142,7 @@ class PipelineConfig:
     sync_config: "SyncConfig | None" = None
     helper_agreement: float | None = 8.0
     photometric: PhotometricConfig | None = None
-    guard: GuardConfig | None = GuardConfig()
+    guard: GuardConfig | None = None
 
     def __post_init__(self):
         for name, allowed in (("sync_mode", SYNC_MODES), ("rectify", RECTIFY_MODES), ("align_mode", ALIGN_MODES)):
