@@ -5,6 +5,7 @@
     python benchmarks/bench_sync.py live [--seconds 10]
     python benchmarks/bench_sync.py real
     python benchmarks/bench_sync.py realistic [--seeds 50] [--seconds 2.5]
+    python benchmarks/bench_sync.py segments [--data DIR]
 
 ``table``: sessions from the simulator (480x320, 30 fps, exposure 5–10 ms) with true td
 uniform in [-80, 80] ms, focal 400 px with the nominal off by up to ±20 %, readout
@@ -34,6 +35,10 @@ exposure 4–12 ms, bias ±0.006 rad/s. Per session: verdict and errors; then th
 two numbers: the errors where the verdict is ``good`` against |td| ≤ 0.5 ms, focal ≤ 1 %,
 readout ≤ 1 ms, bias ≤ 2e-3 rad/s, and how often the verdict is ``good`` with
 |td error| > 2 ms or focal error > 2 % (must be never).
+
+``segments``: the issue-15 real cases, each synced once with the default config: CC9
+(103 frames), MARS Honor V10 (25 frames) and the VideoIMUCapture segments where the phone
+itself moves (records 0–59, 110–199, 520–632); frames larger than 700 px wide are halved.
 
 ``real``: the VideoIMUCapture and CC9 recordings of ``shared/data/real`` through
 :mod:`phonedeblur.importers` (frames halved in size for speed, intrinsics scaled, focal
@@ -345,9 +350,34 @@ def realistic(seeds: int, seconds: float, first: int = 0, kinds=None) -> int:
     return 0
 
 
+def segments(data: Path = REAL) -> int:
+    from phonedeblur.importers import import_recording
+
+    cases = [("cc9", "lhaippp_cc9_gyro_video", "cc9", {}), ("mars", "mars_honorv10_vio_common", "mars", {}),
+             ("vic 0-59", "videoimucapture_sevivi", "videoimucapture", dict(first=0, stop=60)),
+             ("vic 110-199", "videoimucapture_sevivi", "videoimucapture", dict(first=110, stop=200)),
+             ("vic 520-632", "videoimucapture_sevivi", "videoimucapture", dict(first=520, stop=632))]
+    for name, folder, fmt, opts in cases:
+        s = import_recording(Path(data) / folder, fmt, **opts)
+        h = _half(s) if s.camera.width > 700 else s
+        scale = s.camera.width / h.camera.width
+        t = time.perf_counter()
+        r = synchronise(h)
+        el = time.perf_counter() - t
+        c, sd = r.calibration, r.calibration.std
+        print(f"{name}: {r.verdict} ({el:.1f} s) — {r.reason}")
+        print(f"   td {c.td_ns / 1e6:.2f}±{sd.get('td_ns', np.nan) / 1e6:.2f} ms, focal {scale * c.focal_px:.1f}"
+              f"±{scale * sd.get('focal_px', np.nan):.1f} px (full size; nominal {s.calibration.focal_px:.1f}), "
+              f"readout {c.readout_ns / 1e6:.2f}±{sd.get('readout_ns', np.nan) / 1e6:.2f} ms, bias "
+              f"{np.round(c.bias_rad_s, 4).tolist()}, rotation RMS {r.motion_rms_rad_s:.3f} rad/s")
+        print(f"   transfer median {r.median_before_px:.2f} -> {r.median_after_px:.2f} px (at {h.camera.width}x"
+              f"{h.camera.height}), {r.n_pairs} pairs; cross-validation {r.cross_validation}", flush=True)
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("what", choices=("table", "throughput", "live", "real", "realistic"))
+    p.add_argument("what", choices=("table", "throughput", "live", "real", "realistic", "segments"))
     p.add_argument("--seeds", type=int, default=10)
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--first", type=int, default=0, help="realistic: first seed")
@@ -360,6 +390,8 @@ def main(argv=None) -> int:
         return throughput(a.seconds)
     if a.what == "live":
         return live(a.seconds)
+    if a.what == "segments":
+        return segments(a.data)
     if a.what == "realistic":
         return realistic(a.seeds, a.seconds if a.seconds != 10.0 else 2.5, a.first,
                          a.kinds.split(",") if a.kinds else None)
