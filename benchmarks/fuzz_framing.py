@@ -13,7 +13,16 @@ read sizes, and checks:
 Prints rounds, bytes, throughput and the counters, and a ratio of the fuzz decode rate
 to a clean-stream decode rate measured in the same run.
 
-Run: ``python benchmarks/fuzz_framing.py [--seconds 60] [--seed 0]``
+``--semantic``: the message layer and above instead. Each round sends messages with valid
+CRCs but hostile content (random bytes as every message type, gyro batches out of order
+or non-finite, negative times, forged chunks of every type, heartbeats with random
+counters, images whose header claims a huge size, hellos with bad rotations) through the
+decoder, the one ingest (``LiveState``) and the recorder (``IncrementalRecorder``), then
+reads the recording back; it checks that nothing raises, the decoder stays within
+``MessageDecoder.bound`` and the listed problems within their bound, and that the
+recording reads (or is refused with a ``RecordingError``).
+
+Run: ``python benchmarks/fuzz_framing.py [--seconds 60] [--seed 0] [--semantic]``
 """
 
 from __future__ import annotations
@@ -108,12 +117,108 @@ def clean_rate(rng) -> float:
     return len(wire) / (time.perf_counter() - t) / 1e6
 
 
+def semantic_round(rng, tmpdir) -> dict:
+    """One round of hostile message content through decoder, ingest and recorder."""
+    import os
+
+    from phonedeblur.errors import RecordingError
+    from phonedeblur.live import IncrementalRecorder, LiveState
+    from phonedeblur.recording import read_session
+    from phonedeblur.source import event_from_wire
+    from recorder_protocol import CompressedImage, FrameInfo, GyroBatch
+    from recorder_protocol.phonedeblur_pb2 import Chunk, Heartbeat
+
+    enc = MessageEncoder(chunk_bytes=int(rng.integers(64, 20000)))
+    hello = Hello(session_id=int(rng.integers(1, 2**62)))
+    hello.device.r_cam_imu.extend((np.eye(3) + rng.normal(0, float(rng.choice([0, 1e-4, 0.1])), (3, 3))).ravel())
+    wire = enc.hello(hello)
+    t = 0
+    for _ in range(int(rng.integers(20, 200))):
+        t += int(rng.integers(-5_000_000, 20_000_000))
+        kind = int(rng.integers(0, 7))
+        if kind == 0:      # random bytes as any type
+            wire += enc.encode(int(rng.integers(1, 256)), rng.bytes(int(rng.integers(0, 300))), t)
+        elif kind == 1:    # gyro: disordered, repeated, non-finite
+            n = int(rng.integers(0, 30))
+            ts = t + np.sort(rng.integers(0, 10**8, n)) if rng.random() < 0.5 else t + rng.integers(-10**8, 10**8, n)
+            w = rng.normal(0, 1, (n, 3))
+            w[rng.random((n, 3)) < 0.05] = np.nan
+            wire += enc.encode(MsgType.GYRO, GyroBatch(timestamp_ns=ts.tolist(), omega_x_rad_s=w[:, 0].tolist(),
+                                                       omega_y_rad_s=w[:, 1].tolist(),
+                                                       omega_z_rad_s=w[:, 2].tolist()).SerializeToString(), t)
+        elif kind == 2:    # frame parts with forged sizes; PNG/JPEG-looking headers claiming anything
+            wd, ht = int(rng.integers(0, 70000)), int(rng.integers(0, 70000))
+            head = b"\x89PNG\r\n\x1a\n" + struct.pack(">I", 13) + b"IHDR" + struct.pack(">IIBBBBB", wd, ht, 8, 2, 0, 0, 0)
+            img = CompressedImage(data=head + rng.bytes(int(rng.integers(0, 2000))), format="png")
+            img.timestamp.FromNanoseconds(max(t, 0))
+            wire += enc.encode(MsgType.FRAME_INFO, FrameInfo(timestamp_ns=t, width=wd, height=ht).SerializeToString(), t)
+            wire += enc.encode(MsgType.IMAGE, img.SerializeToString(), t)
+        elif kind == 3:    # forged chunks of any type and size
+            wire += enc.encode(MsgType.CHUNK, Chunk(message_type=int(rng.integers(0, 300)), message_id=int(rng.integers(0, 3)),
+                                                    total_size=int(rng.integers(0, 2**32)), offset=int(rng.integers(0, 2**20)),
+                                                    data=rng.bytes(int(rng.integers(0, 5000)))).SerializeToString(), t)
+        elif kind == 4:    # heartbeats with random counters
+            hb = Heartbeat(next_sequence={int(k): int(v) for k, v in zip(rng.integers(0, 2**32, 50), rng.integers(0, 2**32, 50))})
+            wire += enc.encode(MsgType.HEARTBEAT, hb.SerializeToString(), t)
+        elif kind == 5:    # shutters, malformed or not
+            wire += enc.encode(MsgType.SHUTTER, rng.bytes(int(rng.integers(0, 20))), t)
+        else:              # a calibration with random content
+            wire += enc.encode(int(rng.choice([MsgType.CAMERA_CALIBRATION, MsgType.SYNC_CALIBRATION])),
+                               rng.bytes(int(rng.integers(0, 200))), t)
+    dec = MessageDecoder()
+    state = LiveState(keep_frames=8)
+    path = os.path.join(tmpdir, "fuzz.mcap")
+    rec = IncrementalRecorder(path)
+    blob = b"".join(wire)
+    pos = 0
+    while pos < len(blob):
+        n = int(rng.integers(1, 70000))
+        for m in dec.feed(blob[pos:pos + n]):
+            ev = event_from_wire(m)
+            if ev is None:
+                continue
+            rec(ev)
+            if ev.kind == "message":
+                state.add_message(ev)
+            elif ev.kind == "hello":
+                state.add_hello(ev.decode())
+        pos += n
+        assert dec.buffered <= dec.bound, (dec.buffered, dec.bound)
+    dec.finish()
+    rec.close()
+    assert rec.error is None, rec.error
+    assert len(state.report.problems) <= state.limits.max_listed_problems + 1
+    try:
+        read_session(path)
+        readable = 1
+    except RecordingError:
+        readable = 0
+    return {"bytes": len(blob), "malformed": dec.stats.malformed, "problems": sum(state.problems.values()),
+            "frames": state.n_frames, "readable_recordings": readable, "negative_times": rec.negative_times}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--semantic", action="store_true",
+                    help="hostile message content through decoder, ingest and recorder (see the docstring)")
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
+    if args.semantic:
+        import logging
+        import tempfile
+
+        logging.disable(logging.WARNING)
+        t0 = time.perf_counter()
+        rounds, totals = 0, {}
+        with tempfile.TemporaryDirectory() as tmp:
+            while time.perf_counter() - t0 < args.seconds:
+                for k, v in semantic_round(rng, tmp).items():
+                    totals[k] = totals.get(k, 0) + v
+                rounds += 1
+        print(f"{rounds} semantic rounds in {time.perf_counter() - t0:.1f} s, no failure; totals {totals}")
+        return
     base = clean_rate(rng)
     t0 = time.perf_counter()
     rounds, nbytes, totals = 0, 0, {}
