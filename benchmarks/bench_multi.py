@@ -15,8 +15,8 @@ is deblurred with the TRUE calibration (truth ``td``, focal, readout, bias; the 
 noisy gyro), so only the multi-frame machinery differs.
 
 ``quality``: per session PSNR of single-frame, multi-frame as before issue #19 (features on
-deblurred frames at any blur) and now (blur gate on features; ``--guard``: with the
-consistency guard), and the multi − single differences; the summary checks multi ≥ single − 0.05 dB
+deblurred frames at any blur, no guard) and now (blur gate on features and the consistency
+guard; ``--no-guard``: without it), and the multi − single differences; the summary checks multi ≥ single − 0.05 dB
 on every session and the mean gain.
 ``align``: every helper of every session: its blur extent, the corner error
 (:func:`phonedeblur.align.corner_error_px`, mean of the four corners, against the
@@ -50,7 +50,6 @@ from phonedeblur import align as A  # noqa: E402
 from phonedeblur.metrics import psnr, sharpness  # noqa: E402
 from phonedeblur.model import CameraModel, Frame  # noqa: E402
 from phonedeblur.motion import orientation_track  # noqa: E402
-from phonedeblur.guard import GuardConfig  # noqa: E402
 from phonedeblur.pipeline import PipelineConfig, deblur_frame  # noqa: E402
 from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session  # noqa: E402
 
@@ -58,10 +57,10 @@ SCENES = ["rocket", "chelsea", "camera", "immunohistochemistry", "coins", "hubbl
 
 #: The pipeline before issue #19: features on deblurred frames whatever their blur, no guard.
 BEFORE = PipelineConfig(align_config=replace(PipelineConfig().align_config, max_deblurred_blur_px=1e9), guard=None)
-#: The default now (blur gate on features; the guard is off by default).
+#: The default now (blur gate on features, consistency guard).
 NOW = PipelineConfig()
-#: With the consistency guard (``--guard``).
-GUARDED = PipelineConfig(guard=GuardConfig())
+#: Without the consistency guard (``--no-guard``).
+UNGUARDED = PipelineConfig(guard=None)
 
 
 def strong_session(k: int, width: int = 400, height: int = 300, n_frames: int = 5, seed: int = 500):
@@ -100,7 +99,7 @@ def quality(args):
         idx = len(s.frames) // 2
         ref = s.truth.latent[s.frames[idx].sequence]
         b = deblur_frame(s, idx, BEFORE, calibration=cal, R_cam_imu=R)
-        n = deblur_frame(s, idx, GUARDED if args.guard else NOW, calibration=cal, R_cam_imu=R)
+        n = deblur_frame(s, idx, UNGUARDED if args.no_guard else NOW, calibration=cal, R_cam_imu=R)
         p1, pb, pn = psnr(n.single_image, ref), psnr(b.image, ref), psnr(n.image, ref)
         rows.append((p1, pb, pn))
         meth = "".join(r.method[0] for r in b.helpers) + "/" + "".join(r.method[0] for r in n.helpers)
@@ -216,7 +215,7 @@ def main():
     p.add_argument("--first", type=int, default=0, help="index of the first strong-blur session")
     p.add_argument("--size", default="400x300")
     p.add_argument("--frames", type=int, default=7, help="video: frames per session")
-    p.add_argument("--guard", action="store_true", help="quality: 'now' with the consistency guard on")
+    p.add_argument("--no-guard", action="store_true", help="quality: 'now' without the consistency guard")
     p.add_argument("--perturb-td-ms", type=float, default=0.0, help="align: deblur with td off by this")
     args = p.parse_args()
     if args.sessions is None:

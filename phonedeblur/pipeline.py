@@ -124,10 +124,12 @@ class PipelineConfig:
     guard : GuardConfig or None
         Consistency guard (:func:`phonedeblur.guard.guard`): where the multi-frame result
         explains the main observation worse than the single-frame one, fall back to it
-        (smooth blend). ``None`` (default) turns it off: on simulated strong-blur sessions
-        its data-residual test gave back regions the multi-frame result had right in
-        high-SNR scenes (clock: −1.0 dB at τ = 3, −0.7 dB at τ = 5) and gained ≤ 0.3 dB
-        elsewhere (docs/alignment.md, *Heavy blur*).
+        (smooth blend). ``None`` turns it off. On simulated strong-blur sessions
+        (``benchmarks/bench_multi.py quality``) it rescued the sessions where the
+        multi-frame result lost to the single frame (coins/k12: −1.69 → +0.18 dB,
+        hubble/k13: −0.87 → −0.61 dB) and cost up to 1.0 dB in high-SNR scenes that
+        multi-frame improved by 2–7 dB (clock); on the default sessions 0–0.04 dB
+        (docs/alignment.md, *Heavy blur*).
     saturation : SaturationConfig or None
         Clipped pixels (linear ≥ 0.98, any channel, grown 1 px) are left out of the data
         term of every deconvolution of the frame, with more alternations per β
@@ -153,7 +155,7 @@ class PipelineConfig:
     sync_config: "SyncConfig | None" = None
     helper_agreement: float | None = 8.0
     photometric: PhotometricConfig | None = None
-    guard: GuardConfig | None = None
+    guard: GuardConfig | None = GuardConfig()
     saturation: SaturationConfig | None = None
 
     def __post_init__(self):
