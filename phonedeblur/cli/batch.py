@@ -31,31 +31,31 @@ def add_parser(sub) -> None:
     frames = ("all", "sharpest", "middle")
     p = sub.add_parser(
         "batch", help="process many recordings on Dask (embedded local cluster or an existing one)",
-        description="Run deblur, evaluate, sync or import over many inputs as Dask tasks: one task per "
-                    "(recording, frame) for deblur/evaluate (after one planning task per recording that "
-                    "resolves its calibration), one per recording for sync/import. Writes the images, "
-                    "OUTDIR/table.csv and OUTDIR/summary.html. A re-run skips what is done with the same "
-                    "settings; a task that crashes is retried once, a data error is recorded at once; "
-                    "neither stops the others. Exit 0: every row ok or skipped; 1: some rows are errors; "
-                    "2: bad input or an unreachable scheduler (nothing run).\n"
+        description="Run deblur, evaluate, sync or import over many inputs as Dask tasks: one task per\n"
+                    "(recording, frame) for deblur/evaluate, after one planning task per recording that\n"
+                    "decides its calibration; one per recording for sync/import. Writes the images,\n"
+                    "OUTDIR/table.csv and OUTDIR/summary.html. A re-run skips what is done with the same\n"
+                    "settings; a task that crashes is retried once, a data error is recorded at once;\n"
+                    "neither stops the others. Exit 0: every row ok or skipped; 1: some rows are errors;\n"
+                    "2: bad input or an unreachable scheduler (nothing run); 64: a usage error.\n"
                     "  phonedeblur batch recs/*.mcap -o out/                       # this machine, all cores\n"
                     "  phonedeblur batch recs/*.mcap -o out/ --frames all --workers 2\n"
                     "  phonedeblur batch recs/*.mcap -o out/ --scheduler tcp://10.0.0.5:8786\n"
                     "With --scheduler, the inputs and OUTDIR must be at the same paths on every worker.")
     p.add_argument("inputs", nargs="+", help="phonedeblur .mcap recordings (with --what import: sources to import)")
     p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output folder (also the resume state)")
-    p.add_argument("--what", choices=what, default="deblur", help="what to do with each input (default deblur)")
+    p.add_argument("--what", choices=what, default="deblur", help="what to do with each input")
     p.add_argument("--frames", choices=frames, default="middle",
-                   help="which frames of each recording (deblur, evaluate; default middle)")
+                   help="which frames of each recording (deblur, evaluate)")
     where = p.add_mutually_exclusive_group()
     where.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="an existing Dask scheduler")
     where.add_argument("--workers", type=_positive_int, metavar="N",
                        help="workers of the embedded local cluster (default: one per core)")
-    p.add_argument("--helpers", type=int, default=4, help="neighbouring frames to use (default 4)")
+    p.add_argument("--helpers", type=int, default=4, help="neighbouring frames to use")
     p.add_argument("--sync", choices=("auto", "estimate", "recording"), default="auto",
                    help="calibration: auto (estimate unless the recording holds one), estimate, recording")
     p.add_argument("--rectify", choices=("auto", "gl", "cpu", "none"), default="auto",
-                   help="rolling-shutter rectification backend (default auto)")
+                   help="rolling-shutter rectification backend")
     p.add_argument("--no-baselines", action="store_true", help="evaluate: skip Richardson-Lucy and Wiener")
     p.add_argument("--format", dest="import_format", default=None, help="import: the input format (default: detect)")
     p.add_argument("--set", dest="options", action="append", type=_kv, default=[], metavar="KEY=VALUE",
