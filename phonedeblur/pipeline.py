@@ -46,6 +46,7 @@ from .model import Calibration, Frame, Session
 from .motion import OrientationTrack
 from .prepare import Prepared, prepare
 from .response import GammaResponse
+from .saturation import SaturationConfig, combine_weights, kernel_radius, saturated_config, saturation_weight
 from .tiles import TileGrid
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -124,6 +125,14 @@ class PipelineConfig:
         Consistency guard (:func:`phonedeblur.guard.guard`): where the multi-frame result
         explains the main observation worse than the single-frame one, fall back to it
         (smooth blend). ``None`` turns it off.
+    saturation : SaturationConfig or None
+        Clipped pixels (linear ≥ 0.98, any channel, grown 1 px) are left out of the data
+        term of every deconvolution of the frame, with more alternations per β
+        (:mod:`phonedeblur.saturation`; highlights stay highlights, no halos:
+        ``benchmarks/bench_robust.py saturation``). ``None`` (default for now) treats them
+        as linear data: with it on, ``tests/test_batch.py``'s bit-exact batch-vs-sequential
+        check differs by one grey level on 74 pixels of one frame, a result that depends on
+        OpenCV's thread count somewhere on the feature-alignment path (not yet found).
     """
 
     helpers: int = 4
@@ -140,6 +149,7 @@ class PipelineConfig:
     helper_agreement: float | None = 8.0
     photometric: PhotometricConfig | None = None
     guard: GuardConfig | None = GuardConfig()
+    saturation: SaturationConfig | None = None
 
     def __post_init__(self):
         for name, allowed in (("sync_mode", SYNC_MODES), ("rectify", RECTIFY_MODES), ("align_mode", ALIGN_MODES)):
@@ -342,6 +352,11 @@ def _deconv_config(config: PipelineConfig, noise_std: float, frame: Frame, *, he
     return replace(base, lam=float(coef) / max(noise_std, 1e-4))
 
 
+def _main_config(config: PipelineConfig, noise_std: float, frame: Frame, first) -> DeconvConfig:
+    dc = _deconv_config(config, noise_std, frame)
+    return saturated_config(dc, config.saturation) if first.saturated else dc
+
+
 class _Single(NamedTuple):
     """One frame deconvolved alone, and the (rectified) linear input it was solved from."""
 
@@ -349,7 +364,8 @@ class _Single(NamedTuple):
     kernels: TileKernels
     noise_std: float
     observed_image: np.ndarray  # the linear input (rectified unless rectify="none")
-    observed: np.ndarray | None  # its observed-pixel mask (None: every pixel)
+    observed: np.ndarray | None  # its data weight: observed and not clipped (None: every pixel)
+    saturated: bool = False      # clipped pixels were excluded (phonedeblur.saturation)
 
 
 def _single(session, index, track, K, cal, config, job: Job, *, grid=None, noise_std=None) -> _Single:
@@ -369,10 +385,14 @@ def _single(session, index, track, K, cal, config, job: Job, *, grid=None, noise
             lin, observed = _rectify(lin, track, K, f, cal, config.rectify)
     if noise_std is None:
         noise_std = estimate_noise_std(lin)
+    dc = _deconv_config(config, noise_std, f, helper=grid is not None)
+    clipped = None if config.saturation is None else saturation_weight(lin, config.saturation,
+                                                                             kernel_radius_px=kernel_radius(tk.kernels))
+    if clipped is not None:
+        observed, dc = combine_weights(observed, clipped), saturated_config(dc, config.saturation)
     with job.stage("deconv_main" if grid is None else "deconv_helpers"):
-        out = deconvolve_tiles(lin, tk.grid, tk.kernels, _deconv_config(config, noise_std, f, helper=grid is not None),
-                               noise_std=noise_std, data_mask=observed, job=job)
-    return _Single(out, tk, noise_std, lin, observed)
+        out = deconvolve_tiles(lin, tk.grid, tk.kernels, dc, noise_std=noise_std, data_mask=observed, job=job)
+    return _Single(out, tk, noise_std, lin, observed, clipped is not None)
 
 
 def deblur_frame(session: Session, index: int | None = None, config: PipelineConfig = PipelineConfig(), *,
@@ -475,7 +495,7 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
     if helpers:
         job.progress("multi-frame", total - 1, total)
         with job.stage("multiframe"):
-            final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, _deconv_config(config, noise, main),
+            final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, _main_config(config, noise, main, first),
                                      helpers=helpers, helper_weights=weights, helper_masks=masks, noise_std=noise,
                                      main_estimate=single, data_mask=first.observed, job=job)
         if config.guard is not None:
