@@ -617,7 +617,8 @@ def start_cluster(workers: int | None = None, *, processes: bool = True, dashboa
     """``(client, cluster)``: the embedded LocalCluster :func:`run` starts by default.
 
     ``workers`` single-threaded workers (default :func:`default_workers`); with processes, each
-    task may use ``cores // workers`` threads inside (FFTs, OpenCV, BLAS). Close both after use.
+    task may use ``cores // workers`` threads inside (the deconvolution's FFTs and tiles, BLAS;
+    OpenCV keeps its own count, on which its warps' results depend). Close both after use.
     """
     return _start(None, workers or default_workers(), processes, dashboard)
 
@@ -647,14 +648,15 @@ def _start(scheduler, workers, processes, dashboard, connect_timeout_s=10.0):
     return client, cluster
 
 
-#: Threads one task may use inside (FFTs, OpenCV), set on the workers of an embedded cluster of
+#: Threads one task may use inside (FFTs, tiles), set on the workers of an embedded cluster of
 #: processes: the cores shared out between the workers, so that they do not oversubscribe them.
 _TASK_THREADS: int | None = None
 
 
 class _WorkerSetup(WorkerPlugin):
-    """Worker plugin of the embedded cluster: a thread budget per task (cores / workers: FFT
-    workers, OpenCV threads; the numerical result does not depend on it), and the GL
+    """Worker plugin of the embedded cluster: a thread budget per task (cores / workers: the
+    deconvolution's FFT workers and tile threads, BLAS; the numerical result does not depend
+    on them — OpenCV's threads are not limited, its warps depend on them), and the GL
     rectifier's context released in the thread that made it (the task thread) when the worker
     closes, instead of by ``atexit`` from another thread."""
 
@@ -664,11 +666,10 @@ class _WorkerSetup(WorkerPlugin):
         self.threads = threads
 
     def setup(self, worker):
+        # OpenCV's own thread count is left alone: cv2.warpPerspective's output depends on it
+        # (docs/deconvolution.md), and a batch must give the results of a sequential run
         global _TASK_THREADS
         if self.threads:
-            import cv2
-
-            cv2.setNumThreads(self.threads)
             _TASK_THREADS = self.threads
 
     def teardown(self, worker):
