@@ -753,16 +753,12 @@ def _top_records(f: BinaryIO, size: int, report: ReadReport) -> Iterator:
             return
         opcode, length = head[0], _U64.unpack_from(head, 1)[0]
         end = pos + 9 + length
-        if opcode in _SKIP_OPCODES or opcode > Opcode.DATA_END or opcode == 0:
-            if end > size:
-                report.truncated = True
-                return
-            f.seek(end)
-            pos = end
-            continue
-        if length > MAX_RECORD_BYTES:
+        skip = opcode in _SKIP_OPCODES or opcode > Opcode.DATA_END or opcode == 0
+        if not skip and length > MAX_RECORD_BYTES:
             report.problems.append(f"offset {pos}: record (opcode 0x{opcode:02x}) of {length} bytes exceeds the "
                                    f"reader's limit of {MAX_RECORD_BYTES}; skipped")
+            skip = True
+        if skip:
             if end > size:
                 report.truncated = True
                 return

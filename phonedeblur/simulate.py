@@ -281,17 +281,22 @@ def render_rows(canvas: np.ndarray, K_canvas: np.ndarray, K: np.ndarray, rotatio
     return cv2.remap(canvas, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
 
 
-def render_blurred(canvas, K_canvas, K, track, t_frame_ns: int, exposure_ns: int, readout_ns: int,
-                   height: int, width: int) -> np.ndarray:
-    """Physically blurred linear frame: every row averaged over its own exposure window."""
-    rows = np.arange(height)
-    row_start = t_frame_ns + rows * (readout_ns / max(height - 1, 1))
-    # sub-step count from the largest angular displacement over any row's exposure
+def _exposure_probe(track, t_frame_ns: int, exposure_ns: int, readout_ns: int, height: int):
+    """Rows' exposure starts (ns), probe times (9 per sampled row, ns) and the largest rotation
+    angle (rad) any sampled row sweeps over its exposure: what sets the sub-step count."""
+    row_start = t_frame_ns + np.arange(height) * (readout_ns / max(height - 1, 1))
     probe = np.linspace(0, 1, 9)
     t_probe = row_start[::max(height // 8, 1), None] + probe[None, :] * exposure_ns
     q = track.at(t_probe)
     dots = np.abs(np.sum(q[:, 1:] * q[:, :-1], axis=-1))
     angle = 2 * np.arccos(np.clip(dots, -1, 1)).sum(axis=1).max()
+    return row_start, t_probe, angle
+
+
+def render_blurred(canvas, K_canvas, K, track, t_frame_ns: int, exposure_ns: int, readout_ns: int,
+                   height: int, width: int) -> np.ndarray:
+    """Physically blurred linear frame: every row averaged over its own exposure window."""
+    row_start, t_probe, angle = _exposure_probe(track, t_frame_ns, exposure_ns, readout_ns, height)
     extent = K[0, 0] * angle + 0.5 * np.hypot(width, height) * angle  # rotation about z too
     n_sub = int(np.clip(np.ceil(extent / MAX_SUBSTEP_PX), 4, 400))
     acc = np.zeros((height, width, canvas.shape[2]), np.float32)
@@ -427,13 +432,7 @@ def _render_blurred_planes(planes, K_canvas, K, track, centre_at, t_mid_ns: floa
                            exposure_ns: int, readout_ns: int, height: int, width: int, ideal,
                            d_min: float, v_rel_max: float) -> np.ndarray:
     """:func:`render_blurred` for the plane scene: each row averaged over its own exposure window."""
-    rows = np.arange(height)
-    row_start = t_frame_ns + rows * (readout_ns / max(height - 1, 1))
-    probe = np.linspace(0, 1, 9)
-    t_probe = row_start[::max(height // 8, 1), None] + probe[None, :] * exposure_ns
-    q = track.at(t_probe)
-    dots = np.abs(np.sum(q[:, 1:] * q[:, :-1], axis=-1))
-    angle = 2 * np.arccos(np.clip(dots, -1, 1)).sum(axis=1).max()
+    row_start, t_probe, angle = _exposure_probe(track, t_frame_ns, exposure_ns, readout_ns, height)
     cp = centre_at(t_probe.ravel()).reshape(t_probe.shape + (3,))
     travel = float(np.linalg.norm(np.diff(cp, axis=1), axis=-1).sum(axis=1).max())
     travel += v_rel_max * exposure_ns * 1e-9
