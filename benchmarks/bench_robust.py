@@ -4,6 +4,8 @@ Run from the repository root::
 
     python benchmarks/bench_robust.py saturation [--size 256] [--scenes camera coffee astronaut brick] [--motions 8]
     python benchmarks/bench_robust.py real [--out DIR] [--helpers 4] [recordings/real/*.mcap]
+    python benchmarks/bench_robust.py warp [--size 720 1280] [--repeat 20]
+    python benchmarks/bench_robust.py lam [--sessions 8] [--codecs jpeg100 jpeg92 jpeg80 h264:0.25 h264:0.1]
 
 ``saturation``: a simulator scene (``phonedeblur.simulate.make_canvas``, grey, linear) gets
 highlights above white in linear light *before* the blur — 8 point lights (discs of radius
@@ -35,6 +37,11 @@ real recording, with clipped pixels as data and excluded (``PipelineConfig.satur
 the flat-region ringing ratio (:func:`phonedeblur.ringing.flat_ringing_ratio`, target
 ≤ 1.2), the clipped fraction, and with ``--out`` side-by-side crops (input | output) of the
 busiest and the flattest 256 px windows as PNG.
+
+``warp``: :func:`phonedeblur.align.warp_to_main` (numpy source map + ``cv2.remap``, thread
+invariant) against the previous implementation (``cv2.warpPerspective`` computing the map
+itself, plus the same numpy validity mask), same images and homographies in the same run:
+the time ratio, and the largest output change when ``cv2.setNumThreads`` goes 1 → 2 → 4.
 """
 
 from __future__ import annotations
@@ -207,6 +214,185 @@ def _crops(path: Path, inp: np.ndarray, outp: np.ndarray, size: int = 256):
     cv2.imwrite(str(path), np.concatenate(tiles, axis=0)[..., ::-1])
 
 
+def _warp_previous(img, H, shape):
+    """The previous warp_to_main core: cv2.warpPerspective plus the numpy validity mask."""
+    Hinv = np.linalg.inv(H)
+    out_h, out_w = shape
+    warped = cv2.warpPerspective(img, Hinv, (out_w, out_h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    u = np.arange(out_w, dtype=np.float64)[None, :]
+    v = np.arange(out_h, dtype=np.float64)[:, None]
+    Z = Hinv[2, 0] * u + Hinv[2, 1] * v + Hinv[2, 2]
+    xs = (Hinv[0, 0] * u + Hinv[0, 1] * v + Hinv[0, 2]) / Z
+    ys = (Hinv[1, 0] * u + Hinv[1, 1] * v + Hinv[1, 2]) / Z
+    valid = (Z > 0) & (xs >= 0) & (xs <= img.shape[1] - 1) & (ys >= 0) & (ys <= img.shape[0] - 1)
+    return warped * valid[..., None], valid
+
+
+def cmd_warp(args):
+    from phonedeblur.align import warp_to_main
+    rng = np.random.default_rng(0)
+    h, w = args.size
+    img = cv2.GaussianBlur(rng.random((h, w, 3)).astype(np.float32), (0, 0), 1.0)
+    Hs = [np.eye(3) + np.array([[0.02, 0.02, 5], [0.02, 0.02, 5], [2e-5, 2e-5, 0]]) * rng.standard_normal((3, 3))
+          for _ in range(args.repeat)]
+    old_threads = cv2.getNumThreads()
+    times = {"previous": 0.0, "warp_to_main": 0.0}
+    for _ in range(2):                          # interleaved, twice, to share the machine's noise
+        for name, fn in (("previous", _warp_previous), ("warp_to_main", warp_to_main)):
+            t = time.perf_counter()
+            for H in Hs:
+                fn(img, H, (h, w))
+            times[name] += time.perf_counter() - t
+    diffs = {}
+    for name, fn in (("previous", _warp_previous), ("warp_to_main", warp_to_main)):
+        outs = []
+        for n in (1, 2, 4):
+            cv2.setNumThreads(n)
+            outs.append([fn(img, H, (h, w))[0] for H in Hs[:5]])
+        diffs[name] = max(float(np.abs(a - b).max()) for o in outs[1:] for a, b in zip(o, outs[0]))
+    cv2.setNumThreads(old_threads)
+    print(f"{w}x{h} RGB float32, {args.repeat} homographies x 2, OpenCV threads {old_threads} (shared machine: noisy)")
+    for name in times:
+        print(f"  {name:13s} {1e3 * times[name] / (2 * args.repeat):7.2f} ms/warp   "
+              f"max |out(threads n) - out(1)| = {diffs[name]:.3g}")
+    print(f"  time ratio warp_to_main / previous: {times['warp_to_main'] / times['previous']:.2f}")
+
+
+def h264_roundtrip(images: list, bits_per_px: float, *, fps: int = 30, reencode_quality: int = 95) -> list:
+    """Frames as a phone video gives them: H.264 (libx264 through PyAV, yuv420p, constant
+    bitrate ``bits_per_px`` × width × height × fps) decoded, then JPEG at ``reencode_quality``
+    as the importers store them. 1080p30 at 17 Mbit/s is 0.27 bit/px; at 8 Mbit/s 0.13."""
+    import io
+
+    import av
+
+    from phonedeblur.recording import decode_image, encode_image
+    h, w = images[0].shape[:2]
+    buf = io.BytesIO()
+    with av.open(buf, "w", format="mp4") as c:
+        st = c.add_stream("libx264", rate=fps)
+        st.width, st.height, st.pix_fmt = w, h, "yuv420p"
+        st.bit_rate = int(bits_per_px * w * h * fps)
+        st.options = {"preset": "medium", "threads": "1"}
+        for img in images:
+            for pkt in st.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")):
+                c.mux(pkt)
+        for pkt in st.encode():
+            c.mux(pkt)
+    buf.seek(0)
+    out = []
+    with av.open(buf, "r") as c:
+        for fr in c.decode(video=0):
+            out.append(fr.to_ndarray(format="rgb24"))
+    if len(out) != len(images):
+        raise RuntimeError(f"H.264 round trip returned {len(out)} frames for {len(images)}")
+    return [decode_image(encode_image(o, "jpeg", reencode_quality), "re-encoded frame") for o in out]
+
+
+def lam_session(k: int, codec: str, size=(320, 240), frames: int = 7):
+    """Session ``k`` (scene, noise, shake vary with k) through ``codec``: ``jpegQ`` (the
+    simulator's JPEG at quality Q) or ``h264:B`` (frames simulated at JPEG 100, then
+    :func:`h264_roundtrip` at B bit/px). The truth gyro and calibration are attached."""
+    from dataclasses import replace as rep
+
+    from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session
+    scenes = ["camera", "coffee", "astronaut", "brick", "rocket", "chelsea", "coins", "clock"]
+    w, h = size
+    q = int(codec[4:]) if codec.startswith("jpeg") else 100
+    cfg = rep(SimConfig(), width=w, height=h, focal_px=w * 0.97, n_frames=frames, latent_frames=1,
+              shake=ShakeConfig(shake_scale=2.0 + (k % 3)), noise_std=(0.005, 0.01, 0.02)[k % 3], jpeg_quality=q)
+    s, _ = simulate_session(scenes[k % len(scenes)], cfg, rng=500 + k)
+    if codec.startswith("h264:"):
+        imgs = h264_roundtrip([f.image for f in s.frames], float(codec[5:]))
+        s = rep(s, frames=[rep(f, image=im, jpeg_quality=95) for f, im in zip(s.frames, imgs)])
+    return rep(s, gyro=s.truth.gyro), f"{scenes[k % len(scenes)]}/{k}", cfg.noise_std
+
+
+def noise_features(image_u8: np.ndarray) -> dict:
+    """Candidate measurements for a λ rule (exploration): Haar-HH MAD noise at levels 1–3 on
+    linear and display intensities, and 8-px blockiness (display)."""
+    lin = RESP.to_linear(image_u8).astype(np.float64)
+    disp = image_u8.astype(np.float64) / 255.0
+
+    def mad(img, level):
+        out = []
+        for c in range(img.shape[2]):
+            x = img[..., c]
+            for _ in range(level):
+                h, w = (x.shape[0] // 2) * 2, (x.shape[1] // 2) * 2
+                x = x[:h, :w]
+                a, b, cc, d = x[0::2, 0::2], x[0::2, 1::2], x[1::2, 0::2], x[1::2, 1::2]
+                x, hh = 0.5 * (a + b + cc + d), 0.5 * (a - b - cc + d)
+            out.append(np.median(np.abs(hh)) / 0.6745)
+        return float(np.median(out))
+
+    g = disp.mean(axis=2)
+    dx = np.abs(np.diff(g, axis=1))
+    at = dx[:, 7::8].mean()
+    off = np.delete(dx, np.s_[7::8], axis=1).mean()
+    f = {f"lin{k}": mad(lin, k) for k in (1, 2, 3)}
+    f.update({f"disp{k}": mad(disp, k) for k in (1, 2, 3)})
+    f["block8"] = float(at / max(off, 1e-9))
+    return f
+
+
+def cmd_lam(args):
+    """λ per session: a grid around the pipeline's own λ, the best of it, and what the rule gives."""
+    from dataclasses import replace as rep
+
+    from phonedeblur.deconv import DeconvConfig as DC
+    from phonedeblur.metrics import psnr
+    from phonedeblur.pipeline import PipelineConfig, deblur_frame, lambda_per_noise_for
+
+    def lambda_for(config, noise_std, frame):
+        """The λ the pipeline's rule gives the main frame (PipelineConfig.lambda_per_noise)."""
+        coef = lambda_per_noise_for(frame.jpeg_quality)
+        return coef / max(noise_std, 1e-4)
+
+    base = PipelineConfig(helpers=0)
+    print(f"{'session':14s} {'codec':9s} {'σ true':>7s} {'σ est':>7s} {'λ rule':>8s} {'PSNR rule':>9s} "
+          f"{'λ best':>8s} {'PSNR best':>9s} {'loss':>6s}  grid (log2 λ/λ_rule: PSNR)")
+    rows = []
+    for codec in args.codecs:
+        for k in range(args.sessions):
+            s, name, sig = lam_session(k, codec)
+            idx = len(s.frames) // 2
+            ref = s.truth.latent[s.frames[idx].sequence]
+            run = dict(calibration=s.truth.calibration, R_cam_imu=s.device.R_cam_imu)
+            r0 = deblur_frame(s, idx, base, **run)
+            sig_est = r0.noise_std
+            lam0 = lambda_for(base, r0.noise_std, s.frames[idx])
+            p0 = psnr(r0.single_image, ref)
+            grid = {0.0: p0}
+            steps = [float(x) for x in args.grid]
+            for e in steps:
+                r = deblur_frame(s, idx, rep(base, deconv=rep(DC(), lam=lam0 * 2.0 ** e)), **run)
+                grid[e] = psnr(r.single_image, ref)
+            e_best = max(grid, key=grid.get)
+            for e in (e_best - 0.5, e_best + 0.5):      # refine by half an octave around the best
+                if e not in grid:
+                    r = deblur_frame(s, idx, rep(base, deconv=rep(DC(), lam=lam0 * 2.0 ** e)), **run)
+                    grid[e] = psnr(r.single_image, ref)
+            e_best = max(grid, key=grid.get)
+            rows.append(dict(codec=codec, loss=grid[e_best] - p0, e_best=e_best, name=name, sigma=sig,
+                             sigma_est=sig_est, lam0=lam0, grid={str(e): v for e, v in grid.items()},
+                             features=noise_features(s.frames[idx].image),
+                             blur_px=float(r0.kernels.blurriness.mean()), quality=s.frames[idx].jpeg_quality))
+            print(f"{name:14s} {codec:9s} {sig:7.4f} {sig_est:7.4f} {lam0:8.0f} {p0:9.2f} {lam0 * 2 ** e_best:8.0f} "
+                  f"{grid[e_best]:9.2f} {grid[e_best] - p0:6.2f}  " +
+                  " ".join(f"{e:+.1f}:{grid[e]:.2f}" for e in sorted(grid)), flush=True)
+    if args.json:
+        import json
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+    print()
+    for codec in args.codecs:
+        loss = np.array([r["loss"] for r in rows if r["codec"] == codec])
+        eb = np.array([r["e_best"] for r in rows if r["codec"] == codec])
+        print(f"{codec:9s} rule vs best λ: mean loss {loss.mean():.2f} dB, worst {loss.max():.2f} dB, "
+              f"within 0.3 dB in {int(np.sum(loss <= 0.3))}/{len(loss)}; best log2(λ/λ_rule) {eb.mean():+.2f} "
+              f"(range {eb.min():+.1f}..{eb.max():+.1f})")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -225,6 +411,17 @@ def main(argv=None):
     p.add_argument("--out")
     p.add_argument("--helpers", type=int, default=4)
     p.set_defaults(fn=cmd_real)
+    p = sub.add_parser("warp")
+    p.add_argument("--size", type=int, nargs=2, default=[720, 1280], metavar=("H", "W"))
+    p.add_argument("--repeat", type=int, default=20)
+    p.set_defaults(fn=cmd_warp)
+    p = sub.add_parser("lam")
+    p.add_argument("--sessions", type=int, default=8)
+    p.add_argument("--codecs", nargs="+", default=["jpeg100", "jpeg92", "jpeg80", "h264:0.25", "h264:0.1"])
+    p.add_argument("--grid", nargs="+", default=["-3", "-2", "-1", "1", "2", "3"],
+                   help="log2 of λ / λ_rule tried (then ±0.5 around the best)")
+    p.add_argument("--json", help="write every session's grid and noise measurements here")
+    p.set_defaults(fn=cmd_lam)
     args = ap.parse_args(argv)
     args.fn(args)
 

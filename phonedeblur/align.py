@@ -863,6 +863,11 @@ def warp_to_main(helper: np.ndarray, H: np.ndarray, shape, *, interpolation: str
         ``[0, w-1] × [0, h-1]`` (``[1, w-2] × [1, h-2]`` for cubic), so that every
         interpolation neighbour exists (a half-pixel border of the helper counts as
         outside), and in front of the camera.
+
+    The output does not depend on OpenCV's thread count (``cv2.setNumThreads``): the source
+    positions are computed here in float64 and read by ``cv2.remap``, whose per-pixel work
+    does not depend on how rows are split between threads (``tests/test_robust.py``). The
+    batch runner's bit-exact check relies on it.
     """
     img = np.asarray(helper)
     if img.ndim not in (2, 3):
@@ -872,22 +877,29 @@ def warp_to_main(helper: np.ndarray, H: np.ndarray, shape, *, interpolation: str
     flags = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC}.get(interpolation)
     if flags is None:
         raise ValidationError(f"warp_to_main: interpolation must be 'linear' or 'cubic', got {interpolation!r}")
-    src = img.astype(np.float32, copy=False)
-    # OpenCV's warpPerspective takes dst→src with WARP_INVERSE_MAP; give it H⁻¹ explicitly
-    Hinv = np.linalg.inv(Hm)
-    warped = cv2.warpPerspective(src, Hinv, (out_w, out_h), flags=flags | cv2.WARP_INVERSE_MAP,
-                                 borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    if warped.ndim == 2 and img.ndim == 3:
-        warped = warped[..., None]
+    src = np.ascontiguousarray(img.astype(np.float32, copy=False))
     h, w = img.shape[:2]
+    # the source position of every output pixel, π(H⁻¹ x), in float64; cv2.remap then reads it
+    # pixel by pixel. cv2.warpPerspective computes the same map itself in blocks whose split
+    # depends on OpenCV's thread count: its output differed by 1–2 float32 ulps between
+    # cv2.setNumThreads(1), (2) and (4) (benchmarks/bench_robust.py warp); remap with explicit
+    # float maps does not (each output pixel reads only its own map entry).
+    Hinv = np.linalg.inv(Hm)
     u = np.arange(out_w, dtype=np.float64)[None, :]
     v = np.arange(out_h, dtype=np.float64)[:, None]
-    X = Hinv[0, 0] * u + Hinv[0, 1] * v + Hinv[0, 2]
-    Y = Hinv[1, 0] * u + Hinv[1, 1] * v + Hinv[1, 2]
-    Z = Hinv[2, 0] * u + Hinv[2, 1] * v + Hinv[2, 2]
+    # (row term) + (column term): one full-size float64 array each, divided in place
+    Z = (Hinv[2, 0] * u + Hinv[2, 2]) + Hinv[2, 1] * v
     front = Z > 1e-12
-    Zs = np.where(front, Z, 1.0)
-    xs, ys = X / Zs, Y / Zs
+    Z[~front] = 1.0
+    xs = (Hinv[0, 0] * u + Hinv[0, 2]) + Hinv[0, 1] * v
+    xs /= Z
+    ys = (Hinv[1, 0] * u + Hinv[1, 2]) + Hinv[1, 1] * v
+    ys /= Z
+    # positions behind the camera are masked below; far-away ones saturate to "outside" in remap
+    map_x, map_y = xs.astype(np.float32), ys.astype(np.float32)
+    warped = cv2.remap(src, map_x, map_y, flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    if warped.ndim == 2 and img.ndim == 3:
+        warped = warped[..., None]
     eps = 1e-6
     b = 0.0 if flags == cv2.INTER_LINEAR else 1.0  # bicubic needs one more neighbour each side
     valid = front & (xs >= b - eps) & (xs <= w - 1 - b + eps) & (ys >= b - eps) & (ys <= h - 1 - b + eps)
@@ -899,14 +911,10 @@ def warp_to_main(helper: np.ndarray, H: np.ndarray, shape, *, interpolation: str
         # dilate by one pixel so that any bilinear neighbour that is invalid invalidates
         bad = cv2.dilate(bad, np.ones((3, 3), np.uint8)) if flags == cv2.INTER_LINEAR else \
             cv2.dilate(bad, np.ones((5, 5), np.uint8))
-        bad_w = cv2.warpPerspective(bad, Hinv, (out_w, out_h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-                                    borderMode=cv2.BORDER_CONSTANT, borderValue=1)
+        bad_w = cv2.remap(bad, map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=1)
         valid &= bad_w == 0
-    if warped.ndim == 3:
-        warped = warped * valid[..., None]
-    else:
-        warped = warped * valid
-    return warped.astype(np.float32, copy=False), valid
+    warped *= valid[..., None] if warped.ndim == 3 else valid
+    return warped, valid
 
 
 def agreement_mask(main: np.ndarray, helper: np.ndarray, valid: np.ndarray, *, factor: float = 3.0,

@@ -134,12 +134,9 @@ class PipelineConfig:
         Clipped pixels (linear ≥ 0.98, any channel, grown 1 px) are left out of the data
         term of every deconvolution of the frame, with more alternations per β
         (:mod:`phonedeblur.saturation`; highlights stay highlights, no halos:
-        ``benchmarks/bench_robust.py saturation``). ``None`` (default for now) treats them
-        as linear data: with it on, ``tests/test_batch.py``'s bit-exact batch-vs-sequential
-        check differs by one grey level on 74 pixels of one frame. Cause: the warped helpers
-        (:func:`~phonedeblur.align.warp_to_main`, ``cv2.warpPerspective``) differ by up to
-        0.005 between ``cv2.setNumThreads(1)`` and ``(2)`` with identical inputs and
-        homography; the longer saturated solve turns that into one level.
+        ``benchmarks/bench_robust.py saturation``); on by default. ``None`` treats them as
+        linear data. Frames with fewer than ``min_fraction`` (0.3 %) clipped pixels take the
+        unchanged path.
     """
 
     helpers: int = 4
@@ -156,7 +153,7 @@ class PipelineConfig:
     helper_agreement: float | None = 8.0
     photometric: PhotometricConfig | None = None
     guard: GuardConfig | None = GuardConfig()
-    saturation: SaturationConfig | None = None
+    saturation: SaturationConfig | None = SaturationConfig()
 
     def __post_init__(self):
         for name, allowed in (("sync_mode", SYNC_MODES), ("rectify", RECTIFY_MODES), ("align_mode", ALIGN_MODES)):

@@ -122,3 +122,47 @@ def test_flat_ringing_ratio_sees_ripples_on_flat_areas_only():
         flat_ringing_ratio(noisy, noisy[:-1])
     with pytest.raises(ValidationError):
         flat_ringing_ratio(noisy[:40, :40], noisy[:40, :40])
+
+
+
+
+@pytest.mark.parametrize("interpolation", ["linear", "cubic"])
+def test_warp_to_main_does_not_depend_on_opencv_thread_count(interpolation):
+    """cv2.warpPerspective's output changed with cv2.setNumThreads (by 1–2 float32 ulps on most
+    of these random homographies, enough for the batch runner's bit-exact check to fail after a
+    long solve); warp_to_main's must not change at all."""
+    import cv2
+    from phonedeblur.align import warp_to_main
+    rng = np.random.default_rng(0)
+    old = cv2.getNumThreads()
+    for _ in range(4):
+        h, w = int(rng.integers(200, 500)), int(rng.integers(200, 700))
+        img = cv2.GaussianBlur(rng.random((h, w, 3)).astype(np.float32), (0, 0), 1.0)
+        H = np.eye(3) + np.array([[0.02, 0.02, 5], [0.02, 0.02, 5], [2e-5, 2e-5, 0]]) * rng.standard_normal((3, 3))
+        mask = rng.random((h, w)) > 0.002
+        outs = []
+        try:
+            for n in (1, 2, 3, 8):
+                cv2.setNumThreads(n)
+                outs.append(warp_to_main(img, H, (h, w), interpolation=interpolation, helper_mask=mask))
+        finally:
+            cv2.setNumThreads(old)
+        for wp, v in outs[1:]:
+            assert np.array_equal(wp, outs[0][0]) and np.array_equal(v, outs[0][1])
+        # and it is the same warp as before (cv2.warpPerspective, to float rounding) ...
+        w0, v0 = outs[0]
+        flag = cv2.INTER_LINEAR if interpolation == "linear" else cv2.INTER_CUBIC
+        ref_cv = cv2.warpPerspective(img, np.linalg.inv(H), (w, h), flags=flag | cv2.WARP_INVERSE_MAP)
+        assert np.abs(w0 - ref_cv)[v0].max() < 1e-4
+        if interpolation == "cubic":
+            continue
+        # ... which is helper(π(H⁻¹ x)): a bilinear reference at 200 valid pixels
+        ys, xs = np.nonzero(v0)
+        pick = rng.choice(len(xs), 200, replace=False)
+        p = np.linalg.inv(H) @ np.stack([xs[pick], ys[pick], np.ones(200)])
+        sx, sy = p[0] / p[2], p[1] / p[2]
+        x0, y0 = np.floor(sx).astype(int), np.floor(sy).astype(int)
+        fx, fy = (sx - x0)[:, None], (sy - y0)[:, None]
+        x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+        ref = (1 - fy) * ((1 - fx) * img[y0, x0] + fx * img[y0, x1]) + fy * ((1 - fx) * img[y1, x0] + fx * img[y1, x1])
+        assert np.abs(w0[ys[pick], xs[pick]] - ref).max() < 1e-2     # remap quantises positions to 1/32 px
