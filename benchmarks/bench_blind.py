@@ -25,21 +25,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from phonedeblur.blind import BlindConfig, deblur_frame_blind, final_latent, mdf_from_track  # noqa: E402
-from phonedeblur.blind.compare import aligned_psnr, kernel_ncc  # noqa: E402
-from phonedeblur.motion import orientation_track  # noqa: E402
-from phonedeblur.pipeline import PipelineConfig, deblur_frame, lambda_per_noise_for  # noqa: E402
-from phonedeblur.response import GammaResponse  # noqa: E402
-from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session  # noqa: E402
+from phonedeblur.blind import BlindConfig, deblur_frame_blind, final_latent, mdf_from_track
+from phonedeblur.blind.compare import aligned_psnr, kernel_ncc
+from phonedeblur.motion import orientation_track
+from phonedeblur.pipeline import PipelineConfig, deblur_frame, lambda_per_noise_for
+from phonedeblur.response import GammaResponse
+from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session
 
 SEED_TABLE = {400: (10.34, 0.62), 800: (29.58, 1.44)}   # seed 000's "Ours" (s): ego-motion, latent
 

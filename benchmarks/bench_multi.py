@@ -37,21 +37,17 @@ guard gave back.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from phonedeblur import align as A  # noqa: E402
-from phonedeblur.metrics import psnr, sharpness  # noqa: E402
-from phonedeblur.model import CameraModel, Frame  # noqa: E402
-from phonedeblur.motion import orientation_track  # noqa: E402
-from phonedeblur.pipeline import PipelineConfig, deblur_frame  # noqa: E402
-from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session  # noqa: E402
+from phonedeblur import align as A
+from phonedeblur.metrics import psnr, sharpness
+from phonedeblur.model import CameraModel, Frame
+from phonedeblur.motion import orientation_track
+from phonedeblur.pipeline import PipelineConfig, deblur_frame
+from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session
 
 SCENES = ["rocket", "chelsea", "camera", "immunohistochemistry", "coins", "hubble_deep_field", "clock", "brick"]
 

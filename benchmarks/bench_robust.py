@@ -40,21 +40,17 @@ busiest and the flattest 256 px windows as PNG.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from bench_deconv import RESP, blur_valid, motion_kernel  # noqa: E402
-from phonedeblur.deconv import DeconvConfig, deconvolve  # noqa: E402
-from phonedeblur.saturation import (SaturationConfig, deconvolve_saturated, footprint_weight,  # noqa: E402
+from bench_deconv import RESP, blur_valid, motion_kernel
+from phonedeblur.deconv import DeconvConfig, deconvolve
+from phonedeblur.saturation import (SaturationConfig, deconvolve_saturated, footprint_weight,
                                     saturated_config, saturation_weight)
-from phonedeblur.simulate import make_canvas  # noqa: E402
+from phonedeblur.simulate import make_canvas
 
 
 def add_highlights(h: int, w: int, rng: np.random.Generator, lights: int = 8, windows: int = 2) -> np.ndarray:

@@ -115,3 +115,29 @@ def test_cancel_from_progress_during_import():
     with pytest.raises(Cancelled, match="import"):
         import_recording(fix, job=job)
     assert [s for s, _, _ in seen] == ["import", "import"]
+
+
+@pytest.mark.parametrize("stage, after", [("blind MDF", 2), ("tiles", 1)])
+def test_cancel_from_progress_during_blind_deblurring(small_session, stage, after):
+    """The blind (no-gyro) path takes the same Job: a cancel in the MDF estimation or in its
+    final deconvolution raises the one Cancelled, at the cancelling call."""
+    from phonedeblur.blind import BlindConfig, deblur_frame_blind
+
+    job, seen = cancelling_at(stage, after=after)
+    with pytest.raises(Cancelled, match=stage):
+        deblur_frame_blind(small_session, 2, BlindConfig(alternations=1, final_alternations=1), job=job)
+    assert seen[-1][0] == stage and sum(s == stage for s, _, _ in seen) == after
+    if stage == "tiles":   # the estimation ran to its end first, reporting every alternation
+        mdf = [d for s, d, t in seen if s == "blind MDF"]
+        assert mdf == list(range(len(mdf))) and mdf[-1] == next(t for s, _, t in seen if s == "blind MDF")
+
+
+def test_blind_deblurring_reports_its_stages(small_session):
+    from phonedeblur.blind import BlindConfig, deblur_frame_blind
+
+    seen = []
+    job = Job(progress=lambda s, d, t: seen.append(s))
+    r = deblur_frame_blind(small_session, 2, BlindConfig(alternations=1, final_alternations=1), job=job)
+    assert {"ego_motion", "latent", "total"} <= set(r.timings_s) <= set(job.timings_s)
+    assert r.timings_s["total"] >= r.timings_s["ego_motion"] + r.timings_s["latent"] - 1e-6
+    assert {"blind MDF", "tiles", "ego_motion", "latent"} <= set(seen)

@@ -7,17 +7,22 @@ The final latent is the project's hyper-Laplacian deconvolution
 block and the kernels of the estimated MDFs (efficient filter flow), referred to the centre
 block's mean pose; the kernels carry each block's rolling-shutter offset, so the latent
 comes out rectified.
+
+Long work reports to and is cancelled through one :class:`~phonedeblur.job.Job`
+(``job=``): stages ``ego_motion`` (the MDF estimation, progress ``"blind MDF"`` per
+alternation) and ``latent`` (the final deconvolution, progress ``"tiles"``); a cancel
+raises :class:`~phonedeblur.errors.Cancelled`, as everywhere in the package.
 """
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from ..deconv import deconvolve_tiles, estimate_noise_std
 from ..errors import ValidationError
+from ..job import Job, as_job
 from ..model import Session
 from ..response import GammaResponse
 from .estimate import BlindConfig, BlindEstimate, estimate_mdf
@@ -58,8 +63,9 @@ class BlindResult:
 
 
 def final_latent(lin: np.ndarray, mdf: MDF, config: BlindConfig, *, lam: float | None = None,
-                 noise_std: float | None = None) -> tuple[np.ndarray, list, object, np.ndarray]:
-    """Non-blind deconvolution with an MDF's kernels: ``(latent, kernels, grid, reference_rad)``."""
+                 noise_std: float | None = None, job: Job | None = None) -> tuple[np.ndarray, list, object, np.ndarray]:
+    """Non-blind deconvolution with an MDF's kernels: ``(latent, kernels, grid, reference_rad)``
+    (``job``: progress and cancel per tile)."""
     H, W = lin.shape[:2]
     centre = mdf.block_of_row((H - 1) / 2)
     ref = mdf.mean_pose(centre)
@@ -71,13 +77,13 @@ def final_latent(lin: np.ndarray, mdf: MDF, config: BlindConfig, *, lam: float |
     if lam is None:
         lam = 3.0 / max(noise_std, 1e-4)
     cfg = config.final_deconv if config.final_deconv.lam is not None else replace(config.final_deconv, lam=lam)
-    out = deconvolve_tiles(lin, grid, kern, cfg, noise_std=noise_std)
+    out = deconvolve_tiles(lin, grid, kern, cfg, noise_std=noise_std, job=job)
     return out, kern, grid, ref
 
 
 def deblur_image_blind(image: np.ndarray, K: np.ndarray, exposure_ns: int, readout_ns: int,
                        config: BlindConfig = BlindConfig(), *, jpeg_quality: int | None = None,
-                       initial: MDF | None = None, progress=None, cancel=None) -> BlindResult:
+                       initial: MDF | None = None, job: Job | None = None) -> BlindResult:
     """Deblur a display-referred image blind (no gyro): seed 000's rolling-shutter method.
 
     Parameters
@@ -91,35 +97,44 @@ def deblur_image_blind(image: np.ndarray, K: np.ndarray, exposure_ns: int, reado
         unless ``config.final_lambda_per_noise`` is given.
     initial : MDF, optional
         Refine this MDF instead of starting blind (:func:`~phonedeblur.blind.estimate.refine_mdf`).
+    job : Job, optional
+        Progress and cancel (module docstring); its stage times are also added to the
+        caller's ``job.timings_s``.
+
+    Raises
+    ------
+    Cancelled
+        The job was cancelled.
     """
     from ..pipeline import lambda_per_noise_for
 
-    t0 = time.perf_counter()
-    resp = GammaResponse(config.gamma)
-    lin = resp.to_linear(np.asarray(image))
-    est: BlindEstimate = estimate_mdf(lin, K, exposure_ns, readout_ns, config, initial=initial,
-                                      progress=progress, cancel=cancel)
-    t1 = time.perf_counter()
-    noise = estimate_noise_std(lin)
-    coef = config.final_lambda_per_noise
-    if coef is None:
-        coef = lambda_per_noise_for(jpeg_quality)
-    latent, kern, grid, ref = final_latent(lin, est.mdf, config, lam=coef / max(noise, 1e-4), noise_std=noise)
-    t2 = time.perf_counter()
+    job = as_job(job).child()
+    with job.stage("total"):
+        with job.stage("ego_motion"):
+            resp = GammaResponse(config.gamma)
+            lin = resp.to_linear(np.asarray(image))
+            est: BlindEstimate = estimate_mdf(lin, K, exposure_ns, readout_ns, config, initial=initial, job=job)
+        with job.stage("latent"):
+            noise = estimate_noise_std(lin)
+            coef = config.final_lambda_per_noise
+            if coef is None:
+                coef = lambda_per_noise_for(jpeg_quality)
+            latent, kern, grid, ref = final_latent(lin, est.mdf, config, lam=coef / max(noise, 1e-4),
+                                                   noise_std=noise, job=job)
     return BlindResult(image=resp.to_display_u8(latent), latent=latent, mdf=est.mdf, kernels=kern, grid=grid,
-                       reference_rad=ref, timings_s={"ego_motion": t1 - t0, "latent": t2 - t1, "total": t2 - t0},
-                       noise_std=float(noise))
+                       reference_rad=ref, timings_s=dict(job.timings_s), noise_std=float(noise))
 
 
 def deblur_frame_blind(session: Session, index: int | None = None, config: BlindConfig = BlindConfig(), *,
                        focal_px: float | None = None, readout_ns: int | None = None, initial: MDF | None = None,
-                       progress=None, cancel=None) -> BlindResult:
+                       job: Job | None = None) -> BlindResult:
     """Deblur frame ``index`` (default: the middle one) of a session without its gyro.
 
     The focal length is ``focal_px`` if given, else the session calibration's (nominal
     unless a sync or the recorder measured it); the readout time is ``readout_ns`` if
     given, else the frame's own, else the session calibration's. Both are reported in
-    :attr:`BlindResult.assumed` with their source, as is the camera response.
+    :attr:`BlindResult.assumed` with their source, as is the camera response. ``job``:
+    progress and cancel (:class:`~phonedeblur.errors.Cancelled`), module docstring.
     """
     n = len(session.frames)
     if n == 0:
@@ -148,6 +163,6 @@ def deblur_frame_blind(session: Session, index: int | None = None, config: Blind
     assumed["max_blur_px"] = f"{config.max_blur_px} (pose box, BlindConfig)"
     K = session.camera.with_focal(focal_px).K
     r = deblur_image_blind(f.image, K, f.exposure_ns, readout_ns, config, jpeg_quality=f.jpeg_quality,
-                           initial=initial, progress=progress, cancel=cancel)
+                           initial=initial, job=job)
     r.assumed = assumed
     return r

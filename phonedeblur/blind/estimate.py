@@ -53,7 +53,8 @@ import scipy.fft as sfft
 from scipy import ndimage
 
 from ..deconv import DeconvConfig, deconvolve_tiles, estimate_noise_std
-from ..errors import Cancelled, ValidationError
+from ..errors import ValidationError
+from ..job import Job, as_job
 from ..response import GammaResponse
 from .mdf import MDF, block_overlap_weights, block_rows, grid_indices, pose_offsets, pose_steps, splat_matrix, \
     tile_grid_for, tile_kernels
@@ -424,8 +425,8 @@ def _latent(B: np.ndarray, mdf: MDF, lam: float, alpha: float, patch_px: int, ov
 
 # --------------------------------------------------------------------------- estimation
 def estimate_mdf(image_linear: np.ndarray, K: np.ndarray, exposure_ns: int, readout_ns: int,
-                 config: BlindConfig = BlindConfig(), *, initial: MDF | None = None, progress=None,
-                 cancel=None, rng: int = 0, on_level=None) -> BlindEstimate:
+                 config: BlindConfig = BlindConfig(), *, initial: MDF | None = None, job: Job | None = None,
+                 rng: int = 0, on_level=None) -> BlindEstimate:
     """Estimate per-block MDFs of a rolling-shutter blurred image (module docstring).
 
     Parameters
@@ -441,8 +442,9 @@ def estimate_mdf(image_linear: np.ndarray, K: np.ndarray, exposure_ns: int, read
     initial : MDF, optional
         Start from this MDF (e.g. the gyro's, :func:`~phonedeblur.blind.mdf.mdf_from_track`)
         at the finest ``config.refine_levels`` levels; its blocks are kept.
-    progress : callable(stage: str, done: int, total: int), optional
-    cancel : callable() -> bool, optional
+    job : Job, optional
+        Progress ``("blind MDF", alternations done, alternations in all levels)`` before
+        each alternation; a cancel raises :class:`~phonedeblur.errors.Cancelled` there.
     on_level : callable(scale: float, mdf: MDF, latent: ndarray), optional
         Called after each level with that level's MDF (its own image size) and latent.
 
@@ -473,11 +475,14 @@ def estimate_mdf(image_linear: np.ndarray, K: np.ndarray, exposure_ns: int, read
         scales = scales[-config.refine_levels:]
     rng_ = np.random.default_rng(rng)
     centre_block = int(np.clip(np.searchsorted(blocks[:, 1], (H - 1) / 2, side="right"), 0, len(blocks) - 1))
+    job = as_job(job)
+    n_total = sum(config.final_alternations if s == 1.0 else config.alternations for s in scales)
+    n_done = 0
     prev = None                  # (weights, step, half)
     levels = []
     lam = config.latent_lam_per_noise / sigma
     L_s = None
-    for li, s in enumerate(scales):
+    for s in scales:
         hs, ws = max(int(round(H * s)), 8), max(int(round(W * s)), 8)
         Bs = grey if s == 1.0 else cv2.resize(grey, (ws, hs), interpolation=cv2.INTER_AREA)
         Ks = _scaled_K(K, ws / W)
@@ -504,10 +509,8 @@ def estimate_mdf(image_linear: np.ndarray, K: np.ndarray, exposure_ns: int, read
         n_alt = config.final_alternations if s == 1.0 else config.alternations
         info = {"scale": s, "size": (hs, ws), "active_poses": int(active.sum()), "groups": len(groups)}
         for a in range(n_alt):
-            if cancel is not None and cancel():
-                raise Cancelled("cancelled during the blind MDF estimation")
-            if progress is not None:
-                progress(f"blind level {li + 1}/{len(scales)}", a, n_alt)
+            job.progress("blind MDF", n_done, n_total)
+            n_done += 1
             mdf_s = MDF(Ks, ws, hs, bl, step, half, w)
             L_s = _latent(Bs, mdf_s, lam, config.latent_alpha, config.patch_px, config.tile_overlap_px)
             L_pred = _shock(L_s, config.shock_iters)
@@ -527,6 +530,7 @@ def estimate_mdf(image_linear: np.ndarray, K: np.ndarray, exposure_ns: int, read
         levels.append(info)
         if on_level is not None:
             on_level(s, MDF(Ks, ws, hs, bl, step, half, w), L_s)
+    job.progress("blind MDF", n_total, n_total)
     w, step, half = prev
     mdf = MDF(K, W, H, blocks, step, half, w, source="blind" if initial is None else f"refined {initial.source}",
               info={"levels": levels, "prior_weight": config.prior_weight, "noise_std": sigma})

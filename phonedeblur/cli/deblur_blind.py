@@ -4,8 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
 from ..blind import BlindConfig, deblur_frame_blind
 from ..errors import PhonedeblurError
+from ..job import Job
 from ._common import console, err_console, print_json
 
 FALLBACKS = ("none", "blind")
@@ -37,16 +40,26 @@ def run_blind(args, session, reason: str, write) -> int:
     else:
         indices = [n // 2 if args.frame is None else args.frame]
     out_rows = []
-    for idx in indices:
-        if not args.json:
-            err_console.print(f"blind deblurring frame {idx} ({reason})")
-        r = deblur_frame_blind(session, idx, config)
-        f = session.frames[idx % n]
-        out = str(Path(args.output) / f"frame_{f.sequence:06d}.png") if args.all else args.output
-        write(out, r.image)
-        out_rows.append({"output": out, "frame_index": idx % n, "sequence": f.sequence, "method": "blind",
-                         "reason": reason, "blocks": int(r.mdf.n_blocks), "tiles": list(r.grid.shape),
-                         "assumed": r.assumed, "timings_s": r.timings_s})
+    with Progress(TextColumn("{task.description:<24}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  TimeElapsedColumn(), console=err_console, transient=True, disable=args.json) as bar:
+        task = bar.add_task("blind", total=None)
+        prefix = ""
+
+        def show(stage, done, total):
+            bar.update(task, description=f"{prefix}{stage}"[:40], completed=done, total=total or None)
+
+        job = Job(progress=show)
+        for k, idx in enumerate(indices):
+            if not args.json:
+                err_console.print(f"blind deblurring frame {idx} ({reason})")
+            prefix = f"frame {k + 1}/{len(indices)}: " if len(indices) > 1 else ""
+            r = deblur_frame_blind(session, idx, config, job=job)
+            f = session.frames[idx % n]
+            out = str(Path(args.output) / f"frame_{f.sequence:06d}.png") if args.all else args.output
+            write(out, r.image)
+            out_rows.append({"output": out, "frame_index": idx % n, "sequence": f.sequence, "method": "blind",
+                             "reason": reason, "blocks": int(r.mdf.n_blocks), "tiles": list(r.grid.shape),
+                             "assumed": r.assumed, "timings_s": r.timings_s})
     if args.json:
         print_json(out_rows if args.all else out_rows[0])
         return 0
