@@ -113,7 +113,7 @@ def _best(fn, repeats):
 
 
 def throughput(seconds: float, repeats: int = 3) -> int:
-    from phonedeblur.sync import _coarse, _run_pass, _x0_std0
+    from phonedeblur.sync.offline import _coarse, _run_pass, _x0_std0
     from phonedeblur.sync.ekf import CalibrationEKF
     from phonedeblur.sync.tracks import TrackConfig
 

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -49,8 +49,7 @@ from .response import GammaResponse
 from .saturation import SaturationConfig, combine_weights, kernel_radius, saturated_config, saturation_weight
 from .tiles import TileGrid
 
-if TYPE_CHECKING:  # pragma: no cover
-    from .sync import SyncConfig
+from .sync.config import SyncConfig  # light: dataclasses only (no filterpy/OpenCV import)
 
 log = logging.getLogger(__name__)
 
@@ -152,7 +151,7 @@ class PipelineConfig:
     deconv: DeconvConfig = DeconvConfig()
     helper_deconv: DeconvConfig | None = HELPER_DECONV
     align_config: AlignConfig = AlignConfig()
-    sync_config: "SyncConfig | None" = None
+    sync_config: SyncConfig | None = None
     helper_agreement: float | None = 8.0
     photometric: PhotometricConfig | None = None
     guard: GuardConfig | None = GuardConfig()
@@ -169,6 +168,9 @@ class PipelineConfig:
             raise ValidationError(f"PipelineConfig.lambda_per_noise must be > 0, 'auto' or None, got {lpn!r}")
         if self.helper_agreement is not None and not self.helper_agreement > 0:
             raise ValidationError(f"PipelineConfig.helper_agreement must be > 0 or None, got {self.helper_agreement}")
+        if self.sync_config is not None and not isinstance(self.sync_config, SyncConfig):
+            raise ValidationError(f"PipelineConfig.sync_config must be a SyncConfig or None, "
+                                  f"got {type(self.sync_config).__name__}")
 
 
 @dataclass

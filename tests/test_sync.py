@@ -2,6 +2,10 @@
 
 import dataclasses
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -268,7 +272,7 @@ def test_live_filter_skips_frames_once_converged(session):
 
 
 def test_verdict_refuses_implausible_bias_and_a_worse_median(session, result):
-    from phonedeblur.sync import _assess
+    from phonedeblur.sync.offline import _assess
 
     cfg = SyncConfig()
     cal = result.calibration
@@ -335,7 +339,7 @@ def test_gyro_coverage_error_never_escapes(session, monkeypatch):
     monkeypatch.setattr(E.CalibrationEKF, "update", flaky)
     r = synchronise(session, SyncConfig(passes=1))
     assert r.verdict == "good", r.reason     # those pairs are skipped
-    import phonedeblur.sync as S
+    import phonedeblur.sync.offline as S
 
     def broken(*a, **k):
         raise GyroCoverageError("times [1, 2] ns outside")
@@ -473,3 +477,21 @@ def test_good_needs_the_rotation_to_explain_most_of_the_motion(session, result):
     assert result.coarse.score > 0.95 and result.verdict == "good"
     r = synchronise(session, SyncConfig(min_good_score=0.999, passes=1))
     assert r.verdict == "failed" and "explains only" in r.reason and "parallax" in r.reason, r.reason
+
+
+def test_sync_config_imports_light_and_every_public_name_stays_where_it_was():
+    # issue 14-2: naming or checking a SyncConfig must not import OpenCV, filterpy or scipy
+    code = ("import sys, phonedeblur.sync, phonedeblur.sync.config\n"
+            "from phonedeblur.sync import SyncConfig, TrackConfig, EKFConfig\n"
+            "SyncConfig(min_pairs=4)\n"
+            "print(sorted(m for m in ('cv2', 'filterpy', 'scipy') if m in sys.modules))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr
+    import phonedeblur.sync as S
+    from phonedeblur.sync import config, ekf, offline, tracks
+    assert S.SyncConfig is config.SyncConfig and tracks.TrackConfig is config.TrackConfig
+    assert ekf.EKFConfig is config.EKFConfig and S.synchronise is offline.synchronise
+    assert all(hasattr(S, n) for n in S.__all__)
+    with pytest.raises(AttributeError):
+        S.no_such_name

@@ -35,6 +35,7 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
 from ..model import Calibration
+from .config import EKFConfig
 from .tracks import PairTracks
 from .transfer import RawGyroTrack, camera_rotations, project_rays, project_transfer, rotated_rays, transfer_jacobian
 
@@ -45,30 +46,6 @@ STATE_NAMES = ("td_ms", "focal_px", "readout_ms", "bias_x_rad_s", "bias_y_rad_s"
 _EPS = np.array([0.01, 0.01, 0.01, 1e-5, 1e-5, 1e-5])
 
 
-@dataclass(frozen=True)
-class EKFConfig:
-    """EKF noises and gating (units of :data:`STATE_NAMES`).
-
-    Attributes
-    ----------
-    pixel_sigma_px : float
-        Measurement noise of one tracked coordinate (default 0.5 px).
-    gate_chi2 : float
-        Per-feature gate on the 2-dof Mahalanobis distance (default 13.8: p = 0.999).
-    q_per_s : tuple of 6 float
-        Random-walk variances per second: td (ms²), focal (px²), readout (ms²), bias
-        ((rad/s)²). Defaults keep the parameters nearly constant.
-    min_features : int
-        A pair with fewer inliers after gating is skipped (default 6).
-    max_features : int
-        At most this many features of a pair enter one update (evenly subsampled).
-    """
-
-    pixel_sigma_px: float = 0.5
-    gate_chi2: float = 13.8
-    q_per_s: tuple = (1e-6, 1e-4, 1e-6, 1e-12, 1e-12, 1e-12)
-    min_features: int = 6
-    max_features: int = 150
 
 
 @dataclass(frozen=True)

@@ -35,79 +35,11 @@ import cv2
 import numpy as np
 
 from ..model import Frame
+from .config import TrackConfig
 
 log = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True)
-class TrackConfig:
-    """Feature tracking settings.
-
-    Distances (``min_distance_px``, ``fb_max_px``, ``ransac_px``, ``border_px``) are in
-    full-resolution pixels; ``win_px`` is the Lucas–Kanade window at the tracking level.
-
-    Attributes
-    ----------
-    max_features : int
-        Corners kept per frame after bucketing (default 120).
-    grid : (int, int)
-        Buckets (columns, rows) over which corners are spread (default 6x6).
-    quality_level : float
-        Shi–Tomasi quality relative to the best corner (default 0.005).
-    min_distance_px : float
-        Minimum corner spacing (default 10 px).
-    track_level : int
-        Pyramid level the corners are detected and tracked on: 0 full resolution, 1 half
-        size (default), 2 quarter size. Positions are reported at full resolution.
-    win_px : int
-        Lucas–Kanade window side at each pyramid level, in pixels of the tracking level
-        (default 11, i.e. 22 full-resolution pixels at level 1).
-    levels : int
-        Pyramid levels above the tracking level (default 3: motions up to about
-        ``win_px/2·2^(track_level+levels)`` ≈ 90 full-resolution px per frame are caught,
-        as with the former full-resolution 21 px window and 3 levels).
-    lk_iterations, lk_epsilon : int, float
-        Lucas–Kanade stopping criteria per level (default 20 iterations or a step below
-        0.03 px of the tracking level).
-    fb_max_px : float
-        Largest forward–backward round-trip error kept (default 1.5 px).
-    ransac_px : float
-        RANSAC homography inlier threshold, at least (default 4 px: rolling shutter bends
-        the homography, the EKF's gating does the fine rejection).
-    ransac_flow_frac : float
-        The threshold grows to this fraction of the median flow (default 0.35): under
-        fast motion the rolling-shutter skew departs from any homography by a fraction
-        of the flow, and a fixed threshold would keep only one band of rows.
-    border_px : float
-        Observations closer than this to the border are dropped (default 6 px).
-    reuse : bool
-        Track the previous pair's surviving end points on, detecting new corners only to
-        top up (default True; saves the corner detection on most frames).
-    """
-
-    max_features: int = 120
-    grid: tuple = (6, 6)
-    quality_level: float = 0.005
-    min_distance_px: float = 10.0
-    track_level: int = 1
-    win_px: int = 11
-    levels: int = 3
-    lk_iterations: int = 20
-    lk_epsilon: float = 0.03
-    fb_max_px: float = 1.5
-    ransac_px: float = 4.0
-    ransac_flow_frac: float = 0.35
-    border_px: float = 6.0
-    reuse: bool = True
-
-    def __post_init__(self):
-        if not 0 <= int(self.track_level) <= 4:
-            raise ValueError(f"TrackConfig.track_level must be 0..4, got {self.track_level}")
-
-    @property
-    def scale(self) -> float:
-        """Full-resolution pixels per pixel of the tracking level (``2^track_level``)."""
-        return float(2 ** int(self.track_level))
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,245 @@
+"""Settings of the synchronisation, light to import.
+
+:class:`SyncConfig` (with its :class:`TrackConfig` and :class:`EKFConfig`) is plain
+frozen dataclasses: this module imports nothing beyond the standard library, so that
+``phonedeblur.pipeline.PipelineConfig``, the CLI's argument parsers and anything else that
+only *configures* a sync can name and check the type without importing OpenCV, filterpy or
+scipy (``import phonedeblur.sync.config``; the estimator itself is
+:func:`phonedeblur.sync.synchronise`). Every name stays importable from
+``phonedeblur.sync`` (and ``TrackConfig`` / ``EKFConfig`` from ``.tracks`` / ``.ekf``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+__all__ = ["SyncConfig", "TrackConfig", "EKFConfig"]
+
+
+@dataclass(frozen=True)
+class TrackConfig:
+    """Feature tracking settings.
+
+    Distances (``min_distance_px``, ``fb_max_px``, ``ransac_px``, ``border_px``) are in
+    full-resolution pixels; ``win_px`` is the Lucas–Kanade window at the tracking level.
+
+    Attributes
+    ----------
+    max_features : int
+        Corners kept per frame after bucketing (default 120).
+    grid : (int, int)
+        Buckets (columns, rows) over which corners are spread (default 6x6).
+    quality_level : float
+        Shi–Tomasi quality relative to the best corner (default 0.005).
+    min_distance_px : float
+        Minimum corner spacing (default 10 px).
+    track_level : int
+        Pyramid level the corners are detected and tracked on: 0 full resolution, 1 half
+        size (default), 2 quarter size. Positions are reported at full resolution.
+    win_px : int
+        Lucas–Kanade window side at each pyramid level, in pixels of the tracking level
+        (default 11, i.e. 22 full-resolution pixels at level 1).
+    levels : int
+        Pyramid levels above the tracking level (default 3: motions up to about
+        ``win_px/2·2^(track_level+levels)`` ≈ 90 full-resolution px per frame are caught,
+        as with the former full-resolution 21 px window and 3 levels).
+    lk_iterations, lk_epsilon : int, float
+        Lucas–Kanade stopping criteria per level (default 20 iterations or a step below
+        0.03 px of the tracking level).
+    fb_max_px : float
+        Largest forward–backward round-trip error kept (default 1.5 px).
+    ransac_px : float
+        RANSAC homography inlier threshold, at least (default 4 px: rolling shutter bends
+        the homography, the EKF's gating does the fine rejection).
+    ransac_flow_frac : float
+        The threshold grows to this fraction of the median flow (default 0.35): under
+        fast motion the rolling-shutter skew departs from any homography by a fraction
+        of the flow, and a fixed threshold would keep only one band of rows.
+    border_px : float
+        Observations closer than this to the border are dropped (default 6 px).
+    reuse : bool
+        Track the previous pair's surviving end points on, detecting new corners only to
+        top up (default True; saves the corner detection on most frames).
+    """
+
+    max_features: int = 120
+    grid: tuple = (6, 6)
+    quality_level: float = 0.005
+    min_distance_px: float = 10.0
+    track_level: int = 1
+    win_px: int = 11
+    levels: int = 3
+    lk_iterations: int = 20
+    lk_epsilon: float = 0.03
+    fb_max_px: float = 1.5
+    ransac_px: float = 4.0
+    ransac_flow_frac: float = 0.35
+    border_px: float = 6.0
+    reuse: bool = True
+
+    def __post_init__(self):
+        if not 0 <= int(self.track_level) <= 4:
+            raise ValueError(f"TrackConfig.track_level must be 0..4, got {self.track_level}")
+
+    @property
+    def scale(self) -> float:
+        """Full-resolution pixels per pixel of the tracking level (``2^track_level``)."""
+        return float(2 ** int(self.track_level))
+
+
+@dataclass(frozen=True)
+class EKFConfig:
+    """EKF noises and gating (units of :data:`STATE_NAMES`).
+
+    Attributes
+    ----------
+    pixel_sigma_px : float
+        Measurement noise of one tracked coordinate (default 0.5 px).
+    gate_chi2 : float
+        Per-feature gate on the 2-dof Mahalanobis distance (default 13.8: p = 0.999).
+    q_per_s : tuple of 6 float
+        Random-walk variances per second: td (ms²), focal (px²), readout (ms²), bias
+        ((rad/s)²). Defaults keep the parameters nearly constant.
+    min_features : int
+        A pair with fewer inliers after gating is skipped (default 6).
+    max_features : int
+        At most this many features of a pair enter one update (evenly subsampled).
+    """
+
+    pixel_sigma_px: float = 0.5
+    gate_chi2: float = 13.8
+    q_per_s: tuple = (1e-6, 1e-4, 1e-6, 1e-12, 1e-12, 1e-12)
+    min_features: int = 6
+    max_features: int = 150
+
+
+@dataclass(frozen=True)
+class SyncConfig:
+    """Synchronisation settings, with their defaults.
+
+    Attributes
+    ----------
+    search_ms : float
+        td is searched over ``[-search_ms, +search_ms]`` around 0 by the coarse stage
+        (default 300 ms).
+    search_step_ms : float
+        Coarse grid step (default 1 ms; refined to ~0.05 ms and a parabola).
+    detect_axes : {"auto", "always", "never"}
+        Axis-mapping detection (see :func:`~phonedeblur.sync.coarse.coarse_sync`);
+        default ``"auto"``: keep the recording's ``R_cam_imu`` unless one of the 24
+        signed permutations explains the image motion better by ``axis_margin``.
+    axis_margin : float
+        Score margin for ``"auto"`` (default 0.05).
+    tracking : TrackConfig
+    ekf : EKFConfig
+    init_std : (6,) tuple
+        Initial one-sigma of the EKF state after the coarse stage, in the units of
+        ``STATE_NAMES``; the focal entry is relative (fraction of the focal).
+        Default (3 ms, 5 %, 8 ms, 5e-3, 5e-3, 5e-3 rad/s).
+    estimate_readout : bool
+        False pins the readout to its nominal value (global shutter or a trusted value).
+    passes : int
+        Offline: the EKF runs over the pairs this many times, each pass restarting from the
+        previous estimate with the initial uncertainty (re-linearisation; default 2).
+    early_pass_stride : int
+        Offline: passes before the last use every ``early_pass_stride``-th pair only
+        (default 3). They only move the linearisation point into the basin of the final
+        pass, which uses every pair; measured on the accuracy table, the errors stay
+        within the issue's bounds while the EKF time drops by a third.
+    min_coarse_score : float
+        Below this explained fraction of the image motion the sync is ``failed`` (0.5).
+    min_good_score : float
+        A ``good`` verdict also needs the rotation to explain at least this fraction of
+        the image motion (default 0.9): below, a tenth or more of the motion is something
+        else (parallax of a close scene, moving objects), which the rotation-only
+        estimate partly absorbs (measured: close-range hand-held sessions explained
+        0.88–0.90 had focal errors of 1.1–2.3 %; ``benchmarks/bench_sync.py realistic``).
+    min_accept_fraction : float
+        ``failed`` if fewer features than this pass the gate (0.5).
+    min_rate_rad_s : float
+        ``weak_motion`` if the RMS camera rotation rate over the frames is below (0.03).
+    max_std : dict
+        ``weak_motion`` if a one-sigma exceeds: ``td_ms`` 1.0, ``focal_rel`` 0.02,
+        ``readout_ms`` 2.0.
+    min_pairs : int
+        Fewer usable frame pairs means ``failed`` (default 10).
+    max_bias_rad_s : float
+        ``failed`` if the estimated bias differs from the nominal one by more than this in
+        any axis (default 0.03 rad/s ≈ 1.7 °/s, above the zero-rate offset of phone MEMS
+        gyros, typically ≤ 1 °/s): a larger "bias" means the rotation-only model is
+        absorbing something else (translation parallax, moving objects, a wrong frame
+        mapping). Likewise ``failed`` if the readout exceeds the frame period by more than
+        three of its one-sigmas (a sensor cannot read out slower than it delivers frames).
+    max_worse : float
+        ``failed`` if the transfer RMS *or* median with the estimate exceeds the nominal
+        one by more than this factor (default 1.05): the median catches a bulk that fits
+        worse, the RMS a tail that grows.
+    live_init_s : float
+        :class:`SyncFilter`: seconds of frames collected before the coarse stage (3 s).
+    live_keep_pairs : int
+        :class:`SyncFilter`: pairs kept for the residuals of :meth:`SyncFilter.result`.
+    live_converged_stride : int
+        :class:`SyncFilter`: once converged, only one frame in ``live_converged_stride`` is
+        tracked (against the previous tracked frame, so pairs then span that many frame
+        periods) and fed to the EKF; the others are counted and dropped (default 3; 1
+        tracks every frame). See :meth:`SyncFilter.wants_frame`.
+    live_converged_fraction : float
+        Converged means: at least ``live_converged_updates`` updates, and the one-sigmas
+        of td, focal and readout below this fraction of ``max_std`` (default 0.5). Every
+        frame is tracked again as soon as an update is skipped or accepts fewer than
+        ``min_accept_fraction`` of its features (the motion or the scene changed).
+    live_converged_updates : int
+        See ``live_converged_fraction`` (default 30, one second at 30 fps).
+    estimate_exposure : {"auto", "always", "never"}
+        Offline: scan the exposure (a factor on every frame's stated exposure, see
+        :func:`_exposure_scan`) when the session's exposure is *assumed* in its provenance
+        (``"auto"``, default), always, or never.
+    exposure_factors : tuple
+        The factors scanned (default 0.25 … 4, clipped to 0.3 ms … the frame period).
+    cross_validate : bool
+        Offline: a ``good`` verdict also needs the estimates from the first and the second
+        half of the pairs to agree (default True; see :func:`_cross_validate`).
+    cv_max_td_ms, cv_max_focal_rel : float
+        The halves must agree within ``max(this, 4σ)`` in td (default 1 ms) and focal
+        (default 1.5 %).
+    """
+
+    search_ms: float = 300.0
+    search_step_ms: float = 1.0
+    detect_axes: str = "auto"
+    axis_margin: float = 0.05
+    tracking: TrackConfig = TrackConfig()
+    ekf: EKFConfig = EKFConfig()
+    init_std: tuple = (3.0, 0.05, 8.0, 5e-3, 5e-3, 5e-3)
+    estimate_readout: bool = True
+    passes: int = 2
+    early_pass_stride: int = 3
+    min_coarse_score: float = 0.5
+    min_good_score: float = 0.9
+    min_accept_fraction: float = 0.5
+    min_rate_rad_s: float = 0.03
+    max_std: dict = field(default_factory=lambda: {"td_ms": 1.0, "focal_rel": 0.02, "readout_ms": 2.0})
+    min_pairs: int = 10
+    max_bias_rad_s: float = 0.03
+    max_worse: float = 1.05
+    live_init_s: float = 3.0
+    live_keep_pairs: int = 900
+    live_converged_stride: int = 3
+    live_converged_fraction: float = 0.5
+    live_converged_updates: int = 30
+    estimate_exposure: str = "auto"
+    exposure_factors: tuple = (0.25, 0.4, 0.6, 0.8, 1.0, 1.25, 1.6, 2.0, 2.5, 3.2, 4.0)
+    cross_validate: bool = True
+    cv_max_td_ms: float = 1.0
+    cv_max_focal_rel: float = 0.015
+
+    def __post_init__(self):
+        if self.detect_axes not in ("auto", "always", "never"):
+            raise ValueError(f"SyncConfig.detect_axes must be auto, always or never, got {self.detect_axes!r}")
+        if self.search_ms <= 0 or self.search_step_ms <= 0:
+            raise ValueError("SyncConfig.search_ms and search_step_ms must be > 0")
+        if self.estimate_exposure not in ("auto", "always", "never"):
+            raise ValueError(f"SyncConfig.estimate_exposure must be auto, always or never, "
+                             f"got {self.estimate_exposure!r}")
+        if int(self.min_pairs) < 2:
+            raise ValueError(f"SyncConfig.min_pairs must be >= 2, got {self.min_pairs}")

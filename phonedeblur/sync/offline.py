@@ -1,0 +1,604 @@
+"""Offline synchronisation of a session: :func:`synchronise` and its verdict.
+
+Coarse initialisation (:mod:`.coarse`), EKF passes (:mod:`.ekf`) over the feature tracks
+(:mod:`.tracks`), the exposure scan when the exposure is assumed, the verdict
+(``good`` / ``weak_motion`` / ``failed``) with its reason and the split-half
+cross-validation. See :mod:`phonedeblur.sync` for the overview.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import GyroCoverageError
+from ..job import Job, as_job
+from ..model import Calibration, CameraModel, Session
+from ..provenance import NAMES as PROVENANCE_NAMES
+from ..provenance import SYNC_ESTIMATES, assumptions, gyro_coverage
+from .coarse import CoarseResult, coarse_sync
+from .config import EKFConfig, SyncConfig
+from .ekf import STATE_NAMES, CalibrationEKF, calibration_from_state
+from .tracks import track_frames
+from .transfer import RawGyroTrack, predict_pairs, transfer_errors
+
+__all__ = ["SyncResult", "synchronise", "feature_transfer_rms", "undistort_pairs", "VERDICTS"]
+
+log = logging.getLogger(__name__)
+
+VERDICTS = ("good", "weak_motion", "failed")
+
+
+
+
+@dataclass(frozen=True)
+class SyncResult:
+    """Estimated calibration with its confidence.
+
+    Attributes
+    ----------
+    calibration : Calibration
+        ``source="estimated"``, ``std`` filled (``td_ns``, ``focal_px``, ``readout_ns``
+        in their units, ``bias_rad_s`` a list of 3).
+    R_cam_imu : (3, 3)
+        The axis mapping used (detected if the recording's was wrong).
+    verdict : {"good", "weak_motion", "failed"}
+    reason : str
+        Why the verdict is what it is (human-readable).
+    residual_before_px, residual_after_px : float
+        RMS feature-transfer error (px) with the nominal calibration and ``R_cam_imu`` of
+        the session, and with the estimate.
+    covariance : (6, 6)
+        State covariance in the units of ``state_names`` (focal in px).
+    state_names : tuple of str
+    coarse : CoarseResult or None
+    axes_detected : bool
+    n_pairs, n_updates : int
+        Frame pairs tracked; EKF updates made (last pass).
+    accept_fraction : float
+        Fraction of offered features that passed the gate (last pass).
+    motion_rms_rad_s : float
+        RMS camera rotation rate over the frames (weak-motion check).
+    median_before_px, median_after_px : float
+        Median transfer errors (robust companions of the RMS values).
+    pairs : tuple of PairTracks
+        The tracks used (for plots and diagnostics).
+    assumptions : tuple of str
+        The session's assumed values the estimate rests on (``provenance.*`` marked
+        ``assumed``, see :mod:`phonedeblur.provenance`), those the sync estimates itself
+        said so.
+    coverage : str
+        Which frames the gyro covers (frame indices); frames it does not cover are left out.
+    exposure_ms, exposure_note : float, str
+        The (median) exposure the estimate used and how it was obtained (stated, or
+        estimated by the exposure scan when assumed).
+    cross_validation : dict
+        The split-half check (:func:`_cross_validate`): both halves' td/focal, the
+        held-out transfer medians, and whether they agree.
+    """
+
+    calibration: Calibration
+    R_cam_imu: np.ndarray
+    verdict: str
+    reason: str
+    residual_before_px: float
+    residual_after_px: float
+    covariance: np.ndarray
+    state_names: tuple = STATE_NAMES
+    coarse: CoarseResult | None = None
+    axes_detected: bool = False
+    n_pairs: int = 0
+    n_updates: int = 0
+    accept_fraction: float = 0.0
+    motion_rms_rad_s: float = 0.0
+    median_before_px: float = float("nan")
+    median_after_px: float = float("nan")
+    pairs: tuple = field(default=(), repr=False, compare=False)
+    assumptions: tuple = ()
+    coverage: str = ""
+    exposure_ms: float = float("nan")
+    exposure_note: str = ""
+    cross_validation: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.verdict == "good"
+
+    def summary(self) -> dict:
+        """A JSON-friendly dict of the estimate and its confidence."""
+        c = self.calibration
+        return {"verdict": self.verdict, "reason": self.reason, "td_ms": c.td_ns / 1e6,
+                "td_std_ms": c.std.get("td_ns", float("nan")) / 1e6, "focal_px": c.focal_px,
+                "focal_std_px": c.std.get("focal_px", float("nan")), "readout_ms": c.readout_ns / 1e6,
+                "readout_std_ms": c.std.get("readout_ns", float("nan")) / 1e6,
+                "bias_rad_s": c.bias_rad_s.tolist(),
+                "bias_std_rad_s": [c.std.get(f"bias_{a}_rad_s", float("nan")) for a in "xyz"],
+                "R_cam_imu": np.asarray(self.R_cam_imu).tolist(), "axes_detected": self.axes_detected,
+                "residual_before_px": self.residual_before_px, "residual_after_px": self.residual_after_px,
+                "median_before_px": self.median_before_px, "median_after_px": self.median_after_px,
+                "n_pairs": self.n_pairs, "n_updates": self.n_updates, "accept_fraction": self.accept_fraction,
+                "motion_rms_rad_s": self.motion_rms_rad_s,
+                "coarse_score": None if self.coarse is None else self.coarse.score,
+                "coarse_runner_up_score": None if self.coarse is None else self.coarse.runner_up_score,
+                "assumptions": list(self.assumptions), "coverage": self.coverage,
+                "exposure_ms": self.exposure_ms, "exposure_note": self.exposure_note,
+                "cross_validation": dict(self.cross_validation)}
+
+
+
+
+# --------------------------------------------------------------------------- helpers
+def _x0_std0(coarse: CoarseResult, nominal: Calibration, config: SyncConfig) -> tuple[np.ndarray, np.ndarray]:
+    x0 = np.array([coarse.td_ns / 1e6, coarse.focal_px, nominal.readout_ns / 1e6, *coarse.bias_rad_s])
+    s = np.asarray(config.init_std, dtype=np.float64).copy()
+    s[1] *= coarse.focal_px
+    if not config.estimate_readout:
+        s[2] = 1e-6
+    return x0, s
+
+
+def feature_transfer_rms(pairs, track: RawGyroTrack, calibration: Calibration, R_cam_imu, cx: float,
+                         cy: float) -> tuple[float, float]:
+    """RMS and median (px) of the rotation-only transfer error of all tracked features."""
+    e = transfer_errors(track, pairs, calibration.td_ns, calibration.focal_px, calibration.readout_ns,
+                        calibration.bias_rad_s, np.asarray(R_cam_imu), cx, cy)
+    if e.size == 0:
+        return float("nan"), float("nan")
+    return float(np.sqrt(np.mean(e ** 2))), float(np.median(e))
+
+
+def _motion_rms(track: RawGyroTrack, pairs, td_ns: float, bias) -> float:
+    if not pairs or len(track) < 2:
+        return 0.0
+    t0 = pairs[0].t0_ns + td_ns
+    t1 = pairs[-1].t1_ns + td_ns
+    m = (track.times_ns >= t0) & (track.times_ns <= t1)
+    if m.sum() < 2:
+        return 0.0
+    w = track.omega[m] - np.asarray(bias)
+    return float(np.sqrt(np.mean(np.sum(w ** 2, axis=1))))
+
+
+def _run_pass(ekf: CalibrationEKF, pairs, track: RawGyroTrack, job: Job | None = None,
+              stage: str = "ekf") -> tuple[int, int, int]:
+    """One EKF pass over ``pairs``; returns (updates, offered, accepted)."""
+    job = as_job(job)
+    n_up = n_off = n_acc = 0
+    prev_t = None
+    for k, p in enumerate(pairs):
+        job.check(f"in the EKF at frame pair {k} of {len(pairs)}")
+        if not ekf.covers(p, track, margin_ms=2.0):
+            continue
+        dt = 0.0 if prev_t is None else (p.t1_ns - prev_t) * 1e-9
+        prev_t = p.t1_ns
+        ekf.predict(dt)
+        try:
+            info = ekf.update(p, track)
+        except GyroCoverageError:   # a finite-difference step left the gyro span: skip the pair
+            continue
+        n_off += info.n_offered
+        n_acc += info.n_accepted
+        n_up += info.n_accepted > 0 and not info.skipped
+        if k % 10 == 0:
+            job.progress(stage, k + 1, len(pairs))
+    return n_up, n_off, n_acc
+
+
+def _variance_factor(config: EKFConfig, residuals: np.ndarray) -> float:
+    """A-posteriori variance factor: mean squared gated residual / σ² at the final estimate.
+
+    ``residuals`` (M, 2) are the transfer errors of all features under the estimate; those
+    with a norm above ``max(√gate_chi2, 3)·σ`` are left out (the gate's outliers).
+    """
+    lim = max(np.sqrt(config.gate_chi2), 3.0) * config.pixel_sigma_px
+    r = residuals[np.linalg.norm(residuals, axis=1) < lim] if residuals.size else residuals
+    n = 2 * r.shape[0]
+    if n < 10:
+        return 1.0
+    return max(float(np.sum(r ** 2)) / n / config.pixel_sigma_px ** 2, 1e-3)
+
+
+def _rms_median(err: np.ndarray) -> tuple[float, float]:
+    if err.size == 0:
+        return float("nan"), float("nan")
+    return float(np.sqrt(np.mean(err ** 2))), float(np.median(err))
+
+
+def _assess(config: SyncConfig, coarse: CoarseResult, cal: Calibration, n_pairs: int, accept: float,
+            rms_rate: float, before: float, after: float, med_before: float = float("nan"),
+            med_after: float = float("nan"), nominal: Calibration | None = None,
+            frame_period_ns: float = float("nan")) -> tuple[str, str]:
+    if n_pairs < config.min_pairs:
+        return "failed", f"only {n_pairs} frame pairs with tracks (need {config.min_pairs})"
+    if not np.isfinite(coarse.score) or coarse.score < config.min_coarse_score:
+        return "failed", (f"image motion does not match the gyro for any td in ±{config.search_ms:.0f} ms "
+                          f"and axis mapping (best explained fraction {coarse.score:.2f} < "
+                          f"{config.min_coarse_score})")
+    if accept < config.min_accept_fraction:
+        return "failed", f"only {accept:.0%} of the tracked features agree with the estimate (gating)"
+    k = config.max_worse
+    if np.isfinite(before) and np.isfinite(after) and after > before * k:
+        return "failed", (f"the estimate transfers features worse than nominal: RMS {before:.2f} → {after:.2f} px "
+                          f"(median {med_before:.2f} → {med_after:.2f} px)")
+    if np.isfinite(med_before) and np.isfinite(med_after) and med_after > med_before * k:
+        return "failed", (f"the estimate transfers the bulk of the features worse than nominal: median "
+                          f"{med_before:.2f} → {med_after:.2f} px (RMS {before:.2f} → {after:.2f} px)")
+    implausible = []
+    ro_sd = cal.std.get("readout_ns", 0.0)
+    if (config.estimate_readout and np.isfinite(frame_period_ns) and frame_period_ns > 0
+            and cal.readout_ns - 3 * ro_sd > frame_period_ns):
+        implausible.append(f"readout {cal.readout_ns / 1e6:.1f} ± {ro_sd / 1e6:.1f} ms is longer than the frame "
+                           f"period {frame_period_ns / 1e6:.1f} ms")
+    if nominal is not None:
+        db = np.asarray(cal.bias_rad_s) - np.asarray(nominal.bias_rad_s)
+        if np.max(np.abs(db)) > config.max_bias_rad_s:
+            implausible.append(f"gyro bias {np.round(cal.bias_rad_s, 4).tolist()} rad/s differs from the nominal by "
+                               f"up to {np.max(np.abs(db)):.3f} rad/s (> {config.max_bias_rad_s}, more than a phone "
+                               f"gyro's offset)")
+    if implausible:
+        return "failed", ("implausible estimate: " + "; ".join(implausible) + ": the rotation-only model is "
+                          "absorbing something else (parallax, moving objects, frame mapping); transfer RMS "
+                          f"{before:.2f} → {after:.2f} px, median {med_before:.2f} → {med_after:.2f} px")
+    if rms_rate < config.min_rate_rad_s:
+        return "weak_motion", (f"camera rotation RMS {rms_rate:.3f} rad/s < {config.min_rate_rad_s} rad/s: "
+                               "too little motion to observe the calibration")
+    ms = config.max_std
+    s = cal.std
+    problems = []
+    if s.get("td_ns", 0) / 1e6 > ms["td_ms"]:
+        problems.append(f"td std {s['td_ns'] / 1e6:.2f} ms > {ms['td_ms']} ms")
+    if s.get("focal_px", 0) / cal.focal_px > ms["focal_rel"]:
+        problems.append(f"focal std {100 * s['focal_px'] / cal.focal_px:.1f} % > {100 * ms['focal_rel']:.0f} %")
+    if config.estimate_readout and s.get("readout_ns", 0) / 1e6 > ms["readout_ms"]:
+        problems.append(f"readout std {s['readout_ns'] / 1e6:.2f} ms > {ms['readout_ms']} ms")
+    if problems:
+        return "weak_motion", "; ".join(problems)
+    return "good", (f"explained fraction {coarse.score:.3f}, {accept:.0%} features accepted, transfer RMS "
+                    f"{before:.2f} → {after:.2f} px, median {med_before:.2f} → {med_after:.2f} px")
+
+
+def _finish(config, coarse, ekf, pairs, track, session_cal, session_C, cx, cy, n_updates, offered, accepted,
+            axes_detected):
+    x = ekf.x
+    pred, obs, _ = predict_pairs(track, pairs, x[0] * 1e6, x[1], max(x[2], 0.0) * 1e6, x[3:6], ekf.C, cx, cy)
+    res = obs - pred
+    P = ekf.P * _variance_factor(ekf.config, res)
+    cal = calibration_from_state(x, P)
+    before, med_b = feature_transfer_rms(pairs, track, session_cal, session_C, cx, cy)
+    after, med_a = _rms_median(np.linalg.norm(res, axis=1))
+    accept = accepted / offered if offered else 0.0
+    rate = _motion_rms(track, pairs, cal.td_ns, cal.bias_rad_s)
+    steps = [(p.t1_ns - p.t0_ns) / (p.index1 - p.index0) for p in pairs if p.index1 > p.index0]
+    period = float(np.median(steps)) if steps else float("nan")
+    verdict, reason = _assess(config, coarse, cal, len(pairs), accept, rate, before, after, med_b, med_a,
+                              session_cal, period)
+    log.info("sync %s: %s", verdict, reason)
+    return SyncResult(calibration=cal, R_cam_imu=ekf.C.copy(), verdict=verdict, reason=reason,
+                      residual_before_px=before, residual_after_px=after, covariance=P, coarse=coarse,
+                      axes_detected=axes_detected, n_pairs=len(pairs), n_updates=n_updates,
+                      accept_fraction=accept, motion_rms_rad_s=rate, median_before_px=med_b,
+                      median_after_px=med_a, pairs=tuple(pairs))
+
+
+def _failed(reason: str, session_cal: Calibration, C, pairs=(), coarse=None) -> SyncResult:
+    cal = Calibration(td_ns=session_cal.td_ns, focal_px=session_cal.focal_px, readout_ns=session_cal.readout_ns,
+                      bias_rad_s=session_cal.bias_rad_s, source="estimated", std={})
+    return SyncResult(calibration=cal, R_cam_imu=np.asarray(C), verdict="failed", reason=reason,
+                      residual_before_px=float("nan"), residual_after_px=float("nan"),
+                      covariance=np.full((6, 6), np.nan), coarse=coarse, n_pairs=len(pairs), pairs=tuple(pairs))
+
+
+def _coarse(config: SyncConfig, pairs, track, camera: CameraModel, nominal: Calibration, C) -> CoarseResult:
+    return coarse_sync(pairs, track, cx=camera.K[0, 2], cy=camera.K[1, 2], width=camera.width,
+                       nominal_focal_px=nominal.focal_px, readout_ns=nominal.readout_ns, R_cam_imu=C,
+                       search_ns=config.search_ms * 1e6, step_ns=config.search_step_ms * 1e6,
+                       detect_axes=config.detect_axes, axis_margin=config.axis_margin)
+
+
+# --------------------------------------------------------------------------- offline
+def synchronise(session: Session, config: SyncConfig = SyncConfig(), *, job: Job | None = None) -> SyncResult:
+    """Estimate td, focal, readout and gyro bias (and the axis mapping) of a session.
+
+    Parameters
+    ----------
+    session : Session
+        Frames and gyro; its ``calibration`` and ``camera`` are the nominal guess (only
+        the readout guess and the principal point are used directly; td and focal come
+        from the coarse search).
+    config : SyncConfig
+    job : Job, optional
+        Progress as ``(stage, done, total)`` with stages ``"tracking"`` (frames),
+        ``"coarse"`` (0 or 1) and ``"ekf pass k/n"`` (frame pairs); cancellation is checked
+        once per frame and per frame pair and raises :class:`~phonedeblur.errors.Cancelled`.
+
+    Returns
+    -------
+    SyncResult
+        Never raises for bad data: an unusable session gives ``verdict="failed"`` and
+        the reason (a session with no gyro at all, too few frames, a gyro that covers too
+        few frames — said in frame indices). Frames outside the gyro's span (at the
+        nominal td) are left out and the reason says which. ``assumptions`` lists the
+        session's assumed values the estimate rests on, ``coverage`` the frames the gyro
+        covers.
+
+    Examples
+    --------
+    >>> from phonedeblur.simulate import SimConfig, simulate_session
+    >>> s, _ = simulate_session("astronaut", SimConfig(width=320, height=240, n_frames=60,
+    ...                         focal_px=300, exposure_ns=8_000_000, nominal_td_ns=0))
+    >>> r = synchronise(s)
+    >>> r.verdict, abs(r.calibration.td_ns - s.truth.calibration.td_ns) < 2_000_000
+    ('good', True)
+    """
+    notes = _assumption_notes(session.metadata)
+    try:
+        res = _synchronise(session, config, job)
+    except GyroCoverageError as e:
+        # a pair window left the gyro span (td or readout moved far): say where, in frames
+        cov = gyro_coverage(session)
+        res = _failed(f"the gyro does not cover the frames the estimate needs ({cov.describe()}): {e}",
+                      session.calibration, session.device.R_cam_imu)
+    from dataclasses import replace
+    if not res.coverage:
+        res = replace(res, coverage=gyro_coverage(session).describe())
+    return replace(res, assumptions=notes)
+
+
+def _assumption_notes(metadata: dict) -> tuple:
+    """The assumed values a sync rests on, as text (estimated ones said so)."""
+    out = []
+    for name, detail in assumptions(metadata).items():
+        label = PROVENANCE_NAMES.get(name, name)
+        if name in SYNC_ESTIMATES:
+            out.append(f"{label}: {detail} (only the starting point: estimated here)")
+        else:
+            out.append(f"{label}: {detail}")
+    return tuple(out)
+
+
+def _synchronise(session: Session, config: SyncConfig, job: Job | None) -> SyncResult:
+    C = session.device.R_cam_imu
+    cam = session.camera
+    cx, cy = cam.K[0, 2], cam.K[1, 2]
+    nominal = session.calibration
+    if len(session.gyro) < 2:
+        return _failed(f"the session has {len(session.gyro)} gyro samples", nominal, C)
+    if len(session.frames) < 3:
+        return _failed(f"the session has {len(session.frames)} frames (need at least 3)", nominal, C)
+    cov = gyro_coverage(session)
+    frames = session.frames
+    if not cov.complete:
+        if cov.n_covered < 3:
+            return _failed(f"{cov.describe()}: need at least 3 frames inside the gyro's span "
+                           f"(record the gyro over the whole video, or check the clocks: the nominal td is "
+                           f"{nominal.td_ns / 1e6:.1f} ms)", nominal, C)
+        frames = tuple(f for f, ok in zip(frames, cov.covered) if ok)
+        log.warning("sync: %s; the others are left out", cov.describe())
+
+    job = as_job(job)
+    pairs = undistort_pairs(track_frames(frames, config.tracking, job=job), cam)
+    n_tracked = len(pairs)
+    pairs = [p for p in pairs if len(p) >= config.ekf.min_features]
+    track = RawGyroTrack.from_gyro(session.gyro)
+    if len(pairs) < config.min_pairs:
+        if len(pairs) == len(frames) - 1:
+            why = (f"every pair of the {len(frames)} frames tracked, but the sync needs {config.min_pairs} "
+                   f"pairs (SyncConfig.min_pairs, `sync --min-pairs`): calibrate the phone on a longer recording "
+                   f"(`phonedeblur calibrate LONG.mcap --save-profile P.json`, then `sync --profile P.json`), or "
+                   f"lower min_pairs and let the uncertainties decide")
+        else:
+            why = (f"{n_tracked - len(pairs)} of {n_tracked} pairs had fewer than {config.ekf.min_features} "
+                   f"tracked features (need {config.min_pairs} pairs): blur, no texture or no overlap")
+        return _failed(f"only {len(pairs)} usable frame pairs: {why}", nominal, C, pairs)
+    job.progress("coarse", 0, 1)
+    coarse = _coarse(config, pairs, track, cam, nominal, C)
+    job.progress("coarse", 1, 1)
+    if not np.isfinite(coarse.score) or coarse.score < config.min_coarse_score:
+        r = _failed(f"image motion does not match the gyro for any td in ±{config.search_ms:.0f} ms and axis "
+                    f"mapping (best explained fraction {coarse.score:.2f} < {config.min_coarse_score})",
+                    nominal, coarse.R_cam_imu, pairs, coarse)
+        before, med_b = feature_transfer_rms(pairs, track, nominal, C, cx, cy)
+        from dataclasses import replace
+        return replace(r, residual_before_px=before, median_before_px=med_b, axes_detected=coarse.axes_detected)
+    x0, std0 = _x0_std0(coarse, nominal, config)
+    ekf = None
+    n_up = off = acc = 0
+    passes = max(1, int(config.passes))
+    stride = max(1, int(config.early_pass_stride))
+    for k in range(passes):
+        ekf = CalibrationEKF(x0, std0, coarse.R_cam_imu, cx, cy, config.ekf)
+        use = pairs if k == passes - 1 else pairs[::stride]
+        n_up, off, acc = _run_pass(ekf, use, track, job, f"ekf pass {k + 1}/{passes}")
+        x0 = ekf.x
+        if not config.estimate_readout:
+            x0[2] = nominal.readout_ns / 1e6
+        log.info("EKF pass %d: x = %s", k + 1, np.array2string(ekf.x, precision=5))
+    from dataclasses import replace
+    stated_ms = float(np.median([f.exposure_ns for f in frames])) / 1e6
+    exp_note, exp_problem, factor = f"stated {stated_ms:.3g} ms", "", 1.0
+    assumed_exposure = "exposure" in assumptions(session.metadata)
+    if config.estimate_exposure == "always" or (config.estimate_exposure == "auto" and assumed_exposure):
+        factor, exp_note, exp_problem, best = _exposure_scan(config, ekf, pairs, track, cx, cy, std0, job, stated_ms)
+        if best is not None:
+            ekf, n_up, off, acc = best
+            pairs = _with_exposure(pairs, factor)
+    res = _finish(config, coarse, ekf, pairs, track, nominal, C, cx, cy, n_up, off, acc, coarse.axes_detected)
+    res = replace(res, exposure_ms=stated_ms * factor, exposure_note=exp_note)
+    if res.verdict == "good" and np.isfinite(coarse.score) and coarse.score < config.min_good_score:
+        res = replace(res, verdict="failed", reason=(
+            f"the camera rotation explains only {coarse.score:.1%} of the image motion (a good calibration needs "
+            f"{config.min_good_score:.0%}): the rest is parallax of a close scene or moving objects, which the "
+            f"rotation-only estimate absorbs in part; {res.reason}"))
+    if exp_problem and res.verdict == "good":
+        res = replace(res, verdict="weak_motion", reason=exp_problem)
+    if config.cross_validate and res.verdict != "failed":
+        cv = _cross_validate(config, ekf, pairs, track, nominal, C, cx, cy, std0, job)
+        res = replace(res, cross_validation=cv)
+        if cv.get("disagree"):
+            span_s = (pairs[-1].t1_ns - pairs[0].t0_ns) * 1e-9 if pairs else 0.0
+            why = cv["disagree"] + (f" ({len(pairs)} pairs over {span_s:.1f} s, camera rotation RMS "
+                                    f"{res.motion_rms_rad_s:.3f} rad/s)")
+            if res.verdict != "good":
+                why += f"; also: {res.reason}"
+            res = replace(res, verdict="failed", reason=why)
+    if not cov.complete:
+        from dataclasses import replace
+        res = replace(res, reason=f"{res.reason}; {cov.describe()}, the others left out")
+    return res
+
+
+
+def undistort_pairs(pairs, camera: CameraModel) -> list:
+    """Tracked positions moved to ideal (undistorted) pixels when the camera states a distortion.
+
+    ``cv2.undistortPoints`` with the camera's ``K`` and OpenCV coefficients, re-projected
+    with the same ``K``, so the rotation-only model (a pinhole) applies. The row times
+    then use the undistorted row, which differs from the sensor row by the distortion's
+    vertical shift (a few pixels at the corners: a few µs of readout per pixel).
+    """
+    if camera.distortion is None:
+        return list(pairs)
+    import cv2
+    from dataclasses import replace
+
+    d = np.asarray(camera.distortion, np.float64).ravel()
+    if d.size < 4:
+        d = np.concatenate([d, np.zeros(4 - d.size)])
+    K = camera.K
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-6)
+
+    def und(p):
+        if p.shape[0] == 0:
+            return p
+        return cv2.undistortPoints(p.reshape(-1, 1, 2).astype(np.float64), K, d, None, None, K, crit).reshape(-1, 2)
+    return [replace(p, pts0=und(p.pts0), pts1=und(p.pts1)) for p in pairs]
+
+
+# --------------------------------------------------------------------------- exposure, cross-validation
+def _with_exposure(pairs, factor: float) -> list:
+    """The pairs with every stated exposure multiplied by ``factor``."""
+    if factor == 1.0:
+        return list(pairs)
+    from dataclasses import replace
+    return [replace(p, exposure0_ns=max(int(round(p.exposure0_ns * factor)), 1),
+                    exposure1_ns=max(int(round(p.exposure1_ns * factor)), 1)) for p in pairs]
+
+
+def _pass_from(config: SyncConfig, x0, std0, C, cx, cy, pairs, track, job, stage):
+    ekf = CalibrationEKF(np.asarray(x0, float).copy(), std0, C, cx, cy, config.ekf)
+    n_up, off, acc = _run_pass(ekf, pairs, track, job, stage)
+    return ekf, n_up, off, acc
+
+
+def _robust_cost(config: SyncConfig, ekf: CalibrationEKF, pairs, track, cx, cy) -> tuple[float, int]:
+    """Mean squared transfer error (px²), each error truncated at 3 px: outliers count as 9."""
+    x = ekf.x
+    pred, obs, _ = predict_pairs(track, pairs, x[0] * 1e6, x[1], max(x[2], 0.0) * 1e6, x[3:6], ekf.C, cx, cy)
+    e2 = np.minimum(np.sum((pred - obs) ** 2, axis=1), 9.0)
+    return (float(np.mean(e2)) if e2.size else float("inf")), int(e2.size)
+
+
+def _exposure_scan(config: SyncConfig, ekf: CalibrationEKF, pairs, track, cx, cy, std0, job, stated_ms: float):
+    """Scan the exposure when it is assumed: the orientation is averaged over each row's
+    exposure (:meth:`~.transfer.RawGyroTrack.window_mean`), so the exposure shifts the
+    effective observation time by half its error (td absorbs it) and low-passes the
+    tremor (the focal absorbs that). For every factor of ``config.exposure_factors``
+    (exposures within 0.3 ms … the frame period) one EKF pass from the current estimate
+    gives a truncated mean squared transfer error; the best factor (parabola in log
+    factor) is used. If factors whose cost is within the statistical noise of the best
+    (``max(1 %, 3·√(2/N))``) give td spread > ``max_std["td_ms"]`` or focal spread >
+    ``max_std["focal_rel"]``, the exposure is not determined by the data: the estimate
+    rests on the assumption and the verdict cannot be ``good``.
+
+    Returns ``(factor, note, problem, (ekf, n_up, off, acc) or None)``.
+    """
+    steps = [(p.t1_ns - p.t0_ns) / (p.index1 - p.index0) for p in pairs if p.index1 > p.index0]
+    period_ms = float(np.median(steps)) / 1e6 if steps else 33.0
+    cands = sorted({f for f in config.exposure_factors if 0.3 <= stated_ms * f <= period_ms} | {1.0})
+    x0 = ekf.x
+    runs = []
+    for f in cands:
+        pf = _with_exposure(pairs, f)
+        r = _pass_from(config, x0, std0, ekf.C, cx, cy, pf, track, job, f"exposure scan x{f:g}")
+        cost, n = _robust_cost(config, r[0], pf, track, cx, cy)
+        runs.append((f, cost, n, r))
+    costs = np.array([c for _, c, _, _ in runs])
+    k = int(np.argmin(costs))
+    f_best = runs[k][0]
+    if 0 < k < len(runs) - 1:        # parabola through the neighbours in log factor
+        lx = np.log([runs[k - 1][0], runs[k][0], runs[k + 1][0]])
+        a, b, _ = np.polyfit(lx, costs[k - 1:k + 2], 2)
+        if a > 0:
+            f_best = float(np.exp(np.clip(-b / (2 * a), lx[0], lx[2])))
+    n = runs[k][2]
+    tol = max(0.01, 3.0 * np.sqrt(2.0 / max(n, 1)))
+    near = [r for r in runs if r[1] <= costs[k] * (1 + tol)]
+    tds = [r[3][0].x[0] for r in near]
+    fs = [r[3][0].x[1] for r in near]
+    td_spread, f_spread = max(tds) - min(tds), (max(fs) - min(fs)) / float(np.median(fs))
+    e_lo, e_hi = stated_ms * min(r[0] for r in near), stated_ms * max(r[0] for r in near)
+    problem = ""
+    if td_spread > config.max_std["td_ms"] or f_spread > config.max_std["focal_rel"]:
+        problem = (f"the exposure is assumed ({stated_ms:.3g} ms) and the tracks do not pin it down: exposures "
+                   f"{e_lo:.3g}–{e_hi:.3g} ms fit equally well and move td by {td_spread:.2f} ms and the focal by "
+                   f"{100 * f_spread:.1f} %; give the exposure (import --exposure-ms) or use a recorder that logs it")
+    best = _pass_from(config, x0, std0, ekf.C, cx, cy, _with_exposure(pairs, f_best), track, job,
+                      "exposure scan best") if f_best != 1.0 else None
+    note = (f"assumed {stated_ms:.3g} ms; estimated {stated_ms * f_best:.3g} ms from the tracks "
+            f"(fits within noise: {e_lo:.3g}–{e_hi:.3g} ms)")
+    log.info("exposure scan: %s", note)
+    return f_best, note, problem, best
+
+
+def _cross_validate(config: SyncConfig, ekf: CalibrationEKF, pairs, track, nominal: Calibration, C, cx, cy,
+                    std0, job) -> dict:
+    """Split-half cross-validation of the estimate.
+
+    The pairs are split into the first and the second half in time (A, B: no frame pair
+    in common); one EKF pass from the estimate over each half gives ``x_A``, ``x_B``. They must agree in td within
+    ``max(cv_max_td_ms, 4σ)`` and in focal within ``max(cv_max_focal_rel, 4σ)`` (σ of the
+    difference): a model that absorbs something else (parallax, moving objects, a wrong
+    assumption that acts differently over the recording) fits each half differently.
+    Also reported: the held-out transfer median (A's estimate on B's features and B's on
+    A's) against the nominal calibration's median on the same features.
+    """
+    if not pairs:
+        return {}
+    h = len(pairs) // 2
+    A, B = list(pairs[:h]), list(pairs[h:])
+    if len(A) < 3 or len(B) < 3:
+        return {"skipped": f"too few pairs to cross-validate ({len(A)} + {len(B)})"}
+    x0 = ekf.x
+    ea = _pass_from(config, x0, std0, ekf.C, cx, cy, A, track, job, "cross-validation A")[0]
+    eb = _pass_from(config, x0, std0, ekf.C, cx, cy, B, track, job, "cross-validation B")[0]
+    xa, xb = ea.x, eb.x
+    sa, sb = np.sqrt(np.maximum(np.diag(ea.P), 0)), np.sqrt(np.maximum(np.diag(eb.P), 0))
+
+    def med(x, half):
+        e = transfer_errors(track, half, x[0] * 1e6, x[1], max(x[2], 0.0) * 1e6, x[3:6], ekf.C, cx, cy)
+        return e
+
+    held = np.concatenate([med(xa, B), med(xb, A)])
+    nom = np.concatenate([transfer_errors(track, h, nominal.td_ns, nominal.focal_px, nominal.readout_ns,
+                                          nominal.bias_rad_s, np.asarray(C), cx, cy) for h in (A, B)])
+    d_td = abs(xa[0] - xb[0])
+    d_f = abs(xa[1] - xb[1]) / float(0.5 * (xa[1] + xb[1]))
+    lim_td = max(config.cv_max_td_ms, 4 * float(np.hypot(sa[0], sb[0])))
+    lim_f = max(config.cv_max_focal_rel, 4 * float(np.hypot(sa[1], sb[1])) / float(xa[1]))
+    out = {"pairs": [len(A), len(B)], "td_ms": [float(xa[0]), float(xb[0])], "focal_px": [float(xa[1]), float(xb[1])],
+           "readout_ms": [float(xa[2]), float(xb[2])],
+           "heldout_median_px": float(np.median(held)) if held.size else float("nan"),
+           "nominal_median_px": float(np.median(nom)) if nom.size else float("nan")}
+    bad = []
+    if d_td > lim_td:
+        bad.append(f"td {xa[0]:.2f} vs {xb[0]:.2f} ms (limit {lim_td:.2f})")
+    if d_f > lim_f:
+        bad.append(f"focal {xa[1]:.1f} vs {xb[1]:.1f} px ({100 * d_f:.1f} % > {100 * lim_f:.1f} %)")
+    if bad:
+        out["disagree"] = ("cross-validation: the first and the second half of the recording disagree: "
+                           + "; ".join(bad) +
+                           ": the rotation-only model fits each half differently (a clock that jumps or drifts, "
+                           "parallax, moving objects or a wrong assumption)")
+    return out
