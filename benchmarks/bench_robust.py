@@ -5,6 +5,7 @@ Run from the repository root::
     python benchmarks/bench_robust.py saturation [--size 256] [--scenes camera coffee astronaut brick] [--motions 8]
     python benchmarks/bench_robust.py real [--out DIR] [--helpers 4] [recordings/real/*.mcap]
     python benchmarks/bench_robust.py warp [--size 720 1280] [--repeat 20]
+    python benchmarks/bench_robust.py noise [--sessions 24] [--codecs jpeg100 jpeg92 jpeg80 h264:0.25 h264:0.1]
     python benchmarks/bench_robust.py lam [--sessions 8] [--codecs jpeg100 jpeg92 jpeg80 h264:0.25 h264:0.1]
 
 ``saturation``: a simulator scene (``phonedeblur.simulate.make_canvas``, grey, linear) gets
@@ -285,7 +286,7 @@ def h264_roundtrip(images: list, bits_per_px: float, *, fps: int = 30, reencode_
     return [decode_image(encode_image(o, "jpeg", reencode_quality), "re-encoded frame") for o in out]
 
 
-def lam_session(k: int, codec: str, size=(320, 240), frames: int = 7):
+def lam_session(k: int, codec: str, size=(320, 240), frames: int = 7, seed: int = 500):
     """Session ``k`` (scene, noise, shake vary with k) through ``codec``: ``jpegQ`` (the
     simulator's JPEG at quality Q) or ``h264:B`` (frames simulated at JPEG 100, then
     :func:`h264_roundtrip` at B bit/px). The truth gyro and calibration are attached."""
@@ -297,7 +298,7 @@ def lam_session(k: int, codec: str, size=(320, 240), frames: int = 7):
     q = int(codec[4:]) if codec.startswith("jpeg") else 100
     cfg = rep(SimConfig(), width=w, height=h, focal_px=w * 0.97, n_frames=frames, latent_frames=1,
               shake=ShakeConfig(shake_scale=2.0 + (k % 3)), noise_std=(0.005, 0.01, 0.02)[k % 3], jpeg_quality=q)
-    s, _ = simulate_session(scenes[k % len(scenes)], cfg, rng=500 + k)
+    s, _ = simulate_session(scenes[k % len(scenes)], cfg, rng=seed + k)
     if codec.startswith("h264:"):
         imgs = h264_roundtrip([f.image for f in s.frames], float(codec[5:]))
         s = rep(s, frames=[rep(f, image=im, jpeg_quality=95) for f, im in zip(s.frames, imgs)])
@@ -332,26 +333,48 @@ def noise_features(image_u8: np.ndarray) -> dict:
     return f
 
 
+def cmd_noise(args):
+    """Noise estimators against the simulator's true σ, per codec, over many seeds."""
+    from phonedeblur.deconv.noise import estimate_noise_level, estimate_noise_std
+    print(f"{'codec':10s} {'n':>3s}  ratio estimate / true σ: mean (min–max)")
+    for codec in args.codecs:
+        r = {"estimate_noise_std": [], "estimate_noise_level": []}
+        for k in range(args.sessions):
+            s, _, sig = lam_session(k, codec, frames=3 if codec.startswith("jpeg") else 7, seed=args.seed)
+            lin = RESP.to_linear(s.frames[len(s.frames) // 2].image)
+            r["estimate_noise_std"].append(estimate_noise_std(lin) / sig)
+            r["estimate_noise_level"].append(estimate_noise_level(lin) / sig)
+        print(f"{codec:10s} {args.sessions:3d}  " + "   ".join(
+            f"{n} {np.mean(v):.2f} ({np.min(v):.2f}–{np.max(v):.2f})" for n, v in r.items()), flush=True)
+
+
 def cmd_lam(args):
     """λ per session: a grid around the pipeline's own λ, the best of it, and what the rule gives."""
     from dataclasses import replace as rep
 
     from phonedeblur.deconv import DeconvConfig as DC
+    from phonedeblur.deconv.noise import LAMBDA_COEF, estimate_noise_level
     from phonedeblur.metrics import psnr
     from phonedeblur.pipeline import PipelineConfig, deblur_frame, lambda_per_noise_for
 
     def lambda_for(config, noise_std, frame):
         """The λ the pipeline's rule gives the main frame (PipelineConfig.lambda_per_noise)."""
-        coef = lambda_per_noise_for(frame.jpeg_quality)
-        return coef / max(noise_std, 1e-4)
+        if config.lambda_per_noise == "measured":
+            level = estimate_noise_level(RESP.to_linear(frame.image))
+            return LAMBDA_COEF / max(level, config.lambda_noise_floor)
+        if config.lambda_per_noise == "auto":
+            return min(lambda_per_noise_for(frame.jpeg_quality) / max(noise_std, 1e-4),
+                       LAMBDA_COEF / config.lambda_noise_floor)
+        return config.lambda_per_noise / max(noise_std, 1e-4)
 
-    base = PipelineConfig(helpers=0)
+    base = PipelineConfig(helpers=0, lambda_per_noise=args.rule)
+    print(f"rule: lambda_per_noise={args.rule!r}; sessions from seed {args.seed}")
     print(f"{'session':14s} {'codec':9s} {'σ true':>7s} {'σ est':>7s} {'λ rule':>8s} {'PSNR rule':>9s} "
           f"{'λ best':>8s} {'PSNR best':>9s} {'loss':>6s}  grid (log2 λ/λ_rule: PSNR)")
     rows = []
     for codec in args.codecs:
         for k in range(args.sessions):
-            s, name, sig = lam_session(k, codec)
+            s, name, sig = lam_session(k, codec, seed=args.seed)
             idx = len(s.frames) // 2
             ref = s.truth.latent[s.frames[idx].sequence]
             run = dict(calibration=s.truth.calibration, R_cam_imu=s.device.R_cam_imu)
@@ -411,12 +434,20 @@ def main(argv=None):
     p.add_argument("--size", type=int, nargs=2, default=[720, 1280], metavar=("H", "W"))
     p.add_argument("--repeat", type=int, default=20)
     p.set_defaults(fn=cmd_warp)
+    p = sub.add_parser("noise")
+    p.add_argument("--sessions", type=int, default=24)
+    p.add_argument("--seed", type=int, default=700, help="first simulator seed")
+    p.add_argument("--codecs", nargs="+", default=["jpeg100", "jpeg92", "jpeg80", "h264:0.25", "h264:0.1"])
+    p.set_defaults(fn=cmd_noise)
     p = sub.add_parser("lam")
     p.add_argument("--sessions", type=int, default=8)
     p.add_argument("--codecs", nargs="+", default=["jpeg100", "jpeg92", "jpeg80", "h264:0.25", "h264:0.1"])
     p.add_argument("--grid", nargs="+", default=["-3", "-2", "-1", "1", "2", "3"],
                    help="log2 of λ / λ_rule tried (then ±0.5 around the best)")
     p.add_argument("--json", help="write every session's grid and noise measurements here")
+    p.add_argument("--seed", type=int, default=500, help="first simulator seed")
+    p.add_argument("--rule", default="auto", type=lambda v: v if v in ("measured", "auto") else float(v),
+                   help="PipelineConfig.lambda_per_noise under test: auto (default), measured or a number")
     p.set_defaults(fn=cmd_lam)
     args = ap.parse_args(argv)
     args.fn(args)

@@ -38,6 +38,7 @@ from .align import (AlignConfig, PhotometricConfig, agreement_mask, align_pair, 
                     frame_blur_extent_px,
                     frame_gyro_homography, refine_helper, warp_to_main)
 from .deconv import DeconvConfig, deconvolve_tiles, estimate_noise_std
+from .deconv.noise import LAMBDA_COEF, estimate_noise_level
 from .guard import GuardConfig, guard as consistency_guard
 from .errors import Cancelled, GyroCoverageError, SyncError, ValidationError  # noqa: F401 (Cancelled, SyncError: re-exported)
 from .job import Job, as_job
@@ -86,16 +87,35 @@ class PipelineConfig:
         the gyro homography alone.
     gamma : float
         Camera response (gamma curve) undone before and re-applied after deconvolution.
-    lambda_per_noise : float, "auto" or None
-        Data weight ``λ = lambda_per_noise / σ`` with ``σ`` the noise std that
-        :func:`~phonedeblur.deconv.estimate_noise_std` reads off the linearised frame.
-        JPEG removes much of the high-frequency noise the estimator sees, the more the
-        lower its quality, so the best coefficient grows with the quality: ``"auto"``
-        (default) takes it from :data:`LAMBDA_PER_NOISE_BY_JPEG` at the main frame's
-        ``jpeg_quality`` (measured over simulated sessions of several scenes, noise levels
-        and seeds: ``benchmarks/bench_pipeline.py tune --jpeg Q``); a number fixes it;
-        ``None`` uses :func:`~phonedeblur.deconv.default_lambda` (tuned on PNG data with
-        the true kernels). Ignored when ``deconv.lam`` is set.
+    lambda_per_noise : "auto", "measured", float or None
+        How the data weight λ of every deconvolution is chosen. A number ``c``:
+        ``λ = c / σ`` with ``σ`` the noise std that
+        :func:`~phonedeblur.deconv.estimate_noise_std` reads off the linearised
+        (rectified) frame. JPEG removes much of the fine-scale noise that estimator sees,
+        the more the lower its quality, so the best coefficient grows with the quality:
+        ``"auto"`` (default) takes ``c`` from :data:`LAMBDA_PER_NOISE_BY_JPEG` at the main
+        frame's ``jpeg_quality`` (measured over simulated sessions of several scenes,
+        noise levels and seeds: ``benchmarks/bench_pipeline.py tune --jpeg Q``) and caps λ
+        at ``LAMBDA_COEF / lambda_noise_floor``. ``"measured"``: ``λ = LAMBDA_COEF /
+        max(σ_c, lambda_noise_floor)`` (:data:`~phonedeblur.deconv.noise.LAMBDA_COEF` = 15,
+        fitted on lossless frames) with ``σ_c`` the sensor noise that
+        :func:`~phonedeblur.deconv.noise.estimate_noise_level` reads off the frame before
+        rectification (luma, 4 px scale, flat cells: what JPEG keeps), independent of the
+        encoder's quality number; as good as ``"auto"`` on JPEG sessions but fooled by
+        fine texture (it reads 7× the noise on ``immunohistochemistry``: −1.05 dB there,
+        −0.08 dB single / −0.25 dB multi over the 8 ``bench_pipeline.py quality``
+        sessions), so not the default. ``None`` uses
+        :func:`~phonedeblur.deconv.default_lambda` of ``σ``. Ignored when ``deconv.lam`` is
+        set. Measured in docs/deconvolution.md, *λ on compressed frames*
+        (``benchmarks/bench_robust.py lam``).
+    lambda_noise_floor : float
+        Assumed lower bound (linear units) on the effective noise of a compressed frame,
+        for the ``"auto"`` and ``"measured"`` rules: quantisation and compression error
+        that no noise measure sees, and frames whose encoder left no noise to measure
+        (video: H.264/HEVC at phone bitrates; JPEG of very smooth scenes, where the
+        fine-scale estimate reads ≈ 0 and ``"auto"`` gave λ up to 50 000). 0.008 caps λ at
+        1875; of 0.004–0.015 tried on 40 sessions (``bench_robust.py lam``) the best on
+        JPEG frames.
     kernels : KernelConfig
         The stage's own defaults (a stage called directly behaves as in the pipeline).
     deconv : DeconvConfig
@@ -144,6 +164,7 @@ class PipelineConfig:
     align_mode: str = "features"
     gamma: float = 2.2
     lambda_per_noise: float | str | None = "auto"
+    lambda_noise_floor: float = 0.008
     kernels: KernelConfig = KernelConfig()
     deconv: DeconvConfig = DeconvConfig()
     helper_deconv: DeconvConfig | None = HELPER_DECONV
@@ -161,8 +182,11 @@ class PipelineConfig:
         if self.helpers < 0:
             raise ValidationError(f"PipelineConfig.helpers must be >= 0, got {self.helpers}")
         lpn = self.lambda_per_noise
-        if not (lpn is None or lpn == "auto" or (isinstance(lpn, (int, float)) and lpn > 0)):
-            raise ValidationError(f"PipelineConfig.lambda_per_noise must be > 0, 'auto' or None, got {lpn!r}")
+        if not (lpn is None or lpn in ("auto", "measured") or
+                (isinstance(lpn, (int, float)) and not isinstance(lpn, bool) and lpn > 0)):
+            raise ValidationError(f"PipelineConfig.lambda_per_noise must be > 0, 'measured', 'auto' or None, got {lpn!r}")
+        if not (np.isfinite(self.lambda_noise_floor) and self.lambda_noise_floor > 0):
+            raise ValidationError(f"PipelineConfig.lambda_noise_floor must be > 0, got {self.lambda_noise_floor}")
         if self.helper_agreement is not None and not self.helper_agreement > 0:
             raise ValidationError(f"PipelineConfig.helper_agreement must be > 0 or None, got {self.helper_agreement}")
         if self.sync_config is not None and not isinstance(self.sync_config, SyncConfig):
@@ -350,16 +374,24 @@ def lambda_per_noise_for(jpeg_quality: int | None) -> float:
     return float(c[-1] if jpeg_quality is None else np.interp(jpeg_quality, q, c))
 
 
-def _deconv_config(config: PipelineConfig, noise_std: float, frame: Frame, *, helper: bool = False) -> DeconvConfig:
+def _deconv_config(config: PipelineConfig, noise_std: float, frame: Frame, *, helper: bool = False,
+                   noise_level: float | None = None) -> DeconvConfig:
     base = config.helper_deconv if helper and config.helper_deconv is not None else config.deconv
     if base.lam is not None or config.lambda_per_noise is None:
         return base
-    coef = lambda_per_noise_for(frame.jpeg_quality) if config.lambda_per_noise == "auto" else config.lambda_per_noise
-    return replace(base, lam=float(coef) / max(noise_std, 1e-4))
+    if config.lambda_per_noise == "measured":
+        if noise_level is None:
+            raise ValidationError("PipelineConfig.lambda_per_noise='measured' needs the frame's measured noise level")
+        return replace(base, lam=LAMBDA_COEF / max(float(noise_level), config.lambda_noise_floor))
+    if config.lambda_per_noise == "auto":
+        lam = min(lambda_per_noise_for(frame.jpeg_quality) / max(noise_std, 1e-4), LAMBDA_COEF / config.lambda_noise_floor)
+    else:
+        lam = float(config.lambda_per_noise) / max(noise_std, 1e-4)
+    return replace(base, lam=lam)
 
 
 def _main_config(config: PipelineConfig, noise_std: float, frame: Frame, first) -> DeconvConfig:
-    dc = _deconv_config(config, noise_std, frame)
+    dc = _deconv_config(config, noise_std, frame, noise_level=first.noise_level)
     return saturated_config(dc, config.saturation) if first.saturated else dc
 
 
@@ -372,6 +404,7 @@ class _Single(NamedTuple):
     observed_image: np.ndarray  # the linear input (rectified unless rectify="none")
     observed: np.ndarray | None  # its data weight: observed and not clipped (None: every pixel)
     saturated: bool = False      # clipped pixels were excluded (phonedeblur.saturation)
+    noise_level: float | None = None  # estimate_noise_level of the frame (before rectification)
 
 
 def _single(session, index, track, K, cal, config, job: Job, *, grid=None, noise_std=None) -> _Single:
@@ -380,6 +413,7 @@ def _single(session, index, track, K, cal, config, job: Job, *, grid=None, noise
     f = session.frames[index]
     resp = GammaResponse(config.gamma)
     lin = resp.to_linear(f.image)
+    level = estimate_noise_level(lin) if config.lambda_per_noise == "measured" else None
     with job.stage("kernels"):
         if config.rectify == "none":
             tk = frame_kernels(track, f, cal, K, config=config.kernels, grid=grid)
@@ -391,14 +425,14 @@ def _single(session, index, track, K, cal, config, job: Job, *, grid=None, noise
             lin, observed = _rectify(lin, track, K, f, cal, config.rectify)
     if noise_std is None:
         noise_std = estimate_noise_std(lin)
-    dc = _deconv_config(config, noise_std, f, helper=grid is not None)
+    dc = _deconv_config(config, noise_std, f, helper=grid is not None, noise_level=level)
     clipped = None if config.saturation is None else saturation_weight(lin, config.saturation,
                                                                              kernel_radius_px=kernel_radius(tk.kernels))
     if clipped is not None:
         observed, dc = combine_weights(observed, clipped), saturated_config(dc, config.saturation)
     with job.stage("deconv_main" if grid is None else "deconv_helpers"):
         out = deconvolve_tiles(lin, tk.grid, tk.kernels, dc, noise_std=noise_std, data_mask=observed, job=job)
-    return _Single(out, tk, noise_std, lin, observed, clipped is not None)
+    return _Single(out, tk, noise_std, lin, observed, clipped is not None, level)
 
 
 def deblur_frame(session: Session, index: int | None = None, config: PipelineConfig = PipelineConfig(), *,

@@ -166,3 +166,58 @@ def test_warp_to_main_does_not_depend_on_opencv_thread_count(interpolation):
         x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
         ref = (1 - fy) * ((1 - fx) * img[y0, x0] + fx * img[y0, x1]) + fy * ((1 - fx) * img[y1, x0] + fx * img[y1, x1])
         assert np.abs(w0[ys[pick], xs[pick]] - ref).max() < 1e-2     # remap quantises positions to 1/32 px
+
+
+def _jpeg_frame(sigma: float, quality: int, seed: int = 0):
+    """A smooth blurred colour scene (linear) + white noise σ, γ 2.2, 8 bits, OpenCV JPEG (4:2:0)."""
+    import cv2
+    rng = np.random.default_rng(seed)
+    base = cv2.GaussianBlur(rng.random((48, 64, 3)).astype(np.float32), (0, 0), 2.0)
+    lin = cv2.resize(base, (256, 192), interpolation=cv2.INTER_CUBIC) * 0.6 + 0.15
+    lin = lin + sigma * rng.standard_normal(lin.shape).astype(np.float32)
+    ok, buf = cv2.imencode(".jpg", RESP.to_display_u8(lin)[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, quality])
+    return RESP.to_linear(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
+
+
+def test_noise_level_survives_jpeg_where_the_fine_scale_estimate_reads_low():
+    from phonedeblur.deconv.noise import estimate_noise_level, estimate_noise_std
+    for sigma in (0.006, 0.012):
+        for q in (92, 98):
+            img = _jpeg_frame(sigma, q, seed=int(sigma * 1000) + q)
+            fine, level = estimate_noise_std(img) / sigma, estimate_noise_level(img) / sigma
+            assert 0.7 < level < 1.5, (sigma, q, level)
+            if q == 92:
+                assert fine < 0.75 and level > fine + 0.25, (sigma, q, fine, level)
+    # lossless white noise: both read it (luma-normalised, so per-channel units)
+    rng = np.random.default_rng(5)
+    noise = 0.5 + 0.01 * rng.standard_normal((200, 240, 3))
+    assert estimate_noise_level(noise) == pytest.approx(0.01, rel=0.1)
+    assert estimate_noise_level(noise[..., 1]) == pytest.approx(0.01, rel=0.1)
+    with pytest.raises(ValidationError, match="too small"):
+        estimate_noise_level(np.zeros((12, 40)))
+    with pytest.raises(ValidationError):
+        estimate_noise_level(np.zeros((40, 40, 4)))
+
+
+def test_lambda_rules_are_what_the_pipeline_solves_with(small_session):
+    """'measured': deconv.lam = LAMBDA_COEF / max(σ_c, floor); 'auto' (default): the JPEG-quality
+    rule capped at LAMBDA_COEF / floor (a floor above every estimate makes both that constant)."""
+    from phonedeblur.deconv.noise import LAMBDA_COEF, estimate_noise_level
+    assert PipelineConfig().lambda_per_noise == "auto"
+    idx = 3
+    cal = small_session.truth.calibration
+    lin = RESP.to_linear(small_session.frames[idx].image)
+    base = dict(helpers=0, rectify="none")
+    lam = LAMBDA_COEF / max(estimate_noise_level(lin), 0.008)
+    a = deblur_frame(small_session, idx, PipelineConfig(**base, lambda_per_noise="measured"), calibration=cal).image
+    b = deblur_frame(small_session, idx, PipelineConfig(**base, deconv=replace(DeconvConfig(), lam=lam)),
+                     calibration=cal).image
+    assert np.array_equal(a, b)
+    c = deblur_frame(small_session, idx, PipelineConfig(**base, lambda_noise_floor=0.5), calibration=cal).image
+    d = deblur_frame(small_session, idx, PipelineConfig(**base, deconv=replace(DeconvConfig(), lam=LAMBDA_COEF / 0.5)),
+                     calibration=cal).image
+    assert np.array_equal(c, d) and not np.array_equal(a, c)
+    for bad in (dict(lambda_noise_floor=0.0), dict(lambda_noise_floor=float("nan")), dict(lambda_per_noise="guess"),
+                dict(lambda_per_noise=True)):
+        with pytest.raises(ValidationError):
+            PipelineConfig(**bad)
