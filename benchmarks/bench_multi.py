@@ -56,11 +56,14 @@ from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session  # noq
 SCENES = ["rocket", "chelsea", "camera", "immunohistochemistry", "coins", "hubble_deep_field", "clock", "brick"]
 
 #: The pipeline before issue #19: features on deblurred frames whatever their blur, no guard.
-BEFORE = PipelineConfig(align_config=replace(PipelineConfig().align_config, max_deblurred_blur_px=1e9), guard=None)
-#: The default now (blur gate on features, consistency guard).
+BEFORE = PipelineConfig(align_config=replace(PipelineConfig().align_config, max_deblurred_blur_px=1e9), guard=None,
+                        helper_check=None)
+#: The default now (blur gate on features, helper consistency check, consistency guard).
 NOW = PipelineConfig()
 #: Without the consistency guard (``--no-guard``).
 UNGUARDED = PipelineConfig(guard=None)
+#: Without the helper consistency check and the main frame's share (``--no-check``).
+UNCHECKED = PipelineConfig(helper_check=None)
 
 
 def strong_session(k: int, width: int = 400, height: int = 300, n_frames: int = 5, seed: int = 500):
@@ -90,7 +93,7 @@ def quality(args):
     w, h = map(int, args.size.split("x"))
     rows = []
     print(f"{'session':26s} {'exp_ms':>6s} {'blur':>5s} {'single':>7s} {'before':>7s} {'now':>7s} "
-          f"{'bef-1':>6s} {'now-1':>6s} {'guard%':>6s}  methods")
+          f"{'bef-1':>6s} {'now-1':>6s} {'guard%':>6s} {'main%':>6s}  methods  rho (helper consistency)")
     for k in range(args.first, args.first + args.sessions):
         s, info = strong_session(k, w, h)
         cal, R = s.truth.calibration, s.device.R_cam_imu
@@ -98,13 +101,20 @@ def quality(args):
         track = orientation_track(s.gyro, cal, R)
         idx = len(s.frames) // 2
         ref = s.truth.latent[s.frames[idx].sequence]
-        b = deblur_frame(s, idx, BEFORE, calibration=cal, R_cam_imu=R)
-        n = deblur_frame(s, idx, UNGUARDED if args.no_guard else NOW, calibration=cal, R_cam_imu=R)
+        now = NOW
+        if args.no_guard:
+            now = replace(now, guard=None)
+        if args.no_check:
+            now = replace(now, helper_check=None)
+        n = deblur_frame(s, idx, now, calibration=cal, R_cam_imu=R)
+        b = n if args.skip_before else deblur_frame(s, idx, BEFORE, calibration=cal, R_cam_imu=R)
         p1, pb, pn = psnr(n.single_image, ref), psnr(b.image, ref), psnr(n.image, ref)
         rows.append((p1, pb, pn))
         meth = "".join(r.method[0] for r in b.helpers) + "/" + "".join(r.method[0] for r in n.helpers)
+        rho = " ".join(f"{r.consistency:.1f}" for r in n.helpers)
         print(f"{info['name']:26s} {info['exposure_ms']:6.0f} {_blur(s, track, K, idx):5.0f} {p1:7.2f} {pb:7.2f} "
-              f"{pn:7.2f} {pb - p1:+6.2f} {pn - p1:+6.2f} {100 * n.guard_fallback_fraction:6.1f}  {meth}", flush=True)
+              f"{pn:7.2f} {pb - p1:+6.2f} {pn - p1:+6.2f} {100 * n.guard_fallback_fraction:6.1f} "
+              f"{100 * n.main_share:6.1f}  {meth}  rho {rho}", flush=True)
     r = np.array(rows)
     d_b, d_n = r[:, 1] - r[:, 0], r[:, 2] - r[:, 0]
     print(f"{len(r)} sessions: mean single {r[:, 0].mean():.2f}, before {r[:, 1].mean():.2f}, now {r[:, 2].mean():.2f} dB")
@@ -216,6 +226,9 @@ def main():
     p.add_argument("--size", default="400x300")
     p.add_argument("--frames", type=int, default=7, help="video: frames per session")
     p.add_argument("--no-guard", action="store_true", help="quality: 'now' without the consistency guard")
+    p.add_argument("--no-check", action="store_true",
+                   help="quality: 'now' without the helper consistency check (PipelineConfig.helper_check=None)")
+    p.add_argument("--skip-before", action="store_true", help="quality: do not run 'before' (its columns repeat 'now')")
     p.add_argument("--perturb-td-ms", type=float, default=0.0, help="align: deblur with td off by this")
     args = p.parse_args()
     if args.sessions is None:

@@ -40,6 +40,28 @@ leaves the rest to the multi-frame weights:
 Only regions whose multi-frame result explains the main observation worse than the
 single-frame one by more than ``τ σ²`` fall back, and only as far as needed; the blend is
 smooth at the scale of the window.
+
+Helper consistency (before the fusion)
+--------------------------------------
+The same residual judges each aligned helper *before* it is used:
+``ρ_i = ē_{H_i} / ē_single`` per tile (``ē`` the tile mean of ``e`` over the helper's
+valid pixels, the helper estimate completed with the single-frame one elsewhere,
+:func:`helper_consistency`). A helper estimate that explains the main observation about
+as well as the main frame's own (``ρ ≈ 1``; the truth itself is at 1.08–1.22) carries
+correct content; ``ρ ≫ 1`` means it is wrong at the frequencies the main frame does see,
+and so, most likely, at those it does not. The multi-frame penalty's helper weights
+(``λμ/2 Σ_i w_i ‖I − I_i‖²`` with ``w_i = μ_i / Σ_j μ_j``, :mod:`phonedeblur.deconv`)
+are normalised per tile: however poor every helper is, their pull is the full ``μ``.
+Measured (``benchmarks/bench_multi.py quality``, strong blur, true calibration): the
+sessions that lost to the single frame were those whose helpers all had ``ρ`` of 6–130
+(deblurred to 16–23 dB against the main frame's 24–29 dB, though some were *less* blurred
+than the main frame by ``1/Σk²``). :func:`helper_weights` therefore scales each helper's
+``1/blurriness`` by ``q_i = 1 / (1 + (max(ρ_i − 1, 0) / c)²)`` and, per tile, gives the
+main frame's own single-frame estimate the weight left over,
+``μ_0 = max(0, 1 − Σ_i q_i b_0 / b_i) / b_0`` (``b`` the blurriness), so the helpers' total
+pull is ``μ · min(1, Σ_i q_i b_0/b_i)``: full when the consistent helpers are together
+at least as sharp as the main frame, proportionally less when they are not, nothing when
+none is consistent.
 """
 
 from __future__ import annotations
@@ -183,4 +205,141 @@ def guard(multi: np.ndarray, single: np.ndarray, blurred: np.ndarray, grid: Tile
                        excess=excess.astype(np.float32))
 
 
-__all__ = ["GuardConfig", "GuardResult", "guard", "residual_energy"]
+@dataclass(frozen=True)
+class HelperCheckConfig:
+    """Settings of :func:`helper_consistency` and :func:`helper_weights`.
+
+    Attributes
+    ----------
+    scale : float
+        ``c``: excess relative residual ``ρ − 1`` at which a helper's weight halves (3.0,
+        assumed: a correct estimate's ``ρ`` reaches about 2 on high-SNR scenes; the
+        helpers of losing sessions had 6–130; see the module docs). Settable.
+    window_px : float
+        σ of the residual energy's Gaussian window, pixels (16).
+    min_valid : float
+        A tile where the helper's valid pixels cover less than this fraction takes the
+        helper's whole-frame ``ρ`` (0.05).
+    main_share : bool
+        Give the main frame's own estimate the weight the helpers lack (True; False keeps
+        the per-tile normalisation of the helper weights alone).
+    """
+
+    scale: float = 3.0
+    window_px: float = 16.0
+    min_valid: float = 0.05
+    main_share: bool = True
+
+    def __post_init__(self):
+        for name in ("scale", "window_px"):
+            if not getattr(self, name) > 0:
+                raise ValidationError(f"HelperCheckConfig.{name} must be > 0, got {getattr(self, name)}")
+        if not 0 <= self.min_valid < 1:
+            raise ValidationError(f"HelperCheckConfig.min_valid must be in [0, 1), got {self.min_valid}")
+
+
+def _tile_means(x: np.ndarray, weight: np.ndarray, grid: TileGrid, min_valid: float) -> np.ndarray:
+    """Weighted mean of ``x`` over each tile's core; nan where ``weight`` covers < ``min_valid``."""
+    ny, nx = grid.shape
+    out = np.full((ny, nx), np.nan)
+    for i in range(ny):
+        for j in range(nx):
+            sl = grid.core(i, j)
+            w = weight[sl]
+            sw = float(w.sum())
+            if sw > 0 and sw >= min_valid * w.size:
+                out[i, j] = float((x[sl] * w).sum()) / sw
+    return out
+
+
+def helper_consistency(helper: np.ndarray, valid: np.ndarray, single: np.ndarray, blurred: np.ndarray,
+                       grid: TileGrid, kernels, config: HelperCheckConfig = HelperCheckConfig(), *,
+                       data_mask: np.ndarray | None = None, single_energy: np.ndarray | None = None
+                       ) -> tuple[np.ndarray, float]:
+    """``ρ`` per tile and for the whole frame: how well an aligned helper explains the main data.
+
+    Parameters
+    ----------
+    helper : (H, W[, C]) float32
+        The helper's deblurred estimate warped to the main frame (linear).
+    valid : (H, W) bool or float
+        Where ``helper`` has data; elsewhere it is completed with ``single``.
+    single : (H, W[, C]) float32
+        The main frame's single-frame estimate (linear).
+    blurred : (H, W[, C]) float32
+        The main frame's linear (rectified) observation.
+    grid, kernels : the main frame's tile grid and kernels.
+    config : HelperCheckConfig
+    data_mask : (H, W), optional
+        Observed pixels of ``blurred``.
+    single_energy : (H, W), optional
+        :func:`residual_energy` of ``single`` (computed when not given; pass it to share it
+        between helpers).
+
+    Returns
+    -------
+    rho : (ny, nx) float64
+        ``ē_helper / ē_single`` per tile over the helper's valid pixels (the whole-frame
+        value where a tile has too few).
+    rho_frame : float
+        The same over the whole frame (nan when the helper has no valid pixel).
+    """
+    v = np.asarray(valid, np.float32)
+    Hh, S = np.asarray(helper, np.float32), np.asarray(single, np.float32)
+    if Hh.shape != S.shape or v.shape != S.shape[:2]:
+        raise ValidationError(f"helper_consistency: helper {Hh.shape}, single {S.shape}, valid {v.shape} differ")
+    vv = v[..., None] if S.ndim == 3 else v
+    filled = vv * Hh + (1 - vv) * S
+    w = config.window_px
+    e0 = residual_energy(S, blurred, grid, kernels, data_mask=data_mask, window_px=w) if single_energy is None \
+        else np.asarray(single_energy, np.float32)
+    eh = residual_energy(filled, blurred, grid, kernels, data_mask=data_mask, window_px=w)
+    tiny = np.float32(1e-12)
+    sv = float((e0 * v).sum())
+    rho_frame = float((eh * v).sum()) / max(sv, 1e-30) if v.sum() > 0 else float("nan")
+    num, den = _tile_means(eh, v, grid, config.min_valid), _tile_means(e0, v, grid, config.min_valid)
+    rho = num / np.maximum(den, tiny)
+    rho = np.where(np.isfinite(rho), rho, rho_frame if np.isfinite(rho_frame) else 1.0)
+    return rho, rho_frame
+
+
+def consistency_factor(rho, scale: float = 3.0):
+    """``q = 1 / (1 + (max(ρ − 1, 0) / c)²)``: a helper's weight factor for its consistency."""
+    r = np.maximum(np.asarray(rho, np.float64) - 1.0, 0.0)
+    return 1.0 / (1.0 + (r / float(scale)) ** 2)
+
+
+def helper_weights(helper_mu: list, main_blurriness: np.ndarray, *, main_share: bool = True
+                   ) -> tuple[list, np.ndarray | None]:
+    """Per-tile helper weights and the main frame's own share (see the module docs).
+
+    Parameters
+    ----------
+    helper_mu : list of (ny, nx) arrays
+        ``q_i / b_i`` (times any alignment confidence) of each helper, ≥ 0.
+    main_blurriness : (ny, nx)
+        ``b_0``, the main frame's kernel blurriness per tile (pixels, > 0).
+    main_share : bool
+        Compute ``μ_0`` (else None).
+
+    Returns
+    -------
+    helper_mu : list of (ny, nx) float64
+        Unchanged (as arrays).
+    mu_main : (ny, nx) float64 or None
+        ``max(0, 1 − Σ_i μ_i b_0) / b_0``; None when it is zero everywhere (the helpers
+        carry the full weight) or ``main_share`` is False.
+    """
+    b0 = np.maximum(np.asarray(main_blurriness, np.float64), 1e-6)
+    mus = [np.broadcast_to(np.asarray(m, np.float64), b0.shape).copy() for m in helper_mu]
+    if any(np.any(~np.isfinite(m)) or np.any(m < 0) for m in mus):
+        raise ValidationError("helper_weights: helper weights must be finite and >= 0")
+    if not main_share:
+        return mus, None
+    total = sum((m * b0 for m in mus), np.zeros_like(b0))
+    mu0 = np.maximum(0.0, 1.0 - total) / b0
+    return mus, (mu0 if np.any(mu0 > 0) else None)
+
+
+__all__ = ["GuardConfig", "GuardResult", "HelperCheckConfig", "consistency_factor", "guard", "helper_consistency",
+           "helper_weights", "residual_energy"]

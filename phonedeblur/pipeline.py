@@ -38,7 +38,8 @@ from .align import (AlignConfig, PhotometricConfig, agreement_mask, align_pair, 
                     frame_blur_extent_px,
                     frame_gyro_homography, refine_helper, warp_to_main)
 from .deconv import DeconvConfig, deconvolve_tiles, estimate_noise_std
-from .guard import GuardConfig, guard as consistency_guard
+from .guard import GuardConfig, HelperCheckConfig, consistency_factor, guard as consistency_guard, helper_consistency, \
+    helper_weights, residual_energy
 from .errors import Cancelled, GyroCoverageError, SyncError, ValidationError  # noqa: F401 (Cancelled, SyncError: re-exported)
 from .job import Job, as_job
 from .kernels import KernelConfig, TileKernels, blurriness, frame_kernels, render_kernels
@@ -130,6 +131,14 @@ class PipelineConfig:
         hubble/k13: −0.87 → −0.61 dB) and cost up to 1.0 dB in high-SNR scenes that
         multi-frame improved by 2–7 dB (clock); on the default sessions 0–0.04 dB
         (docs/alignment.md, *Heavy blur*).
+    helper_check : HelperCheckConfig or None
+        Judge each aligned helper by how well its estimate explains the main observation
+        (:func:`phonedeblur.guard.helper_consistency`, ``ρ`` per tile), scale its weight
+        by :func:`~phonedeblur.guard.consistency_factor` and give the main frame's own
+        estimate the weight the helpers lack (:func:`~phonedeblur.guard.helper_weights`),
+        so poor helpers pull less instead of sharing the full penalty. ``None``: the
+        helper weights are ``1/blurriness`` × alignment confidence, normalised per tile
+        (measured in docs/alignment.md, *Heavy blur*).
     saturation : SaturationConfig or None
         Clipped pixels (linear ≥ 0.98, any channel, grown 1 px) are left out of the data
         term of every deconvolution of the frame, with more alternations per β
@@ -156,6 +165,7 @@ class PipelineConfig:
     helper_agreement: float | None = 8.0
     photometric: PhotometricConfig | None = None
     guard: GuardConfig | None = GuardConfig()
+    helper_check: HelperCheckConfig | None = HelperCheckConfig()
     saturation: SaturationConfig | None = None
 
     def __post_init__(self):
@@ -186,6 +196,7 @@ class HelperRecord:
     reason: str = ""
     used_fraction: float = 0.0      # of the frame, after the agreement mask (weights summed)
     align_sigma_px: float = float("nan")  # measured alignment uncertainty (photometric), corners
+    consistency: float = float("nan")  # ρ: its residual on the main data / the single frame's (whole frame)
 
 
 @dataclass
@@ -227,6 +238,7 @@ class DeblurResult:
     R_cam_imu: np.ndarray | None = None
     prepared: Prepared | None = None
     guard_fallback_fraction: float = 0.0  # of the frame given back to the single-frame result
+    main_share: float = 0.0  # mean weight of the main frame's own estimate in the multi-frame penalty
 
 
 def resolve_calibration(session: Session, config: PipelineConfig = PipelineConfig(), *,
@@ -464,6 +476,8 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
     final = single
     fallback = 0.0
     records, helpers, weights, masks = [], [], [], []
+    e_single = None
+    main_share = 0.0
     single_display = resp.to_display(single) if config.helper_agreement is not None else None
     for n, h in enumerate(helper_ids):
         job.progress("helper frames", 1 + 2 * n, total)
@@ -491,8 +505,17 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
             mask = valid
             if config.helper_agreement is not None:
                 mask = agreement_mask(single_display, resp.to_display(warped), valid, factor=config.helper_agreement)
-        # weight: inverse blurriness (seed 001) times the alignment confidence
+        # weight: inverse blurriness (seed 001) times the alignment confidence (and the consistency)
         w = alignment_confidence(extra.get("align_sigma_px")) / np.maximum(h_tk.blurriness, 1e-6)
+        if config.helper_check is not None:
+            with job.stage("helper_check"):
+                if e_single is None:
+                    e_single = residual_energy(single, first.observed_image, tk.grid, tk.kernels,
+                                               data_mask=first.observed, window_px=config.helper_check.window_px)
+                rho, extra["consistency"] = helper_consistency(
+                    warped, valid, single, first.observed_image, tk.grid, tk.kernels, config.helper_check,
+                    data_mask=first.observed, single_energy=e_single)
+            w = w * consistency_factor(rho, config.helper_check.scale)
         records.append(HelperRecord(index=h, sequence=hf.sequence, method=method, weight_mean=float(w.mean()),
                                     blurriness_mean=float(h_tk.blurriness.mean()),
                                     valid_fraction=float(valid.mean()), used_fraction=float(np.mean(mask)), **extra))
@@ -501,6 +524,12 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
         masks.append(mask)
     if helpers:
         job.progress("multi-frame", total - 1, total)
+        if config.helper_check is not None:
+            weights, mu_main = helper_weights(weights, tk.blurriness, main_share=config.helper_check.main_share)
+            if mu_main is not None:      # the main frame's own estimate takes the weight the helpers lack
+                main_share = float(np.mean(mu_main / (mu_main + sum(weights))))
+                helpers, weights = helpers + [single], weights + [mu_main]
+                masks = masks + [np.ones(single.shape[:2], np.float32)]
         with job.stage("multiframe"):
             final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, _main_config(config, noise, main, first),
                                      helpers=helpers, helper_weights=weights, helper_masks=masks, noise_std=noise,
@@ -514,7 +543,8 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
     return DeblurResult(image=resp.to_display_u8(final), single_image=single_u8, frame_index=index,
                         sequence=main.sequence, calibration=calibration, kernels=tk, helpers=records,
                         sync=prepared.sync_summary(), noise_std=float(noise), R_cam_imu=R_cam_imu,
-                        prepared=prepared, guard_fallback_fraction=float(fallback))
+                        prepared=prepared, guard_fallback_fraction=float(fallback),
+                        main_share=main_share)
 
 
 __all__ = [
