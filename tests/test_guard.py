@@ -92,3 +92,72 @@ def test_guard_colour_and_validation():
         G.guard(L, L, B, grid, ks, 0.0)
     with pytest.raises(ValidationError):
         G.GuardConfig(window_px=0)
+
+
+def test_helper_consistency_tells_a_correct_helper_from_a_wrong_one_per_tile():
+    L, B, _, ks = _problem(0.005)
+    grid = TileGrid.uniform(120, 160, 1, 2, overlap_px=8)
+    kk = [[ks[0][0], ks[0][0]]]
+    single = L + 0.01 * RNG.standard_normal(L.shape).astype(np.float32)
+    valid = np.ones(L.shape, bool)
+    rho, rho_f = G.helper_consistency(L, valid, single, B, grid, kk)
+    assert rho.shape == (1, 2) and np.all(rho < 1.2) and rho_f < 1.2      # the truth: as good as single
+    wrong = np.roll(L, 5, axis=1)                                          # misregistered by 5 px
+    rho_w, rho_wf = G.helper_consistency(wrong, valid, single, B, grid, kk)
+    assert np.all(rho_w > 3) and rho_wf > 3
+    # wrong only on the right half: only the right tile is judged wrong
+    half = L.copy()
+    half[:, 90:] = wrong[:, 90:]
+    small = G.HelperCheckConfig(window_px=3.0)                          # little spill across the seam
+    rho_h, _ = G.helper_consistency(half, valid, single, B, grid, kk, small)
+    assert rho_h[0, 0] < 1.5 < 3 < rho_h[0, 1]
+    # the wrong half not valid: it does not count; that tile takes the whole-frame value
+    v = np.zeros(L.shape, bool)
+    v[:, :70] = True
+    rho_v, rho_vf = G.helper_consistency(half, v, single, B, grid, kk, small)
+    assert rho_v[0, 0] < 1.5 and rho_v[0, 1] == pytest.approx(rho_vf)
+    with pytest.raises(ValidationError):
+        G.helper_consistency(L[:, :100], valid, single, B, grid, kk)
+    with pytest.raises(ValidationError):
+        G.HelperCheckConfig(scale=0)
+
+
+def test_consistency_factor_and_the_main_frames_share():
+    q = G.consistency_factor(np.array([0.5, 1.0, 4.0, 7.0, 100.0]), scale=3.0)
+    assert q[0] == 1.0 and q[1] == 1.0 and q[2] == pytest.approx(0.5) and q[3] == pytest.approx(0.2)
+    assert np.all(np.diff(q) <= 0) and q[4] < 1e-3
+    b0 = np.array([[40.0, 40.0]])
+    # two consistent helpers as sharp as the main frame: they carry the full weight
+    mus, mu0 = G.helper_weights([1 / b0, 1 / b0], b0)
+    assert mu0 is None and np.allclose(mus[0], 1 / 40)
+    # one helper, twice as blurred, half consistent: it gets a quarter of the penalty
+    mus, mu0 = G.helper_weights([np.array([[0.5 / 80, 0.0]])], b0)
+    share = mus[0] / (mus[0] + mu0)
+    assert share[0, 0] == pytest.approx(0.25) and share[0, 1] == 0.0
+    _, none = G.helper_weights([np.array([[0.0, 0.0]])], b0, main_share=False)
+    assert none is None
+    with pytest.raises(ValidationError):
+        G.helper_weights([np.array([[-1.0, 0.0]])], b0)
+
+
+def test_poor_helpers_pull_less_with_the_main_share():
+    """A helper that is consistently wrong: normalised weights pull the result to it, the
+    main frame's share keeps the single-frame result."""
+    from phonedeblur.deconv import DeconvConfig, deconvolve_tiles
+
+    L, B, grid, ks = _problem(0.005)
+    cfg = DeconvConfig(lam=800.0)
+    single = deconvolve_tiles(B, grid, ks, cfg)
+    wrong = np.roll(L, 4, axis=1) * 0.8 + 0.1
+    valid = np.ones(L.shape, bool)
+    rho, _ = G.helper_consistency(wrong, valid, single, B, grid, ks)
+    b0 = np.array([[1 / float(np.sum(ks[0][0] ** 2))]])
+    mu = G.consistency_factor(rho) / b0                  # as blurred as the main frame
+    mus, mu0 = G.helper_weights([mu], b0)
+    assert mu0 is not None
+    plain = deconvolve_tiles(B, grid, ks, cfg, helpers=[wrong], helper_weights=[mu], main_estimate=single)
+    shared = deconvolve_tiles(B, grid, ks, cfg, helpers=[wrong, single], helper_weights=[mus[0], mu0],
+                              main_estimate=single)
+    err = lambda x: float(np.mean((x[15:-15, 15:-15] - L[15:-15, 15:-15]) ** 2))  # noqa: E731
+    assert err(shared) < 0.7 * err(plain)
+    assert err(shared) < 1.2 * err(single)
