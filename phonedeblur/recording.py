@@ -799,8 +799,14 @@ def iter_raw_messages(path: str | Path, report: ReadReport | None = None) -> Ite
             magic = f.read(len(MCAP_MAGIC))
         except OSError as e:
             raise RecordingError(f"{path}: cannot read: {e.strerror}") from e
+        if size == 0:
+            raise RecordingError(f"{path}: empty file (0 bytes): nothing was recorded")
         if magic != MCAP_MAGIC:
             raise RecordingError(f"{path}: not an MCAP file (starts with {magic!r})")
+        if size == len(MCAP_MAGIC):
+            report.truncated = True
+            report.problems.append(f"the file holds only the MCAP magic ({size} bytes): it is empty, or was cut "
+                                   f"right after it was opened")
         schemas: dict[int, str] = {}
         channels: dict[int, tuple[str, str]] = {}
 

@@ -26,7 +26,10 @@ Reconnect
 
 from __future__ import annotations
 
+import fcntl
 import logging
+import struct
+import termios
 import threading
 import time
 from collections import deque
@@ -138,6 +141,36 @@ def open_port(url: str, config: LinkConfig = LinkConfig()):
     """Open ``url`` with pyserial's ``serial_for_url`` (raises ``serial.SerialException``)."""
     return serial.serial_for_url(url, baudrate=config.baudrate, timeout=config.read_timeout_s,
                                  write_timeout=5.0)
+
+
+def _available(port) -> int:
+    """Bytes waiting in the kernel for ``port`` (``FIONREAD`` on its descriptor; pyserial's
+    ``in_waiting`` for ports without one; 0 if neither answers)."""
+    try:
+        buf = fcntl.ioctl(port.fileno(), termios.FIONREAD, b"\0\0\0\0")
+        return struct.unpack("i", buf)[0]
+    except (AttributeError, OSError, ValueError, TypeError, serial.SerialException):
+        pass
+    try:
+        return int(port.in_waiting)
+    except (AttributeError, OSError, ValueError, TypeError, serial.SerialException):
+        return 0
+
+
+def read_some(port, size: int) -> bytes:
+    """Up to ``size`` bytes from ``port`` without losing any at the end of a connection.
+
+    pyserial's ``read(size)`` gathers bytes over several system reads until ``size`` or
+    its timeout, and when one of those reads sees the end of the connection it raises and
+    drops what it gathered in that call: a device that sends its last messages and
+    closes lost up to ``size`` bytes that had arrived. Here a read of one byte waits (an
+    end of connection then raises with nothing gathered), and what is already waiting
+    in the kernel follows; the end is seen by the next call."""
+    first = port.read(1)
+    if not first:
+        return b""
+    n = min(_available(port), size - len(first))
+    return first + port.read(n) if n > 0 else first
 
 
 class Link:
@@ -331,7 +364,7 @@ class Link:
                 try:
                     # read() returns after read_timeout_s with what came (pyserial's
                     # in_waiting is only 0/1 for socket://, so it cannot size the read)
-                    data = self._port.read(cfg.read_size)
+                    data = read_some(self._port, cfg.read_size)
                 except (serial.SerialException, OSError, AttributeError, TypeError) as e:
                     # pyserial raises SerialException when a socket peer closes or a pty/USB
                     # device disappears; a port closed under it can raise the others
@@ -383,4 +416,4 @@ class Link:
                     self._cond.notify_all()
 
 
-__all__ = ["Link", "LinkClosed", "LinkConfig", "LinkStats", "open_port"]
+__all__ = ["Link", "LinkClosed", "LinkConfig", "LinkStats", "open_port", "read_some"]

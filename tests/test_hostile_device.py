@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import threading
 import tracemalloc
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -28,6 +29,11 @@ from recorder_protocol.phonedeblur_pb2 import Chunk, Heartbeat, Hello
 from recorder_protocol.protocol import MAX_MESSAGE_BYTES, MessageDecoder
 
 FAST = LinkConfig(read_timeout_s=0.01, reconnect_interval_s=0.05, reconnect_timeout_s=1.0, idle_timeout_s=None)
+#: The device waits this long for a host that is not reading before it drops a message.
+#: Here the device must never drop (the tests count drops exactly), so it is long: the
+#: device is paced by what the host reads (TCP flow control, a full pty buffer) however
+#: loaded the machine is. It bounds a hang, it is not a sleep.
+BACK_PRESSURE_S = 300.0
 
 
 def device_messages(path):
@@ -39,20 +45,35 @@ def device_messages(path):
 
 def play(kind, hello, msgs, tmp_path, record=True):
     """Run the device on a real socket or pty and the host on it; returns (summary, peak
-    Python allocation of the host while it ran, the recording path)."""
-    sink = TcpServerSink("127.0.0.1", 0) if kind == "socket" else PtySink()
+    Python allocation of the host while it ran, the recording path).
+
+    Robust to load by design: the device blocks on the host's reads instead of dropping
+    (``BACK_PRESSURE_S``) and sends as fast as the host takes it, the link queue holds
+    the whole stream (no frame can be dropped for a slow consumer), and what the device
+    put on the wire is checked exactly against what the host counted; the outcome then
+    depends on the message order only, never on timing."""
+    sink = (TcpServerSink("127.0.0.1", 0, stall_timeout_s=BACK_PRESSURE_S) if kind == "socket"
+            else PtySink(stall_timeout_s=BACK_PRESSURE_S))
     url = f"socket://127.0.0.1:{sink.address[1]}" if kind == "socket" else sink.slave_path
     sim = DeviceSimulator(hello, rate=None)
-    th = threading.Thread(target=lambda: (sim.run(sink, msgs, wait_host_s=10), sink.close()), daemon=True)
+    th = threading.Thread(target=lambda: (sim.run(sink, msgs, wait_host_s=60), sink.close(linger_s=30)), daemon=True)
     out = tmp_path / f"{kind}.mcap"
+    cfg = replace(FAST, max_queued_frames=len(msgs) + 10)
     tracemalloc.start()
     try:
         th.start()
-        summary = run_live(LinkSource(url, FAST, max_duration_s=60), record=out if record else None, hooks=[])
+        summary = run_live(LinkSource(url, cfg, max_duration_s=BACK_PRESSURE_S), record=out if record else None,
+                           hooks=[])
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
-        th.join(10)
+        th.join(60)
+    rep = sim.report
+    # exact accounting: the device dropped nothing, the whole stream and its goodbye arrived
+    assert rep.dropped_messages == 0 and rep.offline_messages == 0, rep
+    assert summary.ended_by == "goodbye", summary.ended_by
+    assert summary.source_stats["queue_dropped_frames"] == 0
+    assert summary.source_stats["frames"] == rep.frames_sent, (summary.source_stats["frames"], rep.frames_sent)
     return summary, peak, out
 
 

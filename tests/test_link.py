@@ -241,3 +241,29 @@ def test_pty_device_notices_the_host_hanging_up(small_recording):
     assert not th.is_alive() and took < 5, took
     assert "hung up" in sim.report.ended_early
     assert sim.report.messages_sent < len(msgs)
+
+
+@pytest.mark.parametrize("n", [5, 400])
+def test_a_device_that_sends_and_closes_at_once_loses_nothing(n):
+    """Was: pyserial's ``read(size)`` gathers over several reads and, when one sees the end
+    of the connection, raises and drops what it gathered: a device that sent its last
+    messages and closed lost them (15 of 19 messages arrived). ``read_some`` waits for one
+    byte and then takes what is waiting, so the end is seen with nothing in hand."""
+    enc = MessageEncoder()
+    sink = TcpServerSink("127.0.0.1", 0, stall_timeout_s=60)
+    wire = b"".join(enc.hello(Hello(session_id=5)) + [f for i in range(n) for f in enc.encode(MsgType.GYRO, b"g%d" % i, i)])
+    cfg = LinkConfig(read_timeout_s=0.01, reconnect=False, idle_timeout_s=None)
+
+    def device():
+        assert sink.wait_host(30)
+        sink.write(wire)
+        sink.disconnect()   # at once: no linger for the host to read first
+
+    th = threading.Thread(target=device, daemon=True)
+    with Link(f"socket://127.0.0.1:{sink.address[1]}", cfg) as link:
+        th.start()
+        got = drain(link, None, timeout_s=60)
+    th.join(30)
+    sink.server.close()
+    assert [m.payload for m in got if m.type == MsgType.GYRO] == [b"g%d" % i for i in range(n)]
+    assert "did not come back" in str(link.error)

@@ -27,6 +27,10 @@ from recorder_protocol.phonedeblur_pb2 import Hello, Shutter
 from recorder_protocol.protocol import TYPE_FOR_TOPIC
 
 FAST = LinkConfig(read_timeout_s=0.01, reconnect_interval_s=0.05, reconnect_timeout_s=1.0, idle_timeout_s=None)
+#: How long a device waits for a host that is not reading before dropping a message, where
+#: a test needs it never to drop: the device is then paced by the host's reads (TCP flow
+#: control, a full pty buffer), whatever the load. It bounds a hang; it is not a sleep.
+BACK_PRESSURE_S = 300.0
 
 
 def raw(path):
@@ -260,21 +264,29 @@ def test_live_sync_initialises_while_streaming_over_a_socket(stream150):
     """Was: 'not initialised: 150 frames, 149 pairs buffered' (the init waited for the gyro
     to pass the newest frame by 300 ms, which a stream never does). Now it starts from the
     covered prefix while frames still come, and the end-of-stream deblur uses its estimate
-    with the default ``allow_unsynced=False``."""
+    with the default ``allow_unsynced=False``.
+
+    Robust to load by design (it failed ~1 run in 3 at load 20 when the consumer fell
+    behind and the link dropped frames): the link queue holds the whole stream and the
+    device blocks on the host's reads rather than dropping, so every message arrives,
+    in the device's order, and what the pipeline does depends on that order only (the
+    frame at which the sync starts is counted in frames received, not in wall time)."""
     from phonedeblur.live import SyncHook
 
     path, truth = stream150
     hello, msgs = device_messages(path)
-    sink = TcpServerSink("127.0.0.1", 0)
-    _, th = stream_in_thread(sink, hello, msgs, rate=3.0)   # paced: 5 s of stream in ~1.7 s
+    sink = TcpServerSink("127.0.0.1", 0, stall_timeout_s=BACK_PRESSURE_S)
+    sim, th = stream_in_thread(sink, hello, msgs, rate=3.0)   # paced: 5 s of stream in ~1.7 s
     hook = SyncHook()
     got = []
-    summary = run_live(LinkSource(f"socket://127.0.0.1:{sink.address[1]}", FAST, max_duration_s=60), hooks=[hook],
-                       config=LiveConfig(deblur_at_end=True), on_deblur=lambda r, f: got.append((r, f)))
-    th.join(10)
+    link = replace(FAST, max_queued_frames=len(msgs))
+    summary = run_live(LinkSource(f"socket://127.0.0.1:{sink.address[1]}", link, max_duration_s=BACK_PRESSURE_S),
+                       hooks=[hook], config=LiveConfig(deblur_at_end=True), on_deblur=lambda r, f: got.append((r, f)))
+    th.join(60)
     assert summary.ended_by == "goodbye"
-    # a loaded machine may make the consumer fall behind: the link then drops (and counts) frames
-    assert summary.frames + summary.source_stats["queue_dropped_frames"] == 150 and summary.frames >= 100
+    # exact accounting: nothing dropped on either side
+    assert sim.report.dropped_messages == 0 and summary.source_stats["queue_dropped_frames"] == 0
+    assert summary.source_stats["frames"] == sim.report.frames_sent and summary.frames == 150
     n_init, _ = hook.initialised_at
     assert n_init < summary.frames - 10, f"initialised only at frame {n_init} of {summary.frames}"
     _good_live_sync(summary.hooks["sync"], truth)
@@ -296,24 +308,100 @@ def test_live_cli_over_a_pty_syncs_and_deblurs_on_shutter_without_allow_unsynced
     i = max(k for k, (ty, t, _) in enumerate(msgs) if t <= t130 + 40_000_000)
     msgs = msgs[:i + 1] + [(8, t130, Shutter(timestamp_ns=t130, frame_sequence=125).SerializeToString())] \
         + msgs[i + 1:]
-    sink = PtySink()
+    sink = PtySink(stall_timeout_s=BACK_PRESSURE_S)
     out_dir = tmp_path / "deblurred"
+    # the link queue holds the whole stream: no frame is dropped for a slow (loaded) host
     proc = subprocess.Popen([sys.executable, "-m", "phonedeblur", "live", "--port", sink.slave_path, "--json",
-                             "--deblur-dir", str(out_dir), "--duration", "60"],
+                             "--deblur-dir", str(out_dir), "--duration", "300", "--queue-frames", str(len(msgs))],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     sim = DeviceSimulator(hello, rate=3.0)
     th = threading.Thread(target=lambda: (sim.run(sink, msgs, wait_host_s=30), sink.close()), daemon=True)
     th.start()
     try:
-        out, err = proc.communicate(timeout=90)
+        out, err = proc.communicate(timeout=BACK_PRESSURE_S)
     finally:
         proc.kill()
         th.join(10)
     assert proc.returncode == 0, err
     s = json.loads(out)
-    assert s["ended_by"] == "goodbye"
+    assert s["ended_by"] == "goodbye" and s["frames"] == 150 and s["source_stats"]["queue_dropped_frames"] == 0
+    assert sim.report.dropped_messages == 0
     _good_live_sync(s["hooks"]["sync"], truth)
     assert s["hooks"]["sync_initialised_at_frame"] < 125
     assert [d.get("sequence") for d in s["deblurred"]] == [125], s["deblurred"]
     assert s["deblurred"][0]["calibration"] == "sync estimate"
     assert (out_dir / "deblurred_000125.png").is_file()
+
+
+# --------------------------------------------------------------------------- reports (#23.6)
+class NoHelloDevice(DeviceSimulator):
+    """A device whose hello is lost on the link: everything else arrives."""
+
+    def _hello(self, sink, time_ns):
+        self._greet = False
+
+
+def test_recorded_count_includes_messages_held_for_a_lost_hello(small_recording, tmp_path):
+    """Was: 'recorded 0 messages' when 13 were recorded (messages held until a hello came
+    were written at close, after the count was taken). The count equals the file's."""
+    hello, msgs = device_messages(small_recording)
+    sink = PtySink(stall_timeout_s=BACK_PRESSURE_S)
+    sim = NoHelloDevice(hello, rate=None)
+    th = threading.Thread(target=lambda: (sim.run(sink, msgs, wait_host_s=60), sink.close()), daemon=True)
+    th.start()
+    out = tmp_path / "nohello.mcap"
+    summary = run_live(LinkSource(sink.slave_path, FAST, max_duration_s=BACK_PRESSURE_S), record=out, hooks=[])
+    th.join(60)
+    assert summary.ended_by == "goodbye" and sim.report.hellos == 0
+    in_file = [m for m in iter_raw_messages(out) if m.topic not in VIEW_TOPICS]
+    assert summary.recorded_messages == len(in_file) == len(msgs) > 0
+    assert [m.data for m in in_file] == [p for _, _, p in msgs]
+
+
+def test_live_exits_2_when_the_device_goes_away_for_good(small_recording, tmp_path):
+    """Was: exit 0 after 'went away and did not come back'. The device sends half the
+    stream over a real socket and vanishes; `live --no-reconnect --record` keeps what
+    came, says so, and exits 2 without a traceback (also with --json)."""
+    hello, msgs = device_messages(small_recording)
+    half = msgs[:len(msgs) // 2]
+    for flags in ([], ["--json"]):
+        sink = TcpServerSink("127.0.0.1", 0, stall_timeout_s=BACK_PRESSURE_S)
+        out = tmp_path / f"gone{len(flags)}.mcap"
+        proc = subprocess.Popen([sys.executable, "-m", "phonedeblur", "live", "--port",
+                                 f"socket://127.0.0.1:{sink.address[1]}", "--no-reconnect", "--no-sync", "--quiet",
+                                 "--record", str(out)] + flags,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+        def vanish():
+            sim = DeviceSimulator(hello, rate=None)
+            # send half the stream, never the goodbye: then the connection closes
+            sim._send = _no_goodbye(sim._send)
+            sim.run(sink, half, wait_host_s=60)
+            sink.disconnect()
+            sink.server.close()
+
+        th = threading.Thread(target=vanish, daemon=True)
+        th.start()
+        try:
+            stdout, stderr = proc.communicate(timeout=BACK_PRESSURE_S)
+        finally:
+            proc.kill()
+            th.join(60)
+        assert proc.returncode == 2, (stdout, stderr)
+        assert "Traceback" not in stderr
+        assert "went away and did not come back" in (stdout + stderr)
+        n_file = sum(1 for m in iter_raw_messages(out) if m.topic not in VIEW_TOPICS)
+        assert n_file == len(half)
+        assert f"recorded {n_file} messages" in (stdout + stderr)
+
+
+def _no_goodbye(send):
+    """Wrap ``DeviceSimulator._send`` so that the goodbye frame is never sent."""
+    from recorder_protocol.framing import MsgType
+
+    def wrapped(sink, frames, *, offline=False):
+        if frames and frames[0][5] == MsgType.GOODBYE:
+            return False
+        return send(sink, frames, offline=offline)
+
+    return wrapped

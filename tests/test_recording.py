@@ -368,3 +368,52 @@ def test_png_bomb_is_refused_from_its_header_without_decoding(small_session, tmp
     session, report = read_session(path2)
     assert len(session.frames) == len(small_session.frames)
     assert report.problem_counts == {"image size disagrees": 1}
+
+
+# --------------------------------------------------------------------------- reports (#23.6)
+def test_a_file_with_only_the_magic_is_called_empty_not_foreign(tmp_path):
+    """Was: a file holding only the MCAP magic was 'not a phonedeblur recording'."""
+    from phonedeblur.recording import MCAP_MAGIC
+
+    path = tmp_path / "magic.mcap"
+    path.write_bytes(MCAP_MAGIC)
+    with pytest.raises(RecordingError) as e:
+        read_session(path)
+    msg = str(e.value)
+    assert "not a phonedeblur recording" not in msg
+    assert "truncated before any phonedeblur content" in msg and "only the MCAP magic" in msg
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    with pytest.raises(RecordingError, match="empty file"):
+        read_session(empty)
+    # the CLI: a data error (exit 2) with that message, no traceback
+    r = subprocess.run([sys.executable, "-m", "phonedeblur", "info", str(path)], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2 and "only the MCAP magic" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_missing_topic_hint_names_the_damaged_chunk_that_may_have_held_it(small_sim, tmp_path):
+    """Was: 'required topic(s) missing: /camera/calibration' when a CRC-damaged chunk held
+    it, with no word about the damage. The calibration is alone in the first chunk (a
+    small chunk size); one flipped byte in it drops that chunk."""
+    from phonedeblur.recording import TOPIC_CAMERA_CALIBRATION
+
+    src = tmp_path / "chunks.mcap"
+    write_session(src, small_sim[0], encoded_frames=small_sim[1], chunk_size=256)
+    cam_end = None
+    with open(src, "rb") as f:
+        for _, channel, msg in make_reader(f).iter_messages(log_time_order=False):
+            if channel.topic == TOPIC_CAMERA_CALIBRATION:
+                cam_end = src.read_bytes().find(msg.data) + len(msg.data)
+    assert cam_end is not None
+    data = bytearray(src.read_bytes())
+    data[cam_end - 3] ^= 0xFF
+    path = tmp_path / "damaged.mcap"
+    path.write_bytes(bytes(data))
+    with pytest.raises(RecordingError) as e:
+        read_session(path)
+    msg = str(e.value)
+    assert f"required topic(s) missing: {TOPIC_CAMERA_CALIBRATION}" in msg
+    assert "1 damaged chunk(s) were dropped and may have held it" in msg
+    # the undamaged file reads; the damage alone makes the difference
+    assert len(read_session(src)[0].frames) == len(small_sim[0].frames)

@@ -46,6 +46,9 @@ def add_parser(sub) -> None:
     p.add_argument("--duration", type=positive, default=None, help="stop after this many seconds")
     p.add_argument("--no-reconnect", action="store_true", help="stop when the port goes away")
     p.add_argument("--connect-timeout", type=positive, default=10.0, help="seconds to wait for the port")
+    p.add_argument("--queue-frames", type=number(1, 100_000, integer=True), default=LinkConfig.max_queued_frames,
+                   help="frames held for a host that falls behind before the oldest is dropped (and counted); "
+                        "each holds one encoded image (default %(default)s)")
     add_pipeline_args(p)
     p.set_defaults(func=run)
 
@@ -162,6 +165,6 @@ def run_pipeline(args, source: MessageSource) -> int:
 
 def run(args) -> int:
     check_outputs(args)
-    cfg = LinkConfig(reconnect=not args.no_reconnect)
+    cfg = LinkConfig(reconnect=not args.no_reconnect, max_queued_frames=args.queue_frames)
     source = LinkSource(args.port, cfg, max_duration_s=args.duration, connect_timeout_s=args.connect_timeout)
     return run_pipeline(args, source)
