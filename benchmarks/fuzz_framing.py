@@ -22,7 +22,14 @@ reads the recording back; it checks that nothing raises, the decoder stays withi
 ``MessageDecoder.bound`` and the listed problems within their bound, and that the
 recording reads (or is refused with a ``RecordingError``).
 
-Run: ``python benchmarks/fuzz_framing.py [--seconds 60] [--seed 0] [--semantic]``
+``--pipeline``: hostile but decodable sessions (a small valid session with wild field
+values, disordered or non-finite gyro, swapped, cut or foreign images, dropped, repeated
+or moved messages, a bad rotation) through the recorder, the live pipeline on replay
+(its deblur: the offline sync on the window, then ``deblur_frame``) and ``read_session``
++ ``deblur_frame``; a failure is any exception other than ``PhonedeblurError`` or a peak
+allocation above ``PIPELINE_PEAK_BYTES``; rounds, failures and the peak are printed.
+
+Run: ``python benchmarks/fuzz_framing.py [--seconds 60] [--seed 0] [--semantic | --pipeline]``
 """
 
 from __future__ import annotations
@@ -197,14 +204,238 @@ def semantic_round(rng, tmpdir) -> dict:
             "frames": state.n_frames, "readable_recordings": readable, "negative_times": rec.negative_times}
 
 
+# --------------------------------------------------------------------------- pipeline fuzz
+#: Peak Python-traced allocation allowed in one pipeline round (64×48 images, 6 frames:
+#: a round that needs more than this let a forged size through).
+PIPELINE_PEAK_BYTES = 256 * 2**20
+
+
+def _base_stream(tmpdir):
+    """(hello, [(type, time, payload)]) of a small valid simulated session (6 frames of 64×48)."""
+    import os
+    from dataclasses import replace
+
+    from phonedeblur.recording import write_session
+    from phonedeblur.simulate import SimConfig, simulate_session
+    from phonedeblur.source import McapSource
+
+    cfg = replace(SimConfig(), width=64, height=48, n_frames=6, focal_px=64.0, exposure_ns=15_000_000,
+                  readout_ns=10_000_000)
+    session, encoded = simulate_session("checker", cfg, rng=0)
+    path = os.path.join(tmpdir, "base.mcap")
+    write_session(path, session, encoded_frames=encoded)
+    it = iter(McapSource(path))
+    hello = Hello.FromString(next(it).data)
+    return hello, [(ev.msg_type, ev.log_time_ns, ev.data) for ev in it]
+
+
+_WILD_INTS = (0, 1, -1, -5, 2**31, 2**62, -(2**62), 10**12, -(10**12))
+_WILD_FLOATS = (0.0, -1.0, 1e-300, 1e300, float("nan"), float("inf"), -float("inf"), 1e9, 1e-9)
+
+
+def _mutate(rng, mtype, payload, others):
+    """One decodable but hostile version of a message (same type, fields made wild)."""
+    from recorder_protocol import CameraCalibration, CompressedImage, FrameInfo, GyroBatch
+    from recorder_protocol.phonedeblur_pb2 import SyncCalibration
+
+    def wi():
+        return int(rng.choice(_WILD_INTS)) + (int(rng.integers(-3, 4)) if rng.random() < 0.5 else 0)
+
+    def wf():
+        return float(rng.choice(_WILD_FLOATS))
+
+    if mtype == MsgType.GYRO:
+        b = GyroBatch.FromString(payload)
+        n = len(b.timestamp_ns)
+        op = int(rng.integers(0, 6))
+        if n and op == 0:
+            for ax in (b.omega_x_rad_s, b.omega_y_rad_s, b.omega_z_rad_s):
+                ax[int(rng.integers(0, n))] = wf()
+        elif n and op == 1:
+            ts = list(b.timestamp_ns)
+            rng.shuffle(ts)
+            del b.timestamp_ns[:]
+            b.timestamp_ns.extend(ts)
+        elif n and op == 2:
+            b.timestamp_ns[int(rng.integers(0, n))] = wi()
+        elif op == 3:
+            del b.omega_y_rad_s[:max(n - 2, 0)]          # axes of different lengths
+        elif op == 4:
+            b = GyroBatch()                               # empty
+        else:
+            k = int(rng.integers(1, 4))
+            b.timestamp_ns.extend([b.timestamp_ns[-1] if n else 0] * k)    # repeated times
+            for ax in (b.omega_x_rad_s, b.omega_y_rad_s, b.omega_z_rad_s):
+                ax.extend([0.0] * k)
+        return b.SerializeToString()
+    if mtype == MsgType.FRAME_INFO:
+        f = FrameInfo.FromString(payload)
+        field = str(rng.choice(["sequence", "timestamp_ns", "exposure_ns", "readout_ns", "width", "height", "iso"]))
+        if field in ("width", "height"):
+            setattr(f, field, int(rng.choice([0, 1, 2, 47, 65, 4096, 65535, 2**32 - 1])))
+        elif field == "sequence":
+            f.sequence = int(rng.choice([0, 1, 2**64 - 1]))
+        elif field == "iso":
+            f.iso = wf()
+        else:
+            setattr(f, field, wi())
+        return f.SerializeToString()
+    if mtype == MsgType.CAMERA_CALIBRATION:
+        c = CameraCalibration.FromString(payload)
+        op = int(rng.integers(0, 4))
+        if op == 0 and len(c.K):
+            c.K[int(rng.integers(0, len(c.K)))] = wf()
+        elif op == 1:
+            c.width, c.height = int(rng.choice([0, 1, 64, 65535])), int(rng.choice([0, 1, 48, 65535]))
+        elif op == 2:
+            del c.D[:]
+            c.D.extend(rng.choice(_WILD_FLOATS, int(rng.integers(0, 15))).tolist())
+            c.distortion_model = str(rng.choice(["plumb_bob", "rational_polynomial", "fisheye", "", "x" * 50]))
+        else:
+            del c.K[int(rng.integers(0, 9)):]
+        return c.SerializeToString()
+    if mtype == MsgType.SYNC_CALIBRATION:
+        c = SyncCalibration.FromString(payload)
+        field = str(rng.choice(["td_ns", "focal_px", "readout_ns", "bias_x_rad_s"]))
+        setattr(c, field, wi() if field.endswith("_ns") else wf())
+        return c.SerializeToString()
+    if mtype == MsgType.IMAGE:
+        img = CompressedImage.FromString(payload)
+        op = int(rng.integers(0, 4))
+        if op == 0:
+            img.data = img.data[:int(rng.integers(0, len(img.data) + 1))]
+        elif op == 1 and others:
+            img.data = others[int(rng.integers(0, len(others)))]
+        elif op == 2:
+            img.format = str(rng.choice(["png", "jpeg", "webp", "", "x"]))
+        else:
+            img.data = rng.bytes(int(rng.integers(0, 3000)))
+        return img.SerializeToString()
+    return payload
+
+
+def pipeline_round(rng, tmpdir, base) -> dict:
+    """One round: a valid small session with hostile but decodable changes (wild field
+    values, gyro out of order or non-finite, images swapped, cut or foreign, messages
+    dropped, repeated or moved, a bad rotation in the hello) goes over the link decoder
+    into the recorder, then through the live pipeline on replay (``LivePipeline`` with
+    ``deblur_at_end``, ``allow_unsynced``: the offline sync on the window, then
+    ``deblur_frame``) and through ``read_session`` + ``deblur_frame`` (the ``deblur``
+    path). Only :class:`~phonedeblur.errors.PhonedeblurError` may come out; anything
+    else, or a peak allocation above ``PIPELINE_PEAK_BYTES``, is a failure."""
+    import os
+    import tracemalloc
+
+    from phonedeblur.errors import PhonedeblurError
+    from phonedeblur.live import IncrementalRecorder, LiveConfig, LivePipeline
+    from phonedeblur.pipeline import PipelineConfig, deblur_frame
+    from phonedeblur.recording import read_session
+    from phonedeblur.source import McapSource, event_from_wire
+
+    hello0, msgs0 = base
+    hello = Hello()
+    hello.CopyFrom(hello0)
+    if rng.random() < 0.2:
+        del hello.device.r_cam_imu[:]
+        hello.device.r_cam_imu.extend((np.eye(3) + rng.normal(0, float(rng.choice([1e-3, 0.1, 1.0])), (3, 3))).ravel())
+    images = [p for t, _, p in msgs0 if t == MsgType.IMAGE]
+    msgs = list(msgs0)
+    for _ in range(int(rng.integers(1, 6))):
+        k = int(rng.integers(0, len(msgs)))
+        op = rng.random()
+        t, tm, p = msgs[k]
+        if op < 0.6:
+            msgs[k] = (t, tm, _mutate(rng, t, p, images))
+        elif op < 0.7:
+            del msgs[k]
+        elif op < 0.8:
+            msgs.insert(k, msgs[k])
+        elif op < 0.9:
+            msgs.insert(int(rng.integers(0, len(msgs))), msgs.pop(k))
+        else:
+            msgs[k] = (t, tm + int(rng.choice([-1, 1])) * int(rng.integers(1, 10**10)), p)
+    enc = MessageEncoder(chunk_bytes=int(rng.integers(256, 20000)))
+    blob = b"".join(enc.hello(hello) + [f for t, tm, p in msgs for f in enc.encode(t, p, tm)])
+    path = os.path.join(tmpdir, "round.mcap")
+    if os.path.exists(path):
+        os.remove(path)
+    out = {"rounds_live_deblurred": 0, "rounds_file_deblurred": 0, "clear_errors": 0, "failures": 0}
+    failures = []
+    tracemalloc.start()
+    try:
+        dec = MessageDecoder()
+        rec = IncrementalRecorder(path)
+        for m in dec.feed(blob) + dec.finish():
+            ev = event_from_wire(m)
+            if ev is not None:
+                rec(ev)
+        rec.close()
+        if rec.error:
+            failures.append(f"recorder: {rec.error}")
+        try:
+            summary = LivePipeline(hooks=[], config=LiveConfig(deblur_at_end=True, allow_unsynced=True)).run(
+                McapSource(path))
+            done = [d for d in summary.deblurred if "error" not in d]
+            out["rounds_live_deblurred"] += bool(done)
+            out["clear_errors"] += len(summary.deblurred) - len(done)
+        except PhonedeblurError:
+            out["clear_errors"] += 1
+        try:
+            session, _ = read_session(path)
+            if session.frames:
+                deblur_frame(session, None, PipelineConfig(sync_mode="recording", helpers=1))
+                out["rounds_file_deblurred"] += 1
+        except PhonedeblurError:
+            out["clear_errors"] += 1
+    except Exception as e:  # noqa: BLE001  (the failure being looked for)
+        import traceback
+
+        tb = traceback.extract_tb(e.__traceback__)[-1]
+        failures.append(f"{type(e).__name__}: {e} (at {os.path.basename(tb.filename)}:{tb.lineno})")
+    finally:
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+    if peak > PIPELINE_PEAK_BYTES:
+        failures.append(f"peak allocation {peak / 2**20:.0f} MiB > {PIPELINE_PEAK_BYTES / 2**20:.0f} MiB")
+    out["failures"] = len(failures)
+    out["peak_bytes"] = peak
+    out["failure_list"] = failures
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--semantic", action="store_true",
                     help="hostile message content through decoder, ingest and recorder (see the docstring)")
+    ap.add_argument("--pipeline", action="store_true",
+                    help="hostile but decodable sessions through the recorder, the live pipeline and deblur_frame "
+                         "(see pipeline_round); failures are counted and listed, not raised")
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
+    if args.pipeline:
+        import logging
+        import tempfile
+
+        logging.disable(logging.WARNING)
+        with tempfile.TemporaryDirectory() as tmp:
+            base = _base_stream(tmp)
+            t0 = time.perf_counter()
+            rounds, totals, listed, peak = 0, {}, [], 0
+            while time.perf_counter() - t0 < args.seconds:
+                r = pipeline_round(rng, tmp, base)
+                listed += [f"round {rounds}: {f}" for f in r.pop("failure_list")]
+                peak = max(peak, r.pop("peak_bytes"))
+                for k, v in r.items():
+                    totals[k] = totals.get(k, 0) + v
+                rounds += 1
+        print(f"{rounds} pipeline rounds in {time.perf_counter() - t0:.1f} s (seed {args.seed}): "
+              f"{totals.get('failures', 0)} failures; totals {totals}; peak allocation of a round "
+              f"{peak / 2**20:.1f} MiB (bound {PIPELINE_PEAK_BYTES / 2**20:.0f} MiB)")
+        for f in listed[:30]:
+            print("  " + f)
+        return
     if args.semantic:
         import logging
         import tempfile

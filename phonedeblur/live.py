@@ -26,7 +26,7 @@ import threading
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
@@ -35,6 +35,9 @@ from .model import Calibration, DeviceInfo, GyroSeries, Session
 from .ingest import IngestLimits, SessionAssembler
 from .recording import DEFAULT_CHUNK_SIZE, RecordingWriter
 from .source import MessageSource, SourceEvent, hello_device, hello_device_metadata, hello_metadata
+
+if TYPE_CHECKING:
+    from .sync.config import SyncConfig
 
 log = logging.getLogger(__name__)
 
@@ -220,14 +223,19 @@ class LiveState(SessionAssembler):
                 return i
         return None
 
-    def session(self, index: int | None = None, *, window: int = 8,
+    def session(self, index: int | None = None, *, frames: int = 17,
                 calibration: Calibration | None = None) -> tuple[Session, int]:
-        """A :class:`Session` of the frames within ``window`` of ``index`` (default: the
-        newest), with all gyro so far; returns it and ``index``'s position in it."""
+        """A :class:`Session` of ``frames`` consecutive frames holding ``index`` (default:
+        the newest), centred on it where the stream allows and shifted at its ends so that
+        a frame near the start or the newest one still gets ``frames`` frames (frames
+        whose image was released or refused are left out), with all gyro so far; returns
+        it and ``index``'s position in it."""
         if not self.frames:
             raise PhonedeblurError(f"{self.where}: no complete frame received yet")
         index = len(self.frames) - 1 if index is None else index
-        lo, hi = max(0, index - window), min(len(self.frames), index + window + 1)
+        n = max(int(frames), 1)
+        lo = max(0, min(index - (n - 1) // 2, len(self.frames) - n))
+        hi = min(len(self.frames), lo + n)
         kept = [i for i in range(lo, hi) if self.frames[i].data is not None]
         s = self.window_session(kept, calibration)
         seq = self.frames[index].info.sequence
@@ -392,7 +400,14 @@ class LiveConfig:
     deblur_at_end : bool
         Deblur the newest frame when the source ends (if nothing was deblurred).
     deblur_window : int
-        Frames each side of the requested one in the session given to the deblurrer.
+        Frames each side of the requested one in the session given to the deblurrer
+        (``2·deblur_window + 1`` frames, shifted at the stream's ends to keep that many).
+        The window never holds fewer than ``sync_config.min_pairs + 1`` frames, the
+        fewest with which the offline sync on the window can have its minimum of frame
+        pairs: :meth:`LivePipeline.window_frames` decides, from both.
+    sync_config : SyncConfig or None
+        Settings of the offline sync that the deblur runs on the window when the live
+        sync has no estimate (``None``: ``SyncConfig()``); its ``min_pairs`` sizes the window.
     keep_frames : int
         Encoded frames kept in memory.
     allow_unsynced : bool
@@ -408,6 +423,7 @@ class LiveConfig:
     deblur_window: int = 8
     keep_frames: int = 300
     allow_unsynced: bool = False
+    sync_config: SyncConfig | None = None
 
 
 @dataclass
@@ -503,6 +519,18 @@ class LivePipeline:
         with self._lock:
             self._requests.append(sequence)
 
+    def _sync_config(self):
+        from .sync.config import SyncConfig
+
+        return self.config.sync_config if self.config.sync_config is not None else SyncConfig()
+
+    def window_frames(self) -> int:
+        """Frames in the session given to the deblurrer: ``2·deblur_window + 1``, and at
+        least ``min_pairs + 1`` of the offline sync's settings (``LiveConfig.sync_config``)
+        so that a sync on the window is never refused for too few pairs by construction
+        (was: a deblur of the newest frame got 8 pairs against ``min_pairs`` 10)."""
+        return max(2 * int(self.config.deblur_window) + 1, int(self._sync_config().min_pairs) + 1)
+
     def _calibration(self) -> Calibration:
         for h in self.hooks:
             if h.name not in self.hook_errors:
@@ -557,7 +585,7 @@ class LivePipeline:
     def _do_deblur(self, idx: int, cal: Calibration) -> None:
         st = self.state
         try:
-            session, pos = st.session(idx, window=self.config.deblur_window, calibration=cal)
+            session, pos = st.session(idx, frames=self.window_frames(), calibration=cal)
             t = time.perf_counter()
             if self._deblur is not None:
                 result, how = self._deblur(session, pos), cal.source
@@ -588,7 +616,7 @@ class LivePipeline:
                 est, R, name = h.calibration(), h.R_cam_imu(), h.name
                 break
         try:
-            p = prepare(session, PipelineConfig(), self.job, calibration=est, R_cam_imu=R,
+            p = prepare(session, PipelineConfig(sync_config=self._sync_config()), self.job, calibration=est, R_cam_imu=R,
                         allow_unsynced=self.config.allow_unsynced)
         except SyncError as e:
             # the policy's own hint names `deblur`'s option; live and replay have --allow-unsynced

@@ -405,3 +405,32 @@ def _no_goodbye(send):
         return send(sink, frames, offline=offline)
 
     return wrapped
+
+
+# --------------------------------------------------------------------------- deblur window (#23 rem. 4)
+@pytest.mark.parametrize("min_pairs, frames", [(10, 17), (20, 21)])
+def test_live_deblur_window_holds_the_pairs_the_sync_needs(min_pairs, frames, tmp_path):
+    """Was: the deblur of the newest frame got a window of 9 frames (8 before it), i.e. 8
+    pairs against the offline sync's ``min_pairs`` 10, so short bursts could never sync
+    live. The window is shifted at the stream's end and never smaller than
+    ``min_pairs + 1`` frames: one place (``LivePipeline.window_frames``) decides from
+    ``LiveConfig.deblur_window`` and the sync's ``min_pairs``."""
+    from phonedeblur.sync.config import SyncConfig
+
+    cfg = replace(SimConfig(), width=64, height=48, n_frames=24, focal_px=60.0)
+    session, encoded = simulate_session("checker", cfg, rng=2)
+    path = tmp_path / "burst.mcap"
+    write_session(path, session, encoded_frames=encoded)
+    got = []
+    live = LiveConfig(deblur_at_end=True, sync_config=SyncConfig(min_pairs=min_pairs))
+    pipe = LivePipeline(hooks=[], config=live, deblur=lambda s, i: got.append((len(s.frames), s.frames[i].sequence)))
+    pipe.run(McapSource(path))
+    assert pipe.window_frames() == frames
+    assert got == [(frames, session.frames[-1].sequence)]    # the newest frame, with a full window
+    assert got[0][0] - 1 >= min_pairs
+    # a frame in the middle is centred; one at the start gets the window after it
+    st = pipe.state
+    s, pos = st.session(12, frames=frames)
+    assert len(s.frames) == frames and pos == (frames - 1) // 2
+    s, pos = st.session(0, frames=frames)
+    assert len(s.frames) == frames and pos == 0

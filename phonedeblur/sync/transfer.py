@@ -54,6 +54,32 @@ def _cumulative_quats(q0: np.ndarray, steps: np.ndarray) -> np.ndarray:
     return x / np.linalg.norm(x, axis=1, keepdims=True)
 
 
+class _Growing:
+    """An append-only array whose capacity doubles when full: appending ``k`` rows costs
+    ``O(k)`` amortised, where concatenating onto the whole array cost ``O(N)`` per append
+    (quadratic over a live session). :attr:`view` is the filled part (a view: rows never
+    change once appended, so an earlier view keeps its content)."""
+
+    def __init__(self, dtype, width: int | None = None):
+        self._shape = () if width is None else (width,)
+        self._a = np.zeros((0,) + self._shape, dtype)
+        self.n = 0
+
+    def append(self, rows: np.ndarray) -> None:
+        rows = np.asarray(rows, self._a.dtype).reshape((-1,) + self._shape)
+        need = self.n + rows.shape[0]
+        if need > self._a.shape[0]:
+            grown = np.empty((max(need, 2 * self._a.shape[0], 64),) + self._shape, self._a.dtype)
+            grown[:self.n] = self._a[:self.n]
+            self._a = grown
+        self._a[self.n:need] = rows
+        self.n = need
+
+    @property
+    def view(self) -> np.ndarray:
+        return self._a[:self.n]
+
+
 class RawGyroTrack:
     """IMU-frame orientation integrated from raw (bias-uncorrected) gyro, on the gyro clock.
 
@@ -75,14 +101,49 @@ class RawGyroTrack:
     def __init__(self, upsample: int = 4, max_gap_periods: float = 4.0):
         self.upsample = max(int(upsample), 1)
         self.max_gap_periods = max_gap_periods
-        self._raw_t = np.zeros(0, np.int64)
-        self._raw_w = np.zeros((0, 3))
+        # append-only buffers (amortised O(1) per sample: a live session appends a batch
+        # of ~20 samples at a time for hours); the public arrays are views of their filled part
+        self._raw_t_buf = _Growing(np.int64)
+        self._raw_w_buf = _Growing(np.float64, 3)
         self._done = 0           # raw intervals [i, i+1] already expanded, i < _done
-        self.times_ns = np.zeros(0, np.float64)
-        self.omega = np.zeros((0, 3))
-        self.quats = np.zeros((0, 4))
-        self.cumulative = np.zeros((0, 3))
-        self.quat_integral = np.zeros((0, 4))   # ∫ q dt (s), for exposure-window averages
+        self._t_buf = _Growing(np.float64)
+        self._omega_buf = _Growing(np.float64, 3)
+        self._q_buf = _Growing(np.float64, 4)
+        self._c_buf = _Growing(np.float64, 3)
+        self._qi_buf = _Growing(np.float64, 4)   # ∫ q dt (s), for exposure-window averages
+
+    @property
+    def _raw_t(self) -> np.ndarray:
+        return self._raw_t_buf.view
+
+    @property
+    def _raw_w(self) -> np.ndarray:
+        return self._raw_w_buf.view
+
+    @property
+    def times_ns(self) -> np.ndarray:
+        """Fine knot times (N,), gyro clock, ns (float64)."""
+        return self._t_buf.view
+
+    @property
+    def omega(self) -> np.ndarray:
+        """Reconstructed rate at the knots (N, 3), IMU frame, rad/s."""
+        return self._omega_buf.view
+
+    @property
+    def quats(self) -> np.ndarray:
+        """Orientation at the knots (N, 4), ``(w, x, y, z)``, identity at the first."""
+        return self._q_buf.view
+
+    @property
+    def cumulative(self) -> np.ndarray:
+        """``Ω(t) = ∫ω dt`` at the knots (N, 3), rad."""
+        return self._c_buf.view
+
+    @property
+    def quat_integral(self) -> np.ndarray:
+        """``∫ q dt`` at the knots (N, 4), s (trapezoid rule over the knots)."""
+        return self._qi_buf.view
 
     @classmethod
     def from_gyro(cls, gyro: GyroSeries, upsample: int = 4) -> "RawGyroTrack":
@@ -119,8 +180,8 @@ class RawGyroTrack:
             t, w = t[keep], w[keep]
         if t.size == 0:
             return
-        self._raw_t = np.concatenate([self._raw_t, t])
-        self._raw_w = np.vstack([self._raw_w, w])
+        self._raw_t_buf.append(t)
+        self._raw_w_buf.append(w)
         self._expand(self._raw_t.size - 2)
 
     def flush(self) -> None:
@@ -174,22 +235,28 @@ class RawGyroTrack:
             head_q, head_c = np.zeros((0, 4)), np.zeros((0, 3))
         if tt.size < 2:
             if len(self) == 0:
-                self.times_ns, self.omega, self.quats, self.cumulative = tt, ww, head_q, head_c
-                self.quat_integral = np.zeros((head_q.shape[0], 4))
+                self._t_buf.append(tt)
+                self._omega_buf.append(ww)
+                self._q_buf.append(head_q)
+                self._c_buf.append(head_c)
+                self._qi_buf.append(np.zeros((head_q.shape[0], 4)))
             return
         dt = np.diff(tt) * 1e-9
         inc = 0.5 * (ww[1:] + ww[:-1]) * dt[:, None]
         q = _cumulative_quats(q_prev, quat_from_rotvec(inc))
         c = c_prev + np.cumsum(inc, axis=0)
-        self.times_ns = np.concatenate([self.times_ns, tf])
-        self.omega = np.vstack([self.omega, wf])
         q_before = self.quats[-1:] if self.quats.shape[0] else head_q
         qi_prev = self.quat_integral[-1] if self.quat_integral.shape[0] else np.zeros(4)
         qq = np.vstack([q_before, q])
         qi = qi_prev + np.cumsum(0.5 * (qq[1:] + qq[:-1]) * dt[:, None], axis=0)
-        self.quats = np.vstack([self.quats, head_q, q])
-        self.cumulative = np.vstack([self.cumulative, head_c, c])
-        self.quat_integral = np.vstack([self.quat_integral, np.zeros((head_q.shape[0], 4)), qi])
+        self._t_buf.append(tf)
+        self._omega_buf.append(wf)
+        self._q_buf.append(head_q)
+        self._q_buf.append(q)
+        self._c_buf.append(head_c)
+        self._c_buf.append(c)
+        self._qi_buf.append(np.zeros((head_q.shape[0], 4)))
+        self._qi_buf.append(qi)
 
     def covers(self, s0: float, s1: float) -> bool:
         """True if ``[s0, s1]`` (gyro clock) lies inside the span."""
