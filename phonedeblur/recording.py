@@ -629,6 +629,13 @@ class ReadReport:
     frames: list = field(default_factory=list)
     #: ground-truth latent images that belong to a frame
     latent_images: int = 0
+    #: how the file was read: ``"scan"`` (every record, chunk CRCs checked) or
+    #: ``"summary"`` (the summary section and message indexes: :func:`read_summary_session`)
+    read_mode: str = "scan"
+    #: why the summary could not be used (``read_summary_session`` fell back to the scan)
+    summary_unusable: str = ""
+    #: bytes of the file read (``read_summary_session``; the scan reads them all)
+    bytes_read: int = 0
 
 
 _U64 = struct.Struct("<Q")
@@ -901,6 +908,15 @@ def read_session(path: str | Path, *, limits=None, decode: bool = True) -> tuple
             new_metadata()
         asm.add(m.topic, m.data, m.log_time_ns, m.schema_name)
     new_metadata()
+    try:
+        report.bytes_read = os.path.getsize(report.path)
+    except OSError:
+        pass
+    return _finish_read(asm, report, decode)
+
+
+def _finish_read(asm, report: ReadReport, decode: bool) -> tuple[Session, ReadReport]:
+    """The end of a read (either way): format check, the assembler's session, the report."""
     _check_format(report)
     session = asm.finish(decode=decode)
     if report.truncated:

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import os
+from types import SimpleNamespace
+
 from rich.table import Table
 
-from ..provenance import describe
+from ..mcap_index import read_session_from_index
+from ..provenance import describe, gyro_coverage
 from ..recording import read_session
 from ..summary import summarize
 from ._common import add_json_flag, console, print_json
@@ -12,22 +16,43 @@ from ._common import add_json_flag, console, print_json
 
 def add_parser(sub) -> None:
     p = sub.add_parser("info", help="show topics, counts, rates, durations and calibration of a recording",
-                       description="Read a recording (also a truncated or damaged one) and show what it holds. "
-                                   "Images are checked from their headers, not decoded.")
+                       description="Show what a recording holds (also a truncated or damaged one). Like "
+                                   "`mcap info`, a complete file is read from its summary section and message "
+                                   "indexes: the small messages and the first bytes of each image (its header), "
+                                   "not the images; chunk CRCs are then not checked. A file without a usable "
+                                   "summary (cut, damaged, compressed chunks) is read record by record. Images "
+                                   "are checked from their headers, never decoded.")
     p.add_argument("recording", help="a phonedeblur .mcap recording")
+    p.add_argument("--scan", action="store_true",
+                   help="read every record and check every chunk's CRC instead of using the summary and indexes "
+                        "(reports damage inside chunks; reads the whole file)")
     add_json_flag(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     # frames are checked from their image headers, not decoded: info reads one chunk at a time
-    session, report = read_session(args.recording, decode=False)
+    if args.scan:
+        session, report = read_session(args.recording, decode=False)
+    else:
+        session, report = read_session_from_index(args.recording)
     s = summarize(session, report)
-    s["provenance"] = describe(session)   # gyro coverage, assumed values, warnings
+    # gyro coverage (of the frames' records: nothing is decoded), assumed values, warnings
+    frames = SimpleNamespace(calibration=session.calibration, gyro=session.gyro, frames=report.frames)
+    s["provenance"] = [gyro_coverage(frames).describe()] + describe(session)[1:]
+    s["read"] = {"mode": report.read_mode, "bytes_read": report.bytes_read,
+                 "file_bytes": os.path.getsize(args.recording), "chunk_crcs_checked": report.read_mode == "scan",
+                 "summary_unusable": report.summary_unusable or None}
     if args.json:
         print_json(s)
         return 0
     console.print(f"[bold]{s['path']}[/]  format {s['format_version']}  written by {s['writer']}")
+    r = s["read"]
+    if r["mode"] == "summary":
+        console.print(f"read from the summary and message indexes: {r['bytes_read'] / 1e6:.3f} of "
+                      f"{r['file_bytes'] / 1e6:.3f} MB; chunk CRCs not checked (--scan checks them)")
+    elif r["summary_unusable"]:
+        console.print(f"read record by record (summary not used: {r['summary_unusable']})")
     if s["truncated"]:
         console.print("[yellow]truncated: the file ends before its footer; everything before the cut was read[/]")
     t = Table("topic", "messages", title="topics")
