@@ -30,8 +30,10 @@ mean over consecutive frames of the mean absolute difference of the outputs, aga
 same of the true latent frames (ratio 1 = the truth's own frame-to-frame change), and PSNR
 per frame of single and multi.
 ``real``: the real recordings with the recording's calibration: sharpness (p99 edge
-slope, :func:`phonedeblur.metrics.sharpness`) of blurred, single, multi, and what the
-guard gave back.
+slope, :func:`phonedeblur.metrics.sharpness`) of blurred, single, multi (before issue #19,
+the previous default without the helper consistency check, and now), what the guard gave
+back and the main frame's own share of the multi-frame penalty (``--skip-before``: not
+the first).
 """
 
 from __future__ import annotations
@@ -205,12 +207,13 @@ def real(args):
     for path in args.paths or ["recordings/real/cc9_frames99-122.mcap"]:
         s = read_session(path)[0]
         idx = len(s.frames) // 2
-        for label, cfg in (("before", BEFORE), ("now", NOW)):
+        configs = [("before", BEFORE), ("no check", UNCHECKED), ("now", NOW)]
+        for label, cfg in configs[1:] if args.skip_before else configs:
             r = deblur_frame(s, idx, replace(cfg, sync_mode="recording"))
             print(f"{path} frame {idx} [{label}]: sharpness blurred {sharpness(s.frames[idx].image):.1f}, single "
                   f"{sharpness(r.single_image):.1f}, multi {sharpness(r.image):.1f}; guard gave back "
-                  f"{100 * r.guard_fallback_fraction:.1f} %; helpers "
-                  + ", ".join(f"{x.method}({x.reason[:30]})" for x in r.helpers), flush=True)
+                  f"{100 * r.guard_fallback_fraction:.1f} %; main frame's share {100 * r.main_share:.1f} %; helpers "
+                  + ", ".join(f"{x.method}(rho {x.consistency:.1f}; {x.reason[:30]})" for x in r.helpers), flush=True)
 
 
 def main():
@@ -224,7 +227,8 @@ def main():
     p.add_argument("--no-guard", action="store_true", help="quality: 'now' without the consistency guard")
     p.add_argument("--no-check", action="store_true",
                    help="quality: 'now' without the helper consistency check (PipelineConfig.helper_check=None)")
-    p.add_argument("--skip-before", action="store_true", help="quality: do not run 'before' (its columns repeat 'now')")
+    p.add_argument("--skip-before", action="store_true",
+                   help="quality, real: do not run 'before' (in quality its columns repeat 'now')")
     p.add_argument("--perturb-td-ms", type=float, default=0.0, help="align: deblur with td off by this")
     args = p.parse_args()
     if args.sessions is None:
