@@ -123,6 +123,11 @@ def _bad_cases(rec, tmp):
         (["import", rec, "-o", str(tmp / "i.mcap"), "--step", "0"], "--step"),
         (["sync", rec, "-o", rec], "is the input"),
         (["sync", rec, "--search-ms", "0"], "--search-ms"),
+        (["calibrate", rec, "--save-profile", rec], "is the input"),
+        (["calibrate", rec, "--save-profile", str(tmp / "p.txt")], "file type"),
+        (["calibrate", rec, "--save-profile", missing.replace(".mcap", ".json")], "does not exist"),
+        (["calibrate", rec, "--save-profile", str(tmp)], "is a directory"),
+        (["calibrate", rec, "--min-pairs", "1"], "--min-pairs"),
         (["evaluate", rec, "--report", str(tmp / "r.txt")], "file type"),
         (["evaluate", rec, "--report", missing.replace(".mcap", ".html")], "does not exist"),
     ]
@@ -161,6 +166,13 @@ def test_outputs_never_overwrite_without_force_and_are_renamed_into_place(small_
     assert main(["rectify", str(out), "-o", str(rect), "--backend", "cpu"]) == 0
     code, err = _code(["rectify", str(out), "-o", str(rect), "--backend", "cpu"], capsys)
     assert code == 2 and "exists" in err
+
+
+def test_calibrate_never_overwrites_a_profile_without_force(small_recording, tmp_path, capsys):
+    prof = tmp_path / "phone.json"
+    prof.write_text("{}")
+    code, err = _code(["calibrate", str(small_recording), "--save-profile", str(prof)], capsys)
+    assert code == 2 and "exists" in err and "--force" in err and prof.read_text() == "{}"
 
 
 def test_a_symlink_to_the_input_is_the_input(small_recording, tmp_path, capsys):

@@ -391,11 +391,14 @@ def test_assumed_exposure_is_scanned_and_a_wrong_one_never_passes(long_exposure_
     assert abs(g.calibration.td_ns - tr.td_ns) < 0.5e6 and abs(g.calibration.focal_px / tr.focal_px - 1) < 0.01
 
 
-def test_cross_validation_halves_agree_or_refuse(session, result):
+def test_cross_validation_blocks_agree_or_refuse(session, result):
     cv = result.cross_validation
-    assert cv["pairs"][0] >= 30 and abs(cv["td_ms"][0] - cv["td_ms"][1]) < 0.5 and "disagree" not in cv
+    assert cv["blocks"] == 5 and sum(cv["pairs"]) == result.n_pairs and max(cv["td_ms"]) - min(cv["td_ms"]) < 0.5
     assert cv["heldout_median_px"] < 0.5 * cv["nominal_median_px"]
-    # a clock that jumps by 8 ms in the middle: each half fits, together they disagree
+    # the stated one-sigma is at least the jackknife's
+    jk = cv["jack_std"]
+    assert result.calibration.std["td_ns"] >= jk[0] * 1e6 - 1 and result.calibration.std["focal_px"] >= jk[1] - 1e-9
+    # a clock that jumps by 8 ms in the middle: each part fits, leaving parts out moves td
     g = session.gyro
     mid = session.frames[len(session.frames) // 2].timestamp_ns + session.truth.calibration.td_ns
     t = g.timestamps_ns.copy()
@@ -404,8 +407,37 @@ def test_cross_validation_halves_agree_or_refuse(session, result):
     keep = np.concatenate([[True], np.diff(t) > 0])
     jumped = dataclasses.replace(session, gyro=GyroSeries(t[keep], g.omega_rad_s[keep]))
     r = synchronise(jumped)
-    assert r.verdict == "failed" and "first and the second half" in r.reason, r.reason
-    assert abs(r.cross_validation["td_ms"][1] - r.cross_validation["td_ms"][0] - 8.0) < 1.0
+    assert r.verdict == "failed" and "cross-validation" in r.reason and "td" in r.reason, r.reason
+    assert max(r.cross_validation["td_ms"]) - min(r.cross_validation["td_ms"]) > 1.0
+    assert r.calibration.std["td_ns"] > 0.5e6      # the stated uncertainty says it too
+
+
+def test_a_good_verdict_promises_the_accuracy_it_states(session, result):
+    # good ⇒ 2σ (EKF or jackknife, whichever is larger) within the accuracy bounds
+    acc, c = SyncConfig().accuracy, result.calibration
+    assert result.verdict == "good"
+    assert 2 * c.std["td_ns"] / 1e6 <= acc["td_ms"] and 2 * c.std["focal_px"] / c.focal_px <= acc["focal_rel"]
+    # asking for more accuracy than the data give refuses good, saying which and by how much
+    r = synchronise(session, SyncConfig(accuracy={**acc, "focal_rel": 1e-4}, passes=1))
+    assert r.verdict in ("weak_motion", "failed") and "focal ±" in r.reason, r.reason
+
+
+def test_bias_is_claimed_only_where_observable(result):
+    # pure rotation: the regions agree on the bias, which is then claimed
+    assert result.bias_observable and "observable" in result.bias_note
+    assert np.abs(result.calibration.bias_rad_s - np.array(TRUE["bias_rad_s"])).max() < 2e-3
+    # walking past near planes: a steady translation looks like a bias; not claimed, the std says so
+    from phonedeblur.simulate import Layer
+    cfg = SimConfig(width=320, height=240, n_frames=60, focal_px=300.0, exposure_ns=6_000_000, nominal_td_ns=0,
+                    camera_velocity_m_s=(0.2, 0.0, 0.1), background_depth_m=20.0,
+                    layers=(Layer(5.0, (0.05, 0.1, 0.45, 0.5), "coffee"), Layer(10.0, (0.55, 0.45, 0.95, 0.9), "brick")))
+    s, _ = simulate_session("astronaut", cfg, rng=3)
+    r = synchronise(s)
+    assert not r.bias_observable and "not observable" in r.bias_note, (r.verdict, r.bias_note)
+    assert r.cross_validation["region_bias"]["spread_rad_s"] > 2e-3
+    err = np.abs(r.calibration.bias_rad_s - s.truth.calibration.bias_rad_s).max()
+    assert max(r.calibration.std[f"bias_{a}_rad_s"] for a in "xyz") >= min(err, 2e-3)
+    assert r.summary()["bias_observable"] is False
 
 
 def test_stated_lens_distortion_is_undone_before_the_fit():
@@ -449,6 +481,12 @@ def test_calibrate_saves_a_profile_that_calibrates_a_five_frame_burst(tmp_path, 
     prof = load_profile(prof_path)
     assert abs(prof.td_ms + 23.0) < 0.5 and abs(prof.focal_px / 220.0 - 1) < 0.01
     assert abs(prof.readout_ms - 21.0) < 1.0 and len(prof.recordings) == 2
+    # an existing profile is replaced only with --force, and then as a whole file
+    assert main(["calibrate", str(paths[0]), "--save-profile", str(prof_path)]) == 2
+    assert len(load_profile(prof_path).recordings) == 2
+    assert main(["calibrate", str(paths[0]), "--save-profile", str(prof_path), "--force"]) == 0
+    assert len(load_profile(prof_path).recordings) == 1 and not list(tmp_path.glob(".*partial*"))
+    assert main(["calibrate", *map(str, paths), "--save-profile", str(prof_path), "--force"]) == 0
     burst, _ = simulate_session("chelsea", SimConfig(n_frames=5, **phone), rng=99)
     bpath = tmp_path / "burst.mcap"
     write_session(bpath, burst)

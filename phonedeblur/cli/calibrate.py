@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-from ..errors import PhonedeblurError
 from ..recording import read_session
-from ..sync import SyncConfig, synchronise
-from ..sync.profile import profile_from_results, save_profile
-from ._common import add_json_flag, console, print_json
+from ..sync.config import SyncConfig
+from ._common import add_force_flag, add_json_flag, atomic_output, check_output, console, number, print_json
 
 
 def add_parser(sub) -> None:
@@ -17,15 +15,20 @@ def add_parser(sub) -> None:
                                    "P.json`.")
     p.add_argument("recordings", nargs="+", help="phonedeblur .mcap recordings of the same phone and video mode")
     p.add_argument("--save-profile", default=None, metavar="P.json", help="write the profile here")
-    p.add_argument("--min-pairs", type=int, default=SyncConfig.min_pairs,
-                   help="fewest usable frame pairs per recording")
+    p.add_argument("--min-pairs", type=number(2, integer=True), default=SyncConfig.min_pairs,
+                   help="fewest usable frame pairs per recording (default %(default)s)")
+    add_force_flag(p)
     add_json_flag(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    if args.min_pairs < 2:
-        raise PhonedeblurError(f"--min-pairs {args.min_pairs}: need at least 2")
+    from ..sync import synchronise
+    from ..sync.profile import profile_from_results, save_profile
+
+    if args.save_profile:   # before any work: never over an input, nor over a profile without --force
+        check_output(args.save_profile, option="--save-profile", inputs=args.recordings, force=args.force,
+                     suffixes=(".json",))
     cfg = SyncConfig(min_pairs=args.min_pairs)
     sessions, results = [], []
     for path in args.recordings:
@@ -43,7 +46,8 @@ def run(args) -> int:
            "good": n_good, "profile": None}
     if args.save_profile:
         prof = profile_from_results(sessions, results, args.recordings)
-        save_profile(args.save_profile, prof)
+        with atomic_output(args.save_profile) as tmp:
+            save_profile(tmp, prof)
         out["profile"] = prof.to_json()
         if not args.json:
             console.print(f"wrote {args.save_profile}: {prof.device_model} {prof.width}x{prof.height}, td "

@@ -107,9 +107,11 @@ def run(args) -> int:
         console.print(f"exposure {s['exposure_ms']:.3g} ms ({s['exposure_note']})")
         cv = s["cross_validation"]
         if cv.get("td_ms"):
-            console.print(f"cross-validation  halves td {cv['td_ms'][0]:.2f} / {cv['td_ms'][1]:.2f} ms, focal "
-                          f"{cv['focal_px'][0]:.1f} / {cv['focal_px'][1]:.1f} px; held-out transfer median "
-                          f"{cv['heldout_median_px']:.3f} px (nominal {cv['nominal_median_px']:.3f} px)")
+            tds, fs = cv["td_ms"], cv["focal_px"]
+            console.print(f"cross-validation  {cv['blocks']} blocks: td {min(tds):.2f}…{max(tds):.2f} ms, focal "
+                          f"{min(fs):.1f}…{max(fs):.1f} px; held-out transfer median {cv['heldout_median_px']:.3f} px "
+                          f"(in-sample {cv['insample_median_px']:.3f}, nominal {cv['nominal_median_px']:.3f} px)")
+            console.print(f"bias     {s['bias_note']}")
         elif cv.get("skipped"):
             console.print(f"cross-validation  skipped: {cv['skipped']}")
         console.print(f"coverage {s['coverage']}")

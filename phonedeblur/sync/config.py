@@ -197,11 +197,24 @@ class SyncConfig:
     exposure_factors : tuple
         The factors scanned (default 0.25 … 4, clipped to 0.3 ms … the frame period).
     cross_validate : bool
-        Offline: a ``good`` verdict also needs the estimates from the first and the second
-        half of the pairs to agree (default True; see :func:`_cross_validate`).
-    cv_max_td_ms, cv_max_focal_rel : float
-        The halves must agree within ``max(this, 4σ)`` in td (default 1 ms) and focal
-        (default 1.5 %).
+        Offline: block cross-validation of the estimate (default True; see
+        :func:`phonedeblur.sync.offline._block_jackknife`): ``cv_blocks`` refits, each
+        leaving out one block of consecutive pairs. Their spread (the jackknife standard
+        error) joins the EKF's one-sigma in the stated uncertainty, and a ``good`` verdict
+        needs the held-out transfer to beat the nominal calibration's on the same features.
+    cv_blocks : int
+        Blocks of the cross-validation (default 5: each refit sees four fifths).
+    accuracy : dict
+        The accuracy a ``good`` calibration promises: ``td_ms`` 0.5, ``focal_rel`` 0.01,
+        ``readout_ms`` 1.0, ``bias_rad_s`` 2e-3 (issue 15's bounds: kernels from such a
+        calibration stay within the white-dots accuracy). Offline, ``good`` needs
+        ``accuracy_sigmas`` times the stated one-sigma (the larger of the EKF's and the
+        jackknife's) within these for td, focal and readout; the bias is *claimed* only
+        when its one-sigma and the disagreement between image regions
+        (:func:`phonedeblur.sync.offline._region_bias`) are within ``bias_rad_s``, else
+        the result says it is not observable (``SyncResult.bias_observable``).
+    accuracy_sigmas : float
+        See ``accuracy`` (default 2).
     """
 
     search_ms: float = 300.0
@@ -230,8 +243,10 @@ class SyncConfig:
     estimate_exposure: str = "auto"
     exposure_factors: tuple = (0.25, 0.4, 0.6, 0.8, 1.0, 1.25, 1.6, 2.0, 2.5, 3.2, 4.0)
     cross_validate: bool = True
-    cv_max_td_ms: float = 1.0
-    cv_max_focal_rel: float = 0.015
+    cv_blocks: int = 5
+    accuracy: dict = field(default_factory=lambda: {"td_ms": 0.5, "focal_rel": 0.01, "readout_ms": 1.0,
+                                                    "bias_rad_s": 2e-3})
+    accuracy_sigmas: float = 2.0
 
     def __post_init__(self):
         if self.detect_axes not in ("auto", "always", "never"):
@@ -241,5 +256,7 @@ class SyncConfig:
         if self.estimate_exposure not in ("auto", "always", "never"):
             raise ValueError(f"SyncConfig.estimate_exposure must be auto, always or never, "
                              f"got {self.estimate_exposure!r}")
+        if int(self.cv_blocks) < 3:
+            raise ValueError(f"SyncConfig.cv_blocks must be >= 3, got {self.cv_blocks}")
         if int(self.min_pairs) < 2:
             raise ValueError(f"SyncConfig.min_pairs must be >= 2, got {self.min_pairs}")

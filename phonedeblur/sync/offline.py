@@ -75,8 +75,16 @@ class SyncResult:
         The (median) exposure the estimate used and how it was obtained (stated, or
         estimated by the exposure scan when assumed).
     cross_validation : dict
-        The split-half check (:func:`_cross_validate`): both halves' td/focal, the
-        held-out transfer medians, and whether they agree.
+        The block cross-validation (:func:`_block_jackknife`): the blocks' estimates,
+        the jackknife standard errors (``jack_std``, units of ``state_names``), the
+        held-out / in-sample / nominal transfer medians, and ``region_bias`` (how far the
+        image regions disagree on the bias, :func:`_region_bias`).
+    bias_observable : bool
+        True only when the cross-validation ran and found the bias pinned down. False when the data do not pin the gyro bias to ``SyncConfig.accuracy["bias_rad_s"]``
+        (a steady translation — walking — looks like a bias to a rotation-only model): the
+        estimate is still used, its ``std`` says how little it is worth and ``bias_note``
+        why; do not take it as the gyro's bias.
+    bias_note : str
     """
 
     calibration: Calibration
@@ -101,6 +109,8 @@ class SyncResult:
     exposure_ms: float = float("nan")
     exposure_note: str = ""
     cross_validation: dict = field(default_factory=dict)
+    bias_observable: bool = False
+    bias_note: str = "gyro bias not checked (no cross-validation ran)"
 
     @property
     def ok(self) -> bool:
@@ -124,7 +134,8 @@ class SyncResult:
                 "coarse_runner_up_score": None if self.coarse is None else self.coarse.runner_up_score,
                 "assumptions": list(self.assumptions), "coverage": self.coverage,
                 "exposure_ms": self.exposure_ms, "exposure_note": self.exposure_note,
-                "cross_validation": dict(self.cross_validation)}
+                "cross_validation": dict(self.cross_validation), "bias_observable": self.bias_observable,
+                "bias_note": self.bias_note}
 
 
 
@@ -434,15 +445,9 @@ def _synchronise(session: Session, config: SyncConfig, job: Job | None) -> SyncR
     if exp_problem and res.verdict == "good":
         res = replace(res, verdict="weak_motion", reason=exp_problem)
     if config.cross_validate and res.verdict != "failed":
-        cv = _cross_validate(config, ekf, pairs, track, nominal, C, cx, cy, std0, job)
-        res = replace(res, cross_validation=cv)
-        if cv.get("disagree"):
-            span_s = (pairs[-1].t1_ns - pairs[0].t0_ns) * 1e-9 if pairs else 0.0
-            why = cv["disagree"] + (f" ({len(pairs)} pairs over {span_s:.1f} s, camera rotation RMS "
-                                    f"{res.motion_rms_rad_s:.3f} rad/s)")
-            if res.verdict != "good":
-                why += f"; also: {res.reason}"
-            res = replace(res, verdict="failed", reason=why)
+        cv = _block_jackknife(config, ekf, pairs, track, nominal, C, cx, cy, std0, job)
+        rb = _region_bias(track, pairs, ekf.x, ekf.C, cx, cy, cam.width, cam.height)
+        res = _judge_cross_validation(config, res, cv, rb)
     if not cov.complete:
         from dataclasses import replace
         res = replace(res, reason=f"{res.reason}; {cov.describe()}, the others left out")
@@ -552,53 +557,165 @@ def _exposure_scan(config: SyncConfig, ekf: CalibrationEKF, pairs, track, cx, cy
     return f_best, note, problem, best
 
 
-def _cross_validate(config: SyncConfig, ekf: CalibrationEKF, pairs, track, nominal: Calibration, C, cx, cy,
-                    std0, job) -> dict:
-    """Split-half cross-validation of the estimate.
+def _block_jackknife(config: SyncConfig, ekf: CalibrationEKF, pairs, track, nominal: Calibration, C, cx, cy,
+                     std0, job) -> dict:
+    """Delete-one-block jackknife and held-out transfer (K-fold cross-validation in time).
 
-    The pairs are split into the first and the second half in time (A, B: no frame pair
-    in common); one EKF pass from the estimate over each half gives ``x_A``, ``x_B``. They must agree in td within
-    ``max(cv_max_td_ms, 4σ)`` and in focal within ``max(cv_max_focal_rel, 4σ)`` (σ of the
-    difference): a model that absorbs something else (parallax, moving objects, a wrong
-    assumption that acts differently over the recording) fits each half differently.
-    Also reported: the held-out transfer median (A's estimate on B's features and B's on
-    A's) against the nominal calibration's median on the same features.
+    The pairs are cut into ``K = config.cv_blocks`` contiguous blocks in time (no frame
+    pair in two blocks). For each block ``k`` one EKF pass from the estimate over the
+    *other* blocks gives ``x₋ₖ``; its transfer errors on block ``k`` (which it never saw)
+    are the held-out errors. The spread of the ``x₋ₖ`` is the delete-one jackknife
+    standard error (Efron & Tibshirani 1993, §11.2; blocks of consecutive pairs keep the
+    errors that persist over a block — parallax, a moving object — inside one block, so
+    they count as one sample, not many, as in Künsch 1989):
+
+    ``σ²_jack = (K−1)/K · Σₖ (x₋ₖ − x̄)²``
+
+    It measures what the EKF's covariance cannot: how much the estimate moves when part
+    of the recording is left out, whatever the cause (tracking noise, translation
+    parallax or moving objects that correlate with the rotation over a short recording, a
+    clock that drifts). Returns per-state ``jack_std`` (units of ``STATE_NAMES``), the
+    per-block estimates, and the held-out / in-sample / nominal transfer medians (px) on
+    the same features.
     """
-    if not pairs:
-        return {}
-    h = len(pairs) // 2
-    A, B = list(pairs[:h]), list(pairs[h:])
-    if len(A) < 3 or len(B) < 3:
-        return {"skipped": f"too few pairs to cross-validate ({len(A)} + {len(B)})"}
-    x0 = ekf.x
-    ea = _pass_from(config, x0, std0, ekf.C, cx, cy, A, track, job, "cross-validation A")[0]
-    eb = _pass_from(config, x0, std0, ekf.C, cx, cy, B, track, job, "cross-validation B")[0]
-    xa, xb = ea.x, eb.x
-    sa, sb = np.sqrt(np.maximum(np.diag(ea.P), 0)), np.sqrt(np.maximum(np.diag(eb.P), 0))
+    K = int(config.cv_blocks)
+    n = len(pairs)
+    if K < 3 or n < 2 * K:
+        return {"skipped": f"too few pairs for {K}-block cross-validation ({n}, need {2 * K})"}
+    edges = np.linspace(0, n, K + 1).round().astype(int)
+    blocks = [list(pairs[edges[k]:edges[k + 1]]) for k in range(K)]
+    x_full = ekf.x.copy()
+    xs, held, insample, nom = [], [], [], []
+    for k in range(K):
+        train = [p for j, b in enumerate(blocks) if j != k for p in b]
+        e = _pass_from(config, x_full, std0, ekf.C, cx, cy, train, track, job, f"cross-validation {k + 1}/{K}")[0]
+        x = e.x.copy()
+        xs.append(x)
+        held.append(transfer_errors(track, blocks[k], x[0] * 1e6, x[1], max(x[2], 0.0) * 1e6, x[3:6], ekf.C, cx, cy))
+        insample.append(transfer_errors(track, blocks[k], x_full[0] * 1e6, x_full[1], max(x_full[2], 0.0) * 1e6,
+                                        x_full[3:6], ekf.C, cx, cy))
+        nom.append(transfer_errors(track, blocks[k], nominal.td_ns, nominal.focal_px, nominal.readout_ns,
+                                   nominal.bias_rad_s, np.asarray(C), cx, cy))
+    X = np.array(xs)
+    jack = np.sqrt((K - 1) / K * np.sum((X - X.mean(axis=0)) ** 2, axis=0))
+    cat = lambda a: np.concatenate(a) if a else np.zeros(0)  # noqa: E731
+    med = lambda a: float(np.median(a)) if a.size else float("nan")  # noqa: E731
+    h, i, m = cat(held), cat(insample), cat(nom)
+    return {"blocks": K, "pairs": [len(b) for b in blocks], "jack_std": jack.tolist(),
+            "td_ms": X[:, 0].tolist(), "focal_px": X[:, 1].tolist(), "readout_ms": X[:, 2].tolist(),
+            "bias_rad_s": X[:, 3:6].tolist(),
+            "heldout_median_px": med(h), "insample_median_px": med(i), "nominal_median_px": med(m)}
 
-    def med(x, half):
-        e = transfer_errors(track, half, x[0] * 1e6, x[1], max(x[2], 0.0) * 1e6, x[3:6], ekf.C, cx, cy)
-        return e
 
-    held = np.concatenate([med(xa, B), med(xb, A)])
-    nom = np.concatenate([transfer_errors(track, h, nominal.td_ns, nominal.focal_px, nominal.readout_ns,
-                                          nominal.bias_rad_s, np.asarray(C), cx, cy) for h in (A, B)])
-    d_td = abs(xa[0] - xb[0])
-    d_f = abs(xa[1] - xb[1]) / float(0.5 * (xa[1] + xb[1]))
-    lim_td = max(config.cv_max_td_ms, 4 * float(np.hypot(sa[0], sb[0])))
-    lim_f = max(config.cv_max_focal_rel, 4 * float(np.hypot(sa[1], sb[1])) / float(xa[1]))
-    out = {"pairs": [len(A), len(B)], "td_ms": [float(xa[0]), float(xb[0])], "focal_px": [float(xa[1]), float(xb[1])],
-           "readout_ms": [float(xa[2]), float(xb[2])],
-           "heldout_median_px": float(np.median(held)) if held.size else float("nan"),
-           "nominal_median_px": float(np.median(nom)) if nom.size else float("nan")}
-    bad = []
-    if d_td > lim_td:
-        bad.append(f"td {xa[0]:.2f} vs {xb[0]:.2f} ms (limit {lim_td:.2f})")
-    if d_f > lim_f:
-        bad.append(f"focal {xa[1]:.1f} vs {xb[1]:.1f} px ({100 * d_f:.1f} % > {100 * lim_f:.1f} %)")
-    if bad:
-        out["disagree"] = ("cross-validation: the first and the second half of the recording disagree: "
-                           + "; ".join(bad) +
-                           ": the rotation-only model fits each half differently (a clock that jumps or drifts, "
-                           "parallax, moving objects or a wrong assumption)")
-    return out
+def _region_bias(track, pairs, x, C, cx: float, cy: float, width: float, height: float, grid=(3, 3)) -> dict:
+    """How far the image regions disagree on the gyro bias (rad/s), at the estimate ``x``.
+
+    A gyro bias ``b`` is a rotation: it moves every feature by ``≈ f·(b_y, −b_x)·Δt`` (the
+    small-angle flow of a rotation about the camera's y and x axes, DESIGN.md's OpenCV
+    frame), the same everywhere in the image. A steady translation ``v`` moves a feature
+    at depth ``Z`` by ``f·v·Δt/Z``: the same everywhere only if the scene is one plane.
+    So, per cell of a ``grid`` over the image, the median of the transfer residual per
+    second of pair span, divided by the focal, is the bias correction that cell asks
+    for (rad/s, camera axes); if cells ask for corrections that differ by more than the
+    bias accuracy wanted, the "bias" is absorbing parallax and is not observable here.
+    Returns the per-cell corrections and their spread ``max − min`` over cells with at
+    least 20 features (per axis, rad/s).
+    """
+    pred, obs, which = predict_pairs(track, pairs, x[0] * 1e6, x[1], max(x[2], 0.0) * 1e6, x[3:6], C, cx, cy)
+    if pred.shape[0] == 0:
+        return {"spread_rad_s": float("nan"), "cells": []}
+    dt = np.array([(pairs[k].t1_ns - pairs[k].t0_ns) * 1e-9 for k in which])
+    rate = (obs - pred) / np.maximum(dt, 1e-3)[:, None] / float(x[1])   # rad/s: (u, v) flow ↔ (b_y, -b_x)
+    gx = np.clip((obs[:, 0] / max(width, 1) * grid[0]).astype(int), 0, grid[0] - 1)
+    gy = np.clip((obs[:, 1] / max(height, 1) * grid[1]).astype(int), 0, grid[1] - 1)
+    cells = []
+    for a in range(grid[0]):
+        for b in range(grid[1]):
+            m = (gx == a) & (gy == b)
+            if m.sum() >= 20:
+                cells.append(np.median(rate[m], axis=0))
+    if len(cells) < 2:
+        return {"spread_rad_s": float("nan"), "cells": [c.tolist() for c in cells]}
+    c = np.array(cells)
+    spread = float(np.max(c.max(axis=0) - c.min(axis=0)))
+    return {"spread_rad_s": spread, "cells": c.tolist()}
+
+
+def _judge_cross_validation(config: SyncConfig, res: SyncResult, cv: dict, rb: dict) -> SyncResult:
+    """Fold the cross-validation into the stated uncertainty and the verdict.
+
+    * The stated one-sigma of every state becomes ``max(EKF σ, jackknife σ)``.
+    * ``good`` needs ``accuracy_sigmas·σ ≤ accuracy`` for td, focal and readout (readout
+      only when estimated): a calibration called good promises that accuracy. When the
+      EKF's own σ already misses it the data are too weak (``weak_motion``); when only
+      the jackknife's does, the estimate moves with the part of the recording it is fit
+      on (``failed``: parallax or moving objects that the rotation-only model absorbs
+      differently over time, a clock that jumps or drifts).
+    * ``good`` needs the held-out transfer median below the nominal calibration's on the
+      same held-out features (else ``failed``).
+    * The bias is observable when ``accuracy_sigmas·σ`` and the regions' disagreement are
+      both within ``accuracy["bias_rad_s"]``.
+    """
+    from dataclasses import replace
+
+    cv = dict(cv, region_bias=rb)
+    if "jack_std" not in cv:
+        note = f"gyro bias not checked: {cv.get('skipped', 'no cross-validation')}"
+        return replace(res, cross_validation=cv, bias_observable=False, bias_note=note)
+    cal = res.calibration
+    jk = np.asarray(cv["jack_std"], float)
+    keys = ("td_ns", "focal_px", "readout_ns", "bias_x_rad_s", "bias_y_rad_s", "bias_z_rad_s")
+    unit = (1e6, 1.0, 1e6, 1.0, 1.0, 1.0)
+    ekf_sd = {k: float(cal.std.get(k, 0.0)) for k in keys}
+    std = {k: max(ekf_sd[k], float(j) * u) for k, j, u in zip(keys, jk, unit)}
+    acc, k_sig = config.accuracy, float(config.accuracy_sigmas)
+    limits = {"td_ns": acc["td_ms"] * 1e6, "focal_px": acc["focal_rel"] * cal.focal_px,
+              "readout_ns": acc["readout_ms"] * 1e6}
+    if not config.estimate_readout:
+        limits.pop("readout_ns")
+    label = {"td_ns": ("td", 1e-6, "ms"), "focal_px": ("focal", 100.0 / cal.focal_px, "%"),
+             "readout_ns": ("readout", 1e-6, "ms")}
+
+    def say(k, sd):
+        n, f, u = label[k]
+        return f"{n} ±{sd * f:.2f} {u} (wanted ±{limits[k] * f / k_sig:.2f})"
+
+    weak = [say(k, ekf_sd[k]) for k in limits if k_sig * ekf_sd[k] > limits[k]]
+    unstable = [say(k, std[k]) for k in limits if k_sig * std[k] > limits[k] and k_sig * ekf_sd[k] <= limits[k]]
+    held, nom = cv["heldout_median_px"], cv["nominal_median_px"]
+    verdict, reason = res.verdict, res.reason
+    if verdict == "good":
+        if weak:
+            verdict, reason = "weak_motion", ("the data do not pin the calibration to the accuracy a good one "
+                                              f"promises ({k_sig:g}σ): one-sigma " + ", ".join(weak))
+        elif unstable:
+            verdict, reason = "failed", (
+                f"cross-validation: leaving out a fifth of the recording at a time moves the estimate "
+                f"(jackknife over {cv['blocks']} blocks of pairs): one-sigma " + ", ".join(unstable) +
+                ": the rotation-only model fits the parts of the recording differently (parallax of a close "
+                "scene, moving objects, a clock that jumps or drifts); " + reason)
+        elif np.isfinite(held) and np.isfinite(nom) and not held < nom:
+            verdict, reason = "failed", (f"cross-validation: on pairs it was not fit on the estimate transfers "
+                                         f"features no better than nominal (median {held:.2f} vs {nom:.2f} px)")
+        else:
+            reason += f"; held-out transfer median {held:.2f} px (nominal {nom:.2f} px)"
+    b_sd = max(std[k] for k in keys[3:])
+    spread = float(rb.get("spread_rad_s", float("nan")))
+    lim_b = acc["bias_rad_s"]
+    problems = []
+    if k_sig * b_sd > lim_b:
+        problems.append(f"its one-sigma is {b_sd:.4f} rad/s")
+    if not spread <= lim_b:
+        problems.append(f"image regions disagree on it by {spread:.4f} rad/s (a steady translation with "
+                        f"parallax — walking — looks like a bias to the rotation-only model)")
+    observable = not problems
+    note = (f"gyro bias observable (one-sigma {b_sd:.4f} rad/s, regions agree within {spread:.4f} rad/s)" if observable
+            else f"gyro bias not observable to ±{lim_b:g} rad/s here: " + "; ".join(problems) +
+            " — not a measurement of the gyro's bias")
+    if not observable:
+        for k in keys[3:]:
+            std[k] = max(std[k], spread if np.isfinite(spread) else 0.0)
+        if verdict == "good":
+            reason += "; " + note
+    return replace(res, calibration=replace(cal, std=std), verdict=verdict, reason=reason, cross_validation=cv,
+                   bias_observable=observable, bias_note=note)
