@@ -28,6 +28,9 @@ distributed = pytest.importorskip("distributed")
 # 12 frames: the fewest the sync accepts (it needs 10 frame pairs); 160x120 keeps a frame task ~0.2 s
 TINY = replace(SimConfig(), width=160, height=120, n_frames=12, focal_px=160.0,
                exposure_ns=20_000_000, readout_ns=20_000_000)
+# the recording the plan syncs: at 160x120 its 12 frames synced `good` 2.7 % off in focal until the
+# sync's cross-validation refused that (sync: 2σ within 1 %); at 240x180 they pin it down
+SYNCED = replace(TINY, width=240, height=180, focal_px=240.0)
 FIX = Path(__file__).resolve().parent / "fixtures" / "importers"
 
 
@@ -39,7 +42,7 @@ def recs(tmp_path_factory):
     d = tmp_path_factory.mktemp("batch_in")
     paths = []
     for seed, scene, n in ((3, "astronaut", 12), (4, "coffee", 6)):
-        s, enc = simulate_session(scene, replace(TINY, n_frames=n), rng=seed)
+        s, enc = simulate_session(scene, SYNCED if n == 12 else replace(TINY, n_frames=n), rng=seed)
         if n < 12:
             s = replace(s, calibration=s.truth.calibration)
         p = d / f"{scene}.mcap"
