@@ -16,7 +16,9 @@ from phonedeblur.pipeline import PipelineConfig
 from phonedeblur.recording import write_session
 from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session
 
-CFG = replace(SimConfig(), width=240, height=160, focal_px=250.0, n_frames=14, latent_frames=1,
+# 17 frames: with 14 the sync's cross-validation (5 blocks of 2-3 pairs) leaves focal ±0.58 % and
+# refuses `good` (2σ must be within 1 %); the multi-frame check below needs a good sync
+CFG = replace(SimConfig(), width=240, height=160, focal_px=250.0, n_frames=17, latent_frames=1,
               shake=ShakeConfig(shake_scale=4.0))
 
 
