@@ -1,0 +1,241 @@
+"""Speed at phone resolution and strong blur (issue 18): stage times as ratios to an FFT floor.
+
+    python benchmarks/bench_speed.py targets [--quick] [--only 1080p] [--memory] [--repeat 2]
+    python benchmarks/bench_speed.py blur    [--quick] [--size 1280x720] [--blurs 5 10 20 40 80]
+    python benchmarks/bench_speed.py pixels  [--quick] [--blur 30] [--mp 0.3 1 2 5 12]
+    python benchmarks/bench_speed.py profile [--only 720] [--top 30]
+
+Cases are simulator sessions (``phonedeblur.simulate``) deblurred with the **true**
+calibration and the noise-free truth gyro, so only the deblurring is measured:
+
+* ``720``: the standard 720×480 session (``bench_pipeline.py``'s first session) + 4 helpers;
+* ``1080p``: 1920×1080 + 4 helpers, blur ~40 px;
+* ``12mp``: 4000×3000 single frame, blur ~45 px.
+
+"Blur" is the largest diameter of the path of a scene point during the main frame's
+exposure (:func:`phonedeblur.align.frame_blur_extent_px`, corners and centre). The
+simulator's shake is scaled to hit it: the same seed is first simulated at a small size
+with the focal length scaled alike (the angular motion depends on the seed and the timing
+only), its blur measured, and ``shake_scale`` set in proportion; the blur reached is
+printed (the hand-shake model is not exactly linear in the shake at large angles).
+
+The floor: ``scipy.fft.rfft2`` + ``irfft2`` of one float32 channel of the frame's size
+(default ``workers``, i.e. one thread), best of 10, measured at the start of the same run.
+Every time is reported beside its ratio to that floor: the machine is shared and loaded,
+so absolute times are noisy; the ratios less so.
+
+Stage times are the pipeline's own (:class:`phonedeblur.job.Job` stage timers:
+``kernels``, ``rectify``, ``deconv_main`` (single-frame deconvolution of the main frame),
+``deconv_helpers``, ``align``, ``multiframe``, ``guard``, ``total``). Peak memory
+(``--memory``, a separate pass, since tracing slows allocations): the ``tracemalloc`` peak
+of the deblur above its inputs (numpy arrays are traced; OpenCV's and the FFT library's
+internal scratch and the GL buffers are not), and the process's peak RSS
+(``resource.getrusage``, which includes the simulation).
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import pstats
+import resource
+import sys
+import time
+import tracemalloc
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import scipy.fft as sfft
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from phonedeblur.align import frame_blur_extent_px  # noqa: E402
+from phonedeblur.metrics import psnr  # noqa: E402
+from phonedeblur.motion import orientation_track  # noqa: E402
+from phonedeblur.pipeline import HELPER_DECONV, PipelineConfig, deblur_frame  # noqa: E402
+from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session  # noqa: E402
+
+STAGES = ("kernels", "rectify", "deconv_main", "deconv_helpers", "align", "multiframe", "guard", "total")
+
+
+def fft_floor_s(height: int, width: int, repeat: int = 10) -> float:
+    """Best time of ``irfft2(rfft2(x))`` on one float32 ``(height, width)`` channel."""
+    x = np.random.default_rng(0).random((height, width), dtype=np.float32)
+    best = np.inf
+    for _ in range(repeat):
+        t = time.perf_counter()
+        sfft.irfft2(sfft.rfft2(x), s=x.shape)
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def _config(width, height, n_frames, shake_scale, seed_cfg):
+    return replace(SimConfig(), width=width, height=height, focal_px=width * 0.97, n_frames=n_frames,
+                   latent_frames=1, shake=ShakeConfig(shake_scale=shake_scale), **seed_cfg)
+
+
+def _blur_px(session, index):
+    s = session
+    track = orientation_track(s.truth.gyro, s.truth.calibration, s.device.R_cam_imu)
+    K = s.camera_for(s.truth.calibration).K
+    return frame_blur_extent_px(track, K, s.frames[index], s.truth.calibration.readout_ns)
+
+
+def blur_case(width: int, height: int, blur_px: float, helpers: int, *, scene: str = "astronaut", seed: int = 7):
+    """(session with truth gyro, main index, blur reached px) of a session whose main frame blurs ~``blur_px``."""
+    n = 2 * ((helpers + 1) // 2) + 1
+    idx = n // 2
+    extra = dict(noise_std=0.01, readout_ns=20_000_000)
+    small_w = 320
+    small_h = max(int(round(height * small_w / width)), 32)
+    s0, _ = simulate_session(scene, _config(small_w, small_h, n, 1.0, extra), rng=seed)
+    b0 = _blur_px(s0, idx) * width / small_w
+    scale = blur_px / max(b0, 1e-6)
+    s, _ = simulate_session(scene, _config(width, height, n, scale, extra), rng=seed)
+    return replace(s, gyro=s.truth.gyro), idx, _blur_px(s, idx)
+
+
+def standard_case():
+    """bench_pipeline.py's first 720×480 session (its ``speed`` mode), truth gyro."""
+    from bench_pipeline import sessions
+    name, s, idx = next(sessions(1, 720, 480))
+    return replace(s, gyro=s.truth.gyro), idx, _blur_px(s, idx)
+
+
+CASES = {
+    "720": ("720x480 + 4 helpers (standard session)", lambda q: standard_case(), 4, 0.6),
+    "1080p": ("1920x1080 + 4 helpers, ~40 px", lambda q: blur_case(*((960, 540, 20) if q else (1920, 1080, 40)), 4), 4, 5.0),
+    "12mp": ("4000x3000 single, ~45 px", lambda q: blur_case(*((1000, 750, 12) if q else (4000, 3000, 45)), 0), 0, 8.0),
+}
+
+
+def run_once(session, idx, helpers, config: PipelineConfig | None = None):
+    """(DeblurResult, wall seconds, process CPU seconds) of one deblur with the truth calibration.
+
+    CPU seconds (all threads of this process) are less sensitive than wall time to the
+    other processes on a loaded machine; with 2 threads they can exceed the wall time."""
+    cfg = replace(config or PipelineConfig(), helpers=helpers)
+    c = time.process_time()
+    t = time.perf_counter()
+    r = deblur_frame(session, idx, cfg, calibration=session.truth.calibration)
+    return r, time.perf_counter() - t, time.process_time() - c
+
+
+def peak_memory(session, idx, helpers, config=None):
+    """(tracemalloc peak bytes of one deblur above its inputs, process peak RSS bytes)."""
+    tracemalloc.start()
+    try:
+        run_once(session, idx, helpers, config)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    return peak, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def _print_result(label, r, wall, cpu, floor, session, idx, target=None):
+    ref = session.truth.latent[session.frames[idx].sequence]
+    t = r.timings_s
+    parts = " ".join(f"{k}={t.get(k, 0.0):.3f}" for k in STAGES if k in t)
+    print(f"  {label}: wall {wall:.3f} s = {wall / floor:.0f}x floor (CPU {cpu:.3f} s); tiles {r.kernels.grid.shape}; "
+          f"PSNR single {psnr(r.single_image, ref):.2f} dB, final {psnr(r.image, ref):.2f} dB "
+          f"(blurred {psnr(session.frames[idx].image, ref):.2f})")
+    print(f"    stages s: {parts}")
+    if target is not None:
+        print(f"    target <= {target:g} s: {'met' if wall <= target else 'NOT met'} ({wall:.2f} s)")
+
+
+def targets(args):
+    names = [args.only] if args.only else list(CASES)
+    for name in names:
+        label, make, helpers, target = CASES[name]
+        s, idx, blur = make(args.quick)
+        f = s.frames[idx]
+        floor = fft_floor_s(f.height, f.width)
+        print(f"{name}: {label}{' (--quick: smaller)' if args.quick else ''}: {f.width}x{f.height}, blur "
+              f"{blur:.1f} px; FFT floor {floor * 1e3:.2f} ms; target {target:g} s = {target / floor:.0f}x floor",
+              flush=True)
+        best = None
+        for _ in range(args.repeat):
+            res = run_once(s, idx, helpers)
+            if best is None or res[1] < best[1]:
+                best = res
+        _print_result(f"best of {args.repeat}", *best, floor, s, idx, None if args.quick else target)
+        if args.memory:
+            peak, rss = peak_memory(s, idx, helpers)
+            print(f"    memory: tracemalloc peak {peak / 2**30:.2f} GiB above inputs; process peak RSS "
+                  f"{rss / 2**30:.2f} GiB (includes the simulation)", flush=True)
+
+
+def blur_table(args):
+    w, h = map(int, args.size.split("x"))
+    floor = fft_floor_s(h, w)
+    print(f"time vs blur, {w}x{h} single frame (helpers 0), FFT floor {floor * 1e3:.2f} ms")
+    print(f"{'blur px':>8s} {'tiles':>8s} {'deconv s':>9s} {'x floor':>8s} {'total s':>8s} {'x floor':>8s} {'PSNR':>6s}")
+    for n, b in enumerate(args.blurs):
+        s, idx, blur = blur_case(w, h, b, 0)
+        if n == 0:
+            run_once(s, idx, 0)          # warm-up (first calls: imports, GL context)
+        r, wall, _ = run_once(s, idx, 0)
+        ref = s.truth.latent[s.frames[idx].sequence]
+        d = r.timings_s["deconv_main"]
+        print(f"{blur:8.1f} {str(r.kernels.grid.shape):>8s} {d:9.3f} {d / floor:8.0f} {wall:8.3f} {wall / floor:8.0f} "
+              f"{psnr(r.image, ref):6.2f}", flush=True)
+
+
+def pixel_table(args):
+    print(f"time vs pixels, single frame (helpers 0), blur ~{args.blur:g} px at 1920 px width "
+          f"(scaled with the width), 4:3, height a multiple of 48")
+    print(f"{'size':>10s} {'MP':>5s} {'blur px':>8s} {'tiles':>8s} {'floor ms':>9s} {'deconv s':>9s} {'x floor':>8s} "
+          f"{'total s':>8s} {'x floor':>8s}")
+    for n, mp in enumerate(args.mp):
+        h = max(int(round(np.sqrt(mp * 1e6 * 3 / 4) / 48)) * 48, 48)    # 12 MP: 4032x3024
+        w = h * 4 // 3
+        s, idx, blur = blur_case(w, h, args.blur * w / 1920, 0)
+        floor = fft_floor_s(h, w)
+        if n == 0:
+            run_once(s, idx, 0)          # warm-up
+        r, wall, _ = run_once(s, idx, 0)
+        d = r.timings_s["deconv_main"]
+        print(f"{w}x{h:<5d} {w * h / 1e6:5.1f} {blur:8.1f} {str(r.kernels.grid.shape):>8s} {floor * 1e3:9.2f} "
+              f"{d:9.3f} {d / floor:8.0f} {wall:8.3f} {wall / floor:8.0f}", flush=True)
+
+
+def profile(args):
+    label, make, helpers, _ = CASES[args.only or "720"]
+    s, idx, blur = make(args.quick)
+    run_once(s, idx, helpers)          # warm-up (imports, GL context)
+    pr = cProfile.Profile()
+    pr.enable()
+    one = dict(tile_threads=1, workers=1)
+    r, wall, _ = run_once(s, idx, helpers, PipelineConfig(deconv=replace(PipelineConfig().deconv, **one),
+                                                          helper_deconv=replace(HELPER_DECONV, **one)))
+    pr.disable()
+    print(f"{label}: {wall:.3f} s single-threaded tiles under cProfile, stages "
+          + " ".join(f"{k}={v:.3f}" for k, v in r.timings_s.items()))
+    pstats.Stats(pr).sort_stats("tottime").print_stats(args.top)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("mode", choices=["targets", "blur", "pixels", "profile"])
+    p.add_argument("--quick", action="store_true", help="smaller cases (a smoke run, not the targets)")
+    p.add_argument("--only", default="", choices=["", *CASES], help="targets/profile: one case")
+    p.add_argument("--repeat", type=int, default=1)
+    p.add_argument("--memory", action="store_true", help="targets: also a tracemalloc pass")
+    p.add_argument("--size", default="1280x720", help="blur: frame size")
+    p.add_argument("--blurs", type=float, nargs="+", default=[5, 10, 20, 40, 80])
+    p.add_argument("--blur", type=float, default=30.0, help="pixels: blur at 1920 px width")
+    p.add_argument("--mp", type=float, nargs="+", default=[0.3, 1, 2, 5, 12])
+    p.add_argument("--top", type=int, default=30)
+    args = p.parse_args()
+    if args.quick and args.mode == "blur" and args.size == "1280x720":
+        args.size = "480x320"
+    if args.quick and args.mode == "pixels":
+        args.mp = [m for m in args.mp if m <= 1] or [0.3]
+    {"targets": targets, "blur": blur_table, "pixels": pixel_table, "profile": profile}[args.mode](args)
+
+
+if __name__ == "__main__":
+    main()
