@@ -5,6 +5,8 @@
     python benchmarks/bench_speed.py pixels  [--quick] [--blur 30] [--mp 0.3 1 2 5 12]
     python benchmarks/bench_speed.py profile [--only 720] [--top 30]
 
+(``PYTHONPATH=.`` from the repository root, or the package installed.)
+
 Cases are simulator sessions (``phonedeblur.simulate``) deblurred with the **true**
 calibration and the noise-free truth gyro, so only the deblurring is measured:
 
@@ -39,23 +41,18 @@ import argparse
 import cProfile
 import pstats
 import resource
-import sys
 import time
 import tracemalloc
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import scipy.fft as sfft
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from phonedeblur.align import frame_blur_extent_px  # noqa: E402
-from phonedeblur.metrics import psnr  # noqa: E402
-from phonedeblur.motion import orientation_track  # noqa: E402
-from phonedeblur.pipeline import HELPER_DECONV, PipelineConfig, deblur_frame  # noqa: E402
-from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session  # noqa: E402
+from phonedeblur.align import frame_blur_extent_px
+from phonedeblur.metrics import psnr
+from phonedeblur.motion import orientation_track
+from phonedeblur.pipeline import HELPER_DECONV, PipelineConfig, deblur_frame
+from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session
 
 STAGES = ("kernels", "rectify", "deconv_main", "deconv_helpers", "align", "multiframe", "guard", "total")
 
