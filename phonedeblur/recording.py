@@ -629,6 +629,13 @@ class ReadReport:
     frames: list = field(default_factory=list)
     #: ground-truth latent images that belong to a frame
     latent_images: int = 0
+    #: how the file was read: ``"scan"`` (every record, chunk CRCs checked) or
+    #: ``"summary"`` (the summary section and message indexes: :func:`read_summary_session`)
+    read_mode: str = "scan"
+    #: why the summary could not be used (``read_summary_session`` fell back to the scan)
+    summary_unusable: str = ""
+    #: bytes of the file read (``read_summary_session``; the scan reads them all)
+    bytes_read: int = 0
 
 
 _U64 = struct.Struct("<Q")
@@ -799,8 +806,14 @@ def iter_raw_messages(path: str | Path, report: ReadReport | None = None) -> Ite
             magic = f.read(len(MCAP_MAGIC))
         except OSError as e:
             raise RecordingError(f"{path}: cannot read: {e.strerror}") from e
+        if size == 0:
+            raise RecordingError(f"{path}: empty file (0 bytes): nothing was recorded")
         if magic != MCAP_MAGIC:
             raise RecordingError(f"{path}: not an MCAP file (starts with {magic!r})")
+        if size == len(MCAP_MAGIC):
+            report.truncated = True
+            report.problems.append(f"the file holds only the MCAP magic ({size} bytes): it is empty, or was cut "
+                                   f"right after it was opened")
         schemas: dict[int, str] = {}
         channels: dict[int, tuple[str, str]] = {}
 
@@ -901,6 +914,15 @@ def read_session(path: str | Path, *, limits=None, decode: bool = True) -> tuple
             new_metadata()
         asm.add(m.topic, m.data, m.log_time_ns, m.schema_name)
     new_metadata()
+    try:
+        report.bytes_read = os.path.getsize(report.path)
+    except OSError:
+        pass
+    return _finish_read(asm, report, decode)
+
+
+def _finish_read(asm, report: ReadReport, decode: bool) -> tuple[Session, ReadReport]:
+    """The end of a read (either way): format check, the assembler's session, the report."""
     _check_format(report)
     session = asm.finish(decode=decode)
     if report.truncated:
