@@ -1,11 +1,13 @@
 """Benchmark of the robustness pieces (issue 16): saturated highlights, ringing on the real recordings.
 
-Run from the repository root::
+Run from the repository root (``PYTHONPATH=$PWD``)::
 
     python benchmarks/bench_robust.py saturation [--size 256] [--scenes camera coffee astronaut brick] [--motions 8]
     python benchmarks/bench_robust.py real [--out DIR] [--helpers 4] [recordings/real/*.mcap]
     python benchmarks/bench_robust.py warp [--size 720 1280] [--repeat 20]
-    python benchmarks/bench_robust.py noise [--sessions 24] [--codecs jpeg100 jpeg92 jpeg80 h264:0.25 h264:0.1]
+    python benchmarks/bench_robust.py noise [--sessions 8] [--seed 500] [--codecs jpeg100 jpeg92 jpeg80 h264:0.25 h264:0.1]
+    python benchmarks/bench_robust.py calib [--sessions 8] [--size 400x300] [--helpers 2]
+    python benchmarks/bench_robust.py lam_pipeline [--sessions 8] [--size 480x320]
     python benchmarks/bench_robust.py lam [--sessions 8] [--codecs jpeg100 jpeg92 jpeg80 h264:0.25 h264:0.1]
 
 ``saturation``: a simulator scene (``phonedeblur.simulate.make_canvas``, grey, linear) gets
@@ -43,6 +45,24 @@ busiest and the flattest 256 px windows as PNG.
 invariant) against the previous implementation (``cv2.warpPerspective`` computing the map
 itself, plus the same numpy validity mask), same images and homographies in the same run:
 the time ratio, and the largest output change when ``cv2.setNumThreads`` goes 1 → 2 → 4.
+
+``noise``: :func:`~phonedeblur.deconv.estimate_noise_std` and
+:func:`~phonedeblur.deconv.noise.estimate_noise_level` against the simulator's true σ on the
+main frame of the ``lam`` sessions, per codec. Codecs: ``jpegQ`` (the simulator's JPEG at
+quality Q) and ``h264:B`` (:func:`h264_roundtrip` at B bit/px: libx264 through PyAV, then
+JPEG 95 as the importers store frames).
+
+``lam``: single frame, true calibration and truth gyro (320×240, 7 frames, 8 scenes,
+noise 0.005/0.01/0.02, shake ×2–4): the pipeline's λ rule (``--rule``, ``--floor``), then
+a grid of ``--grid`` octaves around it and half-octaves around the best; the loss of the
+rule against the best λ, per codec (``--json`` keeps the grids and noise measures).
+``lam_pipeline``: the 8 ``bench_pipeline.py quality`` sessions (true calibration, no
+sync), single and multi-frame, the λ rule without the cap against the default.
+
+``calib``: what a wrong calibration costs: strong-blur sessions
+(``bench_multi.strong_session``, 20–65 px) deblurred with the true calibration and with
+one off by focal ×(1 ± U(0, 5 %)), td ± U(0, 3 ms), readout ± U(0, 3 ms) and 3× the gyro
+noise; PSNR single and multi, and the loss.
 """
 
 from __future__ import annotations
@@ -340,12 +360,92 @@ def cmd_noise(args):
     for codec in args.codecs:
         r = {"estimate_noise_std": [], "estimate_noise_level": []}
         for k in range(args.sessions):
-            s, _, sig = lam_session(k, codec, frames=3 if codec.startswith("jpeg") else 7, seed=args.seed)
+            s, _, sig = lam_session(k, codec, seed=args.seed)
             lin = RESP.to_linear(s.frames[len(s.frames) // 2].image)
             r["estimate_noise_std"].append(estimate_noise_std(lin) / sig)
             r["estimate_noise_level"].append(estimate_noise_level(lin) / sig)
         print(f"{codec:10s} {args.sessions:3d}  " + "   ".join(
             f"{n} {np.mean(v):.2f} ({np.min(v):.2f}–{np.max(v):.2f})" for n, v in r.items()), flush=True)
+
+
+def perturbed_calibration(s, rng, focal=0.05, td_ms=3.0, readout_ms=3.0, gyro_noise_x=3.0):
+    """(session with gyro noise × ``gyro_noise_x``, calibration off by focal ×(1 ± U(0, focal)),
+    td ± U(0, td_ms), readout ± U(0, readout_ms)) from the true one; the draws as a dict."""
+    from dataclasses import replace as rep
+
+    from phonedeblur.simulate import SimConfig
+    true = s.truth.calibration
+    d = dict(focal=float(rng.choice([-1, 1]) * rng.uniform(0, focal)),
+             td_ms=float(rng.choice([-1, 1]) * rng.uniform(0, td_ms)),
+             readout_ms=float(rng.choice([-1, 1]) * rng.uniform(0, readout_ms)))
+    cal = rep(true, focal_px=true.focal_px * (1 + d["focal"]), td_ns=true.td_ns + int(d["td_ms"] * 1e6),
+              readout_ns=max(0, true.readout_ns + int(d["readout_ms"] * 1e6)))
+    g = s.gyro
+    extra = SimConfig().gyro_noise_rad_s * np.sqrt(gyro_noise_x ** 2 - 1)      # same white noise, × gyro_noise_x
+    noisy = rep(g, omega_rad_s=g.omega_rad_s + extra * rng.standard_normal(g.omega_rad_s.shape))
+    return rep(s, gyro=noisy), cal, d
+
+
+def cmd_calib(args):
+    """What a wrong calibration costs (issue 16, item 1): the pipeline with the true calibration
+    against the same pipeline with a perturbed one, strong-blur sessions, single and multi."""
+    from bench_multi import strong_session
+
+    from phonedeblur.metrics import psnr
+    from phonedeblur.pipeline import PipelineConfig, deblur_frame
+    w, h = map(int, args.size.split("x"))
+    cfg = PipelineConfig(helpers=args.helpers)
+    rng = np.random.default_rng(args.seed)
+    print(f"{'session':22s} {'blur':>5s} {'focal%':>6s} {'td ms':>6s} {'ro ms':>6s} {'true 1':>7s} {'pert 1':>7s} "
+          f"{'true M':>7s} {'pert M':>7s} {'loss 1':>6s} {'loss M':>6s}")
+    rows = []
+    for k in range(args.first, args.first + args.sessions):
+        s, info = strong_session(k, w, h)
+        idx = len(s.frames) // 2
+        ref = s.truth.latent[s.frames[idx].sequence]
+        R = s.device.R_cam_imu
+        t = deblur_frame(s, idx, cfg, calibration=s.truth.calibration, R_cam_imu=R)
+        sp, cal, d = perturbed_calibration(s, rng)
+        p = deblur_frame(sp, idx, cfg, calibration=cal, R_cam_imu=R)
+        r = [psnr(t.single_image, ref), psnr(p.single_image, ref), psnr(t.image, ref), psnr(p.image, ref)]
+        rows.append(r)
+        print(f"{info['name']:22s} {float(t.kernels.blurriness.mean()):5.1f} {100 * d['focal']:+6.1f} {d['td_ms']:+6.1f} "
+              f"{d['readout_ms']:+6.1f} " + " ".join(f"{v:7.2f}" for v in r) +
+              f" {r[0] - r[1]:6.2f} {r[2] - r[3]:6.2f}", flush=True)
+    a = np.array(rows)
+    print(f"{len(a)} sessions: loss single mean {np.mean(a[:, 0] - a[:, 1]):.2f} dB (worst {np.max(a[:, 0] - a[:, 1]):.2f}), "
+          f"multi mean {np.mean(a[:, 2] - a[:, 3]):.2f} dB (worst {np.max(a[:, 2] - a[:, 3]):.2f}); "
+          f"gain over blurred is not shown (see bench_multi.py quality)")
+
+
+def cmd_lam_pipeline(args):
+    """The λ rule's cap on the standard sessions (``bench_pipeline.sessions``: the 8 of
+    ``bench_pipeline.py quality``), true calibration (no sync), single and multi-frame:
+    the "auto" rule without the cap (lambda_noise_floor 1e-9, as before) against the default."""
+    from bench_pipeline import sessions
+
+    from phonedeblur.metrics import psnr
+    from phonedeblur.pipeline import PipelineConfig, deblur_frame
+    variants = {"uncapped": PipelineConfig(lambda_noise_floor=1e-9), "default": PipelineConfig()}
+    if args.measured:
+        variants["measured"] = PipelineConfig(lambda_per_noise="measured")
+    w, h = map(int, args.size.split("x"))
+    print(f"{'session':28s} {'blurred':>7s} " + " ".join(f"{n + ' 1':>12s} {n + ' M':>12s}" for n in variants))
+    rows = []
+    for name, s, idx in sessions(args.sessions, w, h):
+        ref = s.truth.latent[s.frames[idx].sequence]
+        r = [psnr(s.frames[idx].image, ref)]
+        for cfg in variants.values():
+            out = deblur_frame(s, idx, cfg, calibration=s.truth.calibration, R_cam_imu=s.device.R_cam_imu)
+            r += [psnr(out.single_image, ref), psnr(out.image, ref)]
+        rows.append(r)
+        print(f"{name:28s} " + " ".join(f"{v:12.2f}" if i else f"{v:7.2f}" for i, v in enumerate(r)), flush=True)
+    m = np.mean(rows, axis=0)
+    print(f"{'mean':28s} " + " ".join(f"{v:12.2f}" if i else f"{v:7.2f}" for i, v in enumerate(m)))
+    d = np.array(rows)
+    for j, n in enumerate(list(variants)[1:], start=1):
+        print(f"{n} - uncapped: single {np.mean(d[:, 1 + 2 * j] - d[:, 1]):+.2f} dB (min {np.min(d[:, 1 + 2 * j] - d[:, 1]):+.2f}), "
+              f"multi {np.mean(d[:, 2 + 2 * j] - d[:, 2]):+.2f} dB (min {np.min(d[:, 2 + 2 * j] - d[:, 2]):+.2f})")
 
 
 def cmd_lam(args):
@@ -368,7 +468,10 @@ def cmd_lam(args):
         return config.lambda_per_noise / max(noise_std, 1e-4)
 
     base = PipelineConfig(helpers=0, lambda_per_noise=args.rule)
-    print(f"rule: lambda_per_noise={args.rule!r}; sessions from seed {args.seed}")
+    if args.floor is not None:
+        base = rep(base, lambda_noise_floor=args.floor)
+    print(f"rule: lambda_per_noise={args.rule!r}, lambda_noise_floor={base.lambda_noise_floor}; "
+          f"sessions from seed {args.seed}")
     print(f"{'session':14s} {'codec':9s} {'σ true':>7s} {'σ est':>7s} {'λ rule':>8s} {'PSNR rule':>9s} "
           f"{'λ best':>8s} {'PSNR best':>9s} {'loss':>6s}  grid (log2 λ/λ_rule: PSNR)")
     rows = []
@@ -435,10 +538,22 @@ def main(argv=None):
     p.add_argument("--repeat", type=int, default=20)
     p.set_defaults(fn=cmd_warp)
     p = sub.add_parser("noise")
-    p.add_argument("--sessions", type=int, default=24)
-    p.add_argument("--seed", type=int, default=700, help="first simulator seed")
+    p.add_argument("--sessions", type=int, default=8)
+    p.add_argument("--seed", type=int, default=500, help="first simulator seed (500: the sessions of lam)")
     p.add_argument("--codecs", nargs="+", default=["jpeg100", "jpeg92", "jpeg80", "h264:0.25", "h264:0.1"])
     p.set_defaults(fn=cmd_noise)
+    p = sub.add_parser("calib")
+    p.add_argument("--sessions", type=int, default=8)
+    p.add_argument("--first", type=int, default=0)
+    p.add_argument("--size", default="400x300")
+    p.add_argument("--helpers", type=int, default=2)
+    p.add_argument("--seed", type=int, default=16, help="seed of the calibration errors")
+    p.set_defaults(fn=cmd_calib)
+    p = sub.add_parser("lam_pipeline")
+    p.add_argument("--sessions", type=int, default=8)
+    p.add_argument("--size", default="480x320")
+    p.add_argument("--measured", action="store_true", help="also lambda_per_noise='measured'")
+    p.set_defaults(fn=cmd_lam_pipeline)
     p = sub.add_parser("lam")
     p.add_argument("--sessions", type=int, default=8)
     p.add_argument("--codecs", nargs="+", default=["jpeg100", "jpeg92", "jpeg80", "h264:0.25", "h264:0.1"])
@@ -448,6 +563,8 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=500, help="first simulator seed")
     p.add_argument("--rule", default="auto", type=lambda v: v if v in ("measured", "auto") else float(v),
                    help="PipelineConfig.lambda_per_noise under test: auto (default), measured or a number")
+    p.add_argument("--floor", type=float, help="PipelineConfig.lambda_noise_floor (default: its default; "
+                   "1e-9: the auto rule without its cap, as before issue 16)")
     p.set_defaults(fn=cmd_lam)
     args = ap.parse_args(argv)
     args.fn(args)
