@@ -239,7 +239,7 @@ def _mutate(rng, mtype, payload, others):
     from recorder_protocol.phonedeblur_pb2 import SyncCalibration
 
     def wi():
-        return int(rng.choice(_WILD_INTS)) + (int(rng.integers(-3, 4)) if rng.random() < 0.5 else 0)
+        return _WILD_INTS[int(rng.integers(0, len(_WILD_INTS)))] + (int(rng.integers(-3, 4)) if rng.random() < 0.5 else 0)
 
     def wf():
         return float(rng.choice(_WILD_FLOATS))
@@ -272,9 +272,9 @@ def _mutate(rng, mtype, payload, others):
         f = FrameInfo.FromString(payload)
         field = str(rng.choice(["sequence", "timestamp_ns", "exposure_ns", "readout_ns", "width", "height", "iso"]))
         if field in ("width", "height"):
-            setattr(f, field, int(rng.choice([0, 1, 2, 47, 65, 4096, 65535, 2**32 - 1])))
+            setattr(f, field, [0, 1, 2, 47, 65, 4096, 65535, 2**32 - 1][int(rng.integers(0, 8))])
         elif field == "sequence":
-            f.sequence = int(rng.choice([0, 1, 2**64 - 1]))
+            f.sequence = [0, 1, 2**64 - 1][int(rng.integers(0, 3))]
         elif field == "iso":
             f.iso = wf()
         else:

@@ -7,7 +7,10 @@ turn, true td drawn per seed) is replayed through the live pipeline with the syn
 error against the simulator's truth is divided by the stated one-sigma (``z``); printed:
 per seed the estimate, σ, error and z; then over all initialised seeds the fraction with
 ``|z| ≤ 1`` and ``|z| ≤ 2`` (a calibrated Gaussian σ gives 68 % and 95 %) and the RMS of z
-(1 when calibrated).
+(1 when calibrated), for the one-sigmas as the sync states them (its covariance times the
+residual variance factor, which shrinks them when the residuals are small) and as the
+live hook states them (the factor applied only when it widens; ``SyncHook._honest_std``),
+both from the same run. Seeds 0–11 were used to choose the rule; report on others.
 
 Run: ``python benchmarks/live_sync_coverage.py [--seeds 12] [--first 0]``
 (a few seconds per seed; noisy timings do not matter here).
@@ -52,13 +55,17 @@ def one(seed: int, tmp: Path) -> dict:
     truth = session.truth.calibration
     if isinstance(s, dict):
         row["raw"] = {k: s.get(k) for k in ("residual_after_px", "median_after_px", "n_pairs", "n_updates",
-                                            "cross_validation", "std_inflation")}
+                                            "variance_factor")}
         row["truth"] = {n: tv(truth) for n, _, _, tv in PARAMS}
     if row["initialised"]:
+        # as the sync states it (P scaled by the variance factor, also when it shrinks) and
+        # as the live hook states it now (the factor only when it widens)
+        shrink = np.sqrt(min(1.0, s.get("variance_factor", 1.0)))
         for name, key, skey, tv in PARAMS:
             est, sd = s[key], s[skey]
             err = est - tv(truth)
             row[name] = (est, sd, err, err / sd if sd and np.isfinite(sd) and sd > 0 else float("nan"))
+            row[name + "_before"] = err / (sd * shrink) if sd and np.isfinite(sd) and sd > 0 else float("nan")
     return row
 
 
@@ -85,12 +92,15 @@ def main() -> None:
         Path(args.json).write_text(json.dumps(rows, indent=1, default=float))
     ok = [r for r in rows if r["initialised"]]
     print(f"\n{len(ok)} of {len(rows)} seeds initialised")
-    for name, *_ in PARAMS:
-        z = np.array([r[name][3] for r in ok], float)
-        z = z[np.isfinite(z)]
-        if z.size:
-            print(f"{name:8s}: |z|<=1 {np.mean(np.abs(z) <= 1):5.0%}  |z|<=2 {np.mean(np.abs(z) <= 2):5.0%}  "
-                  f"RMS z {np.sqrt(np.mean(z ** 2)):.2f}  (n={z.size}; calibrated: 68 %, 95 %, 1.0)")
+    for label, pick in (("stated by the sync (P·factor)", lambda r, n: r[n + "_before"]),
+                        ("stated by live (P·max(1, factor))", lambda r, n: r[n][3])):
+        print(label)
+        for name, *_ in PARAMS:
+            z = np.array([pick(r, name) for r in ok], float)
+            z = z[np.isfinite(z)]
+            if z.size:
+                print(f"  {name:8s}: |z|<=1 {np.mean(np.abs(z) <= 1):5.0%}  |z|<=2 {np.mean(np.abs(z) <= 2):5.0%}  "
+                      f"RMS z {np.sqrt(np.mean(z ** 2)):.2f}  (n={z.size}; calibrated: 68 %, 95 %, 1.0)")
 
 
 if __name__ == "__main__":

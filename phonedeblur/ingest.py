@@ -14,7 +14,8 @@ Rules (``docs/recording-format.md``, "Reading rules"):
   size that ``frame_info`` and the camera calibration say; otherwise the frame is skipped
   (never decoded). Frames must come in time order; a later part of an older frame, or
   parts that never find their partner (at most ``max_pending_parts`` wait), are dropped.
-* Gyro samples must be finite and strictly increasing across and within batches: a
+* Gyro samples must be finite, within ``max_gyro_rate_rad_s`` on every axis, and
+  strictly increasing across and within batches: a
   sample not after the last kept one is dropped, and so is a lone sample that jumps
   ahead of its successor (a spike: judged against the samples kept, not against raw
   neighbours), so one bad timestamp costs one sample.
@@ -89,6 +90,10 @@ class IngestLimits:
     keep_truth : bool
         Keep the simulator's ground truth (latent images, truth gyro); the live path
         counts those topics without keeping them.
+    max_gyro_rate_rad_s : float
+        A gyro sample with an axis beyond this is dropped and counted (assumed bound:
+        1000 rad/s, 14× the widest phone gyro range of ±4000 °/s ≈ 70 rad/s; such a value
+        is no measurement, and integrating it overflows).
     """
 
     max_image_pixels: int = MAX_IMAGE_PIXELS
@@ -97,6 +102,7 @@ class IngestLimits:
     max_listed_problems: int = 200
     keep_image_data: bool = True
     keep_truth: bool = True
+    max_gyro_rate_rad_s: float = 1000.0
 
 
 @dataclass
@@ -137,11 +143,14 @@ class _GyroStore:
         self.samples = 0
         self.end_ns: int | None = None
 
-    def add(self, t: np.ndarray, w: np.ndarray) -> tuple[GyroSeries | None, int, int]:
-        """Append a batch; returns (the samples kept or None, non-finite dropped, out of order dropped)."""
+    def add(self, t: np.ndarray, w: np.ndarray, max_rate: float = np.inf) -> tuple[GyroSeries | None, int, int, int]:
+        """Append a batch; returns (the samples kept or None, non-finite dropped, beyond
+        ``max_rate`` dropped, out of order dropped)."""
         finite = np.all(np.isfinite(w), axis=1)
         bad_value = int((~finite).sum())
-        t, w = t[finite], w[finite]
+        in_range = finite & np.all(np.abs(np.where(np.isfinite(w), w, 0.0)) <= max_rate, axis=1)
+        beyond = int((finite & ~in_range).sum())
+        t, w = t[in_range], w[in_range]
         keep = np.ones(t.size, bool)
         last = self.end_ns
         if t.size and (last is not None and t[0] <= last or t.size > 1 and np.any(np.diff(t) <= 0)):
@@ -156,13 +165,13 @@ class _GyroStore:
         bad_order = int((~keep).sum())
         t, w = t[keep], w[keep]
         if not t.size:
-            return None, bad_value, bad_order
+            return None, bad_value, beyond, bad_order
         self._t.append(t)
         self._w.append(w)
         self._cache = None
         self.samples += int(t.size)
         self.end_ns = int(t[-1])
-        return GyroSeries(t, w), bad_value, bad_order
+        return GyroSeries(t, w), bad_value, beyond, bad_order
 
     def series(self) -> GyroSeries:
         if self._cache is None:
@@ -323,9 +332,13 @@ class SessionAssembler:
             self.problem(f"bad {topic} batch", str(e))
             return None
         store = self.gyro_store if topic == TOPIC_GYRO else self.truth_gyro_store
-        kept, bad_value, bad_order = store.add(t, w)
+        kept, bad_value, beyond, bad_order = store.add(t, w, self.limits.max_gyro_rate_rad_s)
         if bad_value:
             self.problem(f"{topic}: non-finite samples", f"{where}: {bad_value} non-finite sample(s) dropped")
+        if beyond:
+            self.problem(f"{topic}: samples beyond the gyro range",
+                         f"{where}: {beyond} sample(s) beyond ±{self.limits.max_gyro_rate_rad_s:g} rad/s dropped "
+                         f"(IngestLimits.max_gyro_rate_rad_s)")
         if bad_order:
             self.problem(f"{topic}: samples out of order or repeated",
                          f"{where}: {bad_order} sample(s) out of order or repeated dropped")

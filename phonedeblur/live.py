@@ -367,9 +367,48 @@ class SyncHook(FrameHook):
         if self.filter is not None:
             try:
                 r = self.filter.result()
-                out["sync"] = r.summary() if hasattr(r, "summary") else str(r)
+                out["sync"] = self._honest_std(r) if hasattr(r, "summary") else str(r)
             except PhonedeblurError as e:
                 out["sync"] = f"failed: {e}"
+        return out
+
+    def _honest_std(self, result) -> dict:
+        """The result's summary with one-sigmas no smaller than the filter's own.
+
+        The sync scales the EKF covariance by the a-posteriori variance factor (mean
+        squared residual / ``pixel_sigma_px²``). On the live link's sessions the residuals
+        are far below the assumed 0.5 px (0.05–0.33 px RMS), so the factor shrank the
+        one-sigmas 3–13×, while the errors are dominated by what per-feature noise does not
+        describe (errors shared by the features of a pair and by neighbouring pairs, model
+        approximations): over 12 simulated sessions only 67 % (td), 17 % (focal) and 42 %
+        (readout) of the errors were within the stated 2σ
+        (``benchmarks/live_sync_coverage.py``). The factor is therefore applied only when
+        it inflates: ``P = P_ekf · max(1, factor)`` (the status line already showed
+        ``P_ekf``). The verdict is re-checked against ``max_std`` with these one-sigmas."""
+        from .sync.ekf import calibration_from_state
+
+        out = result.summary()
+        ekf = self.filter.ekf
+        P = np.asarray(result.covariance, float)
+        if ekf is None or not np.all(np.isfinite(P)) or not P[0, 0] > 0 or not ekf.P[0, 0] > 0:
+            return out
+        factor = float(P[0, 0] / ekf.P[0, 0])
+        cal = calibration_from_state(ekf.x, ekf.P * max(1.0, factor))
+        s = cal.std
+        out.update(td_std_ms=s["td_ns"] / 1e6, focal_std_px=s["focal_px"], readout_std_ms=s["readout_ns"] / 1e6,
+                   bias_std_rad_s=[s[f"bias_{a}_rad_s"] for a in "xyz"], variance_factor=factor,
+                   std_note=("one-sigmas of the EKF (pixel_sigma_px noise model); the residual variance factor "
+                             f"{factor:.3g} is applied only when > 1"))
+        ms = self.config.max_std
+        wide = []
+        if out["td_std_ms"] > ms["td_ms"]:
+            wide.append(f"td std {out['td_std_ms']:.2f} ms > {ms['td_ms']} ms")
+        if out["focal_std_px"] / max(cal.focal_px, 1e-9) > ms["focal_rel"]:
+            wide.append(f"focal std {100 * out['focal_std_px'] / cal.focal_px:.1f} % > {100 * ms['focal_rel']:.0f} %")
+        if self.config.estimate_readout and out["readout_std_ms"] > ms["readout_ms"]:
+            wide.append(f"readout std {out['readout_std_ms']:.2f} ms > {ms['readout_ms']} ms")
+        if wide and out["verdict"] == "good":
+            out["verdict"], out["reason"] = "weak_motion", "; ".join(wide)
         return out
 
 

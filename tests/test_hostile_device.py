@@ -214,3 +214,24 @@ def test_reserved_types_are_counted_and_shown(small_recording, tmp_path, kind):
     assert s.ended_by == "goodbye" and s.frames == 6
     assert s.source_stats["unknown_types"] == 5
     json.dumps(s.source_stats)
+
+
+def test_a_gyro_rate_beyond_any_gyro_range_costs_one_sample(small_recording, small_session, tmp_path):
+    """Found by ``fuzz_framing.py --pipeline``: a finite but absurd rate (1e300 rad/s)
+    was kept and overflowed the integration (NaN orientations). Samples beyond
+    ``IngestLimits.max_gyro_rate_rad_s`` are dropped and counted, on the link and in the file."""
+    import warnings
+
+    hello, msgs = device_messages(small_recording)
+    k = [i for i, m in enumerate(msgs) if m[0] == MsgType.GYRO][2]
+    b = GyroBatch.FromString(msgs[k][2])
+    b.omega_y_rad_s[4] = 1e300
+    msgs[k] = (MsgType.GYRO, msgs[k][1], b.SerializeToString())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        s, _, out = play("socket", hello, msgs, tmp_path)
+        session, report = read_session(out)
+    assert s.gyro_samples == len(small_session.gyro) - 1
+    assert s.problems == {"/imu/gyro: samples beyond the gyro range": 1}
+    assert report.problem_counts == {"/imu/gyro: samples beyond the gyro range": 1}
+    assert len(session.gyro) == len(small_session.gyro) - 1 and np.all(np.abs(session.gyro.omega_rad_s) < 1e3)

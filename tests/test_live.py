@@ -258,6 +258,11 @@ def _good_live_sync(sync_out: dict, truth) -> None:
     assert abs(sync_out["td_ms"] - truth.td_ns / 1e6) < 1.0
     assert abs(sync_out["focal_px"] / truth.focal_px - 1) < 0.02
     assert abs(sync_out["readout_ms"] - truth.readout_ns / 1e6) < 1.5
+    # the stated one-sigmas cover the errors (was: td 12.24 ± 0.065 ms against 12.0, 3.7σ);
+    # the stream and so the estimate are the same on every run (no drops; see the socket test)
+    for key, std, true in (("td_ms", "td_std_ms", truth.td_ns / 1e6), ("focal_px", "focal_std_px", truth.focal_px),
+                           ("readout_ms", "readout_std_ms", truth.readout_ns / 1e6)):
+        assert abs(sync_out[key] - true) <= 2 * sync_out[std], (key, sync_out[key], sync_out[std], true)
 
 
 def test_live_sync_initialises_while_streaming_over_a_socket(stream150):
