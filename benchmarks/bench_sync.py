@@ -6,6 +6,7 @@
     python benchmarks/bench_sync.py real
     python benchmarks/bench_sync.py realistic [--seeds 50] [--seconds 2.5]
     python benchmarks/bench_sync.py segments [--data DIR]
+    python benchmarks/bench_sync.py burst [--seeds 6]
 
 ``table``: sessions from the simulator (480x320, 30 fps, exposure 5–10 ms) with true td
 uniform in [-80, 80] ms, focal 400 px with the nominal off by up to ±20 %, readout
@@ -39,6 +40,16 @@ readout ≤ 1 ms, bias ≤ 2e-3 rad/s, and how often the verdict is ``good`` wit
 ``segments``: the issue-15 real cases, each synced once with the default config: CC9
 (103 frames), MARS Honor V10 (25 frames) and the VideoIMUCapture segments where the phone
 itself moves (records 0–59, 110–199, 520–632); frames larger than 700 px wide are halved.
+
+``burst``: 5-frame bursts calibrated by a device profile (#15): per simulated phone (320x240,
+true td uniform in ±60 ms, focal 250–350 px with the nominal ±15 % off, readout 10–30 ms,
+its nominal td 0), two 2.5 s recordings of textured scenes make a profile
+(``profile_from_results`` of their sync results); then a 5-frame white-dots burst of the
+same phone (exposure 30 ms, blur about 10–15 px) is deblurred's input: its kernels, rendered
+from the *measured* gyro with the profile's calibration, are compared with the observed
+dots (``white_dots.match_dots``, seed 001's check; NCC ≥ 0.9 is the accuracy of #3). Same
+run, same dots: the true calibration (the ceiling) and the burst's nominal calibration (the
+floor). Also the burst synced alone (must refuse, saying what is missing).
 
 ``real``: the VideoIMUCapture and CC9 recordings of ``shared/data/real`` through
 :mod:`phonedeblur.importers` (frames halved in size for speed, intrinsics scaled, focal
@@ -314,9 +325,13 @@ def realistic_config(seed: int, seconds: float):
 
 
 def realistic(seeds: int, seconds: float, first: int = 0, kinds=None) -> int:
-    print("| seed | kind | verdict | td err (ms) | focal err (%) | readout err (ms) | bias err (rad/s) | "
-          "exposure (ms) true/used | sync (s) | reason |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    """Run with ``min_good_score`` 0 so that both verdicts come from one run: as shipped
+    (``SyncConfig().min_good_score``: ``good`` also needs the explained fraction above it — the
+    gate turns ``good`` into ``failed`` and nothing else) and without that gate."""
+    gate = SyncConfig().min_good_score
+    print("| seed | kind | verdict | score | td err (ms) | focal err (%) | readout err (ms) | bias err (rad/s) | "
+          "bias claimed | exposure (ms) true/used | sync (s) | reason |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     rows = []
     for seed in range(first, first + seeds):
         kind, cfg, scene = realistic_config(seed, seconds)
@@ -324,29 +339,44 @@ def realistic(seeds: int, seconds: float, first: int = 0, kinds=None) -> int:
             continue
         s, _ = simulate_session(scene, cfg, rng=seed)
         t = time.perf_counter()
-        r = synchronise(s)
+        r = synchronise(s, SyncConfig(min_good_score=0.0))
         el = time.perf_counter() - t
         c, tr = r.calibration, s.truth.calibration
         e = ((c.td_ns - tr.td_ns) / 1e6, 100 * (c.focal_px / tr.focal_px - 1), (c.readout_ns - tr.readout_ns) / 1e6,
              float(np.abs(c.bias_rad_s - tr.bias_rad_s).max()))
-        rows.append((kind, r.verdict, e))
-        print(f"| {seed} | {kind} | {r.verdict} | {e[0]:+.3f} | {e[1]:+.2f} | {e[2]:+.2f} | {e[3]:.1e} | "
-              f"{cfg.exposure_ns / 1e6:.1f}/{r.exposure_ms:.1f} | {el:.1f} | {r.reason[:90]} |", flush=True)
-    good = [e for _, v, e in rows if v == "good"]
-    print(f"\n{len(rows)} sessions; verdicts: " + ", ".join(f"{v} {sum(1 for _, x, _ in rows if x == v)}"
-                                                        for v in ("good", "weak_motion", "failed")))
-    print("by kind (good/total): " + ", ".join(f"{k} {sum(1 for kk, v, _ in rows if kk == k and v == 'good')}/"
-                                               f"{sum(1 for kk, _, _ in rows if kk == k)}" for k in KINDS))
-    if good:
-        a = np.abs(np.array(good))
-        within = np.sum((a[:, 0] <= 0.5) & (a[:, 1] <= 1) & (a[:, 2] <= 1) & (a[:, 3] <= 2e-3))
-        print(f"where good ({len(good)}): max |td| {a[:, 0].max():.3f} ms, focal {a[:, 1].max():.2f} %, readout "
-              f"{a[:, 2].max():.2f} ms, bias {a[:, 3].max():.1e} rad/s; within all four bounds: {within}/{len(good)}")
-        print(f"  median |td| {np.median(a[:, 0]):.3f} ms, focal {np.median(a[:, 1]):.2f} %, readout "
-              f"{np.median(a[:, 2]):.2f} ms, bias {np.median(a[:, 3]):.1e} rad/s")
-    wrong = [(k, e) for k, v, e in rows if v == "good" and (abs(e[0]) > 2 or abs(e[1]) > 2)]
-    print(f"good with |td err| > 2 ms or focal err > 2 %: {len(wrong)} of {len(rows)} (target: never)"
-          + "".join(f"\n  {k}: td {e[0]:+.2f} ms, focal {e[1]:+.2f} %" for k, e in wrong))
+        score = r.coarse.score if r.coarse is not None else float("nan")
+        exposure = (cfg.exposure_ns / 1e6, r.exposure_ms) if r.exposure_note.startswith("assumed") else None
+        rows.append(dict(kind=kind, verdict=r.verdict, score=score, e=e, bias=r.bias_observable, exposure=exposure))
+        print(f"| {seed} | {kind} | {r.verdict} | {score:.3f} | {e[0]:+.3f} | {e[1]:+.2f} | {e[2]:+.2f} | {e[3]:.1e} | "
+              f"{'yes' if r.bias_observable else 'no'} | {cfg.exposure_ns / 1e6:.1f}/{r.exposure_ms:.1f} | {el:.1f} | "
+              f"{r.reason[:90]} |", flush=True)
+    for label, good_of in ((f"as shipped (good also needs explained fraction >= {gate})",
+                            lambda x: x["verdict"] == "good" and x["score"] >= gate),
+                           ("without the explained-fraction gate", lambda x: x["verdict"] == "good")):
+        good = [x for x in rows if good_of(x)]
+        print(f"\n## {label}: {len(rows)} sessions (seeds {first}–{first + seeds - 1}), good {len(good)}")
+        print("by kind (good/total): " + ", ".join(f"{k} {sum(1 for x in good if x['kind'] == k)}/"
+                                                   f"{sum(1 for x in rows if x['kind'] == k)}" for k in KINDS))
+        if good:
+            a = np.abs(np.array([x["e"] for x in good]))
+            within = np.sum((a[:, 0] <= 0.5) & (a[:, 1] <= 1) & (a[:, 2] <= 1))
+            print(f"where good: max |td| {a[:, 0].max():.3f} ms, focal {a[:, 1].max():.2f} %, readout "
+                  f"{a[:, 2].max():.2f} ms; within |td| <= 0.5 ms, focal <= 1 %, readout <= 1 ms: {within}/{len(good)}; "
+                  f"median |td| {np.median(a[:, 0]):.3f} ms, focal {np.median(a[:, 1]):.2f} %, readout "
+                  f"{np.median(a[:, 2]):.2f} ms")
+            b = np.array([x["e"][3] for x in good if x["bias"]])
+            print(f"bias claimed (observable) on {b.size}/{len(good)}; where claimed within 2e-3 rad/s: "
+                  f"{int(np.sum(b <= 2e-3))}/{b.size}" + (f", max {b.max():.1e}" if b.size else "") +
+                  f"; not claimed: {len(good) - b.size} (bias error there up to "
+                  f"{max([x['e'][3] for x in good if not x['bias']], default=float('nan')):.1e} rad/s)")
+        wrong = [x for x in good if abs(x["e"][0]) > 2 or abs(x["e"][1]) > 2]
+        print(f"good with |td err| > 2 ms or focal err > 2 %: {len(wrong)} of {len(rows)} (target: never)"
+              + "".join(f"\n  {x['kind']}: td {x['e'][0]:+.2f} ms, focal {x['e'][1]:+.2f} %" for x in wrong))
+    ex = [x["exposure"] for x in rows if x["exposure"] is not None]
+    if ex:
+        ok = [abs(u - t) <= max(0.15 * t, 2.0) for t, u in ex]
+        print(f"\nexposure assumed in the metadata: estimated within 15 % or 2 ms on {sum(ok)}/{len(ex)} "
+              f"(errors {', '.join(f'{u - t:+.1f}' for t, u in ex)} ms)")
     return 0
 
 
@@ -375,9 +405,77 @@ def segments(data: Path = REAL) -> int:
     return 0
 
 
+def burst(phones: int, seconds: float = 2.5) -> int:
+    from phonedeblur.errors import PhonedeblurError
+    from phonedeblur.kernels import KernelConfig
+    from phonedeblur.motion import orientation_track
+    from phonedeblur.response import GammaResponse
+    from phonedeblur.simulate import ShakeConfig
+    from phonedeblur.sync.profile import apply_profile, profile_from_results
+    from white_dots import match_dots
+
+    def dots_ncc(b, cal, K):
+        resp = GammaResponse(b.metadata["simulator_gamma"])
+        track = orientation_track(b.gyro, cal, b.device.R_cam_imu)
+        out = []
+        for f in b.frames:
+            obs = resp.to_linear(f.image).mean(axis=2)
+            lat = resp.to_linear(b.truth.latent[f.sequence]).mean(axis=2)
+            m = match_dots(obs, lat, track, K, f, readout_ns=cal.readout_ns,
+                           t_ref_ns=f.mid_exposure_ns(b.truth.calibration.readout_ns), config=KernelConfig())
+            out.append(m.ncc)
+        return np.concatenate(out)
+
+    print("| phone | td true (ms) | focal true/nominal | readout (ms) | recordings good | profile td err (ms) | "
+          "focal err (%) | readout err (ms) | burst alone | min NCC profile | truth | nominal | profile ≥ 0.9 |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    rows = []
+    for p in range(phones):
+        g = np.random.default_rng(7000 + p)
+        focal = float(g.uniform(250, 350))
+        phone = dict(width=320, height=240, focal_px=focal, td_ns=int(g.uniform(-60e6, 60e6)),
+                     readout_ns=int(g.uniform(10e6, 30e6)), nominal_focal_px=focal * (1 + g.uniform(-0.15, 0.15)),
+                     nominal_td_ns=0, nominal_readout_ns=16_700_000, bias_rad_s=tuple(g.uniform(-0.005, 0.005, 3)))
+        sessions = [simulate_session(scene, SimConfig(n_frames=int(round(30 * seconds)), exposure_ns=8_000_000,
+                                                      **phone), rng=100 * p + k)[0]
+                    for k, scene in enumerate(("astronaut", "coffee"))]
+        results = [synchronise(s) for s in sessions]
+        n_good = sum(r.verdict == "good" for r in results)
+        b = simulate_session("dots", SimConfig(n_frames=5, exposure_ns=30_000_000, noise_std=0.0002, jpeg_quality=98,
+                                               shake=ShakeConfig(shake_scale=8.0), dots_spacing_px=48,
+                                               gyro_margin_ns=300_000_000, **phone), rng=100 * p + 9)[0]
+        alone = synchronise(b)
+        tr = b.truth.calibration
+        try:
+            prof = profile_from_results(sessions, results)
+        except PhonedeblurError as e:
+            print(f"| {p} | {tr.td_ns / 1e6:.1f} | {focal:.0f}/{phone['nominal_focal_px']:.0f} | "
+                  f"{tr.readout_ns / 1e6:.1f} | 0/2 | no profile: {str(e)[:60]} | | | {alone.verdict} | | | | |")
+            rows.append(None)
+            continue
+        pb = apply_profile(b, prof)
+        n_prof = dots_ncc(pb, pb.calibration, pb.camera.K)
+        n_true = dots_ncc(b, tr, b.camera.with_focal(tr.focal_px).K)
+        n_nom = dots_ncc(b, b.calibration, b.camera.K)
+        e = (prof.td_ms - tr.td_ns / 1e6, 100 * (prof.focal_px / tr.focal_px - 1), prof.readout_ms - tr.readout_ns / 1e6)
+        ok = bool(n_prof.min() >= 0.9)
+        rows.append((ok, n_prof.min(), n_true.min(), n_nom.min()))
+        print(f"| {p} | {tr.td_ns / 1e6:.1f} | {focal:.0f}/{phone['nominal_focal_px']:.0f} | {tr.readout_ns / 1e6:.1f} | "
+              f"{n_good}/2 | {e[0]:+.3f} | {e[1]:+.2f} | {e[2]:+.2f} | {alone.verdict} | {n_prof.min():.3f} "
+              f"({n_prof.size} dots) | {n_true.min():.3f} | {n_nom.min():.3f} | {'yes' if ok else 'NO'} |", flush=True)
+        if p == 0:
+            print(f"  burst alone: {alone.reason}")
+    made = [r for r in rows if r is not None]
+    print(f"\n{len(made)} of {len(rows)} phones got a profile; burst kernels with the profile: min NCC ≥ 0.9 on "
+          f"{sum(r[0] for r in made)}/{len(made)}" + (f"; worst min NCC profile {min(r[1] for r in made):.3f}, truth "
+                                                      f"{min(r[2] for r in made):.3f}, nominal "
+                                                      f"{min(r[3] for r in made):.3f}" if made else ""))
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("what", choices=("table", "throughput", "live", "real", "realistic", "segments"))
+    p.add_argument("what", choices=("table", "throughput", "live", "real", "realistic", "segments", "burst"))
     p.add_argument("--seeds", type=int, default=10)
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--first", type=int, default=0, help="realistic: first seed")
@@ -392,6 +490,8 @@ def main(argv=None) -> int:
         return live(a.seconds)
     if a.what == "segments":
         return segments(a.data)
+    if a.what == "burst":
+        return burst(a.seeds, a.seconds if a.seconds != 10.0 else 2.5)
     if a.what == "realistic":
         return realistic(a.seeds, a.seconds if a.seconds != 10.0 else 2.5, a.first,
                          a.kinds.split(",") if a.kinds else None)

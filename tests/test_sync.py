@@ -464,7 +464,7 @@ def test_stated_lens_distortion_is_undone_before_the_fit():
     assert undistort_pairs([p], plain.camera)[0] is p
 
 
-def test_calibrate_saves_a_profile_that_calibrates_a_five_frame_burst(tmp_path, capsys):
+def test_calibrate_saves_a_profile_that_calibrates_a_five_frame_burst(tmp_path, capsys, monkeypatch):
     from phonedeblur.cli import main
     from phonedeblur.recording import read_session, write_session
     from phonedeblur.sync.profile import load_profile
@@ -509,6 +509,30 @@ def test_calibrate_saves_a_profile_that_calibrates_a_five_frame_burst(tmp_path, 
     assert main(["sync", str(tmp_path / "other.mcap"), "--profile", str(prof_path)]) == 2
     (tmp_path / "bad.json").write_text('{"format": "something else"}')
     assert main(["sync", str(bpath), "--profile", str(tmp_path / "bad.json")]) == 2
+    # a folder of profiles: the one of the recording's device model and image size is picked
+    from phonedeblur.sync.profile import PROFILE_DIR_ENV, find_profile, save_profile
+    folder = tmp_path / "profiles"
+    folder.mkdir()
+    save_profile(folder / "a_other_mode.json", dataclasses.replace(prof, width=160))
+    save_profile(folder / "b_other_phone.json", dataclasses.replace(prof, device_model="another phone"))
+    (folder / "c_broken.json").write_text("{")
+    save_profile(folder / "phone.json", prof)
+    path, picked, notes = find_profile(burst, folder)
+    assert path == folder / "phone.json" and picked.focal_px == prof.focal_px
+    assert any("160x180" in n for n in notes) and any("another phone" in n for n in notes) and len(notes) == 3
+    capsys.readouterr()
+    assert main(["sync", str(bpath), "--profile", str(folder), "-o", str(tmp_path / "d.mcap")]) == 0
+    assert "picked by the device metadata" in capsys.readouterr().out
+    # and without --profile, from $PHONEDEBLUR_PROFILES; --no-profile: the burst alone, refused
+    monkeypatch.setenv(PROFILE_DIR_ENV, str(folder))
+    assert main(["sync", str(bpath), "-o", str(tmp_path / "e.mcap")]) == 0
+    assert "phone.json picked by the device metadata" in capsys.readouterr().out
+    assert abs(read_session(tmp_path / "e.mcap")[0].calibration.td_ns - burst.truth.calibration.td_ns) < 0.5e6
+    assert main(["sync", str(bpath), "--no-profile", "-o", str(tmp_path / "f.mcap")]) == 1
+    assert not (tmp_path / "f.mcap").exists()
+    # a folder where nothing fits: said, with why
+    code = main(["sync", str(tmp_path / "other.mcap"), "--profile", str(folder)])
+    assert code == 2 and "no profile fits" in capsys.readouterr().err
 
 
 def test_good_needs_the_rotation_to_explain_most_of_the_motion(session, result):

@@ -30,9 +30,12 @@ def add_parser(sub) -> None:
                    help="fewest usable frame pairs to attempt a sync (default %(default)s; a short burst has "
                         "fewer: the uncertainties then decide the verdict)")
     p.add_argument("--fixed-readout", action="store_true", help="keep the recording's readout time")
-    p.add_argument("--profile", default=None, metavar="P.json",
-                   help="a device profile (phonedeblur calibrate --save-profile): the starting point, and what -o "
-                        "writes when this recording cannot be synced on its own (a short burst)")
+    p.add_argument("--profile", default=None, metavar="P.json|DIR",
+                   help="a device profile (phonedeblur calibrate --save-profile), or a folder of them from which "
+                        "the one of this recording's device model and image size is picked: the starting point, "
+                        "and what -o writes when this recording cannot be synced on its own (a short burst). "
+                        "Default: the folder $PHONEDEBLUR_PROFILES or ~/.config/phonedeblur/profiles, if any")
+    p.add_argument("--no-profile", action="store_true", help="do not look for a device profile")
     p.add_argument("--force", action="store_true",
                    help="write -o even when the verdict is not good, and over an existing file")
     add_json_flag(p)
@@ -46,14 +49,28 @@ def run(args) -> int:
     if args.plot:
         check_output(args.plot, option="--plot", inputs=(src, args.output), force=args.force, suffixes=(".png",))
     session, report = read_session(src)
-    profiled = None
-    if args.profile:
+    profiled, profile_note = None, ""
+    if args.profile and not Path(args.profile).is_dir():
         from ..sync.profile import apply_profile, load_profile
 
         profiled = apply_profile(session, load_profile(args.profile), source=args.profile)
+    elif not args.no_profile:
+        from ..sync.profile import apply_profile, default_profile_dir, find_profile
+
+        folder = Path(args.profile) if args.profile else default_profile_dir()
+        if folder is not None:
+            path, prof, notes = find_profile(session, folder)
+            if prof is not None:
+                args.profile = str(path)
+                profiled = apply_profile(session, prof, source=str(path))
+                profile_note = (f"profile {path} picked by the device metadata (model {session.device.model!r}, "
+                                f"{session.camera.width}x{session.camera.height})")
+            elif args.profile:   # a folder was named: say why none fits
+                raise PhonedeblurError(f"--profile {folder}: no profile fits this recording (device model "
+                                       f"{session.device.model!r}, {session.camera.width}x{session.camera.height}): "
+                                       + ("; ".join(notes) or "the folder holds no .json profile"))
+    if profiled is not None:
         session = profiled
-    if args.min_pairs < 2:
-        raise PhonedeblurError(f"--min-pairs {args.min_pairs}: need at least 2")
     cfg = SyncConfig(search_ms=args.search_ms, detect_axes=args.axes, estimate_readout=not args.fixed_readout,
                      min_pairs=args.min_pairs)
     result = synchronise(session, cfg)
@@ -67,7 +84,8 @@ def run(args) -> int:
         mark(meta, "focal_px", "estimated", f"{c.focal_px:.2f} px ({how})")
         if not args.fixed_readout:
             mark(meta, "readout", "estimated", f"{c.readout_ns / 1e6:.3f} ms ({how})")
-        mark(meta, "bias", "estimated", f"{[round(b, 5) for b in c.bias_rad_s]} rad/s ({how})")
+        mark(meta, "bias", "estimated", f"{[round(b, 5) for b in c.bias_rad_s]} rad/s ({how}"
+                                        + ("" if result.bias_observable else f"; {result.bias_note}") + ")")
         if result.axes_detected:
             mark(meta, "R_cam_imu", "estimated", f"detected from image motion vs gyro ({how})")
         new = dataclasses.replace(session, calibration=result.calibration, device=device, metadata=meta,
@@ -76,7 +94,8 @@ def run(args) -> int:
             write_session(tmp, new)
         written = args.output
     elif args.output is not None and profiled is not None:
-        write_session(args.output, profiled)
+        with atomic_output(args.output) as tmp:
+            write_session(tmp, profiled)
         written = args.output
     if args.plot:
         from ..sync.plot import plot_sync
@@ -84,6 +103,7 @@ def run(args) -> int:
         plot_sync(session, result, args.plot)
     summary = result.summary()
     summary.update({"recording": str(src), "written": written, "plot": args.plot, "profile": args.profile,
+                    "profile_note": profile_note,
                     "nominal": session.calibration.as_dict(),
                     "truth": None})
     if session.truth is not None:
@@ -95,6 +115,8 @@ def run(args) -> int:
         s = summary
         colour = {"good": "green", "weak_motion": "yellow", "failed": "red"}[result.verdict]
         console.print(f"[bold]{src}[/]: [{colour}]{result.verdict}[/] — {result.reason}")
+        if profile_note:
+            console.print(profile_note)
         console.print(f"td       {s['td_ms']:9.3f} ± {s['td_std_ms']:.3f} ms   (t_gyro = t_cam + td)")
         console.print(f"focal    {s['focal_px']:9.2f} ± {s['focal_std_px']:.2f} px")
         console.print(f"readout  {s['readout_ms']:9.3f} ± {s['readout_std_ms']:.3f} ms")

@@ -428,15 +428,21 @@ def _synchronise(session: Session, config: SyncConfig, job: Job | None) -> SyncR
         log.info("EKF pass %d: x = %s", k + 1, np.array2string(ekf.x, precision=5))
     from dataclasses import replace
     stated_ms = float(np.median([f.exposure_ns for f in frames])) / 1e6
-    exp_note, exp_problem, factor = f"stated {stated_ms:.3g} ms", "", 1.0
+    exp_note, exp_problem, factor, exp_spread = f"stated {stated_ms:.3g} ms", "", 1.0, (0.0, 0.0)
     assumed_exposure = "exposure" in assumptions(session.metadata)
     if config.estimate_exposure == "always" or (config.estimate_exposure == "auto" and assumed_exposure):
-        factor, exp_note, exp_problem, best = _exposure_scan(config, ekf, pairs, track, cx, cy, std0, job, stated_ms)
+        factor, exp_note, exp_problem, best, exp_spread = _exposure_scan(config, ekf, pairs, track, cx, cy, std0,
+                                                                         job, stated_ms)
         if best is not None:
             ekf, n_up, off, acc = best
             pairs = _with_exposure(pairs, factor)
     res = _finish(config, coarse, ekf, pairs, track, nominal, C, cx, cy, n_up, off, acc, coarse.axes_detected)
     res = replace(res, exposure_ms=stated_ms * factor, exposure_note=exp_note)
+    if exp_spread != (0.0, 0.0):      # the exposure's ambiguity is part of the stated uncertainty
+        c = res.calibration
+        std = dict(c.std, td_ns=max(c.std.get("td_ns", 0.0), 0.5e6 * exp_spread[0]),
+                   focal_px=max(c.std.get("focal_px", 0.0), 0.5 * exp_spread[1] * c.focal_px))
+        res = replace(res, calibration=replace(c, std=std))
     if res.verdict == "good" and np.isfinite(coarse.score) and coarse.score < config.min_good_score:
         res = replace(res, verdict="failed", reason=(
             f"the camera rotation explains only {coarse.score:.1%} of the image motion (a good calibration needs "
@@ -517,7 +523,14 @@ def _exposure_scan(config: SyncConfig, ekf: CalibrationEKF, pairs, track, cx, cy
     ``max_std["focal_rel"]``, the exposure is not determined by the data: the estimate
     rests on the assumption and the verdict cannot be ``good``.
 
-    Returns ``(factor, note, problem, (ekf, n_up, off, acc) or None)``.
+    The interval of exposures that fit is the union of the grid factors within the
+    tolerance and the part of the parabola within it (a grid step is a factor ~1.25, so
+    one factor alone within the tolerance does not mean a sharp minimum); td and focal
+    are interpolated over that interval, and their spread there (``td_ms``, relative
+    focal) must stay within ``SyncConfig.accuracy`` for a ``good`` verdict; half of it
+    joins the stated one-sigma.
+
+    Returns ``(factor, note, problem, (ekf, n_up, off, acc) or None, (td_spread_ms, focal_spread_rel))``.
     """
     steps = [(p.t1_ns - p.t0_ns) / (p.index1 - p.index0) for p in pairs if p.index1 > p.index0]
     period_ms = float(np.median(steps)) / 1e6 if steps else 33.0
@@ -531,30 +544,43 @@ def _exposure_scan(config: SyncConfig, ekf: CalibrationEKF, pairs, track, cx, cy
         runs.append((f, cost, n, r))
     costs = np.array([c for _, c, _, _ in runs])
     k = int(np.argmin(costs))
-    f_best = runs[k][0]
-    if 0 < k < len(runs) - 1:        # parabola through the neighbours in log factor
-        lx = np.log([runs[k - 1][0], runs[k][0], runs[k + 1][0]])
-        a, b, _ = np.polyfit(lx, costs[k - 1:k + 2], 2)
-        if a > 0:
-            f_best = float(np.exp(np.clip(-b / (2 * a), lx[0], lx[2])))
     n = runs[k][2]
     tol = max(0.01, 3.0 * np.sqrt(2.0 / max(n, 1)))
-    near = [r for r in runs if r[1] <= costs[k] * (1 + tol)]
-    tds = [r[3][0].x[0] for r in near]
-    fs = [r[3][0].x[1] for r in near]
-    td_spread, f_spread = max(tds) - min(tds), (max(fs) - min(fs)) / float(np.median(fs))
-    e_lo, e_hi = stated_ms * min(r[0] for r in near), stated_ms * max(r[0] for r in near)
+    lf = np.log([r[0] for r in runs])
+    f_best = runs[k][0]
+    lo = hi = lf[k]
+    if 0 < k < len(runs) - 1:        # parabola through the neighbours in log factor
+        a, b, c = np.polyfit(lf[k - 1:k + 2], costs[k - 1:k + 2], 2)
+        if a > 0:
+            l_star = float(np.clip(-b / (2 * a), lf[k - 1], lf[k + 1]))
+            f_best = float(np.exp(l_star))
+            # where the parabola stays within the noise tolerance of its minimum
+            c_min = c - b * b / (4 * a)
+            half = np.sqrt(max(c_min, 0.0) * tol / a)
+            lo, hi = max(l_star - half, lf[k - 1]), min(l_star + half, lf[k + 1])
+    near = [j for j, r in enumerate(runs) if r[1] <= costs[k] * (1 + tol)]
+    lo, hi = min(lo, lf[near[0]]), max(hi, lf[near[-1]])
+    tds = np.array([r[3][0].x[0] for r in runs])
+    fs = np.array([r[3][0].x[1] for r in runs])
+    grid = np.unique(np.r_[lo, hi, lf[(lf > lo) & (lf < hi)]])   # td, focal interpolated over [lo, hi]
+    td_in, f_in = np.interp(grid, lf, tds), np.interp(grid, lf, fs)
+    td_spread, f_spread = float(np.ptp(td_in)), float(np.ptp(f_in) / np.median(f_in))
+    e_lo, e_hi = stated_ms * float(np.exp(lo)), stated_ms * float(np.exp(hi))
     problem = ""
-    if td_spread > config.max_std["td_ms"] or f_spread > config.max_std["focal_rel"]:
+    acc = config.accuracy
+    if td_spread > acc["td_ms"] or f_spread > acc["focal_rel"]:
         problem = (f"the exposure is assumed ({stated_ms:.3g} ms) and the tracks do not pin it down: exposures "
                    f"{e_lo:.3g}–{e_hi:.3g} ms fit equally well and move td by {td_spread:.2f} ms and the focal by "
-                   f"{100 * f_spread:.1f} %; give the exposure (import --exposure-ms) or use a recorder that logs it")
+                   f"{100 * f_spread:.1f} % (a good calibration promises {acc['td_ms']:g} ms, "
+                   f"{100 * acc['focal_rel']:g} %); give the exposure (import --exposure-ms) or use a recorder that "
+                   f"logs it")
     best = _pass_from(config, x0, std0, ekf.C, cx, cy, _with_exposure(pairs, f_best), track, job,
                       "exposure scan best") if f_best != 1.0 else None
     note = (f"assumed {stated_ms:.3g} ms; estimated {stated_ms * f_best:.3g} ms from the tracks "
-            f"(fits within noise: {e_lo:.3g}–{e_hi:.3g} ms)")
+            f"(fits within noise: {e_lo:.3g}–{e_hi:.3g} ms, moving td by {td_spread:.2f} ms and the focal by "
+            f"{100 * f_spread:.1f} %)")
     log.info("exposure scan: %s", note)
-    return f_best, note, problem, best
+    return f_best, note, problem, best, (td_spread, f_spread)
 
 
 def _block_jackknife(config: SyncConfig, ekf: CalibrationEKF, pairs, track, nominal: Calibration, C, cx, cy,

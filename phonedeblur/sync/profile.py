@@ -38,8 +38,11 @@ from ..provenance import mark
 
 FORMAT = "phonedeblur-profile/1"
 
-__all__ = ["FORMAT", "DeviceProfile", "profile_from_results", "save_profile", "load_profile", "check_profile",
-           "apply_profile"]
+__all__ = ["FORMAT", "PROFILE_DIR_ENV", "DeviceProfile", "profile_from_results", "save_profile", "load_profile",
+           "check_profile", "apply_profile", "default_profile_dir", "find_profile"]
+
+#: Environment variable naming the folder of device profiles (see :func:`default_profile_dir`).
+PROFILE_DIR_ENV = "PHONEDEBLUR_PROFILES"
 
 
 @dataclass(frozen=True)
@@ -80,7 +83,8 @@ def profile_from_results(sessions, results, sources=None) -> DeviceProfile:
     """
     sources = list(sources) if sources is not None else [s.metadata.get("import.source", "?") for s in sessions]
     rec = [{"source": str(src), "verdict": r.verdict, "reason": r.reason, "td_ms": r.calibration.td_ns / 1e6,
-            "focal_px": r.calibration.focal_px, "readout_ms": r.calibration.readout_ns / 1e6}
+            "focal_px": r.calibration.focal_px, "readout_ms": r.calibration.readout_ns / 1e6,
+            "bias_observable": bool(getattr(r, "bias_observable", False))}
            for src, r in zip(sources, results)]
     good = [(s, r) for s, r in zip(sessions, results) if r.verdict == "good"]
     if not good:
@@ -110,14 +114,19 @@ def profile_from_results(sessions, results, sources=None) -> DeviceProfile:
     f, f_sd = combine(lambda r: r.calibration.focal_px, lambda r: r.calibration.std.get("focal_px", np.nan))
     ro, ro_sd = combine(lambda r: r.calibration.readout_ns / 1e6,
                         lambda r: r.calibration.std.get("readout_ns", np.nan) / 1e6)
-    b = np.array([r.calibration.bias_rad_s for _, r in good])
+    # the bias only from the recordings where it was observable (walking makes a steady translation look
+    # like one); with none, zero, and the spread says how large the unobservable estimates were
+    obs = [r for _, r in good if getattr(r, "bias_observable", False)]
+    b = np.array([r.calibration.bias_rad_s for r in obs]) if obs else np.zeros((1, 3))
+    unobs = np.array([np.abs(r.calibration.bias_rad_s) for _, r in good]).max(axis=0)
     dist = s0.camera.distortion
     return DeviceProfile(device_model=s0.device.model, width=s0.camera.width, height=s0.camera.height,
                          td_ms=td, td_std_ms=td_sd, focal_px=f, focal_std_px=f_sd, readout_ms=ro,
                          readout_std_ms=ro_sd, R_cam_imu=np.asarray(good[0][1].R_cam_imu, float),
                          distortion=None if dist is None else tuple(float(x) for x in dist),
                          bias_rad_s=tuple(b.mean(axis=0)),
-                         bias_spread_rad_s=tuple(b.std(axis=0, ddof=1) if len(b) > 1 else np.zeros(3)),
+                         bias_spread_rad_s=tuple(b.std(axis=0, ddof=1) if len(b) > 1 else
+                                                 (np.zeros(3) if obs else unobs)),
                          recordings=tuple(rec))
 
 
@@ -193,3 +202,49 @@ def apply_profile(session: Session, profile: DeviceProfile, source: str = "profi
         mark(meta, "distortion", "recorder", f"{list(profile.distortion)} ({how})")
     return replace(session, calibration=cal, camera=cam, metadata=meta,
                    device=replace(session.device, R_cam_imu=np.asarray(profile.R_cam_imu, float)))
+
+
+def default_profile_dir() -> Path | None:
+    """The folder searched for device profiles when none is named: ``$PHONEDEBLUR_PROFILES``
+    if set, else ``$XDG_CONFIG_HOME/phonedeblur/profiles`` (``~/.config/phonedeblur/profiles``)
+    if it exists; None otherwise."""
+    import os
+
+    env = os.environ.get(PROFILE_DIR_ENV)
+    if env:
+        return Path(env)
+    base = Path(os.environ.get("XDG_CONFIG_HOME") or Path.home() / ".config")
+    d = base / "phonedeblur" / "profiles"
+    return d if d.is_dir() else None
+
+
+def find_profile(session: Session, where) -> tuple[Path | None, DeviceProfile | None, list[str]]:
+    """The profile in folder ``where`` that fits ``session`` by its device metadata.
+
+    Every ``*.json`` of the folder is read (:func:`load_profile`); those that
+    :func:`check_profile` accepts (same device model, same image size: the camera's video
+    mode) are candidates, and the one made from the most ``good`` recordings is chosen (ties:
+    the smallest focal one-sigma, then the file name). Returns ``(path, profile, notes)``;
+    ``notes`` says why each other file was not taken (unreadable, another device or mode).
+    ``(None, None, notes)`` when none fits.
+    """
+    d = Path(where)
+    if not d.is_dir():
+        raise PhonedeblurError(f"{d}: not a folder of device profiles")
+    fits, notes = [], []
+    for f in sorted(d.glob("*.json")):
+        try:
+            prof = load_profile(f)
+        except PhonedeblurError as e:
+            notes.append(str(e))
+            continue
+        why = check_profile(session, prof)
+        if why:
+            notes.append(f"{f.name}: " + "; ".join(why))
+            continue
+        n_good = sum(1 for r in prof.recordings if isinstance(r, dict) and r.get("verdict") == "good")
+        fits.append((-n_good, prof.focal_std_px, f.name, f, prof))
+    if not fits:
+        return None, None, notes
+    fits.sort(key=lambda t: t[:3])
+    return fits[0][3], fits[0][4], notes
