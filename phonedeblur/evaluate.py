@@ -7,8 +7,15 @@ For a session with ground truth (the simulator's), the main frame is deblurred b
   noise-free truth gyro (exact kernels) and gyro alignment;
 * ``richardson_lucy`` and ``wiener`` — scikit-image's deconvolutions, tile by tile with
   the pipeline's own kernels, blended the same way;
+* ``blind`` — the no-gyro baseline: :func:`phonedeblur.blind.deblur_frame_blind` (per-block
+  motion densities estimated from the image alone, Mohan et al., ICCV 2017), with the
+  values it has to assume (focal length, readout, camera response) listed;
 
-and each is scored against the sharp latent image (PSNR full frame and interior, SSIM).
+and each is scored against the sharp latent image (PSNR full frame and interior, SSIM,
+and ``psnr_aligned``: interior PSNR after undoing a global sub-pixel translation of at
+most 8 px, :func:`phonedeblur.blind.compare.aligned_psnr` — a blind result is referred to
+its own estimate of the latent pose, so this is its fair score; Köhler et al., ECCV 2012,
+align every method before scoring).
 Sessions without ground truth get the same runs minus the truth columns, and a
 no-reference sharpness. All numbers are plain data (JSON-ready); :func:`report_sections`
 turns them, with figures, into HTML sections.
@@ -21,7 +28,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .errors import PhonedeblurError
+from .blind import BlindConfig
+from .errors import Cancelled, PhonedeblurError
 from .job import Job, as_job
 from .metrics import psnr, sharpness, ssim
 from .model import Session
@@ -32,7 +40,7 @@ from .tiles import blend_tiles, tile_region
 
 log = logging.getLogger(__name__)
 
-METHODS = ("blurred", "single", "multi", "oracle_single", "oracle_multi", "richardson_lucy", "wiener")
+METHODS = ("blurred", "single", "multi", "oracle_single", "oracle_multi", "richardson_lucy", "wiener", "blind")
 
 
 @dataclass(frozen=True)
@@ -60,6 +68,11 @@ class EvalConfig:
         The values tried: iterations 1–50, balance 0.005–5 (log-spaced).
     frame : int or None
         Main frame index; default the frame with ground truth closest to the middle.
+    blind : bool
+        With ``baselines``, also run the blind (no-gyro) baseline on the main frame (a few
+        seconds to a minute per 720×480 frame: the slowest baseline).
+    blind_config : BlindConfig
+        Its settings (defaults: :class:`~phonedeblur.blind.BlindConfig`).
     """
 
     pipeline: PipelineConfig = PipelineConfig()
@@ -71,13 +84,18 @@ class EvalConfig:
     rl_iters_grid: tuple = (1, 2, 3, 5, 10, 20, 30, 50)
     wiener_balance_grid: tuple = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
     frame: int | None = None
+    blind: bool = True
+    blind_config: BlindConfig = BlindConfig()
 
 
 def _scores(img: np.ndarray, ref: np.ndarray | None, border: int) -> dict:
     out = {"sharpness": sharpness(img, border_px=border)}
     if ref is not None:
+        from .blind.compare import aligned_psnr
+
         out.update(psnr=psnr(img, ref), psnr_interior=psnr(img, ref, border_px=border),
-                   ssim=ssim(img, ref), ssim_interior=ssim(img, ref, border_px=border))
+                   ssim=ssim(img, ref), ssim_interior=ssim(img, ref, border_px=border),
+                   psnr_aligned=aligned_psnr(img, ref, border_px=border)[0])
     return out
 
 
@@ -124,8 +142,9 @@ def evaluate_session(session: Session, config: EvalConfig = EvalConfig(), *, nam
     """Evaluate one session.
 
     ``job``: progress and cancellation (stages ``sync``, ``pipeline``, ``oracle``,
-    ``richardson_lucy``, ``wiener`` and the pipeline's own); the seconds reported are
-    those stages' times.
+    ``richardson_lucy``, ``wiener``, ``blind`` and the pipeline's own); the seconds
+    reported are those stages' times. A blind baseline that fails (e.g. a frame too small)
+    is reported as ``{"failed": why}``, not raised.
 
     Returns
     -------
@@ -210,6 +229,21 @@ def evaluate_session(session: Session, config: EvalConfig = EvalConfig(), *, nam
                                      "parameter_name": "iterations" if rl else "balance",
                                      "tuning": "best of grid on the ground truth" if tune else "fixed",
                                      "grid": tried}
+    if config.baselines and config.blind:
+        from .blind import deblur_frame_blind
+
+        try:
+            with job.stage("blind"):
+                br = deblur_frame_blind(session, idx, config.blind_config, job=job)
+        except Cancelled:
+            raise
+        except PhonedeblurError as e:
+            log.warning("%s: blind baseline failed: %s", name, e)
+            numbers["methods"]["blind"] = {"failed": str(e)}
+        else:
+            images["blind"] = br.image
+            numbers["methods"]["blind"] = {**_scores(br.image, ref, b), "seconds": job.timings_s["blind"],
+                                           "assumed": br.assumed, "blocks": int(br.mdf.n_blocks)}
     if ref is not None:
         images["truth"] = ref
     return numbers, images
@@ -236,18 +270,31 @@ def report_sections(numbers: dict, images: dict, session: Session) -> list[dict]
     for m in METHODS:
         if m in numbers["methods"]:
             rows.append({"method": m, **numbers["methods"][m]})
-    cols = ["method", "psnr", "psnr_interior", "ssim", "sharpness", "seconds", "parameter"] if numbers["has_truth"] \
-        else ["method", "sharpness", "seconds", "parameter"]
+    cols = ["method", "psnr", "psnr_interior", "psnr_aligned", "ssim", "sharpness", "seconds", "parameter"] \
+        if numbers["has_truth"] else ["method", "sharpness", "seconds", "parameter"]
     for r in rows:
         if "parameter_name" in r:
             r["parameter"] = f"{r['parameter_name']} {r['parameter']:g} ({r['tuning']})"
+        if r["method"] == "blind":
+            r["method"] = "blind (no gyro)"
+            r["parameter"] = f"failed: {r['failed']}" if "failed" in r else \
+                f"{r['blocks']} block(s); image alone, values assumed (below)"
     html = [f"<p>frame {numbers['frame_index']} (sequence {numbers['sequence']}), "
             f"{numbers['width']}×{numbers['height']}, {numbers['tiles'][0]}×{numbers['tiles'][1]} tiles. "
             f"Interior: {numbers.get('border_px', 24)} px border excluded. Seconds: wall time of the method "
             f"(a baseline's: one run of its grid). Baselines (scikit-image, the pipeline's own kernels, tile by "
             f"tile): with ground truth each is run over its parameter grid and its best interior PSNR shown, an "
-            f"upper bound tuned on the truth; the pipeline's parameters are its defaults.</p>",
+            f"upper bound tuned on the truth; the pipeline's parameters are its defaults. psnr_aligned: interior "
+            f"PSNR after undoing a global sub-pixel translation (at most 8 px), the fair score of a method that "
+            f"chooses its own latent pose.</p>",
             report.table(rows, cols)]
+    blind = numbers["methods"].get("blind")
+    if blind is not None:
+        assumed = "; ".join(f"{k} {v}" for k, v in blind.get("assumed", {}).items())
+        html.append("<p class='note'>blind (no gyro): the main frame deblurred from its pixels alone "
+                    "(phonedeblur.blind: per-block camera-motion densities, Mohan et al., ICCV 2017), the "
+                    "baseline for what the gyro adds"
+                    + (f". Assumed: {report.html.escape(assumed)}." if assumed else ".") + "</p>")
     sync = numbers["sync"]
     c = sync["calibration"]
     srow = {"source": c["source"], "td_ms": c["td_ms"], "focal_px": c["focal_px"], "readout_ms": c["readout_ms"],

@@ -231,14 +231,6 @@ class DeblurResult:
     guard_fallback_fraction: float = 0.0  # of the frame given back to the single-frame result
 
 
-def resolve_calibration(session: Session, config: PipelineConfig = PipelineConfig(), *,
-                        job: Job | None = None) -> tuple[Calibration, np.ndarray, object]:
-    """``(calibration, R_cam_imu, SyncResult or None)`` of :func:`phonedeblur.prepare.prepare`
-    (the same policy; kept for callers that want the tuple)."""
-    p = prepare(session, config, job)
-    return p.calibration, p.R_cam_imu, p.sync
-
-
 def choose_frame(session: Session, *, index: int | None = None, time_ns: int | None = None,
                  sharpest: bool = False, prepared: Prepared | None = None,
                  calibration: Calibration | None = None, R_cam_imu: np.ndarray | None = None) -> int:
@@ -522,5 +514,4 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
 __all__ = [
     "ALIGN_MODES", "DeblurResult", "HelperRecord", "LAMBDA_PER_NOISE_BY_JPEG", "PipelineConfig",
     "RECTIFY_MODES", "SYNC_MODES", "HELPER_DECONV", "choose_frame", "choose_helpers", "deblur_frame", "lambda_per_noise_for",
-    "resolve_calibration"
 ]

@@ -35,7 +35,7 @@ h2{border-bottom:2px solid #444;padding-bottom:2px;margin-top:2em}
 
 #: Unit of each number a report table shows (column name → unit), used in the headers.
 UNITS = {
-    "psnr": "dB", "psnr_interior": "dB", "psnr_crop": "dB", "ssim": "", "ssim_interior": "",
+    "psnr": "dB", "psnr_interior": "dB", "psnr_aligned": "dB", "psnr_crop": "dB", "ssim": "", "ssim_interior": "",
     "sharpness": "% grey/px", "seconds": "s", "td_ms": "ms", "focal_px": "px", "readout_ms": "ms",
     "td_error_ms": "ms", "focal_error_pct": "%", "readout_error_ms": "ms", "bias_error_rad_s": "rad/s",
     "gyro_disagreement_px": "px", "blurriness_mean": "px", "weight_mean": "", "valid_fraction": "",

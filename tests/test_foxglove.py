@@ -136,3 +136,65 @@ def test_gyro_batches_still_the_source_of_truth(fresh):
     n_batch = sum(1 for m in iter_raw_messages(fresh["simulate"]) if m.topic == TOPIC_GYRO)
     session, _ = read_session(fresh["simulate"])
     assert n_batch == -(-len(session.gyro) // 20)
+
+
+def test_deblur_annotations_file_shows_tiles_and_kernels_in_foxglove(small_recording, tmp_path, capsys):
+    """``deblur --annotations``: the input and deblurred frame and foxglove.ImageAnnotations at
+    the frame's time — the tile grid at the kernels' tile edges, every kernel pixel above the
+    floor at its place (Foxglove's corner-origin coordinates), the blurriness per tile —
+    valid per the foxglove schemas and for the strict doctor."""
+    import json
+
+    import cv2
+    from google.protobuf import descriptor_pb2
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+    from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
+    from mcap.reader import make_reader
+
+    from phonedeblur.foxglove_annotations import KERNEL_FLOOR, TOPIC_ANNOTATIONS, TOPIC_DEBLURRED
+    from phonedeblur.pipeline import PipelineConfig, deblur_frame
+
+    ann, png = tmp_path / "a.mcap", tmp_path / "d.png"
+    assert main(["deblur", str(small_recording), "-o", str(png), "--frame", "2", "--helpers", "0",
+                 "--sync", "recording", "--annotations", str(ann), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    r = strict_doctor(ann)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert data_section_crc(ann)[0] == data_section_crc(ann)[1] != 0
+    session, _ = read_session(small_recording)
+    res = deblur_frame(session, 2, PipelineConfig(helpers=0, sync_mode="recording"))
+    t = session.frames[2].timestamp_ns
+    with open(ann, "rb") as f:
+        reader = make_reader(f)
+        schemas = {s.name: s for s in reader.get_summary().schemas.values()}
+        msgs = {ch.topic: (sch.name, m) for sch, ch, m in reader.iter_messages()}
+    fds = descriptor_pb2.FileDescriptorSet.FromString(schemas["foxglove.ImageAnnotations"].data)
+    assert "foxglove/ImageAnnotations.proto" in [f.name for f in fds.file]
+    name, m = msgs[TOPIC_ANNOTATIONS]
+    assert name == "foxglove.ImageAnnotations" and m.log_time == t
+    a = ImageAnnotations.FromString(m.data)
+    grid, k = res.kernels.grid, res.kernels
+    lines = a.points[0]
+    assert lines.type == PointsAnnotation.LINE_LIST
+    ys = sorted({p.y for p in lines.points if p.x == 0.0})
+    xs = sorted({p.x for p in lines.points if p.y == 0.0})
+    assert ys == [float(e) for e in grid.row_edges[1:-1]] and xs == [float(e) for e in grid.col_edges[1:-1]]
+    ny, nx = grid.shape
+    assert len(a.points) == 1 + ny * nx and len(a.texts) == ny * nx == summary["tiles"][0] * summary["tiles"][1]
+    for n, dots in enumerate(a.points[1:]):
+        i, j = divmod(n, nx)
+        kern = k.kernels[i][j]
+        u, v = k.centres_uv[i, j]
+        r_, c_ = kern.shape[0] // 2, kern.shape[1] // 2
+        want = {(u + dx - c_ + 0.5, v + dy - r_ + 0.5) for dy, dx in zip(*np.nonzero(kern >= KERNEL_FLOOR * kern.max()))}
+        assert dots.type == PointsAnnotation.POINTS and {(p.x, p.y) for p in dots.points} == want
+        assert max(c.a for c in dots.outline_colors) == pytest.approx(1.0)
+        assert a.texts[n].text == f"{k.blurriness[i, j]:.1f} px"
+        assert dots.timestamp.ToNanoseconds() == t == a.texts[n].timestamp.ToNanoseconds()
+    name, m = msgs[TOPIC_DEBLURRED]
+    img = CompressedImage.FromString(m.data)
+    assert img.format == "png" and img.timestamp.ToNanoseconds() == t
+    decoded = cv2.imdecode(np.frombuffer(img.data, np.uint8), cv2.IMREAD_UNCHANGED)
+    np.testing.assert_array_equal(decoded, cv2.imread(str(png)))   # the deblurred frame itself, lossless
+    assert {"/camera/image", "/camera/calibration"} <= set(msgs)

@@ -99,8 +99,9 @@ def test_crops_full_frames_and_error_maps_give_psnr(sim):
 def test_baselines_report_their_best_parameter(sim):
     session, _ = sim
     cfg = EvalConfig(pipeline=replace(PipelineConfig(), helpers=0), rl_iters_grid=(2, 10, 30),
-                     wiener_balance_grid=(0.01, 0.1, 1.0))
+                     wiener_balance_grid=(0.01, 0.1, 1.0), blind=False)
     numbers, _ = evaluate_session(session, cfg)
+    assert "blind" not in numbers["methods"]
     for m, name in (("richardson_lucy", "iterations"), ("wiener", "balance")):
         r = numbers["methods"][m]
         best = max(r["grid"], key=lambda g: g["psnr_interior"])
@@ -126,6 +127,13 @@ def test_evaluate_report_has_provenance_mean_std_error_maps_and_full_frames(sim,
                  "the main frame in orange", "best of grid on the ground truth"):
         assert part in html, part
     assert re.search(r"multi: \d+\.\d\d dB", html)  # crops and full frames with their PSNR
+    # the blind (no-gyro) baseline: its own labelled row with PSNR, its assumed values named, its crop
+    blind = data["sessions"][0]["methods"]["blind"]
+    assert np.isfinite(blind["psnr"]) and np.isfinite(blind["psnr_aligned"]) and blind["seconds"] > 0
+    assert set(blind["assumed"]) >= {"focal_px", "readout_ms", "gamma"}
+    assert "<td>blind (no gyro)</td>" in html and "psnr_aligned (dB)" in html and "Assumed: " in html
+    assert re.search(r"blind: \d+\.\d\d dB", html)
+    assert data["overall"]["blind"]["sessions"] == 1
     saved = json.loads(out.with_suffix(".json").read_text())
     assert saved["provenance"]["config"]["tune_baselines"] is True
 

@@ -243,17 +243,6 @@ class MDF:
             s = 1.0
         return (k / s).astype(np.float32)
 
-    def kernel_half_px(self, points_uv, shift_rad=None) -> int:
-        """Smallest kernel half size that holds every block's support at every point."""
-        r = 1
-        any_w = self.weights.reshape(self.n_blocks, -1).sum(axis=0) > 0
-        rv = self.rotvecs()[any_w]
-        if shift_rad is not None:
-            rv = rv - np.asarray(shift_rad, dtype=np.float64)
-        if len(rv):
-            r = int(np.ceil(np.abs(pose_offsets(rv, self.K, points_uv)).max())) + 1
-        return r
-
 
 def mdf_from_track(track: OrientationTrack, K: np.ndarray, frame, readout_ns: int, *, blocks=None,
                    threshold: float = 0.8, half=None, step=None, t_ref_ns: int | None = None,

@@ -50,6 +50,9 @@ def add_parser(sub) -> None:
     p.add_argument("--detector", default="orb", help=f"feature detector ({', '.join(available_detectors())})")
     p.add_argument("--gamma", type=number(0, 10, open_lo=True), default=2.2, help="camera response gamma (1: linear)")
     p.add_argument("--single-out", help="also write the single-frame result here")
+    p.add_argument("--annotations", metavar="OUT.mcap",
+                   help="also write, for Foxglove, the input and deblurred frame(s) with the tile grid, the blur "
+                        "kernels and their blurriness as foxglove.ImageAnnotations (docs/foxglove.md)")
     add_blind_arguments(p)
     add_force_flag(p)
     add_json_flag(p)
@@ -68,6 +71,9 @@ def run(args) -> int:
     if args.single_out:
         check_output(args.single_out, option="--single-out", inputs=(args.recording,), outputs=(args.output,),
                      force=args.force, suffixes=IMAGE_SUFFIXES)
+    if args.annotations:
+        check_output(args.annotations, option="--annotations", inputs=(args.recording,),
+                     outputs=(args.output, args.single_out), force=args.force, suffixes=(".mcap",))
     if args.all:
         Path(args.output).mkdir(exist_ok=True)
     session, report = read_session(args.recording)
@@ -118,6 +124,11 @@ def run(args) -> int:
             results.append((out, r))
     if not results:
         raise PhonedeblurError("no frame could be deblurred")
+    if args.annotations:
+        from ..foxglove_annotations import write_annotations
+
+        with atomic_output(args.annotations) as tmp:
+            write_annotations(tmp, session, [r for _, r in results])
     summary = [_summary(out, r) for out, r in results]
     if args.json:
         print_json(summary if args.all else summary[0])

@@ -20,7 +20,8 @@ def add_parser(sub) -> None:
     p = sub.add_parser(
         "evaluate", help="score the pipeline against ground truth and baselines (HTML report)",
         description="Deblur the main frame of each recording with the pipeline (estimated calibration), the "
-                    "oracle (true kernels and calibration) and the Richardson-Lucy and Wiener baselines; score "
+                    "oracle (true kernels and calibration), the Richardson-Lucy and Wiener baselines and the "
+                    "blind (no-gyro) baseline; score "
                     "PSNR/SSIM against the ground truth where the recording has it (simulated sessions), a "
                     "no-reference sharpness otherwise; write one self-contained HTML report and a JSON file.")
     p.add_argument("recordings", nargs="+", help="phonedeblur .mcap recordings")
@@ -28,7 +29,9 @@ def add_parser(sub) -> None:
     p.add_argument("--numbers", help="JSON of the numbers (default: the report's name with .json)")
     p.add_argument("--frame", type=non_negative_int, help="main frame index (default: the middle frame with ground truth)")
     p.add_argument("--helpers", type=non_negative_int, default=4, help="neighbouring frames used with the main frame")
-    p.add_argument("--no-baselines", action="store_true", help="skip Richardson-Lucy and Wiener")
+    p.add_argument("--no-baselines", action="store_true", help="skip Richardson-Lucy, Wiener and blind")
+    p.add_argument("--no-blind", action="store_true",
+                   help="skip the blind (no-gyro) baseline, the slowest one (seconds to a minute per frame)")
     add_force_flag(p)
     add_json_flag(p)
     p.set_defaults(func=run)
@@ -39,7 +42,7 @@ def run(args) -> int:
     check_output(args.numbers or str(Path(args.report).with_suffix(".json")), option="--numbers",
                  inputs=list(args.recordings) + [args.report], force=args.force, suffixes=(".json",))
     config = EvalConfig(pipeline=replace(PipelineConfig(), helpers=args.helpers), baselines=not args.no_baselines,
-                        frame=args.frame)
+                        frame=args.frame, blind=not args.no_blind)
     per, sections = [], []
     for path in args.recordings:
         session, _ = read_session(path)
@@ -51,7 +54,7 @@ def run(args) -> int:
         sections += report_sections(numbers, images, session)
     summary = overall(per)
     rows = [{"method": m, **summary[m]} for m in METHODS if m in summary]
-    cols = ["method", "sessions", "psnr", "psnr_interior", "ssim", "sharpness", "seconds"]
+    cols = ["method", "sessions", "psnr", "psnr_interior", "psnr_aligned", "ssim", "sharpness", "seconds"]
     prov = provenance(command=getattr(args, "argv", None), config=config)
     sections.insert(0, {"title": f"overall: mean ± standard deviation over {len(per)} session(s)",
                         "html": mean_std_table(per, METHODS, cols[2:])})

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from ..importers import FORMATS, convert
+from ._progress import job_progress
 from ._common import (add_force_flag, add_json_flag, atomic_output, check_output, console, non_negative,
                       non_negative_int, number, positive_int, print_json)
 
@@ -69,10 +70,11 @@ def run(args) -> int:
              "rotate": args.rotate, "td_ms": args.td_ms, "readout_ms": args.readout_ms, "axis_map": args.axis_map,
              "exposure_ms": args.exposure_ms, "focal_px": args.focal_px}
     opts.update({k: v for k, v in named.items() if v is not None})
-    with atomic_output(args.output) as tmp:
+    # progress per written frame on stderr (a terminal only; not with --json)
+    with atomic_output(args.output) as tmp, job_progress(args, "reading the source") as job:
         counts = convert(args.src, tmp, fmt, quality=args.quality, lossless=args.lossless, first=args.first,
                          stop=args.stop, step=args.step, gyro_margin_s=args.gyro_margin_s, license=args.license,
-                         **opts)
+                         job=job, **opts)
     counts["output"] = args.output
     if args.json:
         print_json(counts)

@@ -10,6 +10,7 @@ from ..provenance import mark
 from ..recording import read_session, write_session
 from ..sync import SyncConfig, synchronise
 from ._common import atomic_output, check_output, number, add_json_flag, console, print_json
+from ._progress import job_progress
 
 
 def add_parser(sub) -> None:
@@ -56,7 +57,8 @@ def run(args) -> int:
         raise PhonedeblurError(f"--min-pairs {args.min_pairs}: need at least 2")
     cfg = SyncConfig(search_ms=args.search_ms, detect_axes=args.axes, estimate_readout=not args.fixed_readout,
                      min_pairs=args.min_pairs)
-    result = synchronise(session, cfg)
+    with job_progress(args, "tracking") as job:   # stderr, a terminal only; not with --json
+        result = synchronise(session, cfg, job=job)
     written = None
     if args.output is not None and (result.verdict == "good" or args.force):
         device = dataclasses.replace(session.device, R_cam_imu=result.R_cam_imu)
