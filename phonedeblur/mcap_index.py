@@ -31,7 +31,6 @@ statistics all fall back to the scan, with the reason in ``report.summary_unusab
 from __future__ import annotations
 
 import io
-import os
 import struct
 import zlib
 from pathlib import Path
@@ -45,7 +44,6 @@ from mcap.records import Channel, ChunkIndex, Metadata, MetadataIndex, Schema, S
 
 from recorder_protocol import CompressedImage
 
-from .errors import RecordingError
 from .model import Session
 from .recording import (
     MAX_RECORD_BYTES,
@@ -57,6 +55,7 @@ from .recording import (
     _finish_read,
     image_header,
     jpeg_quality,
+    open_mcap,
     read_session,
 )
 
@@ -321,18 +320,8 @@ def read_session_from_index(path: str | Path, *, limits=None) -> tuple[Session, 
     """
     path = str(path)
     report = ReadReport(path)
-    try:
-        f = open(path, "rb")
-    except OSError as e:
-        raise RecordingError(f"{path}: cannot open: {e.strerror}") from e
+    f, size = open_mcap(path)
     with f:
-        try:
-            size = os.fstat(f.fileno()).st_size
-            magic = f.read(len(MCAP_MAGIC))
-        except OSError as e:
-            raise RecordingError(f"{path}: cannot read: {e.strerror}") from e
-        if magic != MCAP_MAGIC:
-            raise RecordingError(f"{path}: not an MCAP file (starts with {magic!r})")
         try:
             asm = _read_indexed(path, f, size, limits, report)
         except _Unusable as e:

@@ -786,6 +786,27 @@ def _top_records(f: BinaryIO, size: int, report: ReadReport) -> Iterator:
             return
 
 
+def open_mcap(path: str) -> tuple[BinaryIO, int]:
+    """``(file positioned after the magic, size in bytes)`` of an MCAP file; raises
+    :class:`RecordingError` for a file that cannot be opened or read, is empty, or does
+    not start with the MCAP magic."""
+    try:
+        f = open(path, "rb")
+    except OSError as e:
+        raise RecordingError(f"{path}: cannot open: {e.strerror}") from e
+    try:
+        size = os.fstat(f.fileno()).st_size
+        magic = f.read(len(MCAP_MAGIC))
+    except OSError as e:
+        f.close()
+        raise RecordingError(f"{path}: cannot read: {e.strerror}") from e
+    if size == 0 or magic != MCAP_MAGIC:
+        f.close()
+        raise RecordingError(f"{path}: empty file (0 bytes): nothing was recorded" if size == 0 else
+                             f"{path}: not an MCAP file (starts with {magic!r})")
+    return f, size
+
+
 def iter_raw_messages(path: str | Path, report: ReadReport | None = None) -> Iterator[RawMessage]:
     """Yield every complete message of an MCAP file in file order, lazily.
 
@@ -796,20 +817,8 @@ def iter_raw_messages(path: str | Path, report: ReadReport | None = None) -> Ite
     """
     path = str(path)
     report = report if report is not None else ReadReport(path)
-    try:
-        f = open(path, "rb")
-    except OSError as e:
-        raise RecordingError(f"{path}: cannot open: {e.strerror}") from e
+    f, size = open_mcap(path)
     with f:
-        try:
-            size = os.fstat(f.fileno()).st_size
-            magic = f.read(len(MCAP_MAGIC))
-        except OSError as e:
-            raise RecordingError(f"{path}: cannot read: {e.strerror}") from e
-        if size == 0:
-            raise RecordingError(f"{path}: empty file (0 bytes): nothing was recorded")
-        if magic != MCAP_MAGIC:
-            raise RecordingError(f"{path}: not an MCAP file (starts with {magic!r})")
         if size == len(MCAP_MAGIC):
             report.truncated = True
             report.problems.append(f"the file holds only the MCAP magic ({size} bytes): it is empty, or was cut "
@@ -944,5 +953,5 @@ __all__ = [
     "TOPIC_TRUTH_LATENT", "VIEW_TOPICS", "batch_to_arrays", "calibration_to_msg", "camera_to_msg",
     "decode_image", "device_to_metadata", "distortion_model_name", "encode_image", "frame_transform",
     "gyro_to_batch", "iter_raw_messages", "jpeg_quality", "metadata_to_device", "msg_to_calibration",
-    "msg_to_camera", "quaternion_from_matrix", "read_session", "write_session"
+    "msg_to_camera", "open_mcap", "quaternion_from_matrix", "read_session", "write_session"
 ]
