@@ -2,7 +2,7 @@
 
     python benchmarks/bench_blind.py quality [--size 400] [--motions 5] [--scenes astronaut coffee chelsea camera]
     python benchmarks/bench_blind.py speed   [--sizes 400 800]
-    python benchmarks/bench_blind.py real    [--out DIR]
+    python benchmarks/bench_blind.py real    [--out DIR] [RECORDING ...]
 
 ``quality``: simulator rolling-shutter sessions whose gyro is dropped (the blind methods
 see the main frame, its exposure, readout and the nominal focal length only); each scene
@@ -17,8 +17,8 @@ noise-free truth gyro, single frame and with 2 helpers); ``truth_mdf`` (the blin
 deconvolution with the true MDF: the ceiling of the blind machinery).
 ``speed``: ego-motion (MDF estimation) and latent (final deconvolution) seconds at each
 size, beside the seed's table (their machine; ours is shared 2-core: noisy).
-``real``: the real recordings in ``recordings/real/`` deblurred blind and with the gyro
-pipeline, images written to ``--out``.
+``real``: the given recordings (default the real ones in ``recordings/real/``) deblurred
+blind and with the gyro pipeline, images written to ``--out``.
 """
 
 from __future__ import annotations
@@ -161,8 +161,7 @@ def real(args) -> None:
     from phonedeblur.recording import read_session
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    root = Path(__file__).resolve().parents[1] / "recordings" / "real"
-    for path in sorted(root.glob("*.mcap")):
+    for path in map(Path, args.recordings or sorted(str(p) for p in Path("recordings/real").glob("*.mcap"))):
         s, _ = read_session(path)
         idx = len(s.frames) // 2
         f = s.frames[idx]
@@ -210,6 +209,7 @@ def main() -> None:
     sp.add_argument("--sizes", type=int, nargs="+", default=[400, 800])
     r = sub.add_parser("real")
     r.add_argument("--out", default="blind_real")
+    r.add_argument("recordings", nargs="*", help="recordings (default: recordings/real/*.mcap, from the repository root)")
     args = ap.parse_args()
     {"quality": quality, "speed": speed, "real": real}[args.cmd](args)
 
