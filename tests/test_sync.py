@@ -140,6 +140,7 @@ def test_too_little_motion_is_not_good():
     s, _ = simulate_session("astronaut", cfg, rng=2)
     r = synchronise(s)
     assert r.verdict in ("weak_motion", "failed"), r.reason
+    assert "too little" in r.reason, r.reason
 
 
 def test_cancel_raises(session):
@@ -356,7 +357,12 @@ def test_short_burst_says_what_is_missing_and_min_pairs_is_an_option():
     r = synchronise(s)
     assert r.verdict == "failed" and "every pair of the 7 frames tracked" in r.reason and "min-pairs" in r.reason
     r = synchronise(s, SyncConfig(min_pairs=4))
-    assert r.verdict in ("good", "weak_motion"), r.reason
+    assert r.verdict == "weak_motion", r.reason
+    assert "too few pairs" in r.cross_validation["skipped"]
+    # with the exposure stated, the same 6 pairs are still too few to cross-validate: never promised as good
+    stated = dataclasses.replace(s, metadata={k: v for k, v in s.metadata.items() if k != "provenance.exposure"})
+    r2 = synchronise(stated, SyncConfig(min_pairs=4))
+    assert r2.verdict == "weak_motion" and "needs the cross-validation" in r2.reason, r2.reason
     assert any(a.startswith("exposure time: 8 ms") for a in r.assumptions)
     assert any("estimated here" in a for a in r.assumptions if a.startswith("gyro-camera clock offset"))
     assert r.summary()["assumptions"] == list(r.assumptions)

@@ -265,7 +265,8 @@ def _assess(config: SyncConfig, coarse: CoarseResult, cal: Calibration, n_pairs:
     if config.estimate_readout and s.get("readout_ns", 0) / 1e6 > ms["readout_ms"]:
         problems.append(f"readout std {s['readout_ns'] / 1e6:.2f} ms > {ms['readout_ms']} ms")
     if problems:
-        return "weak_motion", "; ".join(problems)
+        return "weak_motion", ("too little signal to pin the calibration: " + "; ".join(problems) +
+                               f" (camera rotation RMS {rms_rate:.3f} rad/s over {n_pairs} frame pairs)")
     return "good", (f"explained fraction {coarse.score:.3f}, {accept:.0%} features accepted, transfer RMS "
                     f"{before:.2f} → {after:.2f} px, median {med_before:.2f} → {med_after:.2f} px")
 
@@ -686,8 +687,14 @@ def _judge_cross_validation(config: SyncConfig, res: SyncResult, cv: dict, rb: d
 
     cv = dict(cv, region_bias=rb)
     if "jack_std" not in cv:
-        note = f"gyro bias not checked: {cv.get('skipped', 'no cross-validation')}"
-        return replace(res, cross_validation=cv, bias_observable=False, bias_note=note)
+        why = cv.get("skipped", "no cross-validation")
+        note = f"gyro bias not checked: {why}"
+        verdict, reason = res.verdict, res.reason
+        if verdict == "good":   # an estimate nothing could check is not promised as good
+            verdict, reason = "weak_motion", (f"{why}: a good verdict needs the cross-validation; use a longer "
+                                              f"recording or a device profile (calibrate --save-profile); {reason}")
+        return replace(res, verdict=verdict, reason=reason, cross_validation=cv, bias_observable=False,
+                       bias_note=note)
     cal = res.calibration
     jk = np.asarray(cv["jack_std"], float)
     keys = ("td_ns", "focal_px", "readout_ns", "bias_x_rad_s", "bias_y_rad_s", "bias_z_rad_s")
@@ -725,6 +732,9 @@ def _judge_cross_validation(config: SyncConfig, res: SyncResult, cv: dict, rb: d
                                          f"features no better than nominal (median {held:.2f} vs {nom:.2f} px)")
         else:
             reason += f"; held-out transfer median {held:.2f} px (nominal {nom:.2f} px)"
+    else:   # not good already: say how uncertain the estimate really is
+        reason += ("; cross-validated one-sigma " + ", ".join(
+            f"{label[k][0]} ±{std[k] * label[k][1]:.2f} {label[k][2]}" for k in limits))
     b_sd = max(std[k] for k in keys[3:])
     spread = float(rb.get("spread_rad_s", float("nan")))
     lim_b = acc["bias_rad_s"]
