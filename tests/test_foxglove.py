@@ -198,3 +198,11 @@ def test_deblur_annotations_file_shows_tiles_and_kernels_in_foxglove(small_recor
     decoded = cv2.imdecode(np.frombuffer(img.data, np.uint8), cv2.IMREAD_UNCHANGED)
     np.testing.assert_array_equal(decoded, cv2.imread(str(png)))   # the deblurred frame itself, lossless
     assert {"/camera/image", "/camera/calibration"} <= set(msgs)
+
+
+def test_annotations_with_blind_are_refused_before_any_work(small_recording, tmp_path, capsys):
+    ann = tmp_path / "a.mcap"
+    assert main(["deblur", str(small_recording), "-o", str(tmp_path / "d.png"), "--blind",
+                 "--annotations", str(ann)]) == 2
+    assert "--annotations draws the gyro pipeline's tile kernels" in capsys.readouterr().err
+    assert not ann.exists() and not (tmp_path / "d.png").exists()

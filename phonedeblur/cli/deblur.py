@@ -71,6 +71,9 @@ def run(args) -> int:
     if args.single_out:
         check_output(args.single_out, option="--single-out", inputs=(args.recording,), outputs=(args.output,),
                      force=args.force, suffixes=IMAGE_SUFFIXES)
+    if args.annotations and args.blind:
+        raise PhonedeblurError("--annotations draws the gyro pipeline's tile kernels; the blind path (--blind) "
+                               "has none: drop one of the two")
     if args.annotations:
         check_output(args.annotations, option="--annotations", inputs=(args.recording,),
                      outputs=(args.output, args.single_out), force=args.force, suffixes=(".mcap",))

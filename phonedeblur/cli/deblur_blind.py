@@ -30,6 +30,9 @@ def run_blind(args, session, reason: str, write) -> int:
     if args.sharpest:
         raise PhonedeblurError("--sharpest needs the gyro; with --blind choose a frame with --frame or --time")
     config = BlindConfig(max_blur_px=args.max_blur, gamma=args.gamma)
+    if getattr(args, "annotations", None):
+        err_console.print(f"[yellow]--annotations {args.annotations}: not written: the blind path ({reason}) has no "
+                          f"tile kernels to draw[/]")
     n = len(session.frames)
     if args.all:
         indices = list(range(n))
