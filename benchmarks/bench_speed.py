@@ -4,6 +4,7 @@
     python benchmarks/bench_speed.py blur    [--quick] [--size 1280x720] [--blurs 5 10 20 40 80]
     python benchmarks/bench_speed.py pixels  [--quick] [--blur 30] [--mp 0.3 1 2 5 12]
     python benchmarks/bench_speed.py profile [--only 720] [--top 30]
+    python benchmarks/bench_speed.py compare [--sessions 4] [--only 1080p [--quick]]
 
 (``PYTHONPATH=.`` from the repository root, or the package installed.)
 
@@ -25,6 +26,10 @@ The floor: ``scipy.fft.rfft2`` + ``irfft2`` of one float32 channel of the frame'
 (default ``workers``, i.e. one thread), best of 10, measured at the start of the same run.
 Every time is reported beside its ratio to that floor: the machine is shared and loaded,
 so absolute times are noisy; the ratios less so.
+
+``compare``: the defaults against the settings before issue 18 (:func:`reference_config`)
+on the standard 720×480 sessions of ``bench_pipeline.py`` (and one case of the above):
+PSNR differences and time ratios measured in the same run.
 
 Stage times are the pipeline's own (:class:`phonedeblur.job.Job` stage timers:
 ``kernels``, ``rectify``, ``deconv_main`` (single-frame deconvolution of the main frame),
@@ -199,6 +204,37 @@ def pixel_table(args):
               f"{d:9.3f} {d / floor:8.0f} {wall:8.3f} {wall / floor:8.0f}", flush=True)
 
 
+def reference_config() -> PipelineConfig:
+    """The pipeline as it was before issue 18 (the tile solver's reference settings)."""
+    base = PipelineConfig()
+    return replace(base, deconv=replace(base.deconv, warm_start_betas=0))
+
+
+def compare(args):
+    """Today's defaults against :func:`reference_config` on the same sessions, same run:
+    PSNR (final, single) difference and CPU/wall time ratios, per session and the mean."""
+    from bench_pipeline import sessions
+    data = [(n, replace(s, gyro=s.truth.gyro), i) for n, s, i in sessions(args.sessions, 720, 480)]
+    if args.only:
+        s, idx, _ = CASES[args.only][1](args.quick)
+        data.append((args.only + (" (quick)" if args.quick else ""), s, idx))
+    print(f"{'session':28s} {'ref dB':>7s} {'new dB':>7s} {'diff':>6s} {'1-frame':>7s} {'ref cpu':>7s} {'new cpu':>7s} "
+          f"{'ratio':>6s} {'ref wall':>8s} {'new wall':>8s}")
+    rows = []
+    for name, s, idx in data:
+        ref_img = s.truth.latent[s.frames[idx].sequence]
+        out = {}
+        for label, cfg in (("ref", reference_config()), ("new", PipelineConfig())):
+            r, wall, cpu = run_once(s, idx, cfg.helpers, cfg)
+            out[label] = (psnr(r.image, ref_img), psnr(r.single_image, ref_img), cpu, wall)
+        (pr, sr, cr, wr), (pn, sn, cn, wn) = out["ref"], out["new"]
+        rows.append((pn - pr, sn - sr, cn / cr, wn / wr))
+        print(f"{name:28s} {pr:7.3f} {pn:7.3f} {pn - pr:+6.3f} {sn - sr:+7.3f} {cr:7.2f} {cn:7.2f} {cn / cr:6.2f} "
+              f"{wr:8.2f} {wn:8.2f}", flush=True)
+    m = np.mean(rows, axis=0)
+    print(f"mean: final {m[0]:+.3f} dB, single {m[1]:+.3f} dB, CPU time new/ref {m[2]:.2f}, wall new/ref {m[3]:.2f}")
+
+
 def profile(args):
     label, make, helpers, _ = CASES[args.only or "720"]
     s, idx, blur = make(args.quick)
@@ -216,7 +252,7 @@ def profile(args):
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("mode", choices=["targets", "blur", "pixels", "profile"])
+    p.add_argument("mode", choices=["targets", "blur", "pixels", "profile", "compare"])
     p.add_argument("--quick", action="store_true", help="smaller cases (a smoke run, not the targets)")
     p.add_argument("--only", default="", choices=["", *CASES], help="targets/profile: one case")
     p.add_argument("--repeat", type=int, default=1)
@@ -226,12 +262,14 @@ def main():
     p.add_argument("--blur", type=float, default=30.0, help="pixels: blur at 1920 px width")
     p.add_argument("--mp", type=float, nargs="+", default=[0.3, 1, 2, 5, 12])
     p.add_argument("--top", type=int, default=30)
+    p.add_argument("--sessions", type=int, default=4, help="compare: standard 720x480 sessions")
     args = p.parse_args()
     if args.quick and args.mode == "blur" and args.size == "1280x720":
         args.size = "480x320"
     if args.quick and args.mode == "pixels":
         args.mp = [m for m in args.mp if m <= 1] or [0.3]
-    {"targets": targets, "blur": blur_table, "pixels": pixel_table, "profile": profile}[args.mode](args)
+    {"targets": targets, "blur": blur_table, "pixels": pixel_table, "profile": profile,
+     "compare": compare}[args.mode](args)
 
 
 if __name__ == "__main__":

@@ -367,3 +367,75 @@ def test_data_mask_treats_holes_as_unobserved(case):
             deconvolve(obs, k, data_mask=m)
     with pytest.raises(ValidationError, match="masked"):
         deconvolve(obs, k, DeconvConfig(boundary="replicate"), data_mask=~hole)
+
+
+def _multi_case(rng, shape=(72, 88)):
+    k = motion_kernel(11, rng)
+    truth, obs = physical_case(shape, k, 0.01, rng, scene="coffee")
+    helpers, mus = [], []
+    for _ in range(2):
+        kh = motion_kernel(11, rng)
+        _, hobs = physical_case(shape, kh, 0.01, rng, scene="coffee")
+        helpers.append(deconvolve(hobs, kh, noise_std=0.01))
+        mus.append(1 / blurriness(kh))
+    return truth, obs, k, helpers, mus
+
+
+def test_tiles_helper_terms_once_per_frame_equal_per_tile_deconvolve():
+    """deconvolve_tiles combines the helpers' masked images once for the frame; the result
+    equals solving each tile with deconvolve on its own cut of helpers, masks and weights."""
+    from phonedeblur.deconv.spectral import check_kernel
+    from phonedeblur.tiles import blend_tiles, tile_region
+    rng = np.random.default_rng(5)
+    truth, obs, k, helpers, mus = _multi_case(rng)
+    k = check_kernel(check_kernel(k, ""), "")        # normalised: a second normalisation is exact
+    helpers[1][5, 7] = np.nan                         # a non-finite helper pixel is left out
+    masks = [np.ones(obs.shape, np.float32), np.ones(obs.shape, np.float32)]
+    masks[0][:, :30] = 0
+    masks[1][40:, 50:] = 0.5
+    grid = TileGrid.uniform(*obs.shape, 2, 2, overlap_px=6)
+    weights = [np.array([[1.0, 2.0], [0.5, 1.0]]) * mu for mu in mus]
+    kernels = [[k] * 2 for _ in range(2)]
+    cfg = DeconvConfig(tile_threads=1, workers=1)
+    main = deconvolve_tiles(obs, grid, kernels, cfg, noise_std=0.01)
+    for est in (main, None):
+        out = deconvolve_tiles(obs, grid, kernels, cfg, helpers=helpers, helper_weights=weights, helper_masks=masks,
+                               main_estimate=est, noise_std=0.01)
+        tiles = [[None] * 2 for _ in range(2)]
+        for i in range(2):
+            for j in range(2):
+                region, inner = tile_region(grid, i, j, (k.shape[0] // 2 + cfg.pad_px, k.shape[1] // 2 + cfg.pad_px))
+                kw = {} if est is None else {"main_estimate": est[region]}
+                tiles[i][j] = deconvolve(obs[region], k, cfg, helpers=[h[region] for h in helpers],
+                                         helper_weights=[w[i, j] for w in weights],
+                                         helper_masks=[m[region] for m in masks], noise_std=0.01, **kw)[inner]
+        ref = blend_tiles(tiles, grid)
+        assert np.all(np.isfinite(out))
+        np.testing.assert_allclose(out, ref, atol=2e-4)
+        assert psnr(out, truth) > psnr(main, truth) + 0.3
+
+
+def test_warm_started_multi_frame_skips_betas_at_equal_quality():
+    rng = np.random.default_rng(8)
+    truth, obs, k, helpers, mus = _multi_case(rng, (80, 96))
+    single = deconvolve(obs, k, noise_std=0.01)
+    n = len(DeconvConfig().betas())
+    res = {}
+    for skip in (0, 2, 3):
+        st_ = {}
+        out = deconvolve(obs, k, DeconvConfig(warm_start_betas=skip), helpers=helpers, helper_weights=mus,
+                         main_estimate=single, noise_std=0.01, completion="band", stats=st_)
+        assert st_["n_ifft"] == n - skip             # one inverse transform per alternation
+        res[skip] = psnr(out, truth)
+    assert res[0] > psnr(single, truth) + 0.5
+    assert abs(res[2] - res[0]) < 0.1 and abs(res[3] - res[0]) < 0.1, res
+    # without a starting estimate (helpers cover every pixel, none given) nothing is skipped
+    st_ = {}
+    a = deconvolve(obs, k, DeconvConfig(warm_start_betas=3), helpers=helpers, helper_weights=mus, noise_std=0.01,
+                   completion="band", stats=st_)
+    b = deconvolve(obs, k, DeconvConfig(warm_start_betas=0), helpers=helpers, helper_weights=mus, noise_std=0.01,
+                   completion="band")
+    assert st_["n_ifft"] == n
+    np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValidationError, match="warm_start_betas"):
+        DeconvConfig(warm_start_betas=-1)

@@ -11,7 +11,8 @@ and the first one is ``kᵀ⋆k⊛`` of the edge-extended image (zero-phase; doc
 
 Both variants have the same four steps, called by the solver once per β:
 
-* ``start(Bp)`` — the first ``k⊛I`` from the edge-extended image ``Bp``;
+* ``start(Bp, init)`` — the first ``k⊛I`` from the edge-extended image ``Bp`` (``kᵀ⋆k⊛Bp``),
+  or ``k⊛init`` from a starting estimate (a warm-started solve);
 * ``numerator(D, gamma)`` — put the (extrapolated) completion into the I-step: either
   ``D += λ kᵀ⋆C`` in place (returns None) or the spectrum ``F(C)`` that the spectral
   division multiplies by ``λ conj(K)``;
@@ -117,10 +118,13 @@ class FFTCompletion:
                                        (slice(py, py + H), slice(px + W, Wp)), (slice(py, py + H), slice(0, px)))
                            if r[0].stop > r[0].start and r[1].stop > r[1].start]
 
-    def start(self, Bp: np.ndarray) -> None:
+    def start(self, Bp: np.ndarray, init: np.ndarray | None = None) -> None:
         s = self.s
         self.C = np.zeros_like(Bp)              # completion, written on the unobserved pixels only
-        self.KI = s._ifft(s.K2_lam * np.float32(1 / s.lam) * s._fft(Bp))
+        if init is None:
+            self.KI = s._ifft(s.K2_lam * np.float32(1 / s.lam) * s._fft(Bp))
+        else:
+            self.KI = s._ifft(s.K * s._fft(init))
         self.KI_prev = None
         self.KFD = None
 
@@ -186,9 +190,9 @@ class BandCompletion:
         self.cv_out = (py + ry, H - 2 * ry, px + W - rx, nv + 2 * rx)
         self.cv_in = (py, H, px + W - 2 * rx, nv + 4 * rx)
 
-    def start(self, Bp: np.ndarray) -> None:
+    def start(self, Bp: np.ndarray, init: np.ndarray | None = None) -> None:
         self.C = np.zeros_like(Bp)              # completion, nonzero on the band only
-        self.KI = self.band_blur(Bp, self.s.kk)
+        self.KI = self.band_blur(Bp, self.s.kk) if init is None else self.band_blur(init)
         self.KI_prev = None
 
     def numerator(self, D: np.ndarray, gamma: float):

@@ -50,6 +50,15 @@ class DeconvConfig:
         repeats (``inner_iters`` > 1) it is capped at 1 there, where more diverges
         (docs/deconvolution.md).
 
+    warm_start_betas : int
+        A multi-frame solve given the main frame's single-frame estimate (the pipeline's)
+        starts from that estimate and skips the first ``warm_start_betas`` alternations of
+        the β schedule (0: the full continuation from the blurred image, the behaviour
+        before). Default 2 (of 7): −0.005 dB mean (worst −0.014) over 6 standard 720×480
+        sessions and a 960×540 one with 20 px blur, CPU time of the whole pipeline ×0.94
+        (noisy); 3 lost −0.03 dB (worst −0.075), 4 −0.11 dB
+        (``benchmarks/bench_speed.py compare --sessions 6 --only 1080p --quick``).
+
     Which variant computes the boundary completion (band strips or domain FFTs, the same
     minimiser) is an argument of :func:`deconvolve`, not a setting: it changes the time
     only.
@@ -67,6 +76,7 @@ class DeconvConfig:
     workers: int | None = None
     tile_threads: int | None = None
     boundary_momentum: float = 1.5
+    warm_start_betas: int = 2
 
     def __post_init__(self):
         if not 0.0 < self.alpha <= 1.0:
@@ -76,6 +86,8 @@ class DeconvConfig:
         if not (self.beta0 > 0 and self.beta_rate > 1 and self.beta_max >= self.beta0):
             raise ValidationError(f"DeconvConfig beta schedule invalid: beta0={self.beta0}, "
                                   f"beta_rate={self.beta_rate}, beta_max={self.beta_max}")
+        if self.warm_start_betas < 0:
+            raise ValidationError(f"DeconvConfig.warm_start_betas must be >= 0, got {self.warm_start_betas}")
         if self.inner_iters < 1 or self.pad_px < 0 or self.mu < 0:
             raise ValidationError(f"DeconvConfig: inner_iters={self.inner_iters} must be >= 1, "
                                   f"pad_px={self.pad_px} and mu={self.mu} >= 0")

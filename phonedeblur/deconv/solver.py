@@ -138,11 +138,14 @@ class Solver:
 
         run_rows(pool, len(scratches), I.shape[1], part)
 
-    def solve(self, B: np.ndarray, helper_target=None, helper_cover=None) -> np.ndarray:
+    def solve(self, B: np.ndarray, helper_target=None, helper_cover=None, init=None) -> np.ndarray:
         """Deconvolve a stack of channels ``(C, H, W)`` (all with this kernel).
 
         ``helper_target``: ``(C, H, W)`` Σ w_i m_i I_i; ``helper_cover``: ``(H, W)``
         Σ w_i m_i, or None when every helper covers every pixel.
+        ``init``: ``(C, H, W)`` starting estimate (e.g. the single-frame result before a
+        multi-frame solve): the continuation then starts there and skips its first
+        ``config.warm_start_betas`` alternations (at least one remains).
 
         Per β: the w-step and ``β ∂ᵀw`` by table lookup on row chunks (threads share the
         rows when the stack is large), the boundary completion, then one ``rfft2``, the
@@ -155,13 +158,16 @@ class Solver:
         Bp = self.embed(B, "edge")
         I = Bp
         betas = self.betas
+        if init is not None:
+            I = self.embed(init, "edge")
+            betas = betas[min(cfg.warm_start_betas, len(betas) - 1):]
         if comp is not None:
             Bz = self.embed(B, "zero")
             if getattr(comp, "unobserved", None) is not None:
                 Bz *= 1 - comp.unobserved
             N0 = self._fft(Bz)
             del Bz
-            comp.start(Bp)
+            comp.start(Bp, None if init is None else I)
         else:
             N0 = self._fft(Bp)
         N0 *= self.Kc_lam
@@ -283,12 +289,9 @@ def deconvolve(blurred: np.ndarray, kernel: np.ndarray, config: DeconvConfig = D
         lam = float(config.lam)
     else:
         lam = default_lambda(estimate_noise_std(B) if noise_std is None else noise_std)
-    Bc = B[..., None] if B.ndim == 2 else B
     target = cover = None
-    mu_eff = 0.0
     if helpers is not None and len(helpers) > 0:
         target, cover = _helper_target(B, helpers, helper_weights, helper_masks)
-        mu_eff = float(config.mu)
         if cover is not None:
             # Where helpers lack data, complete the target with the main frame's own
             # single-frame estimate (its penalty-free optimum), so the penalty is neutral
@@ -300,18 +303,42 @@ def deconvolve(blurred: np.ndarray, kernel: np.ndarray, config: DeconvConfig = D
             if I0.shape != B.shape:
                 raise ValidationError(f"main_estimate has shape {I0.shape}, expected {B.shape}")
             target += (1 - cover)[..., None] * (I0[..., None] if I0.ndim == 2 else I0)
-            cover = None
     mask = check_data_mask(data_mask, B.shape[:2], config.boundary)
-    solver = Solver(B.shape[:2], k, config, lam, mu_eff, data_mask=mask, completion=completion)
+    return deconvolve_with_target(B, k, config, lam, target, data_mask=mask, main_estimate=main_estimate,
+                                  completion=completion, stats=stats)
+
+
+def deconvolve_with_target(B: np.ndarray, k: np.ndarray, config: DeconvConfig, lam: float, target=None, *,
+                           data_mask=None, main_estimate=None, completion: str = "auto",
+                           stats: dict | None = None) -> np.ndarray:
+    """The solve of :func:`deconvolve` after its checks (and :func:`deconvolve_tiles`' per tile).
+
+    ``B``: ``(H, W[, C])`` finite float32; ``k``: a checked kernel (sum 1); ``lam``: λ;
+    ``target``: ``(H, W, C)`` float32 (``C`` = 1 for a 2-D ``B``), the complete helper
+    target ``Σ_i w_i (m_i⊙I_i + (1 − m_i)⊙I_0)`` (weights normalised), or None for a
+    single-frame solve; ``data_mask``: checked (:func:`check_data_mask`) or None;
+    ``main_estimate``: with a target and ``config.warm_start_betas`` > 0, the multi-frame
+    continuation starts from it (see :meth:`Solver.solve`).
+    """
+    Bc = B[..., None] if B.ndim == 2 else B
+    mu_eff = 0.0 if target is None else float(config.mu)
+    solver = Solver(B.shape[:2], k, config, lam, mu_eff, data_mask=data_mask, completion=completion)
     nch = Bc.shape[2]
     planes = np.ascontiguousarray(np.moveaxis(Bc, 2, 0))
     tplanes = None if target is None else np.ascontiguousarray(np.moveaxis(target, 2, 0))
+    init = None
+    if target is not None and main_estimate is not None and config.warm_start_betas > 0:
+        I0 = np.asarray(main_estimate, dtype=np.float32)
+        if I0.shape != B.shape:
+            raise ValidationError(f"main_estimate has shape {I0.shape}, expected {B.shape}")
+        init = np.ascontiguousarray(np.moveaxis(I0[..., None] if I0.ndim == 2 else I0, 2, 0))
     # channels share one batched solve while the stack is small; big frames go one by one
     step = nch if nch * solver.shape[0] * solver.shape[1] <= BATCH_PIXELS else 1
     out = np.empty(Bc.shape, np.float32)
     for c0 in range(0, nch, step):
         sl = slice(c0, c0 + step)
-        res = solver.solve(planes[sl], None if tplanes is None else tplanes[sl], cover)
+        res = solver.solve(planes[sl], None if tplanes is None else tplanes[sl], None,
+                           None if init is None else init[sl])
         out[..., sl] = np.moveaxis(res, 0, 2)
     if stats is not None:
         stats.update(domain_shape=solver.shape, lam=lam, channels=nch,
@@ -337,31 +364,56 @@ def check_data_mask(data_mask, shape, boundary):
     return m
 
 
-def _helper_target(B, helpers, weights, masks):
-    """Σ w_i m_i I_i per channel and the coverage Σ w_i m_i (None if full everywhere)."""
-    n = len(helpers)
+def frame_helper_terms(shape, helpers, masks) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per helper ``i``: ``(m_i⊙I_i, m_i)``, ``(H, W, C)`` and ``(H, W)`` float32, for an image of ``shape``.
+
+    ``m_i`` is the helper's mask clipped to [0, 1] (1 where ``masks`` is None), 0 at pixels
+    where the helper has a non-finite value (those values count as 0). Computed once per
+    frame; :func:`tile_helper_target` then combines any block of them with its weights.
+    """
+    shape = tuple(shape)
+    if masks is not None and len(masks) != len(helpers):
+        raise ValidationError(f"helper_masks has {len(masks)} entries for {len(helpers)} helpers")
+    out = []
+    for i, h in enumerate(helpers):
+        h = np.asarray(h, dtype=np.float32)
+        if h.shape != shape:
+            raise ValidationError(f"helper {i} has shape {h.shape}, expected {shape}")
+        m = np.ones(shape[:2], np.float32) if masks is None else np.asarray(masks[i], dtype=np.float32)
+        if m.shape != shape[:2]:
+            raise ValidationError(f"helper_masks[{i}] has shape {m.shape}, expected {shape[:2]}")
+        hc = h.reshape(shape[0], shape[1], -1)
+        m = np.clip(np.nan_to_num(m), 0, 1) * ~np.any(~np.isfinite(hc), axis=2)
+        out.append(((m[..., None] * np.nan_to_num(hc)).astype(np.float32, copy=False), m.astype(np.float32, copy=False)))
+    return out
+
+
+def _normalised_weights(weights, n: int) -> np.ndarray:
     wts = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
     if wts.size != n or np.any(~np.isfinite(wts)) or np.any(wts < 0) or wts.sum() <= 0:
         raise ValidationError(f"helper_weights must be {n} finite non-negative numbers with a positive sum, got {weights}")
-    if masks is not None and len(masks) != n:
-        raise ValidationError(f"helper_masks has {len(masks)} entries for {n} helpers")
-    wts = wts / wts.sum()
-    target = np.zeros(B.shape if B.ndim == 3 else B.shape + (1,), np.float32)
-    cover = np.zeros(B.shape[:2], np.float32)
-    for i, h in enumerate(helpers):
-        h = np.asarray(h, dtype=np.float32)
-        if h.shape != B.shape:
-            raise ValidationError(f"helper {i} has shape {h.shape}, expected {B.shape}")
-        m = np.ones(B.shape[:2], np.float32) if masks is None else np.asarray(masks[i], dtype=np.float32)
-        if m.shape != B.shape[:2]:
-            raise ValidationError(f"helper_masks[{i}] has shape {m.shape}, expected {B.shape[:2]}")
-        m = np.clip(np.nan_to_num(m), 0, 1) * ~np.any(~np.isfinite(h.reshape(B.shape[0], B.shape[1], -1)), axis=2)
-        hc = np.nan_to_num(h)
-        hc = hc[..., None] if hc.ndim == 2 else hc
-        target += np.float32(wts[i]) * m[..., None] * hc
-        cover += np.float32(wts[i]) * m
+    return wts / wts.sum()
+
+
+def tile_helper_target(terms, weights, region=(slice(None), slice(None))):
+    """``(Σ w_i m_i I_i, Σ w_i m_i)`` on ``region`` of :func:`frame_helper_terms`' ``terms``
+    (weights normalised to sum 1); the coverage is None where it is full (≥ 1 − 1e-6) everywhere."""
+    wts = _normalised_weights(weights, len(terms))
+    first = terms[0][0][region]
+    target = np.zeros(first.shape, np.float32)
+    cover = np.zeros(first.shape[:2], np.float32)
+    for w, (masked, m) in zip(wts, terms):
+        target += np.float32(w) * masked[region]
+        cover += np.float32(w) * m[region]
     full = bool(np.all(cover >= 1 - 1e-6))
     return target, (None if full else cover)
 
 
-__all__ = ["BATCH_PIXELS", "Solver", "check_data_mask", "deconvolve"]
+def _helper_target(B, helpers, weights, masks):
+    """Σ w_i m_i I_i per channel and the coverage Σ w_i m_i (None if full everywhere)."""
+    _normalised_weights(weights, len(helpers))
+    return tile_helper_target(frame_helper_terms(B.shape, helpers, masks), weights)
+
+
+__all__ = ["BATCH_PIXELS", "Solver", "check_data_mask", "deconvolve", "deconvolve_with_target", "frame_helper_terms",
+           "tile_helper_target"]

@@ -12,8 +12,8 @@ from ..errors import ValidationError
 from ..job import Job, as_job
 from ..tiles import TileGrid, blend_tiles, tile_region
 from .config import DeconvConfig
-from .noise import estimate_noise_std
-from .solver import check_data_mask, deconvolve
+from .noise import default_lambda, estimate_noise_std
+from .solver import check_data_mask, deconvolve_with_target, frame_helper_terms, tile_helper_target
 from .spectral import check_kernel
 
 
@@ -71,8 +71,18 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
             if w.shape != (ny, nx):
                 raise ValidationError(f"helper_weights[{h}] has shape {w.shape}, expected {(ny, nx)}")
     mask = check_data_mask(data_mask, B.shape[:2], config.boundary)
+    if not np.all(np.isfinite(B)):
+        raise ValidationError("deconvolve_tiles: blurred image has non-finite values")
     if config.lam is None and noise_std is None:
         noise_std = estimate_noise_std(B)
+    lam = float(config.lam) if config.lam is not None else default_lambda(noise_std)
+    # the helpers' masked images and masks once for the frame; each tile weighs its block
+    terms = frame_helper_terms(B.shape, helpers, helper_masks) if nh else None
+    I0 = None
+    if nh and main_estimate is not None:
+        I0 = np.asarray(main_estimate, dtype=np.float32)
+        if I0.shape != B.shape:
+            raise ValidationError(f"main_estimate has shape {I0.shape}, expected {B.shape}")
     total = ny * nx
     outs = [[None] * nx for _ in range(ny)]
     job = as_job(job)
@@ -82,18 +92,20 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
         k = check_kernel(kernels[i][j], f"deconvolve_tiles tile ({i}, {j})")
         margin = (k.shape[0] // 2 + config.pad_px, k.shape[1] // 2 + config.pad_px)
         region, inner = tile_region(grid, i, j, margin)
-        kw = {}
-        if mask is not None:
-            kw["data_mask"] = mask[region]
+        Bt = B[region]
+        mt = None if mask is None else check_data_mask(mask[region], Bt.shape[:2], config.boundary)
+        target, I0t = None, None if I0 is None else I0[region]
         if nh:
-            kw["helpers"] = [np.asarray(h)[region] for h in helpers]
-            if helper_weights is not None:
-                kw["helper_weights"] = [w[i, j] for w in helper_weights]
-            if helper_masks is not None:
-                kw["helper_masks"] = [np.asarray(m)[region] for m in helper_masks]
-            if main_estimate is not None:
-                kw["main_estimate"] = np.asarray(main_estimate)[region]
-        outs[i][j] = deconvolve(B[region], k, tile_config, noise_std=noise_std, **kw)[inner]
+            target, cover = tile_helper_target(terms, None if helper_weights is None else
+                                               [w[i, j] for w in helper_weights], region)
+            if cover is not None:
+                # where the helpers lack data, the main frame's own single-frame estimate
+                # (see "Helper masks" in phonedeblur.deconv.solver)
+                if I0t is None:
+                    I0t = deconvolve_with_target(Bt, k, tile_config, lam, data_mask=mt)
+                target += (1 - cover)[..., None] * (I0t[..., None] if I0t.ndim == 2 else I0t)
+        out = deconvolve_with_target(Bt, k, tile_config, lam, target, data_mask=mt, main_estimate=I0t)
+        outs[i][j] = out[inner]
 
     # Tiles are independent: solve them on a thread pool (numpy and scipy.fft release the
     # GIL), each tile's FFTs single-threaded so the pool does not oversubscribe the cores.
