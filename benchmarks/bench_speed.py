@@ -4,7 +4,7 @@
     python benchmarks/bench_speed.py blur    [--quick] [--size 1280x720] [--blurs 5 10 20 40 80]
     python benchmarks/bench_speed.py pixels  [--quick] [--blur 30] [--mp 0.3 1 2 5 12]
     python benchmarks/bench_speed.py profile [--only 720] [--top 30]
-    python benchmarks/bench_speed.py compare [--sessions 4] [--only 1080p [--quick]]
+    python benchmarks/bench_speed.py compare [--sessions 4] [--only 1080p [--quick]] [--margin-in-overlap]
 
 (``PYTHONPATH=.`` from the repository root, or the package installed.)
 
@@ -207,7 +207,8 @@ def pixel_table(args):
 def reference_config() -> PipelineConfig:
     """The pipeline as it was before issue 18 (the tile solver's reference settings)."""
     base = PipelineConfig()
-    return replace(base, deconv=replace(base.deconv, warm_start_betas=0))
+    old = dict(warm_start_betas=0, margin_in_overlap=False)
+    return replace(base, deconv=replace(base.deconv, **old), helper_deconv=replace(base.helper_deconv, **old))
 
 
 def compare(args):
@@ -224,7 +225,11 @@ def compare(args):
     for name, s, idx in data:
         ref_img = s.truth.latent[s.frames[idx].sequence]
         out = {}
-        for label, cfg in (("ref", reference_config()), ("new", PipelineConfig())):
+        new = PipelineConfig()
+        if args.margin_in_overlap:
+            new = replace(new, deconv=replace(new.deconv, margin_in_overlap=True),
+                          helper_deconv=replace(new.helper_deconv, margin_in_overlap=True))
+        for label, cfg in (("ref", reference_config()), ("new", new)):
             r, wall, cpu = run_once(s, idx, cfg.helpers, cfg)
             out[label] = (psnr(r.image, ref_img), psnr(r.single_image, ref_img), cpu, wall)
         (pr, sr, cr, wr), (pn, sn, cn, wn) = out["ref"], out["new"]
@@ -263,6 +268,8 @@ def main():
     p.add_argument("--mp", type=float, nargs="+", default=[0.3, 1, 2, 5, 12])
     p.add_argument("--top", type=int, default=30)
     p.add_argument("--sessions", type=int, default=4, help="compare: standard 720x480 sessions")
+    p.add_argument("--margin-in-overlap", action="store_true",
+                   help="compare: the defaults with DeconvConfig.margin_in_overlap=True")
     args = p.parse_args()
     if args.quick and args.mode == "blur" and args.size == "1280x720":
         args.size = "480x320"

@@ -396,7 +396,7 @@ def test_tiles_helper_terms_once_per_frame_equal_per_tile_deconvolve():
     grid = TileGrid.uniform(*obs.shape, 2, 2, overlap_px=6)
     weights = [np.array([[1.0, 2.0], [0.5, 1.0]]) * mu for mu in mus]
     kernels = [[k] * 2 for _ in range(2)]
-    cfg = DeconvConfig(tile_threads=1, workers=1)
+    cfg = DeconvConfig(tile_threads=1, workers=1, margin_in_overlap=False)   # the regions cut below
     main = deconvolve_tiles(obs, grid, kernels, cfg, noise_std=0.01)
     for est in (main, None):
         out = deconvolve_tiles(obs, grid, kernels, cfg, helpers=helpers, helper_weights=weights, helper_masks=masks,
@@ -439,3 +439,28 @@ def test_warm_started_multi_frame_skips_betas_at_equal_quality():
     np.testing.assert_array_equal(a, b)
     with pytest.raises(ValidationError, match="warm_start_betas"):
         DeconvConfig(warm_start_betas=-1)
+
+
+def test_tile_margin_in_overlap_solves_smaller_tiles_at_a_measured_cost(monkeypatch):
+    from phonedeblur.deconv import tiled
+    rng = np.random.default_rng(9)
+    k = motion_kernel(15, rng)
+    truth, obs = physical_case((96, 112), k, 0.01, rng)
+    grid = TileGrid.uniform(*obs.shape, 2, 2, overlap_px=8)
+    kernels = [[k] * 2 for _ in range(2)]
+    shapes = []
+    real = tiled.deconvolve_with_target
+    monkeypatch.setattr(tiled, "deconvolve_with_target", lambda B, *a, **kw: shapes.append(B.shape) or real(B, *a, **kw))
+    out = {}
+    for flag in (False, True):
+        shapes.clear()
+        out[flag] = deconvolve_tiles(obs, grid, kernels, DeconvConfig(margin_in_overlap=flag, tile_threads=1),
+                                     noise_std=0.01)
+        out[flag, "px"] = sum(h * w for h, w in shapes)
+    r = k.shape[0] // 2 + DeconvConfig().pad_px
+    # each tile loses min(overlap, r) rows and columns of data margin on its inner sides
+    assert out[True, "px"] < out[False, "px"] and r > 8
+    blurred = psnr(obs, truth)
+    assert psnr(out[True], truth) > blurred + 2
+    # small tiles and a large kernel: the cut margin costs 0.33 dB here (why it is off by default)
+    assert -0.5 < psnr(out[True], truth) - psnr(out[False], truth) < 0.1

@@ -58,6 +58,18 @@ class DeconvConfig:
         sessions and a 960×540 one with 20 px blur, CPU time of the whole pipeline ×0.94
         (noisy); 3 lost −0.03 dB (worst −0.075), 4 −0.11 dB
         (``benchmarks/bench_speed.py compare --sessions 6 --only 1080p --quick``).
+    margin_in_overlap : bool
+        :func:`deconvolve_tiles`: each tile is solved on its extent (core + blending
+        overlap) enlarged by a data margin of the kernel radius + ``pad_px``; True counts
+        the blending overlap towards that margin (``max(radius + pad_px − overlap_px, 0)``
+        more pixels), False (default) adds the whole margin beyond the overlap. True, with
+        ``warm_start_betas=2``, against both off: −0.011 dB mean (worst −0.032) on the final
+        images of 6 standard 720×480 sessions and a 960×540 20 px one, CPU time of the
+        whole pipeline ×0.85; but the single-frame image of the 20 px session lost 0.107 dB
+        and a 96×112 frame in 2×2 tiles with a 15 px kernel 0.33 dB (small tiles, large
+        kernel: ``tests/test_deconv.py``), hence off by default
+        (``benchmarks/bench_speed.py compare --sessions 6 --only 1080p --quick
+        --margin-in-overlap``; loaded machine, times noisy).
 
     Which variant computes the boundary completion (band strips or domain FFTs, the same
     minimiser) is an argument of :func:`deconvolve`, not a setting: it changes the time
@@ -77,6 +89,7 @@ class DeconvConfig:
     tile_threads: int | None = None
     boundary_momentum: float = 1.5
     warm_start_betas: int = 2
+    margin_in_overlap: bool = False
 
     def __post_init__(self):
         if not 0.0 < self.alpha <= 1.0:

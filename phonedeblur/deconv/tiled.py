@@ -23,7 +23,8 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
     """Deconvolve each tile with its own kernel and blend the tiles with smooth windows.
 
     Each tile ``(i, j)`` is solved on its extent (core + ``grid.overlap_px``) enlarged by the
-    kernel radius plus ``config.pad_px`` on every side, clipped to the image (beyond the
+    kernel radius plus ``config.pad_px`` on every side (less ``grid.overlap_px`` with
+    ``config.margin_in_overlap``, at least 0), clipped to the image (beyond the
     image the masked boundary model takes over), cropped back to its extent and blended
     with :func:`phonedeblur.tiles.blend_tiles` (raised-cosine partition of unity across the
     overlaps, so no seams).
@@ -90,7 +91,8 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
     def solve(i, j):
         job.check(f"before deconvolving tile ({i}, {j}) of {ny}x{nx}")
         k = check_kernel(kernels[i][j], f"deconvolve_tiles tile ({i}, {j})")
-        margin = (k.shape[0] // 2 + config.pad_px, k.shape[1] // 2 + config.pad_px)
+        cut = grid.overlap_px if config.margin_in_overlap else 0
+        margin = (max(k.shape[0] // 2 + config.pad_px - cut, 0), max(k.shape[1] // 2 + config.pad_px - cut, 0))
         region, inner = tile_region(grid, i, j, margin)
         Bt = B[region]
         mt = None if mask is None else check_data_mask(mask[region], Bt.shape[:2], config.boundary)
