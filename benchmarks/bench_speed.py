@@ -25,7 +25,10 @@ printed (the hand-shake model is not exactly linear in the shake at large angles
 The floor: ``scipy.fft.rfft2`` + ``irfft2`` of one float32 channel of the frame's size
 (default ``workers``, i.e. one thread), best of 10, measured at the start of the same run.
 Every time is reported beside its ratio to that floor: the machine is shared and loaded,
-so absolute times are noisy; the ratios less so.
+so absolute times are noisy; the ratios less so. When the machine is oversubscribed
+(load far above its cores) even the floor is inflated (one sample of 10 rarely runs
+unhindered) and the ratios mislead: the process CPU seconds printed beside them
+(``time.process_time``, all threads) are then the steadier figure.
 
 ``compare``: the defaults against the settings before issue 18 (:func:`reference_config`)
 on the standard 720×480 sessions of ``bench_pipeline.py`` (and one case of the above):
@@ -174,23 +177,24 @@ def blur_table(args):
     w, h = map(int, args.size.split("x"))
     floor = fft_floor_s(h, w)
     print(f"time vs blur, {w}x{h} single frame (helpers 0), FFT floor {floor * 1e3:.2f} ms")
-    print(f"{'blur px':>8s} {'tiles':>8s} {'deconv s':>9s} {'x floor':>8s} {'total s':>8s} {'x floor':>8s} {'PSNR':>6s}")
+    print(f"{'blur px':>8s} {'tiles':>8s} {'deconv s':>9s} {'x floor':>8s} {'total s':>8s} {'x floor':>8s} {'CPU s':>7s} "
+          f"{'PSNR':>6s}")
     for n, b in enumerate(args.blurs):
         s, idx, blur = blur_case(w, h, b, 0)
         if n == 0:
             run_once(s, idx, 0)          # warm-up (first calls: imports, GL context)
-        r, wall, _ = run_once(s, idx, 0)
+        r, wall, cpu = run_once(s, idx, 0)
         ref = s.truth.latent[s.frames[idx].sequence]
         d = r.timings_s["deconv_main"]
         print(f"{blur:8.1f} {str(r.kernels.grid.shape):>8s} {d:9.3f} {d / floor:8.0f} {wall:8.3f} {wall / floor:8.0f} "
-              f"{psnr(r.image, ref):6.2f}", flush=True)
+              f"{cpu:7.2f} {psnr(r.image, ref):6.2f}", flush=True)
 
 
 def pixel_table(args):
     print(f"time vs pixels, single frame (helpers 0), blur ~{args.blur:g} px at 1920 px width "
           f"(scaled with the width), 4:3, height a multiple of 48")
     print(f"{'size':>10s} {'MP':>5s} {'blur px':>8s} {'tiles':>8s} {'floor ms':>9s} {'deconv s':>9s} {'x floor':>8s} "
-          f"{'total s':>8s} {'x floor':>8s}")
+          f"{'total s':>8s} {'x floor':>8s} {'CPU s':>7s}")
     for n, mp in enumerate(args.mp):
         h = max(int(round(np.sqrt(mp * 1e6 * 3 / 4) / 48)) * 48, 48)    # 12 MP: 4032x3024
         w = h * 4 // 3
@@ -198,10 +202,10 @@ def pixel_table(args):
         floor = fft_floor_s(h, w)
         if n == 0:
             run_once(s, idx, 0)          # warm-up
-        r, wall, _ = run_once(s, idx, 0)
+        r, wall, cpu = run_once(s, idx, 0)
         d = r.timings_s["deconv_main"]
         print(f"{w}x{h:<5d} {w * h / 1e6:5.1f} {blur:8.1f} {str(r.kernels.grid.shape):>8s} {floor * 1e3:9.2f} "
-              f"{d:9.3f} {d / floor:8.0f} {wall:8.3f} {wall / floor:8.0f}", flush=True)
+              f"{d:9.3f} {d / floor:8.0f} {wall:8.3f} {wall / floor:8.0f} {cpu:7.2f}", flush=True)
 
 
 def reference_config() -> PipelineConfig:
