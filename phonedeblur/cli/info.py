@@ -5,12 +5,6 @@ from __future__ import annotations
 import os
 from types import SimpleNamespace
 
-from rich.table import Table
-
-from ..mcap_index import read_session_from_index
-from ..provenance import describe, gyro_coverage
-from ..recording import read_session
-from ..summary import summarize
 from ._common import add_json_flag, console, print_json
 
 
@@ -31,6 +25,14 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
+    # imported here, not at the top: `info --help` then imports none of the numerical stack
+    from rich.table import Table
+
+    from ..mcap_index import read_session_from_index
+    from ..provenance import describe, gyro_coverage
+    from ..recording import read_session
+    from ..summary import summarize
+
     # frames are checked from their image headers, not decoded: info reads one chunk at a time
     if args.scan:
         session, report = read_session(args.recording, decode=False)
