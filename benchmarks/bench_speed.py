@@ -4,6 +4,7 @@
     python benchmarks/bench_speed.py blur    [--quick] [--size 1280x720] [--blurs 5 10 20 40 80]
     python benchmarks/bench_speed.py pixels  [--quick] [--blur 30] [--mp 0.3 1 2 5 12]
     python benchmarks/bench_speed.py profile [--only 720] [--top 30]
+    python benchmarks/bench_speed.py compare [--sessions 4] [--only 1080p [--quick]] [--margin-in-overlap]
 
 (``PYTHONPATH=.`` from the repository root, or the package installed.)
 
@@ -24,7 +25,14 @@ printed (the hand-shake model is not exactly linear in the shake at large angles
 The floor: ``scipy.fft.rfft2`` + ``irfft2`` of one float32 channel of the frame's size
 (default ``workers``, i.e. one thread), best of 10, measured at the start of the same run.
 Every time is reported beside its ratio to that floor: the machine is shared and loaded,
-so absolute times are noisy; the ratios less so.
+so absolute times are noisy; the ratios less so. When the machine is oversubscribed
+(load far above its cores) even the floor is inflated (one sample of 10 rarely runs
+unhindered) and the ratios mislead: the process CPU seconds printed beside them
+(``time.process_time``, all threads) are then the steadier figure.
+
+``compare``: the defaults against the settings before issue 18 (:func:`reference_config`)
+on the standard 720×480 sessions of ``bench_pipeline.py`` (and one case of the above):
+PSNR differences and time ratios measured in the same run.
 
 Stage times are the pipeline's own (:class:`phonedeblur.job.Job` stage timers:
 ``kernels``, ``rectify``, ``deconv_main`` (single-frame deconvolution of the main frame),
@@ -169,23 +177,24 @@ def blur_table(args):
     w, h = map(int, args.size.split("x"))
     floor = fft_floor_s(h, w)
     print(f"time vs blur, {w}x{h} single frame (helpers 0), FFT floor {floor * 1e3:.2f} ms")
-    print(f"{'blur px':>8s} {'tiles':>8s} {'deconv s':>9s} {'x floor':>8s} {'total s':>8s} {'x floor':>8s} {'PSNR':>6s}")
+    print(f"{'blur px':>8s} {'tiles':>8s} {'deconv s':>9s} {'x floor':>8s} {'total s':>8s} {'x floor':>8s} {'CPU s':>7s} "
+          f"{'PSNR':>6s}")
     for n, b in enumerate(args.blurs):
         s, idx, blur = blur_case(w, h, b, 0)
         if n == 0:
             run_once(s, idx, 0)          # warm-up (first calls: imports, GL context)
-        r, wall, _ = run_once(s, idx, 0)
+        r, wall, cpu = run_once(s, idx, 0)
         ref = s.truth.latent[s.frames[idx].sequence]
         d = r.timings_s["deconv_main"]
         print(f"{blur:8.1f} {str(r.kernels.grid.shape):>8s} {d:9.3f} {d / floor:8.0f} {wall:8.3f} {wall / floor:8.0f} "
-              f"{psnr(r.image, ref):6.2f}", flush=True)
+              f"{cpu:7.2f} {psnr(r.image, ref):6.2f}", flush=True)
 
 
 def pixel_table(args):
     print(f"time vs pixels, single frame (helpers 0), blur ~{args.blur:g} px at 1920 px width "
           f"(scaled with the width), 4:3, height a multiple of 48")
     print(f"{'size':>10s} {'MP':>5s} {'blur px':>8s} {'tiles':>8s} {'floor ms':>9s} {'deconv s':>9s} {'x floor':>8s} "
-          f"{'total s':>8s} {'x floor':>8s}")
+          f"{'total s':>8s} {'x floor':>8s} {'CPU s':>7s}")
     for n, mp in enumerate(args.mp):
         h = max(int(round(np.sqrt(mp * 1e6 * 3 / 4) / 48)) * 48, 48)    # 12 MP: 4032x3024
         w = h * 4 // 3
@@ -193,10 +202,46 @@ def pixel_table(args):
         floor = fft_floor_s(h, w)
         if n == 0:
             run_once(s, idx, 0)          # warm-up
-        r, wall, _ = run_once(s, idx, 0)
+        r, wall, cpu = run_once(s, idx, 0)
         d = r.timings_s["deconv_main"]
         print(f"{w}x{h:<5d} {w * h / 1e6:5.1f} {blur:8.1f} {str(r.kernels.grid.shape):>8s} {floor * 1e3:9.2f} "
-              f"{d:9.3f} {d / floor:8.0f} {wall:8.3f} {wall / floor:8.0f}", flush=True)
+              f"{d:9.3f} {d / floor:8.0f} {wall:8.3f} {wall / floor:8.0f} {cpu:7.2f}", flush=True)
+
+
+def reference_config() -> PipelineConfig:
+    """The pipeline as it was before issue 18 (the tile solver's reference settings)."""
+    base = PipelineConfig()
+    old = dict(warm_start_betas=0, margin_in_overlap=False)
+    return replace(base, deconv=replace(base.deconv, **old), helper_deconv=replace(base.helper_deconv, **old))
+
+
+def compare(args):
+    """Today's defaults against :func:`reference_config` on the same sessions, same run:
+    PSNR (final, single) difference and CPU/wall time ratios, per session and the mean."""
+    from bench_pipeline import sessions
+    data = [(n, replace(s, gyro=s.truth.gyro), i) for n, s, i in sessions(args.sessions, 720, 480)]
+    if args.only:
+        s, idx, _ = CASES[args.only][1](args.quick)
+        data.append((args.only + (" (quick)" if args.quick else ""), s, idx))
+    print(f"{'session':28s} {'ref dB':>7s} {'new dB':>7s} {'diff':>6s} {'1-frame':>7s} {'ref cpu':>7s} {'new cpu':>7s} "
+          f"{'ratio':>6s} {'ref wall':>8s} {'new wall':>8s}")
+    rows = []
+    for name, s, idx in data:
+        ref_img = s.truth.latent[s.frames[idx].sequence]
+        out = {}
+        new = PipelineConfig()
+        if args.margin_in_overlap:
+            new = replace(new, deconv=replace(new.deconv, margin_in_overlap=True),
+                          helper_deconv=replace(new.helper_deconv, margin_in_overlap=True))
+        for label, cfg in (("ref", reference_config()), ("new", new)):
+            r, wall, cpu = run_once(s, idx, cfg.helpers, cfg)
+            out[label] = (psnr(r.image, ref_img), psnr(r.single_image, ref_img), cpu, wall)
+        (pr, sr, cr, wr), (pn, sn, cn, wn) = out["ref"], out["new"]
+        rows.append((pn - pr, sn - sr, cn / cr, wn / wr))
+        print(f"{name:28s} {pr:7.3f} {pn:7.3f} {pn - pr:+6.3f} {sn - sr:+7.3f} {cr:7.2f} {cn:7.2f} {cn / cr:6.2f} "
+              f"{wr:8.2f} {wn:8.2f}", flush=True)
+    m = np.mean(rows, axis=0)
+    print(f"mean: final {m[0]:+.3f} dB, single {m[1]:+.3f} dB, CPU time new/ref {m[2]:.2f}, wall new/ref {m[3]:.2f}")
 
 
 def profile(args):
@@ -216,7 +261,7 @@ def profile(args):
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("mode", choices=["targets", "blur", "pixels", "profile"])
+    p.add_argument("mode", choices=["targets", "blur", "pixels", "profile", "compare"])
     p.add_argument("--quick", action="store_true", help="smaller cases (a smoke run, not the targets)")
     p.add_argument("--only", default="", choices=["", *CASES], help="targets/profile: one case")
     p.add_argument("--repeat", type=int, default=1)
@@ -226,12 +271,16 @@ def main():
     p.add_argument("--blur", type=float, default=30.0, help="pixels: blur at 1920 px width")
     p.add_argument("--mp", type=float, nargs="+", default=[0.3, 1, 2, 5, 12])
     p.add_argument("--top", type=int, default=30)
+    p.add_argument("--sessions", type=int, default=4, help="compare: standard 720x480 sessions")
+    p.add_argument("--margin-in-overlap", action="store_true",
+                   help="compare: the defaults with DeconvConfig.margin_in_overlap=True")
     args = p.parse_args()
     if args.quick and args.mode == "blur" and args.size == "1280x720":
         args.size = "480x320"
     if args.quick and args.mode == "pixels":
         args.mp = [m for m in args.mp if m <= 1] or [0.3]
-    {"targets": targets, "blur": blur_table, "pixels": pixel_table, "profile": profile}[args.mode](args)
+    {"targets": targets, "blur": blur_table, "pixels": pixel_table, "profile": profile,
+     "compare": compare}[args.mode](args)
 
 
 if __name__ == "__main__":
