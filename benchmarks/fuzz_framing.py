@@ -314,7 +314,7 @@ def _mutate(rng, mtype, payload, others):
     return payload
 
 
-def pipeline_round(rng, tmpdir, base) -> dict:
+def pipeline_round(rng, tmpdir, base, keep_dir=None) -> dict:
     """One round: a valid small session with hostile but decodable changes (wild field
     values, gyro out of order or non-finite, images swapped, cut or foreign, messages
     dropped, repeated or moved, a bad rotation in the hello) goes over the link decoder
@@ -398,6 +398,12 @@ def pipeline_round(rng, tmpdir, base) -> dict:
     if peak > PIPELINE_PEAK_BYTES:
         failures.append(f"peak allocation {peak / 2**20:.0f} MiB > {PIPELINE_PEAK_BYTES / 2**20:.0f} MiB")
     out["failures"] = len(failures)
+    if failures and keep_dir is not None:   # the fuzzed recording, to reproduce the failure
+        import shutil
+
+        os.makedirs(keep_dir, exist_ok=True)
+        n = len(os.listdir(keep_dir))
+        shutil.copy(path, os.path.join(keep_dir, f"failure{n:03d}.mcap"))
     out["peak_bytes"] = peak
     out["failure_list"] = failures
     return out
@@ -409,6 +415,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--semantic", action="store_true",
                     help="hostile message content through decoder, ingest and recorder (see the docstring)")
+    ap.add_argument("--keep", metavar="DIR", help="--pipeline: copy the recording of each failing round here")
     ap.add_argument("--pipeline", action="store_true",
                     help="hostile but decodable sessions through the recorder, the live pipeline and deblur_frame "
                          "(see pipeline_round); failures are counted and listed, not raised")
@@ -424,7 +431,7 @@ def main() -> None:
             t0 = time.perf_counter()
             rounds, totals, listed, peak = 0, {}, [], 0
             while time.perf_counter() - t0 < args.seconds:
-                r = pipeline_round(rng, tmp, base)
+                r = pipeline_round(rng, tmp, base, args.keep)
                 listed += [f"round {rounds}: {f}" for f in r.pop("failure_list")]
                 peak = max(peak, r.pop("peak_bytes"))
                 for k, v in r.items():

@@ -439,7 +439,12 @@ class SessionAssembler:
         focal, the first frame's readout, td 0, no bias."""
         if self.sync_msg is not None:
             try:
-                return msg_to_calibration(self.sync_msg)
+                cal = msg_to_calibration(self.sync_msg)
+                lim = self.limits.max_gyro_rate_rad_s
+                if np.any(np.abs(cal.bias_rad_s) > lim):
+                    raise ValidationError(f"bias {cal.bias_rad_s.tolist()} rad/s beyond ±{lim:g} rad/s "
+                                          f"(IngestLimits.max_gyro_rate_rad_s)")
+                return cal
             except ValidationError as e:
                 self.problem("bad sync calibration", f"{self.where}: {TOPIC_SYNC_CALIBRATION}: {e}; using the "
                                                      f"nominal camera")

@@ -417,3 +417,16 @@ def test_missing_topic_hint_names_the_damaged_chunk_that_may_have_held_it(small_
     assert "1 damaged chunk(s) were dropped and may have held it" in msg
     # the undamaged file reads; the damage alone makes the difference
     assert len(read_session(src)[0].frames) == len(small_sim[0].frames)
+
+
+def test_a_sync_calibration_with_an_absurd_bias_is_refused(small_session, tmp_path):
+    """Found by ``fuzz_framing.py --pipeline``: a recorded bias of 1e300 rad/s (finite, so
+    accepted) overflowed the integration and crashed the kernels (ValueError: NaN). A
+    bias beyond ``IngestLimits.max_gyro_rate_rad_s`` makes the sync calibration 'bad'
+    (counted; the nominal calibration is used)."""
+    bad = replace(small_session.calibration, bias_rad_s=np.array([1e300, 0.0, 0.0]))
+    path = tmp_path / "bias.mcap"
+    write_session(path, replace(small_session, calibration=bad))
+    s, report = read_session(path)
+    assert report.problem_counts.get("bad sync calibration") == 1
+    assert np.all(s.calibration.bias_rad_s == 0) and s.calibration.source == "nominal"
