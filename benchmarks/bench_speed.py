@@ -36,7 +36,8 @@ PSNR differences and time ratios measured in the same run.
 
 Stage times are the pipeline's own (:class:`phonedeblur.job.Job` stage timers:
 ``kernels``, ``rectify``, ``deconv_main`` (single-frame deconvolution of the main frame),
-``deconv_helpers``, ``align``, ``multiframe``, ``guard``, ``total``). Peak memory
+``deconv_helpers``, ``align``, ``multiframe``, ``guard``, ``total``, then any other stage
+the pipeline times, e.g. ``helper_check``). Peak memory
 (``--memory``, a separate pass, since tracing slows allocations): the ``tracemalloc`` peak
 of the deblur above its inputs (numpy arrays are traced; OpenCV's and the FFT library's
 internal scratch and the GL buffers are not), and the process's peak RSS
@@ -142,7 +143,7 @@ def peak_memory(session, idx, helpers, config=None):
 def _print_result(label, r, wall, cpu, floor, session, idx, target=None):
     ref = session.truth.latent[session.frames[idx].sequence]
     t = r.timings_s
-    parts = " ".join(f"{k}={t.get(k, 0.0):.3f}" for k in STAGES if k in t)
+    parts = " ".join(f"{k}={t[k]:.3f}" for k in [*[k for k in STAGES if k in t], *[k for k in t if k not in STAGES]])
     print(f"  {label}: wall {wall:.3f} s = {wall / floor:.0f}x floor (CPU {cpu:.3f} s); tiles {r.kernels.grid.shape}; "
           f"PSNR single {psnr(r.single_image, ref):.2f} dB, final {psnr(r.image, ref):.2f} dB "
           f"(blurred {psnr(session.frames[idx].image, ref):.2f})")
