@@ -7,7 +7,8 @@
     python benchmarks/bench_pipeline.py moving_object --sessions 8 [--factors none 3 5 8 12]
 
 ``quality``: fresh simulator sessions (scenes and seeds other than the shipped samples),
-sync estimated by the pipeline; PSNR of blurred, single-frame, multi-frame and the oracle
+sync estimated by the pipeline (a session the sync refuses is listed and left out of the
+means); PSNR of blurred, single-frame, multi-frame and the oracle
 (true calibration, noise-free truth gyro, gyro alignment), mean over sessions.
 ``speed``: a 720×480 main frame with 4 helpers, end to end with sync already done, per
 stage, beside the single-frame time measured in the same run (ratio).
@@ -29,6 +30,7 @@ from dataclasses import replace
 import numpy as np
 
 from phonedeblur.deconv import DeconvConfig
+from phonedeblur.errors import SyncError
 from phonedeblur.kernels import KernelConfig
 from phonedeblur.metrics import psnr
 from phonedeblur.pipeline import PipelineConfig, deblur_frame
@@ -53,12 +55,17 @@ def sessions(n: int, width: int, height: int, frames: int = 20, jpeg_quality: in
 
 def quality(args):
     w, h = map(int, args.size.split("x"))
-    rows = []
+    rows, refused = [], []
     print(f"{'session':28s} {'blur':>6s} {'single':>7s} {'multi':>7s} {'oracle1':>7s} {'oracleM':>7s} "
           f"{'gap1':>6s} {'gapM':>6s}  td_err_ms  tiles")
     for name, s, idx in sessions(args.sessions, w, h):
         ref = s.truth.latent[s.frames[idx].sequence]
-        p = prepare(s, PipelineConfig())
+        try:
+            p = prepare(s, PipelineConfig())
+        except SyncError as e:          # the sync's verdict refused it: counted, not averaged
+            refused.append(name)
+            print(f"{name:28s} refused by the sync: {e}", flush=True)
+            continue
         cal = p.calibration
         est = deblur_frame(s, idx, PipelineConfig(), calibration=cal, R_cam_imu=p.R_cam_imu)
         o = deblur_frame(replace(s, gyro=s.truth.gyro), idx, PipelineConfig(align_mode="gyro"),
@@ -71,6 +78,7 @@ def quality(args):
         rows.append(r)
         print(f"{name:28s} " + " ".join(f"{v:7.2f}" for v in r[:5]) + " " + " ".join(f"{v:+6.2f}" for v in r[5:]) +
               f"  {(cal.td_ns - s.truth.calibration.td_ns) / 1e6:9.2f}  {est.kernels.grid.shape}", flush=True)
+    print(f"{len(rows)} of {len(rows) + len(refused)} sessions synced; refused: {', '.join(refused) or 'none'}")
     m = np.mean(rows, axis=0)
     print(f"{'mean':28s} " + " ".join(f"{v:7.2f}" for v in m[:5]) + " " + " ".join(f"{v:+6.2f}" for v in m[5:]))
     print(f"single - blurred {m[1] - m[0]:+.2f} dB; multi - single {m[2] - m[1]:+.2f} dB; "
