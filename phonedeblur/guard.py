@@ -44,9 +44,9 @@ smooth at the scale of the window.
 Helper consistency (before the fusion)
 --------------------------------------
 The same residual judges each aligned helper *before* it is used:
-``ρ_i = ē_{H_i} / ē_single`` per tile (``ē`` the tile mean of ``e`` over the helper's
-valid pixels, the helper estimate completed with the single-frame one elsewhere,
-:func:`helper_consistency`). A helper estimate that explains the main observation about
+``ρ_i = ē_{H_i} / max(ē_single, σ²)`` per tile (``ē`` the tile mean of ``e`` over the
+helper's valid pixels, the helper estimate completed with the single-frame one elsewhere;
+the floor ``σ²`` as in the guard; :func:`helper_consistency`). A helper estimate that explains the main observation about
 as well as the main frame's own (``ρ ≈ 1``; the truth itself is at 1.08–1.22) carries
 correct content; ``ρ ≫ 1`` means it is wrong at the frequencies the main frame does see,
 and so, most likely, at those it does not. The multi-frame penalty's helper weights
@@ -254,8 +254,8 @@ def _tile_means(x: np.ndarray, weight: np.ndarray, grid: TileGrid, min_valid: fl
 
 def helper_consistency(helper: np.ndarray, valid: np.ndarray, single: np.ndarray, blurred: np.ndarray,
                        grid: TileGrid, kernels, config: HelperCheckConfig = HelperCheckConfig(), *,
-                       data_mask: np.ndarray | None = None, single_energy: np.ndarray | None = None
-                       ) -> tuple[np.ndarray, float]:
+                       data_mask: np.ndarray | None = None, single_energy: np.ndarray | None = None,
+                       noise_std: float | None = None) -> tuple[np.ndarray, float]:
     """``ρ`` per tile and for the whole frame: how well an aligned helper explains the main data.
 
     Parameters
@@ -275,12 +275,17 @@ def helper_consistency(helper: np.ndarray, valid: np.ndarray, single: np.ndarray
     single_energy : (H, W), optional
         :func:`residual_energy` of ``single`` (computed when not given; pass it to share it
         between helpers).
+    noise_std : float, optional
+        Noise standard deviation of ``blurred`` (linear): ``ē_single`` is floored at ``σ²``
+        (as in :func:`guard`), so that where the single-frame result fits the data more
+        closely than the noise (little blur: it is almost the observation itself) a helper
+        with its own, independent noise is not judged by a vanishing denominator.
 
     Returns
     -------
     rho : (ny, nx) float64
-        ``ē_helper / ē_single`` per tile over the helper's valid pixels (the whole-frame
-        value where a tile has too few).
+        ``ē_helper / max(ē_single, σ²)`` per tile over the helper's valid pixels (the
+        whole-frame value where a tile has too few).
     rho_frame : float
         The same over the whole frame (nan when the helper has no valid pixel).
     """
@@ -294,11 +299,11 @@ def helper_consistency(helper: np.ndarray, valid: np.ndarray, single: np.ndarray
     e0 = residual_energy(S, blurred, grid, kernels, data_mask=data_mask, window_px=w) if single_energy is None \
         else np.asarray(single_energy, np.float32)
     eh = residual_energy(filled, blurred, grid, kernels, data_mask=data_mask, window_px=w)
-    tiny = np.float32(1e-12)
-    sv = float((e0 * v).sum())
+    floor = float(noise_std) ** 2 if noise_std is not None and noise_std > 0 else 1e-12
+    sv = max(float((e0 * v).sum()), floor * float(v.sum()))
     rho_frame = float((eh * v).sum()) / max(sv, 1e-30) if v.sum() > 0 else float("nan")
     num, den = _tile_means(eh, v, grid, config.min_valid), _tile_means(e0, v, grid, config.min_valid)
-    rho = num / np.maximum(den, tiny)
+    rho = num / np.maximum(den, floor)
     rho = np.where(np.isfinite(rho), rho, rho_frame if np.isfinite(rho_frame) else 1.0)
     return rho, rho_frame
 

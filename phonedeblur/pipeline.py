@@ -516,7 +516,7 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
                                                data_mask=first.observed, window_px=config.helper_check.window_px)
                 rho, extra["consistency"] = helper_consistency(
                     warped, valid, single, first.observed_image, tk.grid, tk.kernels, config.helper_check,
-                    data_mask=first.observed, single_energy=e_single)
+                    data_mask=first.observed, single_energy=e_single, noise_std=noise)
             w = w * consistency_factor(rho, config.helper_check.scale)
         records.append(HelperRecord(index=h, sequence=hf.sequence, method=method, weight_mean=float(w.mean()),
                                     blurriness_mean=float(h_tk.blurriness.mean()),

@@ -161,3 +161,20 @@ def test_poor_helpers_pull_less_with_the_main_share():
     err = lambda x: float(np.mean((x[15:-15, 15:-15] - L[15:-15, 15:-15]) ** 2))  # noqa: E731
     assert err(shared) < 0.7 * err(plain)
     assert err(shared) < 1.2 * err(single)
+
+
+def test_helper_consistency_floors_the_single_frame_residual_at_the_noise_variance():
+    """Little blur: the single-frame result is almost the observation and fits it more
+    closely than the noise; a helper with its own noise is then judged against σ², not 0."""
+    L = _latent()
+    grid = TileGrid.uniform(120, 160, 1, 1)
+    k = np.zeros((3, 3), np.float32)
+    k[1, 1] = 1.0
+    sigma = 0.01
+    B = L + sigma * RNG.standard_normal(L.shape).astype(np.float32)
+    helper = L + sigma * RNG.standard_normal(L.shape).astype(np.float32)   # independent noise
+    valid = np.ones(L.shape, bool)
+    rho_raw, _ = G.helper_consistency(helper, valid, B, B, grid, [[k]])
+    rho, rho_f = G.helper_consistency(helper, valid, B, B, grid, [[k]], noise_std=sigma)
+    assert rho_raw[0, 0] > 1e6                       # the single frame's residual is 0: no scale
+    assert rho[0, 0] == pytest.approx(2.0, rel=0.15) and rho_f == pytest.approx(2.0, rel=0.15)
