@@ -3,6 +3,7 @@ connects over a real socket, subscribes, and receives the session's frames and g
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import socket
@@ -154,23 +155,37 @@ def test_port_in_use_is_a_clear_error():
             FoxgloveServer("127.0.0.1", port)
 
 
-def test_cli_replay_serves_foxglove_while_it_runs(recording):
+def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+        return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def _watched_cli(args, port, *, client_timeout_s=30.0):
+    """Run ``phonedeblur ARGS --foxglove 127.0.0.1:PORT`` as a subprocess with a :class:`Client`
+    connected to its Foxglove server. Yields ``(proc, client)``; when the block ends the command
+    is waited for (120 s) and its ``(stdout, stderr)`` put in ``proc.output``; a command still
+    running afterwards is killed."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen([sys.executable, "-m", "phonedeblur", "replay", str(recording), "--speed", "0.5",
-                             "--no-sync", "--quiet", "--foxglove", f"127.0.0.1:{port}"],
+    proc = subprocess.Popen([sys.executable, "-m", "phonedeblur", *args, "--foxglove", f"127.0.0.1:{port}"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
-        client = Client(f"ws://127.0.0.1:{port}")
-        client._subscribed.wait(10)
-        out, err = proc.communicate(timeout=120)
+        client = Client(f"ws://127.0.0.1:{port}", timeout_s=client_timeout_s)
+        yield proc, client
+        proc.output = proc.communicate(timeout=120)
         time.sleep(0.2)
         client.close()
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_cli_replay_serves_foxglove_while_it_runs(recording):
+    port = _free_port()
+    with _watched_cli(["replay", str(recording), "--speed", "0.5", "--no-sync", "--quiet"], port) as (proc, client):
+        client._subscribed.wait(10)
+    _, err = proc.output
     assert proc.returncode == 0, err
     assert f"serving to Foxglove at ws://127.0.0.1:{port}" in err
     assert len(client.on("/camera/image")) >= 5 and len(client.on("/imu/gyro_sample")) >= 50
@@ -187,27 +202,14 @@ def test_cli_live_serves_foxglove_from_a_real_device_link(recording):
     hello = Hello.FromString(next(it).data)
     msgs = [(ev.msg_type, ev.log_time_ns, ev.data) for ev in it]
     sink = TcpServerSink("127.0.0.1", 0, accept_timeout_s=60)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        fport = s.getsockname()[1]
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen([sys.executable, "-m", "phonedeblur", "live", "--port",
-                             f"socket://127.0.0.1:{sink.address[1]}", "--no-sync", "--quiet", "--duration", "60",
-                             "--foxglove", f"127.0.0.1:{fport}"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    try:
-        client = Client(f"ws://127.0.0.1:{fport}", timeout_s=60)
+    args = ["live", "--port", f"socket://127.0.0.1:{sink.address[1]}", "--no-sync", "--quiet", "--duration", "60"]
+    with _watched_cli(args, _free_port(), client_timeout_s=60) as (proc, client):
         client.wait_subscribed()
         sim = DeviceSimulator(hello, rate=0.7)
         th = threading.Thread(target=lambda: (sim.run(sink, msgs), sink.close()), daemon=True)
         th.start()  # the device streams only once the Foxglove client watches
-        out, err = proc.communicate(timeout=120)
-        th.join(10)
-        time.sleep(0.2)
-        client.close()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    th.join(10)
+    _, err = proc.output
     assert proc.returncode == 0, err
     session, _ = read_session(recording)
     imgs, samples = client.on("/camera/image"), client.on("/imu/gyro_sample")
