@@ -6,7 +6,7 @@ Run from the repository root (``PYTHONPATH=$PWD``)::
     python benchmarks/bench_robust.py real [--out DIR] [--helpers 4] [recordings/real/*.mcap]
     python benchmarks/bench_robust.py warp [--size 720 1280] [--repeat 20]
     python benchmarks/bench_robust.py noise [--sessions 8] [--seed 500] [--codecs jpeg100 jpeg92 jpeg80 h264:0.25 h264:0.1]
-    python benchmarks/bench_robust.py calib [--sessions 8] [--size 400x300] [--helpers 2]
+    python benchmarks/bench_robust.py calib [--sessions 8] [--first 0] [--size 400x300] [--helpers 2] [--refine-set FIELD=VALUE ...]
     python benchmarks/bench_robust.py lam_pipeline [--sessions 8] [--size 480x320]
     python benchmarks/bench_robust.py lam [--sessions 8] [--codecs jpeg100 jpeg92 jpeg80 h264:0.25 h264:0.1]
 
@@ -62,7 +62,10 @@ sync), single and multi-frame, the λ rule without the cap against the default.
 ``calib``: what a wrong calibration costs: strong-blur sessions
 (``bench_multi.strong_session``, 20–65 px) deblurred with the true calibration and with
 one off by focal ×(1 ± U(0, 5 %)), td ± U(0, 3 ms), readout ± U(0, 3 ms) and 3× the gyro
-noise; PSNR single and multi, and the loss.
+noise; PSNR single and multi, and the loss; then both again with ``PipelineConfig.refine``
+(:func:`phonedeblur.refine.refine_calibration`, settings by ``--refine-set FIELD=VALUE``):
+the loss of the refined perturbed runs, the cost of refining the true calibration, the
+calibration error before/after and the refinement's time against the pipeline's.
 """
 
 from __future__ import annotations
@@ -388,34 +391,72 @@ def perturbed_calibration(s, rng, focal=0.05, td_ms=3.0, readout_ms=3.0, gyro_no
 
 def cmd_calib(args):
     """What a wrong calibration costs (issue 16, item 1): the pipeline with the true calibration
-    against the same pipeline with a perturbed one, strong-blur sessions, single and multi."""
+    against the same pipeline with a perturbed one, strong-blur sessions, single and multi; and
+    with ``PipelineConfig.refine`` (cross-frame refinement) on, for both."""
+    from dataclasses import replace as rep
+
     from bench_multi import strong_session
 
     from phonedeblur.metrics import psnr
     from phonedeblur.pipeline import PipelineConfig, deblur_frame
+    from phonedeblur.refine import RefineConfig
     w, h = map(int, args.size.split("x"))
     cfg = PipelineConfig(helpers=args.helpers)
+    fields = {}
+    for kv in args.refine_set:
+        key, val = kv.split("=", 1)
+        fields[key] = int(val) if val.lstrip("-").isdigit() else float(val)
+    rcfg = rep(cfg, refine=RefineConfig(**fields))
     rng = np.random.default_rng(args.seed)
-    print(f"{'session':22s} {'blur':>5s} {'focal%':>6s} {'td ms':>6s} {'ro ms':>6s} {'true 1':>7s} {'pert 1':>7s} "
-          f"{'true M':>7s} {'pert M':>7s} {'loss 1':>6s} {'loss M':>6s}")
+    print(f"refinement: {rcfg.refine}")
+    print(f"{'session':24s} {'blur':>5s} {'focal%':>6s} {'td ms':>6s} {'ro ms':>6s} | {'true 1':>6s} {'pert 1':>6s} "
+          f"{'true M':>6s} {'pert M':>6s} | with refinement: {'true 1':>6s} {'pert 1':>6s} {'true M':>6s} {'pert M':>6s} "
+          f"| error after (pert): focal% td ro ; moved (true) ; refine s / pipeline s")
     rows = []
     for k in range(args.first, args.first + args.sessions):
         s, info = strong_session(k, w, h)
         idx = len(s.frames) // 2
         ref = s.truth.latent[s.frames[idx].sequence]
         R = s.device.R_cam_imu
-        t = deblur_frame(s, idx, cfg, calibration=s.truth.calibration, R_cam_imu=R)
+        true = s.truth.calibration
         sp, cal, d = perturbed_calibration(s, rng)
-        p = deblur_frame(sp, idx, cfg, calibration=cal, R_cam_imu=R)
-        r = [psnr(t.single_image, ref), psnr(p.single_image, ref), psnr(t.image, ref), psnr(p.image, ref)]
-        rows.append(r)
-        print(f"{info['name']:22s} {float(t.kernels.blurriness.mean()):5.1f} {100 * d['focal']:+6.1f} {d['td_ms']:+6.1f} "
-              f"{d['readout_ms']:+6.1f} " + " ".join(f"{v:7.2f}" for v in r) +
-              f" {r[0] - r[1]:6.2f} {r[2] - r[3]:6.2f}", flush=True)
-    a = np.array(rows)
-    print(f"{len(a)} sessions: loss single mean {np.mean(a[:, 0] - a[:, 1]):.2f} dB (worst {np.max(a[:, 0] - a[:, 1]):.2f}), "
-          f"multi mean {np.mean(a[:, 2] - a[:, 3]):.2f} dB (worst {np.max(a[:, 2] - a[:, 3]):.2f}); "
-          f"gain over blurred is not shown (see bench_multi.py quality)")
+        r, tm = [], []
+        outs = {}
+        for name, c, ses in (("t", cfg, s), ("p", cfg, sp), ("tr", rcfg, s), ("pr", rcfg, sp)):
+            t0 = time.perf_counter()
+            o = deblur_frame(ses, idx, c, calibration=true if name.startswith("t") else cal, R_cam_imu=R)
+            tm.append(time.perf_counter() - t0)
+            outs[name] = o
+        r = [psnr(outs[n].single_image, ref) for n in ("t", "p")] + [psnr(outs[n].image, ref) for n in ("t", "p")] + \
+            [psnr(outs[n].single_image, ref) for n in ("tr", "pr")] + [psnr(outs[n].image, ref) for n in ("tr", "pr")]
+        pr, tr = outs["pr"].refinement, outs["tr"].refinement
+        c1 = outs["pr"].calibration
+        err = (100 * (c1.focal_px / true.focal_px - 1), (c1.td_ns - true.td_ns) / 1e6, (c1.readout_ns - true.readout_ns) / 1e6)
+        mv = tr.moved if tr is not None and tr.accepted else {"focal_pct": 0.0, "td_ms": 0.0, "readout_ms": 0.0}
+        t_ref = np.mean([x.seconds for x in (pr, tr) if x is not None]) if (pr or tr) else float("nan")
+        rows.append(dict(r=r, err0=(100 * d["focal"], d["td_ms"], d["readout_ms"]), err1=err, t_ref=t_ref,
+                         t_pipe=float(np.mean(tm[:2]))))
+        print(f"{info['name']:24s} {float(outs['t'].kernels.blurriness.mean()):5.1f} {100 * d['focal']:+6.1f} "
+              f"{d['td_ms']:+6.1f} {d['readout_ms']:+6.1f} | " + " ".join(f"{v:6.2f}" for v in r[:4]) +
+              " | " + " " * 17 + " ".join(f"{v:6.2f}" for v in r[4:]) +
+              f" | {err[0]:+5.1f} {err[1]:+5.1f} {err[2]:+5.1f} ; {mv['focal_pct']:+4.1f} {mv['td_ms']:+4.1f} "
+              f"{mv['readout_ms']:+4.1f} ; {t_ref:4.1f} / {np.mean(tm[:2]):4.1f}", flush=True)
+    a = np.array([x["r"] for x in rows])
+    n = len(a)
+
+    def loss(i, j):
+        d = a[:, i] - a[:, j]
+        return f"mean {d.mean():+.2f} dB (worst {d.max():+.2f})"
+    print(f"{n} sessions, loss against the true calibration without refinement (positive = worse):")
+    print(f"  perturbed, no refinement:    single {loss(0, 1)}, multi {loss(2, 3)}")
+    print(f"  perturbed, refined:          single {loss(0, 5)}, multi {loss(2, 7)}")
+    print(f"  true, refined (cost):        single {loss(0, 4)}, multi {loss(2, 6)}")
+    e0 = np.abs([x["err0"] for x in rows])
+    e1 = np.abs([x["err1"] for x in rows])
+    print(f"  |calibration error| mean before -> after refinement: focal {e0[:, 0].mean():.2f} -> {e1[:, 0].mean():.2f} %, "
+          f"td {e0[:, 1].mean():.2f} -> {e1[:, 1].mean():.2f} ms, readout {e0[:, 2].mean():.2f} -> {e1[:, 2].mean():.2f} ms")
+    print(f"  refinement time {np.mean([x['t_ref'] for x in rows]):.1f} s per frame against "
+          f"{np.mean([x['t_pipe'] for x in rows]):.1f} s for the pipeline without it (same run; noisy on a shared machine)")
 
 
 def cmd_lam_pipeline(args):
@@ -548,6 +589,8 @@ def main(argv=None):
     p.add_argument("--size", default="400x300")
     p.add_argument("--helpers", type=int, default=2)
     p.add_argument("--seed", type=int, default=16, help="seed of the calibration errors")
+    p.add_argument("--refine-set", nargs="*", default=[], metavar="FIELD=VALUE",
+                   help="RefineConfig fields (numbers) for the refined runs, e.g. prior_weight=0.01")
     p.set_defaults(fn=cmd_calib)
     p = sub.add_parser("lam_pipeline")
     p.add_argument("--sessions", type=int, default=8)

@@ -45,8 +45,9 @@ from .errors import Cancelled, GyroCoverageError, SyncError, ValidationError  # 
 from .job import Job, as_job
 from .kernels import KernelConfig, TileKernels, blurriness, frame_kernels, render_kernels
 from .model import Calibration, Frame, Session
-from .motion import OrientationTrack
+from .motion import OrientationTrack, orientation_track
 from .prepare import Prepared, prepare
+from .refine import RefineConfig, RefineResult, refine_calibration
 from .response import GammaResponse
 from .saturation import SaturationConfig, combine_weights, kernel_radius, saturated_config, saturation_weight
 from .tiles import TileGrid
@@ -165,6 +166,11 @@ class PipelineConfig:
         ``benchmarks/bench_robust.py saturation``); on by default. ``None`` treats them as
         linear data. Frames with fewer than ``min_fraction`` (0.3 %) clipped pixels take the
         unchanged path.
+    refine : RefineConfig or None
+        Refine focal, td and readout per main frame by cross-frame consistency before any
+        kernel is made (:func:`phonedeblur.refine.refine_calibration`; needs at least one
+        helper); the result is ``DeblurResult.refinement``. ``None`` (default) uses the
+        calibration as prepared.
     """
 
     helpers: int = 4
@@ -184,6 +190,7 @@ class PipelineConfig:
     guard: GuardConfig | None = GuardConfig()
     helper_check: HelperCheckConfig | None = HelperCheckConfig()
     saturation: SaturationConfig | None = SaturationConfig()
+    refine: RefineConfig | None = None
 
     def __post_init__(self):
         for name, allowed in (("sync_mode", SYNC_MODES), ("rectify", RECTIFY_MODES), ("align_mode", ALIGN_MODES)):
@@ -262,6 +269,7 @@ class DeblurResult:
     prepared: Prepared | None = None
     guard_fallback_fraction: float = 0.0  # of the frame given back to the single-frame result
     main_share: float = 0.0  # mean weight of the main frame's own estimate in the multi-frame penalty
+    refinement: RefineResult | None = None  # PipelineConfig.refine's record (calibration: what was used)
 
 
 def choose_frame(session: Session, *, index: int | None = None, time_ns: int | None = None,
@@ -493,6 +501,15 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
     resp = GammaResponse(config.gamma)
 
     helper_ids = choose_helpers(session, index, config.helpers, track, calibration)
+    refinement = None
+    if config.refine is not None and helper_ids:
+        with job.stage("refine"):
+            refinement = refine_calibration(session, index, helper_ids, track, calibration, config.refine,
+                                            gamma=config.gamma)
+        if refinement.accepted:
+            calibration = refinement.calibration
+            track, K = orientation_track(session.gyro, calibration, R_cam_imu), session.camera_for(calibration).K
+            helper_ids = choose_helpers(session, index, config.helpers, track, calibration)
     total = 2 + 2 * len(helper_ids)
     job.progress("main frame", 0, total)
     first = _single(session, index, track, K, calibration, config, job)
@@ -569,7 +586,7 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
                         sequence=main.sequence, calibration=calibration, kernels=tk, helpers=records,
                         sync=prepared.sync_summary(), noise_std=float(noise), R_cam_imu=R_cam_imu,
                         prepared=prepared, guard_fallback_fraction=float(fallback),
-                        main_share=main_share)
+                        main_share=main_share, refinement=refinement)
 
 
 __all__ = [

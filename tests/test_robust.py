@@ -221,3 +221,75 @@ def test_lambda_rules_are_what_the_pipeline_solves_with(small_session):
                 dict(lambda_per_noise=True)):
         with pytest.raises(ValidationError):
             PipelineConfig(**bad)
+
+
+# --------------------------------------------------------------------------- calibration refinement (item 1)
+@pytest.fixture(scope="module")
+def strong_burst():
+    """A strong-blur burst (``bench_multi.strong_session`` k=1: chelsea, 49 px of blur at 300 px),
+    at 240×180, with its true calibration and the pipeline's helpers."""
+    from bench_multi import strong_session
+
+    from phonedeblur.motion import orientation_track
+    from phonedeblur.pipeline import choose_helpers
+    s, _ = strong_session(1, 240, 180)
+    idx = len(s.frames) // 2
+    true = s.truth.calibration
+    track = orientation_track(s.gyro, true, s.device.R_cam_imu)
+    return s, idx, true, choose_helpers(s, idx, 4, track, true)
+
+
+def _refine(burst, cal, config=None):
+    from phonedeblur.motion import orientation_track
+    from phonedeblur.refine import RefineConfig, refine_calibration
+    s, idx, _, helpers = burst
+    track = orientation_track(s.gyro, cal, s.device.R_cam_imu)
+    return refine_calibration(s, idx, helpers, track, cal, config or RefineConfig())
+
+
+def test_refinement_brings_a_wrong_focal_back(strong_burst):
+    s, idx, true, _ = strong_burst
+    r = _refine(strong_burst, replace(true, focal_px=true.focal_px * 1.05))
+    assert r.accepted, r.reason
+    assert r.n_patches >= 6 and r.n_frames >= 3
+    err = r.calibration.focal_px / true.focal_px - 1
+    assert abs(err) < 0.015, r.summary()                        # 5 % off → within 1.5 %
+    assert r.moved["focal_pct"] == pytest.approx(100 * (r.calibration.focal_px / (true.focal_px * 1.05) - 1))
+    assert r.residual_refined < r.residual_initial
+    assert r.initial.focal_px == pytest.approx(true.focal_px * 1.05)
+
+
+def test_refinement_leaves_the_true_calibration_alone(strong_burst):
+    s, idx, true, _ = strong_burst
+    r = _refine(strong_burst, true)
+    c = r.calibration
+    assert abs(c.focal_px / true.focal_px - 1) < 0.005 and abs(c.td_ns - true.td_ns) < 5e5 and \
+        abs(c.readout_ns - true.readout_ns) < 5e5, r.summary()
+
+
+def test_refinement_without_neighbours_or_patches_changes_nothing(strong_burst):
+    from phonedeblur.motion import orientation_track
+    from phonedeblur.refine import RefineConfig, refine_calibration
+    s, idx, true, helpers = strong_burst
+    track = orientation_track(s.gyro, true, s.device.R_cam_imu)
+    r = refine_calibration(s, idx, [], track, true)
+    assert not r.accepted and r.calibration is true and "nothing to compare" in r.reason
+    r = _refine(strong_burst, true, RefineConfig(min_patches=1000))
+    assert not r.accepted and r.calibration is true and "min_patches" in r.reason
+    for bad in (dict(max_side_px=8), dict(crop=0.0), dict(patch_px=4), dict(sigma_td_ms=0.0), dict(helpers=0),
+                dict(max_clipped=2.0), dict(max_frequency=-1.0)):
+        with pytest.raises(ValidationError):
+            RefineConfig(**bad)
+
+
+def test_the_pipeline_deblurs_with_the_refined_calibration(strong_burst):
+    from phonedeblur.refine import RefineConfig
+    s, idx, true, _ = strong_burst
+    wrong = replace(true, focal_px=true.focal_px * 1.05)
+    cfg = PipelineConfig(helpers=2, refine=RefineConfig())
+    out = deblur_frame(s, idx, cfg, calibration=wrong, R_cam_imu=s.device.R_cam_imu)
+    assert out.refinement is not None and out.refinement.accepted
+    assert out.calibration is out.refinement.calibration and out.calibration.focal_px != wrong.focal_px
+    assert "refine" in out.timings_s
+    assert deblur_frame(s, idx, PipelineConfig(helpers=0, refine=RefineConfig()), calibration=wrong,
+                        R_cam_imu=s.device.R_cam_imu).refinement is None      # no helper: nothing to compare
