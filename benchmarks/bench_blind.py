@@ -38,10 +38,11 @@ from phonedeblur.pipeline import PipelineConfig, deblur_frame, lambda_per_noise_
 from phonedeblur.response import GammaResponse
 from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session
 
+METHODS = ("blockwise", "truth_mdf", "oracle_single", "oracle_multi")
 SEED_TABLE = {400: (10.34, 0.62), 800: (29.58, 1.44)}   # seed 000's "Ours" (s): ego-motion, latent
 
 
-def make_session(scene: str, motion: int, size: int, *, target_blur_px: float):
+def make_session(scene: str, motion: int, size: int, *, target_blur_px: float, seed: int = 0):
     wide = motion % 2 == 0
     focal = (0.875 if wide else 3.0) * size
     readout = int(np.interp(motion % 5, [0, 4], [10e6, 33e6]))
@@ -50,7 +51,7 @@ def make_session(scene: str, motion: int, size: int, *, target_blur_px: float):
     scale = float(target_blur_px / max(focal * 0.12 * exposure * 1e-9, 1e-9))
     cfg = SimConfig(width=size, height=size, n_frames=3, fps=30.0, exposure_ns=exposure, readout_ns=readout,
                     focal_px=focal, shake=ShakeConfig(shake_scale=scale), gyro_margin_ns=200_000_000)
-    s, _ = simulate_session(scene, cfg, rng=1000 + 17 * motion + sum(map(ord, scene)) % 97)
+    s, _ = simulate_session(scene, cfg, rng=1000 + 17 * motion + sum(map(ord, scene)) % 97 + 100_003 * seed)
     return s, {"scene": scene, "motion": motion, "fov": "wide" if wide else "narrow", "focal_px": focal,
                "readout_ms": readout / 1e6}
 
@@ -71,15 +72,17 @@ def centre_blur_px(m, f) -> float:
 
 def quality(args) -> None:
     rows = []
+    methods = set(args.methods)
     targets = np.linspace(10, 40, args.motions)
     for scene in args.scenes:
         for motion in range(args.motions):
             target = float(targets[motion])
-            s, meta = make_session(scene, motion, args.size, target_blur_px=target)
+            s, meta = make_session(scene, motion, args.size, target_blur_px=target, seed=args.seed)
             m, f, K = truth_mdf(s)
             blur = centre_blur_px(m, f)
             if not 10 <= blur <= 40:          # one rescale of the shake towards the target
-                s, meta = make_session(scene, motion, args.size, target_blur_px=target * target / max(blur, 1.0))
+                s, meta = make_session(scene, motion, args.size, target_blur_px=target * target / max(blur, 1.0),
+                                       seed=args.seed)
                 m, f, K = truth_mdf(s)
             ref = s.truth.latent[1]
             meta["blur_px"] = centre_blur_px(m, f)
@@ -90,18 +93,24 @@ def quality(args) -> None:
             b = deblur_frame_blind(s, 1, cfg)
             meta["blind_s"] = time.perf_counter() - t0
             res["blind"] = score(b.image)
-            nb = deblur_frame_blind(s, 1, replace(cfg, prior_weight=0.0))
-            res["blockwise"] = score(nb.image)
-            lin = GammaResponse(2.2).to_linear(f.image)
-            lat, *_ = final_latent(lin, m, cfg, lam=lambda_per_noise_for(f.jpeg_quality) / max(b.noise_std, 1e-4))
-            res["truth_mdf"] = score(GammaResponse(2.2).to_display_u8(lat))
+            nb = None
+            if "blockwise" in methods:
+                nb = deblur_frame_blind(s, 1, replace(cfg, prior_weight=0.0))
+                res["blockwise"] = score(nb.image)
+            if "truth_mdf" in methods:
+                lin = GammaResponse(2.2).to_linear(f.image)
+                lat, *_ = final_latent(lin, m, cfg, lam=lambda_per_noise_for(f.jpeg_quality) / max(b.noise_std, 1e-4))
+                res["truth_mdf"] = score(GammaResponse(2.2).to_display_u8(lat))
             for name, h in (("oracle_single", 0), ("oracle_multi", 2)):
-                o = deblur_frame(s, 1, PipelineConfig(helpers=h, align_mode="gyro"), calibration=s.truth.calibration,
-                                 R_cam_imu=s.device.R_cam_imu)
-                res[name] = score(o.image)
+                if name in methods:
+                    o = deblur_frame(s, 1, PipelineConfig(helpers=h, align_mode="gyro"),
+                                     calibration=s.truth.calibration, R_cam_imu=s.device.R_cam_imu)
+                    res[name] = score(o.image)
             # kernel agreement (centre tile of each block) and block-offset error vs the truth
-            ncc = {}
+            ncc = {"blockwise": (float("nan"), float("nan"))}
             for name, est in (("blind", b), ("blockwise", nb)):
+                if est is None:
+                    continue
                 vals, offs = [], []
                 for k in range(m.n_blocks):
                     v = 0.5 * (m.blocks[k, 0] + m.blocks[k, 1] - 1)
@@ -117,7 +126,8 @@ def quality(args) -> None:
                    "offset_err_blockwise_px": round(ncc["blockwise"][1], 2)}
             rows.append(row)
             print(json.dumps(row), flush=True)
-    keys = ["blurred", "blind", "blockwise", "truth_mdf", "oracle_single", "oracle_multi"]
+    keys = [k for k in ["blurred", "blind", "blockwise", "truth_mdf", "oracle_single", "oracle_multi"]
+            if k == "blurred" or k in methods]
     print("\nmean PSNR (dB, aligned, interior) over", len(rows), "sessions:")
     for sub, sel in (("all", rows), ("blur<=25px", [r for r in rows if r["blur_px"] <= 25]),
                      ("wide", [r for r in rows if r["fov"] == "wide"]), ("narrow", [r for r in rows if r["fov"] == "narrow"])):
@@ -205,6 +215,10 @@ def main() -> None:
     q.add_argument("--motions", type=int, default=5)
     q.add_argument("--scenes", nargs="+", default=["astronaut", "coffee", "chelsea", "camera"])
     q.add_argument("--json", help="write the rows here")
+    q.add_argument("--seed", type=int, default=0,
+                   help="0: the report set; another value draws other shakes (a disjoint set to check on)")
+    q.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS,
+                   help="which methods to run besides blurred and blind (default all)")
     sp = sub.add_parser("speed")
     sp.add_argument("--sizes", type=int, nargs="+", default=[400, 800])
     r = sub.add_parser("real")

@@ -500,10 +500,12 @@ class SessionAssembler:
         return Session(camera=cam, device=self.device, calibration=calibration or self.calibration(),
                        frames=frames, gyro=self.gyro(), metadata=dict(self.metadata))
 
-    def finish(self, *, decode: bool = True) -> Session:
+    def finish(self, *, decode: bool = True, require_gyro: bool = True) -> Session:
         """The whole session (a file's end): checks the required topics, decodes every
         frame (a frame that fails is skipped with a problem) and assembles the ground
-        truth. Raises :class:`RecordingError` for a missing required topic."""
+        truth. Raises :class:`RecordingError` for a missing required topic.
+        ``require_gyro=False``: a recording without the gyro topic (frames only) is read,
+        with an empty ``session.gyro``, for the paths that need no gyro (``deblur --blind``)."""
         rep = self.report
         for t in sorted(self._info_by_t):
             self.problem("frame with a missing part", f"{self.where}: frame_info at t={t} ns without image; skipped")
@@ -513,12 +515,16 @@ class SessionAssembler:
         self._image_by_t.clear()
         cam = self.nominal_camera()
         missing = [t for t in REQUIRED_TOPICS if not rep.counts.get(t)
-                   and not (t == TOPIC_CAMERA_CALIBRATION and cam is not None)]
+                   and not (t == TOPIC_CAMERA_CALIBRATION and cam is not None)
+                   and not (t == TOPIC_GYRO and not require_gyro)]
         if missing:
             cut = " (the file is truncated)" if rep.truncated else ""
             damaged = [p for p in rep.problems if "CRC mismatch" in p or "chunk skipped" in p]
             lost = f"; {len(damaged)} damaged chunk(s) were dropped and may have held it" if damaged else ""
-            raise RecordingError(f"{self.where}: required topic(s) missing: {', '.join(missing)}{cut}{lost}")
+            only_frames = (" — frames only, no gyro: `phonedeblur deblur --blind` (or `--fallback blind`) deblurs "
+                           "it without one" if missing == [TOPIC_GYRO] else "")
+            raise RecordingError(f"{self.where}: required topic(s) missing: {', '.join(missing)}{cut}{lost}"
+                                 f"{only_frames}")
         cam = self._check_camera()
         self._note_nominal_camera()
         frames = []

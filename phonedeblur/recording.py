@@ -894,7 +894,8 @@ def _check_format(report: ReadReport) -> None:
                                f"fields added since are ignored")
 
 
-def read_session(path: str | Path, *, limits=None, decode: bool = True) -> tuple[Session, ReadReport]:
+def read_session(path: str | Path, *, limits=None, decode: bool = True,
+                 require_gyro: bool = True) -> tuple[Session, ReadReport]:
     """Read a recording into a :class:`Session` and a :class:`ReadReport`.
 
     The messages go through the one ingest (:class:`phonedeblur.ingest.SessionAssembler`),
@@ -905,6 +906,8 @@ def read_session(path: str | Path, *, limits=None, decode: bool = True) -> tuple
     lacks a required topic, or has an unsupported major version
     (:class:`UnsupportedVersionError`). ``decode=False``: frames are checked from their
     headers but not decoded (``session.frames`` is empty; ``phonedeblur info``).
+    ``require_gyro=False``: a recording without the gyro topic (frames only) is read with an
+    empty ``session.gyro`` (``deblur --blind``); by default it is refused, saying so.
     """
     from .ingest import IngestLimits, SessionAssembler
 
@@ -927,13 +930,13 @@ def read_session(path: str | Path, *, limits=None, decode: bool = True) -> tuple
         report.bytes_read = os.path.getsize(report.path)
     except OSError:
         pass
-    return _finish_read(asm, report, decode)
+    return _finish_read(asm, report, decode, require_gyro)
 
 
-def _finish_read(asm, report: ReadReport, decode: bool) -> tuple[Session, ReadReport]:
+def _finish_read(asm, report: ReadReport, decode: bool, require_gyro: bool = True) -> tuple[Session, ReadReport]:
     """The end of a read (either way): format check, the assembler's session, the report."""
     _check_format(report)
-    session = asm.finish(decode=decode)
+    session = asm.finish(decode=decode, require_gyro=require_gyro)
     if report.truncated:
         log.warning("%s is truncated: read %d frames and %d gyro samples before the cut",
                     report.path, asm.n_frames, len(session.gyro))

@@ -135,17 +135,23 @@ def test_bad_input_is_refused():
 
 
 def test_cli_blind_and_fallback_on_a_frames_only_recording(case, tmp_path, capsys):
-    """The recording format needs a gyro topic (``read_session`` refuses a file without
-    one), so "frames only" here is a recording whose gyro holds one sample, long after
-    the frames: what an import without a usable gyro gives."""
+    """A recording with no gyro topic at all (frames, camera and calibration only, as
+    ``write_session`` writes a session whose gyro is empty) is refused by the gyro paths with
+    a message naming ``--blind``, and deblurred by ``--blind`` and ``--fallback blind``."""
+    from phonedeblur.errors import RecordingError
+    from phonedeblur.recording import TOPIC_GYRO, read_session
     s = case["session"]
-    t0 = s.frames[-1].timestamp_ns + 10_000_000_000
-    frames_only = replace(s, gyro=GyroSeries(np.array([t0], np.int64), np.zeros((1, 3))), truth=None)
+    frames_only = replace(s, gyro=GyroSeries(np.zeros(0, np.int64), np.zeros((0, 3))), truth=None)
     rec = tmp_path / "frames_only.mcap"
     write_session(rec, frames_only)
+    with pytest.raises(RecordingError, match="--blind"):
+        read_session(rec)
+    read, report = read_session(rec, require_gyro=False)
+    assert TOPIC_GYRO not in report.counts and len(read.gyro) == 0 and len(read.frames) == len(s.frames)
     out = tmp_path / "gyro.png"
     assert main(["deblur", str(rec), "-o", str(out), "--frame", "1"]) == 2          # refuses without a gyro
-    assert "gyro" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert TOPIC_GYRO in err and "--blind" in err and "Traceback" not in err
     assert not out.exists()
     for extra in (["--blind"], ["--fallback", "blind"]):
         out = tmp_path / f"out{len(extra)}.png"
@@ -154,3 +160,17 @@ def test_cli_blind_and_fallback_on_a_frames_only_recording(case, tmp_path, capsy
         assert summary["method"] == "blind" and out.exists() and summary["blocks"] >= 2
         assert ("fallback" in summary["reason"]) == (extra[0] == "--fallback")
         assert "focal_px" in summary["assumed"]
+    assert "frames only" in summary["reason"]
+
+
+def test_cli_fallback_when_the_gyro_misses_the_frames(case, tmp_path, capsys):
+    """A gyro topic whose one sample lies long after the frames: the fallback deblurs blind."""
+    s = case["session"]
+    t0 = s.frames[-1].timestamp_ns + 10_000_000_000
+    late = replace(s, gyro=GyroSeries(np.array([t0], np.int64), np.zeros((1, 3))), truth=None)
+    rec = tmp_path / "late_gyro.mcap"
+    write_session(rec, late)
+    out = tmp_path / "out.png"
+    assert main(["deblur", str(rec), "-o", str(out), "--frame", "1", "--json", "--fallback", "blind"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["method"] == "blind" and "1 gyro samples" in summary["reason"] and out.exists()

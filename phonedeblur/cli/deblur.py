@@ -14,7 +14,7 @@ from ..errors import Cancelled, GyroCoverageError, PhonedeblurError, SyncError
 from ..job import Job
 from ..pipeline import ALIGN_MODES, RECTIFY_MODES, SYNC_MODES, PipelineConfig, choose_frame, deblur_frame
 from ..prepare import prepare
-from ..recording import read_session
+from ..recording import TOPIC_GYRO, read_session
 from ._common import (IMAGE_SUFFIXES, add_force_flag, atomic_output, check_output, non_negative_int,
                       number, time_s, add_json_flag, console, err_console, print_json)
 from .deblur_blind import add_arguments as add_blind_arguments, run_blind
@@ -79,7 +79,8 @@ def run(args) -> int:
                      outputs=(args.output, args.single_out), force=args.force, suffixes=(".mcap",))
     if args.all:
         Path(args.output).mkdir(exist_ok=True)
-    session, report = read_session(args.recording)
+    # a frames-only recording (no gyro topic) is read only for the paths that need no gyro
+    session, report = read_session(args.recording, require_gyro=not (args.blind or args.fallback == "blind"))
     if not session.frames:
         raise PhonedeblurError(f"{args.recording}: no frames")
     config = PipelineConfig(helpers=args.helpers, sync_mode=args.sync, rectify=args.rectify, align_mode=args.alignment,
@@ -87,7 +88,9 @@ def run(args) -> int:
     if args.blind:
         return run_blind(args, session, "requested", _write)
     if args.fallback == "blind" and len(session.gyro) < 2:
-        return run_blind(args, session, f"fallback: the recording has {len(session.gyro)} gyro samples", _write)
+        why = (f"the recording has {len(session.gyro)} gyro samples" if report.counts.get(TOPIC_GYRO)
+               else f"the recording has no {TOPIC_GYRO} topic (frames only)")
+        return run_blind(args, session, f"fallback: {why}", _write)
     results = []
     with Progress(TextColumn("{task.description:<14}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                   TimeElapsedColumn(), console=err_console, transient=True, disable=args.json) as bar:
