@@ -3,10 +3,11 @@
 Run from the repository root (``PYTHONPATH=$PWD``)::
 
     python benchmarks/bench_robust.py saturation [--size 256] [--scenes camera coffee astronaut brick] [--motions 8]
-    python benchmarks/bench_robust.py real [--out DIR] [--helpers 4] [recordings/real/*.mcap]
+    python benchmarks/bench_robust.py real [--out DIR] [--helpers 4] [--guard] [--refine] [recordings/real/*.mcap]
     python benchmarks/bench_robust.py warp [--size 720 1280] [--repeat 20]
     python benchmarks/bench_robust.py noise [--sessions 8] [--seed 500] [--codecs jpeg100 jpeg92 jpeg80 h264:0.25 h264:0.1]
     python benchmarks/bench_robust.py calib [--sessions 8] [--first 0] [--size 400x300] [--helpers 2] [--refine-set FIELD=VALUE ...]
+    python benchmarks/bench_robust.py ringing [--sessions 8] [--first 0] [--size 300x225] [--guard-set FIELD=VALUE ...]
     python benchmarks/bench_robust.py lam_pipeline [--sessions 8] [--size 480x320]
     python benchmarks/bench_robust.py lam [--sessions 8] [--codecs jpeg100 jpeg92 jpeg80 h264:0.25 h264:0.1]
 
@@ -40,6 +41,14 @@ real recording, with clipped pixels as data and excluded (``PipelineConfig.satur
 the flat-region ringing ratio (:func:`phonedeblur.ringing.flat_ringing_ratio`, target
 ≤ 1.2), the clipped fraction, and with ``--out`` side-by-side crops (input | output) of the
 busiest and the flattest 256 px windows as PNG.
+
+``--guard`` adds the variant ``guarded``: excluded, plus ``PipelineConfig.ringing_guard``;
+``--refine`` the variant ``refined``: excluded, plus ``PipelineConfig.refine`` (and prints
+what the refinement did).
+
+``ringing``: the ringing guard (:func:`phonedeblur.ringing.ringing_guard`) off and on, on the
+``calib`` sessions with the true and the perturbed calibration: PSNR single and multi, the
+flat-region ringing ratio of both, and the fraction given to the safe estimate.
 
 ``warp``: :func:`phonedeblur.align.warp_to_main` (numpy source map + ``cv2.remap``, thread
 invariant) against the previous implementation (``cv2.warpPerspective`` computing the map
@@ -199,14 +208,28 @@ def cmd_real(args):
         f = session.frames[idx]
         clip = float(clipped_pixels(RESP.to_linear(f.image)).mean() * 100)
         sync_mode = "auto"
-        for name, sat in (("data", None), ("excluded", SaturationConfig())):
+        from phonedeblur.ringing import RingingGuardConfig
+        from phonedeblur.refine import RefineConfig
+        variants = [("data", None, None, None), ("excluded", SaturationConfig(), None, None)]
+        if args.guard:
+            variants.append(("guarded", SaturationConfig(), RingingGuardConfig(), None))
+        if args.refine:
+            variants.append(("refined", SaturationConfig(), None, RefineConfig()))
+        for name, sat, rg, rf in variants:
             t = time.perf_counter()
             try:
-                r = deblur_frame(session, idx, PipelineConfig(helpers=args.helpers, saturation=sat, sync_mode=sync_mode))
+                r = deblur_frame(session, idx, PipelineConfig(helpers=args.helpers, saturation=sat, sync_mode=sync_mode,
+                                                              ringing_guard=rg, refine=rf))
             except SyncError as e:
                 print(f"{Path(path).name}: {e}; using the recording's calibration (sync_mode='recording')")
                 sync_mode = "recording"
-                r = deblur_frame(session, idx, PipelineConfig(helpers=args.helpers, saturation=sat, sync_mode=sync_mode))
+                r = deblur_frame(session, idx, PipelineConfig(helpers=args.helpers, saturation=sat, sync_mode=sync_mode,
+                                                              ringing_guard=rg, refine=rf))
+            if r.refinement is not None:
+                m = r.refinement.moved
+                print(f"{Path(path).name}: refinement {'used' if r.refinement.accepted else 'not used'}: "
+                      f"{r.refinement.reason}; moved focal {m['focal_pct']:+.2f} %, td {m['td_ms']:+.2f} ms, "
+                      f"readout {m['readout_ms']:+.2f} ms ({r.refinement.seconds:.1f} s)")
             dt = time.perf_counter() - t
             for label, img in (("single", r.single_image), ("multi", r.image)):
                 if label == "multi" and not r.helpers:
@@ -459,6 +482,51 @@ def cmd_calib(args):
           f"{np.mean([x['t_pipe'] for x in rows]):.1f} s for the pipeline without it (same run; noisy on a shared machine)")
 
 
+def cmd_ringing(args):
+    """The ringing guard (``PipelineConfig.ringing_guard``, issue 16 item 4) on the strong-blur
+    sessions with the true and a perturbed calibration (the errors of ``calib``, same seed),
+    single and multi: PSNR and the flat-region ringing ratio, guard off / on."""
+    from dataclasses import replace as rep
+
+    from bench_multi import strong_session
+
+    from phonedeblur.metrics import psnr
+    from phonedeblur.pipeline import PipelineConfig, deblur_frame
+    from phonedeblur.ringing import RingingGuardConfig, flat_ringing_ratio
+    w, h = map(int, args.size.split("x"))
+    fields = {}
+    for kv in args.guard_set:
+        key, val = kv.split("=", 1)
+        fields[key] = float(val)
+    off = PipelineConfig(helpers=args.helpers)
+    on = rep(off, ringing_guard=RingingGuardConfig(**fields))
+    print(f"guard: {on.ringing_guard}")
+    rng = np.random.default_rng(args.seed)
+    print(f"{'session':24s} {'calib':5s} | {'PSNR 1 off':>10s} {'on':>6s} {'M off':>6s} {'on':>6s} | "
+          f"{'ring 1 off':>10s} {'on':>5s} {'M off':>5s} {'on':>5s} | safe %")
+    rows = []
+    for k in range(args.first, args.first + args.sessions):
+        s, info = strong_session(k, w, h)
+        idx = len(s.frames) // 2
+        ref = s.truth.latent[s.frames[idx].sequence]
+        sp, cal, _ = perturbed_calibration(s, rng)
+        for cname, ses, c in (("true", s, s.truth.calibration), ("pert", sp, cal)):
+            a = deblur_frame(ses, idx, off, calibration=c, R_cam_imu=s.device.R_cam_imu)
+            b = deblur_frame(ses, idx, on, calibration=c, R_cam_imu=s.device.R_cam_imu)
+            img = s.frames[idx].image
+            r = [psnr(a.single_image, ref), psnr(b.single_image, ref), psnr(a.image, ref), psnr(b.image, ref),
+                 flat_ringing_ratio(img, a.single_image).ratio, flat_ringing_ratio(img, b.single_image).ratio,
+                 flat_ringing_ratio(img, a.image).ratio, flat_ringing_ratio(img, b.image).ratio]
+            rows.append((cname, r))
+            print(f"{info['name']:24s} {cname:5s} | {r[0]:10.2f} {r[1]:6.2f} {r[2]:6.2f} {r[3]:6.2f} | {r[4]:10.3f} "
+                  f"{r[5]:5.3f} {r[6]:5.3f} {r[7]:5.3f} | {100 * b.ringing_safe_fraction:5.1f}", flush=True)
+    for cname in ("true", "pert"):
+        d = np.array([r for c, r in rows if c == cname])
+        print(f"{cname}: guard on - off: single {np.mean(d[:, 1] - d[:, 0]):+.2f} dB (min {np.min(d[:, 1] - d[:, 0]):+.2f}), "
+              f"multi {np.mean(d[:, 3] - d[:, 2]):+.2f} dB (min {np.min(d[:, 3] - d[:, 2]):+.2f}); ringing single "
+              f"{d[:, 4].mean():.3f} -> {d[:, 5].mean():.3f}, multi {d[:, 6].mean():.3f} -> {d[:, 7].mean():.3f}")
+
+
 def cmd_lam_pipeline(args):
     """The λ rule's cap on the standard sessions (``bench_pipeline.sessions``: the 8 of
     ``bench_pipeline.py quality``), true calibration (no sync), single and multi-frame:
@@ -573,6 +641,8 @@ def main(argv=None):
     p.add_argument("recordings", nargs="*")
     p.add_argument("--out")
     p.add_argument("--helpers", type=int, default=4)
+    p.add_argument("--guard", action="store_true", help="also with PipelineConfig.ringing_guard (saturation excluded)")
+    p.add_argument("--refine", action="store_true", help="also with PipelineConfig.refine (saturation excluded)")
     p.set_defaults(fn=cmd_real)
     p = sub.add_parser("warp")
     p.add_argument("--size", type=int, nargs=2, default=[720, 1280], metavar=("H", "W"))
@@ -592,6 +662,14 @@ def main(argv=None):
     p.add_argument("--refine-set", nargs="*", default=[], metavar="FIELD=VALUE",
                    help="RefineConfig fields (numbers) for the refined runs, e.g. prior_weight=0.01")
     p.set_defaults(fn=cmd_calib)
+    p = sub.add_parser("ringing")
+    p.add_argument("--sessions", type=int, default=8)
+    p.add_argument("--first", type=int, default=0)
+    p.add_argument("--size", default="300x225")
+    p.add_argument("--helpers", type=int, default=2)
+    p.add_argument("--seed", type=int, default=16, help="seed of the calibration errors (as calib)")
+    p.add_argument("--guard-set", nargs="*", default=[], metavar="FIELD=VALUE", help="RingingGuardConfig fields")
+    p.set_defaults(fn=cmd_ringing)
     p = sub.add_parser("lam_pipeline")
     p.add_argument("--sessions", type=int, default=8)
     p.add_argument("--size", default="480x320")

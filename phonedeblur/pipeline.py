@@ -37,7 +37,7 @@ import numpy as np
 from .align import (AlignConfig, PhotometricConfig, agreement_mask, align_pair, alignment_confidence,
                     frame_blur_extent_px,
                     frame_gyro_homography, refine_helper, warp_to_main)
-from .deconv import DeconvConfig, deconvolve_tiles, estimate_noise_std
+from .deconv import DeconvConfig, default_lambda, deconvolve_tiles, estimate_noise_std
 from .deconv.noise import LAMBDA_COEF, estimate_noise_level
 from .guard import GuardConfig, HelperCheckConfig, consistency_factor, guard as consistency_guard, helper_consistency, \
     helper_weights, residual_energy
@@ -48,6 +48,7 @@ from .model import Calibration, Frame, Session
 from .motion import OrientationTrack, orientation_track
 from .prepare import Prepared, prepare
 from .refine import RefineConfig, RefineResult, refine_calibration
+from .ringing import RingingGuardConfig, ringing_guard
 from .response import GammaResponse
 from .saturation import SaturationConfig, combine_weights, kernel_radius, saturated_config, saturation_weight
 from .tiles import TileGrid
@@ -171,6 +172,11 @@ class PipelineConfig:
         kernel is made (:func:`phonedeblur.refine.refine_calibration`; needs at least one
         helper); the result is ``DeblurResult.refinement``. ``None`` (default) uses the
         calibration as prepared.
+    ringing_guard : RingingGuardConfig or None
+        Blend the main frame's single-frame estimate towards a more regularised one (λ ×
+        ``lam_factor``) wherever its extra sharpening does not explain the observation
+        better (:func:`phonedeblur.ringing.ringing_guard`: flat areas, wrong kernels); the
+        blend is also the multi-frame solve's main estimate. ``None`` (default): off.
     """
 
     helpers: int = 4
@@ -191,6 +197,7 @@ class PipelineConfig:
     helper_check: HelperCheckConfig | None = HelperCheckConfig()
     saturation: SaturationConfig | None = SaturationConfig()
     refine: RefineConfig | None = None
+    ringing_guard: RingingGuardConfig | None = None
 
     def __post_init__(self):
         for name, allowed in (("sync_mode", SYNC_MODES), ("rectify", RECTIFY_MODES), ("align_mode", ALIGN_MODES)):
@@ -270,6 +277,7 @@ class DeblurResult:
     guard_fallback_fraction: float = 0.0  # of the frame given back to the single-frame result
     main_share: float = 0.0  # mean weight of the main frame's own estimate in the multi-frame penalty
     refinement: RefineResult | None = None  # PipelineConfig.refine's record (calibration: what was used)
+    ringing_safe_fraction: float = 0.0  # of the single-frame result taken from the safer estimate
 
 
 def choose_frame(session: Session, *, index: int | None = None, time_ns: int | None = None,
@@ -513,6 +521,17 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
     total = 2 + 2 * len(helper_ids)
     job.progress("main frame", 0, total)
     first = _single(session, index, track, K, calibration, config, job)
+    safe_fraction = 0.0
+    if config.ringing_guard is not None:
+        with job.stage("ringing_guard"):
+            dc = _main_config(config, first.noise_std, main, first)
+            lam = dc.lam if dc.lam is not None else default_lambda(first.noise_std)
+            safe = deconvolve_tiles(first.observed_image, first.kernels.grid, first.kernels.kernels,
+                                    replace(dc, lam=lam * config.ringing_guard.lam_factor), noise_std=first.noise_std,
+                                    data_mask=first.observed, job=job)
+            rg = ringing_guard(first.image, safe, first.observed_image, first.kernels.grid, first.kernels.kernels,
+                               first.noise_std, config.ringing_guard, data_mask=first.observed)
+        first, safe_fraction = first._replace(image=rg.image), rg.safe_fraction
     single, tk, noise = first.image, first.kernels, first.noise_std
     single_u8 = resp.to_display_u8(single)
     final = single
@@ -586,7 +605,7 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
                         sequence=main.sequence, calibration=calibration, kernels=tk, helpers=records,
                         sync=prepared.sync_summary(), noise_std=float(noise), R_cam_imu=R_cam_imu,
                         prepared=prepared, guard_fallback_fraction=float(fallback),
-                        main_share=main_share, refinement=refinement)
+                        main_share=main_share, refinement=refinement, ringing_safe_fraction=safe_fraction)
 
 
 __all__ = [

@@ -25,7 +25,8 @@ kernel error adds ``|L|² |K_i K̂_j − K_j K̂_i|²``-type energy. ``W(ω) = |
 gradient's frequency response) works on edges, not on the shading that the patch window
 distorts most. The refined ``θ`` minimises ``R(θ)/R(θ₀) + κ Σ ((θ − θ₀)/σ)²`` (a Gaussian
 prior from the sync's one-sigmas, or assumed ones) inside ``±bound_sigmas·σ``, by
-Nelder–Mead; it is accepted only if ``R`` fell by at least ``min_gain``.
+Nelder–Mead; it is accepted only if ``R`` fell by at least ``min_gain`` and the patches agree
+(``t ≥ min_t``, :class:`RefineConfig`).
 
 Cheap by construction: grey linear frames downscaled so that the longer side is at most
 ``max_side_px``, Hann-windowed patches of the central part of the main frame, the patch of
@@ -101,6 +102,11 @@ class RefineConfig:
     min_patches : int
         Fewer patches seen by the main frame and at least one neighbour than this: no
         refinement (6, assumed; two or three patches were seen to pull td off by 1.5 ms).
+    min_t : float
+        The decrease must also be consistent over the patches: the mean of their relative
+        changes over its standard error, ``t``, at least this (2, assumed). On the true
+        calibration of a 7-patch session the search found 0.5 % by moving td 1.7 ms
+        (costing 2.2 dB), with patches disagreeing.
     substep_px : float
         Largest step between trajectory samples (0.25).
     max_frequency : float
@@ -123,6 +129,7 @@ class RefineConfig:
     max_evals: int = 120
     max_clipped: float = 0.002
     min_patches: int = 6
+    min_t: float = 2.0
     substep_px: float = 0.25
     max_frequency: float = 0.25
 
@@ -163,6 +170,8 @@ class RefineResult:
     residual_initial, residual_refined : float
         ``R(θ₀)`` and ``R(θ*)`` (working units).
     n_patches, n_frames, n_evals : int
+    t_statistic : float
+        Mean relative decrease of the patches' residuals over its standard error.
     scale : float
         Working-resolution scale (≤ 1).
     seconds : float
@@ -181,6 +190,7 @@ class RefineResult:
     n_evals: int = 0
     scale: float = 1.0
     seconds: float = 0.0
+    t_statistic: float = float("nan")
 
     def summary(self) -> dict:
         """JSON-ready record."""
@@ -188,7 +198,7 @@ class RefineResult:
                 "sigmas": dict(self.sigmas), "residual_initial": self.residual_initial,
                 "residual_refined": self.residual_refined, "n_patches": self.n_patches,
                 "n_frames": self.n_frames, "n_evals": self.n_evals, "scale": self.scale,
-                "seconds": self.seconds, "initial": self.initial.as_dict(),
+                "seconds": self.seconds, "t_statistic": self.t_statistic, "initial": self.initial.as_dict(),
                 "refined": self.calibration.as_dict()}
 
 
@@ -313,7 +323,8 @@ class _Problem:
                 valid[i, j] = True
         keep = valid[:, 0] & (valid.sum(axis=1) >= 2)
         self.B, self.valid, self.pts, self.shift = B[keep], valid[keep], pts[keep], shift[keep]
-        self.energy = float(np.sum(self.Wf * np.sum(np.abs(self.B) ** 2, axis=1)))
+        self.patch_energy = np.sum(self.Wf * np.sum(np.abs(self.B) ** 2, axis=1), axis=(1, 2))
+        self.energy = float(np.sum(self.patch_energy))
 
     # θ = (relative focal change, Δtd ns, Δreadout ns)
     def _trajectories(self, theta, pts):
@@ -384,11 +395,15 @@ class _Problem:
         k = k / np.maximum(tot, 1e-300)
         return np.fft.rfft2(k)
 
-    def residual(self, theta) -> float:
+    def residual(self, theta, *, per_patch: bool = False):
+        """``R(θ)`` (float), or each patch's share of it ((n_pts,) array)."""
         Kh = self.kernels_hat(theta) * self.valid[:, :, None, None]
         num = np.abs(np.sum(np.conj(Kh) * self.B, axis=1)) ** 2
         den = np.sum(np.abs(Kh) ** 2, axis=1) + 1e-12
-        return float(self.energy - np.sum(self.Wf * num / den))
+        explained = np.sum(self.Wf * num / den, axis=(1, 2))
+        if per_patch:
+            return self.patch_energy - explained
+        return float(self.energy - np.sum(explained))
 
 
 def refine_calibration(session: Session, index: int, others, track: OrientationTrack, calibration: Calibration,
@@ -483,12 +498,18 @@ def refine_calibration(session: Session, index: int, others, track: OrientationT
     res.moved = {"focal_pct": 100 * th[0], "td_ms": th[1] / 1e6, "readout_ms": th[2] / 1e6}
     res.residual_refined, res.n_evals = r1, n_evals
     gain = 1 - r1 / r0
-    if gain >= config.min_gain:
+    # consistency over patches: each patch's relative change, its mean against its standard error
+    d = (prob.residual(th, per_patch=True) - prob.residual(np.zeros(3), per_patch=True)) / \
+        np.maximum(prob.residual(np.zeros(3), per_patch=True), 1e-300)
+    t_stat = float(-d.mean() / max(d.std(ddof=1) / np.sqrt(len(d)), 1e-12)) if len(d) > 1 else 0.0
+    res.t_statistic = t_stat
+    if gain >= config.min_gain and t_stat >= config.min_t:
         res.calibration, res.accepted = refined, True
-        res.reason = f"cross-frame residual down {100 * gain:.1f} % ({len(prob.pts)} patches, {len(use) + 1} frames)"
+        res.reason = (f"cross-frame residual down {100 * gain:.1f} %, t = {t_stat:.1f} over {len(prob.pts)} patches "
+                      f"({len(use) + 1} frames)")
     else:
-        res.reason = (f"cross-frame residual down only {100 * gain:.2f} % (< {100 * config.min_gain:.1f} %): "
-                      f"initial calibration kept")
+        res.reason = (f"cross-frame residual down {100 * gain:.2f} % (needs {100 * config.min_gain:.1f} %), "
+                      f"t = {t_stat:.1f} over {len(prob.pts)} patches (needs {config.min_t}): initial calibration kept")
     res.seconds = time.perf_counter() - t_start
     return res
 

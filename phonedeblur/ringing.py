@@ -14,6 +14,25 @@ area's content), so any high-pass energy the output adds there is an artefact. M
 the real recordings is ≤ 1.2. The input's own high-pass energy there is its noise (and JPEG
 artefacts), so a deconvolution that only amplifies the noise also raises the ratio. Images
 are display-referred (uint8 or float in [0, 1]), the same size; colour is averaged to grey.
+
+A residual-based guard against ringing (issue 16, item 4)
+---------------------------------------------------------
+:func:`ringing_guard` takes the deconvolution's estimate ``I`` and a *safer* one ``S`` of the
+same frame (more regularised: the data weight λ × ``lam_factor``, so less sharpening, less
+ringing, less amplified noise) and keeps ``I`` only where its extra sharpening is needed to
+explain the observation. With the local data-residual energies ``e_I, e_S``
+(:func:`phonedeblur.guard.residual_energy`, forward model ``k ⊛ · − B`` with the frame's
+own kernels, Gaussian window ``window_px``) and the noise floor ``σ²``::
+
+    Δ(x) = (e_S(x) − e_I(x)) / max(e_I(x), σ²)        how much worse S explains the data
+    α(x) = G ⋆ clip(1 − (Δ(x) − τ)/ρ, 0, 1)            weight of S (1: take S)
+    out  = (1 − α) · I + α · S
+
+Where the input is flat, both explain it equally (``Δ ≈ 0``): ``S`` is taken, and the
+ripples and blotchy noise that deconvolution adds there go. Where the kernel is wrong, the
+sharper estimate's extra structure does not fit the data better than the safe one (it is
+structure that is not there): ``S`` again. Where real detail was recovered, ``I``
+reproduces the observation clearly better than ``S`` (``Δ > τ + ρ``) and is kept.
 """
 
 from __future__ import annotations
@@ -24,6 +43,7 @@ import cv2
 import numpy as np
 
 from .errors import ValidationError
+from .guard import residual_energy
 
 
 @dataclass(frozen=True)
@@ -91,4 +111,92 @@ def flat_ringing_ratio(input_image: np.ndarray, output_image: np.ndarray, *, pat
                          rms_output=float(np.sqrt(eb)), flat_mask=mask)
 
 
-__all__ = ["RingingReport", "flat_ringing_ratio"]
+@dataclass(frozen=True)
+class RingingGuardConfig:
+    """Settings of :func:`ringing_guard` (see the module docstring).
+
+    Attributes
+    ----------
+    lam_factor : float
+        The safe estimate's data weight relative to the estimate's (0.25: two octaves more
+        regularisation, assumed).
+    tolerance : float
+        ``τ``: relative residual excess of the safe estimate still taken in full (0.05).
+    ramp : float
+        ``ρ``: from ``τ`` to ``τ + ρ`` the weight of the safe estimate falls from 1 to 0 (0.25).
+    window_px : float
+        σ of the residual's Gaussian window and of the weight's smoothing (8 px).
+    """
+
+    lam_factor: float = 0.25
+    tolerance: float = 0.05
+    ramp: float = 0.25
+    window_px: float = 8.0
+
+    def __post_init__(self):
+        if not 0 < self.lam_factor < 1:
+            raise ValidationError(f"RingingGuardConfig.lam_factor must be in (0, 1), got {self.lam_factor}")
+        if not (self.ramp > 0 and self.window_px > 0 and np.isfinite(self.tolerance)):
+            raise ValidationError(f"RingingGuardConfig: ramp and window_px must be > 0, tolerance finite "
+                                  f"(got {self.ramp}, {self.window_px}, {self.tolerance})")
+
+
+@dataclass(frozen=True)
+class RingingGuardResult:
+    """Result of :func:`ringing_guard`.
+
+    Attributes
+    ----------
+    image : (H, W[, C]) float32
+        The blend, linear.
+    safe_weight : (H, W) float32
+        ``α``: the weight given to the safe estimate.
+    safe_fraction : float
+        Mean of ``α``.
+    excess : (H, W) float32
+        ``Δ``.
+    """
+
+    image: np.ndarray
+    safe_weight: np.ndarray
+    safe_fraction: float
+    excess: np.ndarray
+
+
+def ringing_guard(estimate: np.ndarray, safe: np.ndarray, blurred: np.ndarray, grid, kernels, noise_std: float,
+                  config: RingingGuardConfig = RingingGuardConfig(), *,
+                  data_mask: np.ndarray | None = None) -> RingingGuardResult:
+    """Blend ``estimate`` towards ``safe`` where its extra sharpening does not explain the data.
+
+    Parameters
+    ----------
+    estimate, safe : (H, W[, C]) float32
+        Latent estimates of one frame (linear): the deconvolution's and a more regularised one.
+    blurred : (H, W[, C]) float32
+        The linear observation both were solved from.
+    grid, kernels : the frame's tile grid and kernels (the forward model).
+    noise_std : float
+        Noise std of ``blurred`` (linear), > 0: the floor of the residual the excess is relative to.
+    config : RingingGuardConfig
+    data_mask : (H, W), optional
+        Observed pixels of ``blurred``.
+    """
+    if not noise_std > 0:
+        raise ValidationError(f"ringing_guard: noise_std must be > 0, got {noise_std}")
+    Ie = np.asarray(estimate, np.float32)
+    Sf = np.asarray(safe, np.float32)
+    if Ie.shape != Sf.shape:
+        raise ValidationError(f"ringing_guard: estimate {Ie.shape} and safe {Sf.shape} differ")
+    w = config.window_px
+    e_i = residual_energy(Ie, blurred, grid, kernels, data_mask=data_mask, window_px=w)
+    e_s = residual_energy(Sf, blurred, grid, kernels, data_mask=data_mask, window_px=w)
+    excess = (e_s - e_i) / np.maximum(e_i, np.float32(noise_std ** 2))
+    alpha = np.clip(1.0 - (excess - config.tolerance) / config.ramp, 0.0, 1.0).astype(np.float32)
+    alpha = np.clip(cv2.GaussianBlur(alpha, (0, 0), w), 0.0, 1.0)
+    a = alpha[..., None] if Ie.ndim == 3 else alpha
+    out = Ie + a * (Sf - Ie)
+    return RingingGuardResult(image=out.astype(np.float32), safe_weight=alpha, safe_fraction=float(alpha.mean()),
+                              excess=excess.astype(np.float32))
+
+
+__all__ = ["RingingGuardConfig", "RingingGuardResult", "RingingReport", "flat_ringing_ratio", "ringing_guard"]

@@ -126,6 +126,44 @@ def test_flat_ringing_ratio_sees_ripples_on_flat_areas_only():
 
 
 
+def test_ringing_guard_takes_the_safe_estimate_on_flat_areas_and_keeps_recovered_detail():
+    """Half textured, half flat; a 15 px motion blur: the guard gives the flat half to the
+    more regularised estimate and keeps the sharper one on the texture, so the result rings
+    less on the flat half than the estimate and is as close to the truth on the texture."""
+    from phonedeblur.ringing import RingingGuardConfig, flat_ringing_ratio, ringing_guard
+    from phonedeblur.tiles import TileGrid
+
+    rng = np.random.default_rng(3)
+    h, w = 96, 128
+    truth, _, _, _, _ = saturation_case("camera", 5, 160)
+    latent = np.full((h, w), 0.35, np.float32)
+    latent[:, :w // 2] = np.clip(truth[:h, :w // 2], 0, 0.9)
+    k = np.zeros((3, 15), np.float32)
+    k[1, :] = 1 / 15
+    import cv2
+    blurred = cv2.filter2D(latent, -1, k[::-1, ::-1], borderType=cv2.BORDER_REFLECT)
+    blurred = (blurred + rng.normal(scale=0.01, size=blurred.shape)).astype(np.float32)
+    grid = TileGrid.uniform(h, w, 1, 1)
+    sharp = deconvolve(blurred, k, DeconvConfig(lam=1500.0))     # the pipeline's λ = 15/σ
+    safe = deconvolve(blurred, k, DeconvConfig(lam=375.0))       # lam_factor 0.25
+    g = ringing_guard(sharp, safe, blurred, grid, [[k]], 0.01, RingingGuardConfig())
+    flat, tex = (slice(16, h - 16), slice(w // 2 + 16, w - 16)), (slice(16, h - 16), slice(16, w // 2 - 16))
+    assert g.safe_weight[flat].mean() > 0.8 > g.safe_weight[tex].mean(), (g.safe_weight[flat].mean(),
+                                                                           g.safe_weight[tex].mean())
+    assert np.std(g.image[flat]) < 0.9 * np.std(sharp[flat])
+    err = lambda x: float(np.sqrt(np.mean((x[tex] - latent[tex]) ** 2)))      # noqa: E731
+    assert err(g.image) <= err(sharp) * 1.05 and err(g.image) < err(safe)
+    disp = lambda x: (np.clip(x, 0, 1) ** (1 / 2.2) * 255).round().astype(np.uint8)  # noqa: E731
+    assert flat_ringing_ratio(disp(blurred), disp(g.image)).ratio < flat_ringing_ratio(disp(blurred), disp(sharp)).ratio
+    with pytest.raises(ValidationError):
+        ringing_guard(sharp, safe[:-1], blurred, grid, [[k]], 0.01)
+    with pytest.raises(ValidationError):
+        ringing_guard(sharp, safe, blurred, grid, [[k]], 0.0)
+    for bad in (dict(lam_factor=1.0), dict(ramp=0.0), dict(window_px=-1.0)):
+        with pytest.raises(ValidationError):
+            RingingGuardConfig(**bad)
+
+
 @pytest.mark.parametrize("interpolation", ["linear", "cubic"])
 def test_warp_to_main_does_not_depend_on_opencv_thread_count(interpolation):
     """cv2.warpPerspective's output changed with cv2.setNumThreads (by 1–2 float32 ulps on most
