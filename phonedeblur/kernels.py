@@ -208,7 +208,7 @@ def _as_points(points_uv) -> np.ndarray:
 
 def _project_offsets(track: OrientationTrack, K: np.ndarray, rays: np.ndarray, pts: np.ndarray,
                      t_rel: np.ndarray, base_ns: int, frame: Frame, *, with_depth: bool = False,
-                     chunk_samples: int = 1_000_000):
+                     chunk_samples: int = 1_000_000, shift: np.ndarray | None = None):
     """Offsets ``x(t) − p`` (P, n, 2) of points whose world rays are ``rays`` (P, 3).
 
     Points are projected in batches of about ``chunk_samples`` points × sub-steps, which
@@ -217,12 +217,17 @@ def _project_offsets(track: OrientationTrack, K: np.ndarray, rays: np.ndarray, p
     With ``with_depth`` also ``w`` (P, n): the third homogeneous coordinate of
     ``H_t p̃ = K R(t)ᵀ R_ref K⁻¹ p̃``, whose ``w⁻³`` is the area magnification
     ``|det ∂x/∂p|`` of the map (``det H_t = 1``).
+
+    ``shift`` (P, 3), optional: a constant subtracted from each point's camera-frame
+    direction after the rotation (the lever-arm parallax of :func:`render_kernels`).
     """
     c = np.empty(t_rel.shape + (3,))
     step = max(1, chunk_samples // max(t_rel.shape[1], 1))        # bound the (P, n, 3, 3) temporaries
     for a in range(0, t_rel.shape[0], step):
         R = track.matrix_at(t_rel[a:a + step], base_ns=base_ns)     # (p, n, 3, 3)
         c[a:a + step] = np.einsum("pnji,pj->pni", R, rays[a:a + step])   # R(t)ᵀ · ray
+    if shift is not None:
+        c -= shift[:, None, :]
     z = c[..., 2]
     if np.any(z <= 1e-6):
         raise ValidationError(f"frame {frame.sequence}: a point turns behind the camera during the "
@@ -233,14 +238,31 @@ def _project_offsets(track: OrientationTrack, K: np.ndarray, rays: np.ndarray, p
     return (off, z) if with_depth else off
 
 
-def _reference(track, K, frame, pts, readout_ns, t_ref_ns):
+def _reference(track, K, frame, pts, readout_ns, t_ref_ns, lever_m=None, depth_m=None):
+    """Clock base, reference time, world rays ``R_ref K⁻¹ p`` and the parallax ``shift``.
+
+    With a lever arm ``a = lever_m`` (camera frame, m) and point depths ``Z = depth_m``
+    (along the reference camera's axis, m), the camera centre is ``c(t) = P + R(t)·a``
+    (a rotation about the pivot ``P``): a latent point ``X = c_ref + Z·R_ref K⁻¹p`` is seen
+    at ``t`` along ``R(t)ᵀ(X − c(t)) ∝ R(t)ᵀ(R_ref K⁻¹p + R_ref a/Z) − a/Z`` (seed 000,
+    eq. 12: ``x' ~ K R K⁻¹ x + K (I − R) l / Z``). So the rays gain ``R_ref a/Z`` and the
+    rotated directions lose ``a/Z`` (the ``shift``)."""
     base = int(frame.timestamp_ns)
     if t_ref_ns is None:
         t_ref_ns = frame.mid_exposure_ns(readout_ns)
     R_ref = track.matrix_at(float(int(t_ref_ns) - base), base_ns=base)
     h = np.column_stack([pts, np.ones(len(pts))])
     rays = h @ np.linalg.inv(K).T @ R_ref.T                         # R_ref K⁻¹ p, (P, 3)
-    return base, int(t_ref_ns), rays
+    shift = None
+    if lever_m is not None:
+        a = np.asarray(lever_m, dtype=np.float64).reshape(3)
+        Z = np.broadcast_to(np.asarray(depth_m, dtype=np.float64), (len(pts),))
+        if not np.all(np.isfinite(a)) or not np.all(Z > 0):
+            raise ValidationError(f"frame {frame.sequence}: lever arm {a.tolist()} m must be finite and "
+                                  f"depths > 0 (inf: no parallax), got min {Z.min() if Z.size else None}")
+        shift = a[None, :] / Z[:, None]                                 # a/Z, (P, 3); 0 at Z = inf
+        rays = rays + shift @ R_ref.T
+    return base, int(t_ref_ns), rays, shift
 
 
 def kernel_trajectories(track: OrientationTrack, K: np.ndarray, frame: Frame, points_uv, *,
@@ -271,7 +293,7 @@ def kernel_trajectories(track: OrientationTrack, K: np.ndarray, frame: Frame, po
     """
     K = np.asarray(K, dtype=np.float64)
     pts = _as_points(points_uv)
-    base, _, rays = _reference(track, K, frame, pts, readout_ns, t_ref_ns)
+    base, _, rays, _ = _reference(track, K, frame, pts, readout_ns, t_ref_ns)
     t_row = readout_ns / max(frame.height - 1, 1)
     tau = (np.arange(n_samples) + 0.5) / n_samples
     t_rel = pts[:, 1, None] * t_row + tau[None, :] * frame.exposure_ns
@@ -288,7 +310,8 @@ def _coverage(t, dt, row, t_row, exposure_ns):
 
 def render_kernels(track: OrientationTrack, K: np.ndarray, frame: Frame, points_uv, *,
                    readout_ns: int, t_ref_ns: int | None = None,
-                   config: KernelConfig = KernelConfig(), chunk_samples: int = 1_000_000) -> list[np.ndarray]:
+                   config: KernelConfig = KernelConfig(), chunk_samples: int = 1_000_000,
+                   lever_m=None, depth_m=None) -> list[np.ndarray]:
     """Blur kernels of several latent points of one frame, vectorised.
 
     Parameters
@@ -309,6 +332,14 @@ def render_kernels(track: OrientationTrack, K: np.ndarray, frame: Frame, points_
     chunk_samples : int
         Points × sub-steps projected per batch (bounds temporary memory to ~100 MB at the
         default 1 000 000); the kernels do not depend on it.
+    lever_m : (3,), optional
+        Rotation about a pivot off the lens: the camera centre is ``c(t) = P + R(t)·lever_m``
+        (camera frame, metres; e.g. ``(0, 0, 0.1)`` for a pivot 10 cm behind the lens, plus
+        a lens's baseline). None (default): pure rotation, depth-invariant kernels.
+    depth_m : float or (P,), optional
+        With ``lever_m``: each point's depth along the reference camera's axis (m, > 0;
+        ``inf`` gives back the pure rotation). The blur is then depth-variant (seed 000,
+        eq. 12; see ``_reference``).
 
     Returns
     -------
@@ -332,7 +363,9 @@ def render_kernels(track: OrientationTrack, K: np.ndarray, frame: Frame, points_
     """
     K = np.asarray(K, dtype=np.float64)
     pts = _as_points(points_uv)
-    base, t_ref, rays = _reference(track, K, frame, pts, readout_ns, t_ref_ns)
+    if lever_m is not None and depth_m is None:
+        raise ValidationError("render_kernels: lever_m needs depth_m (the points' depths, m)")
+    base, t_ref, rays, shift = _reference(track, K, frame, pts, readout_ns, t_ref_ns, lever_m, depth_m)
     te = float(frame.exposure_ns)
     t_row = readout_ns / max(frame.height - 1, 1)
     observed = config.row_window == "observed" and t_row > 0
@@ -341,7 +374,7 @@ def render_kernels(track: OrientationTrack, K: np.ndarray, frame: Frame, points_
     # pass 1: coarse trajectory over the latent row's window → speed and rows visited
     n1 = config.probe_samples
     t1 = v[:, None] * t_row + (np.arange(n1) + 0.5)[None, :] / n1 * te
-    s1 = _project_offsets(track, K, rays, pts, t1, base, frame, chunk_samples=chunk_samples)
+    s1 = _project_offsets(track, K, rays, pts, t1, base, frame, chunk_samples=chunk_samples, shift=shift)
     step1 = float(np.max(np.linalg.norm(np.diff(s1, axis=1), axis=-1))) if n1 > 1 else 0.0
     speed = step1 / (te / n1)                                        # px / ns, upper estimate
     if observed:
@@ -358,7 +391,7 @@ def render_kernels(track: OrientationTrack, K: np.ndarray, frame: Frame, points_
         dt = span / n
         t = w0[:, None] + (np.arange(n) + 0.5)[None, :] * dt[:, None]
         s, depth = _project_offsets(track, K, rays, pts, t, base, frame, with_depth=True,
-                                    chunk_samples=chunk_samples)
+                                    chunk_samples=chunk_samples, shift=shift)
         max_step = float(np.max(np.linalg.norm(np.diff(s, axis=1), axis=-1)))
         iy = np.floor(s[..., 1])
         if observed:

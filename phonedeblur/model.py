@@ -320,18 +320,99 @@ class GroundTruth:
         Noise-free angular rate in the IMU frame on the gyro clock, with the true bias
         added (so it goes with ``calibration``), sampled densely enough (1 kHz by default)
         that kernels rendered from it are exact.
+    depth_m : dict[int, ndarray]
+        Depth per frame sequence (float32 ``(H, W)``, metres along the camera's optical axis,
+        at the latent's pose); empty where the simulator's scene has none (plane at infinity).
+    pivot_m : (3,) float64 or None
+        Centre of rotation of the hand (seed 000's ``l_c``): the point, in the main camera's
+        frame (metres; fixed on the phone), the phone rotates about; None: the lens centre.
     """
 
     calibration: Calibration
     latent: dict = field(default_factory=dict)
     gyro: GyroSeries | None = None
+    depth_m: dict = field(default_factory=dict)
+    pivot_m: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class CameraStream:
+    """A further camera of the same phone in one session (e.g. the tele beside the wide).
+
+    The session's own ``camera``/``frames``/``calibration`` are its *main* camera; each
+    stream adds another with its own intrinsics, frames (own exposure, readout and
+    timestamps, camera clock; ``calibration.td_ns`` relates it to the gyro clock like the
+    main camera's) and the extrinsics to the main camera.
+
+    Attributes
+    ----------
+    name : str
+        Short unique name (``"tele"``), used in topic names (``/cameras/<name>/...``).
+    camera : CameraModel
+    calibration : Calibration
+        Its td, focal and readout (bias as the main camera's: one gyro).
+    frames : tuple of Frame
+        Sorted by timestamp; a frame pairs with the main frame of the same ``sequence``.
+    R_main_cam : (3, 3) float64
+        Rotation from this camera's frame to the main camera's: ``x_main = R_main_cam x_cam
+        + t_main_cam_m`` (OpenCV camera frames).
+    t_main_cam_m : (3,) float64
+        This camera's centre in the main camera's frame (metres): the baseline.
+    truth_latent : dict[int, ndarray]
+        Simulator truth: sharp image per sequence at the main frame's reference pose.
+    truth_depth_m : dict[int, ndarray]
+        Simulator truth: depth (m, float32 ``(H, W)``) per sequence, same pose.
+    """
+
+    name: str
+    camera: CameraModel
+    calibration: Calibration
+    frames: tuple
+    R_main_cam: np.ndarray = field(default_factory=lambda: np.eye(3))
+    t_main_cam_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    truth_latent: dict = field(default_factory=dict)
+    truth_depth_m: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if not self.name or not all(ch.isalnum() or ch in "_-" for ch in self.name):
+            raise ValidationError(f"CameraStream.name must be a non-empty [A-Za-z0-9_-] name, got {self.name!r}")
+        R = _as_matrix3(self.R_main_cam, f"camera {self.name}: R_main_cam")
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+            raise ValidationError(f"camera {self.name}: R_main_cam is not a rotation: {R.tolist()}")
+        object.__setattr__(self, "R_main_cam", R)
+        t = np.asarray(self.t_main_cam_m, dtype=np.float64).reshape(-1)
+        if t.shape != (3,) or not np.all(np.isfinite(t)):
+            raise ValidationError(f"camera {self.name}: t_main_cam_m must be 3 finite values (m), got {t}")
+        object.__setattr__(self, "t_main_cam_m", t)
+        frames = tuple(self.frames)
+        object.__setattr__(self, "frames", frames)
+        for i, f in enumerate(frames):
+            if (f.width, f.height) != (self.camera.width, self.camera.height):
+                raise ValidationError(f"camera {self.name}: frame {f.sequence} (index {i}) is {f.width}x{f.height}, "
+                                      f"camera is {self.camera.width}x{self.camera.height}")
+            if i and f.timestamp_ns <= frames[i - 1].timestamp_ns:
+                raise ValidationError(f"camera {self.name}: frame {f.sequence} (index {i}) timestamp "
+                                      f"{f.timestamp_ns} ns is not after the previous frame's")
+
+    def frame_by_sequence(self, sequence: int) -> Frame:
+        """The frame with this sequence number (``KeyError`` naming the camera if none)."""
+        for f in self.frames:
+            if f.sequence == sequence:
+                return f
+        raise KeyError(f"camera {self.name}: no frame with sequence {sequence}")
+
+    def camera_for(self, calibration: Calibration | None = None) -> CameraModel:
+        """The camera model with the focal length of ``calibration`` (default: its own)."""
+        return self.camera.with_focal((calibration or self.calibration).focal_px)
 
 
 @dataclass(frozen=True)
 class Session:
     """One recording: frames and gyro with what is known about the device.
 
-    Frames are sorted by ``timestamp_ns``; frame sizes equal the camera size.
+    Frames are sorted by ``timestamp_ns``; frame sizes equal the camera size. ``cameras``
+    holds the further cameras of a multi-camera session (:class:`CameraStream`; empty for
+    the usual one-camera session, whose camera is then the main one).
     """
 
     camera: CameraModel
@@ -341,8 +422,14 @@ class Session:
     gyro: GyroSeries
     truth: GroundTruth | None = None
     metadata: dict = field(default_factory=dict)
+    cameras: tuple = ()
 
     def __post_init__(self):
+        cams = tuple(self.cameras)
+        object.__setattr__(self, "cameras", cams)
+        names = [c.name for c in cams]
+        if len(set(names)) != len(names) or "main" in names:
+            raise ValidationError(f"Session.cameras: names must be unique and not 'main', got {names}")
         frames = tuple(self.frames)
         object.__setattr__(self, "frames", frames)
         for i, f in enumerate(frames):
@@ -367,8 +454,16 @@ class Session:
         c = calibration or self.calibration
         return self.camera.with_focal(c.focal_px)
 
+    def stream(self, name: str) -> CameraStream:
+        """The further camera called ``name`` (``KeyError`` listing the names if none)."""
+        for c in self.cameras:
+            if c.name == name:
+                return c
+        raise KeyError(f"no camera {name!r} in this session (cameras: main"
+                       f"{''.join(', ' + c.name for c in self.cameras)})")
+
 
 __all__ = [
-    "Calibration", "CalibrationSource", "CameraModel", "DeviceInfo", "Frame", "GroundTruth", "GyroSeries",
+    "Calibration", "CalibrationSource", "CameraModel", "CameraStream", "DeviceInfo", "Frame", "GroundTruth", "GyroSeries",
     "Session"
 ]

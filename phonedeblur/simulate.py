@@ -446,6 +446,59 @@ def _render_blurred_planes(planes, K_canvas, K, track, centre_at, t_mid_ns: floa
     return acc / n_sub
 
 
+def simulate_gyro(c: SimConfig, t_begin: int, t_end: int, rng: np.random.Generator, *, motion=None):
+    """The hand shake over ``[t_begin, t_end]`` (camera clock, ns) and its gyro.
+
+    Draws, in this order, the shake (:func:`hand_shake`, or ``motion``), the measured
+    gyro's phase and its noise from ``rng`` (what :func:`simulate_session` draws first).
+
+    Returns
+    -------
+    truth_gyro : GyroSeries
+        Noise-free rate at :data:`TRUTH_RATE_HZ`, IMU frame, gyro clock, with the measured
+        gyro's bias (so that it goes with the true calibration).
+    truth_cal : Calibration
+        ``td_ns``, ``focal_px``, ``readout_ns`` and bias of ``c`` (source ``"truth"``).
+    track : OrientationTrack
+        The true camera orientation (camera clock), identity at ``t_begin``.
+    gyro : GyroSeries
+        The measured gyro at ``c.gyro_rate_hz``, random phase, noise ``c.gyro_noise_rad_s``.
+    """
+    t_s, omega_cam = hand_shake((t_end - t_begin) * 1e-9, c.shake, rng)
+    if motion is not None:
+        omega_cam = np.asarray(motion(t_s), dtype=np.float64).reshape(t_s.size, 3)
+    R_cam_imu = np.asarray(c.R_cam_imu, dtype=np.float64)
+    t_truth_cam = t_begin + np.round(t_s * 1e9).astype(np.int64)
+
+    # ground-truth gyro: noise-free, IMU frame, gyro clock, with the same bias as the
+    # measured one so that it goes with the true calibration
+    bias = np.asarray(c.bias_rad_s, dtype=np.float64)
+    truth_gyro = GyroSeries(t_truth_cam + c.td_ns, omega_cam @ R_cam_imu + bias)
+    truth_cal = Calibration(td_ns=c.td_ns, focal_px=c.focal_px, readout_ns=c.readout_ns,
+                            bias_rad_s=bias, source="truth")
+    track = orientation_track(truth_gyro, truth_cal, R_cam_imu)
+
+    # measured gyro at its own rate and phase on the gyro clock
+    period = 1e9 / c.gyro_rate_hz
+    g0 = t_begin + c.td_ns + int(rng.uniform(0, period)) + int(period)
+    t_gyro = np.arange(g0, t_end + c.td_ns - int(period), period).astype(np.int64)
+    w_imu_true = np.stack([np.interp(t_gyro, truth_gyro.timestamps_ns, truth_gyro.omega_rad_s[:, k])
+                           for k in range(3)], axis=1)
+    w_meas = w_imu_true + c.gyro_noise_rad_s * rng.standard_normal(w_imu_true.shape)
+    return truth_gyro, truth_cal, track, GyroSeries(t_gyro, w_meas)
+
+
+def make_planes(scene: str, config: SimConfig, canvas_width: int, canvas_height: int, margin_px: int,
+                response: GammaResponse) -> list:
+    """The scene planes of ``config`` (background, then ``config.layers``) on a canvas, back to front.
+
+    Each has ``rgb`` (premultiplied linear), ``alpha`` (None: opaque), ``depth_m`` and
+    ``velocity_m_s``; a layer's ``rect`` is in fractions of ``config.width``/``height``
+    from ``margin_px`` on both axes. The input of :func:`render_planes`.
+    """
+    return _make_planes(scene, config, canvas_width, canvas_height, margin_px, response)
+
+
 def simulate_session(scene: str = "astronaut", config: SimConfig = SimConfig(), *,
                      rng: int | np.random.Generator | None = 0,
                      motion=None) -> tuple[Session, list[bytes]]:
@@ -477,28 +530,8 @@ def simulate_session(scene: str = "astronaut", config: SimConfig = SimConfig(), 
     t_frames = c.start_ns + np.round(np.arange(c.n_frames) * frame_period_ns).astype(np.int64)
     t_begin = int(t_frames[0]) - c.gyro_margin_ns
     t_end = int(t_frames[-1]) + c.readout_ns + c.exposure_ns + c.gyro_margin_ns
-    t_s, omega_cam = hand_shake((t_end - t_begin) * 1e-9, c.shake, rng)
-    if motion is not None:
-        omega_cam = np.asarray(motion(t_s), dtype=np.float64).reshape(t_s.size, 3)
+    truth_gyro, truth_cal, track, gyro = simulate_gyro(c, t_begin, t_end, rng, motion=motion)
     R_cam_imu = np.asarray(c.R_cam_imu, dtype=np.float64)
-    t_truth_cam = t_begin + np.round(t_s * 1e9).astype(np.int64)
-
-    # ground-truth gyro: noise-free, IMU frame, gyro clock, with the same bias as the
-    # measured one so that it goes with the true calibration
-    bias = np.asarray(c.bias_rad_s, dtype=np.float64)
-    truth_gyro = GyroSeries(t_truth_cam + c.td_ns, omega_cam @ R_cam_imu + bias)
-    truth_cal = Calibration(td_ns=c.td_ns, focal_px=c.focal_px, readout_ns=c.readout_ns,
-                            bias_rad_s=bias, source="truth")
-    track = orientation_track(truth_gyro, truth_cal, R_cam_imu)
-
-    # measured gyro at its own rate and phase on the gyro clock
-    period = 1e9 / c.gyro_rate_hz
-    g0 = t_begin + c.td_ns + int(rng.uniform(0, period)) + int(period)
-    t_gyro = np.arange(g0, t_end + c.td_ns - int(period), period).astype(np.int64)
-    w_imu_true = np.stack([np.interp(t_gyro, truth_gyro.timestamps_ns, truth_gyro.omega_rad_s[:, k])
-                           for k in range(3)], axis=1)
-    w_meas = w_imu_true + c.gyro_noise_rad_s * rng.standard_normal(w_imu_true.shape)
-    gyro = GyroSeries(t_gyro, w_meas)
 
     # canvas large enough for every view
     K = CameraModel.from_focal(c.focal_px, c.width, c.height).K
@@ -586,6 +619,6 @@ def simulate_session(scene: str = "astronaut", config: SimConfig = SimConfig(), 
 
 __all__ = [
     "MAX_SUBSTEP_PX", "PHONE_R_CAM_IMU", "SKIMAGE_SCENES", "ShakeConfig", "SimConfig", "TRUTH_RATE_HZ",
-    "checker_scene", "dots_scene", "hand_shake", "load_scene_image", "make_canvas", "render_blurred",
-    "render_rows", "simulate_session"
+    "checker_scene", "dots_scene", "hand_shake", "load_scene_image", "make_canvas", "make_planes", "render_blurred",
+    "render_planes", "render_rows", "simulate_gyro", "simulate_session"
 ]

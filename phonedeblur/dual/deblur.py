@@ -1,0 +1,608 @@
+"""Joint deblurring of a wide + tele pair with scene-consistent depth (seed 000, ICCV 2019, with the gyro).
+
+Seed 000's dual-lens model (eq. 11–12): lens ``n`` sees a scene point at depth ``Z``
+move as ``x' ~ K^n R K^n⁻¹ x + K^n (I − R) l / Z`` with ``l`` the lens's lever arm about
+the centre of rotation (COR) — blur is depth-variant, most for the narrow tele view.
+With the gyro the rotation is measured; what is left is depth, the COR and each lens's
+timing (from its calibration). The pieces here, each a plain function:
+
+* :func:`lens_kernels` — per-tile kernels of one lens (the one-camera
+  :func:`~phonedeblur.kernels.render_kernels` with a lever arm and a depth), at a
+  chosen latent reference time;
+* :func:`stereo_depth` — inverse depth in the tele view from a (deblurred) pair: the
+  wide resampled onto the tele's grid through the plane at infinity, so that a point at
+  depth ``Z`` sits ``f_t·|b|/Z`` pixels along the baseline ``b`` (``x_w ~ K_w (K_t⁻¹ x_t +
+  b/Z)``), matched by semi-global matching (OpenCV StereoSGBM);
+* :func:`warp_between` — the depth-aware warp of one view into the other;
+* :func:`deblur_pair` — the alternation: deblur both views, estimate depth, re-deblur with
+  depth-variant kernels (one deconvolution per occupied depth bin, composited by the depth
+  map) and with the other view as helper (seed 001's multi-frame penalty, gain-matched),
+  estimate depth again.
+
+The dual-lens prior, with the gyro. Seed 000's Claim 1: each view alone admits an
+apparent solution rotated against the other (``R_n`` in eq. 13), which breaks the
+disparities; its prior curbs the relative shift of the two MDFs. With one gyro the two
+MDFs come from one measured rotation, and the remaining freedom is exactly the pose each
+latent is referred to: a one-camera pipeline refers each frame to its own mid-exposure,
+so two lenses with different exposure windows give latents at two different poses, a
+relative rotation that the stereo geometry reads as disparity. ``prior=True`` refers both
+latents to one pose (the main frame's mid-exposure, centre row), which fixes the relative
+MDF shift to the measured one (zero relative rotation between the latents); ``False``
+is the ablation: each lens its own reference.
+
+Conventions: images linear float32 inside, display-referred uint8 at the edges (gamma
+response of :class:`DualConfig`); depths in metres along the camera axis; inverse depths
+in 1/m. Everything not read from the recording is in :class:`DualConfig` and named as
+assumed where shown (the COR, the depth range).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field, replace
+
+import cv2
+import numpy as np
+
+from ..deconv import DeconvConfig, deconvolve_tiles, estimate_noise_std
+from ..errors import ValidationError
+from ..kernels import KernelConfig, TileKernels, blurriness, choose_tile_grid, kernel_spread_px, render_kernels
+from ..model import Calibration, Frame, Session
+from ..motion import OrientationTrack, orientation_track
+from ..pipeline import lambda_per_noise_for
+from ..response import GammaResponse
+from ..tiles import TileGrid
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class DualConfig:
+    """Settings of :func:`deblur_pair`. Lengths in metres.
+
+    Attributes
+    ----------
+    prior : bool
+        The dual-lens prior (module docstring): both latents at the main frame's
+        reference pose. False: each lens at its own mid-exposure (the ablation).
+    cor : bool
+        Depth-variant kernels from the centre of rotation and the estimated depth (seed
+        000, eq. 12). False: pure-rotation kernels (the one-camera model).
+    helpers : bool
+        Each view a helper of the other in a last multi-frame pass (depth-aware warp).
+    pivot_m : (3,)
+        Centre of rotation in the main camera's frame (m). Assumed (a recording carries
+        none): 10 cm behind the main lens, the middle of the 5–15 cm of a hand-held phone.
+    depth_range_m : (near, far)
+        Depths searched by :func:`stereo_depth` (assumed: 0.5 m to 50 m).
+    block_px : int
+        Matching block side of :func:`stereo_depth`, pixels of the tele (5).
+    depth_bins : int
+        Most depth bins (uniform in inverse depth over the swept range) that get their own
+        kernels with ``cor`` (8); only occupied bins are deconvolved.
+    mu : float
+        Strength of the other view's penalty (:attr:`~phonedeblur.deconv.DeconvConfig.mu`).
+    gamma : float
+        Camera response (gamma) undone before and re-applied after.
+    kernels, deconv : stage configs.
+    """
+
+    prior: bool = True
+    cor: bool = True
+    helpers: bool = True
+    pivot_m: tuple = (0.0, 0.0, -0.10)
+    depth_range_m: tuple = (0.5, 50.0)
+    block_px: int = 5
+    depth_bins: int = 8
+    mu: float = 0.3
+    gamma: float = 2.2
+    kernels: KernelConfig = KernelConfig()
+    deconv: DeconvConfig = DeconvConfig()
+
+    def __post_init__(self):
+        near, far = self.depth_range_m
+        if not 0 < near < far:
+            raise ValidationError(f"DualConfig.depth_range_m must be 0 < near < far, got {self.depth_range_m}")
+        p = np.asarray(self.pivot_m, dtype=np.float64)
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            raise ValidationError(f"DualConfig.pivot_m must be 3 finite values (m), got {self.pivot_m}")
+        if self.block_px < 1 or self.block_px % 2 == 0 or self.depth_bins < 1 or self.mu < 0:
+            raise ValidationError(f"DualConfig: block_px {self.block_px} odd >= 1, "
+                                  f"depth_bins {self.depth_bins} >= 1, mu {self.mu} >= 0 needed")
+
+
+@dataclass(frozen=True)
+class Lens:
+    """One lens of a pair as the pipeline sees it: frame, intrinsics, track, place on the phone.
+
+    ``position_m`` is the lens centre in the main camera's frame (0 for the main lens).
+    """
+
+    name: str
+    frame: Frame
+    K: np.ndarray
+    calibration: Calibration
+    track: OrientationTrack
+    position_m: np.ndarray
+
+
+@dataclass
+class DualResult:
+    """What :func:`deblur_pair` returns.
+
+    Attributes
+    ----------
+    images : dict[str, (H, W, 3) uint8]
+        Deblurred views by lens name (display-referred).
+    inverse_depth : dict[str, (H, W) float32]
+        Estimated inverse depth (1/m) per view; the main view's outside the overlap with
+        the tele is ``nan``.
+    t_ref_ns : dict[str, int]
+        Camera-clock time of each latent's reference pose.
+    info : dict
+        What was assumed and measured (pivot, depth range, bins used, helper gains...).
+    stages : dict[str, (images, inverse_depth)]
+        The result after each pass of :func:`deblur_pair`, in order: ``"rotation"``
+        (pure-rotation kernels), ``"cor"`` (depth-variant kernels), ``"helpers"`` (each view
+        helped by the other); the last is ``images``/``inverse_depth``.
+    """
+
+    images: dict
+    inverse_depth: dict
+    t_ref_ns: dict
+    info: dict = field(default_factory=dict)
+    stages: dict = field(default_factory=dict)
+
+    def depth_m(self, name: str) -> np.ndarray:
+        """Depth (m) of view ``name``: ``1 / inverse_depth`` (``inf`` where 0, ``nan`` unknown)."""
+        with np.errstate(divide="ignore"):
+            return 1.0 / self.inverse_depth[name]
+
+
+# --------------------------------------------------------------------------- kernels
+def lens_kernels(lens: Lens, *, t_ref_ns: int, lever_m=None, depth_m: float = float("inf"),
+                 grid: TileGrid | None = None, config: KernelConfig = KernelConfig()) -> TileKernels:
+    """Per-tile kernels of one lens at one depth (rolling shutter carried by the kernels).
+
+    ``lever_m`` is the lens's lever arm about the COR (``position − pivot``, camera frame,
+    m); None or ``depth_m = inf``: pure rotation. The grid follows the rotational blur
+    variation (:func:`~phonedeblur.kernels.choose_tile_grid`) unless given.
+    """
+    f = lens.frame
+    readout = lens.calibration.readout_ns
+    if grid is None:
+        grid = choose_tile_grid(lens.track, lens.K, f, readout_ns=readout, t_ref_ns=t_ref_ns, config=config)
+    ny, nx = grid.shape
+    centres = np.array([[np.round(grid.centre(i, j)) for j in range(nx)] for i in range(ny)], dtype=np.int64)
+    use_lever = lever_m is not None and np.isfinite(depth_m)
+    flat = render_kernels(lens.track, lens.K, f, centres.reshape(-1, 2), readout_ns=readout, t_ref_ns=t_ref_ns,
+                          config=config, lever_m=lever_m if use_lever else None,
+                          depth_m=depth_m if use_lever else None)
+    kernels = [flat[i * nx:(i + 1) * nx] for i in range(ny)]
+    return TileKernels(grid=grid, kernels=kernels,
+                       blurriness=np.array([[blurriness(k) for k in row] for row in kernels]),
+                       t_ref_ns=int(t_ref_ns), centres_uv=centres,
+                       spread_px=np.array([[kernel_spread_px(k) for k in row] for row in kernels]))
+
+
+# --------------------------------------------------------------------------- geometry
+def plane_homography(K_src: np.ndarray, K_dst: np.ndarray, baseline_m, inverse_depth: float) -> np.ndarray:
+    """``x_src ~ K_src (I + ρ b e_zᵀ) K_dst⁻¹ x_dst``: where a pixel of the destination view, on the
+    fronto-parallel plane at inverse depth ``ρ`` (its own frame), falls in the source view,
+    whose frame is the destination's shifted by ``−b`` (``X_src = X_dst + b``; parallel axes)."""
+    A = np.eye(3)
+    A[:, 2] += float(inverse_depth) * np.asarray(baseline_m, dtype=np.float64)
+    return np.asarray(K_src, np.float64) @ A @ np.linalg.inv(K_dst)
+
+
+def _pixel_maps(K_src, K_dst, baseline_m, inverse_depth: np.ndarray):
+    """Source-view coordinates of every destination pixel for a per-pixel inverse depth map."""
+    h, w = inverse_depth.shape
+    uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    Kd = np.linalg.inv(K_dst)
+    rx = Kd[0, 0] * uu + Kd[0, 1] * vv + Kd[0, 2]
+    ry = Kd[1, 1] * vv + Kd[1, 2]
+    b = np.asarray(baseline_m, np.float64)
+    rho = np.nan_to_num(inverse_depth.astype(np.float64), nan=0.0)
+    X, Y, Z = rx + rho * b[0], ry + rho * b[1], 1.0 + rho * b[2]
+    Ks = np.asarray(K_src, np.float64)
+    mx = (Ks[0, 0] * X + Ks[0, 1] * Y) / Z + Ks[0, 2]
+    my = Ks[1, 1] * Y / Z + Ks[1, 2]
+    return mx.astype(np.float32), my.astype(np.float32)
+
+
+def warp_between(image: np.ndarray, K_src, K_dst, baseline_m, inverse_depth: np.ndarray, *,
+                 prefilter_sigma: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Depth-aware warp of the source view into the destination view.
+
+    Parameters
+    ----------
+    image : (Hs, Ws[, 3]) float32, the source view
+    K_src, K_dst : (3, 3) intrinsics
+    baseline_m : (3,)
+        ``X_src = X_dst + b`` (see :func:`plane_homography`).
+    inverse_depth : (H, W) float32, 1/m, in the destination view (``nan``: treated as 0)
+    prefilter_sigma : float
+        Gaussian σ (source pixels) applied first when the source is the finer view.
+
+    Returns
+    -------
+    warped : (H, W[, 3]) float32
+    valid : (H, W) float32, 1 where the source covers the pixel (eroded by 2 px)
+    """
+    src = np.asarray(image, np.float32)
+    if prefilter_sigma > 0.3:
+        src = cv2.GaussianBlur(src, (0, 0), prefilter_sigma)
+    mx, my = _pixel_maps(K_src, K_dst, baseline_m, inverse_depth)
+    out = cv2.remap(src, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    hs, ws = src.shape[:2]
+    valid = ((mx >= 2) & (mx <= ws - 3) & (my >= 2) & (my <= hs - 3)).astype(np.float32)
+    return out, valid
+
+
+def _gray(img: np.ndarray) -> np.ndarray:
+    a = np.asarray(img, np.float32)
+    return a if a.ndim == 2 else a @ np.array([0.299, 0.587, 0.114], np.float32)
+
+
+def _zncc_cost(a: np.ndarray, b: np.ndarray, win: int, eps: float = 1e-6) -> np.ndarray:
+    """``1 − ZNCC`` of two images over a ``win``-square box window at every pixel."""
+    box = (lambda x: cv2.boxFilter(x, cv2.CV_32F, (win, win), borderType=cv2.BORDER_REFLECT))
+    ma, mb = box(a), box(b)
+    va = np.maximum(box(a * a) - ma * ma, 0.0)
+    vb = np.maximum(box(b * b) - mb * mb, 0.0)
+    cov = box(a * b) - ma * mb
+    return 1.0 - cov / np.sqrt(va * vb + eps * eps)
+
+
+def stereo_depth(main: np.ndarray, other: np.ndarray, K_main, K_other, baseline_m, *,
+                 depth_range_m=(0.5, 50.0), block_px: int = 5, wls_lambda: float = 8000.0,
+                 wls_sigma: float = 1.0) -> np.ndarray:
+    """Inverse depth (1/m) in the ``other`` view by semi-global matching against ``main``.
+
+    The main view is resampled onto the other's pixel grid through the plane at infinity
+    (``K_main K_other⁻¹``, parallel axes), so that a point at inverse depth ``ρ`` lies
+    ``d = f_other · |b| · ρ`` pixels from its place in the other view along the baseline
+    ``b`` (the other camera's centre in the main camera's frame, along x or y). Both are
+    low-passed to the coarser view's resolution, matched in mean and spread, and matched
+    by OpenCV's StereoSGBM (Hirschmüller 2008: Birchfield–Tomasi costs, smoothness
+    penalties ``P1 = 8·3·s²``, ``P2 = 32·3·s²`` for a block side ``s``, uniqueness 5 %) over
+    the disparities of ``depth_range_m``, with a left–right check and OpenCV's weighted
+    least-squares disparity filter guided by the other view at full resolution
+    (``cv2.ximgproc``, Min et al. 2014; λ = ``wls_lambda``, σ = ``wls_sigma``; 0 turns it
+    off). On the simulator's sharp truth pairs it raised the depth PSNR from 14–16 to
+    19–21 dB (2 sessions); λ 8000 is OpenCV's suggested value, σ 1.0 between the 0.8 and
+    1.5 tried. Pixels left invalid take the nearest valid value along their row; then a
+    5×5 median.
+
+    Returns
+    -------
+    (H, W) float32 inverse depth of the ``other`` view; ``nan`` where the main view does
+    not cover the pixel.
+    """
+    b = np.asarray(baseline_m, dtype=np.float64).reshape(3)
+    axis = int(np.argmax(np.abs(b[:2])))
+    if np.linalg.norm(b) == 0 or np.hypot(b[1 - axis], b[2]) > 0.1 * abs(b[axis]):
+        raise ValidationError(f"stereo_depth: the baseline {b.tolist()} m must lie along the camera's x or y axis "
+                              f"(other directions need a rectification, not implemented)")
+    a, o = _gray(main), _gray(other)
+    h, w = o.shape
+    ratio = float(np.asarray(K_other)[0, 0] / np.asarray(K_main)[0, 0])
+    if ratio < 1.0:
+        a = cv2.GaussianBlur(a, (0, 0), 0.5 / ratio)
+    H_inf = np.asarray(K_main, np.float64) @ np.linalg.inv(np.asarray(K_other, np.float64))
+    a = cv2.warpPerspective(a, H_inf, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                            borderMode=cv2.BORDER_REPLICATE)
+    covered = cv2.warpPerspective(np.ones(main.shape[:2], np.float32), H_inf, (w, h),
+                                  flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderValue=0) > 0
+    if ratio > 1.0:
+        o = cv2.GaussianBlur(o, (0, 0), 0.5 * ratio)
+    f_other = float(np.asarray(K_other)[axis, axis])
+    near, far = depth_range_m
+    d_min, d_max = f_other * abs(b[axis]) / far, f_other * abs(b[axis]) / near
+
+    def u8(x):
+        m, sd = float(np.mean(x[covered])), float(np.std(x[covered])) + 1e-6
+        return np.clip(128 + 40 * (x - m) / sd, 0, 255).astype(np.uint8)
+
+    A, O, G = u8(a), u8(o), u8(_gray(other))
+    # the main view's point sits at (x + d) along +b in the other's grid: flip so that the
+    # other view is SGBM's left image (disparity measured on its pixels)
+    if axis == 1:
+        A, O, G = A.T.copy(), O.T.copy(), G.T.copy()
+    if b[axis] > 0:
+        A, O, G = A[:, ::-1].copy(), O[:, ::-1].copy(), G[:, ::-1].copy()
+    lo = int(np.floor(d_min))
+    num = int(np.ceil((d_max - lo + 1) / 16.0)) * 16
+    s = int(block_px)
+    sgbm = cv2.StereoSGBM_create(minDisparity=lo, numDisparities=num, blockSize=s, P1=8 * 3 * s * s,
+                                 P2=32 * 3 * s * s, uniquenessRatio=5, speckleWindowSize=0,
+                                 mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    pad = num + lo + 2
+    Op, Ap, Gp = (cv2.copyMakeBorder(x, 0, 0, pad, 0, cv2.BORDER_REPLICATE) for x in (O, A, G))
+    if wls_lambda > 0:
+        right = cv2.ximgproc.createRightMatcher(sgbm)
+        dl, dr = sgbm.compute(Op, Ap), right.compute(Ap, Op)
+        wls = cv2.ximgproc.createDisparityWLSFilter(sgbm)
+        wls.setLambda(float(wls_lambda))
+        wls.setSigmaColor(float(wls_sigma))
+        d = wls.filter(dl, Gp, disparity_map_right=dr).astype(np.float32)[:, pad:] / 16.0
+    else:
+        d = sgbm.compute(Op, Ap).astype(np.float32)[:, pad:] / 16.0
+    if b[axis] > 0:
+        d = d[:, ::-1]
+    if axis == 1:
+        d = d.T
+    valid = d >= lo
+    d = _fill_rows(np.where(valid, d, np.nan))
+    rho = np.clip(d / (f_other * abs(b[axis])), 1.0 / far, 1.0 / near).astype(np.float32)
+    rho = cv2.medianBlur(rho, 5)
+    rho[~covered] = np.nan
+    return rho
+
+
+def _fill_rows(d: np.ndarray) -> np.ndarray:
+    """Each ``nan`` takes the nearest finite value along its row (the median of all where a row has none)."""
+    out = d.copy()
+    fallback = float(np.nanmedian(d)) if np.isfinite(d).any() else 0.0
+    cols = np.arange(d.shape[1])
+    for r in range(d.shape[0]):
+        ok = np.isfinite(d[r])
+        if not ok.any():
+            out[r] = fallback
+        elif not ok.all():
+            idx = np.flatnonzero(ok)
+            pos = np.clip(np.searchsorted(idx, cols), 1, idx.size - 1) if idx.size > 1 else np.zeros_like(cols)
+            left, right = idx[np.maximum(pos - 1, 0)], idx[pos]
+            near = np.where(np.abs(cols - left) <= np.abs(right - cols), left, right)
+            out[r, ~ok] = d[r, near[~ok]]
+    return out
+
+
+def _bins(config: DualConfig) -> np.ndarray:
+    """Inverse-depth bin centres (1/m), uniform over the swept range."""
+    near, far = config.depth_range_m
+    edges = np.linspace(1.0 / far, 1.0 / near, config.depth_bins + 1)
+    return 0.5 * (edges[:-1] + edges[1:])
+
+
+def _soft_masks(inverse_depth: np.ndarray, centres: np.ndarray, sigma_px: float = 1.5) -> np.ndarray:
+    """Per-bin weights (n, H, W) summing to 1: nearest bin of each pixel, feathered."""
+    rho = np.nan_to_num(inverse_depth, nan=float(np.nanmedian(inverse_depth)) if np.isfinite(inverse_depth).any()
+                        else float(centres[0]))
+    label = np.argmin(np.abs(rho[None] - centres[:, None, None]), axis=0)
+    m = np.stack([cv2.GaussianBlur((label == j).astype(np.float32), (0, 0), sigma_px) for j in range(len(centres))])
+    return m / np.maximum(m.sum(axis=0, keepdims=True), 1e-6)
+
+
+# --------------------------------------------------------------------------- pipeline
+def session_lenses(session: Session, sequence: int | None = None, *, tele: str | None = None) -> tuple[Lens, Lens]:
+    """The main lens and one further lens (``tele``, default the first stream) of a multi-camera session,
+    for the frame pair of ``sequence`` (default: the middle main frame)."""
+    if not session.cameras:
+        raise ValidationError("this session has one camera: a dual-lens deblur needs a second one "
+                              "(a recording with /cameras/<name>/ topics)")
+    stream = session.cameras[0] if tele is None else session.stream(tele)
+    if not np.allclose(stream.R_main_cam, np.eye(3), atol=1e-3):
+        raise ValidationError(f"camera {stream.name}: R_main_cam is not the identity; only parallel lenses are "
+                              f"supported so far")
+    if sequence is None:
+        sequence = session.frames[len(session.frames) // 2].sequence
+    main_frame = session.frames[session.frame_index(sequence)]
+    other_frame = stream.frame_by_sequence(sequence)
+    R = session.device.R_cam_imu
+    main = Lens("main", main_frame, session.camera_for().K, session.calibration,
+                orientation_track(session.gyro, session.calibration, R), np.zeros(3))
+    other = Lens(stream.name, other_frame, stream.camera_for().K, stream.calibration,
+                 orientation_track(session.gyro, stream.calibration, R), stream.t_main_cam_m.copy())
+    return main, other
+
+
+def _deconv_config(config: DualConfig, frame: Frame, noise_std: float) -> DeconvConfig:
+    """The one-camera pipeline's λ rule (``lambda_per_noise`` "auto" by JPEG quality)."""
+    if config.deconv.lam is not None:
+        return config.deconv
+    return replace(config.deconv, lam=lambda_per_noise_for(frame.jpeg_quality) / max(noise_std, 1e-4))
+
+
+def _gain_matched(helper: np.ndarray, target: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, list]:
+    """Per-channel gain fitting ``helper`` to ``target`` (least squares over ``valid``)."""
+    m = valid > 0.5
+    if m.sum() < 100:
+        return helper, [1.0] * (helper.shape[2] if helper.ndim == 3 else 1)
+    h = helper.reshape(-1, helper.shape[2] if helper.ndim == 3 else 1)
+    t = target.reshape(h.shape)
+    mm = m.ravel()
+    gains = [float(np.dot(h[mm, c], t[mm, c]) / max(np.dot(h[mm, c], h[mm, c]), 1e-12)) for c in range(h.shape[1])]
+    return (h * np.asarray(gains, np.float32)).reshape(helper.shape), gains
+
+
+def _deblur_view(lens: Lens, B: np.ndarray, t_ref: int, lever, inverse_depth, config: DualConfig, noise_std,
+                 *, helper=None, helper_mask=None, main_estimate=None, info=None) -> np.ndarray:
+    """One view: pure rotation, or one deconvolution per occupied depth bin composited by depth."""
+    dc = _deconv_config(config, lens.frame, noise_std)
+    kw = {} if helper is None else dict(helpers=[helper], helper_masks=[helper_mask], main_estimate=main_estimate)
+    if helper is not None:
+        dc = replace(dc, mu=config.mu)
+    grid = choose_tile_grid(lens.track, lens.K, lens.frame, readout_ns=lens.calibration.readout_ns,
+                            t_ref_ns=t_ref, config=config.kernels)
+    if lever is None or inverse_depth is None:
+        tk = lens_kernels(lens, t_ref_ns=t_ref, grid=grid, config=config.kernels)
+        return deconvolve_tiles(B, tk.grid, tk.kernels, dc, noise_std=noise_std, **kw)
+    centres = _bins(config)
+    masks = _soft_masks(inverse_depth, centres)
+    used = [j for j in range(len(centres)) if masks[j].max() > 1e-3]
+    out = np.zeros_like(B)
+    for j in used:
+        tk = lens_kernels(lens, t_ref_ns=t_ref, lever_m=lever, depth_m=1.0 / centres[j], grid=grid,
+                          config=config.kernels)
+        out += masks[j][..., None] * deconvolve_tiles(B, tk.grid, tk.kernels, dc, noise_std=noise_std, **kw)
+    if info is not None:
+        info.setdefault("depth_bins_used_m", {})[lens.name] = [round(1.0 / centres[j], 2) for j in used]
+    return out
+
+
+def _visible(rho_dst: np.ndarray, rho_src: np.ndarray, K_dst, K_src, baseline_m, config: DualConfig,
+             tol_px: float = 0.75) -> np.ndarray:
+    """1 where a destination pixel's scene point is the one the source view sees (not occluded).
+
+    The point at inverse depth ``ρ_d`` maps into the source at ``x_s``; if the source's
+    own inverse depth there is larger by more than ``tol_px`` of source disparity
+    (something nearer covers it), it is occluded. Unknown depths count as visible."""
+    mx, my = _pixel_maps(K_src, K_dst, baseline_m, rho_dst)
+    src = np.nan_to_num(rho_src, nan=-1.0).astype(np.float32)
+    seen = cv2.remap(src, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+    tol = tol_px / (float(np.asarray(K_src)[0, 0]) * max(float(np.linalg.norm(baseline_m)), 1e-9))
+    occluded = (seen >= 0) & np.isfinite(rho_dst) & (seen > np.nan_to_num(rho_dst, nan=0.0) + tol)
+    occluded = cv2.dilate(occluded.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    return (~occluded).astype(np.float32)
+
+
+def _agreement(estimate: np.ndarray, helper: np.ndarray, valid: np.ndarray, resp: GammaResponse,
+               sigma_px: float) -> np.ndarray:
+    """:func:`~phonedeblur.align.agreement_mask` of the helper against the view's own estimate,
+    display-referred, both low-passed to the coarser view's resolution (``sigma_px``)."""
+    from ..align import agreement_mask
+
+    lp = (lambda x: cv2.GaussianBlur(x, (0, 0), sigma_px)) if sigma_px > 0.3 else (lambda x: x)
+    a = resp.to_display(np.clip(lp(estimate), 0, None)).astype(np.float32)
+    b = resp.to_display(np.clip(lp(helper), 0, None)).astype(np.float32)
+    return agreement_mask(a, b, valid > 0.5)
+
+
+def _main_inverse_depth(rho_other: np.ndarray, main: Lens, other: Lens, config: DualConfig) -> np.ndarray:
+    """The main view's inverse depth: the other view's, forward-warped bin by bin (nearer bins over
+    farther); ``nan`` outside the overlap."""
+    h, w = main.frame.height, main.frame.width
+    out = np.full((h, w), np.nan, np.float32)
+    centres = _bins(config)
+    rho = np.nan_to_num(rho_other, nan=-1.0)
+    label = np.argmin(np.abs(rho[None] - centres[:, None, None]), axis=0)
+    label[rho < 0] = -1
+    for j in range(len(centres)):                       # far (small ρ) first, near over it
+        m = (label == j).astype(np.float32)
+        if not m.any():
+            continue
+        Hm = plane_homography(main.K, other.K, other.position_m, centres[j])   # other pixel -> main pixel
+        mw = cv2.warpPerspective(m, Hm, (w, h), flags=cv2.INTER_LINEAR, borderValue=0)
+        rw = cv2.warpPerspective(np.where(label == j, rho, 0).astype(np.float32), Hm, (w, h),
+                                 flags=cv2.INTER_LINEAR, borderValue=0)
+        sel = mw > 0.5
+        out[sel] = rw[sel] / mw[sel]
+    return out
+
+
+def deblur_pair(session: Session, sequence: int | None = None, config: DualConfig = DualConfig(), *,
+                tele: str | None = None) -> DualResult:
+    """Deblur the main (wide) frame and the paired tele frame together, with depth.
+
+    Steps (seed 000's alternation, with the gyro's rotation fixed):
+
+    1. both views deblurred with pure-rotation kernels, at the reference poses of
+       :attr:`DualConfig.prior`;
+    2. inverse depth of the tele view by :func:`stereo_depth`, carried to the main
+       view by :func:`_main_inverse_depth`;
+    3. with ``cor``: both views deblurred again with depth-variant kernels (each lens's
+       lever arm about :attr:`DualConfig.pivot_m`), one deconvolution per occupied depth bin;
+    4. with ``helpers``: each view deblurred once more with the other, warped through the
+       depth (:func:`warp_between`) and gain-matched, as the multi-frame penalty's helper;
+    5. depth again from the final pair.
+
+    Returns
+    -------
+    DualResult
+    """
+    main, other = session_lenses(session, sequence, tele=tele)
+    resp = GammaResponse(config.gamma)
+    B = {ln.name: resp.to_linear(ln.frame.image) for ln in (main, other)}
+    noise = {n: estimate_noise_std(b) for n, b in B.items()}
+    t_main = main.frame.mid_exposure_ns(main.calibration.readout_ns)
+    t_ref = {main.name: t_main,
+             other.name: t_main if config.prior else other.frame.mid_exposure_ns(other.calibration.readout_ns)}
+    pivot = np.asarray(config.pivot_m, np.float64)
+    lever = {ln.name: (ln.position_m - pivot) if config.cor else None for ln in (main, other)}
+    info = {"pivot_m (assumed)": pivot.tolist(), "depth_range_m (assumed)": list(config.depth_range_m),
+            "prior": config.prior, "cor": config.cor, "helpers": config.helpers}
+
+    def depth(Iw, It):
+        rho_t = stereo_depth(Iw, It, main.K, other.K, other.position_m, depth_range_m=config.depth_range_m,
+                             block_px=config.block_px)
+        return {other.name: rho_t, main.name: _main_inverse_depth(rho_t, main, other, config)}
+
+    lenses = (main, other)
+    stages = {}
+
+    def record(name):
+        stages[name] = ({n: resp.to_display_u8(np.clip(i, 0, None)) for n, i in I.items()}, dict(rho))
+
+    I = {ln.name: _deblur_view(ln, B[ln.name], t_ref[ln.name], None, None, config, noise[ln.name]) for ln in lenses}
+    rho = depth(I[main.name], I[other.name])
+    record("rotation")
+    if config.cor:
+        I = {ln.name: _deblur_view(ln, B[ln.name], t_ref[ln.name], lever[ln.name], rho[ln.name], config,
+                                   noise[ln.name], info=info) for ln in lenses}
+        rho = depth(I[main.name], I[other.name])
+        record("cor")
+    if config.helpers:
+        ratio = other.K[0, 0] / main.K[0, 0]
+        # the tele helped by the wide (upsampled) and the wide by the tele (low-passed first)
+        h_t, v_t = warp_between(I[main.name], main.K, other.K, other.position_m, rho[other.name])
+        h_m, v_m = warp_between(I[other.name], other.K, main.K, -other.position_m, rho[main.name],
+                                prefilter_sigma=0.5 * ratio)
+        v_m = v_m * np.isfinite(rho[main.name])
+        v_t = v_t * _visible(rho[other.name], rho[main.name], other.K, main.K, other.position_m, config)
+        v_m = v_m * _visible(rho[main.name], rho[other.name], main.K, other.K, -other.position_m, config)
+        v_t = v_t * _agreement(I[other.name], h_t, v_t, resp, 0.5 * ratio)
+        v_m = v_m * _agreement(I[main.name], h_m, v_m, resp, 0.0)
+        h_t, g_t = _gain_matched(h_t, I[other.name], v_t)
+        h_m, g_m = _gain_matched(h_m, I[main.name], v_m)
+        # the wide has no detail finer than its own pixels: in the tele's target its band
+        # below that, the tele's own single-view estimate above it
+        sigma_t = 0.5 * ratio
+        h_t = h_t + (I[other.name] - cv2.GaussianBlur(I[other.name], (0, 0), sigma_t))
+        info["helper_gains"] = {other.name: g_t, main.name: g_m}
+        helped = {}
+        for ln, h, v in ((main, h_m, v_m), (other, h_t, v_t)):
+            helped[ln.name] = _deblur_view(ln, B[ln.name], t_ref[ln.name], lever[ln.name],
+                                           rho[ln.name] if config.cor else None, config, noise[ln.name],
+                                           helper=h, helper_mask=v, main_estimate=I[ln.name])
+        I = helped      # the depth stays that of the views deblurred apart: fused views share content
+        record("helpers")
+    images, rho = stages[next(reversed(stages))]
+    return DualResult(images=images, inverse_depth=rho, t_ref_ns=t_ref, info=info, stages=stages)
+
+
+def blurred_pair(session: Session, sequence: int | None = None, config: DualConfig = DualConfig(), *,
+                 tele: str | None = None) -> DualResult:
+    """The baseline: the observed pair as it is, and the depth the same matcher reads off it."""
+    main, other = session_lenses(session, sequence, tele=tele)
+    resp = GammaResponse(config.gamma)
+    lin = {ln.name: resp.to_linear(ln.frame.image) for ln in (main, other)}
+    rho_t = stereo_depth(lin[main.name], lin[other.name], main.K, other.K, other.position_m,
+                         depth_range_m=config.depth_range_m, block_px=config.block_px)
+    rho = {other.name: rho_t, main.name: _main_inverse_depth(rho_t, main, other, config)}
+    return DualResult(images={ln.name: ln.frame.image for ln in (main, other)}, inverse_depth=rho,
+                      t_ref_ns={ln.name: ln.frame.mid_exposure_ns(ln.calibration.readout_ns) for ln in (main, other)},
+                      info={"depth_range_m (assumed)": list(config.depth_range_m)})
+
+
+def depth_psnr(inverse_depth: np.ndarray, true_depth_m: np.ndarray, *, border_px: int = 0) -> float:
+    """PSNR (dB) of an inverse-depth map against the true depth, both scaled by the true nearest depth.
+
+    ``10 log10(1 / mean((Z_min ρ − Z_min / Z)²))`` with ``Z_min`` the smallest true depth:
+    inverse depth (disparity up to the baseline × focal) normalised to peak 1 at the
+    nearest point. Unknown (``nan``) estimates count as 0 (infinitely far).
+    """
+    z = np.asarray(true_depth_m, np.float64)
+    b = int(border_px)
+    if b:
+        z = z[b:-b, b:-b]
+        inverse_depth = inverse_depth[b:-b, b:-b]
+    zmin = float(z.min())
+    est = np.nan_to_num(np.asarray(inverse_depth, np.float64), nan=0.0) * zmin
+    mse = float(np.mean((np.clip(est, 0, 1.5) - zmin / z) ** 2))
+    return float(10 * np.log10(1.0 / max(mse, 1e-12)))
+
+
+__all__ = ["DualConfig", "DualResult", "Lens", "blurred_pair", "deblur_pair", "depth_psnr", "lens_kernels",
+           "plane_homography", "stereo_depth", "session_lenses", "warp_between"]
