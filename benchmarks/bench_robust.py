@@ -8,7 +8,7 @@ Run from the repository root (``PYTHONPATH=$PWD``)::
     python benchmarks/bench_robust.py noise [--sessions 8] [--seed 500] [--codecs jpeg100 jpeg92 jpeg80 h264:0.25 h264:0.1]
     python benchmarks/bench_robust.py calib [--sessions 8] [--first 0] [--size 400x300] [--helpers 2] [--refine-set FIELD=VALUE ...]
     python benchmarks/bench_robust.py ringing [--sessions 8] [--first 0] [--size 300x225] [--guard-set FIELD=VALUE ...]
-    python benchmarks/bench_robust.py lam_pipeline [--sessions 8] [--size 480x320]
+    python benchmarks/bench_robust.py lam_pipeline [--sessions 8] [--size 480x320] [--measured] [--guard]
     python benchmarks/bench_robust.py lam [--sessions 8] [--codecs jpeg100 jpeg92 jpeg80 h264:0.25 h264:0.1]
 
 ``saturation``: a simulator scene (``phonedeblur.simulate.make_canvas``, grey, linear) gets
@@ -66,7 +66,8 @@ noise 0.005/0.01/0.02, shake ×2–4): the pipeline's λ rule (``--rule``, ``--f
 a grid of ``--grid`` octaves around it and half-octaves around the best; the loss of the
 rule against the best λ, per codec (``--json`` keeps the grids and noise measures).
 ``lam_pipeline``: the 8 ``bench_pipeline.py quality`` sessions (true calibration, no
-sync), single and multi-frame, the λ rule without the cap against the default.
+sync), single and multi-frame, the λ rule without the cap against the default (``--guard``:
+also the default with the ringing guard on).
 
 ``calib``: what a wrong calibration costs: strong-blur sessions
 (``bench_multi.strong_session``, 20–65 px) deblurred with the true calibration and with
@@ -538,6 +539,9 @@ def cmd_lam_pipeline(args):
     variants = {"uncapped": PipelineConfig(lambda_noise_floor=1e-9), "default": PipelineConfig()}
     if args.measured:
         variants["measured"] = PipelineConfig(lambda_per_noise="measured")
+    if args.guard:
+        from phonedeblur.ringing import RingingGuardConfig
+        variants["guard"] = PipelineConfig(ringing_guard=RingingGuardConfig())
     w, h = map(int, args.size.split("x"))
     print(f"{'session':28s} {'blurred':>7s} " + " ".join(f"{n + ' 1':>12s} {n + ' M':>12s}" for n in variants))
     rows = []
@@ -674,6 +678,7 @@ def main(argv=None):
     p.add_argument("--sessions", type=int, default=8)
     p.add_argument("--size", default="480x320")
     p.add_argument("--measured", action="store_true", help="also lambda_per_noise='measured'")
+    p.add_argument("--guard", action="store_true", help="also the default with PipelineConfig.ringing_guard on")
     p.set_defaults(fn=cmd_lam_pipeline)
     p = sub.add_parser("lam")
     p.add_argument("--sessions", type=int, default=8)

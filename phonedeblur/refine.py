@@ -42,6 +42,14 @@ window). ``Δtd`` shifts every camera time by ``+Δtd`` (``t_gyro = t_cam + td``
 ``K``'s focal terms. Each instant is weighted by the area magnification ``w⁻³`` (KernelConfig's default
 ``weighting="area"``, the simulator's radiance-warp model).
 
+Measured (docs/deconvolution.md, *calibration refinement*; ``benchmarks/bench_robust.py
+calib``): on strong-blur simulator sessions with focal ±5 %, td ±3 ms, readout ±3 ms errors
+it takes back most of the multi-frame loss, but with the exact calibration it is not free:
+the criterion prefers smaller kernels when patches are only ``patch_factor`` = 2 kernels wide
+(the window tapers the data after the blur, the model before it), and where the patch test
+lets a refinement through that bias costs up to 0.6 dB. Hence ``PipelineConfig.refine`` is off
+by default.
+
 What it cannot see: a pure translation common to all frames (no frame observes the latent
 position itself), and anything on a frame whose patches are clipped (left out,
 ``max_clipped``) or outside the others' view (left out per patch).
