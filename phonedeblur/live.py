@@ -395,8 +395,12 @@ class SyncHook(FrameHook):
         factor = float(P[0, 0] / ekf.P[0, 0])
         cal = calibration_from_state(ekf.x, ekf.P * max(1.0, factor))
         s = cal.std
-        out.update(td_std_ms=s["td_ns"] / 1e6, focal_std_px=s["focal_px"], readout_std_ms=s["readout_ns"] / 1e6,
-                   bias_std_rad_s=[s[f"bias_{a}_rad_s"] for a in "xyz"], variance_factor=factor,
+        # never below what the result states (it holds the cross-validation's widening too)
+        out.update(td_std_ms=max(s["td_ns"] / 1e6, out["td_std_ms"]),
+                   focal_std_px=max(s["focal_px"], out["focal_std_px"]),
+                   readout_std_ms=max(s["readout_ns"] / 1e6, out["readout_std_ms"]),
+                   bias_std_rad_s=[max(s[f"bias_{a}_rad_s"], b) for a, b in zip("xyz", out["bias_std_rad_s"])],
+                   variance_factor=factor,
                    std_note=("one-sigmas of the EKF (pixel_sigma_px noise model); the residual variance factor "
                              f"{factor:.3g} is applied only when > 1"))
         ms = self.config.max_std

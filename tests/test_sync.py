@@ -418,14 +418,71 @@ def test_cross_validation_blocks_agree_or_refuse(session, result):
     assert r.calibration.std["td_ns"] > 0.5e6      # the stated uncertainty says it too
 
 
-def test_a_good_verdict_promises_the_accuracy_it_states(session, result):
-    # good ⇒ 2σ (EKF or jackknife, whichever is larger) within the accuracy bounds
-    acc, c = SyncConfig().accuracy, result.calibration
-    assert result.verdict == "good"
-    assert 2 * c.std["td_ns"] / 1e6 <= acc["td_ms"] and 2 * c.std["focal_px"] / c.focal_px <= acc["focal_rel"]
-    # asking for more accuracy than the data give refuses good, saying which and by how much
-    r = synchronise(session, SyncConfig(accuracy={**acc, "focal_rel": 1e-4}, passes=1))
-    assert r.verdict in ("weak_motion", "failed") and "focal ±" in r.reason, r.reason
+def test_a_good_verdict_promises_the_kernel_accuracy_it_states(session, result):
+    # good ⇒ the 2σ kernel error of the stated uncertainty is within the tolerance and the hard bounds hold
+    cfg, c = SyncConfig(), result.calibration
+    assert result.verdict == "good", result.reason
+    kc = result.kernel_cost
+    assert 0 < kc["px"] <= cfg.kernel_tolerance_px and kc["frames"] > 0 and kc["blur_px"] > 0
+    assert 2 * c.std["td_ns"] / 1e6 <= cfg.hard_accuracy["td_ms"]
+    assert 2 * c.std["focal_px"] / c.focal_px <= cfg.hard_accuracy["focal_rel"]
+    # the parameter accuracy is reported beside it, from the same one-sigmas
+    a = result.accuracy
+    assert a["td_ms"] == pytest.approx(2 * c.std["td_ns"] / 1e6) and a["met"] == (not a["missed"])
+    assert "kernel error" in result.reason and "px" in result.reason
+    # demanding kernels more exact than the data give refuses, naming the cost and the parameters
+    r = synchronise(session, SyncConfig(kernel_tolerance_px=0.01, passes=1))
+    assert r.verdict in ("weak_motion", "failed") and "px in the kernels" in r.reason, r.reason
+    assert r.kernel_cost["px"] > 0.01 and "tolerance 0.01 px" in r.reason
+
+
+def test_kernel_cost_of_a_focal_error_is_the_blur_scaled():
+    # a constant rate about the camera's y axis blurs every point by L = f·ω·e along u; a focal
+    # one-sigma s moves the path's end points about the centroid by (s/f)·L/2 (plus the tilt of
+    # the projection off-centre, small here): the 2σ cost is about (s/f)·L
+    from phonedeblur.model import Calibration, GyroSeries
+    from phonedeblur.sync.kernel_cost import kernel_cost
+    t = np.arange(0, 400) * 5_000_000
+    w = np.tile([0.0, 1.0, 0.0], (t.size, 1))             # IMU = camera axes here
+    gyro = GyroSeries(t.astype(np.int64), w)
+    f, e = 400.0, 20_000_000
+    K = np.array([[f, 0, 159.5], [0, f, 119.5], [0, 0, 1.0]])
+    frames = [(int(0.5e9 + k * 33_333_333), e) for k in range(10)]
+    cal = Calibration(td_ns=0, focal_px=f, readout_ns=0)
+    blur = f * 1.0 * e * 1e-9                              # 8 px
+    kc = kernel_cost(gyro, np.eye(3), K, 320, 240, frames, cal, {"focal_px": 4.0})   # 1 %
+    # 16 samples: end to end is 15/16 of L; the corner probes (u − cx = 128 px) see (1 + (128/f)²) more
+    assert kc.blur_px == pytest.approx(blur * 15 / 16 * (1 + (127.6 / f) ** 2), rel=0.02)
+    assert kc.per_param_px["focal_px"] == pytest.approx(2 * 0.01 * kc.blur_px / 2, rel=0.3)
+    assert kc.shift_px < 0.5 * kc.shape_px          # a rotation rate: shape, not displacement
+    # the same σ on twice the exposure costs twice as much; no σ, no cost
+    kc2 = kernel_cost(gyro, np.eye(3), K, 320, 240, [(t0, 2 * e) for t0, _ in frames], cal, {"focal_px": 4.0})
+    assert kc2.px == pytest.approx(2 * kc.px, rel=0.1)
+    assert kernel_cost(gyro, np.eye(3), K, 320, 240, frames, cal, {}).px == 0.0
+    # a td error under a constant rate changes nothing but a common shift; under a changing rate it costs
+    assert kernel_cost(gyro, np.eye(3), K, 320, 240, frames, cal, {"td_ms": 1.0}).px < 0.02
+    w2 = np.column_stack([np.zeros(t.size), np.sin(2 * np.pi * 10 * t * 1e-9), np.zeros(t.size)])
+    kc3 = kernel_cost(GyroSeries(t.astype(np.int64), w2), np.eye(3), K, 320, 240, frames, cal, {"td_ms": 1.0})
+    assert kc3.px > 0.1
+
+
+def test_variance_factor_never_shrinks_the_filter_sigma(session):
+    # small residuals would shrink the EKF covariance; the stated one-sigma stays at least the EKF's
+    from phonedeblur.sync.offline import _variance_factor
+    tiny = np.full((200, 2), 0.01)
+    assert _variance_factor(SyncConfig().ekf, tiny) < 1e-2
+    f = SyncFilter.for_session(session, SyncConfig(live_init_s=1.5))
+    f.add_gyro(session.gyro)
+    for frame in session.frames:
+        f.add_frame(frame)
+    r = f.result()
+    assert np.all(np.diag(r.covariance) >= np.diag(f.ekf.P) * (1 - 1e-12))
+    # the live result is cross-validated and priced in kernel pixels like the offline one
+    cv = r.cross_validation
+    assert cv["blocks"] == 5 and len(cv["jack_std"]) == 6 and "live" in cv["scale_check"]["skipped"]
+    assert r.calibration.std["td_ns"] >= cv["jack_std"][0] * 1e6 - 1
+    assert r.calibration.std["td_ns"] >= np.sqrt(f.ekf.P[0, 0]) * 1e6 - 1
+    assert r.kernel_cost["frames"] > 0 and np.isfinite(r.kernel_cost["px"])
 
 
 def test_bias_is_claimed_only_where_observable(result):
@@ -563,3 +620,27 @@ def test_sync_config_imports_light_and_every_public_name_stays_where_it_was():
     assert all(hasattr(S, n) for n in S.__all__)
     with pytest.raises(AttributeError):
         S.no_such_name
+
+
+def test_strong_blur_is_caught_by_tracking_at_another_scale():
+    # 30 ms exposures, 3x shake: blur up to 12 px at 480x320. Half-resolution tracks put the
+    # focal 2.4 % high (a 'good' with a wrong focal before); quarter-resolution ones disagree
+    # beyond noise, so their estimate is used and the change joins the one-sigma
+    cfg = dataclasses.replace(SimConfig(), width=480, height=320, focal_px=480 * 0.97, n_frames=20,
+                              latent_frames=1, shake=ShakeConfig(shake_scale=3.0), td_ns=-3_000_000,
+                              readout_ns=17_000_000, noise_std=0.01)
+    s, _ = simulate_session("chelsea", cfg, rng=101)
+    tr = s.truth.calibration
+    plain = synchronise(s, SyncConfig(scale_check=False))
+    assert plain.calibration.focal_px / tr.focal_px - 1 > 0.02, plain.calibration.focal_px
+    r = synchronise(s)
+    sc = r.cross_validation["scale_check"]
+    assert sc["level"] == 2 and sc["adopted"] and sc["significant"][1], sc
+    assert abs(r.calibration.focal_px / tr.focal_px - 1) < 0.012
+    assert r.calibration.std["focal_px"] >= 0.5 * abs(sc["delta"][1]) - 1e-9
+    if r.verdict == "good":     # never good beyond the hard bounds
+        assert abs(r.calibration.focal_px / tr.focal_px - 1) < 0.02 and abs(r.calibration.td_ns - tr.td_ns) < 2e6
+    # images too small for a coarser level: the check says it did not run
+    small = synchronise(simulate_session("astronaut", SimConfig(width=160, height=120, n_frames=30, focal_px=160,
+                                                                exposure_ns=8_000_000, nominal_td_ns=0), rng=2)[0])
+    assert "skipped" in small.cross_validation.get("scale_check", {"skipped": ""}) or small.verdict == "failed"

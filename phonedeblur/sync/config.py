@@ -205,16 +205,46 @@ class SyncConfig:
     cv_blocks : int
         Blocks of the cross-validation (default 5: each refit sees four fifths).
     accuracy : dict
-        The accuracy a ``good`` calibration promises: ``td_ms`` 0.5, ``focal_rel`` 0.01,
-        ``readout_ms`` 1.0, ``bias_rad_s`` 2e-3 (issue 15's bounds: kernels from such a
-        calibration stay within the white-dots accuracy). Offline, ``good`` needs
-        ``accuracy_sigmas`` times the stated one-sigma (the larger of the EKF's and the
-        jackknife's) within these for td, focal and readout; the bias is *claimed* only
+        Issue 15's parameter accuracy: ``td_ms`` 0.5, ``focal_rel`` 0.01, ``readout_ms``
+        1.0, ``bias_rad_s`` 2e-3. Whether ``accuracy_sigmas`` times the stated one-sigma
+        (the larger of the EKF's and the jackknife's) is within these for td, focal and
+        readout is reported (``SyncResult.accuracy``), not required: ``good`` asks what
+        the uncertainty costs the kernels (``kernel_tolerance_px``) and ``hard_accuracy``.
+        The bias is *claimed* only
         when its one-sigma and the disagreement between image regions
         (:func:`phonedeblur.sync.offline._region_bias`) are within ``bias_rad_s``, else
         the result says it is not observable (``SyncResult.bias_observable``).
     accuracy_sigmas : float
         See ``accuracy`` (default 2).
+    kernel_tolerance_px : float
+        Offline and live: ``good`` needs the ``accuracy_sigmas``-sigma error that the
+        stated uncertainty implies for the blur kernels and the rolling-shutter
+        rectification (:func:`phonedeblur.sync.kernel_cost.kernel_cost`: the motion of the
+        kernel's path samples, end points included, about its centroid, and of the
+        rectification displacement, over this session's frames and gyro) within this
+        many pixels (default 0.5 px: half the pixel pitch the kernels are rendered at,
+        the rounding error a rendered kernel carries anyway, and the registration error
+        below which a shift of the blur leaves the deconvolution's data term unchanged
+        to first order). So a short, lightly blurred session whose focal is known to
+        ±0.6 % is good (0.6 % of a 10 px blur is 0.06 px), a strongly blurred one with
+        the same σ may not be. ``accuracy`` is still reported (``SyncResult.accuracy``:
+        whether the issue's parameter bounds hold at ``accuracy_sigmas``).
+    hard_accuracy : dict
+        Bounds ``good`` needs whatever the kernels tolerate (default ``td_ms`` 2.0,
+        ``focal_rel`` 0.02: issue 15's "never good with |td error| > 2 ms or focal error
+        > 2 %", held at ``accuracy_sigmas``).
+    cv_min_block_pairs : int
+        When only the cross-validation's spread makes the cost too high and its blocks
+        hold fewer pairs than this (default 10), the refusal is ``weak_motion`` with "too
+        few pairs per block" (the spread of 5 refits on 3–4 pairs each is mostly noise);
+        with larger blocks it is ``failed`` (the estimate moves with the part of the
+        recording: parallax, moving objects, a drifting clock).
+    scale_check : bool
+        Offline: track the features again one pyramid level coarser (finer when the image
+        would be under 160 px wide) and re-estimate; the change is a systematic error of
+        blurred-feature localisation that no resampling of the pairs shows, and becomes a
+        floor of the stated one-sigmas (default True; see
+        :func:`phonedeblur.sync.offline._scale_check`).
     """
 
     search_ms: float = 300.0
@@ -247,6 +277,10 @@ class SyncConfig:
     accuracy: dict = field(default_factory=lambda: {"td_ms": 0.5, "focal_rel": 0.01, "readout_ms": 1.0,
                                                     "bias_rad_s": 2e-3})
     accuracy_sigmas: float = 2.0
+    kernel_tolerance_px: float = 0.5
+    hard_accuracy: dict = field(default_factory=lambda: {"td_ms": 2.0, "focal_rel": 0.02})
+    cv_min_block_pairs: int = 10
+    scale_check: bool = True
 
     def __post_init__(self):
         if self.detect_axes not in ("auto", "always", "never"):
@@ -258,5 +292,7 @@ class SyncConfig:
                              f"got {self.estimate_exposure!r}")
         if int(self.cv_blocks) < 3:
             raise ValueError(f"SyncConfig.cv_blocks must be >= 3, got {self.cv_blocks}")
+        if not self.kernel_tolerance_px > 0:
+            raise ValueError(f"SyncConfig.kernel_tolerance_px must be > 0, got {self.kernel_tolerance_px}")
         if int(self.min_pairs) < 2:
             raise ValueError(f"SyncConfig.min_pairs must be >= 2, got {self.min_pairs}")

@@ -18,7 +18,7 @@ from ..model import Calibration, CameraModel, Frame, GyroSeries, Session
 from .coarse import CoarseResult
 from .config import SyncConfig
 from .ekf import CalibrationEKF, UpdateInfo, calibration_from_state
-from .offline import SyncResult, _coarse, _failed, _finish, _x0_std0, undistort_pairs
+from .offline import SyncResult, _coarse, _failed, _finish, _judge, _x0_std0, undistort_pairs
 from .tracks import FrameTracker
 from .transfer import RawGyroTrack
 
@@ -241,12 +241,32 @@ class SyncFilter:
             self._check_converged(info)
 
     def result(self) -> SyncResult:
-        """The current estimate as a :class:`SyncResult` (``failed`` before initialisation)."""
+        """The current estimate as a :class:`SyncResult` (``failed`` before initialisation).
+
+        Judged as offline (:func:`phonedeblur.sync.offline._judge`): the block
+        cross-validation over the pairs kept (at most ``live_keep_pairs``; ``cv_blocks``
+        EKF passes, so it costs about that many times the filter's own work on them), the
+        stated one-sigmas ``max(EKF, jackknife)`` with the residual variance factor applied
+        only when it widens, and the kernel cost of that uncertainty over the frames of the
+        kept pairs. The tracking-scale check is not run (the live filter keeps no frames to
+        track again); ``cross_validation["scale_check"]`` says so.
+        """
         if self.ekf is None:
             return _failed(f"not initialised: {self._frames} frames, {len(self._pending)} pairs buffered "
                            f"(need {self.config.live_init_s} s of frames with gyro and motion)",
                            self.nominal, self.C_given, tuple(self._pending))
         cam = self.camera
-        return _finish(self.config, self.coarse, self.ekf, list(self._used), self.track, self.nominal,
-                       self.C_given, cam.K[0, 2], cam.K[1, 2], self._updates, self._offered, self._accepted,
-                       self.coarse.axes_detected)
+        pairs = list(self._used)
+        res = _finish(self.config, self.coarse, self.ekf, pairs, self.track, self.nominal,
+                      self.C_given, cam.K[0, 2], cam.K[1, 2], self._updates, self._offered, self._accepted,
+                      self.coarse.axes_detected)
+        frames = {}
+        for p in pairs:
+            frames.setdefault(p.index0, (p.t0_ns, p.exposure0_ns))
+            frames.setdefault(p.index1, (p.t1_ns, p.exposure1_ns))
+        gyro = GyroSeries(np.asarray(self.track.raw_times_ns, np.int64).copy(),
+                          np.asarray(self.track.raw_omega, np.float64).copy())
+        _, std0 = _x0_std0(self.coarse, self.nominal, self.config)
+        return _judge(self.config, res, self.ekf, pairs, self.track, self.nominal, self.C_given, cam, std0, None,
+                      gyro, [frames[k] for k in sorted(frames)], 0.0, "",
+                      {"skipped": "live: the filter keeps no frames to track again"})

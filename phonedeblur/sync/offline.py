@@ -85,6 +85,18 @@ class SyncResult:
         estimate is still used, its ``std`` says how little it is worth and ``bias_note``
         why; do not take it as the gyro's bias.
     bias_note : str
+    kernel_cost : dict
+        What the stated uncertainty costs the kernels (:class:`.kernel_cost.KernelCost`
+        ``as_dict()`` plus ``tolerance_px``): ``px`` is the ``accuracy_sigmas``-sigma error of
+        the kernel paths and the rectification over the session's frames; ``good`` needs
+        it within ``SyncConfig.kernel_tolerance_px``. Empty when not judged (failed early).
+    variance_factor : float
+        The a-posteriori variance factor of the residuals (:func:`_variance_factor`); the
+        covariance is scaled by it only when it is above 1.
+    accuracy : dict
+        Whether ``accuracy_sigmas`` times the stated one-sigmas meet the issue's parameter
+        accuracy (``SyncConfig.accuracy``): ``met``, the ``missed`` parameters and the
+        bounds (``td_ms``, ``focal_rel``, ``readout_ms``). Reported, not required.
     """
 
     calibration: Calibration
@@ -111,6 +123,9 @@ class SyncResult:
     cross_validation: dict = field(default_factory=dict)
     bias_observable: bool = False
     bias_note: str = "gyro bias not checked (no cross-validation ran)"
+    kernel_cost: dict = field(default_factory=dict)
+    accuracy: dict = field(default_factory=dict)
+    variance_factor: float = 1.0
 
     @property
     def ok(self) -> bool:
@@ -135,7 +150,7 @@ class SyncResult:
                 "assumptions": list(self.assumptions), "coverage": self.coverage,
                 "exposure_ms": self.exposure_ms, "exposure_note": self.exposure_note,
                 "cross_validation": dict(self.cross_validation), "bias_observable": self.bias_observable,
-                "bias_note": self.bias_note}
+                "bias_note": self.bias_note, "kernel_cost": dict(self.kernel_cost), "accuracy": dict(self.accuracy)}
 
 
 
@@ -202,6 +217,12 @@ def _variance_factor(config: EKFConfig, residuals: np.ndarray) -> float:
 
     ``residuals`` (M, 2) are the transfer errors of all features under the estimate; those
     with a norm above ``max(√gate_chi2, 3)·σ`` are left out (the gate's outliers).
+    The caller applies it only when it widens (``P·max(1, factor)``): residuals far below
+    ``pixel_sigma_px`` (0.05–0.33 px RMS on the simulator) would shrink the one-sigmas
+    3–13× while the errors are dominated by what per-feature noise does not describe
+    (errors shared by the features of a pair and by neighbouring pairs, model
+    approximations); measured on the live link, ``benchmarks/live_sync_coverage.py``
+    (issue 23), where the shrunk σ covered 17–67 % of the errors at 2σ.
     """
     lim = max(np.sqrt(config.gate_chi2), 3.0) * config.pixel_sigma_px
     r = residuals[np.linalg.norm(residuals, axis=1) < lim] if residuals.size else residuals
@@ -276,7 +297,8 @@ def _finish(config, coarse, ekf, pairs, track, session_cal, session_C, cx, cy, n
     x = ekf.x
     pred, obs, _ = predict_pairs(track, pairs, x[0] * 1e6, x[1], max(x[2], 0.0) * 1e6, x[3:6], ekf.C, cx, cy)
     res = obs - pred
-    P = ekf.P * _variance_factor(ekf.config, res)
+    factor = _variance_factor(ekf.config, res)
+    P = ekf.P * max(1.0, factor)
     cal = calibration_from_state(x, P)
     before, med_b = feature_transfer_rms(pairs, track, session_cal, session_C, cx, cy)
     after, med_a = _rms_median(np.linalg.norm(res, axis=1))
@@ -291,7 +313,7 @@ def _finish(config, coarse, ekf, pairs, track, session_cal, session_C, cx, cy, n
                       residual_before_px=before, residual_after_px=after, covariance=P, coarse=coarse,
                       axes_detected=axes_detected, n_pairs=len(pairs), n_updates=n_updates,
                       accept_fraction=accept, motion_rms_rad_s=rate, median_before_px=med_b,
-                      median_after_px=med_a, pairs=tuple(pairs))
+                      median_after_px=med_a, pairs=tuple(pairs), variance_factor=float(factor))
 
 
 def _failed(reason: str, session_cal: Calibration, C, pairs=(), coarse=None) -> SyncResult:
@@ -429,7 +451,7 @@ def _synchronise(session: Session, config: SyncConfig, job: Job | None) -> SyncR
         log.info("EKF pass %d: x = %s", k + 1, np.array2string(ekf.x, precision=5))
     from dataclasses import replace
     stated_ms = float(np.median([f.exposure_ns for f in frames])) / 1e6
-    exp_note, exp_problem, factor, exp_spread = f"stated {stated_ms:.3g} ms", "", 1.0, (0.0, 0.0)
+    exp_note, exp_problem, factor, exp_spread = f"stated {stated_ms:.3g} ms", "", 1.0, (0.0, 0.0, 0.0, 0.0)
     assumed_exposure = "exposure" in assumptions(session.metadata)
     if config.estimate_exposure == "always" or (config.estimate_exposure == "auto" and assumed_exposure):
         factor, exp_note, exp_problem, best, exp_spread = _exposure_scan(config, ekf, pairs, track, cx, cy, std0,
@@ -437,9 +459,19 @@ def _synchronise(session: Session, config: SyncConfig, job: Job | None) -> SyncR
         if best is not None:
             ekf, n_up, off, acc = best
             pairs = _with_exposure(pairs, factor)
+    scale = {"skipped": "not run (SyncConfig.scale_check)"}
+    if config.scale_check:
+        scale = _scale_check(config, ekf, frames, cam, track, job, factor, std0)
+        if scale.get("adopted"):       # the coarser tracks' estimate (see _scale_check)
+            ekf, n_up, off, acc = scale.pop("result")
+            pairs = scale.pop("pairs_list")
+        scale.pop("result", None)
+        scale.pop("pairs_list", None)
     res = _finish(config, coarse, ekf, pairs, track, nominal, C, cx, cy, n_up, off, acc, coarse.axes_detected)
     res = replace(res, exposure_ms=stated_ms * factor, exposure_note=exp_note)
-    if exp_spread != (0.0, 0.0):      # the exposure's ambiguity is part of the stated uncertainty
+    exposure_sigma_rel = 0.0
+    if exp_spread != (0.0, 0.0, 0.0, 0.0):      # the exposure's ambiguity is part of the stated uncertainty
+        exposure_sigma_rel = 0.5 * (exp_spread[3] - exp_spread[2]) / max(stated_ms * factor, 1e-6)
         c = res.calibration
         std = dict(c.std, td_ns=max(c.std.get("td_ns", 0.0), 0.5e6 * exp_spread[0]),
                    focal_px=max(c.std.get("focal_px", 0.0), 0.5 * exp_spread[1] * c.focal_px))
@@ -449,12 +481,9 @@ def _synchronise(session: Session, config: SyncConfig, job: Job | None) -> SyncR
             f"the camera rotation explains only {coarse.score:.1%} of the image motion (a good calibration needs "
             f"{config.min_good_score:.0%}): the rest is parallax of a close scene or moving objects, which the "
             f"rotation-only estimate absorbs in part; {res.reason}"))
-    if exp_problem and res.verdict == "good":
-        res = replace(res, verdict="weak_motion", reason=exp_problem)
-    if config.cross_validate and res.verdict != "failed":
-        cv = _block_jackknife(config, ekf, pairs, track, nominal, C, cx, cy, std0, job)
-        rb = _region_bias(track, pairs, ekf.x, ekf.C, cx, cy, cam.width, cam.height)
-        res = _judge_cross_validation(config, res, cv, rb)
+    frame_times = [(f.timestamp_ns, int(round(f.exposure_ns * factor))) for f in frames]
+    res = _judge(config, res, ekf, pairs, track, nominal, C, cam, std0, job, session.gyro, frame_times,
+                 exposure_sigma_rel, exp_problem, scale)
     if not cov.complete:
         from dataclasses import replace
         res = replace(res, reason=f"{res.reason}; {cov.describe()}, the others left out")
@@ -531,7 +560,8 @@ def _exposure_scan(config: SyncConfig, ekf: CalibrationEKF, pairs, track, cx, cy
     focal) must stay within ``SyncConfig.accuracy`` for a ``good`` verdict; half of it
     joins the stated one-sigma.
 
-    Returns ``(factor, note, problem, (ekf, n_up, off, acc) or None, (td_spread_ms, focal_spread_rel))``.
+    Returns ``(factor, note, problem, (ekf, n_up, off, acc) or None, (td_spread_ms, focal_spread_rel,
+    exposure_lo_ms, exposure_hi_ms))``.
     """
     steps = [(p.t1_ns - p.t0_ns) / (p.index1 - p.index0) for p in pairs if p.index1 > p.index0]
     period_ms = float(np.median(steps)) / 1e6 if steps else 33.0
@@ -581,7 +611,7 @@ def _exposure_scan(config: SyncConfig, ekf: CalibrationEKF, pairs, track, cx, cy
             f"(fits within noise: {e_lo:.3g}–{e_hi:.3g} ms, moving td by {td_spread:.2f} ms and the focal by "
             f"{100 * f_spread:.1f} %)")
     log.info("exposure scan: %s", note)
-    return f_best, note, problem, best, (td_spread, f_spread)
+    return f_best, note, problem, best, (td_spread, f_spread, e_lo, e_hi)
 
 
 def _block_jackknife(config: SyncConfig, ekf: CalibrationEKF, pairs, track, nominal: Calibration, C, cx, cy,
@@ -668,90 +698,291 @@ def _region_bias(track, pairs, x, C, cx: float, cy: float, width: float, height:
     return {"spread_rad_s": spread, "cells": c.tolist()}
 
 
-def _judge_cross_validation(config: SyncConfig, res: SyncResult, cv: dict, rb: dict) -> SyncResult:
-    """Fold the cross-validation into the stated uncertainty and the verdict.
+def _check_level(config: SyncConfig, width: int) -> int | None:
+    """The pyramid level of the tracking-scale check: one coarser than ``tracking.track_level``
+    if the image stays at least 100 px wide there (enough corners for ``min_pairs`` pairs), else
+    None (not run). Not finer: the blur-localisation error grows at finer scales (measured:
+    full-resolution tracks put the focal 1–4 % further off than half-resolution ones on
+    the 480×320 default pipeline sessions), so a finer check measures mostly its own error."""
+    lvl = int(config.tracking.track_level)
+    if lvl + 1 <= 4 and width / 2 ** (lvl + 1) >= 100:
+        return lvl + 1
+    return None
 
-    * The stated one-sigma of every state becomes ``max(EKF σ, jackknife σ)``.
-    * ``good`` needs ``accuracy_sigmas·σ ≤ accuracy`` for td, focal and readout (readout
-      only when estimated): a calibration called good promises that accuracy. When the
-      EKF's own σ already misses it the data are too weak (``weak_motion``); when only
-      the jackknife's does, the estimate moves with the part of the recording it is fit
-      on (``failed``: parallax or moving objects that the rotation-only model absorbs
-      differently over time, a clock that jumps or drifts).
-    * ``good`` needs the held-out transfer median below the nominal calibration's on the
-      same held-out features (else ``failed``).
+
+def _scale_check(config: SyncConfig, ekf: CalibrationEKF, frames, cam: CameraModel, track, job, factor: float,
+                 std0) -> dict:
+    """Re-estimate from tracks at another pyramid level; the change is a systematic error.
+
+    A feature in a blurred frame is tracked where the tracker's window finds the best
+    match between two differently blurred patches. The measurement model puts it at
+    the blur's centroid (:meth:`~.transfer.RawGyroTrack.window_mean`), which holds to
+    first order for blur small against the window; for blur comparable to it the match
+    point moves, by an amount that depends on the scale the patches are compared at.
+    Measured on the 8 default ``bench_pipeline.py quality`` sessions (720×480, 30 ms
+    exposures, blur 10–24 px): the focal came out 0.3–4.1 % high from half-resolution
+    tracks and 0.2–1.7 % from quarter-resolution ones, at 5–15 EKF one-sigmas, with all
+    five jackknife blocks agreeing (the error is shared by the whole recording, so no
+    resampling of its pairs can see it). So the features are tracked again at
+    :func:`_check_level` (one level coarser) and the EKF passes are run on them from the
+    estimate (exposures as the estimate used them); ``delta`` (units of ``STATE_NAMES``) is
+    that estimate minus the main one. A change beyond 2σ of the difference (both EKF
+    covariances, taken as independent) in td, focal or readout is systematic: the coarser
+    tracks' estimate is then *adopted* (``adopted``; the blur at their scale is half as
+    large, and on 14 of the 16 default pipeline sessions at 480×320 and 720×480 their focal
+    was nearer the truth: 0.1–1.7 % against 0.7–4.1 %) and half the change becomes a floor of
+    its one-sigmas (``floor``, used by :func:`_judge_cross_validation`); a significant change
+    that is not adopted (bias only) floors the one-sigma at the full change. Costs one more
+    tracking (a quarter of the main one) and ``passes`` EKF passes; not run on images under
+    200 px wide (:func:`_check_level`).
+    """
+    lvl = _check_level(config, cam.width)
+    if lvl is None:
+        return {"skipped": "no other pyramid level to track at"}
+    from dataclasses import replace
+    tc = replace(config.tracking, track_level=lvl)
+    pairs2 = undistort_pairs(track_frames(frames, tc, job=job), cam)
+    pairs2 = _with_exposure([p for p in pairs2 if len(p) >= config.ekf.min_features], factor)
+    if len(pairs2) < config.min_pairs:
+        return {"skipped": f"only {len(pairs2)} usable pairs at tracking level {lvl}", "level": lvl}
+    passes = max(1, int(config.passes))
+    x = ekf.x
+    for k in range(passes):          # as the main estimate: re-linearised passes, the last over every pair
+        r2 = _pass_from(config, x, std0, ekf.C, cam.K[0, 2], cam.K[1, 2], pairs2 if k == passes - 1 else
+                        pairs2[::max(1, int(config.early_pass_stride))], track, job, f"scale check (level {lvl})")
+        x = r2[0].x
+    e2 = r2[0]
+    d = e2.x - ekf.x
+    # the two estimates share the gyro and most of the scene: only a change beyond what their own
+    # one-sigmas allow (2σ of the difference, taken as independent) is a systematic error
+    sd = np.sqrt(np.maximum(np.diag(ekf.P), 0.0) + np.maximum(np.diag(e2.P), 0.0))
+    significant = np.abs(d) > 2.0 * sd
+    adopted = bool(np.any(significant[:3]))
+    floor = np.where(significant, np.abs(d), 0.0) * (0.5 if adopted else 1.0)
+    out = {"level": lvl, "main_level": int(config.tracking.track_level), "pairs": len(pairs2),
+           "delta": d.tolist(), "delta_sd": sd.tolist(), "significant": significant.tolist(),
+           "adopted": adopted, "floor": floor.tolist(), "result": r2, "pairs_list": pairs2}
+    return out
+
+
+def _judge(config: SyncConfig, res: SyncResult, ekf: CalibrationEKF, pairs, track, nominal: Calibration, C,
+           cam: CameraModel, std0, job, gyro, frame_times, exposure_sigma_rel: float = 0.0,
+           exposure_problem: str = "", scale: dict | None = None) -> SyncResult:
+    """Cross-validate (when configured) and judge: the one verdict of the offline and live paths.
+
+    Runs :func:`_block_jackknife` and :func:`_region_bias` when ``config.cross_validate``
+    and the verdict so far is not ``failed``, then :func:`_judge_cross_validation`.
+    ``frame_times`` are ``(timestamp_ns, exposure_ns)`` of the session's frames (the
+    exposures the estimate used), ``exposure_sigma_rel`` the exposure's relative one-sigma
+    when it was estimated (0 when stated).
+    """
+    cx, cy = cam.K[0, 2], cam.K[1, 2]
+    if res.verdict == "failed":
+        return res
+    if config.cross_validate:
+        cv = _block_jackknife(config, ekf, pairs, track, nominal, C, cx, cy, std0, job)
+        rb = _region_bias(track, pairs, ekf.x, ekf.C, cx, cy, cam.width, cam.height)
+    else:
+        cv, rb = {"skipped": "cross-validation off (SyncConfig.cross_validate)"}, {}
+    ctx = dict(gyro=gyro, frames=list(frame_times), width=cam.width, height=cam.height, cx=cx, cy=cy,
+               exposure_sigma_rel=float(exposure_sigma_rel), exposure_problem=exposure_problem,
+               scale=scale or {"skipped": "not run"})
+    return _judge_cross_validation(config, res, cv, rb, ctx)
+
+
+def _jack_cov(cv: dict) -> np.ndarray | None:
+    """The jackknife covariance ``(K−1)/K · Σₖ (x₋ₖ − x̄)(x₋ₖ − x̄)ᵀ`` (6, 6) of the blocks' estimates."""
+    if "jack_std" not in cv:
+        return None
+    X = np.column_stack([cv["td_ms"], cv["focal_px"], cv["readout_ms"], np.asarray(cv["bias_rad_s"], float)])
+    K = X.shape[0]
+    D = X - X.mean(axis=0)
+    return (K - 1) / K * D.T @ D
+
+
+def _cost(config: SyncConfig, res: SyncResult, std: dict, rho, ctx: dict):
+    """:func:`~.kernel_cost.kernel_cost` of ``std`` (Calibration.std keys) at the estimate of ``res``."""
+    from .kernel_cost import kernel_cost
+
+    cal = res.calibration
+    K = np.array([[cal.focal_px, 0.0, ctx["cx"]], [0.0, cal.focal_px, ctx["cy"]], [0.0, 0.0, 1.0]])
+    sigma = {"td_ms": std.get("td_ns", 0.0) / 1e6, "focal_px": std.get("focal_px", 0.0),
+             "readout_ms": std.get("readout_ns", 0.0) / 1e6 if config.estimate_readout else 0.0,
+             "bias_x_rad_s": std.get("bias_x_rad_s", 0.0), "bias_y_rad_s": std.get("bias_y_rad_s", 0.0),
+             "bias_z_rad_s": std.get("bias_z_rad_s", 0.0), "exposure_rel": ctx["exposure_sigma_rel"]}
+    return kernel_cost(ctx["gyro"], res.R_cam_imu, K, ctx["width"], ctx["height"], ctx["frames"], cal, sigma, rho,
+                       sigmas=float(config.accuracy_sigmas))
+
+
+def _judge_cross_validation(config: SyncConfig, res: SyncResult, cv: dict, rb: dict, ctx: dict) -> SyncResult:
+    """Fold the cross-validation into the stated uncertainty, price it in kernel pixels, judge.
+
+    * The stated one-sigma of every state becomes ``max(EKF σ, jackknife σ)``; their
+      correlation is that of the sum of both covariances (:func:`.kernel_cost.stated_correlation`).
     * The bias is observable when ``accuracy_sigmas·σ`` and the regions' disagreement are
-      both within ``accuracy["bias_rad_s"]``.
+      both within ``accuracy["bias_rad_s"]``; if not, its σ is widened to the disagreement.
+    * The cost: the ``accuracy_sigmas``-sigma error these σ's (and the exposure's, when it
+      was estimated) imply for the kernels and the rectification of this session's frames
+      (:func:`.kernel_cost.kernel_cost`).
+    * ``good`` needs: the cost within ``kernel_tolerance_px``; ``accuracy_sigmas·σ`` of td
+      and focal within ``hard_accuracy``; the held-out transfer median below the nominal
+      calibration's on the same held-out features (else ``failed``). When the cost or a
+      hard bound is missed, the cause is said: the EKF's own σ already miss
+      (``weak_motion``: too little signal), or only the cross-validation's spread does —
+      with blocks of fewer than ``cv_min_block_pairs`` pairs that spread is mostly noise
+      (``weak_motion``: too few pairs per block), with larger blocks the estimate moves
+      with the part of the recording it is fit on (``failed``: parallax, moving objects,
+      a clock that jumps or drifts). The reason names the parameters whose σ cost most
+      and what to do.
+    * Whether the issue's parameter accuracy (``accuracy``) holds at ``accuracy_sigmas`` is
+      reported in ``SyncResult.accuracy``; the kernel cost in ``SyncResult.kernel_cost``.
     """
     from dataclasses import replace
 
+    from .kernel_cost import stated_correlation
+
     cv = dict(cv, region_bias=rb)
-    if "jack_std" not in cv:
-        why = cv.get("skipped", "no cross-validation")
-        note = f"gyro bias not checked: {why}"
-        verdict, reason = res.verdict, res.reason
-        if verdict == "good":   # an estimate nothing could check is not promised as good
-            verdict, reason = "weak_motion", (f"{why}: a good verdict needs the cross-validation; use a longer "
-                                              f"recording or a device profile (calibrate --save-profile); {reason}")
-        return replace(res, verdict=verdict, reason=reason, cross_validation=cv, bias_observable=False,
-                       bias_note=note)
     cal = res.calibration
-    jk = np.asarray(cv["jack_std"], float)
     keys = ("td_ns", "focal_px", "readout_ns", "bias_x_rad_s", "bias_y_rad_s", "bias_z_rad_s")
     unit = (1e6, 1.0, 1e6, 1.0, 1.0, 1.0)
     ekf_sd = {k: float(cal.std.get(k, 0.0)) for k in keys}
-    std = {k: max(ekf_sd[k], float(j) * u) for k, j, u in zip(keys, jk, unit)}
     acc, k_sig = config.accuracy, float(config.accuracy_sigmas)
-    limits = {"td_ns": acc["td_ms"] * 1e6, "focal_px": acc["focal_rel"] * cal.focal_px,
-              "readout_ns": acc["readout_ms"] * 1e6}
-    if not config.estimate_readout:
-        limits.pop("readout_ns")
-    label = {"td_ns": ("td", 1e-6, "ms"), "focal_px": ("focal", 100.0 / cal.focal_px, "%"),
-             "readout_ns": ("readout", 1e-6, "ms")}
-
-    def say(k, sd):
-        n, f, u = label[k]
-        return f"{n} ±{sd * f:.2f} {u} (wanted ±{limits[k] * f / k_sig:.2f})"
-
-    weak = [say(k, ekf_sd[k]) for k in limits if k_sig * ekf_sd[k] > limits[k]]
-    unstable = [say(k, std[k]) for k in limits if k_sig * std[k] > limits[k] and k_sig * ekf_sd[k] <= limits[k]]
-    held, nom = cv["heldout_median_px"], cv["nominal_median_px"]
+    tol = float(config.kernel_tolerance_px)
+    P = np.asarray(res.covariance, float)
+    P = np.where(np.isfinite(P), P, 0.0)
     verdict, reason = res.verdict, res.reason
-    if verdict == "good":
-        if weak:
-            verdict, reason = "weak_motion", ("the data do not pin the calibration to the accuracy a good one "
-                                              f"promises ({k_sig:g}σ): one-sigma " + ", ".join(weak))
-        elif unstable:
-            verdict, reason = "failed", (
-                f"cross-validation: leaving out a fifth of the recording at a time moves the estimate "
-                f"(jackknife over {cv['blocks']} blocks of pairs): one-sigma " + ", ".join(unstable) +
-                ": the rotation-only model fits the parts of the recording differently (parallax of a close "
-                "scene, moving objects, a clock that jumps or drifts); " + reason)
-        elif np.isfinite(held) and np.isfinite(nom) and not held < nom:
-            verdict, reason = "failed", (f"cross-validation: on pairs it was not fit on the estimate transfers "
-                                         f"features no better than nominal (median {held:.2f} vs {nom:.2f} px)")
-        else:
-            reason += f"; held-out transfer median {held:.2f} px (nominal {nom:.2f} px)"
-    else:   # not good already: say how uncertain the estimate really is
-        reason += ("; cross-validated one-sigma " + ", ".join(
-            f"{label[k][0]} ±{std[k] * label[k][1]:.2f} {label[k][2]}" for k in limits))
-    b_sd = max(std[k] for k in keys[3:])
+    has_cv = "jack_std" in cv
+    if has_cv:
+        jk = np.asarray(cv["jack_std"], float)
+        std = {k: max(ekf_sd[k], float(j) * u) for k, j, u in zip(keys, jk, unit)}
+    else:
+        std = dict(ekf_sd)
+    std_cv = dict(std)
+    C_jack = _jack_cov(cv)
+    sc = ctx.get("scale", {})
+    cv["scale_check"] = sc
+    D = np.asarray(sc.get("delta", np.zeros(6)), float)
+    Fl = np.asarray(sc.get("floor", np.zeros(6)), float)
+    for k, d, u in zip(keys, Fl, unit):      # the tracking-scale change is a one-sigma floor (_scale_check)
+        std[k] = max(std[k], abs(float(d)) * u)
+    rho = stated_correlation(P, (C_jack if C_jack is not None else 0.0) + np.outer(Fl, Fl))
+    # -- bias observability: the claim asks what the residuals say (the EKF σ scaled by the
+    # variance factor also when it shrinks, or the jackknife's, whichever is larger; claimed on
+    # 18/29 good fresh sessions, all within 2e-3 rad/s, issue 15's note), the stated σ stays the larger
+    shrink = np.sqrt(min(1.0, float(res.variance_factor)))
+    b_sd = max(max(ekf_sd[k] * shrink, float(jk[i]) if has_cv else 0.0, abs(float(Fl[i])))
+               for i, k in enumerate(keys) if i >= 3)
     spread = float(rb.get("spread_rad_s", float("nan")))
     lim_b = acc["bias_rad_s"]
     problems = []
+    if not has_cv:
+        problems.append(cv.get("skipped", "no cross-validation"))
     if k_sig * b_sd > lim_b:
         problems.append(f"its one-sigma is {b_sd:.4f} rad/s")
-    if not spread <= lim_b:
+    if has_cv and not spread <= lim_b:
         problems.append(f"image regions disagree on it by {spread:.4f} rad/s (a steady translation with "
                         f"parallax — walking — looks like a bias to the rotation-only model)")
     observable = not problems
     note = (f"gyro bias observable (one-sigma {b_sd:.4f} rad/s, regions agree within {spread:.4f} rad/s)" if observable
             else f"gyro bias not observable to ±{lim_b:g} rad/s here: " + "; ".join(problems) +
             " — not a measurement of the gyro's bias")
-    if not observable:
+    if not observable and np.isfinite(spread):
         for k in keys[3:]:
-            std[k] = max(std[k], spread if np.isfinite(spread) else 0.0)
-        if verdict == "good":
-            reason += "; " + note
+            std[k] = max(std[k], spread)
+    # -- the issue's parameter accuracy, reported
+    limits = {"td_ns": acc["td_ms"] * 1e6, "focal_px": acc["focal_rel"] * cal.focal_px,
+              "readout_ns": acc["readout_ms"] * 1e6}
+    if not config.estimate_readout:
+        limits.pop("readout_ns")
+    label = {"td_ns": ("td", 1e-6, "ms"), "focal_px": ("focal", 100.0 / cal.focal_px, "%"),
+             "readout_ns": ("readout", 1e-6, "ms")}
+    sd_text = lambda sd, ks: ", ".join(f"{label[k][0]} ±{sd[k] * label[k][1]:.2f} {label[k][2]}"  # noqa: E731
+                                       for k in ks)
+    accuracy = {"sigmas": k_sig, "met": all(k_sig * std[k] <= limits[k] for k in limits),
+                "missed": [k for k in limits if k_sig * std[k] > limits[k]],
+                "td_ms": k_sig * std["td_ns"] / 1e6, "focal_rel": k_sig * std["focal_px"] / cal.focal_px,
+                "readout_ms": k_sig * std["readout_ns"] / 1e6, "wanted": {k: acc[k] for k in ("td_ms", "focal_rel",
+                                                                                             "readout_ms")}}
+    hard = config.hard_accuracy
+
+    def hard_missed(sd):
+        out = []
+        if k_sig * sd["td_ns"] / 1e6 > hard["td_ms"]:
+            out.append(f"td {k_sig:g}σ {k_sig * sd['td_ns'] / 1e6:.2f} ms > {hard['td_ms']:g} ms")
+        if k_sig * sd["focal_px"] / cal.focal_px > hard["focal_rel"]:
+            out.append(f"focal {k_sig:g}σ {100 * k_sig * sd['focal_px'] / cal.focal_px:.2f} % > "
+                       f"{100 * hard['focal_rel']:g} %")
+        return out
+
+    cost = _cost(config, res, std, rho, ctx)
+    cost_d = dict(cost.as_dict(), tolerance_px=tol)
+    costly = lambda c: ", ".join(f"{n} {px:.2f} px" for n, px in c.worst_params(tol)) or "spread over them"  # noqa: E731
+    held, nom = cv.get("heldout_median_px", float("nan")), cv.get("nominal_median_px", float("nan"))
+    if verdict == "good":
+        hm = hard_missed(std)
+        if not has_cv:
+            why = cv.get("skipped", "no cross-validation")
+            verdict, reason = "weak_motion", (f"{why}: a good verdict needs the cross-validation; use a longer "
+                                              f"recording or a device profile (calibrate --save-profile); {reason}")
+        elif np.isfinite(held) and np.isfinite(nom) and not held < nom:
+            verdict, reason = "failed", (f"cross-validation: on pairs it was not fit on the estimate transfers "
+                                         f"features no better than nominal (median {held:.2f} vs {nom:.2f} px)")
+        elif not np.isfinite(cost.px):
+            verdict, reason = "weak_motion", ("the kernel error of the estimate could not be evaluated (the gyro "
+                                              "covers no frame's exposure at the perturbed calibrations)")
+        elif cost.px > tol or hm:
+            ekf_cost = _cost(config, res, ekf_sd, stated_correlation(P, None), ctx)
+            cv_cost = _cost(config, res, std_cv, stated_correlation(P, C_jack), ctx)
+            what = (f"one-sigma {sd_text(std, limits)} cost {cost.px:.2f} px in the kernels at {k_sig:g}σ "
+                    f"(tolerance {tol:g} px; most: {costly(cost)}; frame {cost.worst_frame}, blur up to "
+                    f"{cost.blur_px:.1f} px)" + (f"; {'; '.join(hm)}" if hm else ""))
+            blocks = cv["pairs"]
+            if not (ekf_cost.px > tol or hard_missed(ekf_sd)) and not (cv_cost.px > tol or hard_missed(std_cv)):
+                lv = {0: "full", 1: "half", 2: "quarter", 3: "eighth", 4: "sixteenth"}
+                verdict, reason = "failed", (
+                    f"the blurred features' positions depend on the scale they are tracked at: tracks at "
+                    f"{lv.get(sc.get('level'), sc.get('level'))} resolution (pyramid level {sc.get('level')}, "
+                    f"the others at level {sc.get('main_level')}) move td by {D[0]:+.2f} ms, the focal by "
+                    f"{100 * D[1] / cal.focal_px:+.2f} %, the readout by {D[2]:+.2f} ms"
+                    + (" (the coarser tracks' estimate is used, half the change joins the one-sigma)"
+                       if sc.get("adopted") else "") +
+                    f", a systematic error no resampling of the pairs shows: {what} (without it "
+                    f"{cv_cost.px:.2f} px): record with a shorter exposure (less blur) or use a device profile "
+                    f"(calibrate --save-profile)")
+            elif ekf_cost.px > tol or hard_missed(ekf_sd):
+                verdict, reason = "weak_motion", (
+                    f"too little signal to pin the calibration for these kernels: {what}; the filter's own "
+                    f"one-sigmas already cost {ekf_cost.px:.2f} px: record more frames or more rotation, or use "
+                    f"a device profile (calibrate --save-profile)")
+            elif min(blocks) < int(config.cv_min_block_pairs):
+                n_need = int(config.cv_min_block_pairs) * int(cv["blocks"]) + 1
+                verdict, reason = "weak_motion", (
+                    f"too few pairs per cross-validation block ({cv['blocks']} blocks of {min(blocks)}–"
+                    f"{max(blocks)} pairs): the blocks' spread gives {what}; the filter's own one-sigmas cost "
+                    f"{ekf_cost.px:.2f} px: record at least {n_need} frames ({config.cv_min_block_pairs} pairs "
+                    f"per block) or use a device profile (calibrate --save-profile)")
+            else:
+                verdict, reason = "failed", (
+                    f"cross-validation: leaving out a fifth of the recording at a time moves the estimate "
+                    f"(jackknife over {cv['blocks']} blocks of {min(blocks)}–{max(blocks)} pairs): {what}, where "
+                    f"the filter's own one-sigmas cost {ekf_cost.px:.2f} px: the rotation-only model fits the "
+                    "parts of the recording differently (parallax of a close scene, moving objects, a clock "
+                    "that jumps or drifts); " + reason)
+            if ctx.get("exposure_problem") and cost.per_param_px.get("exposure_rel", 0.0) > 0.25 * tol:
+                reason += "; " + ctx["exposure_problem"]
+        else:
+            reason += (f"; held-out transfer median {held:.2f} px (nominal {nom:.2f} px); {cost.describe()} "
+                       f"(tolerance {tol:g} px); {k_sig:g}σ " + ", ".join(
+                           f"{label[k][0]} {k_sig * std[k] * label[k][1]:.2f} {label[k][2]}" for k in limits) +
+                       (" (within the issue's accuracy)" if accuracy["met"] else
+                        " (wider than the issue's accuracy " + ", ".join(label[k][0] for k in accuracy["missed"]) +
+                        ", but within what these kernels tolerate)"))
+            if not observable:
+                reason += "; " + note
+    else:   # not good already: say how uncertain the estimate really is
+        reason += (("; cross-validated one-sigma " if has_cv else "; one-sigma ") + sd_text(std, limits) +
+                   (f" ({cost.px:.2f} px in the kernels at {k_sig:g}σ)" if np.isfinite(cost.px) else ""))
+        if ctx.get("exposure_problem") and ctx["exposure_problem"] not in reason:
+            reason += "; " + ctx["exposure_problem"]
     return replace(res, calibration=replace(cal, std=std), verdict=verdict, reason=reason, cross_validation=cv,
-                   bias_observable=observable, bias_note=note)
+                   bias_observable=observable, bias_note=note, kernel_cost=cost_d, accuracy=accuracy)
