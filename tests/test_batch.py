@@ -20,7 +20,7 @@ from phonedeblur.metrics import psnr, sharpness
 from phonedeblur.pipeline import PipelineConfig, deblur_frame
 from phonedeblur.prepare import prepare
 from phonedeblur.recording import read_session, write_session
-from phonedeblur.simulate import SimConfig, simulate_session
+from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session
 from phonedeblur.sync import SyncConfig, synchronise
 
 distributed = pytest.importorskip("distributed")
@@ -29,8 +29,10 @@ distributed = pytest.importorskip("distributed")
 TINY = replace(SimConfig(), width=160, height=120, n_frames=12, focal_px=160.0,
                exposure_ns=20_000_000, readout_ns=20_000_000)
 # the recording the plan syncs: at 160x120 its 12 frames synced `good` 2.7 % off in focal until the
-# sync's cross-validation refused that (sync: 2σ within 1 %); at 240x180 they pin it down
-SYNCED = replace(TINY, width=240, height=180, focal_px=240.0)
+# sync's cross-validation refused that (sync: 2σ within 1 %); at 240x180 they pin it down. Since the
+# sync's one-sigmas are never below the EKF's (issue 15), the default shake left 2σ focal at 3 %
+# (> the 2 % a good verdict allows) on these 12 frames; twice the shake pins it (error 0.3 %)
+SYNCED = replace(TINY, width=240, height=180, focal_px=240.0, shake=ShakeConfig(shake_scale=2.0))
 FIX = Path(__file__).resolve().parent / "fixtures" / "importers"
 
 

@@ -734,7 +734,7 @@ def _scale_check(config: SyncConfig, ekf: CalibrationEKF, frames, cam: CameraMod
     its one-sigmas (``floor``, used by :func:`_judge_cross_validation`); a significant change
     that is not adopted (bias only) floors the one-sigma at the full change. Costs one more
     tracking (a quarter of the main one) and ``passes`` EKF passes; not run on images under
-    200 px wide (:func:`_check_level`).
+    400 px wide at the default tracking level 1 (:func:`_check_level`).
     """
     lvl = _check_level(config, cam.width)
     if lvl is None:
