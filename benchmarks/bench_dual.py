@@ -18,11 +18,14 @@ depth, :func:`phonedeblur.dual.deblur.depth_psnr`):
 * ``noprior``/``noprior+cor``: each lens referred to its own mid-exposure (no dual-lens
   prior), pure-rotation / depth-variant kernels;
 * ``prior``/``prior+cor``: both at the main frame's pose;
-* ``+help``: prior + COR, then each view helped by the other (its depth is prior+cor's).
+* ``+own``: the default pipeline: prior + COR, then each view helped by two neighbouring
+  frames of its own lens (seed 001's multi-frame penalty; depth is prior+cor's);
+* ``+help``: helped by those and by the other view (``DualConfig(helpers=True)``).
 
-And the tele alone (``prior+cor``) against the tele with the wide's help (``+help``).
+And the tele alone (``+own``) against the tele with the wide's help too (``+help``).
 Targets (issue #20): image ≥ +6.5 dB and depth ≥ +2.2 dB over ``blurred`` (ours with the
-gyro, i.e. the full pipeline), tele with help ≥ tele alone + 1 dB.
+gyro: the default pipeline, ``+own``), tele with help ≥ tele alone + 1 dB (``+help`` −
+``+own`` on the tele). Timings are not measured here (quality only).
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ from phonedeblur.metrics import psnr
 
 BORDER = 16
 FRAME = 1
-COLUMNS = ("blurred", "noprior", "noprior+cor", "prior", "prior+cor", "+help")
+COLUMNS = ("blurred", "noprior", "noprior+cor", "prior", "prior+cor", "+own", "+help")
 
 
 def score(images: dict, inverse_depth: dict, session) -> tuple[float, float, float, float]:
@@ -59,11 +62,11 @@ def run_session(index: int) -> dict:
     b = blurred_pair(session, FRAME)
     row["blurred"] = score(b.images, b.inverse_depth, session)
     t0 = time.perf_counter()
-    nop = deblur_pair(session, FRAME, DualConfig(prior=False, helpers=False))
-    full = deblur_pair(session, FRAME, DualConfig())
+    nop = deblur_pair(session, FRAME, DualConfig(prior=False, helpers=False, neighbours=0))
+    full = deblur_pair(session, FRAME, DualConfig(helpers=True))      # its "neighbours" stage is the default
     row["seconds"] = time.perf_counter() - t0
     for col, res, stage in (("noprior", nop, "rotation"), ("noprior+cor", nop, "cor"), ("prior", full, "rotation"),
-                            ("prior+cor", full, "cor"), ("+help", full, "helpers")):
+                            ("prior+cor", full, "cor"), ("+own", full, "neighbours"), ("+help", full, "helpers")):
         images, rho = res.stages[stage]
         row[col] = score(images, rho, session)
     return row
@@ -81,19 +84,19 @@ def main(argv=None) -> int:
         rows.append(row)
         print(f"session {i:3d} {row['scene']:>20s} pivot {row['pivot_m']} b {row['baseline_m']} m  "
               + "  ".join(f"{c} {row[c][2]:.2f}/{row[c][3]:.2f}" for c in COLUMNS)
-              + f"  tele {row['prior+cor'][1]:.2f}->{row['+help'][1]:.2f}  ({row['seconds']:.0f} s)", flush=True)
+              + f"  tele {row['+own'][1]:.2f}->{row['+help'][1]:.2f}  ({row['seconds']:.0f} s)", flush=True)
     print(f"\n{len(rows)} sessions (image = mean PSNR of the two views; depth = tele inverse-depth PSNR), dB:")
     print(f"{'':8s}" + "".join(f"{c:>13s}" for c in COLUMNS))
     for k, name in ((2, "image"), (3, "depth"), (0, "wide"), (1, "tele")):
         print(f"{name:8s}" + "".join(f"{np.mean([r[c][k] for r in rows]):13.2f}" for c in COLUMNS))
-    gain_img = np.array([r["+help"][2] - r["blurred"][2] for r in rows])
-    gain_dep = np.array([r["+help"][3] - r["blurred"][3] for r in rows])
-    gain_tele = np.array([r["+help"][1] - r["prior+cor"][1] for r in rows])
+    gain_img = np.array([r["+own"][2] - r["blurred"][2] for r in rows])
+    gain_dep = np.array([r["+own"][3] - r["blurred"][3] for r in rows])
+    gain_tele = np.array([r["+help"][1] - r["+own"][1] for r in rows])
     prior_dep = np.array([r["prior+cor"][3] - r["noprior+cor"][3] for r in rows])
-    print(f"\nfull pipeline over blurred: image {gain_img.mean():+.2f} dB (min {gain_img.min():+.2f}; target >= +6.5: "
+    print(f"\nthe default pipeline (+own) over blurred: image {gain_img.mean():+.2f} dB (min {gain_img.min():+.2f}; target >= +6.5: "
           f"{'met' if gain_img.mean() >= 6.5 else 'NOT met'}), depth {gain_dep.mean():+.2f} dB (min {gain_dep.min():+.2f}; "
           f"target >= +2.2: {'met' if gain_dep.mean() >= 2.2 else 'NOT met'})")
-    print(f"tele with the wide's help - tele alone: {gain_tele.mean():+.2f} dB (min {gain_tele.min():+.2f}, "
+    print(f"tele with the wide's help - tele alone (both with the tele's own neighbours): {gain_tele.mean():+.2f} dB (min {gain_tele.min():+.2f}, "
           f"max {gain_tele.max():+.2f}; target >= +1: {'met' if gain_tele.mean() >= 1.0 else 'NOT met'})")
     print(f"the prior's effect on depth (prior+cor - noprior+cor): {prior_dep.mean():+.2f} dB")
     if args.csv:

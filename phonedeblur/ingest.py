@@ -20,6 +20,11 @@ Rules (``docs/recording-format.md``, "Reading rules"):
   ahead of its successor (a spike: judged against the samples kept, not against raw
   neighbours), so one bad timestamp costs one sample.
 * The first camera calibration wins; the last sync calibration wins.
+* Format 1.1: a further camera's topics (``/cameras/<name>/...``) feed that camera's own
+  assembler under the same rules (its frames are paired, checked and decoded alike; the
+  gyro is the session's); at most ``MAX_CAMERAS`` names, the rest counted as unknown. A
+  further camera that cannot be read (a required topic missing, no extrinsics in the
+  ``phonedeblur.cameras`` record) is dropped with a problem; the main camera is kept.
 
 Every skip is counted in :attr:`SessionAssembler.problems` (by kind) and described,
 naming the topic and time, in ``report.problems`` (at most ``max_listed_problems``
@@ -39,10 +44,13 @@ import numpy as np
 from recorder_protocol import CameraCalibration, FrameInfo
 
 from .errors import PhonedeblurError, RecordingError, ValidationError
-from .model import Calibration, CameraModel, DeviceInfo, Frame, GroundTruth, GyroSeries, Session
+from .model import Calibration, CameraModel, CameraStream, DeviceInfo, Frame, GroundTruth, GyroSeries, Session
 from .recording import (
+    MAX_CAMERAS,
     MAX_IMAGE_PIXELS,
+    META_CAMERAS,
     META_DEVICE,
+    TOPIC_TRUTH_DEPTH,
     META_RECORDING,
     REQUIRED_TOPICS,
     TOPIC_CAMERA_CALIBRATION,
@@ -62,8 +70,10 @@ from .recording import (
     decode_image,
     jpeg_quality,
     metadata_to_device,
+    metadata_to_extrinsics,
     msg_to_calibration,
     msg_to_camera,
+    split_camera_topic,
 )
 
 log = logging.getLogger(__name__)
@@ -233,6 +243,9 @@ class SessionAssembler:
         self.decoded_cache = 8
         self._nominal: CameraModel | None = None
         self._refused: collections.deque = collections.deque(maxlen=64)  # times of refused images
+        self._depth_by_t: dict[int, bytes] = {}
+        self.streams: dict[str, SessionAssembler] = {}   # further cameras (format 1.1), by name
+        self.cameras_meta: dict = {}
 
     # ------------------------------------------------------------------ problems
     def problem(self, kind: str, detail: str) -> None:
@@ -272,11 +285,16 @@ class SessionAssembler:
             self.set_device(meta, f"{self.where}: metadata {META_DEVICE}")
         elif name == META_RECORDING:
             self.metadata = dict(meta)
+        elif name == META_CAMERAS:
+            self.cameras_meta = dict(meta)
 
     # ------------------------------------------------------------------ messages
     def add(self, topic: str, data: bytes, log_time_ns: int, schema_name: str | None = None):
         """Take one message. Returns the :class:`GyroSeries` of new (main) gyro samples,
         the index of a frame it completed, or ``None``."""
+        split = split_camera_topic(topic)
+        if split is not None:
+            return self._stream_add(split, topic, data, log_time_ns, schema_name)
         cls = TOPICS.get(topic)
         if topic in VIEW_TOPICS:  # derived for Foxglove; the data come from the format topics
             self.report.counts[topic] = self.report.counts.get(topic, 0) + 1
@@ -295,7 +313,7 @@ class SessionAssembler:
             self.problem(f"undecodable {topic}", f"{where}: undecodable ({e}); skipped")
             return None
         self.report.counts[topic] = self.report.counts.get(topic, 0) + 1
-        if topic in (TOPIC_TRUTH_GYRO, TOPIC_TRUTH_LATENT) and not self.limits.keep_truth:
+        if topic in (TOPIC_TRUTH_GYRO, TOPIC_TRUTH_LATENT, TOPIC_TRUTH_DEPTH) and not self.limits.keep_truth:
             return None
         if topic == TOPIC_GYRO or topic == TOPIC_TRUTH_GYRO:
             return self._gyro(msg, topic, where)
@@ -305,6 +323,8 @@ class SessionAssembler:
             return self._frame_part(msg.timestamp.ToNanoseconds(), image=msg.data, where=where)
         if topic == TOPIC_TRUTH_LATENT:
             self._latent_by_t[msg.timestamp.ToNanoseconds()] = msg.data
+        elif topic == TOPIC_TRUTH_DEPTH:
+            self._depth_by_t[msg.timestamp.ToNanoseconds()] = msg.data
         elif topic == TOPIC_CAMERA_CALIBRATION and self.camera_msg is None:
             self._set_camera(msg, where)
         elif topic == TOPIC_SYNC_CALIBRATION:
@@ -312,6 +332,61 @@ class SessionAssembler:
         elif topic == TOPIC_TRUTH_CALIBRATION:
             self.truth_msg = msg
         return None
+
+    def _stream_add(self, split, topic, data, log_time_ns, schema_name):
+        """A further camera's message: to its own assembler, under the main camera's topic name
+        (so the same rules apply); counted under its own topic. Returns None (the main frame
+        index is what callers of :meth:`add` act on)."""
+        name, base = split
+        sub = self.streams.get(name)
+        if sub is None:
+            if len(self.streams) >= MAX_CAMERAS:
+                self.report.ignored_topics[topic] = self.report.ignored_topics.get(topic, 0) + 1
+                return None
+            sub = SessionAssembler(f"{self.where} camera {name}", self.limits, ReadReport(self.report.path))
+            sub.report.problems = self.report.problems          # one list of problems
+            sub.problems = self.problems
+            self.streams[name] = sub
+        before = sub.report.counts.get(base, 0)
+        sub.add(base, data, log_time_ns, schema_name)
+        if sub.report.counts.get(base, 0) > before:
+            self.report.counts[topic] = self.report.counts.get(topic, 0) + 1
+        return None
+
+    def _truth_images(self, by_t: dict, frames, what: str, size, decode: bool, convert=None) -> dict:
+        """Truth images stamped like a frame → by the frame's sequence (decoded when ``decode``)."""
+        by_ts = {r.timestamp_ns: r.sequence for r in frames}
+        out = {}
+        for ts, data in by_t.items():
+            if ts in by_ts and decode:
+                try:
+                    img = decode_image(data, f"{self.where}: {what} at t={ts} ns",
+                                       max_pixels=self.limits.max_image_pixels, size=size)
+                    out[by_ts[ts]] = img if convert is None else convert(img)
+                except RecordingError as e:
+                    self.problem(f"{what} undecodable", str(e))
+        return out
+
+    def _finish_streams(self, decode: bool, truth: bool) -> tuple:
+        """The further cameras as :class:`CameraStream` (one that cannot be read is dropped, with a problem)."""
+        names = [n.strip() for n in self.cameras_meta.get("names", "").split(",") if n.strip()]
+        out = []
+        for name in sorted(self.streams):
+            sub = self.streams[name]
+            try:
+                if name not in names:
+                    raise RecordingError(f"{self.where}: camera {name!r} is not in the {META_CAMERAS} metadata "
+                                         f"(names: {names or 'none'}): its extrinsics are unknown")
+                R, t = metadata_to_extrinsics(self.cameras_meta, name)
+                s = sub.finish(decode=decode, require_gyro=False)
+                latent = s.truth.latent if (truth and s.truth is not None) else {}
+                depth = sub._truth_images(sub._depth_by_t, sub.frames, "depth", (s.camera.width, s.camera.height),
+                                          decode, _depth_m) if truth else {}
+                out.append(CameraStream(name, s.camera, s.calibration, s.frames, R, t, truth_latent=latent,
+                                        truth_depth_m=depth))
+            except (RecordingError, ValidationError) as e:
+                self.problem("camera unreadable", f"{e}; camera {name!r} dropped, the main camera kept")
+        return tuple(out)
 
     def _set_camera(self, msg: CameraCalibration, where: str) -> bool:
         try:
@@ -559,9 +634,27 @@ class SessionAssembler:
                         except RecordingError as e:
                             self.problem("latent image undecodable", str(e))
                 truth_gyro = self.truth_gyro_store.series() if self.truth_gyro_store.samples else None
-                truth = GroundTruth(calibration=truth_cal, latent=latent, gyro=truth_gyro)
+                depth = self._truth_images(self._depth_by_t, self.frames, "depth", (cam.width, cam.height),
+                                           decode, _depth_m)
+                pivot = None
+                if "truth.pivot_m" in self.cameras_meta:
+                    try:
+                        pivot = np.asarray(json.loads(self.cameras_meta["truth.pivot_m"]), np.float64).reshape(3)
+                    except (ValueError, TypeError) as e:
+                        self.problem("bad truth pivot", f"{self.where}: {META_CAMERAS} truth.pivot_m: {e}; dropped")
+                truth = GroundTruth(calibration=truth_cal, latent=latent, gyro=truth_gyro, depth_m=depth,
+                                    pivot_m=pivot)
+        cameras = self._finish_streams(decode, truth is not None) if self.streams else ()
         return Session(camera=cam, device=self.device, calibration=calibration, frames=tuple(frames),
-                       gyro=self.gyro(), truth=truth, metadata=dict(self.metadata))
+                       gyro=self.gyro(), truth=truth, metadata=dict(self.metadata), cameras=cameras)
+
+
+def _depth_m(img: np.ndarray) -> np.ndarray:
+    """A truth depth PNG (uint16 millimetres, 0 unknown) in metres (``nan`` unknown)."""
+    mm = np.asarray(img)
+    if mm.ndim == 3:
+        mm = mm[..., 0]
+    return np.where(mm > 0, mm.astype(np.float32) / 1000.0, np.nan).astype(np.float32)
 
 
 __all__ = ["IngestLimits", "FrameRecord", "SessionAssembler", "orthonormalised"]

@@ -49,8 +49,10 @@ from .recording import (
     MAX_RECORD_BYTES,
     MCAP_MAGIC,
     TOPIC_IMAGE,
+    TOPIC_TRUTH_DEPTH,
     TOPIC_TRUTH_LATENT,
     TOPICS,
+    split_camera_topic,
     ReadReport,
     _finish_read,
     image_header,
@@ -267,7 +269,9 @@ def _read_indexed(path: str, f: BinaryIO, size: int, limits, report: ReadReport)
     for ci, off, ch_id, log_time in entries:
         ch = channels[ch_id]
         topic, schema = ch.topic, schemas.get(ch.schema_id, "")
-        if topic not in TOPICS:   # views and foreign topics: the ingest only counts them
+        split = split_camera_topic(topic)
+        base = topic if split is None else split[1]     # a further camera's topic reads like the main one's
+        if base not in TOPICS:   # views and foreign topics: the ingest only counts them
             asm.add(topic, b"", log_time, schema)
             continue
         at = bases[ci] + off
@@ -279,8 +283,8 @@ def _read_indexed(path: str, f: BinaryIO, size: int, limits, report: ReadReport)
                 or not _MSG_HEAD.size - 9 <= length <= MAX_RECORD_BYTES:
             raise _Unusable(f"the message index of {topic} does not match the message at offset {at}")
         total = length - (_MSG_HEAD.size - 9)
-        if topic in (TOPIC_IMAGE, TOPIC_TRUTH_LATENT):
-            main = topic == TOPIC_IMAGE
+        if base in (TOPIC_IMAGE, TOPIC_TRUTH_LATENT, TOPIC_TRUTH_DEPTH):
+            main = base == TOPIC_IMAGE
             body = rf.read(at + _MSG_HEAD.size, min(total, IMAGE_PREFIX_BYTES if main else _LATENT_PREFIX_BYTES))
             data = _image_data(rf, at, body, total, main)
         else:

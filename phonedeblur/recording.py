@@ -1,4 +1,10 @@
-"""Read and write phonedeblur recordings (MCAP + protobuf), format version 1.0.
+"""Read and write phonedeblur recordings (MCAP + protobuf), format version 1.1.
+
+1.1 adds further cameras (wide + tele...): each on its own topics under
+``/cameras/<name>/`` (:func:`camera_topic`), the extrinsics in the ``phonedeblur.cameras``
+metadata record (:data:`META_CAMERAS`), and the simulator's truth depth maps
+(:data:`TOPIC_TRUTH_DEPTH`). A 1.0 file is a 1.1 file with one camera; a 1.0 reader
+reads a 1.1 file's main camera and counts the rest as unknown topics.
 
 The format is documented in ``docs/recording-format.md``; this module is its reference
 implementation. Writing follows the mcap library's lifecycle (``start`` … ``finish``).
@@ -18,7 +24,7 @@ import logging
 import os
 import struct
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import BinaryIO, Iterator
 
@@ -57,7 +63,7 @@ log = logging.getLogger(__name__)
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 FORMAT_NAME = "phonedeblur-recording"
-FORMAT_VERSION = (1, 0)
+FORMAT_VERSION = (1, 1)
 
 TOPIC_IMAGE = "/camera/image"
 TOPIC_FRAME_INFO = "/camera/frame_info"
@@ -67,6 +73,9 @@ TOPIC_SYNC_CALIBRATION = "/calibration/sync"
 TOPIC_TRUTH_LATENT = "/truth/latent"
 TOPIC_TRUTH_GYRO = "/truth/gyro"
 TOPIC_TRUTH_CALIBRATION = "/truth/calibration"
+#: Simulator truth (1.1): the depth map of a frame, a 16-bit PNG of millimetres along the
+#: camera axis (0: unknown), stamped with the frame's timestamp.
+TOPIC_TRUTH_DEPTH = "/truth/depth"
 #: Views for Foxglove, derived from the topics above and not read back: one
 #: ``foxglove.Vector3`` per gyro sample (rad/s, IMU frame, log time = sample time) so the
 #: Plot panel draws ``/imu/gyro_sample.x`` as a line, and the ``foxglove.FrameTransform``
@@ -78,6 +87,13 @@ IMU_FRAME_ID = "imu"
 
 META_RECORDING = "phonedeblur.recording"
 META_DEVICE = "phonedeblur.device"
+#: 1.1: the further cameras. Keys: ``names`` (comma-separated), and per name
+#: ``<name>.R_main_cam`` (JSON, 9 numbers, row-major) and ``<name>.t_main_cam_m`` (JSON, 3
+#: numbers, metres): ``x_main = R_main_cam x_cam + t_main_cam_m``; ``truth.pivot_m``
+#: (simulator truth: the centre of rotation in the main camera's frame, m).
+META_CAMERAS = "phonedeblur.cameras"
+#: 1.1: the topics of camera ``<name>`` are ``/cameras/<name>/<suffix>``.
+CAMERAS_PREFIX = "/cameras/"
 
 #: topic → message class. Every topic of the format, with the schema it must carry.
 TOPICS = {
@@ -89,7 +105,49 @@ TOPICS = {
     TOPIC_TRUTH_LATENT: CompressedImage,
     TOPIC_TRUTH_GYRO: GyroBatch,
     TOPIC_TRUTH_CALIBRATION: SyncCalibration,
+    TOPIC_TRUTH_DEPTH: CompressedImage,
 }
+#: suffix of a further camera's topic → the main camera's topic it mirrors (same schema).
+CAMERA_TOPIC_SUFFIXES = {
+    "image": TOPIC_IMAGE,
+    "frame_info": TOPIC_FRAME_INFO,
+    "calibration": TOPIC_CAMERA_CALIBRATION,
+    "sync": TOPIC_SYNC_CALIBRATION,
+    "truth/latent": TOPIC_TRUTH_LATENT,
+    "truth/calibration": TOPIC_TRUTH_CALIBRATION,
+    "truth/depth": TOPIC_TRUTH_DEPTH,
+}
+_SUFFIX_OF = {v: k for k, v in CAMERA_TOPIC_SUFFIXES.items()}
+#: Most further cameras one session may declare (a bound on what a file can make a reader hold).
+MAX_CAMERAS = 8
+
+
+def camera_topic(name: str, topic: str) -> str:
+    """Topic of further camera ``name`` that mirrors the main camera's ``topic``
+    (``camera_topic("tele", TOPIC_IMAGE) == "/cameras/tele/image"``)."""
+    if topic not in _SUFFIX_OF:
+        raise ValidationError(f"{topic!r} has no per-camera form (one of {sorted(_SUFFIX_OF)})")
+    return f"{CAMERAS_PREFIX}{name}/{_SUFFIX_OF[topic]}"
+
+
+def split_camera_topic(topic: str) -> tuple[str, str] | None:
+    """``(name, main topic)`` of a further camera's topic, None for any other topic."""
+    if not topic.startswith(CAMERAS_PREFIX):
+        return None
+    name, _, suffix = topic[len(CAMERAS_PREFIX):].partition("/")
+    base = CAMERA_TOPIC_SUFFIXES.get(suffix)
+    if not name or base is None or not all(c.isalnum() or c in "_-" for c in name) or name == "main":
+        return None
+    return name, base
+
+
+def topic_class(topic: str):
+    """Message class of a format topic (a further camera's too), None if not one."""
+    cls = TOPICS.get(topic)
+    if cls is None:
+        split = split_camera_topic(topic)
+        cls = TOPICS[split[1]] if split else None
+    return cls
 #: topic → message class of the views for Foxglove (written by :class:`RecordingWriter`,
 #: counted but never decoded by :func:`read_session`; not part of the live link).
 VIEW_TOPICS = {
@@ -358,6 +416,35 @@ def metadata_to_device(meta: dict[str, str]) -> DeviceInfo:
                       clock_source=meta.get("clock_source", "unknown"))
 
 
+def cameras_to_metadata(cameras, truth_pivot_m=None) -> dict[str, str]:
+    """The :data:`META_CAMERAS` record of further cameras (:class:`~phonedeblur.model.CameraStream`)."""
+    meta = {"names": ",".join(c.name for c in cameras)}
+    for c in cameras:
+        meta[f"{c.name}.R_main_cam"] = json.dumps(np.asarray(c.R_main_cam).ravel().tolist())
+        meta[f"{c.name}.t_main_cam_m"] = json.dumps(np.asarray(c.t_main_cam_m).ravel().tolist())
+    if truth_pivot_m is not None:
+        meta["truth.pivot_m"] = json.dumps(np.asarray(truth_pivot_m, dtype=np.float64).ravel().tolist())
+    return meta
+
+
+def metadata_to_extrinsics(meta: dict[str, str], name: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(R_main_cam, t_main_cam_m)`` of camera ``name`` from a :data:`META_CAMERAS` record.
+
+    Raises :class:`RecordingError` naming the key if one is missing or not numbers."""
+    out = []
+    for key, shape in ((f"{name}.R_main_cam", (3, 3)), (f"{name}.t_main_cam_m", (3,))):
+        if key not in meta:
+            raise RecordingError(f"metadata {META_CAMERAS}: no {key!r}")
+        try:
+            a = np.asarray(json.loads(meta[key]), dtype=np.float64).reshape(shape)
+        except (ValueError, TypeError) as e:
+            raise RecordingError(f"metadata {META_CAMERAS}: {key} is not {int(np.prod(shape))} numbers: {e}") from e
+        if not np.all(np.isfinite(a)):
+            raise RecordingError(f"metadata {META_CAMERAS}: {key} has non-finite values")
+        out.append(a)
+    return out[0], out[1]
+
+
 # --------------------------------------------------------------------------- writing
 class RecordingWriter:
     """Writes one recording. Lifecycle: ``start(...)``, ``add_*`` in time order, ``finish()``.
@@ -397,20 +484,24 @@ class RecordingWriter:
         self._gyro_index = {TOPIC_GYRO: 0, TOPIC_TRUTH_GYRO: 0}
         self._started = False
 
-    def start(self, device: DeviceInfo, *, extra_metadata: dict[str, str] | None = None) -> None:
-        """Write the header and the format/device metadata records."""
+    def start(self, device: DeviceInfo, *, extra_metadata: dict[str, str] | None = None,
+              cameras: tuple = (), truth_pivot_m=None) -> None:
+        """Write the header and the format/device metadata records (and, with further
+        cameras — :class:`~phonedeblur.model.CameraStream` — their :data:`META_CAMERAS` record)."""
         self._writer.start(profile="", library=f"phonedeblur {__version__}")
         meta = {"format": FORMAT_NAME, "format_version": "%d.%d" % FORMAT_VERSION,
                 "writer": f"phonedeblur {__version__}"}
         meta.update(extra_metadata or {})
         self._writer.add_metadata(META_RECORDING, meta)
         self._writer.add_metadata(META_DEVICE, device_to_metadata(device))
+        if cameras:
+            self._writer.add_metadata(META_CAMERAS, cameras_to_metadata(cameras, truth_pivot_m))
         self._device = device
         self._started = True
 
     def _channel(self, topic: str) -> int:
         if topic not in self._channels:
-            cls = TOPICS[topic] if topic in TOPICS else VIEW_TOPICS[topic]
+            cls = topic_class(topic) or VIEW_TOPICS[topic]
             name = cls.DESCRIPTOR.full_name
             if name not in self._schemas:
                 self._schemas[name] = self._writer.register_schema(
@@ -423,7 +514,7 @@ class RecordingWriter:
         """Write one already-serialised message on a format topic (used by the live link)."""
         if not self._started:
             raise RecordingError(f"{self.path}: write before start()")
-        if topic not in TOPICS:
+        if topic_class(topic) is None:
             raise RecordingError(f"{self.path}: {topic!r} is not a topic of the recording format")
         if log_time_ns < 0:
             # MCAP log times are unsigned; the message keeps its own (signed) timestamps
@@ -469,35 +560,51 @@ class RecordingWriter:
 
     def write(self, topic: str, message, log_time_ns: int) -> None:
         """Write one protobuf message on a format topic."""
-        if not isinstance(message, TOPICS.get(topic, ())):
-            raise RecordingError(f"{self.path}: topic {topic} carries {TOPICS[topic].DESCRIPTOR.full_name}")
+        cls = topic_class(topic)
+        if cls is None or not isinstance(message, cls):
+            raise RecordingError(f"{self.path}: topic {topic} carries "
+                                 f"{cls.DESCRIPTOR.full_name if cls else 'nothing (not a format topic)'}")
         self.write_raw(topic, message.SerializeToString(), log_time_ns)
 
-    def add_camera(self, camera: CameraModel, timestamp_ns: int) -> None:
-        """The intrinsics (followed, the first time, by the device's ``R_cam_imu`` as a
-        :data:`TOPIC_TF` transform)."""
-        self.write(TOPIC_CAMERA_CALIBRATION, camera_to_msg(camera, timestamp_ns, self.frame_id), timestamp_ns)
+    def _topic(self, topic: str, camera: str | None) -> str:
+        return topic if camera is None else camera_topic(camera, topic)
 
-    def add_calibration(self, calibration: Calibration, timestamp_ns: int, *, truth: bool = False) -> None:
+    def add_camera(self, camera: CameraModel, timestamp_ns: int, *, name: str | None = None) -> None:
+        """The intrinsics (followed, the first time, by the device's ``R_cam_imu`` as a
+        :data:`TOPIC_TF` transform). ``name``: of a further camera (its own topic)."""
+        self.write(self._topic(TOPIC_CAMERA_CALIBRATION, name),
+                   camera_to_msg(camera, timestamp_ns, name or self.frame_id), timestamp_ns)
+
+    def add_calibration(self, calibration: Calibration, timestamp_ns: int, *, truth: bool = False,
+                        name: str | None = None) -> None:
         topic = TOPIC_TRUTH_CALIBRATION if truth else TOPIC_SYNC_CALIBRATION
-        self.write(topic, calibration_to_msg(calibration), timestamp_ns)
+        self.write(self._topic(topic, name), calibration_to_msg(calibration), timestamp_ns)
 
     def add_frame(self, frame: Frame, *, encoding: str = "jpeg", quality: int = 95,
-                  encoded: bytes | None = None) -> None:
-        """Write a frame's metadata and image (``encoded`` bytes are written as given)."""
+                  encoded: bytes | None = None, name: str | None = None) -> None:
+        """Write a frame's metadata and image (``encoded`` bytes are written as given);
+        ``name``: a further camera's frame."""
         info = FrameInfo(sequence=frame.sequence, timestamp_ns=frame.timestamp_ns,
                          exposure_ns=frame.exposure_ns, readout_ns=frame.readout_ns,
                          width=frame.width, height=frame.height)
-        self.write(TOPIC_FRAME_INFO, info, frame.timestamp_ns)
-        self._image(TOPIC_IMAGE, frame.image, frame.timestamp_ns, encoding, quality, encoded)
+        self.write(self._topic(TOPIC_FRAME_INFO, name), info, frame.timestamp_ns)
+        self._image(self._topic(TOPIC_IMAGE, name), frame.image, frame.timestamp_ns, encoding, quality, encoded,
+                    name)
 
-    def add_latent(self, timestamp_ns: int, image: np.ndarray) -> None:
+    def add_latent(self, timestamp_ns: int, image: np.ndarray, *, name: str | None = None) -> None:
         """Ground truth: the sharp latent image of the frame with this timestamp (PNG)."""
-        self._image(TOPIC_TRUTH_LATENT, image, timestamp_ns, "png", 0, None)
+        self._image(self._topic(TOPIC_TRUTH_LATENT, name), image, timestamp_ns, "png", 0, None, name)
 
-    def _image(self, topic, image, timestamp_ns, encoding, quality, encoded):
+    def add_depth(self, timestamp_ns: int, depth_m: np.ndarray, *, name: str | None = None) -> None:
+        """Ground truth (1.1): the depth map (m) of the frame with this timestamp, as a 16-bit
+        PNG of millimetres (0: unknown; beyond 65.535 m clipped)."""
+        d = np.asarray(depth_m, dtype=np.float64)
+        mm = np.where(np.isfinite(d) & (d > 0), np.clip(np.round(d * 1000.0), 1, 65535), 0).astype(np.uint16)
+        self._image(self._topic(TOPIC_TRUTH_DEPTH, name), mm, timestamp_ns, "png", 0, None, name)
+
+    def _image(self, topic, image, timestamp_ns, encoding, quality, encoded, name=None):
         data = encoded if encoded is not None else encode_image(image, encoding, quality)
-        msg = CompressedImage(frame_id=self.frame_id, data=data, format=encoding)
+        msg = CompressedImage(frame_id=name or self.frame_id, data=data, format=encoding)
         msg.timestamp.FromNanoseconds(int(timestamp_ns))
         self.write(topic, msg, timestamp_ns)
 
@@ -540,27 +647,39 @@ class RecordingWriter:
 
 
 def write_session(path: str | Path, session: Session, *, encoding: str = "jpeg", quality: int = 95,
-                  encoded_frames: list[bytes] | None = None, chunk_size: int = DEFAULT_CHUNK_SIZE) -> None:
-    """Write a whole :class:`Session` (and its ground truth, if any) to one MCAP file.
+                  encoded_frames: list[bytes] | None = None, chunk_size: int = DEFAULT_CHUNK_SIZE,
+                  camera_encoded: dict | None = None) -> None:
+    """Write a whole :class:`Session` (its further cameras and ground truth, if any) to one MCAP file.
 
     Messages are written in log-time order so that a reader streaming the file sees time
     move forward. ``encoded_frames`` (one per frame) are written as given instead of
-    re-encoding ``frame.image``.
+    re-encoding ``frame.image``; ``camera_encoded`` (camera name → one per frame) likewise
+    for the further cameras.
     """
     starts = [f.timestamp_ns for f in session.frames[:1]] + [int(t) for t in session.gyro.timestamps_ns[:1]]
     if session.truth is not None and session.truth.gyro is not None and len(session.truth.gyro):
         starts.append(int(session.truth.gyro.timestamps_ns[0]))  # the calibrations precede every message
+    starts += [c.frames[0].timestamp_ns for c in session.cameras if c.frames]
     t0 = min(starts, default=0)
     w = RecordingWriter(path, chunk_size=chunk_size,
                         frame_id=str(session.metadata.get("import.camera_frame_id", "camera")))
+    truth = session.truth
     w.start(session.device, extra_metadata={k: str(v) for k, v in session.metadata.items()
-                                            if isinstance(v, (str, int, float))})
+                                            if isinstance(v, (str, int, float))},
+            cameras=session.cameras, truth_pivot_m=None if truth is None else truth.pivot_m)
     w.add_camera(session.camera, t0)
     w.add_calibration(session.calibration, t0)
-    if session.truth is not None:
-        w.add_calibration(session.truth.calibration, t0, truth=True)
-    # interleave by time: events are (time, kind, payload)
+    if truth is not None:
+        w.add_calibration(truth.calibration, t0, truth=True)
+    for c in session.cameras:
+        w.add_camera(c.camera, t0, name=c.name)
+        w.add_calibration(c.calibration, t0, name=c.name)
+        if c.truth_latent or c.truth_depth_m:
+            w.add_calibration(c.calibration if truth is None else replace(c.calibration, source="truth"), t0,
+                              truth=True, name=c.name)
+    # interleave by time: events are (time, kind, payload); kind 1: main frame, 2: a further camera's
     events = [(f.timestamp_ns, 1, i) for i, f in enumerate(session.frames)]
+    events += [(f.timestamp_ns, 2, (k, i)) for k, c in enumerate(session.cameras) for i, f in enumerate(c.frames)]
     gt = session.gyro.timestamps_ns
     events += [(int(gt[i]), 0, ("gyro", i)) for i in range(0, len(gt), GYRO_BATCH)]
     if session.truth is not None and session.truth.gyro is not None:
@@ -572,8 +691,20 @@ def write_session(path: str | Path, session: Session, *, encoding: str = "jpeg",
             f = session.frames[payload]
             w.add_frame(f, encoding=encoding, quality=quality,
                         encoded=None if encoded_frames is None else encoded_frames[payload])
-            if session.truth is not None and f.sequence in session.truth.latent:
-                w.add_latent(f.timestamp_ns, session.truth.latent[f.sequence])
+            if truth is not None and f.sequence in truth.latent:
+                w.add_latent(f.timestamp_ns, truth.latent[f.sequence])
+            if truth is not None and f.sequence in truth.depth_m:
+                w.add_depth(f.timestamp_ns, truth.depth_m[f.sequence])
+        elif kind == 2:
+            c = session.cameras[payload[0]]
+            f = c.frames[payload[1]]
+            enc = None if camera_encoded is None else camera_encoded.get(c.name)
+            w.add_frame(f, encoding=encoding, quality=quality, encoded=None if enc is None else enc[payload[1]],
+                        name=c.name)
+            if f.sequence in c.truth_latent:
+                w.add_latent(f.timestamp_ns, c.truth_latent[f.sequence], name=c.name)
+            if f.sequence in c.truth_depth_m:
+                w.add_depth(f.timestamp_ns, c.truth_depth_m[f.sequence], name=c.name)
         else:
             which, i = payload
             g = session.gyro if which == "gyro" else session.truth.gyro
@@ -627,6 +758,8 @@ class ReadReport:
     problem_counts: dict = field(default_factory=dict)
     #: the complete frames read (:class:`phonedeblur.ingest.FrameRecord`: info, image header, quality)
     frames: list = field(default_factory=list)
+    #: the same for each further camera (format 1.1), by name
+    camera_frames: dict = field(default_factory=dict)
     #: ground-truth latent images that belong to a frame
     latent_images: int = 0
     #: how the file was read: ``"scan"`` (every record, chunk CRCs checked) or
@@ -943,11 +1076,14 @@ def _finish_read(asm, report: ReadReport, decode: bool, require_gyro: bool = Tru
     for p in report.problems:
         log.warning("%s", p)
     report.frames = asm.frames
+    report.camera_frames = {name: sub.frames for name, sub in asm.streams.items()}
     report.problem_counts = dict(asm.problems)
     return session, report
 
 
 __all__ = [
+    "CAMERAS_PREFIX", "CAMERA_TOPIC_SUFFIXES", "MAX_CAMERAS", "META_CAMERAS", "TOPIC_TRUTH_DEPTH", "camera_topic",
+    "cameras_to_metadata", "metadata_to_extrinsics", "split_camera_topic", "topic_class",
     "DEFAULT_CHUNK_SIZE", "ImageHeader", "MAX_IMAGE_PIXELS", "MAX_RECORD_BYTES", "check_image_header",
     "image_header", "FORMAT_NAME", "FORMAT_VERSION", "GYRO_BATCH", "IMU_FRAME_ID", "MCAP_MAGIC",
     "META_DEVICE", "META_RECORDING", "REQUIRED_TOPICS", "RawMessage", "ReadReport", "RecordingWriter",

@@ -146,7 +146,7 @@ def test_joint_deblur_gains_over_blurred_and_the_prior_keeps_depth(small_session
     nop = deblur_pair(session, 1, DualConfig(prior=False, cor=False, helpers=False))
     ours = scores(full.images, full.inverse_depth)
     noprior = scores(nop.images, nop.inverse_depth)
-    assert list(full.stages) == ["rotation", "cor", "helpers"]
+    assert list(full.stages) == ["rotation", "cor", "neighbours"]
     assert ours[0] > blurred[0] + 1.0 and ours[1] > blurred[1] + 2.0, (blurred, ours)
     assert ours[2] > blurred[2] + 1.0, (blurred, ours)
     # without the prior the tele is referred to its own pose: worse image and depth
@@ -186,3 +186,145 @@ def test_varied_config_draws_within_the_stated_ranges():
         assert 2 <= len(cfg.layers) <= 3 and all(1.0 <= la.depth_m <= 8.0 for la in cfg.layers)
         assert 8.0 <= cfg.background_depth_m <= 15.0
     assert varied_config(3) == varied_config(3)
+
+
+# --------------------------------------------------------------------------- format 1.1 and the CLI
+@pytest.fixture(scope="module")
+def dual_recording(small_session, tmp_path_factory):
+    from phonedeblur.recording import write_session
+
+    session, encoded = small_session
+    path = tmp_path_factory.mktemp("dual") / "dual.mcap"
+    write_session(path, session, encoded_frames=encoded["wide"], camera_encoded={"tele": encoded["tele"]})
+    return path
+
+
+def test_a_dual_recording_reads_back_every_camera(small_session, dual_recording):
+    from phonedeblur.mcap_index import read_session_from_index
+    from phonedeblur.recording import FORMAT_VERSION, read_session
+
+    session, _ = small_session
+    back, report = read_session(dual_recording)
+    assert report.problems == [] and report.ignored_topics == {}
+    assert back.metadata["format_version"] == "%d.%d" % FORMAT_VERSION == "1.1"
+    assert [c.name for c in back.cameras] == ["tele"]
+    a, b = back.cameras[0], session.cameras[0]
+    np.testing.assert_array_equal(a.t_main_cam_m, b.t_main_cam_m)
+    np.testing.assert_array_equal(a.R_main_cam, b.R_main_cam)
+    np.testing.assert_allclose(a.camera.K, b.camera.K)
+    assert a.calibration.readout_ns == b.calibration.readout_ns and a.calibration.td_ns == b.calibration.td_ns
+    assert [f.exposure_ns for f in a.frames] == [f.exposure_ns for f in b.frames]
+    assert all(np.array_equal(x.image, y.image) for x, y in zip(a.frames, b.frames))
+    assert all(np.array_equal(a.truth_latent[k], b.truth_latent[k]) for k in b.truth_latent)
+    for k in b.truth_depth_m:                                     # millimetres in the file
+        assert np.nanmax(np.abs(a.truth_depth_m[k] - b.truth_depth_m[k])) <= 0.0005
+        assert np.nanmax(np.abs(back.truth.depth_m[k] - session.truth.depth_m[k])) <= 0.0005
+    np.testing.assert_allclose(back.truth.pivot_m, session.truth.pivot_m)
+    assert report.counts["/cameras/tele/image"] == 3 and report.counts["/camera/image"] == 3
+    # the summary read (phonedeblur info) sees the same cameras and frame records, decoding nothing
+    idx, rep2 = read_session_from_index(dual_recording)
+    assert rep2.read_mode == "summary" and [c.name for c in idx.cameras] == ["tele"]
+    assert len(rep2.camera_frames["tele"]) == 3 and rep2.counts == report.counts
+
+
+def test_a_camera_without_extrinsics_is_dropped_and_the_main_camera_kept(small_session, tmp_path):
+    """A file whose cameras record lacks the tele's baseline: the tele is dropped with a
+    problem naming the key; the wide reads as before."""
+    from phonedeblur import recording as rec
+
+    session, encoded = small_session
+    path = tmp_path / "noextr.mcap"
+    orig = rec.cameras_to_metadata
+    try:
+        rec.cameras_to_metadata = lambda cams, pivot=None: {"names": "tele"}
+        rec.write_session(path, session, encoded_frames=encoded["wide"], camera_encoded={"tele": encoded["tele"]})
+    finally:
+        rec.cameras_to_metadata = orig
+    back, report = rec.read_session(path)
+    assert back.cameras == () and len(back.frames) == 3
+    assert any("tele.R_main_cam" in p and "dropped" in p for p in report.problems), report.problems
+
+
+def test_one_camera_files_still_read_and_say_so_for_the_dual_cli(small_recording, tmp_path, capsys):
+    from phonedeblur.cli import main
+    from phonedeblur.recording import read_session
+
+    s, _ = read_session(small_recording)                           # a one-camera file (conftest)
+    assert s.cameras == ()
+    assert main(["deblur", str(small_recording), "--all-cameras", "-o", str(tmp_path / "o.png")]) == 2
+    err = capsys.readouterr().err
+    assert "one camera only" in err and "Traceback" not in err
+    assert main(["deblur", str(small_recording), "--depth", str(tmp_path / "d.png"), "--all",
+                 "-o", str(tmp_path / "x")]) == 2
+    assert "--all is not available" in capsys.readouterr().err
+
+
+def test_info_shows_the_cameras_and_deblur_writes_both_views_and_depth(small_session, dual_recording, tmp_path,
+                                                                      capsys):
+    import cv2
+
+    from phonedeblur.cli import main
+
+    assert main(["info", str(dual_recording)]) == 0
+    out = capsys.readouterr().out
+    assert "camera    tele: 160x120" in out and "[0.016, 0.0, 0.0] m from the main camera" in out
+    assert main(["info", str(dual_recording), "--json"]) == 0
+    import json
+
+    s = json.loads(capsys.readouterr().out)
+    assert s["cameras"][0]["name"] == "tele" and s["cameras"][0]["frames"]["exposure_ms"] == [50.0]
+    out_png, depth_png = tmp_path / "pair.png", tmp_path / "depth.png"
+    assert main(["deblur", str(dual_recording), "--all-cameras", "--depth", str(depth_png), "-o", str(out_png),
+                 "--frame", "1", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["sequence"] == 1 and any("assumed: centre of rotation" in n for n in summary["notes"])
+    wide = cv2.imread(str(out_png))
+    tele = cv2.imread(str(tmp_path / "pair_tele.png"))
+    depth = cv2.imread(str(depth_png), cv2.IMREAD_UNCHANGED)
+    assert wide.shape == (144, 192, 3) and tele.shape == (120, 160, 3)
+    assert depth.dtype == np.uint16 and depth.shape == (120, 160)
+    # the near layer (1 m) reads near, the background (10 m) far
+    truth = small_session[0].cameras[0].truth_depth_m[1]
+    near, far = np.abs(truth - 1.0) < 0.01, np.abs(truth - 10.0) < 0.01
+    assert np.median(depth[near]) == pytest.approx(1000, rel=0.3), np.median(depth[near])
+    assert np.median(depth[far][depth[far] > 0]) > 4000
+    # outputs are not overwritten without --force
+    assert main(["deblur", str(dual_recording), "--depth", str(depth_png), "-o", str(tmp_path / "b.png")]) == 2
+    assert "--force" in capsys.readouterr().err
+
+
+def test_own_neighbours_help_and_the_cross_view_helper_runs(small_session):
+    """The default pipeline's neighbour pass (seed 001's penalty, depth-aware warp) beats the
+    single views; the cross-view helper (off by default: it lost) still runs and is recorded."""
+    session, _ = small_session
+    tele = session.cameras[0]
+    r = deblur_pair(session, 1, DualConfig(helpers=True))
+    assert list(r.stages) == ["rotation", "cor", "neighbours", "helpers"]
+    assert r.info["neighbours"] == {"main": 2, "tele": 2}
+    sc = {st: (psnr(im["main"], session.truth.latent[1], border_px=8), psnr(im["tele"], tele.truth_latent[1],
+                                                                             border_px=8))
+          for st, (im, _) in r.stages.items()}
+    assert sc["neighbours"][0] > sc["cor"][0] + 0.5 and sc["neighbours"][1] > sc["cor"][1] + 1.0, sc
+    assert all(0.8 < g < 1.25 for g in r.info["helper_gains"]["tele"])
+
+
+def test_warp_pose_is_the_rotation_homography_without_a_lever():
+    from phonedeblur.align import gyro_homography
+    import cv2
+
+    from phonedeblur.dual.deblur import warp_pose
+    from phonedeblur.motion import quat_to_matrix
+
+    K = CameraModel.from_focal(150.0, 96, 72).K
+    rng = np.random.default_rng(0)
+    img = cv2.GaussianBlur(rng.random((72, 96)).astype(np.float32), (0, 0), 2.0)
+    R_src = quat_to_matrix(quat_from_rotvec(np.array([0.01, -0.02, 0.005])))
+    R_dst = quat_to_matrix(quat_from_rotvec(np.array([-0.005, 0.01, 0.0])))
+    warped, valid = warp_pose(img, K, R_src, R_dst, None, np.zeros((72, 96), np.float32))
+    H = gyro_homography(K, R_dst, R_src)                  # source pixels -> destination pixels
+    ref = cv2.warpPerspective(img, H, (96, 72), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    m = valid > 0
+    assert m.mean() > 0.6 and np.abs(warped - ref)[m].max() < 1e-3
+    # with a lever and a near point the warp moves further than the rotation alone
+    moved, _ = warp_pose(img, K, R_src, R_dst, (0.0, 0.0, 0.1), np.full((72, 96), 2.0, np.float32))
+    assert np.abs(moved - warped)[m].mean() > 0.1 * np.abs(warped - img)[m].mean()

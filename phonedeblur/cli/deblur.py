@@ -18,6 +18,7 @@ from ..recording import TOPIC_GYRO, read_session
 from ._common import (IMAGE_SUFFIXES, add_force_flag, atomic_output, check_output, non_negative_int,
                       number, time_s, add_json_flag, console, err_console, print_json)
 from .deblur_blind import add_arguments as add_blind_arguments, run_blind
+from .deblur_dual import add_arguments as add_dual_arguments, check as check_dual, run_dual
 
 
 def add_parser(sub) -> None:
@@ -54,6 +55,7 @@ def add_parser(sub) -> None:
                    help="also write, for Foxglove, the input and deblurred frame(s) with the tile grid, the blur "
                         "kernels and their blurriness as foxglove.ImageAnnotations (docs/foxglove.md)")
     add_blind_arguments(p)
+    add_dual_arguments(p)
     add_force_flag(p)
     add_json_flag(p)
     p.set_defaults(func=run)
@@ -66,6 +68,9 @@ def _write(path: str, img) -> None:
 
 
 def run(args) -> int:
+    dual = args.all_cameras or args.depth
+    if dual:
+        check_dual(args)
     check_output(args.output, inputs=(args.recording,), force=args.force, directory=args.all,
                  suffixes=None if args.all else IMAGE_SUFFIXES)
     if args.single_out:
@@ -87,6 +92,8 @@ def run(args) -> int:
                             gamma=args.gamma, align_config=replace(AlignConfig(), detector=args.detector))
     if args.blind:
         return run_blind(args, session, "requested", _write)
+    if dual:
+        return run_dual(args, session, report, _write)
     if args.fallback == "blind" and len(session.gyro) < 2:
         why = (f"the recording has {len(session.gyro)} gyro samples" if report.counts.get(TOPIC_GYRO)
                else f"the recording has no {TOPIC_GYRO} topic (frames only)")

@@ -74,6 +74,14 @@ def run(args) -> int:
                   f"{len(g['gaps'])} gap(s)")
     console.print(f"calib     {c['source']}: td {c['td_ms']:.3f} ms, focal {c['focal_px']:.2f} px, "
                   f"readout {c['readout_ms']:.3f} ms, bias {[round(b, 5) for b in c['bias_rad_s']]} rad/s")
+    for cam2 in s["cameras"]:
+        ff, cc, K = cam2["frames"], cam2["calibration"], cam2["K"]
+        console.print(f"camera    {cam2['name']}: {cam2['width']}x{cam2['height']}  fx={K[0][0]:.2f} fy={K[1][1]:.2f} "
+                      f"cx={K[0][2]:.2f} cy={K[1][2]:.2f}, at {[round(v, 4) for v in cam2['t_main_cam_m']]} m from "
+                      f"the main camera{'' if cam2['R_main_cam'] == [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]] else ' (rotated)'}")
+        console.print(f"          {ff['count']} frames at {ff['rate_hz']:.2f} Hz, exposure {ff['exposure_ms']} ms, "
+                      f"readout {ff['readout_ms']} ms; calib {cc['source']}: td {cc['td_ms']:.3f} ms, focal "
+                      f"{cc['focal_px']:.2f} px, readout {cc['readout_ms']:.3f} ms")
     if s["ground_truth"]:
         gt = s["ground_truth"]
         console.print(f"truth     td {gt['td_ms']:.3f} ms, focal {gt['focal_px']:.2f} px, readout "

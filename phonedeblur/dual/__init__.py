@@ -9,4 +9,8 @@ rotation in the hand. Modules:
 * :mod:`.deblur` — kernels, depth between the views, the joint pipeline and its ablation.
 """
 
-__all__: list[str] = []
+#: The centre of rotation assumed when none is given (main camera frame, metres): 10 cm
+#: behind the main lens, the middle of the 5–15 cm of a hand-held phone (wrist, elbow).
+DEFAULT_PIVOT_M = (0.0, 0.0, -0.10)
+
+__all__ = ["DEFAULT_PIVOT_M"]

@@ -44,8 +44,9 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
+from . import DEFAULT_PIVOT_M
 from ..deconv import DeconvConfig, deconvolve_tiles, estimate_noise_std
-from ..errors import ValidationError
+from ..errors import PhonedeblurError, ValidationError
 from ..kernels import KernelConfig, TileKernels, blurriness, choose_tile_grid, kernel_spread_px, render_kernels
 from ..model import Calibration, Frame, Session
 from ..motion import OrientationTrack, orientation_track
@@ -69,7 +70,19 @@ class DualConfig:
         Depth-variant kernels from the centre of rotation and the estimated depth (seed
         000, eq. 12). False: pure-rotation kernels (the one-camera model).
     helpers : bool
-        Each view a helper of the other in a last multi-frame pass (depth-aware warp).
+        Each view also a helper of the other in the last multi-frame pass (depth-aware
+        warp, occlusion and agreement masks, gain-matched, the wide only below its own
+        resolution in the tele). Off by default: it lost on every tuning session (seeds
+        100–102 of :func:`~phonedeblur.dual.simulate.varied_config`: −0.02 to −0.40 dB per
+        view at ``cross_weight`` 1, −0.01 to −0.16 dB at 0.25, against the own neighbours
+        alone) and on the benchmark (``benchmarks/bench_dual.py``, ``+help`` column): the
+        wide holds nothing finer than its pixels (2.5 tele pixels), and below that the
+        tele's own estimate is already as good as the true wide warped onto it.
+    neighbours : int
+        Frames of the same lens, nearest in time, also used as helpers (seed 001's
+        multi-frame penalty; 0: none). Default 2 (the one-camera pipeline uses 4).
+    cross_weight : float
+        Factor on the other view's helper weight (``1/`` its blur in this view's pixels).
     pivot_m : (3,)
         Centre of rotation in the main camera's frame (m). Assumed (a recording carries
         none): 10 cm behind the main lens, the middle of the 5–15 cm of a hand-held phone.
@@ -89,8 +102,10 @@ class DualConfig:
 
     prior: bool = True
     cor: bool = True
-    helpers: bool = True
-    pivot_m: tuple = (0.0, 0.0, -0.10)
+    helpers: bool = False
+    neighbours: int = 2
+    cross_weight: float = 1.0
+    pivot_m: tuple = DEFAULT_PIVOT_M
     depth_range_m: tuple = (0.5, 50.0)
     block_px: int = 5
     depth_bins: int = 8
@@ -106,9 +121,9 @@ class DualConfig:
         p = np.asarray(self.pivot_m, dtype=np.float64)
         if p.shape != (3,) or not np.all(np.isfinite(p)):
             raise ValidationError(f"DualConfig.pivot_m must be 3 finite values (m), got {self.pivot_m}")
-        if self.block_px < 1 or self.block_px % 2 == 0 or self.depth_bins < 1 or self.mu < 0:
+        if self.block_px < 1 or self.block_px % 2 == 0 or self.depth_bins < 1 or self.mu < 0 or self.neighbours < 0:
             raise ValidationError(f"DualConfig: block_px {self.block_px} odd >= 1, "
-                                  f"depth_bins {self.depth_bins} >= 1, mu {self.mu} >= 0 needed")
+                                  f"depth_bins {self.depth_bins} >= 1, mu {self.mu} >= 0, neighbours {self.neighbours} >= 0 needed")
 
 
 @dataclass(frozen=True)
@@ -124,6 +139,7 @@ class Lens:
     calibration: Calibration
     track: OrientationTrack
     position_m: np.ndarray
+    frames: tuple = ()
 
 
 @dataclass
@@ -143,8 +159,9 @@ class DualResult:
         What was assumed and measured (pivot, depth range, bins used, helper gains...).
     stages : dict[str, (images, inverse_depth)]
         The result after each pass of :func:`deblur_pair`, in order: ``"rotation"``
-        (pure-rotation kernels), ``"cor"`` (depth-variant kernels), ``"helpers"`` (each view
-        helped by the other); the last is ``images``/``inverse_depth``.
+        (pure-rotation kernels), ``"cor"`` (depth-variant kernels), ``"neighbours"`` (each
+        view helped by its own lens's neighbouring frames), ``"helpers"`` (by those and the
+        other view); the last is ``images``/``inverse_depth``.
     """
 
     images: dict
@@ -392,17 +409,19 @@ def session_lenses(session: Session, sequence: int | None = None, *, tele: str |
     other_frame = stream.frame_by_sequence(sequence)
     R = session.device.R_cam_imu
     main = Lens("main", main_frame, session.camera_for().K, session.calibration,
-                orientation_track(session.gyro, session.calibration, R), np.zeros(3))
+                orientation_track(session.gyro, session.calibration, R), np.zeros(3), session.frames)
     other = Lens(stream.name, other_frame, stream.camera_for().K, stream.calibration,
-                 orientation_track(session.gyro, stream.calibration, R), stream.t_main_cam_m.copy())
+                 orientation_track(session.gyro, stream.calibration, R), stream.t_main_cam_m.copy(), stream.frames)
     return main, other
 
 
-def _deconv_config(config: DualConfig, frame: Frame, noise_std: float) -> DeconvConfig:
+def _deconv_config(config: DualConfig, frame: Frame, noise_std: float, base: DeconvConfig | None = None
+                   ) -> DeconvConfig:
     """The one-camera pipeline's λ rule (``lambda_per_noise`` "auto" by JPEG quality)."""
-    if config.deconv.lam is not None:
-        return config.deconv
-    return replace(config.deconv, lam=lambda_per_noise_for(frame.jpeg_quality) / max(noise_std, 1e-4))
+    base = config.deconv if base is None else base
+    if base.lam is not None:
+        return base
+    return replace(base, lam=lambda_per_noise_for(frame.jpeg_quality) / max(noise_std, 1e-4))
 
 
 def _gain_matched(helper: np.ndarray, target: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, list]:
@@ -418,14 +437,27 @@ def _gain_matched(helper: np.ndarray, target: np.ndarray, valid: np.ndarray) -> 
 
 
 def _deblur_view(lens: Lens, B: np.ndarray, t_ref: int, lever, inverse_depth, config: DualConfig, noise_std,
-                 *, helper=None, helper_mask=None, main_estimate=None, info=None) -> np.ndarray:
-    """One view: pure rotation, or one deconvolution per occupied depth bin composited by depth."""
-    dc = _deconv_config(config, lens.frame, noise_std)
-    kw = {} if helper is None else dict(helpers=[helper], helper_masks=[helper_mask], main_estimate=main_estimate)
-    if helper is not None:
-        dc = replace(dc, mu=config.mu)
+                 *, helpers=None, main_estimate=None, info=None, deconv: DeconvConfig | None = None) -> np.ndarray:
+    """One view: pure rotation, or one deconvolution per occupied depth bin composited by depth.
+
+    ``helpers``: ``(images, masks, weights)`` of the multi-frame penalty (weights are
+    scalars ``μ_i``; the view's own estimate gets the share they leave,
+    :func:`~phonedeblur.guard.helper_weights`, as in the one-camera pipeline)."""
+    dc = _deconv_config(config, lens.frame, noise_std, deconv)
     grid = choose_tile_grid(lens.track, lens.K, lens.frame, readout_ns=lens.calibration.readout_ns,
                             t_ref_ns=t_ref, config=config.kernels)
+    kw = {}
+    if helpers:
+        from ..guard import helper_weights
+
+        images, masks, mus = (list(x) for x in zip(*helpers))
+        b0 = lens_kernels(lens, t_ref_ns=t_ref, grid=grid, config=config.kernels).blurriness
+        weights, mu_main = helper_weights([np.full(grid.shape, m) for m in mus], b0)
+        if mu_main is not None:
+            images, weights = images + [main_estimate], weights + [mu_main]
+            masks = masks + [np.ones(B.shape[:2], np.float32)]
+        kw = dict(helpers=images, helper_masks=masks, helper_weights=weights, main_estimate=main_estimate)
+        dc = replace(dc, mu=config.mu)
     if lever is None or inverse_depth is None:
         tk = lens_kernels(lens, t_ref_ns=t_ref, grid=grid, config=config.kernels)
         return deconvolve_tiles(B, tk.grid, tk.kernels, dc, noise_std=noise_std, **kw)
@@ -440,6 +472,99 @@ def _deblur_view(lens: Lens, B: np.ndarray, t_ref: int, lever, inverse_depth, co
     if info is not None:
         info.setdefault("depth_bins_used_m", {})[lens.name] = [round(1.0 / centres[j], 2) for j in used]
     return out
+
+
+def warp_pose(image: np.ndarray, K: np.ndarray, R_src: np.ndarray, R_dst: np.ndarray, lever_m,
+              inverse_depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Warp a latent of one lens at pose ``R_src`` to the same lens's pose ``R_dst`` (depth-aware).
+
+    The lens centre is ``c = P + R·a`` (``a = lever_m``, its lever arm about the pivot;
+    None: pure rotation), so ``c_dst − c_src = (R_dst − R_src) a`` and a destination pixel
+    ``p`` at inverse depth ``ρ`` is seen in the source along
+    ``R_srcᵀ R_dst K⁻¹ p̃ + ρ R_srcᵀ (R_dst − R_src) a``. Unknown depths (``nan``) take the
+    median. Returns the warped image and its valid mask (float32, eroded by 2 px).
+    """
+    h, w = inverse_depth.shape
+    uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    rays = np.stack([uu, vv, np.ones_like(uu)], -1) @ np.linalg.inv(K).T
+    M = R_src.T @ R_dst
+    X = rays @ M.T
+    if lever_m is not None:
+        fill = float(np.nanmedian(inverse_depth)) if np.isfinite(inverse_depth).any() else 0.0
+        rho = np.nan_to_num(inverse_depth.astype(np.float64), nan=fill)
+        X = X + rho[..., None] * (R_src.T @ (R_dst - R_src) @ np.asarray(lever_m, np.float64))[None, None, :]
+    mx = (K[0, 0] * X[..., 0] + K[0, 1] * X[..., 1]) / X[..., 2] + K[0, 2]
+    my = K[1, 1] * X[..., 1] / X[..., 2] + K[1, 2]
+    mx, my = mx.astype(np.float32), my.astype(np.float32)
+    out = cv2.remap(np.asarray(image, np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    hs, ws = image.shape[:2]
+    valid = ((mx >= 2) & (mx <= ws - 3) & (my >= 2) & (my <= hs - 3)).astype(np.float32)
+    return out, valid
+
+
+def _neighbour_helpers(lens: Lens, estimate: np.ndarray, t_ref: int, lever, inverse_depth, config: DualConfig,
+                       resp: GammaResponse, noise_std: float) -> list:
+    """Up to ``config.neighbours`` frames of the same lens nearest in time, each deblurred alone
+    (pure-rotation kernels at its own mid-exposure, :data:`~phonedeblur.pipeline.HELPER_DECONV`'s
+    fast β schedule), warped to the view's pose through its depth (:func:`warp_pose`), masked
+    where it disagrees (:func:`_agreement`); weight ``1/blurriness`` (seed 001)."""
+    from ..pipeline import HELPER_DECONV
+
+    if not config.neighbours:
+        return []
+    frames = [f for f in lens.frames if f.sequence != lens.frame.sequence]
+    frames.sort(key=lambda f: abs(f.timestamp_ns - lens.frame.timestamp_ns))
+    out = []
+    R_dst = lens.track.matrix_at(float(t_ref))
+    for f in frames[:config.neighbours]:
+        ln = replace(lens, frame=f)
+        t_j = f.mid_exposure_ns(lens.calibration.readout_ns)
+        try:
+            tk = lens_kernels(ln, t_ref_ns=t_j, config=config.kernels)
+        except PhonedeblurError as e:           # gyro does not cover it, kernel too large...
+            log.info("%s frame %d: not a helper: %s", lens.name, f.sequence, e)
+            continue
+        Bj = resp.to_linear(f.image)
+        dc = _deconv_config(config, f, noise_std, replace(HELPER_DECONV, **{
+            k: getattr(config.deconv, k) for k in ("alpha", "lam", "boundary", "workers", "tile_threads")}))
+        Ij = deconvolve_tiles(Bj, tk.grid, tk.kernels, dc, noise_std=noise_std)
+        warped, valid = warp_pose(Ij, lens.K, lens.track.matrix_at(float(t_j)), R_dst, lever, inverse_depth)
+        mask = valid * _agreement(estimate, warped, valid, resp, 0.0)
+        out.append((warped, mask, 1.0 / max(float(tk.blurriness.mean()), 1e-6)))
+    return out
+
+
+def _cross_helpers(main: Lens, other: Lens, I: dict, rho: dict, config: DualConfig, resp: GammaResponse,
+                   info: dict) -> dict:
+    """Each view's helper from the other view: warped through the depth (:func:`warp_between`),
+    masked where occluded (:func:`_visible`) or disagreeing (:func:`_agreement`), gain-matched;
+    for the finer view (the tele) only below the coarser view's resolution (its own estimate
+    above). Weight: ``1/`` the other view's blur in this view's pixels (its mean kernel
+    blurriness scaled by the focal ratio, at least 1 such pixel)."""
+    ratio = other.K[0, 0] / main.K[0, 0]
+    h_t, v_t = warp_between(I[main.name], main.K, other.K, other.position_m, rho[other.name])
+    h_m, v_m = warp_between(I[other.name], other.K, main.K, -other.position_m, rho[main.name],
+                            prefilter_sigma=0.5 * ratio)
+    v_m = v_m * np.isfinite(rho[main.name])
+    v_t = v_t * _visible(rho[other.name], rho[main.name], other.K, main.K, other.position_m, config)
+    v_m = v_m * _visible(rho[main.name], rho[other.name], main.K, other.K, -other.position_m, config)
+    v_t = v_t * _agreement(I[other.name], h_t, v_t, resp, 0.5 * ratio)
+    v_m = v_m * _agreement(I[main.name], h_m, v_m, resp, 0.0)
+    h_t, g_t = _gain_matched(h_t, I[other.name], v_t)
+    h_m, g_m = _gain_matched(h_m, I[main.name], v_m)
+    # the wide has no detail finer than its own pixels: in the tele's target its band
+    # below that, the tele's own single-view estimate above it
+    h_t = h_t + (I[other.name] - cv2.GaussianBlur(I[other.name], (0, 0), 0.5 * ratio))
+    info["helper_gains"] = {other.name: g_t, main.name: g_m}
+    blur = {}
+    for ln in (main, other):
+        t = main.frame.mid_exposure_ns(main.calibration.readout_ns) if config.prior else \
+            ln.frame.mid_exposure_ns(ln.calibration.readout_ns)
+        blur[ln.name] = float(lens_kernels(ln, t_ref_ns=t, config=config.kernels).blurriness.mean())
+    mu_t = 1.0 / max(blur[main.name] * ratio, ratio)        # the wide's blur, in tele pixels
+    mu_m = 1.0 / max(blur[other.name] / ratio, 1.0)        # the tele's blur, in wide pixels
+    c = float(config.cross_weight)
+    return {other.name: (h_t, v_t, c * mu_t), main.name: (h_m, v_m, c * mu_m)}
 
 
 def _visible(rho_dst: np.ndarray, rho_src: np.ndarray, K_dst, K_src, baseline_m, config: DualConfig,
@@ -543,29 +668,23 @@ def deblur_pair(session: Session, sequence: int | None = None, config: DualConfi
                                    noise[ln.name], info=info) for ln in lenses}
         rho = depth(I[main.name], I[other.name])
         record("cor")
+    if config.neighbours or config.helpers:
+        own = {ln.name: _neighbour_helpers(ln, I[ln.name], t_ref[ln.name], lever[ln.name] if config.cor else None,
+                                           rho[ln.name], config, resp, noise[ln.name]) for ln in lenses}
+        info["neighbours"] = {n: len(h) for n, h in own.items()}
+    if config.neighbours:
+        J = {ln.name: _deblur_view(ln, B[ln.name], t_ref[ln.name], lever[ln.name],
+                                   rho[ln.name] if config.cor else None, config, noise[ln.name],
+                                   helpers=own[ln.name], main_estimate=I[ln.name]) if own[ln.name] else I[ln.name]
+             for ln in lenses}
+        stages["neighbours"] = ({n: resp.to_display_u8(np.clip(i, 0, None)) for n, i in J.items()}, dict(rho))
     if config.helpers:
-        ratio = other.K[0, 0] / main.K[0, 0]
-        # the tele helped by the wide (upsampled) and the wide by the tele (low-passed first)
-        h_t, v_t = warp_between(I[main.name], main.K, other.K, other.position_m, rho[other.name])
-        h_m, v_m = warp_between(I[other.name], other.K, main.K, -other.position_m, rho[main.name],
-                                prefilter_sigma=0.5 * ratio)
-        v_m = v_m * np.isfinite(rho[main.name])
-        v_t = v_t * _visible(rho[other.name], rho[main.name], other.K, main.K, other.position_m, config)
-        v_m = v_m * _visible(rho[main.name], rho[other.name], main.K, other.K, -other.position_m, config)
-        v_t = v_t * _agreement(I[other.name], h_t, v_t, resp, 0.5 * ratio)
-        v_m = v_m * _agreement(I[main.name], h_m, v_m, resp, 0.0)
-        h_t, g_t = _gain_matched(h_t, I[other.name], v_t)
-        h_m, g_m = _gain_matched(h_m, I[main.name], v_m)
-        # the wide has no detail finer than its own pixels: in the tele's target its band
-        # below that, the tele's own single-view estimate above it
-        sigma_t = 0.5 * ratio
-        h_t = h_t + (I[other.name] - cv2.GaussianBlur(I[other.name], (0, 0), sigma_t))
-        info["helper_gains"] = {other.name: g_t, main.name: g_m}
+        cross = _cross_helpers(main, other, I, rho, config, resp, info)
         helped = {}
-        for ln, h, v in ((main, h_m, v_m), (other, h_t, v_t)):
+        for ln in lenses:
             helped[ln.name] = _deblur_view(ln, B[ln.name], t_ref[ln.name], lever[ln.name],
                                            rho[ln.name] if config.cor else None, config, noise[ln.name],
-                                           helper=h, helper_mask=v, main_estimate=I[ln.name])
+                                           helpers=own[ln.name] + [cross[ln.name]], main_estimate=I[ln.name])
         I = helped      # the depth stays that of the views deblurred apart: fused views share content
         record("helpers")
     images, rho = stages[next(reversed(stages))]
@@ -604,5 +723,5 @@ def depth_psnr(inverse_depth: np.ndarray, true_depth_m: np.ndarray, *, border_px
     return float(10 * np.log10(1.0 / max(mse, 1e-12)))
 
 
-__all__ = ["DualConfig", "DualResult", "Lens", "blurred_pair", "deblur_pair", "depth_psnr", "lens_kernels",
+__all__ = ["DualConfig", "DualResult", "Lens", "warp_pose", "blurred_pair", "deblur_pair", "depth_psnr", "lens_kernels",
            "plane_homography", "stereo_depth", "session_lenses", "warp_between"]
