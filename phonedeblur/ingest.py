@@ -46,6 +46,7 @@ from recorder_protocol import CameraCalibration, FrameInfo
 from .errors import PhonedeblurError, RecordingError, ValidationError
 from .model import Calibration, CameraModel, CameraStream, DeviceInfo, Frame, GroundTruth, GyroSeries, Session
 from .recording import (
+    FILE_TOPICS,
     MAX_CAMERAS,
     MAX_IMAGE_PIXELS,
     META_CAMERAS,
@@ -295,7 +296,7 @@ class SessionAssembler:
         split = split_camera_topic(topic)
         if split is not None:
             return self._stream_add(split, topic, data, log_time_ns, schema_name)
-        cls = TOPICS.get(topic)
+        cls = TOPICS.get(topic) or FILE_TOPICS.get(topic)
         if topic in VIEW_TOPICS:  # derived for Foxglove; the data come from the format topics
             self.report.counts[topic] = self.report.counts.get(topic, 0) + 1
             return None

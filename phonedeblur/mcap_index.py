@@ -46,6 +46,7 @@ from recorder_protocol import CompressedImage
 
 from .model import Session
 from .recording import (
+    FILE_TOPICS,
     MAX_RECORD_BYTES,
     MCAP_MAGIC,
     TOPIC_IMAGE,
@@ -271,7 +272,7 @@ def _read_indexed(path: str, f: BinaryIO, size: int, limits, report: ReadReport)
         topic, schema = ch.topic, schemas.get(ch.schema_id, "")
         split = split_camera_topic(topic)
         base = topic if split is None else split[1]     # a further camera's topic reads like the main one's
-        if base not in TOPICS:   # views and foreign topics: the ingest only counts them
+        if base not in TOPICS and base not in FILE_TOPICS:   # views and foreign topics: the ingest only counts them
             asm.add(topic, b"", log_time, schema)
             continue
         at = bases[ci] + off

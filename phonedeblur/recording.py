@@ -105,6 +105,10 @@ TOPICS = {
     TOPIC_TRUTH_LATENT: CompressedImage,
     TOPIC_TRUTH_GYRO: GyroBatch,
     TOPIC_TRUTH_CALIBRATION: SyncCalibration,
+}
+#: topic → message class of the topics only files carry (simulator truth the live link has
+#: no message type for): read and written like :data:`TOPICS`.
+FILE_TOPICS = {
     TOPIC_TRUTH_DEPTH: CompressedImage,
 }
 #: suffix of a further camera's topic → the main camera's topic it mirrors (same schema).
@@ -142,11 +146,11 @@ def split_camera_topic(topic: str) -> tuple[str, str] | None:
 
 
 def topic_class(topic: str):
-    """Message class of a format topic (a further camera's too), None if not one."""
-    cls = TOPICS.get(topic)
+    """Message class of a format topic (a further camera's too, a file-only one), None if not one."""
+    cls = TOPICS.get(topic) or FILE_TOPICS.get(topic)
     if cls is None:
         split = split_camera_topic(topic)
-        cls = TOPICS[split[1]] if split else None
+        cls = (TOPICS.get(split[1]) or FILE_TOPICS.get(split[1])) if split else None
     return cls
 #: topic → message class of the views for Foxglove (written by :class:`RecordingWriter`,
 #: counted but never decoded by :func:`read_session`; not part of the live link).
@@ -1082,7 +1086,7 @@ def _finish_read(asm, report: ReadReport, decode: bool, require_gyro: bool = Tru
 
 
 __all__ = [
-    "CAMERAS_PREFIX", "CAMERA_TOPIC_SUFFIXES", "MAX_CAMERAS", "META_CAMERAS", "TOPIC_TRUTH_DEPTH", "camera_topic",
+    "CAMERAS_PREFIX", "CAMERA_TOPIC_SUFFIXES", "FILE_TOPICS", "MAX_CAMERAS", "META_CAMERAS", "TOPIC_TRUTH_DEPTH", "camera_topic",
     "cameras_to_metadata", "metadata_to_extrinsics", "split_camera_topic", "topic_class",
     "DEFAULT_CHUNK_SIZE", "ImageHeader", "MAX_IMAGE_PIXELS", "MAX_RECORD_BYTES", "check_image_header",
     "image_header", "FORMAT_NAME", "FORMAT_VERSION", "GYRO_BATCH", "IMU_FRAME_ID", "MCAP_MAGIC",

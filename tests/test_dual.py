@@ -328,3 +328,26 @@ def test_warp_pose_is_the_rotation_homography_without_a_lever():
     # with a lever and a near point the warp moves further than the rotation alone
     moved, _ = warp_pose(img, K, R_src, R_dst, (0.0, 0.0, 0.1), np.full((72, 96), 2.0, np.float32))
     assert np.abs(moved - warped)[m].mean() > 0.1 * np.abs(warped - img)[m].mean()
+
+
+def test_simulate_dual_writes_a_strictly_ordered_two_camera_recording(tmp_path, capsys):
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from phonedeblur.cli import main
+    from phonedeblur.recording import read_session
+
+    out = tmp_path / "d.mcap"
+    assert main(["simulate", "--dual", "-o", str(out), "--seed", "1", "--frames", "1", "--json"]) == 0
+    s, report = read_session(out)
+    assert [c.name for c in s.cameras] == ["tele"] and len(s.frames) == len(s.cameras[0].frames) == 1
+    assert report.problems == []
+    exe = shutil.which("pymcap-cli") or str(Path(sys.executable).parent / "pymcap-cli")
+    r = subprocess.run([exe, "doctor", "--strict-message-order", str(out)], capture_output=True, text=True,
+                       timeout=300, env={"COLUMNS": "200", "PATH": str(Path(sys.executable).parent)})
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    capsys.readouterr()
+    assert main(["simulate", "--dual", "-o", str(tmp_path / "e.mcap"), "--width", "100"]) == 2
+    assert "--width does not apply with --dual" in capsys.readouterr().err

@@ -36,13 +36,49 @@ def add_parser(sub) -> None:
     p.add_argument("--jpeg-quality", type=number(1, 100, integer=True), default=d.jpeg_quality, help="JPEG quality of the frames (1-100)")
     p.add_argument("--latent-frames", type=non_negative_int, default=0,
                    help="store sharp latent images for this many middle frames only (default 0: all)")
+    p.add_argument("--dual", action="store_true",
+                   help="a dual-lens phone instead (wide 26 mm-eq + tele 77 mm-eq, 1-2 cm apart, a scene of depth "
+                        "layers, a centre of rotation in the hand: phonedeblur.dual.simulate.varied_config of "
+                        "--seed; --scene sets the background); only --seed, --scene and --frames apply")
     add_force_flag(p)
     add_json_flag(p)
     p.set_defaults(func=run)
 
 
+def _run_dual(args) -> int:
+    from ..dual.simulate import simulate_dual_session, varied_config
+    from ..errors import PhonedeblurError
+
+    d = SimConfig()
+    for opt, value, default in (("--width", args.width, d.width), ("--height", args.height, d.height),
+                                ("--fps", args.fps, d.fps), ("--exposure-ms", args.exposure_ms, d.exposure_ns / 1e6),
+                                ("--readout-ms", args.readout_ms, d.readout_ns / 1e6),
+                                ("--focal-px", args.focal_px, d.focal_px), ("--shake-scale", args.shake_scale, 1.0),
+                                ("--nominal-focal-px", args.nominal_focal_px, None)):
+        if value != default:
+            raise PhonedeblurError(f"{opt} does not apply with --dual (each lens has its own; see "
+                                   f"phonedeblur.dual.simulate.DualSimConfig)")
+    _, cfg = varied_config(args.seed)
+    cfg = replace(cfg, n_frames=args.frames)
+    session, encoded = simulate_dual_session(args.scene, cfg, rng=args.seed)
+    with atomic_output(args.output) as tmp:
+        write_session(tmp, session, encoded_frames=encoded[cfg.wide.name],
+                      camera_encoded={cfg.tele.name: encoded[cfg.tele.name]})
+    summary = {"output": args.output, "frames": len(session.frames), "gyro_samples": len(session.gyro),
+               "scene": args.scene, "seed": args.seed, "cameras": ["main"] + [c.name for c in session.cameras]}
+    if args.json:
+        print_json(summary)
+    else:
+        console.print(f"wrote {args.output}: {len(session.frames)} frame pairs ({cfg.wide.name} "
+                      f"{cfg.wide.width}x{cfg.wide.height}, {cfg.tele.name} {cfg.tele.width}x{cfg.tele.height}), "
+                      f"{len(session.gyro)} gyro samples, scene {args.scene}, seed {args.seed}")
+    return 0
+
+
 def run(args) -> int:
     check_output(args.output, force=args.force, suffixes=(".mcap",))
+    if args.dual:
+        return _run_dual(args)
     cfg = replace(SimConfig(), width=args.width, height=args.height, fps=args.fps, n_frames=args.frames,
                   exposure_ns=int(args.exposure_ms * 1e6), readout_ns=int(args.readout_ms * 1e6),
                   td_ns=int(args.td_ms * 1e6), focal_px=args.focal_px,

@@ -288,8 +288,9 @@ def stereo_depth(main: np.ndarray, other: np.ndarray, K_main, K_other, baseline_
     least-squares disparity filter guided by the other view at full resolution
     (``cv2.ximgproc``, Min et al. 2014; λ = ``wls_lambda``, σ = ``wls_sigma``; 0 turns it
     off). On the simulator's sharp truth pairs it raised the depth PSNR from 14–16 to
-    19–21 dB (2 sessions); λ 8000 is OpenCV's suggested value, σ 1.0 between the 0.8 and
-    1.5 tried. Pixels left invalid take the nearest valid value along their row; then a
+    19–21 dB (2 sessions of the default ``DualSimConfig``, seeds 0 and 1 — not the
+    benchmark's ``varied_config`` scenes); λ 8000 is OpenCV's suggested value, σ 1.0
+    between the 0.8 and 1.5 tried. Pixels left invalid take the nearest valid value along their row; then a
     5×5 median.
 
     Returns
@@ -628,10 +629,13 @@ def deblur_pair(session: Session, sequence: int | None = None, config: DualConfi
     2. inverse depth of the tele view by :func:`stereo_depth`, carried to the main
        view by :func:`_main_inverse_depth`;
     3. with ``cor``: both views deblurred again with depth-variant kernels (each lens's
-       lever arm about :attr:`DualConfig.pivot_m`), one deconvolution per occupied depth bin;
-    4. with ``helpers``: each view deblurred once more with the other, warped through the
-       depth (:func:`warp_between`) and gain-matched, as the multi-frame penalty's helper;
-    5. depth again from the final pair.
+       lever arm about :attr:`DualConfig.pivot_m`), one deconvolution per occupied depth
+       bin, and the depth estimated again from them (the result's depth);
+    4. with ``neighbours``: each view deblurred once more with its own lens's nearest frames
+       as helpers of the multi-frame penalty (:func:`warp_pose` through the depth);
+    5. with ``helpers``: with the other view as a further helper (:func:`warp_between`,
+       occlusion and agreement masks, gain-matched). Images after 4 and 5 are not used for
+       depth again: they share content.
 
     Returns
     -------
