@@ -1,6 +1,7 @@
 """Blind rolling-shutter deblurring (seed 000) against the gyro oracle and the block-wise ablation.
 
     python benchmarks/bench_blind.py quality [--size 400] [--motions 5] [--scenes astronaut coffee chelsea camera]
+                                             [--seed 0] [--methods blockwise truth_mdf ...] [--config JSON]
     python benchmarks/bench_blind.py speed   [--sizes 400 800]
     python benchmarks/bench_blind.py real    [--out DIR] [RECORDING ...]
 
@@ -88,7 +89,7 @@ def quality(args) -> None:
             meta["blur_px"] = centre_blur_px(m, f)
             score = lambda img: aligned_psnr(img, ref, border_px=24)[0]  # noqa: E731
             res = {"blurred": score(f.image)}
-            cfg = BlindConfig()
+            cfg = BlindConfig(**json.loads(args.config))
             t0 = time.perf_counter()
             b = deblur_frame_blind(s, 1, cfg)
             meta["blind_s"] = time.perf_counter() - t0
@@ -141,28 +142,44 @@ def quality(args) -> None:
         Path(args.json).write_text(json.dumps(rows, indent=1))
 
 
+def _timed(fn):
+    """``(result, wall s, CPU s)``: the CPU time (all threads of this process) is what the
+    work cost; the wall time also counts waiting for the cores others hold (load average)."""
+    w0, c0 = time.perf_counter(), time.process_time()
+    out = fn()
+    return out, time.perf_counter() - w0, time.process_time() - c0
+
+
 def speed(args) -> None:
+    import os
+
+    from phonedeblur.blind import estimate_mdf
     from phonedeblur.deconv import DeconvConfig
 
-    print("size  ego-motion s (seed)   latent s (seed)   fast latent s (β×16)   PSNR blind / fast latent   blocks"
-          "  [this machine: 2 shared cores, noisy]")
+    print("[this machine: 2 shared cores; wall times count waiting for the cores (load average shown), "
+          "CPU = all threads of this process]")
+    print("size  blocks  ego-motion wall/CPU s (seed)  latent wall/CPU s (seed)  fast latent β×16 wall/CPU s  "
+          "PSNR blind / fast latent  load")
     for size in args.sizes:
         s, meta = make_session("astronaut", 2, size, target_blur_px=20.0)
         cfg = BlindConfig()
-        r = deblur_frame_blind(s, 1, cfg)
         f = s.frames[1]
         lin = GammaResponse(2.2).to_linear(f.image)
-        t0 = time.perf_counter()
-        fast, *_ = final_latent(lin, r.mdf, replace(cfg, final_deconv=DeconvConfig(beta_rate=16.0)),
-                                lam=lambda_per_noise_for(f.jpeg_quality) / max(r.noise_std, 1e-4), noise_std=r.noise_std)
-        t_fast = time.perf_counter() - t0
+        K = s.camera.with_focal(s.calibration.focal_px).K
+        est, t_ego, c_ego = _timed(lambda: estimate_mdf(lin, K, f.exposure_ns, f.readout_ns, cfg))
+        from phonedeblur.deconv import estimate_noise_std
+        noise = estimate_noise_std(lin)
+        lam = lambda_per_noise_for(f.jpeg_quality) / max(noise, 1e-4)
+        (lat, *_), t_lat, c_lat = _timed(lambda: final_latent(lin, est.mdf, cfg, lam=lam, noise_std=noise))
+        fast_cfg = replace(cfg, final_deconv=DeconvConfig(beta_rate=16.0))
+        (fast, *_), t_fast, c_fast = _timed(lambda: final_latent(lin, est.mdf, fast_cfg, lam=lam, noise_std=noise))
         ref = s.truth.latent[1]
-        p_def = aligned_psnr(r.image, ref, border_px=24)[0]
+        p_def = aligned_psnr(GammaResponse(2.2).to_display_u8(lat), ref, border_px=24)[0]
         p_fast = aligned_psnr(GammaResponse(2.2).to_display_u8(fast), ref, border_px=24)[0]
         seed = SEED_TABLE.get(size, (float("nan"), float("nan")))
-        print(f"{size:>4}  {r.timings_s['ego_motion']:6.2f} ({seed[0]:.2f})  ratio {r.timings_s['ego_motion'] / seed[0]:.2f}"
-              f"   {r.timings_s['latent']:5.2f} ({seed[1]:.2f})  ratio {r.timings_s['latent'] / seed[1]:.2f}"
-              f"   {t_fast:5.2f}  ratio {t_fast / seed[1]:.2f}   {p_def:.2f} / {p_fast:.2f}   {r.mdf.n_blocks}")
+        print(f"{size:>4}  {est.mdf.n_blocks:>6}  {t_ego:6.2f} / {c_ego:6.2f} ({seed[0]:.2f})"
+              f"        {t_lat:5.2f} / {c_lat:5.2f} ({seed[1]:.2f})       {t_fast:5.2f} / {c_fast:5.2f}"
+              f"                   {p_def:.2f} / {p_fast:.2f}              {os.getloadavg()[0]:.1f}", flush=True)
 
 
 def real(args) -> None:
@@ -217,8 +234,10 @@ def main() -> None:
     q.add_argument("--json", help="write the rows here")
     q.add_argument("--seed", type=int, default=0,
                    help="0: the report set; another value draws other shakes (a disjoint set to check on)")
-    q.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS,
-                   help="which methods to run besides blurred and blind (default all)")
+    q.add_argument("--methods", nargs="*", default=list(METHODS), choices=METHODS,
+                   help="which methods to run besides blurred and blind (default all; none: blind alone)")
+    q.add_argument("--config", default="{}",
+                   help='BlindConfig fields as JSON for blind and blockwise, e.g. \'{"alternations": 3}\'')
     sp = sub.add_parser("speed")
     sp.add_argument("--sizes", type=int, nargs="+", default=[400, 800])
     r = sub.add_parser("real")

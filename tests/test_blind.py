@@ -174,3 +174,77 @@ def test_cli_fallback_when_the_gyro_misses_the_frames(case, tmp_path, capsys):
     assert main(["deblur", str(rec), "-o", str(out), "--frame", "1", "--json", "--fallback", "blind"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["method"] == "blind" and "1 gyro samples" in summary["reason"] and out.exists()
+
+
+def test_l0_latent_restores_step_edges():
+    """Xu et al. 2013's L0 latent of a blurred piecewise-constant image has its step edges
+    back: far closer to the sharp image and with far fewer non-zero gradients than the input."""
+    import scipy.fft as sfft
+
+    from phonedeblur.blind.latent import _psf2otf, l0_deconvolve, l0_deconvolve_tiles
+    from phonedeblur.tiles import TileGrid
+    rng = np.random.default_rng(3)
+    S = np.full((64, 64), 0.1)
+    S[16:48, 20:44] = 0.6
+    S[30:40, 8:56] += 0.3
+    k = np.zeros((9, 9))
+    k[4, :] = 1 / 9
+    B = sfft.irfft2(sfft.rfft2(S) * _psf2otf(k, S.shape), s=S.shape) + rng.normal(0, 0.003, S.shape)
+
+    def p(a):
+        return 10 * np.log10(1 / np.mean((a - S) ** 2))
+
+    L = l0_deconvolve(B, k, 2e-3)
+    assert p(L) > p(B) + 8, (p(L), p(B))                                     # measured 35.5 vs 24.9 dB
+    edges = lambda a: np.mean(np.abs(np.diff(a, axis=1)) > 0.02)  # noqa: E731
+    assert edges(L) < 0.5 * edges(B), (edges(L), edges(B))                   # 0.05 vs 0.19 (truth 0.02)
+    Lt = l0_deconvolve_tiles(B.astype(np.float32), TileGrid.uniform(64, 64, 2, 2, 8), [[k, k], [k, k]], 2e-3)
+    assert p(Lt) > p(B) + 4, (p(Lt), p(B))                                   # 30.4 dB (edges replicated, not circular)
+
+
+def test_closed_form_start_spreads_the_mdf_where_a_delta_start_stays_compact(case):
+    """With the true latent, the MDF step started from the patches' closed-form kernels
+    matches the true kernels better than the same iterations started from a delta (the
+    optimiser's no-blur bias)."""
+    from phonedeblur.blind.estimate import _closed_form_start, _mdf_step, _patches, _prune_normalise
+    from phonedeblur.blind.mdf import grid_indices
+    m, f = case["truth"], case["frame"]
+    resp = GammaResponse(2.2)
+    B = resp.to_linear(f.image).mean(axis=2)
+    L = resp.to_linear(case["session"].truth.latent[1]).mean(axis=2)
+    cfg = BlindConfig()
+    idx = np.flatnonzero(np.ones(m.weights.shape[1:], bool).ravel())
+    rot = grid_indices(m.half)[idx] * m.step
+    patches, _ = _patches(B, L, m.blocks, m.K, rot, cfg.patch_px)
+    Q = np.zeros((m.n_blocks, m.n_blocks))
+    delta = np.zeros((m.n_blocks, len(idx)))
+    delta[:, np.flatnonzero((grid_indices(m.half) == 0).all(axis=1))[0]] = 1.0
+    starts = {"delta": delta, "closed form": _closed_form_start(patches, m.n_blocks, len(idx), cfg.closed_form_eps)}
+    ncc = {}
+    for name, w0 in starts.items():
+        w, _ = _mdf_step(patches, w0, Q, cfg, np.random.default_rng(0))
+        est = MDF(m.K, m.width, m.height, m.blocks, m.step, m.half,
+                  _prune_normalise(w.reshape(m.weights.shape), cfg.prune))
+        ncc[name] = np.mean([kernel_ncc(est.kernel(b, _centre(m, b)), m.kernel(b, _centre(m, b)))
+                             for b in range(m.n_blocks)])
+    assert ncc["closed form"] > ncc["delta"] + 0.1 and ncc["closed form"] > 0.7, ncc
+
+
+def test_the_measured_options_run_and_recover_the_motion(case):
+    """The L0 latent with closed-form MDF starts and three alternations (options measured in
+    docs/blind.md, off by default) still recover the motion: kernels far closer to the truth
+    than a delta."""
+    m, f = case["truth"], case["frame"]
+    lin = GammaResponse(2.2).to_linear(f.image)
+    from phonedeblur.blind import estimate_mdf
+    cfg = BlindConfig(latent_prior="l0", shock_iters=0, edge_fraction=1.0, mdf_start="closed-form",
+                      alternations=3, final_alternations=2, fista_restart=True, prune_components=0.02)
+    est = estimate_mdf(lin, case["session"].camera.with_focal(case["session"].calibration.focal_px).K,
+                       f.exposure_ns, f.readout_ns, cfg)
+    delta = np.ones((1, 1), np.float32)
+    got = [kernel_ncc(est.mdf.kernel(b, _centre(m, b)), m.kernel(b, _centre(m, b))) for b in range(m.n_blocks)]
+    base = [kernel_ncc(delta, m.kernel(b, _centre(m, b))) for b in range(m.n_blocks)]
+    assert np.mean(got) > np.mean(base) + 0.2, (got, base)                  # measured 0.68 vs 0.37
+    from phonedeblur.errors import ValidationError
+    with pytest.raises(ValidationError, match="latent_prior"):
+        BlindConfig(latent_prior="tv")

@@ -4,6 +4,7 @@
   kernels (efficient filter flow) and the sum-of-warps forward model;
 * :mod:`.estimate` — block split by ``Γ(r) ≥ 0.8``, coarse-to-fine alternating MDF and
   latent estimation with the Γ prior; :func:`refine_mdf` starts from a given MDF (the gyro's);
+* :mod:`.latent` — the L0-regularised intermediate latent (Xu et al. 2013), per tile;
 * :mod:`.deblur` — the final deconvolution and the session-level API.
 """
 

@@ -25,6 +25,13 @@ We alternate, coarse to fine over an image pyramid,
   ``prune`` of a block's maximum are dropped (sparsity, as in Fergus et al. 2006 and
   Cho & Lee) and each block is renormalised to sum 1.
 
+Options measured against the kernels' compactness (docs/blind.md, *Session 15*; all off by
+default, none beat the defaults on the report set): an L0 intermediate latent
+(``latent_prior="l0"``, Xu et al. 2013, :mod:`phonedeblur.blind.latent`), each MDF step
+started from the patches' closed-form Fourier kernels (``mdf_start="closed-form"``, Cho &
+Lee 2009 eq. 9 projected onto the pose grid as Hirsch et al. 2011 do), FISTA restarts and
+pruning of small connected sets of poses.
+
 The prior is convex (it is ``‖G w‖²``, seed 000 *Claim 2*); ``prior_weight = 0`` gives
 the seed's ablation, block-wise global-shutter deblurring, whose blocks may each settle on
 a shifted MDF with a shifted latent (seed 000 eq. 4–5, the block ambiguity).
@@ -56,6 +63,7 @@ from ..deconv import DeconvConfig, deconvolve_tiles, estimate_noise_std
 from ..errors import ValidationError
 from ..job import Job, as_job
 from ..response import GammaResponse
+from .latent import l0_deconvolve_tiles
 from .mdf import MDF, block_overlap_weights, block_rows, grid_indices, pose_offsets, pose_steps, splat_matrix, \
     tile_grid_for, tile_kernels
 
@@ -94,12 +102,29 @@ class BlindConfig:
     max_levels : int
         At most this many levels (8).
     alternations : int
-        Latent/MDF alternations per level (1: measured, more let the estimate drift;
-        the finest level takes ``final_alternations``).
+        Latent/MDF alternations per level (1; the finest level takes ``final_alternations``).
+        With ``mdf_start="closed-form"``, 3 per level (2 at the finest) gained +0.95 dB over
+        the blurred frame against +0.55 for the defaults on 10 sessions of another seed than
+        the report's, but not on the report set (docs/blind.md, *Session 15*); with the
+        previous-estimate start more alternations had let the kernels drift compact.
     final_alternations : int
         Alternations at the finest level (1).
     mdf_iters : int
         FISTA iterations per MDF step (40).
+    fista_restart : bool
+        Gradient-based adaptive restart of FISTA's momentum (O'Donoghue & Candès 2015) (off).
+    mdf_start : {"previous", "closed-form"}
+        Where each MDF step starts: ``"previous"`` (the last estimate; a delta at the
+        coarsest level; the default) or ``"closed-form"`` from the patches' unconstrained
+        Fourier kernels projected onto the pose grid (:func:`_closed_form_start`; with the
+        true latent of a 30 px blur, 40 iterations reach NCC 0.67–0.70 against the true
+        kernels where a delta start stays at 0.42 — but in the blind loop alone it changed
+        nothing, docs/blind.md *Session 15*).
+    closed_form_eps : float
+        Tikhonov weight of the closed-form kernels relative to the mean gradient power (0.1).
+    prune_components : float
+        Also drop connected sets of poses holding less than this fraction of a block's
+        mass (0: off; 0.05 with prune 0.05 measured worse, docs/blind.md).
     patch_px : int
         Width of the column patches of a block, pixels of the level (128).
     min_block_rows : int
@@ -129,6 +154,17 @@ class BlindConfig:
     refine_levels : int
         Levels used when started from an initial MDF (:func:`refine_mdf`): the finest
         ``refine_levels`` of the pyramid (1).
+    latent_prior : {"hyper-laplacian", "l0"}
+        Prior of the intermediate latents that the MDF step is fitted against:
+        ``"hyper-laplacian"`` (``|∇L|^latent_alpha``, the project's solver with
+        ``latent_lam_per_noise``, then the shock filter; the default) or ``"l0"`` (Xu et al.
+        2013, :mod:`phonedeblur.blind.latent`: piecewise-constant latents with step edges;
+        measured no better here, docs/blind.md *Session 15*).
+    l0_lambda : float
+        λ of the L0 latent at the first alternation (linear grey units, ``|∇S|²``).
+    l0_decay, l0_lambda_min : float
+        λ is multiplied by ``l0_decay`` after every alternation, down to ``l0_lambda_min``
+        (Xu et al. 2013: fewer, then more, edges as the kernel sharpens).
     gamma : float
         Camera response undone before estimation (2.2, assumed).
     final_deconv : DeconvConfig
@@ -161,6 +197,14 @@ class BlindConfig:
     tile_overlap_px: int = 16
     final_cols_px: int = 160
     refine_levels: int = 1
+    fista_restart: bool = False
+    prune_components: float = 0.0
+    mdf_start: str = "previous"
+    closed_form_eps: float = 0.1
+    latent_prior: str = "hyper-laplacian"
+    l0_lambda: float = 2e-3
+    l0_decay: float = 0.9
+    l0_lambda_min: float = 1e-4
     gamma: float = 2.2
     final_deconv: DeconvConfig = DeconvConfig()
 
@@ -173,6 +217,15 @@ class BlindConfig:
         for name in ("max_roll_px", "prior_weight", "l2_weight", "l1_weight", "prune"):
             if not getattr(self, name) >= 0:
                 raise ValidationError(f"BlindConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.latent_prior not in ("l0", "hyper-laplacian"):
+            raise ValidationError(f"BlindConfig.latent_prior must be 'l0' or 'hyper-laplacian', got {self.latent_prior!r}")
+        if not (self.l0_lambda > 0 and self.l0_lambda_min > 0 and 0 < self.l0_decay <= 1):
+            raise ValidationError(f"BlindConfig: l0_lambda {self.l0_lambda} and l0_lambda_min {self.l0_lambda_min} "
+                                  f"must be > 0, l0_decay {self.l0_decay} in (0, 1]")
+        if self.mdf_start not in ("closed-form", "previous"):
+            raise ValidationError(f"BlindConfig.mdf_start must be 'closed-form' or 'previous', got {self.mdf_start!r}")
+        if not self.closed_form_eps > 0:
+            raise ValidationError(f"BlindConfig.closed_form_eps must be > 0, got {self.closed_form_eps}")
         if not self.level_ratio > 1:
             raise ValidationError(f"BlindConfig.level_ratio must be > 1, got {self.level_ratio}")
         for name in ("alternations", "final_alternations", "mdf_iters", "max_levels", "refine_levels",
@@ -354,22 +407,80 @@ def _mdf_step(patches, w0: np.ndarray, Q: np.ndarray, config: BlindConfig, rng) 
     x = w0.copy()
     y = x.copy()
     t = 1.0
+    restarts = 0
     for _ in range(config.mdf_iters):
         grad = _data_grad(patches, y) + 2 * gp * (Q @ y) + 2 * g2 * y + g1
         x_new = np.maximum(y - grad / L, 0.0)
+        if config.fista_restart and float(np.vdot(y - x_new, x_new - x)) > 0:
+            # gradient-based adaptive restart (O'Donoghue & Candès 2015): momentum that points
+            # uphill is dropped, so the iterates do not oscillate
+            t = 1.0
+            restarts += 1
         t_new = 0.5 * (1 + math.sqrt(1 + 4 * t * t))
         y = x_new + ((t - 1) / t_new) * (x_new - x)
         x, t = x_new, t_new
-    return x, {"lipschitz": L_data}
+    return x, {"lipschitz": L_data, "restarts": restarts}
 
 
-def _prune_normalise(w: np.ndarray, prune: float) -> np.ndarray:
+def _closed_form_start(patches: list[_Patch], n_groups: int, n_active: int, eps_rel: float,
+                       iters: int = 100) -> np.ndarray:
+    """A start for the MDF step from each patch's unconstrained kernel (Cho & Lee 2009, eq. 9):
+    ``k_c = F⁻¹[Σ conj(F∂L)·F∂B / (Σ|F∂L|² + ε)]`` (``ε = eps_rel`` × the mean of
+    ``Σ|F∂L|²``), its negative part and values below 1/20 of its peak set to 0, then each
+    block's MDF fitted to its patches' kernels, ``min_{w ≥ 0} Σ_c ‖P_c w − k_c/Σk_c‖²``
+    (projected gradient; the projection of local kernels onto the camera-motion space of
+    Hirsch et al., ICCV 2011). The data term's own solver converges slowly away from a
+    delta start (the optimiser's no-blur bias: 40 iterations from a delta left the centre
+    kernel of a 30 px blur at NCC 0.42 against the truth, even with the true latent)."""
+    import scipy.sparse as sp_
+    rows = [[] for _ in range(n_groups)]
+    rhs = [[] for _ in range(n_groups)]
+    for p in patches:
+        eps = eps_rel * float(p.S.mean())
+        k = sfft.irfft2(p.T / (p.S + eps), s=p.shape).ravel()[p.map]
+        k = np.maximum(k, 0.0)
+        k[k < 0.05 * k.max(initial=0.0)] = 0.0
+        if k.sum() <= 0:
+            continue
+        rows[p.block].append(p.P)
+        rhs[p.block].append(k / k.sum())
+    w = np.zeros((n_groups, n_active))
+    for b in range(n_groups):
+        if not rows[b]:
+            continue
+        A = sp_.vstack(rows[b]).tocsr()
+        y = np.concatenate(rhs[b])
+        At = A.T.tocsr()
+        L = float(abs(A).sum(axis=0).max() * abs(A).sum(axis=1).max()) or 1.0   # ‖A‖₂² ≤ ‖A‖₁‖A‖∞
+        x = np.maximum(At @ y, 0.0)
+        x /= max(x.sum(), 1e-300)
+        z, t = x.copy(), 1.0
+        for _ in range(iters):
+            x_new = np.maximum(z - (At @ (A @ z - y)) / L, 0.0)
+            t_new = 0.5 * (1 + math.sqrt(1 + 4 * t * t))
+            z = x_new + ((t - 1) / t_new) * (x_new - x)
+            x, t = x_new, t_new
+        w[b] = x
+    return w
+
+
+def _prune_normalise(w: np.ndarray, prune: float, components: float = 0.0) -> np.ndarray:
+    """Weights below ``prune`` × each block's maximum dropped; with ``components`` > 0 also
+    every connected set of poses (26-neighbours in the grid) holding less than
+    ``components`` of the block's mass (isolated noise, as Cho & Lee 2009 and Xu & Jia 2010
+    clean their kernels); each block renormalised to sum 1."""
     w = w.copy()
     for b in range(len(w)):
         m = w[b].max(initial=0.0)
         if m <= 0:
             continue
         w[b][w[b] < prune * m] = 0.0
+        if components > 0:
+            lab, n = ndimage.label(w[b] > 0, structure=np.ones((3,) * w[b].ndim, bool))
+            if n > 1:
+                mass = ndimage.sum(w[b], lab, np.arange(1, n + 1))
+                drop = np.flatnonzero(mass < components * mass.sum()) + 1
+                w[b][np.isin(lab, drop)] = 0.0
         w[b] /= w[b].sum()
     return w
 
@@ -415,10 +526,14 @@ def _groups(blocks: np.ndarray, min_rows: int) -> list[list[int]]:
     return [list(range(edges[i], edges[i + 1])) for i in range(k)]
 
 
-def _latent(B: np.ndarray, mdf: MDF, lam: float, alpha: float, patch_px: int, overlap: int) -> np.ndarray:
+def _latent(B: np.ndarray, mdf: MDF, lam: float, alpha: float, patch_px: int, overlap: int, *,
+            l0_lambda: float | None = None) -> np.ndarray:
+    """The intermediate latent: L0 (``l0_lambda`` given, :mod:`.latent`) or hyper-Laplacian."""
     n_cols = int(np.clip(round(mdf.width / patch_px), 1, 8))
     grid = tile_grid_for(mdf, n_cols, overlap_px=min(overlap, max(1, int(np.diff(mdf.blocks).min()) // 2)))
     kern = tile_kernels(mdf, grid)
+    if l0_lambda is not None:
+        return l0_deconvolve_tiles(B, grid, kern, l0_lambda)
     cfg = DeconvConfig(alpha=alpha, lam=lam, beta_rate=4.0)
     return deconvolve_tiles(B, grid, kern, cfg)
 
@@ -482,6 +597,7 @@ def estimate_mdf(image_linear: np.ndarray, K: np.ndarray, exposure_ns: int, read
     levels = []
     lam = config.latent_lam_per_noise / sigma
     L_s = None
+    l0_lam = config.l0_lambda
     for s in scales:
         hs, ws = max(int(round(H * s)), 8), max(int(round(W * s)), 8)
         Bs = grey if s == 1.0 else cv2.resize(grey, (ws, hs), interpolation=cv2.INTER_AREA)
@@ -512,18 +628,24 @@ def estimate_mdf(image_linear: np.ndarray, K: np.ndarray, exposure_ns: int, read
             job.progress("blind MDF", n_done, n_total)
             n_done += 1
             mdf_s = MDF(Ks, ws, hs, bl, step, half, w)
-            L_s = _latent(Bs, mdf_s, lam, config.latent_alpha, config.patch_px, config.tile_overlap_px)
+            L_s = _latent(Bs, mdf_s, lam, config.latent_alpha, config.patch_px, config.tile_overlap_px,
+                          l0_lambda=l0_lam if config.latent_prior == "l0" else None)
+            l0_lam = max(l0_lam * config.l0_decay, config.l0_lambda_min)
             L_pred = _shock(L_s, config.shock_iters)
             act_idx = np.flatnonzero(active.ravel())
             rotvecs = grid_indices(half)[act_idx] * step
             patches, _ = _patches(Bs, L_pred, gbl, Ks, rotvecs, config.patch_px, config.edge_fraction)
             flat = w.reshape(len(blocks), -1)[:, act_idx]
             w0 = np.stack([flat[g].mean(axis=0) for g in groups])
+            if config.mdf_start == "closed-form":
+                wc = _closed_form_start(patches, len(groups), len(act_idx), config.closed_form_eps)
+                ok = wc.sum(axis=1) > 0
+                w0[ok] = wc[ok]
             wa, st = _mdf_step(patches, w0, Qg, config, rng_)
             full = np.zeros((len(blocks), active.size))
             for gi, g in enumerate(groups):
                 full[np.ix_(g, act_idx)] = wa[gi]
-            w = _prune_normalise(full.reshape(w.shape), config.prune)
+            w = _prune_normalise(full.reshape(w.shape), config.prune, config.prune_components)
             w = _recentre(w, half, centre_block)
             info.setdefault("lipschitz", []).append(st["lipschitz"])
         prev = (w, step, half)
