@@ -4,6 +4,7 @@
     python benchmarks/bench_multi.py align   [--sessions 40] [--size 400x300]
     python benchmarks/bench_multi.py video   [--sessions 3] [--frames 7]
     python benchmarks/bench_multi.py real    [recordings/real/cc9_frames99-122.mcap ...]
+    python benchmarks/bench_multi.py speed   [--size 720x480] [--repeat 2]
 
 Strong-blur sessions (:func:`strong_sessions`) are built here from the simulator's own
 parameters: exposures drawn in 66–120 ms, readout 10–25 ms, a frame rate that fits the
@@ -29,6 +30,12 @@ by pixels) to show what the refinement corrects.
 mean over consecutive frames of the mean absolute difference of the outputs, against the
 same of the true latent frames (ratio 1 = the truth's own frame-to-frame change), and PSNR
 per frame of single and multi.
+``speed``: CPU time (process time, all threads) of one strong-blur session's main frame
+with 4 helpers, the penalty (``multi_frame="penalty"``) against the joint solve
+(``"joint"``), alternating ``--repeat`` times in the same run; stage times of the last run
+of each. Timings on a loaded machine are noisy: compare the ratio.
+``quality --joint``: the ``before`` columns are the penalty (today's default), ``now`` the
+joint solve.
 ``real``: the real recordings with the recording's calibration: sharpness (p99 edge
 slope, :func:`phonedeblur.metrics.sharpness`) of blurred, single, multi (before issue #19,
 the previous default without the helper consistency check, and now), what the guard gave
@@ -58,6 +65,8 @@ BEFORE = PipelineConfig(align_config=replace(PipelineConfig().align_config, max_
                         helper_check=None)
 #: The default now (blur gate on features, helper consistency check, consistency guard).
 NOW = PipelineConfig()
+#: Helpers' own observations as joint data terms (``--joint``).
+JOINT = PipelineConfig(multi_frame="joint")
 #: Without the consistency guard (``--no-guard``).
 UNGUARDED = PipelineConfig(guard=None)
 #: Without the helper consistency check and the main frame's share (``--no-check``).
@@ -89,7 +98,7 @@ def _blur(s, track, K, i):
 
 def quality(args):
     w, h = map(int, args.size.split("x"))
-    rows = []
+    rows, cpu = [], []
     print(f"{'session':26s} {'exp_ms':>6s} {'blur':>5s} {'single':>7s} {'before':>7s} {'now':>7s} "
           f"{'bef-1':>6s} {'now-1':>6s} {'guard%':>6s} {'main%':>6s}  methods  rho (helper consistency)")
     for k in range(args.first, args.first + args.sessions):
@@ -104,8 +113,15 @@ def quality(args):
             now = replace(now, guard=None)
         if args.no_check:
             now = replace(now, helper_check=None)
+        t0 = time.process_time()
         n = deblur_frame(s, idx, now, calibration=cal, R_cam_imu=R)
-        b = n if args.skip_before else deblur_frame(s, idx, BEFORE, calibration=cal, R_cam_imu=R)
+        t_now = time.process_time() - t0
+        if args.joint:          # "before" becomes the penalty (today's), "now" the joint solve
+            b, t0 = n, time.process_time()
+            n = deblur_frame(s, idx, replace(now, multi_frame="joint"), calibration=cal, R_cam_imu=R)
+            cpu.append((t_now, time.process_time() - t0))
+        else:
+            b = n if args.skip_before else deblur_frame(s, idx, BEFORE, calibration=cal, R_cam_imu=R)
         p1, pb, pn = psnr(n.single_image, ref), psnr(b.image, ref), psnr(n.image, ref)
         rows.append((p1, pb, pn))
         meth = "".join(r.method[0] for r in b.helpers) + "/" + "".join(r.method[0] for r in n.helpers)
@@ -118,6 +134,10 @@ def quality(args):
     print(f"{len(r)} sessions: mean single {r[:, 0].mean():.2f}, before {r[:, 1].mean():.2f}, now {r[:, 2].mean():.2f} dB")
     print(f"multi - single: before mean {d_b.mean():+.2f} (min {d_b.min():+.2f}, {np.sum(d_b < -0.05)} sessions "
           f"< -0.05 dB); now mean {d_n.mean():+.2f} (min {d_n.min():+.2f}, {np.sum(d_n < -0.05)} sessions < -0.05 dB)")
+    if cpu:
+        c = np.array(cpu)
+        print(f"('before' = penalty, 'now' = joint) CPU s per session (process time, noisy): penalty "
+              f"{c[:, 0].mean():.2f}, joint {c[:, 1].mean():.2f} (ratio {c[:, 1].sum() / c[:, 0].sum():.2f})")
     print(f"target multi >= single - 0.05 dB on every session: {'met' if np.all(d_n >= -0.05) else 'NOT met'}; "
           f"mean multi - single >= +2.5 dB: {'met' if d_n.mean() >= 2.5 else 'NOT met'}")
 
@@ -207,7 +227,7 @@ def real(args):
     for path in args.paths or ["recordings/real/cc9_frames99-122.mcap"]:
         s = read_session(path)[0]
         idx = len(s.frames) // 2
-        configs = [("before", BEFORE), ("no check", UNCHECKED), ("now", NOW)]
+        configs = [("before", BEFORE), ("no check", UNCHECKED), ("now", NOW), ("joint", JOINT)]
         for label, cfg in configs[1:] if args.skip_before else configs:
             r = deblur_frame(s, idx, replace(cfg, sync_mode="recording"))
             print(f"{path} frame {idx} [{label}]: sharpness blurred {sharpness(s.frames[idx].image):.1f}, single "
@@ -216,9 +236,33 @@ def real(args):
                   + ", ".join(f"{x.method}(rho {x.consistency:.1f}; {x.reason[:30]})" for x in r.helpers), flush=True)
 
 
+def speed(args):
+    w, h = map(int, args.size.split("x"))
+    s, info = strong_session(args.first, w, h)
+    cal, R = s.truth.calibration, s.device.R_cam_imu
+    idx = len(s.frames) // 2
+    ref = s.truth.latent[s.frames[idx].sequence]
+    times = {"penalty": [], "joint": []}
+    last = {}
+    for _ in range(args.repeat):
+        for mode in times:
+            t0 = time.process_time()
+            r = deblur_frame(s, idx, replace(NOW, multi_frame=mode), calibration=cal, R_cam_imu=R)
+            times[mode].append(time.process_time() - t0)
+            last[mode] = r
+    for mode, t in times.items():
+        r = last[mode]
+        st = ", ".join(f"{k} {v:.2f}" for k, v in r.timings_s.items() if k not in ("sync",))
+        print(f"{info['name']} {w}x{h}, {len(r.helpers)} helpers, {mode}: CPU s {' '.join(f'{x:.2f}' for x in t)}; "
+              f"PSNR single {psnr(r.single_image, ref):.2f} multi {psnr(r.image, ref):.2f}; wall stages: {st}")
+    print(f"CPU ratio joint / penalty (median of {args.repeat}): "
+          f"{np.median(times['joint']) / np.median(times['penalty']):.2f}")
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("mode", choices=["quality", "align", "video", "real"])
+    p.add_argument("mode", choices=["quality", "align", "video", "real", "speed"])
+    p.add_argument("--repeat", type=int, default=2, help="speed: alternating runs of each")
     p.add_argument("paths", nargs="*", help="real: recordings")
     p.add_argument("--sessions", type=int, default=None)
     p.add_argument("--first", type=int, default=0, help="index of the first strong-blur session")
@@ -229,11 +273,15 @@ def main():
                    help="quality: 'now' without the helper consistency check (PipelineConfig.helper_check=None)")
     p.add_argument("--skip-before", action="store_true",
                    help="quality, real: do not run 'before' (in quality its columns repeat 'now')")
+    p.add_argument("--joint", action="store_true",
+                   help="quality: compare the penalty ('before' columns) with multi_frame='joint' ('now')")
     p.add_argument("--perturb-td-ms", type=float, default=0.0, help="align: deblur with td off by this")
     args = p.parse_args()
     if args.sessions is None:
-        args.sessions = {"quality": 40, "align": 40, "video": 3, "real": 0}[args.mode]
-    {"quality": quality, "align": align, "video": video, "real": real}[args.mode](args)
+        args.sessions = {"quality": 40, "align": 40, "video": 3, "real": 0, "speed": 1}[args.mode]
+    if args.mode == "speed" and args.size == "400x300":
+        args.size = "720x480"
+    {"quality": quality, "align": align, "video": video, "real": real, "speed": speed}[args.mode](args)
 
 
 if __name__ == "__main__":

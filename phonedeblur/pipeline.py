@@ -38,6 +38,7 @@ from .align import (AlignConfig, PhotometricConfig, agreement_mask, align_pair, 
                     frame_blur_extent_px,
                     frame_gyro_homography, refine_helper, warp_to_main)
 from .deconv import DeconvConfig, deconvolve_tiles, estimate_noise_std
+from .deconv.tiled import HelperObservation
 from .deconv.noise import LAMBDA_COEF, estimate_noise_level
 from .guard import GuardConfig, HelperCheckConfig, consistency_factor, guard as consistency_guard, helper_consistency, \
     helper_weights, residual_energy
@@ -47,6 +48,7 @@ from .kernels import KernelConfig, TileKernels, blurriness, frame_kernels, rende
 from .model import Calibration, Frame, Session
 from .motion import OrientationTrack
 from .prepare import Prepared, prepare
+from .reblur import reblur
 from .response import GammaResponse
 from .saturation import SaturationConfig, combine_weights, kernel_radius, saturated_config, saturation_weight
 from .tiles import TileGrid
@@ -58,6 +60,7 @@ log = logging.getLogger(__name__)
 SYNC_MODES = ("auto", "estimate", "recording")
 RECTIFY_MODES = ("auto", "gl", "cpu", "none")
 ALIGN_MODES = ("features", "gyro")
+MULTI_MODES = ("penalty", "joint")
 
 #: The helper frames' deconvolution: β ×16 per step (see :attr:`PipelineConfig.helper_deconv`).
 HELPER_DECONV = DeconvConfig(beta_rate=16.0)
@@ -158,6 +161,14 @@ class PipelineConfig:
         so poor helpers pull less instead of sharing the full penalty. ``None``: the
         helper weights are ``1/blurriness`` × alignment confidence, normalised per tile
         (measured in docs/alignment.md, *Heavy blur*).
+    multi_frame : {"penalty", "joint"}
+        How the aligned helpers enter the main frame's multi-frame deconvolution.
+        ``"penalty"`` (seed 001): a pull towards each helper's deblurred estimate,
+        ``λμ/2 Σ_i w_i ‖I − I_i‖²``. ``"joint"``: each helper's own observation, warped to
+        the main frame, with its own kernels as one more data term
+        ``λ_j/2 ‖M_j⊙(k_j ⊛ I − B_j)‖²`` ([CJLS09], :mod:`phonedeblur.deconv.solver`,
+        *Joint data terms*), ``λ_j = λ · (σ/σ_j)²`` × the alignment confidence, ``M_j``
+        its valid, observed and agreeing pixels; ``helper_check`` is then not used.
     saturation : SaturationConfig or None
         Clipped pixels (linear ≥ 0.98, any channel, grown 1 px) are left out of the data
         term of every deconvolution of the frame, with more alternations per β
@@ -184,9 +195,11 @@ class PipelineConfig:
     guard: GuardConfig | None = GuardConfig()
     helper_check: HelperCheckConfig | None = HelperCheckConfig()
     saturation: SaturationConfig | None = SaturationConfig()
+    multi_frame: str = "penalty"
 
     def __post_init__(self):
-        for name, allowed in (("sync_mode", SYNC_MODES), ("rectify", RECTIFY_MODES), ("align_mode", ALIGN_MODES)):
+        for name, allowed in (("sync_mode", SYNC_MODES), ("rectify", RECTIFY_MODES), ("align_mode", ALIGN_MODES),
+                              ("multi_frame", MULTI_MODES)):
             if getattr(self, name) not in allowed:
                 raise ValidationError(f"PipelineConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if self.helpers < 0:
@@ -439,6 +452,73 @@ def _single(session, index, track, K, cal, config, job: Job, *, grid=None, noise
     return _Single(out, tk, noise_std, lin, observed, clipped is not None, level)
 
 
+def _tile_energy(r: np.ndarray, weight, grid: TileGrid) -> np.ndarray:
+    """Weighted mean squared residual (over channels) per tile core, ``(ny, nx)``; nan where no weight."""
+    r2 = (r * r).mean(axis=2) if r.ndim == 3 else r * r
+    w = np.ones(r2.shape, np.float32) if weight is None else np.asarray(weight, np.float32)
+    ny, nx = grid.shape
+    out = np.full((ny, nx), np.nan)
+    for i in range(ny):
+        for j in range(nx):
+            sl = grid.core(i, j)
+            sw = float(w[sl].sum())
+            if sw > 0.05 * w[sl].size:
+                out[i, j] = float((r2[sl] * w[sl]).sum()) / sw
+    return out
+
+
+def _joint_observation(h_single: _Single, H, mask, align_sigma_px, single, grid,
+                       e0_tiles) -> tuple[HelperObservation, float]:
+    """A helper's own observation, warped to the main frame, as a joint data term.
+
+    ``mask``: its agreeing valid pixels in the main frame (:func:`agreement_mask`), times its
+    own observed weight (saturation, rectification) carried by the same warp. The weight per
+    tile, ``λ_j/λ = min(1, ē_0 / ē_j)`` × :func:`alignment_confidence`: ``ē_0`` the main
+    frame's own mean squared residual ``‖k⊛Î − B‖²`` of its single-frame estimate ``Î``
+    on the tile, ``ē_j`` the same of the helper's term, ``‖k_j⊛Î − B_j‖²`` over its mask:
+    the helper's term gets the weight of its noise *and* model error (kernel, alignment)
+    relative to the main frame's. Where the helper is sharper than the main frame,
+    ``ē_j`` also holds detail ``Î`` lacks, so such a helper is weighted conservatively.
+    Also returns ``ρ_j``, the median over tiles of ``ē_j / ē_0`` (nan without a tile).
+    """
+    shape = mask.shape
+    obs, valid = warp_to_main(h_single.observed_image, H, shape)
+    m = np.asarray(mask, np.float32) * valid
+    if h_single.observed is not None:
+        ow, _ = warp_to_main(np.asarray(h_single.observed, np.float32), H, shape)
+        m = m * np.clip(ow, 0, 1)
+    kern = mapped_kernels(h_single.kernels, H)
+    ej = _tile_energy(reblur(single, grid, kern) - obs, m, grid)
+    ratio = np.where(np.isfinite(ej) & np.isfinite(e0_tiles), np.minimum(1.0, e0_tiles / np.maximum(ej, 1e-20)), 0.0)
+    w = ratio * alignment_confidence(align_sigma_px)
+    rel = ej / e0_tiles
+    rho = float(np.median(rel[np.isfinite(rel)])) if np.isfinite(rel).any() else float("nan")
+    return HelperObservation(image=obs, mask=m.astype(np.float32), kernels=kern, weight=w), rho
+
+
+def mapped_kernels(tk: TileKernels, H) -> list:
+    """The helper's kernels at the main frame's tiles: for each tile centre ``x`` (the grids
+    are the same), the kernel of the helper tile whose centre is nearest ``π(H⁻¹ x)``
+    (``H`` helper → main). The inter-frame motion moves content by up to tens of pixels,
+    and the helper's kernels vary over its image (rotation about the optical axis,
+    rolling shutter), so the same tile index would pair content with another place's blur.
+    """
+    from .align import apply_homography
+
+    ny, nx = tk.grid.shape
+    c = np.array([[tk.grid.centre(i, j) for j in range(nx)] for i in range(ny)], np.float64)   # (ny, nx, 2) u, v
+    y = apply_homography(np.linalg.inv(np.asarray(H, np.float64)), c.reshape(-1, 2)).reshape(ny, nx, 2)
+    flat = c.reshape(-1, 2)
+    out = []
+    for i in range(ny):
+        row = []
+        for j in range(nx):
+            n = int(np.argmin(np.sum((flat - y[i, j]) ** 2, axis=1)))
+            row.append(tk.kernels[n // nx][n % nx])
+        out.append(row)
+    return out
+
+
 def deblur_frame(session: Session, index: int | None = None, config: PipelineConfig = PipelineConfig(), *,
                  prepared: Prepared | None = None, calibration: Calibration | None = None,
                  R_cam_imu: np.ndarray | None = None, job: Job | None = None) -> DeblurResult:
@@ -504,6 +584,8 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
     e_single = None
     main_share = 0.0
     single_display = resp.to_display(single) if config.helper_agreement is not None else None
+    joint = config.multi_frame == "joint"
+    observations, e0_tiles = [], None
     for n, h in enumerate(helper_ids):
         job.progress("helper frames", 1 + 2 * n, total)
         hf = session.frames[h]
@@ -530,6 +612,20 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
             mask = valid
             if config.helper_agreement is not None:
                 mask = agreement_mask(single_display, resp.to_display(warped), valid, factor=config.helper_agreement)
+        if joint:
+            with job.stage("joint_terms"):
+                if e0_tiles is None:
+                    e0_tiles = _tile_energy(reblur(single, tk.grid, tk.kernels) - first.observed_image,
+                                            first.observed, tk.grid)
+                ob, extra["consistency"] = _joint_observation(h_single, H, mask, extra.get("align_sigma_px"),
+                                                              single, tk.grid, e0_tiles)
+            observations.append(ob)
+            w = observations[-1].weight
+            records.append(HelperRecord(index=h, sequence=hf.sequence, method=method, weight_mean=float(w.mean()),
+                                        blurriness_mean=float(h_tk.blurriness.mean()),
+                                        valid_fraction=float(valid.mean()),
+                                        used_fraction=float(np.mean(observations[-1].mask)), **extra))
+            continue
         # weight: inverse blurriness (seed 001) times the alignment confidence (and the consistency)
         w = alignment_confidence(extra.get("align_sigma_px")) / np.maximum(h_tk.blurriness, 1e-6)
         if config.helper_check is not None:
@@ -547,6 +643,12 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
         helpers.append(warped)
         weights.append(w)
         masks.append(mask)
+    if observations:
+        job.progress("multi-frame", total - 1, total)
+        with job.stage("multiframe"):
+            final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, _main_config(config, noise, main, first),
+                                     noise_std=noise, main_estimate=single, data_mask=first.observed, job=job,
+                                     observations=observations)
     if helpers:
         job.progress("multi-frame", total - 1, total)
         if config.helper_check is not None:
@@ -559,11 +661,11 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
             final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, _main_config(config, noise, main, first),
                                      helpers=helpers, helper_weights=weights, helper_masks=masks, noise_std=noise,
                                      main_estimate=single, data_mask=first.observed, job=job)
-        if config.guard is not None:
-            with job.stage("guard"):
-                g = consistency_guard(final, single, first.observed_image, tk.grid, tk.kernels, noise, config.guard,
-                                      data_mask=first.observed)
-            final, fallback = g.image, g.fallback_fraction
+    if (helpers or observations) and config.guard is not None:
+        with job.stage("guard"):
+            g = consistency_guard(final, single, first.observed_image, tk.grid, tk.kernels, noise, config.guard,
+                                  data_mask=first.observed)
+        final, fallback = g.image, g.fallback_fraction
     job.progress("done", total, total)
     return DeblurResult(image=resp.to_display_u8(final), single_image=single_u8, frame_index=index,
                         sequence=main.sequence, calibration=calibration, kernels=tk, helpers=records,
@@ -573,6 +675,6 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
 
 
 __all__ = [
-    "ALIGN_MODES", "DeblurResult", "HelperRecord", "LAMBDA_PER_NOISE_BY_JPEG", "PipelineConfig",
+    "ALIGN_MODES", "DeblurResult", "MULTI_MODES", "HelperRecord", "LAMBDA_PER_NOISE_BY_JPEG", "PipelineConfig",
     "RECTIFY_MODES", "SYNC_MODES", "HELPER_DECONV", "choose_frame", "choose_helpers", "deblur_frame", "lambda_per_noise_for",
 ]

@@ -18,7 +18,23 @@ covers are pulled only towards what the main frame alone gives (completing with 
 current iterate instead acts as a proximal brake, measured in docs/deconvolution.md).
 Outside the image the helper term is completed with the current iterate.
 
+Joint data terms (``observations``, the alternative to the penalty): each helper's own
+observation ``B_j``, warped to the main frame, with its own kernel ``k_j`` and weight
+``λ_j`` enters the objective as one more masked data term ([CJLS09] eq. 3, the multi-image
+data term of Cai, Ji, Liu, Shen; the same as Šroubek–Milanfar's multichannel fidelity)::
+
+    E(I) = λ/2 ‖M ⊙ (k ⊛ I − B)‖²  +  Σ_j λ_j/2 ‖M_j ⊙ (k_j ⊛ I − B_j)‖²  +  Σ_x |∂x I|^α + |∂y I|^α
+
+A blurrier helper then adds what its kernel keeps instead of pulling towards its (worse)
+deblurred estimate. Each helper's mask ``M_j`` (its valid, observed, agreeing pixels and
+the band outside the tile) is handled like the main frame's: majorise–minimise with the
+completion ``B̃_j = M_j⊙B_j + (1−M_j)⊙(k_j⊛I_t)`` (extrapolated with the same momentum as
+the main frame's band), one forward and one inverse FFT per helper and β step
+(:class:`ObservationTerms`). The I-step denominator gains ``Σ_j λ_j |K_j|²``.
+
 [KF09] D. Krishnan, R. Fergus, "Fast image deconvolution using hyper-Laplacian priors", NIPS 2009.
+[CJLS09] J.-F. Cai, H. Ji, C. Liu, Z. Shen, "Blind motion deblurring using multiple images",
+J. Comput. Phys. 228 (2009).
 """
 
 from __future__ import annotations
@@ -70,7 +86,7 @@ class Solver:
     """
 
     def __init__(self, shape, kernel, config: DeconvConfig, lam: float, mu_eff: float, *, data_mask=None,
-                 completion: str = "auto", thread_min_pixels: int = THREAD_MIN_PIXELS):
+                 completion: str = "auto", thread_min_pixels: int = THREAD_MIN_PIXELS, radius=None):
         if completion not in COMPLETIONS:
             raise ValidationError(f"completion must be one of {COMPLETIONS}, got {completion!r}")
         self.H, self.W = shape
@@ -79,11 +95,14 @@ class Solver:
         self.thread_min_pixels = int(thread_min_pixels)
         self.workers = config.workers if config.workers is not None else (os.cpu_count() or 1)
         self.ry, self.rx = k.shape[0] // 2, k.shape[1] // 2
+        # the band is as wide as the largest kernel that reads it (``radius``: the helpers'
+        # kernels of a joint solve); by default the main kernel's
+        by, bx = (self.ry, self.rx) if radius is None else (max(self.ry, int(radius[0])), max(self.rx, int(radius[1])))
         if config.boundary == "circular":
             self.py, self.px = 0, 0
             self.shape = (self.H, self.W)
         else:
-            self.py, self.px = self.ry + config.pad_px, self.rx + config.pad_px
+            self.py, self.px = by + config.pad_px, bx + config.pad_px
             self.shape = (sfft.next_fast_len(self.H + 2 * self.py, real=True),
                           sfft.next_fast_len(self.W + 2 * self.px, real=True))
         self.lam, self.mu_eff = lam, mu_eff
@@ -104,7 +123,7 @@ class Solver:
         # kernel and no holes inside the frame (those are completed on the whole domain)
         self.completion = None
         if config.boundary == "masked":
-            band_ok = self.H > 2 * self.ry + 1 and self.W > 2 * self.rx + 1 and data_mask is None
+            band_ok = self.H > 2 * self.ry + 1 and self.W > 2 * self.rx + 1 and data_mask is None and radius is None
             if completion == "auto":
                 band = band_ok and band_is_small(self.shape, self.H, self.W, self.ry, self.rx)
             else:
@@ -138,7 +157,7 @@ class Solver:
 
         run_rows(pool, len(scratches), I.shape[1], part)
 
-    def solve(self, B: np.ndarray, helper_target=None, helper_cover=None, init=None) -> np.ndarray:
+    def solve(self, B: np.ndarray, helper_target=None, helper_cover=None, init=None, observations=None) -> np.ndarray:
         """Deconvolve a stack of channels ``(C, H, W)`` (all with this kernel).
 
         ``helper_target``: ``(C, H, W)`` Σ w_i m_i I_i; ``helper_cover``: ``(H, W)``
@@ -146,6 +165,8 @@ class Solver:
         ``init``: ``(C, H, W)`` starting estimate (e.g. the single-frame result before a
         multi-frame solve): the continuation then starts there and skips its first
         ``config.warm_start_betas`` alternations (at least one remains).
+        ``observations``: the helpers' joint data terms, an :class:`ObservationTerms` of
+        this solver (module docstring, *Joint data terms*), or None.
 
         Per β: the w-step and ``β ∂ᵀw`` by table lookup on row chunks (threads share the
         rows when the stack is large), the boundary completion, then one ``rfft2``, the
@@ -184,8 +205,14 @@ class Solver:
             FA *= np.float32(lam * mu)
             N0 += FA
             del FA
+        obs = observations
+        if obs is not None:
+            N0 += obs.constant()
+            obs.start(I)
         D = np.empty_like(I)
         base_den = self.K2_lam + np.float32(lam * mu if use_helpers else 0.0)
+        if obs is not None:
+            base_den = base_den + obs.den
         nt = self.workers if I.size >= self.thread_min_pixels else 1
         scratches = [{} for _ in range(max(1, min(nt, I.shape[1] // 8)))]
         pool = ThreadPoolExecutor(max_workers=len(scratches)) if len(scratches) > 1 else None
@@ -201,12 +228,16 @@ class Solver:
                 self._pixel_step(I, D, table, inv_h, n, pool, scratches, extra)
                 num = None if comp is None else comp.numerator(D, gamma)
                 FD = self._fft(D)
+                if obs is not None:
+                    FD += obs.numerator(gamma)
                 run_rows(pool, nt, FD.shape[1],
                          lambda t, a, b: spectral_rows(FD, N0, num, self.Kc_lam, base_den, self.fy, self.fx,
                                                        beta, a, b))
                 del num
                 if comp is not None and not last:
                     comp.keep(FD)
+                if obs is not None and not last:
+                    obs.keep(FD)
                 I = self._ifft(FD, overwrite=True)
                 del FD
                 if last:
@@ -214,10 +245,92 @@ class Solver:
                 lo, hi = min_max(I, pool, nt)
                 if comp is not None:
                     comp.advance(I)
+                if obs is not None:
+                    obs.advance()
         finally:
             if pool is not None:
                 pool.shutdown()
         return I[:, self.py:self.py + self.H, self.px:self.px + self.W]
+
+
+class ObservationTerms:
+    """The helpers' data terms ``Σ_j λ_j/2 ‖M_j ⊙ (k_j ⊛ I − B_j)‖²`` of a joint solve on one domain.
+
+    Majorise–minimise per helper (module docstring, *Joint data terms*): the I-step
+    numerator gains ``Σ_j λ_j conj(K_j) F(M_j⊙B_j)`` (constant, :meth:`constant`) and
+    ``Σ_j λ_j conj(K_j) F(C_j)`` with the completion
+    ``C_j = (1−M_j)⊙(k_j⊛I_t + γ(k_j⊛I_t − k_j⊛I_{t−1}))`` (:meth:`numerator`), the
+    denominator ``Σ_j λ_j |K_j|²`` (:attr:`den`).
+
+    Parameters
+    ----------
+    solver : Solver
+        Its domain must be padded by the largest helper kernel's radius (``radius=``).
+    terms : list of (B_j, M_j, k_j, λ_j)
+        ``B_j``: ``(C, H, W)`` float32 helper observation in the main frame's geometry;
+        ``M_j``: ``(H, W)`` float32 weights in [0, 1] (None: all observed); ``k_j``: odd
+        kernel with sum 1; ``λ_j`` > 0.
+    """
+
+    def __init__(self, solver: Solver, terms):
+        self.s = solver
+        self.K, self.Kc_lam, self.unobserved, self.MB = [], [], [], []
+        self.den = np.zeros_like(solver.K2_lam)
+        for Bj, Mj, kj, lj in terms:
+            band_y, band_x = solver.py - solver.config.pad_px, solver.px - solver.config.pad_px
+            if solver.config.boundary != "circular" and (kj.shape[0] // 2 > band_y or kj.shape[1] // 2 > band_x):
+                raise ValidationError(f"helper kernel {kj.shape} does not fit the solve domain {solver.shape}")
+            K = otf(kj, solver.shape, solver.workers)
+            self.K.append(K)
+            self.Kc_lam.append(np.conj(K) * np.float32(lj))
+            self.den += ((K.real ** 2 + K.imag ** 2) * np.float32(lj)).astype(np.float32)
+            m = np.ones((solver.H, solver.W), np.float32) if Mj is None else np.asarray(Mj, np.float32)
+            md = solver.embed(m, "zero")
+            self.unobserved.append(1 - md)
+            self.MB.append(solver.embed(np.asarray(Bj, np.float32) * m, "zero"))
+        self.KI = self.KI_prev = None
+        self.KFD = None
+
+    def __len__(self):
+        return len(self.K)
+
+    def constant(self):
+        """``Σ_j λ_j conj(K_j) F(M_j⊙B_j)``, ``(C, Hp, Wf)`` complex64."""
+        out = None
+        for Kc, MB in zip(self.Kc_lam, self.MB):
+            F = self.s._fft(MB)
+            F *= Kc
+            out = F if out is None else out + F
+        self.MB = None
+        return out
+
+    def start(self, I0: np.ndarray) -> None:
+        """``k_j⊛I₀`` for the first completion (``I₀``: the domain-embedded start)."""
+        F0 = self.s._fft(I0)
+        self.KI = [self.s._ifft(F0 * K) for K in self.K]
+        self.KI_prev = None
+
+    def numerator(self, gamma: float):
+        """``Σ_j λ_j conj(K_j) F(C_j)`` for this β step (advances the momentum history)."""
+        out = None
+        for n, (Kc, U) in enumerate(zip(self.Kc_lam, self.unobserved)):
+            C = self.KI[n] * U
+            if gamma and self.KI_prev is not None:
+                C += np.float32(gamma) * U * (self.KI[n] - self.KI_prev[n])
+            F = self.s._fft(C)
+            F *= Kc
+            out = F if out is None else out + F
+        self.KI_prev = self.KI
+        return out
+
+    def keep(self, FD: np.ndarray) -> None:
+        """The divided spectrum ``F(I_{t+1})`` (before its inverse transform): ``K_j F(I_{t+1})``."""
+        self.KFD = [FD * K for K in self.K]
+
+    def advance(self) -> None:
+        """``k_j⊛I_{t+1}`` for the next completion."""
+        self.KI = [self.s._ifft(X, overwrite=True) for X in self.KFD]
+        self.KFD = None
 
 
 def deconvolve(blurred: np.ndarray, kernel: np.ndarray, config: DeconvConfig = DeconvConfig(), *,
@@ -310,7 +423,7 @@ def deconvolve(blurred: np.ndarray, kernel: np.ndarray, config: DeconvConfig = D
 
 def deconvolve_with_target(B: np.ndarray, k: np.ndarray, config: DeconvConfig, lam: float, target=None, *,
                            data_mask=None, main_estimate=None, completion: str = "auto",
-                           stats: dict | None = None) -> np.ndarray:
+                           stats: dict | None = None, observations=None) -> np.ndarray:
     """The solve of :func:`deconvolve` after its checks (and :func:`deconvolve_tiles`' per tile).
 
     ``B``: ``(H, W[, C])`` finite float32; ``k``: a checked kernel (sum 1); ``lam``: λ;
@@ -319,15 +432,24 @@ def deconvolve_with_target(B: np.ndarray, k: np.ndarray, config: DeconvConfig, l
     single-frame solve; ``data_mask``: checked (:func:`check_data_mask`) or None;
     ``main_estimate``: with a target and ``config.warm_start_betas`` > 0, the multi-frame
     continuation starts from it (see :meth:`Solver.solve`).
+    ``observations``: the helpers' joint data terms (module docstring, *Joint data
+    terms*), a list of ``(B_j, M_j, k_j, λ_j)``: ``B_j`` shaped like ``B`` (the helper's
+    observation warped to the main frame), ``M_j`` ``(H, W)`` weights in [0, 1] or None,
+    ``k_j`` a checked kernel, ``λ_j`` > 0; with ``main_estimate`` the solve is warm-started
+    as a multi-frame one.
     """
     Bc = B[..., None] if B.ndim == 2 else B
     mu_eff = 0.0 if target is None else float(config.mu)
-    solver = Solver(B.shape[:2], k, config, lam, mu_eff, data_mask=data_mask, completion=completion)
+    obs = list(observations) if observations else []
+    radius = None
+    if obs:
+        radius = (max(o[2].shape[0] for o in obs) // 2, max(o[2].shape[1] for o in obs) // 2)
+    solver = Solver(B.shape[:2], k, config, lam, mu_eff, data_mask=data_mask, completion=completion, radius=radius)
     nch = Bc.shape[2]
     planes = np.ascontiguousarray(np.moveaxis(Bc, 2, 0))
     tplanes = None if target is None else np.ascontiguousarray(np.moveaxis(target, 2, 0))
     init = None
-    if target is not None and main_estimate is not None and config.warm_start_betas > 0:
+    if (target is not None or obs) and main_estimate is not None and config.warm_start_betas > 0:
         I0 = np.asarray(main_estimate, dtype=np.float32)
         if I0.shape != B.shape:
             raise ValidationError(f"main_estimate has shape {I0.shape}, expected {B.shape}")
@@ -337,8 +459,12 @@ def deconvolve_with_target(B: np.ndarray, k: np.ndarray, config: DeconvConfig, l
     out = np.empty(Bc.shape, np.float32)
     for c0 in range(0, nch, step):
         sl = slice(c0, c0 + step)
+        terms = None
+        if obs:
+            terms = ObservationTerms(solver, [(np.moveaxis(o[0][..., None] if o[0].ndim == 2 else o[0], 2, 0)[sl],
+                                               o[1], o[2], o[3]) for o in obs])
         res = solver.solve(planes[sl], None if tplanes is None else tplanes[sl], None,
-                           None if init is None else init[sl])
+                           None if init is None else init[sl], terms)
         out[..., sl] = np.moveaxis(res, 0, 2)
     if stats is not None:
         stats.update(domain_shape=solver.shape, lam=lam, channels=nch,
@@ -415,5 +541,5 @@ def _helper_target(B, helpers, weights, masks):
     return tile_helper_target(frame_helper_terms(B.shape, helpers, masks), weights)
 
 
-__all__ = ["BATCH_PIXELS", "Solver", "check_data_mask", "deconvolve", "deconvolve_with_target", "frame_helper_terms",
+__all__ = ["BATCH_PIXELS", "ObservationTerms", "Solver", "check_data_mask", "deconvolve", "deconvolve_with_target", "frame_helper_terms",
            "tile_helper_target"]

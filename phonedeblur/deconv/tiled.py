@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -17,9 +17,33 @@ from .solver import check_data_mask, deconvolve_with_target, frame_helper_terms,
 from .spectral import check_kernel
 
 
+@dataclass(frozen=True)
+class HelperObservation:
+    """One helper's own observation for the joint solve of :func:`deconvolve_tiles`.
+
+    Attributes
+    ----------
+    image : (H, W[, C]) float32
+        The helper's linear (rectified) observation warped to the main frame's geometry.
+    mask : (H, W) float32 or None
+        Its data weight in [0, 1] (valid after the warp, observed, agreeing); None: all 1.
+    kernels : list of ny lists of nx kernels
+        The helper's blur kernels at the main frame's tiles (main-frame geometry).
+    weight : (ny, nx) float
+        ``λ_j / λ`` per tile (noise and alignment confidence); a tile where it is 0 leaves
+        the helper out.
+    """
+
+    image: np.ndarray
+    mask: np.ndarray | None
+    kernels: list
+    weight: np.ndarray
+
+
 def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: DeconvConfig = DeconvConfig(), *,
                      helpers=None, helper_weights=None, helper_masks=None, noise_std: float | None = None,
-                     main_estimate=None, data_mask=None, job: Job | None = None) -> np.ndarray:
+                     main_estimate=None, data_mask=None, job: Job | None = None,
+                     observations=None) -> np.ndarray:
     """Deconvolve each tile with its own kernel and blend the tiles with smooth windows.
 
     Each tile ``(i, j)`` is solved on its extent (core + ``grid.overlap_px``) enlarged by the
@@ -48,6 +72,10 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
         uncovered (see :func:`deconvolve`).
     data_mask : (H, W) array, optional
         Observed pixels of ``blurred`` (see :func:`deconvolve`), cut per tile like it.
+    observations : list of HelperObservation, optional
+        The helpers' own observations as joint data terms (``λ_j = λ ·
+        weight[i, j]``, :mod:`phonedeblur.deconv.solver`, *Joint data terms*), each cut per
+        tile like ``blurred``; with ``main_estimate`` the solve is warm-started from it.
     job : Job, optional
         Progress ``("tiles", done, ny·nx)`` after each tile; cancellation is checked before
         each tile and raises :class:`~phonedeblur.errors.Cancelled` naming it.
@@ -84,6 +112,18 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
         I0 = np.asarray(main_estimate, dtype=np.float32)
         if I0.shape != B.shape:
             raise ValidationError(f"main_estimate has shape {I0.shape}, expected {B.shape}")
+    obs = list(observations) if observations else []
+    for n, o in enumerate(obs):
+        if o.image.shape != B.shape:
+            raise ValidationError(f"observations[{n}] image has shape {o.image.shape}, expected {B.shape}")
+        if o.mask is not None and o.mask.shape != B.shape[:2]:
+            raise ValidationError(f"observations[{n}] mask has shape {o.mask.shape}, expected {B.shape[:2]}")
+        if np.shape(o.weight) != (ny, nx) or len(o.kernels) != ny or any(len(r) != nx for r in o.kernels):
+            raise ValidationError(f"observations[{n}]: weight and kernels must be on the {ny}x{nx} tile grid")
+    if obs and I0 is None and main_estimate is not None:
+        I0 = np.asarray(main_estimate, dtype=np.float32)
+        if I0.shape != B.shape:
+            raise ValidationError(f"main_estimate has shape {I0.shape}, expected {B.shape}")
     total = ny * nx
     outs = [[None] * nx for _ in range(ny)]
     job = as_job(job)
@@ -92,7 +132,12 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
         job.check(f"before deconvolving tile ({i}, {j}) of {ny}x{nx}")
         k = check_kernel(kernels[i][j], f"deconvolve_tiles tile ({i}, {j})")
         cut = grid.overlap_px if config.margin_in_overlap else 0
-        margin = (max(k.shape[0] // 2 + config.pad_px - cut, 0), max(k.shape[1] // 2 + config.pad_px - cut, 0))
+        active = [(o, check_kernel(o.kernels[i][j], f"deconvolve_tiles helper {n} tile ({i}, {j})"))
+                  for n, o in enumerate(obs) if float(o.weight[i, j]) > 0]
+        hk = [kj for _, kj in active]
+        ry = max([k.shape[0] // 2] + [x.shape[0] // 2 for x in hk])
+        rx = max([k.shape[1] // 2] + [x.shape[1] // 2 for x in hk])
+        margin = (max(ry + config.pad_px - cut, 0), max(rx + config.pad_px - cut, 0))
         region, inner = tile_region(grid, i, j, margin)
         Bt = B[region]
         mt = None if mask is None else check_data_mask(mask[region], Bt.shape[:2], config.boundary)
@@ -106,7 +151,15 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
                 if I0t is None:
                     I0t = deconvolve_with_target(Bt, k, tile_config, lam, data_mask=mt)
                 target += (1 - cover)[..., None] * (I0t[..., None] if I0t.ndim == 2 else I0t)
-        out = deconvolve_with_target(Bt, k, tile_config, lam, target, data_mask=mt, main_estimate=I0t)
+        data_terms = []
+        for o, kj in active:
+            wj = float(o.weight[i, j])
+            mj = None if o.mask is None else np.asarray(o.mask[region], np.float32)
+            if mj is not None and not mj.any():
+                continue
+            data_terms.append((np.asarray(o.image[region], np.float32), mj, kj, lam * wj))
+        out = deconvolve_with_target(Bt, k, tile_config, lam, target, data_mask=mt, main_estimate=I0t,
+                                     observations=data_terms or None)
         outs[i][j] = out[inner]
 
     # Tiles are independent: solve them on a thread pool (numpy and scipy.fft release the
@@ -143,4 +196,4 @@ def deconvolve_display(image: np.ndarray, grid: TileGrid, kernels, config: Decon
 
 
 
-__all__ = ["deconvolve_display", "deconvolve_tiles"]
+__all__ = ["HelperObservation", "deconvolve_display", "deconvolve_tiles"]
