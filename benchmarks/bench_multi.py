@@ -38,7 +38,8 @@ of each. Timings on a loaded machine are noisy: compare the ratio.
 joint solve.
 ``real``: the real recordings with the recording's calibration: sharpness (p99 edge
 slope, :func:`phonedeblur.metrics.sharpness`) of blurred, single, multi (before issue #19,
-the previous default without the helper consistency check, and now), what the guard gave
+the previous default without the helper consistency check, now, and the joint solve;
+``--joint``: now and joint only), what the guard gave
 back and the main frame's own share of the multi-frame penalty (``--skip-before``: not
 the first).
 """
@@ -114,9 +115,11 @@ def quality(args):
         if args.no_check:
             now = replace(now, helper_check=None)
         t0 = time.process_time()
+        if args.joint and args.skip_before:     # the joint solve alone
+            now = replace(now, multi_frame="joint")
         n = deblur_frame(s, idx, now, calibration=cal, R_cam_imu=R)
         t_now = time.process_time() - t0
-        if args.joint:          # "before" becomes the penalty (today's), "now" the joint solve
+        if args.joint and not args.skip_before:     # "before" becomes the penalty (today's), "now" the joint solve
             b, t0 = n, time.process_time()
             n = deblur_frame(s, idx, replace(now, multi_frame="joint"), calibration=cal, R_cam_imu=R)
             cpu.append((t_now, time.process_time() - t0))
@@ -207,7 +210,7 @@ def video(args):
         cal, R = s.truth.calibration, s.device.R_cam_imu
         outs, singles, truths = [], [], []
         for i in range(len(s.frames)):
-            r = deblur_frame(s, i, NOW, calibration=cal, R_cam_imu=R)
+            r = deblur_frame(s, i, JOINT if args.joint else NOW, calibration=cal, R_cam_imu=R)
             outs.append(r.image.astype(np.float64))
             singles.append(r.single_image.astype(np.float64))
             truths.append(s.truth.latent[s.frames[i].sequence].astype(np.float64))
@@ -228,7 +231,9 @@ def real(args):
         s = read_session(path)[0]
         idx = len(s.frames) // 2
         configs = [("before", BEFORE), ("no check", UNCHECKED), ("now", NOW), ("joint", JOINT)]
-        for label, cfg in configs[1:] if args.skip_before else configs:
+        if args.joint:
+            configs = configs[2:]
+        for label, cfg in configs[1:] if args.skip_before and not args.joint else configs:
             r = deblur_frame(s, idx, replace(cfg, sync_mode="recording"))
             print(f"{path} frame {idx} [{label}]: sharpness blurred {sharpness(s.frames[idx].image):.1f}, single "
                   f"{sharpness(r.single_image):.1f}, multi {sharpness(r.image):.1f}; guard gave back "
@@ -274,7 +279,8 @@ def main():
     p.add_argument("--skip-before", action="store_true",
                    help="quality, real: do not run 'before' (in quality its columns repeat 'now')")
     p.add_argument("--joint", action="store_true",
-                   help="quality: compare the penalty ('before' columns) with multi_frame='joint' ('now')")
+                   help="quality: compare the penalty ('before' columns) with multi_frame='joint' ('now'); "
+                        "with --skip-before the joint solve alone")
     p.add_argument("--perturb-td-ms", type=float, default=0.0, help="align: deblur with td off by this")
     args = p.parse_args()
     if args.sessions is None:

@@ -168,8 +168,15 @@ class PipelineConfig:
         ``λμ/2 Σ_i w_i ‖I − I_i‖²``. ``"joint"``: each helper's own observation, warped to
         the main frame, with its own kernels as one more data term
         ``λ_j/2 ‖M_j⊙(k_j ⊛ I − B_j)‖²`` ([CJLS09], :mod:`phonedeblur.deconv.solver`,
-        *Joint data terms*), ``λ_j = λ · (σ/σ_j)²`` × the alignment confidence, ``M_j``
-        its valid, observed and agreeing pixels; ``helper_check`` is then not used.
+        *Joint data terms*), with the helper's kernels taken at the warped tile centres
+        (:func:`mapped_kernels`), ``λ_j = λ · min(1, ē_0/ē_j)`` per tile × the alignment
+        confidence (:func:`_joint_observation`), ``M_j`` its valid, observed and agreeing
+        pixels; ``helper_check`` is then not used, the guard is. Default ``"penalty"``:
+        on 29 strong-blur sessions (``benchmarks/bench_multi.py quality --joint``) the
+        joint solve never fell below the single frame (worst +0.05 dB) and gained +3.06 dB
+        on average against the penalty's +2.71, but lost up to 1.5 dB to the penalty on
+        3 of them; not yet measured on the default sessions (docs/alignment.md, *Joint
+        data terms*).
     saturation : SaturationConfig or None
         Clipped pixels (linear ≥ 0.98, any channel, grown 1 px) are left out of the data
         term of every deconvolution of the frame, with more alternations per β
