@@ -330,8 +330,8 @@ def realistic(seeds: int, seconds: float, first: int = 0, kinds=None) -> int:
     gate turns ``good`` into ``failed`` and nothing else) and without that gate."""
     gate = SyncConfig().min_good_score
     print("| seed | kind | verdict | score | td err (ms) | focal err (%) | readout err (ms) | bias err (rad/s) | "
-          "bias claimed | exposure (ms) true/used | sync (s) | reason |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "bias claimed | exposure (ms) true/used | kernel 2σ (px) | issue acc. at 2σ | sync (s) | reason |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     rows = []
     for seed in range(first, first + seeds):
         kind, cfg, scene = realistic_config(seed, seconds)
@@ -346,10 +346,13 @@ def realistic(seeds: int, seconds: float, first: int = 0, kinds=None) -> int:
              float(np.abs(c.bias_rad_s - tr.bias_rad_s).max()))
         score = r.coarse.score if r.coarse is not None else float("nan")
         exposure = (cfg.exposure_ns / 1e6, r.exposure_ms) if r.exposure_note.startswith("assumed") else None
-        rows.append(dict(kind=kind, verdict=r.verdict, score=score, e=e, bias=r.bias_observable, exposure=exposure))
+        kpx = float(r.kernel_cost.get("px", float("nan")))
+        met = r.accuracy.get("met")
+        rows.append(dict(kind=kind, verdict=r.verdict, score=score, e=e, bias=r.bias_observable, exposure=exposure,
+                         kpx=kpx, met=met))
         print(f"| {seed} | {kind} | {r.verdict} | {score:.3f} | {e[0]:+.3f} | {e[1]:+.2f} | {e[2]:+.2f} | {e[3]:.1e} | "
-              f"{'yes' if r.bias_observable else 'no'} | {cfg.exposure_ns / 1e6:.1f}/{r.exposure_ms:.1f} | {el:.1f} | "
-              f"{r.reason[:90]} |", flush=True)
+              f"{'yes' if r.bias_observable else 'no'} | {cfg.exposure_ns / 1e6:.1f}/{r.exposure_ms:.1f} | {kpx:.2f} | "
+              f"{'-' if met is None else ('met' if met else 'no')} | {el:.1f} | {r.reason[:90]} |", flush=True)
     for label, good_of in ((f"as shipped (good also needs explained fraction >= {gate})",
                             lambda x: x["verdict"] == "good" and x["score"] >= gate),
                            ("without the explained-fraction gate", lambda x: x["verdict"] == "good")):
@@ -364,6 +367,10 @@ def realistic(seeds: int, seconds: float, first: int = 0, kinds=None) -> int:
                   f"{a[:, 2].max():.2f} ms; within |td| <= 0.5 ms, focal <= 1 %, readout <= 1 ms: {within}/{len(good)}; "
                   f"median |td| {np.median(a[:, 0]):.3f} ms, focal {np.median(a[:, 1]):.2f} %, readout "
                   f"{np.median(a[:, 2]):.2f} ms")
+            k = np.array([x["kpx"] for x in good])
+            print(f"where good: stated 2σ kernel error median {np.median(k):.2f} px, max {k.max():.2f} px; "
+                  f"stated 2σ within the issue's td/focal/readout accuracy on {sum(1 for x in good if x['met'])}"
+                  f"/{len(good)}")
             b = np.array([x["e"][3] for x in good if x["bias"]])
             print(f"bias claimed (observable) on {b.size}/{len(good)}; where claimed within 2e-3 rad/s: "
                   f"{int(np.sum(b <= 2e-3))}/{b.size}" + (f", max {b.max():.1e}" if b.size else "") +
@@ -400,6 +407,8 @@ def segments(data: Path = REAL) -> int:
               f"±{scale * sd.get('focal_px', np.nan):.1f} px (full size; nominal {s.calibration.focal_px:.1f}), "
               f"readout {c.readout_ns / 1e6:.2f}±{sd.get('readout_ns', np.nan) / 1e6:.2f} ms, bias "
               f"{np.round(c.bias_rad_s, 4).tolist()}, rotation RMS {r.motion_rms_rad_s:.3f} rad/s")
+        if r.kernel_cost:
+            print(f"   kernel cost: {r.kernel_cost}")
         print(f"   transfer median {r.median_before_px:.2f} -> {r.median_after_px:.2f} px (at {h.camera.width}x"
               f"{h.camera.height}), {r.n_pairs} pairs; cross-validation {r.cross_validation}", flush=True)
     return 0

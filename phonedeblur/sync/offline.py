@@ -886,9 +886,11 @@ def _judge_cross_validation(config: SyncConfig, res: SyncResult, cv: dict, rb: d
     note = (f"gyro bias observable (one-sigma {b_sd:.4f} rad/s, regions agree within {spread:.4f} rad/s)" if observable
             else f"gyro bias not observable to ±{lim_b:g} rad/s here: " + "; ".join(problems) +
             " — not a measurement of the gyro's bias")
+    std_bias = dict(std_cv)        # the cross-validated σ with the bias widening alone (for the cause)
     if not observable and np.isfinite(spread):
         for k in keys[3:]:
             std[k] = max(std[k], spread)
+            std_bias[k] = max(std_bias[k], spread)
     # -- the issue's parameter accuracy, reported
     limits = {"td_ns": acc["td_ms"] * 1e6, "focal_px": acc["focal_rel"] * cal.focal_px,
               "readout_ns": acc["readout_ms"] * 1e6}
@@ -937,7 +939,15 @@ def _judge_cross_validation(config: SyncConfig, res: SyncResult, cv: dict, rb: d
                     f"(tolerance {tol:g} px; most: {costly(cost)}; frame {cost.worst_frame}, blur up to "
                     f"{cost.blur_px:.1f} px)" + (f"; {'; '.join(hm)}" if hm else ""))
             blocks = cv["pairs"]
-            if not (ekf_cost.px > tol or hard_missed(ekf_sd)) and not (cv_cost.px > tol or hard_missed(std_cv)):
+            bias_cost = _cost(config, res, std_bias, stated_correlation(P, C_jack), ctx)
+            passes_at = lambda c, sd: not (c.px > tol or hard_missed(sd))  # noqa: E731
+            if passes_at(ekf_cost, ekf_sd) and passes_at(cv_cost, std_cv) and not passes_at(bias_cost, std_bias):
+                verdict, reason = "failed", (
+                    f"{note}; with that bias uncertainty {what} (with the bias pinned {cv_cost.px:.2f} px): a "
+                    f"translation the rotation-only model takes for a gyro bias moves the kernels and the "
+                    f"rectification; use a recording without walking or close objects, or a device profile "
+                    f"(calibrate --save-profile)")
+            elif passes_at(ekf_cost, ekf_sd) and passes_at(cv_cost, std_cv):
                 lv = {0: "full", 1: "half", 2: "quarter", 3: "eighth", 4: "sixteenth"}
                 verdict, reason = "failed", (
                     f"the blurred features' positions depend on the scale they are tracked at: tracks at "
