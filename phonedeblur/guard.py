@@ -193,16 +193,32 @@ def guard(multi: np.ndarray, single: np.ndarray, blurred: np.ndarray, grid: Tile
     S = np.asarray(single, np.float32)
     if M.shape != S.shape:
         raise ValidationError(f"guard: multi {M.shape} and single {S.shape} differ")
-    w = config.window_px
-    e_m = residual_energy(M, blurred, grid, kernels, data_mask=data_mask, window_px=w)
-    e_s = residual_energy(S, blurred, grid, kernels, data_mask=data_mask, window_px=w)
-    excess = (e_m - e_s) / np.maximum(e_s, np.float32(noise_std ** 2))
+    excess = residual_excess(M, S, blurred, grid, kernels, noise_std, window_px=config.window_px,
+                             data_mask=data_mask)
     alpha = np.clip((excess - config.tolerance) / config.ramp, 0.0, 1.0).astype(np.float32)
-    alpha = np.clip(cv2.GaussianBlur(alpha, (0, 0), w), 0.0, 1.0)
-    a = alpha[..., None] if M.ndim == 3 else alpha
-    out = M + a * (S - M)
-    return GuardResult(image=out.astype(np.float32), fallback=alpha, fallback_fraction=float(alpha.mean()),
+    out, alpha = blend_towards(M, S, alpha, config.window_px)
+    return GuardResult(image=out, fallback=alpha, fallback_fraction=float(alpha.mean()),
                        excess=excess.astype(np.float32))
+
+
+def residual_excess(candidate: np.ndarray, reference: np.ndarray, blurred: np.ndarray, grid: TileGrid, kernels,
+                    noise_std: float, *, window_px: float, data_mask: np.ndarray | None = None) -> np.ndarray:
+    """How much worse ``candidate`` explains ``blurred`` than ``reference`` does, per pixel:
+    ``(e_c − e_r) / max(e_r, σ²)``, with ``e`` the local data-residual energy of
+    :func:`residual_energy` (same window, kernels and mask for both) and σ = ``noise_std``.
+    Positive where the candidate fits worse; (H, W) float32."""
+    e_c = residual_energy(candidate, blurred, grid, kernels, data_mask=data_mask, window_px=window_px)
+    e_r = residual_energy(reference, blurred, grid, kernels, data_mask=data_mask, window_px=window_px)
+    return (e_c - e_r) / np.maximum(e_r, np.float32(noise_std ** 2))
+
+
+def blend_towards(image: np.ndarray, other: np.ndarray, alpha: np.ndarray, window_px: float):
+    """``image + α̃ · (other − image)`` per pixel, with ``α̃`` the weight map ``alpha`` (H, W) in
+    [0, 1] smoothed by a Gaussian of σ = ``window_px`` px (so the blend has no seams) and
+    clipped to [0, 1]. Returns ``(blended float32, α̃)``."""
+    alpha = np.clip(cv2.GaussianBlur(alpha, (0, 0), window_px), 0.0, 1.0)
+    a = alpha[..., None] if image.ndim == 3 else alpha
+    return (image + a * (other - image)).astype(np.float32), alpha
 
 
 @dataclass(frozen=True)
@@ -346,5 +362,6 @@ def helper_weights(helper_mu: list, main_blurriness: np.ndarray, *, main_share: 
     return mus, (mu0 if np.any(mu0 > 0) else None)
 
 
-__all__ = ["GuardConfig", "GuardResult", "HelperCheckConfig", "consistency_factor", "guard", "helper_consistency",
+__all__ = ["GuardConfig", "GuardResult", "HelperCheckConfig", "blend_towards", "consistency_factor", "guard",
+           "helper_consistency", "residual_excess",
            "helper_weights", "residual_energy"]

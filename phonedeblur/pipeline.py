@@ -173,11 +173,11 @@ class PipelineConfig:
         (:func:`mapped_kernels`), ``λ_j = λ · min(1, ē_0/ē_j)`` per tile × the alignment
         confidence (:func:`_joint_observation`), ``M_j`` its valid, observed and agreeing
         pixels; ``helper_check`` is then not used, the guard is. Default ``"penalty"``:
-        on 29 strong-blur sessions (``benchmarks/bench_multi.py quality --joint``) the
-        joint solve never fell below the single frame (worst +0.05 dB) and gained +3.06 dB
-        on average against the penalty's +2.71, but lost up to 1.5 dB to the penalty on
-        3 of them; not yet measured on the default sessions (docs/alignment.md, *Joint
-        data terms*).
+        on 80 strong-blur sessions (``benchmarks/bench_multi.py quality --joint``, k0–39
+        and k80–119) the joint solve fell more than 0.05 dB below the single frame on 3
+        (worst −0.85 dB, hubble/k13), where the penalty never did; its mean gain was
+        +3.07 / +2.70 dB against the penalty's +3.09 / +2.37; not yet measured on the
+        default sessions (docs/alignment.md, *Joint data terms*).
     saturation : SaturationConfig or None
         Clipped pixels (linear ≥ 0.98, any channel, grown 1 px) are left out of the data
         term of every deconvolution of the frame, with more alternations per β

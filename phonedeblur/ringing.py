@@ -43,7 +43,7 @@ import cv2
 import numpy as np
 
 from .errors import ValidationError
-from .guard import residual_energy
+from .guard import blend_towards, residual_energy, residual_excess
 
 
 @dataclass(frozen=True)
@@ -187,15 +187,11 @@ def ringing_guard(estimate: np.ndarray, safe: np.ndarray, blurred: np.ndarray, g
     Sf = np.asarray(safe, np.float32)
     if Ie.shape != Sf.shape:
         raise ValidationError(f"ringing_guard: estimate {Ie.shape} and safe {Sf.shape} differ")
-    w = config.window_px
-    e_i = residual_energy(Ie, blurred, grid, kernels, data_mask=data_mask, window_px=w)
-    e_s = residual_energy(Sf, blurred, grid, kernels, data_mask=data_mask, window_px=w)
-    excess = (e_s - e_i) / np.maximum(e_i, np.float32(noise_std ** 2))
+    excess = residual_excess(Sf, Ie, blurred, grid, kernels, noise_std, window_px=config.window_px,
+                             data_mask=data_mask)
     alpha = np.clip(1.0 - (excess - config.tolerance) / config.ramp, 0.0, 1.0).astype(np.float32)
-    alpha = np.clip(cv2.GaussianBlur(alpha, (0, 0), w), 0.0, 1.0)
-    a = alpha[..., None] if Ie.ndim == 3 else alpha
-    out = Ie + a * (Sf - Ie)
-    return RingingGuardResult(image=out.astype(np.float32), safe_weight=alpha, safe_fraction=float(alpha.mean()),
+    out, alpha = blend_towards(Ie, Sf, alpha, config.window_px)
+    return RingingGuardResult(image=out, safe_weight=alpha, safe_fraction=float(alpha.mean()),
                               excess=excess.astype(np.float32))
 
 
