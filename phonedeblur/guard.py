@@ -254,7 +254,7 @@ class HelperCheckConfig:
             raise ValidationError(f"HelperCheckConfig.min_valid must be in [0, 1), got {self.min_valid}")
 
 
-def _tile_means(x: np.ndarray, weight: np.ndarray, grid: TileGrid, min_valid: float) -> np.ndarray:
+def tile_means(x: np.ndarray, weight: np.ndarray, grid: TileGrid, min_valid: float) -> np.ndarray:
     """Weighted mean of ``x`` over each tile's core; nan where ``weight`` covers < ``min_valid``."""
     ny, nx = grid.shape
     out = np.full((ny, nx), np.nan)
@@ -318,7 +318,7 @@ def helper_consistency(helper: np.ndarray, valid: np.ndarray, single: np.ndarray
     floor = float(noise_std) ** 2 if noise_std is not None and noise_std > 0 else 1e-12
     sv = max(float((e0 * v).sum()), floor * float(v.sum()))
     rho_frame = float((eh * v).sum()) / max(sv, 1e-30) if v.sum() > 0 else float("nan")
-    num, den = _tile_means(eh, v, grid, config.min_valid), _tile_means(e0, v, grid, config.min_valid)
+    num, den = tile_means(eh, v, grid, config.min_valid), tile_means(e0, v, grid, config.min_valid)
     rho = num / np.maximum(den, floor)
     rho = np.where(np.isfinite(rho), rho, rho_frame if np.isfinite(rho_frame) else 1.0)
     return rho, rho_frame
@@ -363,5 +363,5 @@ def helper_weights(helper_mu: list, main_blurriness: np.ndarray, *, main_share: 
 
 
 __all__ = ["GuardConfig", "GuardResult", "HelperCheckConfig", "blend_towards", "consistency_factor", "guard",
-           "helper_consistency", "residual_excess",
+           "helper_consistency", "residual_excess", "tile_means",
            "helper_weights", "residual_energy"]

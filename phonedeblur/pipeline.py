@@ -41,7 +41,7 @@ from .deconv import DeconvConfig, default_lambda, deconvolve_tiles, estimate_noi
 from .deconv.tiled import HelperObservation
 from .deconv.noise import LAMBDA_COEF, estimate_noise_level
 from .guard import GuardConfig, HelperCheckConfig, consistency_factor, guard as consistency_guard, helper_consistency, \
-    helper_weights, residual_energy
+    helper_weights, residual_energy, tile_means
 from .errors import Cancelled, GyroCoverageError, SyncError, ValidationError  # noqa: F401 (Cancelled, SyncError: re-exported)
 from .job import Job, as_job
 from .kernels import KernelConfig, TileKernels, blurriness, frame_kernels, render_kernels
@@ -476,18 +476,11 @@ def _single(session, index, track, K, cal, config, job: Job, *, grid=None, noise
 
 
 def _tile_energy(r: np.ndarray, weight, grid: TileGrid) -> np.ndarray:
-    """Weighted mean squared residual (over channels) per tile core, ``(ny, nx)``; nan where no weight."""
+    """Weighted mean squared residual (over channels) per tile core, ``(ny, nx)``; nan where the
+    weight covers less than 5 % of the core (:func:`~phonedeblur.guard.tile_means`)."""
     r2 = (r * r).mean(axis=2) if r.ndim == 3 else r * r
     w = np.ones(r2.shape, np.float32) if weight is None else np.asarray(weight, np.float32)
-    ny, nx = grid.shape
-    out = np.full((ny, nx), np.nan)
-    for i in range(ny):
-        for j in range(nx):
-            sl = grid.core(i, j)
-            sw = float(w[sl].sum())
-            if sw > 0.05 * w[sl].size:
-                out[i, j] = float((r2[sl] * w[sl]).sum()) / sw
-    return out
+    return tile_means(r2, w, grid, 0.05)
 
 
 def _joint_observation(h_single: _Single, H, mask, align_sigma_px, single, grid,
