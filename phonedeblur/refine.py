@@ -259,7 +259,7 @@ class _Problem:
         imgs, clipped = [], []
         for n, f in enumerate(self.frames):
             g = _grey_linear(f.image, gamma)
-            lin_max = _grey_linear(f.image, gamma) if f.image.ndim == 2 else \
+            lin_max = g if f.image.ndim == 2 else \
                 (np.clip(np.asarray(f.image, np.float64) / (255.0 if f.image.dtype == np.uint8 else 65535.0), 0, 1)
                  ** gamma).max(axis=2)
             g = cv2.resize(g, (Ww, Hw), interpolation=cv2.INTER_AREA) if a < 1 else g
@@ -270,10 +270,11 @@ class _Problem:
             else:
                 R_j = track.matrix_at(float(f.mid_exposure_ns(cal.readout_ns)))
                 H = Kw @ R_j.T @ R_ref @ np.linalg.inv(Kw)                 # main latent pixel → frame j pixel
-                g, valid = warp_to_main(g.astype(np.float32), np.linalg.inv(H), (Hw, Ww))
-                cw, _ = warp_to_main(c.astype(np.float32), np.linalg.inv(H), (Hw, Ww))
+                Hi = np.linalg.inv(H)
+                g, valid = warp_to_main(g.astype(np.float32), Hi, (Hw, Ww))
+                cw, _ = warp_to_main(c.astype(np.float32), Hi, (Hw, Ww))
                 c = (cw > 0) | ~valid
-                self.Hinv.append(np.linalg.inv(H))
+                self.Hinv.append(Hi)
             imgs.append(np.asarray(g, np.float64))
             clipped.append(c)
         self.imgs, self.clipped = imgs, clipped
@@ -351,7 +352,6 @@ class _Problem:
         h = np.column_stack([pts, np.ones(len(pts))])
         rays = h @ np.linalg.inv(K).T @ R_ref.T
         n = self.n_samples
-        te = float(main.exposure_ns)
         offs, wts = [], []
         for f in self.frames:
             t0 = float(int(f.timestamp_ns) - base) + dtd
@@ -371,7 +371,7 @@ class _Problem:
             c = _coverage(t - t0, dt[:, None], rows, t_row, te) if t_row > 0 else \
                 _coverage(t - t0, dt[:, None], np.zeros_like(rows), 1.0, te)
             c = c * depth ** -3.0                               # area weighting, as KernelConfig's default
-            Hi = self.Hinv[len(offs)] if hasattr(self, "Hinv") else None
+            Hi = self.Hinv[len(offs)]
             if Hi is not None:                                  # into the resampled neighbour's pixels
                 x = pts[:, None, 0] + o[..., 0]
                 y = pts[:, None, 1] + o[..., 1]
