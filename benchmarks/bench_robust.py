@@ -584,7 +584,7 @@ def cmd_lam(args):
     if args.floor is not None:
         base = rep(base, lambda_noise_floor=args.floor)
     print(f"rule: lambda_per_noise={args.rule!r}, lambda_noise_floor={base.lambda_noise_floor}; "
-          f"sessions from seed {args.seed}")
+          f"sessions from seed {args.seed}" + ("; --select: PipelineConfig.lambda_select with 4 helpers" if args.select else ""))
     print(f"{'session':14s} {'codec':9s} {'σ true':>7s} {'σ est':>7s} {'λ rule':>8s} {'PSNR rule':>9s} "
           f"{'λ best':>8s} {'PSNR best':>9s} {'loss':>6s}  grid (log2 λ/λ_rule: PSNR)")
     rows = []
@@ -609,13 +609,24 @@ def cmd_lam(args):
                     r = deblur_frame(s, idx, rep(base, deconv=rep(DC(), lam=lam0 * 2.0 ** e)), **run)
                     grid[e] = psnr(r.single_image, ref)
             e_best = max(grid, key=grid.get)
-            rows.append(dict(codec=codec, loss=grid[e_best] - p0, e_best=e_best, name=name, sigma=sig,
+            sel = {}
+            if args.select:            # the cross-validated λ (its single-frame result) and both multi-frame results
+                from phonedeblur.lambda_select import LambdaSelectConfig
+                with_h = rep(base, helpers=4)
+                rs = deblur_frame(s, idx, rep(with_h, lambda_select=LambdaSelectConfig()), **run)
+                rm = deblur_frame(s, idx, with_h, **run)
+                sel = dict(select_factor=rs.lambda_choice.factor, select_single=psnr(rs.single_image, ref),
+                           select_multi=psnr(rs.image, ref), rule_multi=psnr(rm.image, ref))
+                sel["select_loss"] = grid[e_best] - sel["select_single"]
+            rows.append(dict(codec=codec, loss=grid[e_best] - p0, e_best=e_best, name=name, sigma=sig, **sel,
                              sigma_est=sig_est, lam0=lam0, grid={str(e): v for e, v in grid.items()},
                              features=noise_features(s.frames[idx].image),
                              blur_px=float(r0.kernels.blurriness.mean()), quality=s.frames[idx].jpeg_quality))
             print(f"{name:14s} {codec:9s} {sig:7.4f} {sig_est:7.4f} {lam0:8.0f} {p0:9.2f} {lam0 * 2 ** e_best:8.0f} "
                   f"{grid[e_best]:9.2f} {grid[e_best] - p0:6.2f}  " +
-                  " ".join(f"{e:+.1f}:{grid[e]:.2f}" for e in sorted(grid)), flush=True)
+                  " ".join(f"{e:+.1f}:{grid[e]:.2f}" for e in sorted(grid)) +
+                  (f" | select ×{sel['select_factor']:g}: single {sel['select_single']:.2f} (loss {sel['select_loss']:.2f}), "
+                   f"multi {sel['select_multi']:.2f} vs rule's {sel['rule_multi']:.2f}" if sel else ""), flush=True)
     if args.json:
         import json
         Path(args.json).write_text(json.dumps(rows, indent=1))
@@ -626,6 +637,12 @@ def cmd_lam(args):
         print(f"{codec:9s} rule vs best λ: mean loss {loss.mean():.2f} dB, worst {loss.max():.2f} dB, "
               f"within 0.3 dB in {int(np.sum(loss <= 0.3))}/{len(loss)}; best log2(λ/λ_rule) {eb.mean():+.2f} "
               f"(range {eb.min():+.1f}..{eb.max():+.1f})")
+        if args.select:
+            sl = np.array([r["select_loss"] for r in rows if r["codec"] == codec])
+            dm = np.array([r["select_multi"] - r["rule_multi"] for r in rows if r["codec"] == codec])
+            print(f"{'':9s} cross-validated λ vs best: mean loss {sl.mean():.2f} dB, worst {sl.max():.2f} dB, within 0.3 dB "
+                  f"in {int(np.sum(sl <= 0.3))}/{len(sl)}; multi-frame result {dm.mean():+.2f} dB vs the rule's "
+                  f"(worst {dm.min():+.2f})")
 
 
 def main(argv=None):
@@ -686,6 +703,9 @@ def main(argv=None):
     p.add_argument("--grid", nargs="+", default=["-3", "-2", "-1", "1", "2", "3"],
                    help="log2 of λ / λ_rule tried (then ±0.5 around the best)")
     p.add_argument("--json", help="write every session's grid and noise measurements here")
+    p.add_argument("--select", action="store_true",
+                   help="also PipelineConfig.lambda_select (cross-validation on 4 helpers): its single-frame loss "
+                        "against the grid's best, and the multi-frame result with and without it")
     p.add_argument("--seed", type=int, default=500, help="first simulator seed")
     p.add_argument("--rule", default="auto", type=lambda v: v if v in ("measured", "auto") else float(v),
                    help="PipelineConfig.lambda_per_noise under test: auto (default), measured or a number")

@@ -44,6 +44,7 @@ from .guard import GuardConfig, HelperCheckConfig, consistency_factor, guard as 
     helper_weights, residual_energy, tile_means
 from .errors import Cancelled, GyroCoverageError, SyncError, ValidationError  # noqa: F401 (Cancelled, SyncError: re-exported)
 from .job import Job, as_job
+from .lambda_select import LambdaChoice, LambdaSelectConfig, cross_validated_lambda
 from .kernels import KernelConfig, TileKernels, blurriness, frame_kernels, render_kernels
 from .model import Calibration, Frame, Session
 from .motion import OrientationTrack, orientation_track
@@ -190,6 +191,13 @@ class PipelineConfig:
         kernel is made (:func:`phonedeblur.refine.refine_calibration`; needs at least one
         helper); the result is ``DeblurResult.refinement``. ``None`` (default) uses the
         calibration as prepared.
+    lambda_select : LambdaSelectConfig or None
+        Choose the main frame's λ by cross-validation on the helpers: the main frame is
+        deconvolved with λ_rule × each of ``factors`` and the λ whose estimate, blurred with
+        each helper's kernels, best predicts that helper's own observation is used for the
+        single- and multi-frame solves (:func:`phonedeblur.lambda_select.cross_validated_lambda`;
+        ``DeblurResult.lambda_choice``). Needs a helper; costs one main-frame solve per
+        factor. ``None`` (default): the rule of ``lambda_per_noise``.
     ringing_guard : RingingGuardConfig or None
         Blend the main frame's single-frame estimate towards a more regularised one (λ ×
         ``lam_factor``) wherever its extra sharpening does not explain the observation
@@ -217,6 +225,7 @@ class PipelineConfig:
     multi_frame: str = "penalty"
     refine: RefineConfig | None = None
     ringing_guard: RingingGuardConfig | None = None
+    lambda_select: LambdaSelectConfig | None = None
 
     def __post_init__(self):
         for name, allowed in (("sync_mode", SYNC_MODES), ("rectify", RECTIFY_MODES), ("align_mode", ALIGN_MODES),
@@ -298,6 +307,7 @@ class DeblurResult:
     main_share: float = 0.0  # mean weight of the main frame's own estimate in the multi-frame penalty
     refinement: RefineResult | None = None  # PipelineConfig.refine's record (calibration: what was used)
     ringing_safe_fraction: float = 0.0  # of the single-frame result taken from the safer estimate
+    lambda_choice: LambdaChoice | None = None  # PipelineConfig.lambda_select's record (without it: None)
 
 
 def choose_frame(session: Session, *, index: int | None = None, time_ns: int | None = None,
@@ -622,6 +632,7 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
     single_display = resp.to_display(single) if config.helper_agreement is not None else None
     joint = config.multi_frame == "joint"
     observations, e0_tiles = [], None
+    held_out = []           # the helpers' own observations for lambda_select (penalty mode)
     for n, h in enumerate(helper_ids):
         job.progress("helper frames", 1 + 2 * n, total)
         hf = session.frames[h]
@@ -648,14 +659,16 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
             mask = valid
             if config.helper_agreement is not None:
                 mask = agreement_mask(single_display, resp.to_display(warped), valid, factor=config.helper_agreement)
-        if joint:
+        if joint or config.lambda_select is not None:
             with job.stage("joint_terms"):
                 if e0_tiles is None:
                     e0_tiles = _tile_energy(reblur(single, tk.grid, tk.kernels) - first.observed_image,
                                             first.observed, tk.grid)
-                ob, extra["consistency"] = _joint_observation(h_single, H, mask, extra.get("align_sigma_px"),
-                                                              single, tk.grid, e0_tiles)
-            observations.append(ob)
+                ob, rho_joint = _joint_observation(h_single, H, mask, extra.get("align_sigma_px"),
+                                                   single, tk.grid, e0_tiles)
+            (observations if joint else held_out).append(ob)
+        if joint:
+            extra["consistency"] = rho_joint
             w = observations[-1].weight
             records.append(HelperRecord(index=h, sequence=hf.sequence, method=method, weight_mean=float(w.mean()),
                                         blurriness_mean=float(h_tk.blurriness.mean()),
@@ -679,10 +692,22 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
         helpers.append(warped)
         weights.append(w)
         masks.append(mask)
+    choice = None
+    if config.lambda_select is not None and (observations or held_out):
+        with job.stage("lambda_select"):
+            choice = cross_validated_lambda(first.observed_image, tk.grid, tk.kernels,
+                                            _main_config(config, noise, main, first), observations or held_out,
+                                            config.lambda_select, noise_std=noise, data_mask=first.observed,
+                                            rule_estimate=single if config.ringing_guard is None else None, job=job)
+        single = final = choice.estimate
+        single_u8 = resp.to_display_u8(single)
+    main_dc = _main_config(config, noise, main, first)
+    if choice is not None:
+        main_dc = replace(main_dc, lam=choice.lam)
     if observations:
         job.progress("multi-frame", total - 1, total)
         with job.stage("multiframe"):
-            final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, _main_config(config, noise, main, first),
+            final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, main_dc,
                                      noise_std=noise, main_estimate=single, data_mask=first.observed, job=job,
                                      observations=observations)
     if helpers:
@@ -694,7 +719,7 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
                 helpers, weights = helpers + [single], weights + [mu_main]
                 masks = masks + [np.ones(single.shape[:2], np.float32)]
         with job.stage("multiframe"):
-            final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, _main_config(config, noise, main, first),
+            final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, main_dc,
                                      helpers=helpers, helper_weights=weights, helper_masks=masks, noise_std=noise,
                                      main_estimate=single, data_mask=first.observed, job=job)
     if (helpers or observations) and config.guard is not None:
@@ -707,7 +732,8 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
                         sequence=main.sequence, calibration=calibration, kernels=tk, helpers=records,
                         sync=prepared.sync_summary(), noise_std=float(noise), R_cam_imu=R_cam_imu,
                         prepared=prepared, guard_fallback_fraction=float(fallback),
-                        main_share=main_share, refinement=refinement, ringing_safe_fraction=safe_fraction)
+                        main_share=main_share, refinement=refinement, ringing_safe_fraction=safe_fraction,
+                        lambda_choice=choice)
 
 
 __all__ = [

@@ -331,3 +331,80 @@ def test_the_pipeline_deblurs_with_the_refined_calibration(strong_burst):
     assert "refine" in out.timings_s
     assert deblur_frame(s, idx, PipelineConfig(helpers=0, refine=RefineConfig()), calibration=wrong,
                         R_cam_imu=s.device.R_cam_imu).refinement is None      # no helper: nothing to compare
+
+
+# --------------------------------------------------------------------------- λ by cross-validation (item 3)
+def _cv_problem(seed=3, size=96, sigma=0.02):
+    """A grey scene blurred by three different motion kernels with independent noise: the main
+    observation and two helpers (already in the main frame's geometry), on a 1×1 grid."""
+    from bench_deconv import blur_valid, motion_kernel
+
+    from phonedeblur.deconv.tiled import HelperObservation
+    from phonedeblur.simulate import make_canvas
+    from phonedeblur.tiles import TileGrid
+    rng = np.random.default_rng(seed)
+    ks = [motion_kernel(int(n), rng) for n in (15, 11, 13)]
+    r = max(k.shape[0] for k in ks) // 2
+    big = make_canvas("camera", size + 2 * r, size + 2 * r, RESP).mean(axis=2)
+    truth = big[r:r + size, r:r + size]
+    obs = []
+    for k in ks:
+        c = (r - k.shape[0] // 2)
+        b = blur_valid(big[c:c + size + k.shape[0] - 1, c:c + size + k.shape[0] - 1], k)
+        obs.append((b + rng.normal(scale=sigma, size=b.shape)).astype(np.float32))
+    grid = TileGrid(size, size, np.array([0, size]), np.array([0, size]))
+    helpers = [HelperObservation(image=o, mask=None, kernels=[[k]], weight=np.ones((1, 1))) for o, k in zip(obs[1:], ks[1:])]
+    return truth, obs[0], grid, [[ks[0]]], helpers
+
+
+def test_cross_validated_lambda_recovers_from_a_rule_that_trusts_the_data_too_much():
+    """With λ 8× too large for the noise (as the rule gives denoised video frames), the helpers'
+    held-out error picks a smaller λ and the estimate gains ≥ 1 dB over the rule's, within
+    0.5 dB of the grid's best against the truth (measured on seeds 3, 5, 7: the best of the
+    grid each time, +6.7 to +7.6 dB)."""
+    from phonedeblur.lambda_select import LambdaSelectConfig, cross_validated_lambda
+    from phonedeblur.metrics import psnr
+    truth, main, grid, kern, helpers = _cv_problem()
+    dc = replace(DeconvConfig(), lam=8 * 15 / 0.02)
+    cfg = LambdaSelectConfig()
+    ch = cross_validated_lambda(main, grid, kern, dc, helpers, cfg, noise_std=0.02)
+    from phonedeblur.deconv import deconvolve_tiles
+    p = {f: psnr(np.clip(deconvolve_tiles(main, grid, kern, replace(dc, lam=dc.lam * f), noise_std=0.02), 0, 1),
+                 np.clip(truth, 0, 1), border_px=8) for f in cfg.factors}
+    assert ch.factor < 1 and ch.lam == pytest.approx(ch.factor * dc.lam) and ch.helpers == 2
+    assert p[ch.factor] >= p[1.0] + 1.0, (ch.summary(), p)
+    assert p[ch.factor] >= max(p.values()) - 0.5, (ch.summary(), p)
+    assert np.array_equal(ch.estimate, deconvolve_tiles(main, grid, kern, replace(dc, lam=ch.lam), noise_std=0.02))
+    assert ch.scores[cfg.factors.index(1.0)] == pytest.approx(1.0)
+    # the other way: λ 8× too small (over-smoothed) → the largest factor tried
+    assert cross_validated_lambda(main, grid, kern, replace(dc, lam=15 / 0.02 / 8), helpers, cfg,
+                                  noise_std=0.02).factor == max(cfg.factors)
+
+
+def test_cross_validated_lambda_refuses_bad_settings_and_empty_helpers():
+    from phonedeblur.lambda_select import LambdaSelectConfig, cross_validated_lambda
+    for bad in ((1.0,), (1.0, 1.0), (0.5, -1.0), (0.5, float("nan"))):
+        with pytest.raises(ValidationError):
+            LambdaSelectConfig(factors=bad)
+    _, main, grid, kern, helpers = _cv_problem(size=48)
+    empty = [replace(h, mask=np.zeros(main.shape, np.float32)) for h in helpers]
+    with pytest.raises(ValidationError, match="helper"):
+        cross_validated_lambda(main, grid, kern, DeconvConfig(lam=500.0), empty, LambdaSelectConfig(), noise_std=0.02)
+
+
+def test_the_pipeline_solves_with_the_cross_validated_lambda(small_session):
+    """``lambda_select``: the single-frame result is the main frame solved with the chosen λ
+    (bit for bit the pipeline with that λ fixed), the choice is recorded, and the multi-frame
+    solve runs with it."""
+    from phonedeblur.lambda_select import LambdaSelectConfig
+    idx, cal = 3, small_session.truth.calibration
+    base = dict(rectify="none")
+    r = deblur_frame(small_session, idx, PipelineConfig(**base, helpers=2,
+                                                        lambda_select=LambdaSelectConfig(factors=(0.25, 1.0))),
+                     calibration=cal)
+    ch = r.lambda_choice
+    assert ch is not None and ch.helpers >= 1 and ch.factor in (0.25, 1.0) and len(ch.scores) == 2
+    fixed = deblur_frame(small_session, idx, PipelineConfig(**base, helpers=0, deconv=replace(DeconvConfig(), lam=ch.lam)),
+                         calibration=cal)
+    assert np.array_equal(r.single_image, fixed.single_image)
+    assert deblur_frame(small_session, idx, PipelineConfig(**base, helpers=2), calibration=cal).lambda_choice is None
