@@ -197,7 +197,9 @@ class PipelineConfig:
         each helper's kernels, best predicts that helper's own observation is used for the
         single- and multi-frame solves (:func:`phonedeblur.lambda_select.cross_validated_lambda`;
         ``DeblurResult.lambda_choice``). Needs a helper; costs one main-frame solve per
-        factor. ``None`` (default): the rule of ``lambda_per_noise``.
+        factor. ``None`` (default): the rule of ``lambda_per_noise``. On frames decoded from
+        H.264 it came within 0.3 dB of the best λ on 11 of 12 held-out sessions (the rule: 4);
+        on JPEG 92 it was no better than the rule (docs/deconvolution.md).
     ringing_guard : RingingGuardConfig or None
         Blend the main frame's single-frame estimate towards a more regularised one (λ ×
         ``lam_factor``) wherever its extra sharpening does not explain the observation

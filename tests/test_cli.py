@@ -195,3 +195,13 @@ def test_deblur_human_summary_says_the_calibration_decision(small_recording, tmp
                  "--helpers", "0", "--json", "--force"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["calibration_decision"].startswith("forced") and {"td_ms", "std"} <= set(summary["calibration"])
+
+
+def test_deblur_lambda_cross_reports_its_choice_or_says_it_had_no_helper(small_recording, tmp_path, capsys):
+    out = tmp_path / "l.png"
+    base = ["deblur", str(small_recording), "-o", str(out), "--frame", "2", "--sync", "recording", "--lambda", "cross"]
+    assert main(base + ["--helpers", "1", "--json"]) == 0
+    ch = json.loads(capsys.readouterr().out)["lambda_choice"]
+    assert ch["helpers"] >= 1 and ch["lam"] == pytest.approx(ch["factor"] * ch["lam_rule"]) and len(ch["scores"]) == 6
+    assert main(base + ["--helpers", "0", "--force"]) == 0
+    assert "had no usable helper frame" in capsys.readouterr().out

@@ -12,6 +12,7 @@ from rich.table import Table
 from ..align import AlignConfig, available_detectors
 from ..errors import Cancelled, GyroCoverageError, PhonedeblurError, SyncError
 from ..job import Job
+from ..lambda_select import LambdaSelectConfig
 from ..pipeline import ALIGN_MODES, RECTIFY_MODES, SYNC_MODES, PipelineConfig, choose_frame, deblur_frame
 from ..prepare import prepare
 from ..recording import TOPIC_GYRO, read_session
@@ -50,6 +51,9 @@ def add_parser(sub) -> None:
                    help="how helper frames are registered to the main frame")
     p.add_argument("--detector", default="orb", help=f"feature detector ({', '.join(available_detectors())})")
     p.add_argument("--gamma", type=number(0, 10, open_lo=True), default=2.2, help="camera response gamma (1: linear)")
+    p.add_argument("--lambda", dest="lam", choices=("rule", "cross"), default="rule",
+                   help="the main frame's data weight λ: from the noise rule (default) or cross-validated on the "
+                        "helpers (best for frames decoded from video; one more main-frame solve per λ tried, 5)")
     p.add_argument("--single-out", help="also write the single-frame result here")
     p.add_argument("--annotations", metavar="OUT.mcap",
                    help="also write, for Foxglove, the input and deblurred frame(s) with the tile grid, the blur "
@@ -89,7 +93,8 @@ def run(args) -> int:
     if not session.frames:
         raise PhonedeblurError(f"{args.recording}: no frames")
     config = PipelineConfig(helpers=args.helpers, sync_mode=args.sync, rectify=args.rectify, align_mode=args.alignment,
-                            gamma=args.gamma, align_config=replace(AlignConfig(), detector=args.detector))
+                            gamma=args.gamma, align_config=replace(AlignConfig(), detector=args.detector),
+                            lambda_select=LambdaSelectConfig() if args.lam == "cross" else None)
     if args.blind:
         return run_blind(args, session, "requested", _write)
     if dual:
@@ -146,7 +151,7 @@ def run(args) -> int:
     if args.json:
         print_json(summary if args.all else summary[0])
         return 0
-    _print_summary(results, prepared, report)
+    _print_summary(results, prepared, report, args.lam)
     return 0
 
 
@@ -156,10 +161,11 @@ def _summary(out: str, r) -> dict:
             "calibration": c.as_dict(), "calibration_decision": r.prepared.decision if r.prepared else None,
             "sync": r.sync, "tiles": list(r.kernels.grid.shape),
             "blurriness_mean_px": float(r.kernels.blurriness.mean()),
-            "helpers": [vars(h) for h in r.helpers], "timings_s": r.timings_s}
+            "helpers": [vars(h) for h in r.helpers], "timings_s": r.timings_s,
+            "lambda_choice": r.lambda_choice.summary() if r.lambda_choice is not None else None}
 
 
-def _print_summary(results, prepared, report) -> None:
+def _print_summary(results, prepared, report, lam: str = "rule") -> None:
     out, r = results[-1]
     c = r.calibration
     console.print(f"calib     {prepared.how}: td {c.td_ns / 1e6:.2f} ms, focal {c.focal_px:.1f} px, "
@@ -173,6 +179,12 @@ def _print_summary(results, prepared, report) -> None:
                       f"{r.timings_s.get('total', 0):.2f} s")
     if len(results) > 5:
         console.print(f"... {len(results)} frames in all")
+    if r.lambda_choice is None and lam == "cross":
+        console.print("[yellow]λ         --lambda cross had no usable helper frame: the noise rule's λ was used[/]")
+    elif r.lambda_choice is not None:
+        ch = r.lambda_choice
+        console.print(f"λ         cross-validated on {ch.helpers} helper(s): {ch.lam:.0f} = ×{ch.factor:g} the rule's "
+                      f"{ch.lam_rule:.0f}")
     if r.helpers:
         t = Table("helper", "seq", "alignment", "inliers", "Δgyro px", "weight", "blur px", "used")
         for h in r.helpers:
