@@ -622,18 +622,30 @@ def test_sync_config_imports_light_and_every_public_name_stays_where_it_was():
         S.no_such_name
 
 
-def test_strong_blur_is_caught_by_tracking_at_another_scale():
-    # 30 ms exposures, 3x shake: blur up to 12 px at 480x320. Half-resolution tracks put the
-    # focal 2.4 % high (a 'good' with a wrong focal before); quarter-resolution ones disagree
-    # beyond noise, so their estimate is used and the change joins the one-sigma
+def test_strong_blur_focal_bias_is_removed_by_like_with_like_tracking():
+    # 30 ms exposures, 3x shake: blur up to 12 px at 480x320. Plain half-resolution tracks put the
+    # focal 2.4 % high (a 'good' with a wrong focal in session 14); re-tracking each feature between
+    # patches re-blurred by the other frame's kernel (the default) brings it within 0.6 %
+    from phonedeblur.sync.config import ReblurConfig
+
     cfg = dataclasses.replace(SimConfig(), width=480, height=320, focal_px=480 * 0.97, n_frames=20,
                               latent_frames=1, shake=ShakeConfig(shake_scale=3.0), td_ns=-3_000_000,
                               readout_ns=17_000_000, noise_std=0.01)
     s, _ = simulate_session("chelsea", cfg, rng=101)
     tr = s.truth.calibration
-    plain = synchronise(s, SyncConfig(scale_check=False))
+    plain = synchronise(s, SyncConfig(reblur=ReblurConfig(iterations=0)))
     assert plain.calibration.focal_px / tr.focal_px - 1 > 0.02, plain.calibration.focal_px
+    assert "skipped" in plain.reblur
     r = synchronise(s)
+    assert abs(r.calibration.focal_px / tr.focal_px - 1) < 0.006, r.calibration.focal_px
+    assert abs(r.calibration.td_ns - tr.td_ns) < 0.5e6 and abs(r.calibration.readout_ns - tr.readout_ns) < 1e6
+    it = r.reblur["iterations"]
+    assert len(it) == 1 and it[0]["features_kept"] > 0.9 and it[0]["delta"][1] < 0, it
+    assert r.verdict == "good", r.reason
+    # the tracking-scale check (off by default now) still runs when asked: with plain tracks the
+    # quarter-resolution ones disagree beyond noise, so their estimate is used and the change joins
+    # the one-sigma
+    r = synchronise(s, SyncConfig(reblur=ReblurConfig(iterations=0), scale_check=True))
     sc = r.cross_validation["scale_check"]
     assert sc["level"] == 2 and sc["adopted"] and sc["significant"][1], sc
     assert abs(r.calibration.focal_px / tr.focal_px - 1) < 0.012
@@ -642,5 +654,34 @@ def test_strong_blur_is_caught_by_tracking_at_another_scale():
         assert abs(r.calibration.focal_px / tr.focal_px - 1) < 0.02 and abs(r.calibration.td_ns - tr.td_ns) < 2e6
     # images too small for a coarser level: the check says it did not run
     small = synchronise(simulate_session("astronaut", SimConfig(width=160, height=120, n_frames=30, focal_px=160,
-                                                                exposure_ns=8_000_000, nominal_td_ns=0), rng=2)[0])
+                                                                exposure_ns=8_000_000, nominal_td_ns=0), rng=2)[0],
+                        SyncConfig(scale_check=True))
     assert "skipped" in small.cross_validation.get("scale_check", {"skipped": ""}) or small.verdict == "failed"
+
+
+def test_feature_kernel_paths_of_a_steady_pan_are_a_centred_line():
+    # a constant rate about the camera's y axis pans the image along u: the kernel of every
+    # feature is a straight segment of length f·ω·e about its centroid, in the pan direction
+    from phonedeblur.model import GyroSeries
+    from phonedeblur.sync.reblur import feature_kernel_paths, splat_kernel
+
+    t = np.arange(0, 400) * 5_000_000
+    w = 0.5
+    gyro = GyroSeries(t.astype(np.int64), np.tile([0.0, w, 0.0], (t.size, 1)))
+    track = RawGyroTrack.from_gyro(gyro)
+    pts = np.array([[160.0, 120.0], [40.0, 30.0]])
+    e, f = 20_000_000, 300.0
+    d = feature_kernel_paths(track, pts, np.array([5e8, 6e8]), e, 0.0, f, np.zeros(3), np.eye(3), 160.0, 120.0, 16)
+    assert d.shape == (2, 16, 2)
+    np.testing.assert_allclose(d.mean(axis=1), 0.0, atol=1e-9)
+    length = d[0, -1, 0] - d[0, 0, 0]
+    assert abs(abs(length) - f * w * e * 1e-9 * 15 / 16) < 0.02, length    # samples at (j + 1/2)/M
+    assert np.max(np.abs(d[0, :, 1])) < 1e-6 and np.max(np.abs(d[1, :, 1])) < 0.2
+    # a bias equal to the rate stops the pan: no blur
+    d0 = feature_kernel_paths(track, pts, np.array([5e8, 6e8]), e, 0.0, f, np.array([0.0, w, 0.0]), np.eye(3),
+                              160.0, 120.0, 16)
+    assert np.max(np.abs(d0)) < 1e-3
+    k = splat_kernel(d[0], 5)
+    assert abs(k.sum() - 1) < 1e-12 and k.shape == (11, 11)
+    yy, xx = np.mgrid[-5:6, -5:6]
+    assert abs((k * xx).sum()) < 1e-9 and abs((k * yy).sum()) < 1e-9     # centred on its centroid

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-__all__ = ["SyncConfig", "TrackConfig", "EKFConfig"]
+__all__ = ["SyncConfig", "TrackConfig", "EKFConfig", "ReblurConfig"]
 
 
 @dataclass(frozen=True)
@@ -111,6 +111,38 @@ class EKFConfig:
     q_per_s: tuple = (1e-6, 1e-4, 1e-6, 1e-12, 1e-12, 1e-12)
     min_features: int = 6
     max_features: int = 150
+
+
+@dataclass(frozen=True)
+class ReblurConfig:
+    """Like-with-like re-tracking (:mod:`phonedeblur.sync.reblur`): each feature's two
+    patches re-blurred by the other frame's gyro-predicted kernel before Lucas–Kanade.
+
+    Attributes
+    ----------
+    iterations : int
+        Offline: how many times the features are re-tracked at the current estimate and
+        the EKF passes re-run on them (default 1; 0 turns it off: plain tracks only).
+    gamma : float
+        Gamma of the display response undone before convolving (default 2.2, the
+        project's default response, :class:`phonedeblur.response.GammaResponse`;
+        **assumed**: recordings do not state it).
+    win_px : int
+        Lucas–Kanade window in pixels of the tracking level (default 15: the re-blurred
+        patches carry both frames' blur).
+    max_shift_px : float
+        A re-tracked position moving more than this (full-resolution px) from the plain
+        track is dropped (default 3).
+    samples_per_px : float
+        Kernel path samples per pixel of path length at the tracking level (default 2,
+        at least 8).
+    """
+
+    iterations: int = 1
+    gamma: float = 2.2
+    win_px: int = 15
+    max_shift_px: float = 3.0
+    samples_per_px: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -239,12 +271,22 @@ class SyncConfig:
         few pairs per block" (the spread of 5 refits on 3–4 pairs each is mostly noise);
         with larger blocks it is ``failed`` (the estimate moves with the part of the
         recording: parallax, moving objects, a drifting clock).
+    reblur : ReblurConfig
+        Offline: after the first estimate the features are re-tracked between patches
+        re-blurred by each other's gyro-predicted kernel (like with like), which removes
+        the blurred-centroid bias of plain tracks, and the EKF passes run again on them
+        (default on, one iteration; see :mod:`phonedeblur.sync.reblur`).
     scale_check : bool
         Offline: track the features again one pyramid level coarser (finer when the image
         would be under 160 px wide) and re-estimate; the change is a systematic error of
         blurred-feature localisation that no resampling of the pairs shows, and becomes a
-        floor of the stated one-sigmas (default True; see
-        :func:`phonedeblur.sync.offline._scale_check`).
+        floor of the stated one-sigmas (see :func:`phonedeblur.sync.offline._scale_check`).
+        Default False since the like-with-like re-tracking (``reblur``) removes the
+        scale-dependent bias it was built to detect: measured on the 8 default
+        ``bench_pipeline.py quality`` sessions (480×320) with re-blurred tracks at both
+        levels, the quarter-resolution estimate it adopts was the *worse* one (hubble focal
+        −0.61 → −1.12 %, clock td +1.00 → +2.38 ms against the truth) and it refused 2 of 8
+        sessions whose errors are within the issue's focal accuracy.
     """
 
     search_ms: float = 300.0
@@ -280,7 +322,8 @@ class SyncConfig:
     kernel_tolerance_px: float = 0.5
     hard_accuracy: dict = field(default_factory=lambda: {"td_ms": 2.0, "focal_rel": 0.02})
     cv_min_block_pairs: int = 10
-    scale_check: bool = True
+    scale_check: bool = False
+    reblur: ReblurConfig = ReblurConfig()
 
     def __post_init__(self):
         if self.detect_axes not in ("auto", "always", "never"):

@@ -21,6 +21,7 @@ from ..provenance import SYNC_ESTIMATES, assumptions, gyro_coverage
 from .coarse import CoarseResult, coarse_sync
 from .config import EKFConfig, SyncConfig
 from .ekf import STATE_NAMES, CalibrationEKF, calibration_from_state
+from .reblur import reblur_pairs
 from .tracks import track_frames
 from .transfer import RawGyroTrack, predict_pairs, transfer_errors
 
@@ -90,6 +91,10 @@ class SyncResult:
         ``as_dict()`` plus ``tolerance_px``): ``px`` is the ``accuracy_sigmas``-sigma error of
         the kernel paths and the rectification over the session's frames; ``good`` needs
         it within ``SyncConfig.kernel_tolerance_px``. Empty when not judged (failed early).
+    reblur : dict
+        The like-with-like re-tracking (:func:`_reblur_passes`): per iteration the pairs
+        kept, the fraction of features kept and the change of the estimate it made
+        (units of ``state_names``); ``skipped`` when off.
     variance_factor : float
         The a-posteriori variance factor of the residuals (:func:`_variance_factor`); the
         covariance is scaled by it only when it is above 1.
@@ -126,6 +131,7 @@ class SyncResult:
     kernel_cost: dict = field(default_factory=dict)
     accuracy: dict = field(default_factory=dict)
     variance_factor: float = 1.0
+    reblur: dict = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -149,7 +155,7 @@ class SyncResult:
                 "coarse_runner_up_score": None if self.coarse is None else self.coarse.runner_up_score,
                 "assumptions": list(self.assumptions), "coverage": self.coverage,
                 "exposure_ms": self.exposure_ms, "exposure_note": self.exposure_note,
-                "cross_validation": dict(self.cross_validation), "bias_observable": self.bias_observable,
+                "cross_validation": dict(self.cross_validation), "reblur": dict(self.reblur), "bias_observable": self.bias_observable,
                 "bias_note": self.bias_note, "kernel_cost": dict(self.kernel_cost), "accuracy": dict(self.accuracy)}
 
 
@@ -412,9 +418,10 @@ def _synchronise(session: Session, config: SyncConfig, job: Job | None) -> SyncR
         log.warning("sync: %s; the others are left out", cov.describe())
 
     job = as_job(job)
-    pairs = undistort_pairs(track_frames(frames, config.tracking, job=job), cam)
-    n_tracked = len(pairs)
-    pairs = [p for p in pairs if len(p) >= config.ekf.min_features]
+    raw = track_frames(frames, config.tracking, job=job)
+    n_tracked = len(raw)
+    raw = [p for p in raw if len(p) >= config.ekf.min_features]
+    pairs = undistort_pairs(raw, cam)
     track = RawGyroTrack.from_gyro(session.gyro)
     if len(pairs) < config.min_pairs:
         if len(pairs) == len(frames) - 1:
@@ -459,6 +466,13 @@ def _synchronise(session: Session, config: SyncConfig, job: Job | None) -> SyncR
         if best is not None:
             ekf, n_up, off, acc = best
             pairs = _with_exposure(pairs, factor)
+    reblur = {"skipped": "off (SyncConfig.reblur.iterations = 0)"}
+    if int(config.reblur.iterations) > 0:
+        rb = _reblur_passes(config, ekf, frames, raw, cam, track, job, factor, std0)
+        reblur = rb["info"]
+        if rb.get("result") is not None:
+            ekf, n_up, off, acc = rb["result"]
+            pairs = rb["pairs"]
     scale = {"skipped": "not run (SyncConfig.scale_check)"}
     if config.scale_check:
         scale = _scale_check(config, ekf, frames, cam, track, job, factor, std0)
@@ -468,7 +482,7 @@ def _synchronise(session: Session, config: SyncConfig, job: Job | None) -> SyncR
         scale.pop("result", None)
         scale.pop("pairs_list", None)
     res = _finish(config, coarse, ekf, pairs, track, nominal, C, cx, cy, n_up, off, acc, coarse.axes_detected)
-    res = replace(res, exposure_ms=stated_ms * factor, exposure_note=exp_note)
+    res = replace(res, exposure_ms=stated_ms * factor, exposure_note=exp_note, reblur=reblur)
     exposure_sigma_rel = 0.0
     if exp_spread != (0.0, 0.0, 0.0, 0.0):      # the exposure's ambiguity is part of the stated uncertainty
         exposure_sigma_rel = 0.5 * (exp_spread[3] - exp_spread[2]) / max(stated_ms * factor, 1e-6)
@@ -710,6 +724,58 @@ def _check_level(config: SyncConfig, width: int) -> int | None:
     return None
 
 
+def _passes(config: SyncConfig, x0, std0, C, cx, cy, pairs, track, job, stage):
+    """``config.passes`` re-linearised EKF passes from ``x0`` (the early ones over every
+    ``early_pass_stride``-th pair, the last over all), as the main estimate runs them."""
+    passes = max(1, int(config.passes))
+    x = np.asarray(x0, float)
+    r = None
+    for k in range(passes):
+        use = pairs if k == passes - 1 else pairs[::max(1, int(config.early_pass_stride))]
+        r = _pass_from(config, x, std0, C, cx, cy, use, track, job, f"{stage} pass {k + 1}/{passes}")
+        x = r[0].x
+        if not config.estimate_readout:
+            x[2] = x0[2]
+    return r
+
+
+def _reblur_passes(config: SyncConfig, ekf: CalibrationEKF, frames, raw, cam: CameraModel, track, job,
+                   factor: float, std0) -> dict:
+    """Re-track like with like at the current estimate and estimate again, ``reblur.iterations`` times.
+
+    ``raw`` are the plain tracks in sensor pixels (before :func:`undistort_pairs`). Each
+    iteration renders every feature's kernels at the current estimate, re-tracks its
+    ``pts1`` between the re-blurred patches (:func:`.reblur.reblur_pairs`) and runs the
+    EKF passes (:func:`_passes`) from the current estimate over them. Returns
+    ``{"result": (ekf, n_up, off, acc) or None, "pairs": the undistorted pairs used,
+    "info": a JSON-friendly summary}``; ``result`` is None (the plain estimate stays) when
+    fewer than ``min_pairs`` pairs keep ``ekf.min_features`` features.
+    """
+    cx, cy = cam.K[0, 2], cam.K[1, 2]
+    cur, out = ekf, None
+    pairs = None
+    steps = []
+    for it in range(int(config.reblur.iterations)):
+        x = cur.x
+        rb = reblur_pairs(frames, raw, track, x[0] * 1e6, x[1], max(x[2], 0.0) * 1e6, x[3:6], cur.C, cx, cy,
+                          config.tracking, config.reblur, factor, cam)
+        kept = [p for p in rb if len(p) >= config.ekf.min_features]
+        n_in, n_out = sum(len(p) for p in raw), sum(len(p) for p in kept)
+        if len(kept) < config.min_pairs:
+            steps.append({"iteration": it + 1, "pairs": len(kept), "features_kept": n_out / max(n_in, 1),
+                          "stopped": f"only {len(kept)} pairs with {config.ekf.min_features} re-tracked features"})
+            break
+        pairs = _with_exposure(undistort_pairs(kept, cam), factor)
+        out = _passes(config, x, std0, cur.C, cx, cy, pairs, track, job, f"like-with-like {it + 1}")
+        d = out[0].x - x
+        steps.append({"iteration": it + 1, "pairs": len(kept), "features_kept": n_out / max(n_in, 1),
+                      "delta": d.tolist()})
+        log.info("like-with-like %d: td %+.3f ms, focal %+.2f %%, readout %+.3f ms", it + 1, d[0],
+                 100 * d[1] / max(x[1], 1e-9), d[2])
+        cur = out[0]
+    return {"result": out, "pairs": pairs, "info": {"iterations": steps}}
+
+
 def _scale_check(config: SyncConfig, ekf: CalibrationEKF, frames, cam: CameraModel, track, job, factor: float,
                  std0) -> dict:
     """Re-estimate from tracks at another pyramid level; the change is a systematic error.
@@ -741,8 +807,13 @@ def _scale_check(config: SyncConfig, ekf: CalibrationEKF, frames, cam: CameraMod
         return {"skipped": "no other pyramid level to track at"}
     from dataclasses import replace
     tc = replace(config.tracking, track_level=lvl)
-    pairs2 = undistort_pairs(track_frames(frames, tc, job=job), cam)
-    pairs2 = _with_exposure([p for p in pairs2 if len(p) >= config.ekf.min_features], factor)
+    raw2 = [p for p in track_frames(frames, tc, job=job) if len(p) >= config.ekf.min_features]
+    if int(config.reblur.iterations) > 0:      # compared like with like, as the main tracks
+        x = ekf.x
+        raw2 = [p for p in reblur_pairs(frames, raw2, track, x[0] * 1e6, x[1], max(x[2], 0.0) * 1e6, x[3:6], ekf.C,
+                                        cam.K[0, 2], cam.K[1, 2], tc, config.reblur, factor, cam)
+                if len(p) >= config.ekf.min_features]
+    pairs2 = _with_exposure(undistort_pairs(raw2, cam), factor)
     if len(pairs2) < config.min_pairs:
         return {"skipped": f"only {len(pairs2)} usable pairs at tracking level {lvl}", "level": lvl}
     passes = max(1, int(config.passes))
