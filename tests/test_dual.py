@@ -351,3 +351,131 @@ def test_simulate_dual_writes_a_strictly_ordered_two_camera_recording(tmp_path, 
     capsys.readouterr()
     assert main(["simulate", "--dual", "-o", str(tmp_path / "e.mcap"), "--width", "100"]) == 2
     assert "--width does not apply with --dual" in capsys.readouterr().err
+
+
+def test_the_coarse_lens_seen_in_fine_pixels_is_its_own_blur_scaled_by_the_focal_ratio(small_session):
+    """The virtual lens's kernel at a tele pixel has the wide kernel's centroid at the pixel the
+    wide sees it on, times the focal ratio (same rotation, the wide's row timing and exposure)."""
+    from phonedeblur.dual.deblur import coarse_in_fine_lens
+
+    session, _ = small_session
+    main, tele = session_lenses(session, 1)
+    virtual = coarse_in_fine_lens(main, tele)
+    assert virtual.frame.exposure_ns == main.frame.exposure_ns
+    assert virtual.frame.image.shape[:2] == tele.frame.image.shape[:2]
+    ratio = tele.K[0, 0] / main.K[0, 0]
+    t_ref = main.frame.mid_exposure_ns(main.calibration.readout_ns)
+
+    def centroid(k):
+        yy, xx = np.mgrid[:k.shape[0], :k.shape[1]]
+        return np.array([(k * xx).sum() - k.shape[1] // 2, (k * yy).sum() - k.shape[0] // 2]) / k.sum()
+
+    for u, v in ((20, 15), (80, 60), (140, 105)):
+        p = main.K @ np.linalg.inv(tele.K) @ np.array([u, v, 1.0])
+        uw, vw = p[0] / p[2], p[1] / p[2]
+        kv = render_kernels(virtual.track, virtual.K, virtual.frame, [(u, v)], readout_ns=virtual.frame.readout_ns,
+                            t_ref_ns=t_ref)[0]
+        kw = render_kernels(main.track, main.K, main.frame, [(round(uw), round(vw))],
+                            readout_ns=main.calibration.readout_ns, t_ref_ns=t_ref)[0]
+        kt = render_kernels(tele.track, tele.K, tele.frame, [(u, v)], readout_ns=tele.calibration.readout_ns,
+                            t_ref_ns=t_ref)[0]
+        np.testing.assert_allclose(centroid(kv), ratio * centroid(kw), atol=0.35)
+        # and it is not the tele's own (longer, 50 ms) blur
+        assert np.abs(centroid(kv) - centroid(kt)).max() > 0.5 or kt.size > 2 * kv.size
+
+
+def test_the_wide_observation_model_explains_the_warped_wide_frame(small_session):
+    """``W(B_w) ≈ G ⊛ k_w' ⊛ I_t`` on the simulator (true latent and depth): the virtual lens's
+    kernels with the pixel footprint fit the warped wide frame better than its kernels without
+    the footprint and far better than the tele's own kernels (a wrong model)."""
+    from phonedeblur.dual.deblur import CoarseObservation, wide_observation
+    from phonedeblur.kernels import choose_tile_grid
+    from phonedeblur.reblur import reblur
+
+    session, _ = small_session
+    main, tele = session_lenses(session, 1)
+    resp = GammaResponse(2.2)
+    It = resp.to_linear(session.cameras[0].truth_latent[1])
+    Bw = resp.to_linear(main.frame.image)
+    rho = {"tele": (1.0 / session.cameras[0].truth_depth_m[1]).astype(np.float32),
+           "main": (1.0 / session.truth.depth_m[1]).astype(np.float32)}
+    cfg = DualConfig(pivot_m=SMALL.pivot_m, joint=True)
+    lever = main.position_m - np.asarray(SMALL.pivot_m)
+    ob, gains = wide_observation(main, tele, Bw, It, rho, lever, cfg, {"main": 0.01, "tele": 0.01})
+    assert all(0.95 < g < 1.05 for g in gains) and ob.mask.mean() > 0.5
+    t_ref = main.frame.mid_exposure_ns(main.calibration.readout_ns)
+    grid = choose_tile_grid(tele.track, tele.K, tele.frame, readout_ns=tele.calibration.readout_ns, t_ref_ns=t_ref)
+    m = ob.mask > 0.5
+    z = float(np.median(session.cameras[0].truth_depth_m[1]))
+
+    def residual(obs):
+        pred = reblur(It, grid, obs.terms(grid, t_ref, z, cfg.kernels).kernels)
+        return float(np.sqrt(np.mean((pred - ob.image)[m] ** 2)))
+
+    fitted = residual(ob)
+    no_footprint = residual(CoarseObservation(ob.image, ob.mask, ob.lens, ob.lever_m, ob.weight, 0.0))
+    wrong = residual(CoarseObservation(ob.image, ob.mask, tele, tele.position_m - np.asarray(SMALL.pivot_m),
+                                       ob.weight, ob.lowpass_px))
+    assert fitted < 0.9 * no_footprint and fitted < 0.7 * wrong, (fitted, no_footprint, wrong)
+
+
+def test_the_blind_prior_undoes_a_relative_pose_error_of_the_tele(small_session):
+    """The true sharp pair with the tele re-referred to a pose 2.5 px right and 1.5 px up: the
+    correction measures the across-baseline part and, with the true far depth, the along part."""
+    from phonedeblur.dual.blind import BlindDualConfig, pose_correction, rotate_view
+
+    session, _ = small_session
+    tele = session.cameras[0]
+    resp = GammaResponse(2.2)
+    W, T = resp.to_linear(session.truth.latent[1]), resp.to_linear(tele.truth_latent[1])
+    Kw, Kt = session.camera_for().K, tele.camera_for().K
+    moved = rotate_view(T, Kt, (2.5, -1.5))
+    yy, xx = np.mgrid[:120, :160].astype(np.float32)
+    blob = np.exp(-((xx - Kt[0, 2]) ** 2 + (yy - Kt[1, 2]) ** 2) / 8.0)
+    mb = rotate_view(blob, Kt, (2.5, -1.5))
+    np.testing.assert_allclose([(mb * xx).sum() / mb.sum() - Kt[0, 2], (mb * yy).sum() / mb.sum() - Kt[1, 2]],
+                               (2.5, -1.5), atol=0.02)
+    c = pose_correction(W, moved, Kw, Kt, tele.t_main_cam_m, BlindDualConfig(far_m=SMALL.background_depth_m))
+    np.testing.assert_allclose(c["shift_px"], [-2.5, 1.5], atol=0.4)
+    assumed = pose_correction(W, moved, Kw, Kt, tele.t_main_cam_m, BlindDualConfig())
+    assert assumed["far_m (assumed)"] == 50.0
+    # the assumed 50 m instead of 10 m leaves f·b·(1/10 − 1/50) px along the baseline
+    expect = Kt[0, 0] * tele.t_main_cam_m[0] * (1 / 10 - 1 / 50)
+    assert abs(assumed["shift_px"][0] - c["shift_px"][0] - expect) < 0.4
+    with pytest.raises(ValidationError, match="far_m"):
+        BlindDualConfig(far_m=0.0)
+
+
+def test_blind_pair_with_the_prior_keeps_depth_that_a_pose_error_breaks(small_session):
+    """Blind estimates whose latents are the truth at two different poses (what a blind MDF
+    leaves free): depth without the prior is worse than with it, and the prior gets back most of
+    what the pose error cost (not all: its along-baseline pin is good to ~0.1–0.3 px)."""
+    from types import SimpleNamespace
+
+    from phonedeblur.dual.blind import BlindDualConfig, blind_pair, rotate_view
+
+    session, _ = small_session
+    tele = session.cameras[0]
+    resp = GammaResponse(2.2)
+    W, T = resp.to_linear(session.truth.latent[1]), resp.to_linear(tele.truth_latent[1])
+    est = {"main": SimpleNamespace(latent=W, timings_s={}),
+           "tele": SimpleNamespace(latent=rotate_view(T, tele.camera_for().K, (1.0, 2.0)), timings_s={})}
+    true = stereo_depth(W, T, session.camera_for().K, tele.camera_for().K, tele.t_main_cam_m)
+    score = {}
+    for prior in (False, True):
+        r = blind_pair(session, 1, BlindDualConfig(prior=prior, far_m=SMALL.background_depth_m), estimates=dict(est))
+        assert list(r.stages) == (["blind", "prior"] if prior else ["blind"])
+        score[prior] = depth_psnr(r.inverse_depth["tele"], tele.truth_depth_m[1], border_px=8)
+    ref = depth_psnr(true, tele.truth_depth_m[1], border_px=8)
+    assert score[True] > score[False] + 1.5 and score[True] > ref - 2.5, (score, ref)
+
+
+def test_the_farthest_disparity_is_the_lowest_populated_peak_not_a_stray_match():
+    from phonedeblur.dual.blind import farthest_disparity
+
+    rng = np.random.default_rng(0)
+    d = np.concatenate([rng.normal(1.0, 0.05, 3000), rng.normal(4.0, 0.1, 6000), rng.uniform(-6, 8, 200)])
+    assert abs(farthest_disparity(d, 0.03) - 1.0) < 0.1
+    few = np.concatenate([rng.normal(1.0, 0.05, 60), rng.normal(4.0, 0.1, 6000)])
+    assert abs(farthest_disparity(few, 0.03) - 4.0) < 0.1  # 1 % at 1 px is not a surface
+    assert abs(farthest_disparity(rng.uniform(0, 10, 1000), 0.5) - 1.0) < 0.2   # no peak: 10th percentile

@@ -95,6 +95,32 @@ class DualConfig:
         kernels with ``cor`` (8); only occupied bins are deconvolved.
     mu : float
         Strength of the other view's penalty (:attr:`~phonedeblur.deconv.DeconvConfig.mu`).
+    joint : bool
+        The coarser view's *blurred observation* as a joint data term of the finer view
+        (:func:`wide_observation`; Cai–Ji–Liu–Shen's multi-image data term in the finer
+        view's frame, with the coarser lens's own kernels rendered in the finer view's
+        pixels): where the finer view's longer or differently directed blur lost a
+        frequency the coarser view's shorter one kept, it comes back. Off by default (see
+        docs/dual.md for the measurement).
+    joint_weight : float
+        ``λ_w/λ``, the joint term's weight against the finer view's own data term (1.0).
+        Chosen on development sessions 100–105 of :func:`~phonedeblur.dual.simulate.
+        varied_config` (0.3 / 1 / 3 tried; 1 lost least where it lost).
+    joint_noise_weight : bool
+        Scale ``joint_weight`` by ``(σ_f / (σ_c r))²`` (``σ`` the two views' *estimated*
+        noise, ``r`` the focal ratio: white noise of the coarser view spread over its
+        ``1/r²`` share of the finer view's band). Off: the estimates swung 0.03–7 over the
+        same six sessions (JPEG and texture fool the noise estimate).
+    joint_band_px : float
+        Gaussian σ (finer-view pixels) applied to both sides of the joint term (the warped
+        observation and its kernels), so that it speaks only in the band where the coarser
+        view's model holds (its aliasing and the warp's errors sit near its Nyquist): 2.0
+        (0 and 2 tried on the development sessions: at weight 1 the worst session went from
+        −0.30 to −0.07 dB).
+    wide_lowpass_px : float or None
+        Gaussian σ (finer-view pixels) of the coarser view's pixel footprint and the
+        bilinear upsampling in the joint term's kernels; None: ``√((0.5 r)² + r²/6)``
+        (assumed: a half-pixel optical/area σ plus linear interpolation's variance).
     gamma : float
         Camera response (gamma) undone before and re-applied after.
     kernels, deconv : stage configs.
@@ -110,6 +136,11 @@ class DualConfig:
     block_px: int = 5
     depth_bins: int = 8
     mu: float = 0.3
+    joint: bool = False
+    joint_weight: float = 1.0
+    joint_noise_weight: bool = False
+    joint_band_px: float = 2.0
+    wide_lowpass_px: float | None = None
     gamma: float = 2.2
     kernels: KernelConfig = KernelConfig()
     deconv: DeconvConfig = DeconvConfig()
@@ -121,6 +152,10 @@ class DualConfig:
         p = np.asarray(self.pivot_m, dtype=np.float64)
         if p.shape != (3,) or not np.all(np.isfinite(p)):
             raise ValidationError(f"DualConfig.pivot_m must be 3 finite values (m), got {self.pivot_m}")
+        if not self.joint_weight >= 0 or not self.joint_band_px >= 0 or (self.wide_lowpass_px is not None and not self.wide_lowpass_px >= 0):
+            raise ValidationError(f"DualConfig: joint_weight {self.joint_weight} >= 0, joint_band_px "
+                                  f"{self.joint_band_px} >= 0 and wide_lowpass_px "
+                                  f"{self.wide_lowpass_px} >= 0 (or None) needed")
         if self.block_px < 1 or self.block_px % 2 == 0 or self.depth_bins < 1 or self.mu < 0 or self.neighbours < 0:
             raise ValidationError(f"DualConfig: block_px {self.block_px} odd >= 1, "
                                   f"depth_bins {self.depth_bins} >= 1, mu {self.mu} >= 0, neighbours {self.neighbours} >= 0 needed")
@@ -160,8 +195,10 @@ class DualResult:
     stages : dict[str, (images, inverse_depth)]
         The result after each pass of :func:`deblur_pair`, in order: ``"rotation"``
         (pure-rotation kernels), ``"cor"`` (depth-variant kernels), ``"neighbours"`` (each
-        view helped by its own lens's neighbouring frames), ``"helpers"`` (by those and the
-        other view); the last is ``images``/``inverse_depth``.
+        view helped by its own lens's neighbouring frames), ``"joint"`` (the finer view also
+        with the coarser view's blurred observation as a joint data term, the coarser view
+        as in the stage before), ``"helpers"`` (by the neighbours and the other view's
+        estimate); the last is ``images``/``inverse_depth``.
     """
 
     images: dict
@@ -438,7 +475,8 @@ def _gain_matched(helper: np.ndarray, target: np.ndarray, valid: np.ndarray) -> 
 
 
 def _deblur_view(lens: Lens, B: np.ndarray, t_ref: int, lever, inverse_depth, config: DualConfig, noise_std,
-                 *, helpers=None, main_estimate=None, info=None, deconv: DeconvConfig | None = None) -> np.ndarray:
+                 *, helpers=None, main_estimate=None, info=None, deconv: DeconvConfig | None = None,
+                 observation: "CoarseObservation | None" = None) -> np.ndarray:
     """One view: pure rotation, or one deconvolution per occupied depth bin composited by depth.
 
     ``helpers``: ``(images, masks, weights)`` of the multi-frame penalty (weights are
@@ -459,9 +497,17 @@ def _deblur_view(lens: Lens, B: np.ndarray, t_ref: int, lever, inverse_depth, co
             masks = masks + [np.ones(B.shape[:2], np.float32)]
         kw = dict(helpers=images, helper_masks=masks, helper_weights=weights, main_estimate=main_estimate)
         dc = replace(dc, mu=config.mu)
+    if observation is not None:
+        kw["main_estimate"] = main_estimate
+
+    def obs(depth_m):
+        if observation is None:
+            return {}
+        return {"observations": [observation.terms(grid, t_ref, depth_m, config.kernels)]}
+
     if lever is None or inverse_depth is None:
         tk = lens_kernels(lens, t_ref_ns=t_ref, grid=grid, config=config.kernels)
-        return deconvolve_tiles(B, tk.grid, tk.kernels, dc, noise_std=noise_std, **kw)
+        return deconvolve_tiles(B, tk.grid, tk.kernels, dc, noise_std=noise_std, **kw, **obs(float("inf")))
     centres = _bins(config)
     masks = _soft_masks(inverse_depth, centres)
     used = [j for j in range(len(centres)) if masks[j].max() > 1e-3]
@@ -469,10 +515,106 @@ def _deblur_view(lens: Lens, B: np.ndarray, t_ref: int, lever, inverse_depth, co
     for j in used:
         tk = lens_kernels(lens, t_ref_ns=t_ref, lever_m=lever, depth_m=1.0 / centres[j], grid=grid,
                           config=config.kernels)
-        out += masks[j][..., None] * deconvolve_tiles(B, tk.grid, tk.kernels, dc, noise_std=noise_std, **kw)
+        out += masks[j][..., None] * deconvolve_tiles(B, tk.grid, tk.kernels, dc, noise_std=noise_std, **kw,
+                                                      **obs(1.0 / centres[j]))
     if info is not None:
         info.setdefault("depth_bins_used_m", {})[lens.name] = [round(1.0 / centres[j], 2) for j in used]
     return out
+
+
+def coarse_in_fine_lens(coarse: Lens, fine: Lens) -> Lens:
+    """The coarser lens as it would be seen on the finer lens's pixel grid (a virtual lens).
+
+    A finer-view pixel ``v`` looks along ``K_f⁻¹ p̃``, which the coarser view (parallel
+    axes, at infinity) images on its row ``v_c = f_c (v − c_y,f) / f_f + c_y,c``, exposed
+    from ``t_0 + v_c · r/(H_c − 1)`` (``r`` its readout). The virtual lens has the finer
+    view's intrinsics and grid, the coarser view's exposure, place on the phone and track,
+    and the row timing ``t_0' = t_0 + (c_y,c − c_y,f f_c/f_f) · r/(H_c − 1)``, readout
+    ``r' = r (f_c/f_f)(H_f − 1)/(H_c − 1)``: its kernels (:func:`lens_kernels`) are the
+    coarser lens's motion blur in finer-view pixels (before its pixel footprint).
+    """
+    fc, ff = float(coarse.K[1, 1]), float(fine.K[1, 1])
+    hc, hf = coarse.frame.height, fine.frame.height
+    per_row = coarse.calibration.readout_ns / max(hc - 1, 1)
+    t0 = coarse.frame.timestamp_ns + (float(coarse.K[1, 2]) - float(fine.K[1, 2]) * fc / ff) * per_row
+    readout = int(round(coarse.calibration.readout_ns * (fc / ff) * (hf - 1) / max(hc - 1, 1)))
+    frame = Frame(np.zeros((hf, fine.frame.width), np.uint8), coarse.frame.sequence, int(round(t0)),
+                  coarse.frame.exposure_ns, readout, coarse.frame.jpeg_quality)
+    return Lens(f"{coarse.name}-in-{fine.name}", frame, np.asarray(fine.K, np.float64),
+                replace(coarse.calibration, readout_ns=readout), coarse.track, coarse.position_m)
+
+
+def _lowpassed(kernel: np.ndarray, sigma: float) -> np.ndarray:
+    """``kernel ⊛ G_σ`` on a support grown by 3σ each side, sum 1."""
+    if sigma <= 0.2:
+        return kernel
+    r = int(np.ceil(3 * sigma))
+    k = cv2.copyMakeBorder(np.asarray(kernel, np.float32), r, r, r, r, cv2.BORDER_CONSTANT, value=0)
+    k = cv2.GaussianBlur(k, (2 * r + 1, 2 * r + 1), sigma, borderType=cv2.BORDER_CONSTANT)
+    k = np.clip(k, 0, None)
+    return (k / k.sum()).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class CoarseObservation:
+    """The coarser view's blurred observation in the finer view's frame, for :func:`_deblur_view`.
+
+    ``image`` (linear, gain-matched) and ``mask`` on the finer grid; ``lens`` the virtual
+    lens of :func:`coarse_in_fine_lens`; ``lever_m`` its lever arm (None: pure rotation);
+    ``weight`` ``λ_w/λ``; ``lowpass_px`` the pixel-footprint σ added to its kernels.
+    """
+
+    image: np.ndarray
+    mask: np.ndarray
+    lens: Lens
+    lever_m: object
+    weight: float
+    lowpass_px: float
+
+    def terms(self, grid: TileGrid, t_ref: int, depth_m: float, config: KernelConfig):
+        from ..deconv.tiled import HelperObservation
+
+        use_lever = self.lever_m is not None and np.isfinite(depth_m)
+        tk = lens_kernels(self.lens, t_ref_ns=t_ref, lever_m=self.lever_m if use_lever else None,
+                          depth_m=depth_m, grid=grid, config=config)
+        ks = [[_lowpassed(k, self.lowpass_px) for k in row] for row in tk.kernels]
+        return HelperObservation(self.image, self.mask, ks, np.full(grid.shape, float(self.weight)))
+
+
+def wide_observation(coarse: Lens, fine: Lens, B_coarse: np.ndarray, estimate_fine: np.ndarray,
+                     rho: dict, lever, config: DualConfig, noise: dict) -> CoarseObservation:
+    """The coarser (wide) view's blurred observation as a joint data term of the finer (tele) view.
+
+    Model (the finer view's frame, both latents at one reference pose by the prior):
+    ``W(B_c) ≈ g · (G_s ⊛ k_c' ⊛ I_f)`` with ``W`` the depth-aware warp of the coarser
+    view into the finer one (:func:`warp_between`, through the finer view's inverse depth),
+    ``k_c'`` the coarser lens's motion blur in finer pixels (:func:`coarse_in_fine_lens`),
+    ``G_s`` its pixel footprint and the upsampling (:attr:`DualConfig.wide_lowpass_px`),
+    ``g`` a per-channel gain (least squares against the finer view's own estimate). The
+    mask: covered, not occluded (:func:`_visible`, dilated by the coarse kernel's reach),
+    and where the warped observation agrees with the estimate at the coarse resolution
+    (:func:`_agreement`). Weight ``joint_weight · (σ_f / (σ_c r))²`` (``r = f_f/f_c``): white
+    noise of the coarser view spread over its ``1/r²`` share of the finer view's band.
+    """
+    ratio = float(fine.K[0, 0] / coarse.K[0, 0])
+    baseline = fine.position_m - coarse.position_m
+    warped, valid = warp_between(B_coarse, coarse.K, fine.K, baseline, rho[fine.name])
+    valid = valid * _visible(rho[fine.name], rho[coarse.name], fine.K, coarse.K, baseline, config)
+    valid = valid * _agreement(estimate_fine, warped, valid, GammaResponse(config.gamma), 0.5 * ratio)
+    valid = cv2.erode(valid, np.ones((5, 5), np.uint8))
+    warped, gains = _gain_matched(warped, estimate_fine, valid)
+    lp = config.wide_lowpass_px
+    if lp is None:
+        lp = float(np.sqrt((0.5 * ratio) ** 2 + ratio ** 2 / 6.0))
+    if config.joint_band_px > 0.2:
+        # both sides of the data term low-passed: only the band the coarse view's model holds
+        warped = cv2.GaussianBlur(warped, (0, 0), config.joint_band_px)
+        lp = float(np.hypot(lp, config.joint_band_px))
+    weight = config.joint_weight
+    if config.joint_noise_weight:
+        weight *= (max(noise[fine.name], 1e-5) / (max(noise[coarse.name], 1e-5) * ratio)) ** 2
+    return CoarseObservation(warped.astype(np.float32), valid.astype(np.float32), coarse_in_fine_lens(coarse, fine),
+                             lever, float(weight), float(lp)), gains
 
 
 def warp_pose(image: np.ndarray, K: np.ndarray, R_src: np.ndarray, R_dst: np.ndarray, lever_m,
@@ -633,8 +775,11 @@ def deblur_pair(session: Session, sequence: int | None = None, config: DualConfi
        bin, and the depth estimated again from them (the result's depth);
     4. with ``neighbours``: each view deblurred once more with its own lens's nearest frames
        as helpers of the multi-frame penalty (:func:`warp_pose` through the depth);
-    5. with ``helpers``: with the other view as a further helper (:func:`warp_between`,
-       occlusion and agreement masks, gain-matched). Images after 4 and 5 are not used for
+    5. with ``joint``: the finer (tele) view once more, with its neighbours (if any) and the
+       coarser (wide) view's blurred observation as a joint data term
+       (:func:`wide_observation`);
+    6. with ``helpers``: with the other view as a further helper (:func:`warp_between`,
+       occlusion and agreement masks, gain-matched). Images after 4–6 are not used for
        depth again: they share content.
 
     Returns
@@ -672,7 +817,7 @@ def deblur_pair(session: Session, sequence: int | None = None, config: DualConfi
                                    noise[ln.name], info=info) for ln in lenses}
         rho = depth(I[main.name], I[other.name])
         record("cor")
-    if config.neighbours or config.helpers:
+    if config.neighbours or config.helpers or config.joint:
         own = {ln.name: _neighbour_helpers(ln, I[ln.name], t_ref[ln.name], lever[ln.name] if config.cor else None,
                                            rho[ln.name], config, resp, noise[ln.name]) for ln in lenses}
         info["neighbours"] = {n: len(h) for n, h in own.items()}
@@ -682,6 +827,21 @@ def deblur_pair(session: Session, sequence: int | None = None, config: DualConfi
                                    helpers=own[ln.name], main_estimate=I[ln.name]) if own[ln.name] else I[ln.name]
              for ln in lenses}
         stages["neighbours"] = ({n: resp.to_display_u8(np.clip(i, 0, None)) for n, i in J.items()}, dict(rho))
+    if config.joint:
+        # the finer view with the coarser view's blurred observation as a joint data term
+        coarse, fine = (main, other) if other.K[0, 0] > main.K[0, 0] else (other, main)
+        ob, gains = wide_observation(coarse, fine, B[coarse.name], I[fine.name], rho, lever[coarse.name], config,
+                                     noise)
+        info["joint"] = {"view": fine.name, "weight": ob.weight, "lowpass_px (assumed)": ob.lowpass_px,
+                         "gains": gains, "coverage": float(ob.mask.mean())}
+        prev = stages["neighbours"][0] if config.neighbours else None
+        Jf = _deblur_view(fine, B[fine.name], t_ref[fine.name], lever[fine.name],
+                          rho[fine.name] if config.cor else None, config, noise[fine.name],
+                          helpers=own[fine.name] if config.neighbours else None, main_estimate=I[fine.name],
+                          observation=ob)
+        imgs = dict(prev) if prev is not None else {n: resp.to_display_u8(np.clip(i, 0, None)) for n, i in I.items()}
+        imgs[fine.name] = resp.to_display_u8(np.clip(Jf, 0, None))
+        stages["joint"] = (imgs, dict(rho))
     if config.helpers:
         cross = _cross_helpers(main, other, I, rho, config, resp, info)
         helped = {}
@@ -727,5 +887,5 @@ def depth_psnr(inverse_depth: np.ndarray, true_depth_m: np.ndarray, *, border_px
     return float(10 * np.log10(1.0 / max(mse, 1e-12)))
 
 
-__all__ = ["DualConfig", "DualResult", "Lens", "warp_pose", "blurred_pair", "deblur_pair", "depth_psnr", "lens_kernels",
+__all__ = ["CoarseObservation", "DualConfig", "DualResult", "Lens", "coarse_in_fine_lens", "wide_observation", "warp_pose", "blurred_pair", "deblur_pair", "depth_psnr", "lens_kernels",
            "plane_homography", "stereo_depth", "session_lenses", "warp_between"]
