@@ -152,7 +152,8 @@ class DualConfig:
         p = np.asarray(self.pivot_m, dtype=np.float64)
         if p.shape != (3,) or not np.all(np.isfinite(p)):
             raise ValidationError(f"DualConfig.pivot_m must be 3 finite values (m), got {self.pivot_m}")
-        if not self.joint_weight >= 0 or not self.joint_band_px >= 0 or (self.wide_lowpass_px is not None and not self.wide_lowpass_px >= 0):
+        lp = self.wide_lowpass_px
+        if not self.joint_weight >= 0 or not self.joint_band_px >= 0 or (lp is not None and not lp >= 0):
             raise ValidationError(f"DualConfig: joint_weight {self.joint_weight} >= 0, joint_band_px "
                                   f"{self.joint_band_px} >= 0 and wide_lowpass_px "
                                   f"{self.wide_lowpass_px} >= 0 (or None) needed")
@@ -582,7 +583,7 @@ class CoarseObservation:
 
 
 def wide_observation(coarse: Lens, fine: Lens, B_coarse: np.ndarray, estimate_fine: np.ndarray,
-                     rho: dict, lever, config: DualConfig, noise: dict) -> CoarseObservation:
+                     rho: dict, lever, config: DualConfig, noise: dict) -> tuple[CoarseObservation, list]:
     """The coarser (wide) view's blurred observation as a joint data term of the finer (tele) view.
 
     Model (the finer view's frame, both latents at one reference pose by the prior):
@@ -591,10 +592,11 @@ def wide_observation(coarse: Lens, fine: Lens, B_coarse: np.ndarray, estimate_fi
     ``k_c'`` the coarser lens's motion blur in finer pixels (:func:`coarse_in_fine_lens`),
     ``G_s`` its pixel footprint and the upsampling (:attr:`DualConfig.wide_lowpass_px`),
     ``g`` a per-channel gain (least squares against the finer view's own estimate). The
-    mask: covered, not occluded (:func:`_visible`, dilated by the coarse kernel's reach),
-    and where the warped observation agrees with the estimate at the coarse resolution
-    (:func:`_agreement`). Weight ``joint_weight · (σ_f / (σ_c r))²`` (``r = f_f/f_c``): white
-    noise of the coarser view spread over its ``1/r²`` share of the finer view's band.
+    mask: covered, not occluded (:func:`_visible`), where the warped observation agrees
+    with the estimate at the coarse resolution (:func:`_agreement`), eroded by 2 px. With
+    :attr:`DualConfig.joint_band_px` both sides are low-passed once more (``G_s`` grows). Weight ``joint_weight``, times ``(σ_f / (σ_c r))²`` (``r = f_f/f_c``: white
+    noise of the coarser view spread over its ``1/r²`` share of the finer view's band) with
+    :attr:`DualConfig.joint_noise_weight`. Returns the observation and the per-channel gains.
     """
     ratio = float(fine.K[0, 0] / coarse.K[0, 0])
     baseline = fine.position_m - coarse.position_m
@@ -887,5 +889,6 @@ def depth_psnr(inverse_depth: np.ndarray, true_depth_m: np.ndarray, *, border_px
     return float(10 * np.log10(1.0 / max(mse, 1e-12)))
 
 
-__all__ = ["CoarseObservation", "DualConfig", "DualResult", "Lens", "coarse_in_fine_lens", "wide_observation", "warp_pose", "blurred_pair", "deblur_pair", "depth_psnr", "lens_kernels",
-           "plane_homography", "stereo_depth", "session_lenses", "warp_between"]
+__all__ = ["CoarseObservation", "DualConfig", "DualResult", "Lens", "blurred_pair", "coarse_in_fine_lens",
+           "deblur_pair", "depth_psnr", "lens_kernels", "plane_homography", "session_lenses", "stereo_depth",
+           "warp_between", "warp_pose", "wide_observation"]
