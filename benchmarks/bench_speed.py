@@ -1,10 +1,11 @@
 """Speed at phone resolution and strong blur (issue 18): stage times as ratios to an FFT floor.
 
     python benchmarks/bench_speed.py targets [--quick] [--only 1080p] [--memory] [--repeat 2]
-    python benchmarks/bench_speed.py blur    [--quick] [--size 1280x720] [--blurs 5 10 20 40 80]
-    python benchmarks/bench_speed.py pixels  [--quick] [--blur 30] [--mp 0.3 1 2 5 12]
+    python benchmarks/bench_speed.py blur    [--quick] [--size 1280x720] [--blurs 5 10 20 40 80] [--gain 0.8]
+    python benchmarks/bench_speed.py pixels  [--quick] [--blur 30] [--mp 0.3 1 2 5 12] [--gain 0.8]
     python benchmarks/bench_speed.py profile [--only 720] [--top 30]
-    python benchmarks/bench_speed.py compare [--sessions 4] [--only 1080p [--quick]] [--margin-in-overlap]
+    python benchmarks/bench_speed.py compare [--sessions 4] [--only 1080p [--quick]] [--margin-in-overlap] [--gain 1.6]
+                                             [--helpers-saturated] [--against defaults]
 
 (``PYTHONPATH=.`` from the repository root, or the package installed.)
 
@@ -30,9 +31,13 @@ so absolute times are noisy; the ratios less so. When the machine is oversubscri
 unhindered) and the ratios mislead: the process CPU seconds printed beside them
 (``time.process_time``, all threads) are then the steadier figure.
 
-``compare``: the defaults against the settings before issue 18 (:func:`reference_config`)
+``compare``: the defaults (``--margin-in-overlap``, ``--helpers-saturated``: with that option) against the
+settings before issue 18 (:func:`reference_config`; ``--against defaults``: against today's defaults)
 on the standard 720×480 sessions of ``bench_pipeline.py`` (and one case of the above):
-PSNR differences and time ratios measured in the same run.
+PSNR differences and time ratios measured in the same run. ``--gain G`` brightens every
+frame (display values × G, clipped at 255) to make sessions with clipped highlights (the
+saturation path); PSNR is then against the truth brightened the same way (a relative
+comparison of the two settings, not an absolute score).
 
 Stage times are the pipeline's own (:class:`phonedeblur.job.Job` stage timers:
 ``kernels``, ``rectify``, ``deconv_main`` (single-frame deconvolution of the main frame),
@@ -61,6 +66,8 @@ from phonedeblur.align import frame_blur_extent_px
 from phonedeblur.metrics import psnr
 from phonedeblur.motion import orientation_track
 from phonedeblur.pipeline import HELPER_DECONV, PipelineConfig, deblur_frame
+from phonedeblur.response import GammaResponse
+from phonedeblur.saturation import SaturationConfig, clipped_pixels
 from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session
 
 STAGES = ("kernels", "rectify", "deconv_main", "deconv_helpers", "align", "multiframe", "guard", "total")
@@ -115,6 +122,11 @@ CASES = {
     "1080p": ("1920x1080 + 4 helpers, ~40 px", lambda q: blur_case(*((960, 540, 20) if q else (1920, 1080, 40)), 4), 4, 5.0),
     "12mp": ("4000x3000 single, ~45 px", lambda q: blur_case(*((1000, 750, 12) if q else (4000, 3000, 45)), 0), 0, 8.0),
 }
+
+
+def clipped_fraction(frame) -> float:
+    """Fraction of the frame's pixels at or above the saturation threshold (linear, any channel)."""
+    return float(clipped_pixels(GammaResponse(2.2).to_linear(frame.image), SaturationConfig().threshold).mean())
 
 
 def run_once(session, idx, helpers, config: PipelineConfig | None = None):
@@ -178,42 +190,58 @@ def blur_table(args):
     w, h = map(int, args.size.split("x"))
     floor = fft_floor_s(h, w)
     print(f"time vs blur, {w}x{h} single frame (helpers 0), FFT floor {floor * 1e3:.2f} ms")
-    print(f"{'blur px':>8s} {'tiles':>8s} {'deconv s':>9s} {'x floor':>8s} {'total s':>8s} {'x floor':>8s} {'CPU s':>7s} "
-          f"{'PSNR':>6s}")
+    print(f"{'blur px':>8s} {'tiles':>8s} {'clip %':>6s} {'deconv s':>9s} {'x floor':>8s} {'total s':>8s} {'x floor':>8s} "
+          f"{'CPU s':>7s} {'PSNR':>6s}")
     for n, b in enumerate(args.blurs):
         s, idx, blur = blur_case(w, h, b, 0)
+        s, refs = brightened(s, args.gain) if args.gain != 1 else (s, s.truth.latent)
         if n == 0:
             run_once(s, idx, 0)          # warm-up (first calls: imports, GL context)
         r, wall, cpu = run_once(s, idx, 0)
-        ref = s.truth.latent[s.frames[idx].sequence]
+        ref = refs[s.frames[idx].sequence]
         d = r.timings_s["deconv_main"]
-        print(f"{blur:8.1f} {str(r.kernels.grid.shape):>8s} {d:9.3f} {d / floor:8.0f} {wall:8.3f} {wall / floor:8.0f} "
-              f"{cpu:7.2f} {psnr(r.image, ref):6.2f}", flush=True)
+        print(f"{blur:8.1f} {str(r.kernels.grid.shape):>8s} {100 * clipped_fraction(s.frames[idx]):6.2f} {d:9.3f} "
+              f"{d / floor:8.0f} {wall:8.3f} {wall / floor:8.0f} {cpu:7.2f} {psnr(r.image, ref):6.2f}", flush=True)
 
 
 def pixel_table(args):
     print(f"time vs pixels, single frame (helpers 0), blur ~{args.blur:g} px at 1920 px width "
           f"(scaled with the width), 4:3, height a multiple of 48")
-    print(f"{'size':>10s} {'MP':>5s} {'blur px':>8s} {'tiles':>8s} {'floor ms':>9s} {'deconv s':>9s} {'x floor':>8s} "
-          f"{'total s':>8s} {'x floor':>8s} {'CPU s':>7s}")
+    print(f"{'size':>10s} {'MP':>5s} {'blur px':>8s} {'tiles':>8s} {'clip %':>6s} {'floor ms':>9s} {'deconv s':>9s} "
+          f"{'x floor':>8s} {'total s':>8s} {'x floor':>8s} {'CPU s':>7s}")
     for n, mp in enumerate(args.mp):
         h = max(int(round(np.sqrt(mp * 1e6 * 3 / 4) / 48)) * 48, 48)    # 12 MP: 4032x3024
         w = h * 4 // 3
         s, idx, blur = blur_case(w, h, args.blur * w / 1920, 0)
+        if args.gain != 1:
+            s, _ = brightened(s, args.gain)
         floor = fft_floor_s(h, w)
         if n == 0:
             run_once(s, idx, 0)          # warm-up
         r, wall, cpu = run_once(s, idx, 0)
         d = r.timings_s["deconv_main"]
-        print(f"{w}x{h:<5d} {w * h / 1e6:5.1f} {blur:8.1f} {str(r.kernels.grid.shape):>8s} {floor * 1e3:9.2f} "
+        print(f"{w}x{h:<5d} {w * h / 1e6:5.1f} {blur:8.1f} {str(r.kernels.grid.shape):>8s} "
+              f"{100 * clipped_fraction(s.frames[idx]):6.2f} {floor * 1e3:9.2f} "
               f"{d:9.3f} {d / floor:8.0f} {wall:8.3f} {wall / floor:8.0f} {cpu:7.2f}", flush=True)
 
 
 def reference_config() -> PipelineConfig:
-    """The pipeline as it was before issue 18 (the tile solver's reference settings)."""
+    """The pipeline as it was before issue 18 (the tile solver's reference settings): no
+    warm start, every tile of a frame with clipped pixels saturated, the helpers' too
+    (``per_tile=False``, ``helpers=True``)."""
     base = PipelineConfig()
     old = dict(warm_start_betas=0, margin_in_overlap=False)
-    return replace(base, deconv=replace(base.deconv, **old), helper_deconv=replace(base.helper_deconv, **old))
+    return replace(base, deconv=replace(base.deconv, **old), helper_deconv=replace(base.helper_deconv, **old),
+                   saturation=replace(base.saturation, per_tile=False, helpers=True))
+
+
+def brightened(session, gain: float):
+    """The session with every frame's display values × ``gain`` (clipped at 255) and the
+    brightened truth as a comparison reference: ``(session, {sequence: reference})``."""
+    def up(img):
+        return np.clip(np.asarray(img, np.float32) * gain, 0, 255).astype(np.uint8)
+    frames = [replace(f, image=up(f.image)) for f in session.frames]
+    return replace(session, frames=frames), {k: up(v) for k, v in session.truth.latent.items()}
 
 
 def compare(args):
@@ -229,12 +257,18 @@ def compare(args):
     rows = []
     for name, s, idx in data:
         ref_img = s.truth.latent[s.frames[idx].sequence]
+        if args.gain != 1:
+            s, refs = brightened(s, args.gain)
+            ref_img = refs[s.frames[idx].sequence]
         out = {}
         new = PipelineConfig()
         if args.margin_in_overlap:
             new = replace(new, deconv=replace(new.deconv, margin_in_overlap=True),
                           helper_deconv=replace(new.helper_deconv, margin_in_overlap=True))
-        for label, cfg in (("ref", reference_config()), ("new", new)):
+        if args.helpers_saturated:
+            new = replace(new, saturation=replace(new.saturation, helpers=True))
+        base = PipelineConfig() if args.against == "defaults" else reference_config()
+        for label, cfg in (("ref", base), ("new", new)):
             r, wall, cpu = run_once(s, idx, cfg.helpers, cfg)
             out[label] = (psnr(r.image, ref_img), psnr(r.single_image, ref_img), cpu, wall)
         (pr, sr, cr, wr), (pn, sn, cn, wn) = out["ref"], out["new"]
@@ -273,8 +307,15 @@ def main():
     p.add_argument("--mp", type=float, nargs="+", default=[0.3, 1, 2, 5, 12])
     p.add_argument("--top", type=int, default=30)
     p.add_argument("--sessions", type=int, default=4, help="compare: standard 720x480 sessions")
+    p.add_argument("--gain", type=float, default=1.0,
+                   help="compare/blur/pixels: frames' display values x gain (clipped): > 1 makes clipped "
+                        "highlights, e.g. 0.8 removes them (the saturation path's cost apart)")
     p.add_argument("--margin-in-overlap", action="store_true",
                    help="compare: the defaults with DeconvConfig.margin_in_overlap=True")
+    p.add_argument("--helpers-saturated", action="store_true",
+                   help="compare: the defaults with SaturationConfig.helpers=True (the behaviour before)")
+    p.add_argument("--against", default="reference", choices=["reference", "defaults"],
+                   help="compare: the baseline, reference_config() (before issue 18) or today's defaults")
     args = p.parse_args()
     if args.quick and args.mode == "blur" and args.size == "1280x720":
         args.size = "480x320"

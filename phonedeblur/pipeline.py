@@ -435,6 +435,20 @@ def _main_config(config: PipelineConfig, noise_std: float, frame: Frame, first) 
     return saturated_config(dc, config.saturation) if first.saturated else dc
 
 
+def _hole_args(config: PipelineConfig, dc: DeconvConfig, clipped, helper: bool = False) -> tuple[DeconvConfig, dict]:
+    """The settings and extra :func:`deconvolve_tiles` arguments of a solve whose data weight
+    excludes the clipped pixels ``clipped`` (:func:`saturation_weight`, or None: none):
+    with ``SaturationConfig.per_tile`` only the tiles whose region holds an excluded pixel
+    take :func:`saturated_config`'s alternations, otherwise every tile of the frame; a helper
+    frame (``helper``) takes none of them unless ``SaturationConfig.helpers``."""
+    if clipped is None or (helper and not config.saturation.helpers):
+        return dc, {}
+    sat = saturated_config(dc, config.saturation)
+    if not config.saturation.per_tile:
+        return sat, {}
+    return dc, dict(hole_config=sat, holes=np.asarray(clipped) < 1)
+
+
 class _Single(NamedTuple):
     """One frame deconvolved alone, and the (rectified) linear input it was solved from."""
 
@@ -445,6 +459,7 @@ class _Single(NamedTuple):
     observed: np.ndarray | None  # its data weight: observed and not clipped (None: every pixel)
     saturated: bool = False      # clipped pixels were excluded (phonedeblur.saturation)
     noise_level: float | None = None  # estimate_noise_level of the frame (before rectification)
+    clipped: np.ndarray | None = None  # saturation_weight of the frame (0: excluded clipped pixel)
 
 
 def _single(session, index, track, K, cal, config, job: Job, *, grid=None, noise_std=None) -> _Single:
@@ -469,10 +484,12 @@ def _single(session, index, track, K, cal, config, job: Job, *, grid=None, noise
     clipped = None if config.saturation is None else saturation_weight(lin, config.saturation,
                                                                              kernel_radius_px=kernel_radius(tk.kernels))
     if clipped is not None:
-        observed, dc = combine_weights(observed, clipped), saturated_config(dc, config.saturation)
+        observed = combine_weights(observed, clipped)
+    dc, holes = _hole_args(config, dc, clipped, helper=grid is not None)
     with job.stage("deconv_main" if grid is None else "deconv_helpers"):
-        out = deconvolve_tiles(lin, tk.grid, tk.kernels, dc, noise_std=noise_std, data_mask=observed, job=job)
-    return _Single(out, tk, noise_std, lin, observed, clipped is not None, level)
+        out = deconvolve_tiles(lin, tk.grid, tk.kernels, dc, noise_std=noise_std, data_mask=observed, job=job,
+                               **holes)
+    return _Single(out, tk, noise_std, lin, observed, clipped is not None, level, clipped)
 
 
 def _tile_energy(r: np.ndarray, weight, grid: TileGrid) -> np.ndarray:
@@ -682,9 +699,11 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
     if observations:
         job.progress("multi-frame", total - 1, total)
         with job.stage("multiframe"):
-            final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, _main_config(config, noise, main, first),
+            dc, holes = _hole_args(config, _deconv_config(config, noise, main, noise_level=first.noise_level),
+                                   first.clipped)
+            final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, dc,
                                      noise_std=noise, main_estimate=single, data_mask=first.observed, job=job,
-                                     observations=observations)
+                                     observations=observations, **holes)
     if helpers:
         job.progress("multi-frame", total - 1, total)
         if config.helper_check is not None:
@@ -694,9 +713,11 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
                 helpers, weights = helpers + [single], weights + [mu_main]
                 masks = masks + [np.ones(single.shape[:2], np.float32)]
         with job.stage("multiframe"):
-            final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, _main_config(config, noise, main, first),
+            dc, holes = _hole_args(config, _deconv_config(config, noise, main, noise_level=first.noise_level),
+                                   first.clipped)
+            final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, dc,
                                      helpers=helpers, helper_weights=weights, helper_masks=masks, noise_std=noise,
-                                     main_estimate=single, data_mask=first.observed, job=job)
+                                     main_estimate=single, data_mask=first.observed, job=job, **holes)
     if (helpers or observations) and config.guard is not None:
         with job.stage("guard"):
             g = consistency_guard(final, single, first.observed_image, tk.grid, tk.kernels, noise, config.guard,

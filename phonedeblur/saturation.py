@@ -69,6 +69,19 @@ class SaturationConfig:
         they take the unchanged path.
     inner_iters : int
         Alternations per β of a solve with clipped pixels excluded (:func:`saturated_config`).
+    per_tile : bool
+        The pipeline gives ``inner_iters`` only to the tiles whose solve region holds an
+        excluded pixel (:func:`phonedeblur.deconv.deconvolve_tiles`' ``hole_config``);
+        the other tiles of the frame keep the unsaturated settings, as in a frame without
+        clipping. False: every tile of a frame with clipped pixels (the behaviour before).
+        Measured in docs/speed.md, *Saturated tiles only*.
+    helpers : bool
+        The pipeline's helper frames take the saturated alternations too (True: the
+        behaviour before); False (default): their clipped pixels are still excluded but
+        they are solved with the plain settings (the helper frames' deconvolution is
+        deliberately short, ``PipelineConfig.helper_deconv``). Measured in docs/speed.md,
+        *Helpers*: on 6 sessions with clipping in every tile the final image +0.26 to
+        +3.2 dB at ×0.6 the CPU time, on two with a few clipped tiles −0.05 / −0.07 dB.
     depth : float
         Clipped pixels farther than ``depth`` × the kernel radius from every unclipped pixel
         stay data (:func:`saturation_weight`). 2 measured as good as no limit on the
@@ -80,6 +93,8 @@ class SaturationConfig:
     min_fraction: float = 3e-3
     inner_iters: int = 16
     depth: float = 2.0
+    per_tile: bool = True
+    helpers: bool = False
 
     def __post_init__(self):
         if not 0.0 < self.threshold <= 1.0:

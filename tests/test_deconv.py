@@ -464,3 +464,67 @@ def test_tile_margin_in_overlap_solves_smaller_tiles_at_a_measured_cost(monkeypa
     assert psnr(out[True], truth) > blurred + 2
     # small tiles and a large kernel: the cut margin costs 0.33 dB here (why it is off by default)
     assert -0.5 < psnr(out[True], truth) - psnr(out[False], truth) < 0.1
+
+
+def test_pipeline_gives_saturated_alternations_only_to_tiles_with_clipped_pixels(small_session):
+    """SaturationConfig.per_tile: a frame with one clipped corner. Pixels that only tiles
+    without an excluded pixel in their solve region cover come out exactly as with
+    saturation off (same data, same settings), and differ from per_tile=False there (all
+    tiles saturated: the behaviour before); pixels only clipped tiles cover equal per_tile=False."""
+    from dataclasses import replace
+
+    from phonedeblur.pipeline import PipelineConfig, deblur_frame
+    from phonedeblur.saturation import SaturationConfig, kernel_radius, saturation_weight
+    from phonedeblur.tiles import tile_region
+
+    idx = 3
+
+    def lit(f):
+        img = (f.image.astype(np.float32) * 0.8).astype(np.uint8)    # no clipping (test_robust.py)
+        img[:8, :12] = 255
+        return replace(f, image=img)
+
+    s = replace(small_session, frames=[lit(f) for f in small_session.frames])
+    cal = s.truth.calibration
+    out = {name: deblur_frame(s, idx, PipelineConfig(helpers=0, rectify="none", saturation=sat), calibration=cal)
+           for name, sat in (("tile", SaturationConfig()), ("all", SaturationConfig(per_tile=False)), ("off", None))}
+    tk = out["tile"].kernels
+    grid = tk.grid
+    ny, nx = grid.shape
+    assert ny * nx > 2
+    w = saturation_weight(GammaResponse(2.2).to_linear(s.frames[idx].image), kernel_radius_px=kernel_radius(tk.kernels))
+    assert w is not None
+    pad = DeconvConfig().pad_px
+    by_hole = np.zeros(w.shape, bool)       # pixels some clipped tile's extent covers
+    by_plain = np.zeros(w.shape, bool)
+    for i in range(ny):
+        for j in range(nx):
+            k = tk.kernels[i][j]
+            region, _ = tile_region(grid, i, j, (k.shape[0] // 2 + pad, k.shape[1] // 2 + pad))
+            (by_hole if (w[region] < 1).any() else by_plain)[grid.extent(i, j)] = True
+    plain_only, hole_only = by_plain & ~by_hole, by_hole & ~by_plain
+    assert plain_only.mean() > 0.3 and hole_only.sum() > 100
+    img = {k: v.single_image.astype(int) for k, v in out.items()}
+    assert np.array_equal(img["tile"][plain_only], img["off"][plain_only])
+    assert np.abs(img["tile"][plain_only] - img["all"][plain_only]).max() > 0
+    assert np.array_equal(img["tile"][hole_only], img["all"][hole_only])
+
+
+def test_hole_args_of_the_pipeline_follow_the_saturation_switches():
+    """Which settings a frame with clipped pixels gets: per tile (default), every tile
+    (per_tile=False), none for a helper (helpers=False, default); none without clipped pixels."""
+    from phonedeblur.pipeline import PipelineConfig, _hole_args
+    from phonedeblur.saturation import SaturationConfig
+
+    dc = DeconvConfig()
+    clipped = np.ones((8, 8), np.float32)
+    clipped[2:4, 2:4] = 0
+    cfg, extra = _hole_args(PipelineConfig(), dc, clipped)
+    assert cfg == dc and extra["hole_config"].inner_iters == SaturationConfig().inner_iters
+    assert np.array_equal(extra["holes"], clipped < 1)
+    cfg, extra = _hole_args(PipelineConfig(saturation=SaturationConfig(per_tile=False)), dc, clipped)
+    assert cfg.inner_iters == SaturationConfig().inner_iters and extra == {}
+    assert _hole_args(PipelineConfig(), dc, None) == (dc, {})
+    assert _hole_args(PipelineConfig(), dc, clipped, helper=True) == (dc, {})          # helpers=False
+    assert "hole_config" in _hole_args(PipelineConfig(saturation=SaturationConfig(helpers=True)), dc, clipped,
+                                       helper=True)[1]

@@ -109,3 +109,32 @@ def test_tiled_deconvolution_has_no_seams_on_smooth_image():
             sub = deconvolve_tiles(blurred, TileGrid.uniform(h, w, 1, 1, 0), [[kernels[i][j]]], cfg)
             pasted[grid.core(i, j)] = sub[grid.core(i, j)]
     assert _grad_energy_ratio(pasted, grid) > ratio
+
+
+def test_hole_config_only_on_tiles_whose_region_holds_a_hole():
+    """hole_config goes to the tiles whose solve region holds a hole, config to the others:
+    each tile's core (away from the blend overlaps) equals the run with that tile's settings
+    everywhere, and the two runs differ there (the test can fail)."""
+    rng = np.random.default_rng(5)
+    h, w = 72, 120
+    big = gaussian_filter(rng.normal(size=(h + 20, w + 20)), 3)
+    big = (0.5 + 0.4 * big / np.abs(big).max()).astype(np.float32)
+    k = _line_kernel(7, 30)
+    blurred = fftconvolve(big, k, mode="same")[10:10 + h, 10:10 + w].astype(np.float32)
+    grid = TileGrid.uniform(h, w, 1, 3, overlap_px=6)
+    kernels = [[k, k, k]]
+    holes = np.zeros((h, w), bool)
+    holes[30:34, 100:104] = True                  # in tile (0, 2)'s region only
+    mask = (~holes).astype(np.float32)
+    fast, slow = DeconvConfig(lam=3000.0, tile_threads=2), DeconvConfig(lam=3000.0, tile_threads=2, inner_iters=4)
+    mixed = deconvolve_tiles(blurred, grid, kernels, fast, data_mask=mask, hole_config=slow, holes=holes)
+    all_fast = deconvolve_tiles(blurred, grid, kernels, fast, data_mask=mask)
+    all_slow = deconvolve_tiles(blurred, grid, kernels, slow, data_mask=mask)
+    core = lambda j: (slice(None), slice(int(grid.col_edges[j]) + 6, int(grid.col_edges[j + 1]) - 6))
+    np.testing.assert_array_equal(mixed[core(0)], all_fast[core(0)])
+    np.testing.assert_array_equal(mixed[core(2)], all_slow[core(2)])
+    assert np.abs(all_fast[core(2)] - all_slow[core(2)]).max() > 1e-3
+    with pytest.raises(ValidationError, match="go together"):
+        deconvolve_tiles(blurred, grid, kernels, fast, hole_config=slow)
+    with pytest.raises(ValidationError, match="holes has shape"):
+        deconvolve_tiles(blurred, grid, kernels, fast, hole_config=slow, holes=holes[:10])

@@ -14,12 +14,15 @@ THREAD_MIN_PIXELS = 400_000
 
 def run_rows(pool, nthreads: int, nrows: int, fn):
     """Call ``fn(t, r0, r1)`` on ``nthreads`` contiguous row ranges, on ``pool`` if given."""
-    bounds = np.linspace(0, nrows, nthreads + 1).astype(int)
-    if pool is None or nthreads == 1:
-        for t in range(nthreads):
-            fn(t, int(bounds[t]), int(bounds[t + 1]))
+    if nthreads == 1:
+        fn(0, 0, nrows)
         return None
-    futures = [pool.submit(fn, t, int(bounds[t]), int(bounds[t + 1])) for t in range(nthreads)]
+    bounds = [nrows * t // nthreads for t in range(nthreads + 1)]
+    if pool is None:
+        for t in range(nthreads):
+            fn(t, bounds[t], bounds[t + 1])
+        return None
+    futures = [pool.submit(fn, t, bounds[t], bounds[t + 1]) for t in range(nthreads)]
     return [f.result() for f in futures]
 
 

@@ -43,7 +43,7 @@ class HelperObservation:
 def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: DeconvConfig = DeconvConfig(), *,
                      helpers=None, helper_weights=None, helper_masks=None, noise_std: float | None = None,
                      main_estimate=None, data_mask=None, job: Job | None = None,
-                     observations=None) -> np.ndarray:
+                     observations=None, hole_config: DeconvConfig | None = None, holes=None) -> np.ndarray:
     """Deconvolve each tile with its own kernel and blend the tiles with smooth windows.
 
     Each tile ``(i, j)`` is solved on its extent (core + ``grid.overlap_px``) enlarged by the
@@ -76,6 +76,15 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
         The helpers' own observations as joint data terms (``λ_j = λ ·
         weight[i, j]``, :mod:`phonedeblur.deconv.solver`, *Joint data terms*), each cut per
         tile like ``blurred``; with ``main_estimate`` the solve is warm-started from it.
+    hole_config : DeconvConfig, optional
+        Settings of the tiles whose solve region (extent and data margin) holds a pixel
+        of ``holes``; the other tiles use ``config``. The pipeline passes the frame's
+        saturated settings (more alternations per β, :func:`phonedeblur.saturation.saturated_config`)
+        with ``holes`` its excluded clipped pixels, so only the tiles whose data term has a
+        clipped hole pay for its slow completion (a tile without one sees the same data
+        as in a frame without clipping).
+    holes : (H, W) bool array, optional
+        Needed with ``hole_config``.
     job : Job, optional
         Progress ``("tiles", done, ny·nx)`` after each tile; cancellation is checked before
         each tile and raises :class:`~phonedeblur.errors.Cancelled` naming it.
@@ -124,6 +133,12 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
         I0 = np.asarray(main_estimate, dtype=np.float32)
         if I0.shape != B.shape:
             raise ValidationError(f"main_estimate has shape {I0.shape}, expected {B.shape}")
+    if (hole_config is None) != (holes is None):
+        raise ValidationError("deconvolve_tiles: hole_config and holes go together")
+    if holes is not None:
+        holes = np.asarray(holes, dtype=bool)
+        if holes.shape != B.shape[:2]:
+            raise ValidationError(f"deconvolve_tiles: holes has shape {holes.shape}, expected {B.shape[:2]}")
     total = ny * nx
     outs = [[None] * nx for _ in range(ny)]
     job = as_job(job)
@@ -139,6 +154,7 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
         rx = max([k.shape[1] // 2] + [x.shape[1] // 2 for x in hk])
         margin = (max(ry + config.pad_px - cut, 0), max(rx + config.pad_px - cut, 0))
         region, inner = tile_region(grid, i, j, margin)
+        cfg = hole_tile_config if holes is not None and holes[region].any() else tile_config
         Bt = B[region]
         mt = None if mask is None else check_data_mask(mask[region], Bt.shape[:2], config.boundary)
         target, I0t = None, None if I0 is None else I0[region]
@@ -149,7 +165,7 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
                 # where the helpers lack data, the main frame's own single-frame estimate
                 # (see "Helper masks" in phonedeblur.deconv.solver)
                 if I0t is None:
-                    I0t = deconvolve_with_target(Bt, k, tile_config, lam, data_mask=mt)
+                    I0t = deconvolve_with_target(Bt, k, cfg, lam, data_mask=mt)
                 target += (1 - cover)[..., None] * (I0t[..., None] if I0t.ndim == 2 else I0t)
         data_terms = []
         for o, kj in active:
@@ -158,7 +174,7 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
             if mj is not None and not mj.any():
                 continue
             data_terms.append((np.asarray(o.image[region], np.float32), mj, kj, lam * wj))
-        out = deconvolve_with_target(Bt, k, tile_config, lam, target, data_mask=mt, main_estimate=I0t,
+        out = deconvolve_with_target(Bt, k, cfg, lam, target, data_mask=mt, main_estimate=I0t,
                                      observations=data_terms or None)
         outs[i][j] = out[inner]
 
@@ -166,8 +182,13 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
     # GIL), each tile's FFTs single-threaded so the pool does not oversubscribe the cores.
     threads = config.tile_threads or (os.cpu_count() or 1)
     tile_config = replace(config, workers=1) if threads > 1 and config.workers is None else config
+    hole_tile_config = hole_config
+    if hole_config is not None and threads > 1 and hole_config.workers is None:
+        hole_tile_config = replace(hole_config, workers=1)
     order = [(i, j) for i in range(ny) for j in range(nx)]
     if threads > 1 and total > 1:
+        if holes is not None:       # the slow tiles first, so that no thread is left with one at the end
+            order.sort(key=lambda ij: not holes[grid.extent(*ij)].any())
         with ThreadPoolExecutor(max_workers=min(threads, total)) as pool:
             futures = [pool.submit(solve, i, j) for i, j in order]
             for n, fut in enumerate(futures):
