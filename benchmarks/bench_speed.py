@@ -4,6 +4,7 @@
     python benchmarks/bench_speed.py blur    [--quick] [--size 1280x720] [--blurs 5 10 20 40 80] [--gain 0.8]
     python benchmarks/bench_speed.py pixels  [--quick] [--blur 30] [--mp 0.3 1 2 5 12] [--gain 0.8]
     python benchmarks/bench_speed.py profile [--only 720] [--top 30]
+    python benchmarks/bench_speed.py sessions [--sessions 6] [--gain 1.6]
     python benchmarks/bench_speed.py compare [--sessions 4] [--only 1080p [--quick]] [--margin-in-overlap] [--gain 1.6]
                                              [--helpers-saturated] [--against defaults]
 
@@ -279,6 +280,25 @@ def compare(args):
     print(f"mean: final {m[0]:+.3f} dB, single {m[1]:+.3f} dB, CPU time new/ref {m[2]:.2f}, wall new/ref {m[3]:.2f}")
 
 
+def sessions_mode(args):
+    """Today's defaults on the standard 720×480 sessions (truth gyro and calibration, 4
+    helpers), ``--gain`` as in ``compare``: per-session PSNR and CPU seconds, to compare two
+    trees (run this in each) where no setting switches between them."""
+    from bench_pipeline import sessions
+    rows = []
+    for name, s, idx in sessions(args.sessions, 720, 480):
+        s = replace(s, gyro=s.truth.gyro)
+        s, refs = brightened(s, args.gain) if args.gain != 1 else (s, s.truth.latent)
+        ref = refs[s.frames[idx].sequence]
+        r, wall, cpu = run_once(s, idx, PipelineConfig().helpers)
+        rows.append((psnr(r.single_image, ref), psnr(r.image, ref), cpu))
+        print(f"{name:28s} single {rows[-1][0]:.3f} final {rows[-1][1]:.3f} dB; CPU {cpu:.2f} s, wall {wall:.2f} s "
+              f"(multiframe {r.timings_s.get('multiframe', 0.0):.2f}); clipped {100 * clipped_fraction(s.frames[idx]):.2f} %",
+              flush=True)
+    m = np.mean(rows, axis=0)
+    print(f"mean: single {m[0]:.3f} dB, final {m[1]:.3f} dB, CPU {m[2]:.2f} s")
+
+
 def profile(args):
     label, make, helpers, _ = CASES[args.only or "720"]
     s, idx, blur = make(args.quick)
@@ -296,7 +316,7 @@ def profile(args):
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("mode", choices=["targets", "blur", "pixels", "profile", "compare"])
+    p.add_argument("mode", choices=["targets", "blur", "pixels", "profile", "compare", "sessions"])
     p.add_argument("--quick", action="store_true", help="smaller cases (a smoke run, not the targets)")
     p.add_argument("--only", default="", choices=["", *CASES], help="targets/profile: one case")
     p.add_argument("--repeat", type=int, default=1)
@@ -322,7 +342,7 @@ def main():
     if args.quick and args.mode == "pixels":
         args.mp = [m for m in args.mp if m <= 1] or [0.3]
     {"targets": targets, "blur": blur_table, "pixels": pixel_table, "profile": profile,
-     "compare": compare}[args.mode](args)
+     "compare": compare, "sessions": sessions_mode}[args.mode](args)
 
 
 if __name__ == "__main__":

@@ -439,6 +439,19 @@ def test_warm_started_multi_frame_skips_betas_at_equal_quality():
     np.testing.assert_array_equal(a, b)
     with pytest.raises(ValidationError, match="warm_start_betas"):
         DeconvConfig(warm_start_betas=-1)
+    # with several alternations per β (the saturation path) whole β values are skipped:
+    # the same as a schedule that starts two β values later
+    from dataclasses import replace
+
+    cfg = DeconvConfig(warm_start_betas=2, inner_iters=3, lam=2000.0)
+    later = DeconvConfig(warm_start_betas=0, inner_iters=3, lam=2000.0, beta0=cfg.beta0 * cfg.beta_rate * cfg.beta_rate)
+    assert later.betas() == cfg.betas()[6:]
+    sa, sb = (Solver(obs.shape, k / k.sum(), c, 2000.0, 0.0) for c in (cfg, later))
+    I0 = np.ascontiguousarray(single[None])
+    np.testing.assert_array_equal(sa.solve(obs[None], init=I0), sb.solve(obs[None], init=I0))
+    full = Solver(obs.shape, k / k.sum(), replace(cfg, warm_start_betas=0), 2000.0, 0.0)
+    full.solve(obs[None], init=I0)
+    assert sa.n_ifft * len(cfg.betas()) == full.n_ifft * (len(cfg.betas()) - 6)     # 6 alternations fewer
 
 
 def test_tile_margin_in_overlap_solves_smaller_tiles_at_a_measured_cost(monkeypatch):

@@ -52,9 +52,11 @@ class DeconvConfig:
 
     warm_start_betas : int
         A multi-frame solve given the main frame's single-frame estimate (the pipeline's)
-        starts from that estimate and skips the first ``warm_start_betas`` alternations of
-        the β schedule (0: the full continuation from the blurred image, the behaviour
-        before). Default 2 (of 7): −0.005 dB mean (worst −0.014) over 6 standard 720×480
+        starts from that estimate and skips the first ``warm_start_betas`` β values of
+        the schedule, each with its ``inner_iters`` alternations (0: the full continuation
+        from the blurred image, the behaviour before; until session 16 it skipped
+        ``warm_start_betas`` alternations, the same when ``inner_iters`` is 1, and nearly
+        nothing of the saturated tiles' 16 per β). Default 2 (of 7): −0.005 dB mean (worst −0.014) over 6 standard 720×480
         sessions and a 960×540 one with 20 px blur, CPU time of the whole pipeline ×0.94
         (noisy); 3 lost −0.03 dB (worst −0.075), 4 −0.11 dB
         (``benchmarks/bench_speed.py compare --sessions 6 --only 1080p --quick``).

@@ -164,7 +164,8 @@ class Solver:
         Σ w_i m_i, or None when every helper covers every pixel.
         ``init``: ``(C, H, W)`` starting estimate (e.g. the single-frame result before a
         multi-frame solve): the continuation then starts there and skips its first
-        ``config.warm_start_betas`` alternations (at least one remains).
+        ``config.warm_start_betas`` β values (× ``inner_iters`` alternations; at least
+        one alternation remains).
         ``observations``: the helpers' joint data terms, an :class:`ObservationTerms` of
         this solver (module docstring, *Joint data terms*), or None.
 
@@ -181,7 +182,7 @@ class Solver:
         betas = self.betas
         if init is not None:
             I = self.embed(init, "edge")
-            betas = betas[min(cfg.warm_start_betas, len(betas) - 1):]
+            betas = betas[min(cfg.warm_start_betas * cfg.inner_iters, len(betas) - 1):]
         if comp is not None:
             Bz = self.embed(B, "zero")
             if getattr(comp, "unobserved", None) is not None:
