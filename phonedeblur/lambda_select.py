@@ -27,11 +27,10 @@ held-out data; the solver stays the hyper-Laplacian one of :mod:`phonedeblur.dec
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
-from .deconv import DeconvConfig, default_lambda, deconvolve_tiles
 from .errors import ValidationError
 from .reblur import reblur
 from .tiles import TileGrid
@@ -106,23 +105,23 @@ def held_out_error(estimate: np.ndarray, grid: TileGrid, observations) -> np.nda
     return np.array(out)
 
 
-def cross_validated_lambda(observed: np.ndarray, grid: TileGrid, kernels, dc: DeconvConfig, observations,
-                           config: LambdaSelectConfig = LambdaSelectConfig(), *, noise_std: float,
-                           data_mask: np.ndarray | None = None, rule_estimate: np.ndarray | None = None,
-                           job=None) -> LambdaChoice:
-    """Choose the main frame's λ on the grid ``config.factors × λ_rule`` by the held-out
+def cross_validated_lambda(solve, lam_rule: float, grid: TileGrid, observations,
+                           config: LambdaSelectConfig = LambdaSelectConfig(), *,
+                           rule_estimate: np.ndarray | None = None) -> LambdaChoice:
+    """Choose the main frame's λ on the grid ``config.factors × lam_rule`` by the held-out
     error on the helpers (module docstring).
 
     Parameters
     ----------
-    observed, grid, kernels, dc, noise_std, data_mask
-        The main frame's single-frame problem as :func:`~phonedeblur.deconv.deconvolve_tiles`
-        takes it; ``dc.lam`` is ``λ_rule`` (``None``: :func:`~phonedeblur.deconv.default_lambda`
-        of ``noise_std``).
+    solve : callable
+        ``solve(lam)`` → the main frame's estimate (linear, on ``grid``) deconvolved with data
+        weight ``lam``, every other setting as the caller's own solve.
+    lam_rule : float
+        The λ the caller's rule gives the frame.
     observations : list of HelperObservation
         The helpers' warped observations, kernels and masks (their ``weight`` is not used).
     rule_estimate : array or None
-        The estimate already solved with ``λ_rule`` (saves one solve of factor 1).
+        ``solve(lam_rule)`` when the caller has it already (saves a solve).
 
     Raises
     ------
@@ -130,15 +129,13 @@ def cross_validated_lambda(observed: np.ndarray, grid: TileGrid, kernels, dc: De
         Without a helper observation that has a non-empty mask.
     """
     obs = list(observations)
-    lam0 = float(dc.lam) if dc.lam is not None else default_lambda(noise_std)
+    lam0 = float(lam_rule)
+    if not (np.isfinite(lam0) and lam0 > 0):
+        raise ValidationError(f"cross_validated_lambda: lam_rule must be > 0, got {lam_rule}")
     order = sorted(config.factors, key=lambda f: (f != 1.0, f))      # the rule's own first: the reference
     ref, scores, best, best_est = None, {}, None, None
     for f in order:
-        if f == 1.0 and rule_estimate is not None:
-            est = np.asarray(rule_estimate, np.float32)
-        else:
-            est = deconvolve_tiles(observed, grid, kernels, replace(dc, lam=lam0 * f), noise_std=noise_std,
-                                   data_mask=data_mask, job=job)
+        est = np.asarray(rule_estimate if f == 1.0 and rule_estimate is not None else solve(lam0 * f), np.float32)
         e = held_out_error(est, grid, obs)
         if ref is None:
             ref = np.where(np.isfinite(e) & (e > 0), e, np.nan)

@@ -362,34 +362,42 @@ def test_cross_validated_lambda_recovers_from_a_rule_that_trusts_the_data_too_mu
     held-out error picks a smaller λ and the estimate gains ≥ 1 dB over the rule's, within
     0.5 dB of the grid's best against the truth (measured on seeds 3, 5, 7: the best of the
     grid each time, +6.7 to +7.6 dB)."""
+    from phonedeblur.deconv import deconvolve_tiles
     from phonedeblur.lambda_select import LambdaSelectConfig, cross_validated_lambda
     from phonedeblur.metrics import psnr
     truth, main, grid, kern, helpers = _cv_problem()
-    dc = replace(DeconvConfig(), lam=8 * 15 / 0.02)
-    cfg = LambdaSelectConfig()
-    ch = cross_validated_lambda(main, grid, kern, dc, helpers, cfg, noise_std=0.02)
-    from phonedeblur.deconv import deconvolve_tiles
-    p = {f: psnr(np.clip(deconvolve_tiles(main, grid, kern, replace(dc, lam=dc.lam * f), noise_std=0.02), 0, 1),
-                 np.clip(truth, 0, 1), border_px=8) for f in cfg.factors}
-    assert ch.factor < 1 and ch.lam == pytest.approx(ch.factor * dc.lam) and ch.helpers == 2
+
+    def solve(lam):
+        return deconvolve_tiles(main, grid, kern, replace(DeconvConfig(), lam=lam), noise_std=0.02)
+
+    lam_rule, cfg = 8 * 15 / 0.02, LambdaSelectConfig()
+    ch = cross_validated_lambda(solve, lam_rule, grid, helpers, cfg)
+    p = {f: psnr(np.clip(solve(lam_rule * f), 0, 1), np.clip(truth, 0, 1), border_px=8) for f in cfg.factors}
+    assert ch.factor < 1 and ch.lam == pytest.approx(ch.factor * lam_rule) and ch.helpers == 2
     assert p[ch.factor] >= p[1.0] + 1.0, (ch.summary(), p)
     assert p[ch.factor] >= max(p.values()) - 0.5, (ch.summary(), p)
-    assert np.array_equal(ch.estimate, deconvolve_tiles(main, grid, kern, replace(dc, lam=ch.lam), noise_std=0.02))
+    assert np.array_equal(ch.estimate, solve(ch.lam))
     assert ch.scores[cfg.factors.index(1.0)] == pytest.approx(1.0)
     # the other way: λ 8× too small (over-smoothed) → the largest factor tried
-    assert cross_validated_lambda(main, grid, kern, replace(dc, lam=15 / 0.02 / 8), helpers, cfg,
-                                  noise_std=0.02).factor == max(cfg.factors)
+    assert cross_validated_lambda(solve, 15 / 0.02 / 8, grid, helpers, cfg).factor == max(cfg.factors)
 
 
 def test_cross_validated_lambda_refuses_bad_settings_and_empty_helpers():
+    from phonedeblur.deconv import deconvolve_tiles
     from phonedeblur.lambda_select import LambdaSelectConfig, cross_validated_lambda
     for bad in ((1.0,), (1.0, 1.0), (0.5, -1.0), (0.5, float("nan"))):
         with pytest.raises(ValidationError):
             LambdaSelectConfig(factors=bad)
     _, main, grid, kern, helpers = _cv_problem(size=48)
+
+    def solve(lam):
+        return deconvolve_tiles(main, grid, kern, replace(DeconvConfig(), lam=lam), noise_std=0.02)
+
     empty = [replace(h, mask=np.zeros(main.shape, np.float32)) for h in helpers]
     with pytest.raises(ValidationError, match="helper"):
-        cross_validated_lambda(main, grid, kern, DeconvConfig(lam=500.0), empty, LambdaSelectConfig(), noise_std=0.02)
+        cross_validated_lambda(solve, 500.0, grid, empty)
+    with pytest.raises(ValidationError, match="lam_rule"):
+        cross_validated_lambda(solve, 0.0, grid, helpers)
 
 
 def test_the_pipeline_solves_with_the_cross_validated_lambda(small_session):
