@@ -2,6 +2,8 @@
 
     python benchmarks/bench_blind.py quality [--size 400] [--motions 5] [--scenes astronaut coffee chelsea camera]
                                              [--seed 0] [--methods blockwise truth_mdf ...] [--config JSON]
+    python benchmarks/bench_blind.py oracle  [--size 400] [--motions 5] [--scenes astronaut] [--seed 1] [--blind]
+                                             [--config JSON]
     python benchmarks/bench_blind.py speed   [--sizes 400 800]
     python benchmarks/bench_blind.py real    [--out DIR] [RECORDING ...]
 
@@ -13,6 +15,9 @@ centre blur is 10–40 px. Scored against the sharp latent image after a global 
 translation (every method, oracle included: blind estimates choose their own latent pose;
 :func:`phonedeblur.blind.compare.aligned_psnr`), interior (24 px border). Methods:
 ``blurred``; ``blind`` (the Γ prior); ``blockwise`` (prior off: the seed's ablation);
+``latent_oracle`` (the MDF estimated against the simulator's sharp latent instead of the
+latent step, then the blind final deconvolution: the MDF step's own limit); ``truth_pruned``
+(the true MDF after the MDF step's prune, ``BlindConfig.prune`` of ``--config``);
 ``oracle_single`` / ``oracle_multi`` (the gyro pipeline with the true calibration and the
 noise-free truth gyro, single frame and with 2 helpers); ``truth_mdf`` (the blind final
 deconvolution with the true MDF: the ceiling of the blind machinery).
@@ -39,7 +44,7 @@ from phonedeblur.pipeline import PipelineConfig, deblur_frame, lambda_per_noise_
 from phonedeblur.response import GammaResponse
 from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session
 
-METHODS = ("blockwise", "truth_mdf", "oracle_single", "oracle_multi")
+METHODS = ("blockwise", "truth_mdf", "oracle_single", "oracle_multi", "latent_oracle", "truth_pruned")
 SEED_TABLE = {400: (10.34, 0.62), 800: (29.58, 1.44)}   # seed 000's "Ours" (s): ego-motion, latent
 
 
@@ -102,6 +107,22 @@ def quality(args) -> None:
                 lin = GammaResponse(2.2).to_linear(f.image)
                 lat, *_ = final_latent(lin, m, cfg, lam=lambda_per_noise_for(f.jpeg_quality) / max(b.noise_std, 1e-4))
                 res["truth_mdf"] = score(GammaResponse(2.2).to_display_u8(lat))
+            if "truth_pruned" in methods:       # the true MDF after the MDF step's prune (config.prune)
+                from phonedeblur.blind import MDF
+                from phonedeblur.blind.estimate import _prune_normalise
+                mp = MDF(m.K, m.width, m.height, m.blocks, m.step, m.half, _prune_normalise(m.weights, cfg.prune))
+                lin = GammaResponse(2.2).to_linear(f.image)
+                lat, *_ = final_latent(lin, mp, cfg, lam=lambda_per_noise_for(f.jpeg_quality) / max(b.noise_std, 1e-4))
+                res["truth_pruned"] = score(GammaResponse(2.2).to_display_u8(lat))
+            if "latent_oracle" in methods:      # the MDF estimated against the true sharp latent
+                from phonedeblur.blind import estimate_mdf
+                lin = GammaResponse(2.2).to_linear(f.image)
+                Lt = GammaResponse(2.2).to_linear(s.truth.latent[1]).mean(axis=2)
+                Kn = s.camera.with_focal(s.calibration.focal_px).K
+                est = estimate_mdf(lin, Kn, f.exposure_ns, f.readout_ns, replace(cfg, shock_iters=0, edge_fraction=1.0),
+                                   fixed_latent=Lt)
+                lat, *_ = final_latent(lin, est.mdf, cfg, lam=lambda_per_noise_for(f.jpeg_quality) / max(b.noise_std, 1e-4))
+                res["latent_oracle"] = score(GammaResponse(2.2).to_display_u8(lat))
             for name, h in (("oracle_single", 0), ("oracle_multi", 2)):
                 if name in methods:
                     o = deblur_frame(s, 1, PipelineConfig(helpers=h, align_mode="gyro"),
@@ -127,7 +148,8 @@ def quality(args) -> None:
                    "offset_err_blockwise_px": round(ncc["blockwise"][1], 2)}
             rows.append(row)
             print(json.dumps(row), flush=True)
-    keys = [k for k in ["blurred", "blind", "blockwise", "truth_mdf", "oracle_single", "oracle_multi"]
+    keys = [k for k in ["blurred", "blind", "blockwise", "latent_oracle", "truth_pruned", "truth_mdf", "oracle_single",
+                        "oracle_multi"]
             if k == "blurred" or k in methods]
     print("\nmean PSNR (dB, aligned, interior) over", len(rows), "sessions:")
     for sub, sel in (("all", rows), ("blur<=25px", [r for r in rows if r["blur_px"] <= 25]),
@@ -140,6 +162,51 @@ def quality(args) -> None:
                   f"{np.mean([r['offset_err_blockwise_px'] for r in sel]):.2f} px")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
+
+
+def kernel_rms_radius(k: np.ndarray) -> float:
+    """RMS distance of a kernel's mass from its centroid (pixels)."""
+    k = np.asarray(k, dtype=np.float64)
+    ys, xs = np.mgrid[:k.shape[0], :k.shape[1]]
+    m = k.sum()
+    cy, cx = (k * ys).sum() / m, (k * xs).sum() / m
+    return float(np.sqrt((k * ((ys - cy) ** 2 + (xs - cx) ** 2)).sum() / m))
+
+
+def oracle(args) -> None:
+    """The MDF step alone: the simulator's sharp latent in place of the latent step; kernel
+    NCC against the truth (centre of each block, full-resolution pixels) after each level."""
+    from phonedeblur.blind import MDF, estimate_mdf
+    base = {} if args.blind else {"shock_iters": 0, "edge_fraction": 1.0}   # the true latent needs no edge prediction
+    cfg = BlindConfig(**{**base, **json.loads(args.config)})
+    targets = np.linspace(10, 40, args.motions)
+    allf = []
+    for scene in args.scenes:
+        for motion in range(args.motions):
+            s, meta = make_session(scene, motion, args.size, target_blur_px=float(targets[motion]), seed=args.seed)
+            m, f, K = truth_mdf(s)
+            resp = GammaResponse(2.2)
+            lin = resp.to_linear(f.image)
+            L = resp.to_linear(s.truth.latent[1]).mean(axis=2)
+            Kn = s.camera.with_focal(s.calibration.focal_px).K
+            per = []
+
+            def score(scale, mdf_s, _lat):
+                full = MDF(Kn, f.width, f.height, m.blocks, mdf_s.step, mdf_s.half, mdf_s.weights)
+                cs = [((f.width - 1) / 2, 0.5 * (m.blocks[b, 0] + m.blocks[b, 1] - 1)) for b in range(m.n_blocks)]
+                ncc = float(np.mean([kernel_ncc(full.kernel(b, c), m.kernel(b, c)) for b, c in enumerate(cs)]))
+                cb = m.block_of_row((f.height - 1) / 2)
+                per.append((scale, ncc, kernel_rms_radius(full.kernel(cb, cs[cb])), kernel_rms_radius(m.kernel(cb, cs[cb]))))
+
+            t0 = time.perf_counter()
+            estimate_mdf(lin, Kn, f.exposure_ns, f.readout_ns, cfg, on_level=score,
+                         fixed_latent=None if args.blind else L)
+            dt = time.perf_counter() - t0
+            meta["blur_px"] = round(centre_blur_px(m, f), 1)
+            print(json.dumps({**meta, "s": round(dt, 1), "levels": [
+                f"{sc:.2f}: ncc {n:.2f} rms {r:.1f}/{rt:.1f}" for sc, n, r, rt in per]}), flush=True)
+            allf.append(per[-1][1])
+    print(f"mean final NCC over {len(allf)}: {np.mean(allf):.3f}  (min {np.min(allf):.3f})")
 
 
 def _timed(fn):
@@ -234,17 +301,25 @@ def main() -> None:
     q.add_argument("--json", help="write the rows here")
     q.add_argument("--seed", type=int, default=0,
                    help="0: the report set; another value draws other shakes (a disjoint set to check on)")
-    q.add_argument("--methods", nargs="*", default=list(METHODS), choices=METHODS,
-                   help="which methods to run besides blurred and blind (default all; none: blind alone)")
+    q.add_argument("--methods", nargs="*", default=list(METHODS[:4]), choices=METHODS,
+                   help="which methods to run besides blurred and blind (default all but latent_oracle; none: blind alone)")
     q.add_argument("--config", default="{}",
                    help='BlindConfig fields as JSON for blind and blockwise, e.g. \'{"alternations": 3}\'')
+    o = sub.add_parser("oracle", help="the MDF step with the true latent: kernel NCC per pyramid level")
+    o.add_argument("--size", type=int, default=400)
+    o.add_argument("--motions", type=int, default=5)
+    o.add_argument("--scenes", nargs="+", default=["astronaut"])
+    o.add_argument("--seed", type=int, default=1)
+    o.add_argument("--blind", action="store_true", help="estimate the latent as usual (the blind loop)")
+    o.add_argument("--config", default="{}", help="BlindConfig fields as JSON (default with the true latent: "
+                   "shock_iters 0, edge_fraction 1; with --blind: BlindConfig's defaults)")
     sp = sub.add_parser("speed")
     sp.add_argument("--sizes", type=int, nargs="+", default=[400, 800])
     r = sub.add_parser("real")
     r.add_argument("--out", default="blind_real")
     r.add_argument("recordings", nargs="*", help="recordings (default: recordings/real/*.mcap, from the repository root)")
     args = ap.parse_args()
-    {"quality": quality, "speed": speed, "real": real}[args.cmd](args)
+    {"quality": quality, "speed": speed, "real": real, "oracle": oracle}[args.cmd](args)
 
 
 if __name__ == "__main__":

@@ -248,3 +248,77 @@ def test_the_measured_options_run_and_recover_the_motion(case):
     from phonedeblur.errors import ValidationError
     with pytest.raises(ValidationError, match="latent_prior"):
         BlindConfig(latent_prior="tv")
+
+
+def test_with_the_true_latent_the_mdf_step_recovers_the_kernels(case):
+    """The MDF step alone (the simulator's sharp latent in place of the latent step, over the
+    whole pyramid from a delta) recovers the true kernels; the wrong-sized latent is refused."""
+    from phonedeblur.blind import estimate_mdf
+    from phonedeblur.errors import ValidationError
+    m, f, s = case["truth"], case["frame"], case["session"]
+    resp = GammaResponse(2.2)
+    lin = resp.to_linear(f.image)
+    L = resp.to_linear(s.truth.latent[1]).mean(axis=2)
+    K = s.camera.with_focal(s.calibration.focal_px).K
+    est = estimate_mdf(lin, K, f.exposure_ns, f.readout_ns, BlindConfig(shock_iters=0, edge_fraction=1.0),
+                       fixed_latent=L)
+    got = [kernel_ncc(est.mdf.kernel(b, _centre(m, b)), m.kernel(b, _centre(m, b))) for b in range(m.n_blocks)]
+    assert np.mean(got) > 0.85, got                                          # measured 0.88 (0.76-0.94)
+    blind = [kernel_ncc(case["blind"].mdf.kernel(b, _centre(m, b)), m.kernel(b, _centre(m, b)))
+             for b in range(m.n_blocks)]
+    assert np.mean(got) > np.mean(blind) + 0.03, (got, blind)                # blind 0.80
+    with pytest.raises(ValidationError, match="fixed_latent"):
+        estimate_mdf(lin, K, f.exposure_ns, f.readout_ns, BlindConfig(), fixed_latent=L[:-1])
+
+
+def test_masked_data_term_gradient_and_recovery(case):
+    """The masked (exact linear-convolution) data term: its gradient matches finite
+    differences of its objective, and with the true latent it recovers the kernels as the
+    circular one does."""
+    import scipy.fft as sfft
+
+    from phonedeblur.blind.estimate import _data_grad, _patches
+    from phonedeblur.blind.mdf import grid_indices
+    m, f, s = case["truth"], case["frame"], case["session"]
+    resp = GammaResponse(2.2)
+    B = resp.to_linear(f.image).mean(axis=2)
+    L = resp.to_linear(s.truth.latent[1]).mean(axis=2)
+    half = np.array([3, 3, 1])
+    rot = grid_indices(half) * m.step
+    patches, _ = _patches(B, L, m.blocks, m.K, rot, 80, masked=True)
+    rng = np.random.default_rng(1)
+    w = rng.random((m.n_blocks, len(rot)))
+
+    def objective(w):
+        tot = 0.0
+        for p in patches:
+            k = np.zeros(p.shape[0] * p.shape[1])
+            k[p.map] = p.P @ w[p.block]
+            R = sfft.irfft2(p.FL * sfft.rfft2(k.reshape(p.shape))[None], s=p.shape, axes=(1, 2)) * p.M[None] - p.Bm
+            tot += float((R ** 2).sum())
+        return tot
+
+    g = _data_grad(patches, w)
+    for b, i in ((0, 3), (1, 20), (m.n_blocks - 1, len(rot) - 1)):
+        e = np.zeros_like(w)
+        e[b, i] = 1e-5
+        fd = (objective(w + e) - objective(w - e)) / 2e-5
+        assert abs(fd - g[b, i]) <= 1e-4 * max(abs(fd), 1e-3), (b, i, fd, g[b, i])
+    from phonedeblur.blind import estimate_mdf
+    K = s.camera.with_focal(s.calibration.focal_px).K
+    est = estimate_mdf(resp.to_linear(f.image), K, f.exposure_ns, f.readout_ns,
+                       BlindConfig(shock_iters=0, edge_fraction=1.0, data_term="masked"), fixed_latent=L)
+    got = [kernel_ncc(est.mdf.kernel(b, _centre(m, b)), m.kernel(b, _centre(m, b))) for b in range(m.n_blocks)]
+    assert np.mean(got) > 0.85, got                                          # measured 0.88
+
+
+def test_edge_usefulness_is_high_on_an_edge_and_low_on_texture():
+    """Xu & Jia's r-map: a lone step edge scores near 1, a fine checkerboard near 0."""
+    from phonedeblur.blind.estimate import edge_usefulness
+    img = np.zeros((64, 64), np.float32)
+    img[:, 32:] = 1.0
+    checker = (np.indices((64, 64)).sum(axis=0) % 2).astype(np.float32)
+    img[:, :16] = checker[:, :16]
+    r = edge_usefulness(img, 5)
+    assert r[32, 31] > 0.5, r[32, 31]
+    assert r[32, 8] < 0.2, r[32, 8]

@@ -93,6 +93,13 @@ class BlindConfig:
         ``γ₂``, ``γ₁`` relative to the data term's curvature.
     prune : float
         After each MDF step, weights below ``prune`` × the block's maximum are dropped (0.15).
+    final_prune : float or None
+        ``prune`` at the finest level (None: ``prune``).
+    polish_steps : int
+        After the finest level, this many further MDF steps with the last latent, each on
+        the support dilated by one cell, pruned at ``polish_prune`` (0: none).
+    polish_prune : float
+        The polish steps' prune (0.02).
     level_ratio : float
         Pyramid scale ratio between levels (√2).
     coarse_blur_px : float
@@ -120,6 +127,17 @@ class BlindConfig:
         true latent of a 30 px blur, 40 iterations reach NCC 0.67–0.70 against the true
         kernels where a delta start stays at 0.42 — but in the blind loop alone it changed
         nothing, docs/blind.md *Session 15*).
+    rmap_tau : float
+        Xu & Jia's edge usefulness: the MDF step sees only gradients where the blurred
+        image's r-map (:func:`edge_usefulness`) exceeds ``rmap_tau`` (0: off).
+    rmap_px : int
+        The r-map's window, pixels of the level (5).
+    data_term : {"circular", "masked"}
+        The MDF step's data term: ``"circular"`` (each block's column patch, tapered, taken
+        circular in Fourier: one FFT pair per patch and iteration; its residual includes the
+        neighbouring blocks' rows within the kernel's reach) or ``"masked"`` (the exact linear
+        convolution's residual on the block's own pixels only, :func:`_patches`; three FFT
+        pairs).
     closed_form_eps : float
         Tikhonov weight of the closed-form kernels relative to the mean gradient power (0.1).
     prune_components : float
@@ -179,6 +197,9 @@ class BlindConfig:
     l2_weight: float = 1e-3
     l1_weight: float = 0.0
     prune: float = 0.15
+    final_prune: float | None = None
+    polish_steps: int = 0
+    polish_prune: float = 0.02
     level_ratio: float = math.sqrt(2.0)
     coarse_blur_px: float = 5.0
     min_level_px: int = 48
@@ -201,6 +222,9 @@ class BlindConfig:
     prune_components: float = 0.0
     mdf_start: str = "previous"
     closed_form_eps: float = 0.1
+    data_term: str = "circular"
+    rmap_tau: float = 0.0
+    rmap_px: int = 5
     latent_prior: str = "hyper-laplacian"
     l0_lambda: float = 2e-3
     l0_decay: float = 0.9
@@ -214,6 +238,8 @@ class BlindConfig:
         for name in ("max_blur_px", "coarse_blur_px", "latent_lam_per_noise", "latent_alpha", "gamma"):
             if not getattr(self, name) > 0:
                 raise ValidationError(f"BlindConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.final_prune is not None and not self.final_prune >= 0:
+            raise ValidationError(f"BlindConfig.final_prune must be >= 0 or None, got {self.final_prune}")
         for name in ("max_roll_px", "prior_weight", "l2_weight", "l1_weight", "prune"):
             if not getattr(self, name) >= 0:
                 raise ValidationError(f"BlindConfig.{name} must be >= 0, got {getattr(self, name)}")
@@ -224,6 +250,8 @@ class BlindConfig:
                                   f"must be > 0, l0_decay {self.l0_decay} in (0, 1]")
         if self.mdf_start not in ("closed-form", "previous"):
             raise ValidationError(f"BlindConfig.mdf_start must be 'closed-form' or 'previous', got {self.mdf_start!r}")
+        if self.data_term not in ("circular", "masked"):
+            raise ValidationError(f"BlindConfig.data_term must be 'circular' or 'masked', got {self.data_term!r}")
         if not self.closed_form_eps > 0:
             raise ValidationError(f"BlindConfig.closed_form_eps must be > 0, got {self.closed_form_eps}")
         if not self.level_ratio > 1:
@@ -298,10 +326,13 @@ def _resample_weights(w_old: np.ndarray, step_old, half_old, step_new, half_new)
 class _Patch:
     """One column patch of one block at one level: its Fourier data term."""
 
-    __slots__ = ("block", "S", "T", "map", "P", "shape", "energy")
+    __slots__ = ("block", "S", "T", "map", "P", "shape", "energy", "FL", "Bm", "M")
 
-    def __init__(self, block, S, T, idx_map, P, shape):
+    def __init__(self, block, S, T, idx_map, P, shape, FL=None, Bm=None, M=None):
         self.block, self.S, self.T, self.map, self.P, self.shape = block, S, T, idx_map, P, shape
+        # masked data term (``data_term="masked"``): the latent gradients' spectra (2, Dh, Dw//2+1),
+        # the observed gradients times the mask (2, Dh, Dw) and the mask (Dh, Dw); None: circular
+        self.FL, self.Bm, self.M = FL, Bm, M
 
 
 def _taper(n: int, m: int) -> np.ndarray:
@@ -314,13 +345,39 @@ def _taper(n: int, m: int) -> np.ndarray:
     return w
 
 
+def edge_usefulness(B: np.ndarray, window_px: int, eps_rel: float = 0.5) -> np.ndarray:
+    """Xu & Jia's (ECCV 2010, eq. 4) r-map of a blurred image: ``r(x) = ‖Σ_{N(x)} ∇B‖ /
+    (Σ_{N(x)} ‖∇B‖ + ε)`` over a ``window_px`` square ``N(x)``. Near 1 where the window holds
+    one edge (its gradients add up), small on texture and thin structure narrower than the
+    blur (they cancel), which mislead the kernel estimate. ``ε = eps_rel · |N| · mean‖∇B‖``
+    (their 0.5 for 8-bit images, made relative to this image's gradients)."""
+    B = np.asarray(B, dtype=np.float32)
+    bx = np.diff(B, axis=1, append=B[:, -1:])
+    by = np.diff(B, axis=0, append=B[-1:, :])
+    n = max(int(window_px), 1)
+    box = lambda a: cv2.boxFilter(a, -1, (n, n), normalize=False, borderType=cv2.BORDER_REFLECT)  # noqa: E731
+    mag = np.hypot(bx, by)
+    eps = eps_rel * n * n * float(mag.mean())
+    return np.hypot(box(bx), box(by)) / (box(mag) + max(eps, 1e-12))
+
+
 def _patches(B: np.ndarray, L: np.ndarray, blocks: np.ndarray, K: np.ndarray, rotvecs: np.ndarray,
-             patch_px: int, edge_fraction: float = 1.0) -> tuple[list[_Patch], int]:
-    """Fourier data terms of every patch for the active poses ``rotvecs``."""
+             patch_px: int, edge_fraction: float = 1.0, masked: bool = False, rmap_tau: float = 0.0,
+             rmap_px: int = 5) -> tuple[list[_Patch], int]:
+    """Fourier data terms of every patch for the active poses ``rotvecs``.
+
+    ``masked``: also the exact data term of the block's own pixels, ``‖M ⊙ (k ⊛ ∇L − ∇B)‖²``
+    with ``M`` the block's rows × the column's pixels where the kernel's whole support lies
+    inside the image (linear convolution by zero-padded FFTs; no taper, no rows of
+    neighbouring blocks in the residual), beside the tapered circular one (``S``, ``T``,
+    which the closed-form start uses)."""
     H, W = B.shape
     gx = lambda a: np.diff(a, axis=1, append=a[:, -1:])  # noqa: E731 (forward differences)
     gy = lambda a: np.diff(a, axis=0, append=a[-1:, :])  # noqa: E731
     Lx, Ly, Bx, By = gx(L), gy(L), gx(B), gy(B)
+    if rmap_tau > 0:
+        rm = edge_usefulness(B, rmap_px) > rmap_tau
+        Lx, Ly = Lx * rm, Ly * rm
     if edge_fraction < 1.0:
         mag = np.hypot(Lx, Ly)
         keep = mag >= np.quantile(mag, 1.0 - edge_fraction)
@@ -351,18 +408,45 @@ def _patches(B: np.ndarray, L: np.ndarray, blocks: np.ndarray, K: np.ndarray, ro
             P = splat_matrix(off, (2 * r + 1, 2 * r + 1), (r, r))
             ky, kx = np.divmod(np.arange((2 * r + 1) ** 2), 2 * r + 1)
             idx_map = ((ky - r) % Dh) * Dw + ((kx - r) % Dw)
-            out.append(_Patch(b, S.astype(np.float64), T.astype(np.complex128), idx_map, P, (Dh, Dw)))
+            extra = {}
+            if masked:
+                M = np.zeros((Dh, Dw))
+                m0, m1 = max(r0, y0 + r) - y0, min(r1, y1 - r) - y0
+                n0, n1 = max(c0, x0 + r) - x0, min(c1, x1 - r) - x0
+                if m1 <= m0 or n1 <= n0:          # image smaller than the kernel: the block's pixels
+                    m0, m1, n0, n1 = r0 - y0, r1 - y0, c0 - x0, c1 - x0
+                M[m0:m1, n0:n1] = 1.0
+                Bm = np.zeros((2, Dh, Dw))
+                Bm[0, :h, :w], Bm[1, :h, :w] = Bx[y0:y1, x0:x1], By[y0:y1, x0:x1]
+                extra = dict(FL=np.stack([sfft.rfft2(Lx[y0:y1, x0:x1], s=(Dh, Dw)),
+                                          sfft.rfft2(Ly[y0:y1, x0:x1], s=(Dh, Dw))]).astype(np.complex128),
+                             Bm=Bm * M, M=M)
+            out.append(_Patch(b, S.astype(np.float64), T.astype(np.complex128), idx_map, P, (Dh, Dw), **extra))
     return out, r
 
 
+def _masked_apply(p: "_Patch", k: np.ndarray, with_data: bool) -> np.ndarray:
+    """``Σ_ch ∇L_ch ⋆ (M ⊙ (k ⊛ ∇L_ch − [∇B_ch]))`` on the padded domain (flat)."""
+    Kf = sfft.rfft2(k.reshape(p.shape))
+    R = sfft.irfft2(p.FL * Kf[None], s=p.shape, axes=(1, 2)) * p.M[None]
+    if with_data:
+        R -= p.Bm
+    FR = sfft.rfft2(R, axes=(1, 2))
+    return sfft.irfft2((np.conj(p.FL) * FR).sum(axis=0), s=p.shape).ravel()
+
+
 def _data_grad(patches: list[_Patch], w: np.ndarray) -> np.ndarray:
-    """Gradient of ``Σ ‖(P w_b) ⊛ ∇L − ∇B‖²`` (circular Fourier model), same shape as ``w``."""
+    """Gradient of ``Σ ‖(P w_b) ⊛ ∇L − ∇B‖²`` (circular Fourier model, or masked where the
+    patches carry one), same shape as ``w``."""
     g = np.zeros_like(w)
     for p in patches:
         k = np.zeros(p.shape[0] * p.shape[1])
         k[p.map] = p.P @ w[p.block]
-        Kf = sfft.rfft2(k.reshape(p.shape))
-        G = sfft.irfft2(p.S * Kf - p.T, s=p.shape).ravel()
+        if p.M is not None:
+            G = _masked_apply(p, k, True)
+        else:
+            Kf = sfft.rfft2(k.reshape(p.shape))
+            G = sfft.irfft2(p.S * Kf - p.T, s=p.shape).ravel()
         g[p.block] += 2.0 * (p.P.T @ G[p.map])
     return g
 
@@ -372,7 +456,10 @@ def _data_hess_apply(patches, w):
     for p in patches:
         k = np.zeros(p.shape[0] * p.shape[1])
         k[p.map] = p.P @ w[p.block]
-        G = sfft.irfft2(p.S * sfft.rfft2(k.reshape(p.shape)), s=p.shape).ravel()
+        if p.M is not None:
+            G = _masked_apply(p, k, False)
+        else:
+            G = sfft.irfft2(p.S * sfft.rfft2(k.reshape(p.shape)), s=p.shape).ravel()
         g[p.block] += 2.0 * (p.P.T @ G[p.map])
     return g
 
@@ -541,7 +628,7 @@ def _latent(B: np.ndarray, mdf: MDF, lam: float, alpha: float, patch_px: int, ov
 # --------------------------------------------------------------------------- estimation
 def estimate_mdf(image_linear: np.ndarray, K: np.ndarray, exposure_ns: int, readout_ns: int,
                  config: BlindConfig = BlindConfig(), *, initial: MDF | None = None, job: Job | None = None,
-                 rng: int = 0, on_level=None) -> BlindEstimate:
+                 rng: int = 0, on_level=None, fixed_latent: np.ndarray | None = None) -> BlindEstimate:
     """Estimate per-block MDFs of a rolling-shutter blurred image (module docstring).
 
     Parameters
@@ -562,6 +649,10 @@ def estimate_mdf(image_linear: np.ndarray, K: np.ndarray, exposure_ns: int, read
         each alternation; a cancel raises :class:`~phonedeblur.errors.Cancelled` there.
     on_level : callable(scale: float, mdf: MDF, latent: ndarray), optional
         Called after each level with that level's MDF (its own image size) and latent.
+    fixed_latent : (H, W) float32, optional
+        A linear grey latent used (area-resized to each level) instead of the latent step:
+        the oracle-latent diagnostic of the MDF step alone (with the simulator's sharp
+        image; ``config.shock_iters`` and ``edge_fraction`` still apply).
 
     Returns
     -------
@@ -575,6 +666,8 @@ def estimate_mdf(image_linear: np.ndarray, K: np.ndarray, exposure_ns: int, read
         raise ValidationError(f"estimate_mdf: exposure_ns {exposure_ns} must be > 0 and readout_ns {readout_ns} >= 0")
     H, W = lin.shape[:2]
     grey = _grey(lin)
+    if fixed_latent is not None and np.shape(fixed_latent) != (H, W):
+        raise ValidationError(f"estimate_mdf: fixed_latent has shape {np.shape(fixed_latent)}, expected {(H, W)}")
     sigma = max(estimate_noise_std(grey), 1e-3)
     if initial is not None:
         if (initial.width, initial.height) != (W, H):
@@ -601,6 +694,9 @@ def estimate_mdf(image_linear: np.ndarray, K: np.ndarray, exposure_ns: int, read
     for s in scales:
         hs, ws = max(int(round(H * s)), 8), max(int(round(W * s)), 8)
         Bs = grey if s == 1.0 else cv2.resize(grey, (ws, hs), interpolation=cv2.INTER_AREA)
+        if fixed_latent is not None:
+            Lf = np.asarray(fixed_latent, dtype=np.float32)
+            Ls_fixed = Lf if s == 1.0 else cv2.resize(Lf, (ws, hs), interpolation=cv2.INTER_AREA)
         Ks = _scaled_K(K, ws / W)
         bl = _scaled_blocks(blocks, H, s, hs)
         step = pose_steps(Ks, ws, hs)
@@ -628,13 +724,18 @@ def estimate_mdf(image_linear: np.ndarray, K: np.ndarray, exposure_ns: int, read
             job.progress("blind MDF", n_done, n_total)
             n_done += 1
             mdf_s = MDF(Ks, ws, hs, bl, step, half, w)
-            L_s = _latent(Bs, mdf_s, lam, config.latent_alpha, config.patch_px, config.tile_overlap_px,
-                          l0_lambda=l0_lam if config.latent_prior == "l0" else None)
+            if fixed_latent is not None:
+                L_s = Ls_fixed
+            else:
+                L_s = _latent(Bs, mdf_s, lam, config.latent_alpha, config.patch_px, config.tile_overlap_px,
+                              l0_lambda=l0_lam if config.latent_prior == "l0" else None)
             l0_lam = max(l0_lam * config.l0_decay, config.l0_lambda_min)
             L_pred = _shock(L_s, config.shock_iters)
             act_idx = np.flatnonzero(active.ravel())
             rotvecs = grid_indices(half)[act_idx] * step
-            patches, _ = _patches(Bs, L_pred, gbl, Ks, rotvecs, config.patch_px, config.edge_fraction)
+            patches, _ = _patches(Bs, L_pred, gbl, Ks, rotvecs, config.patch_px, config.edge_fraction,
+                                  masked=config.data_term == "masked", rmap_tau=config.rmap_tau,
+                                  rmap_px=config.rmap_px)
             flat = w.reshape(len(blocks), -1)[:, act_idx]
             w0 = np.stack([flat[g].mean(axis=0) for g in groups])
             if config.mdf_start == "closed-form":
@@ -645,9 +746,29 @@ def estimate_mdf(image_linear: np.ndarray, K: np.ndarray, exposure_ns: int, read
             full = np.zeros((len(blocks), active.size))
             for gi, g in enumerate(groups):
                 full[np.ix_(g, act_idx)] = wa[gi]
-            w = _prune_normalise(full.reshape(w.shape), config.prune, config.prune_components)
+            prune = config.prune if (s != 1.0 or config.final_prune is None) else config.final_prune
+            w = _prune_normalise(full.reshape(w.shape), prune, config.prune_components)
             w = _recentre(w, half, centre_block)
             info.setdefault("lipschitz", []).append(st["lipschitz"])
+        if s == 1.0:
+            # polish: the pruned support only selects poses; re-solve on it, dilated by one
+            # cell, with the finest latent and a light prune (the 0.15 prune alone costs the
+            # true MDF 2.4 dB, docs/blind.md)
+            for _ in range(config.polish_steps):
+                active = ndimage.binary_dilation((w > 0).any(axis=0), structure=np.ones((3, 3, 3), bool))
+                act_idx = np.flatnonzero(active.ravel())
+                rotvecs = grid_indices(half)[act_idx] * step
+                patches, _ = _patches(Bs, L_pred, gbl, Ks, rotvecs, config.patch_px, config.edge_fraction,
+                                      masked=config.data_term == "masked", rmap_tau=config.rmap_tau,
+                                      rmap_px=config.rmap_px)
+                flat = w.reshape(len(blocks), -1)[:, act_idx]
+                w0 = np.stack([flat[g].mean(axis=0) for g in groups])
+                wa, st = _mdf_step(patches, w0, Qg, config, rng_)
+                full = np.zeros((len(blocks), active.size))
+                for gi, g in enumerate(groups):
+                    full[np.ix_(g, act_idx)] = wa[gi]
+                w = _prune_normalise(full.reshape(w.shape), config.polish_prune, config.prune_components)
+                w = _recentre(w, half, centre_block)
         prev = (w, step, half)
         levels.append(info)
         if on_level is not None:
