@@ -32,10 +32,13 @@ same of the true latent frames (ratio 1 = the truth's own frame-to-frame change)
 per frame of single and multi.
 ``speed``: CPU time (process time, all threads) of one strong-blur session's main frame
 with 4 helpers, the penalty (``multi_frame="penalty"``) against the joint solve
-(``"joint"``), alternating ``--repeat`` times in the same run; stage times of the last run
+(``"joint"``) and the choice between them (``"select"``), alternating ``--repeat`` times in the same run; stage times of the last run
 of each. Timings on a loaded machine are noisy: compare the ratio.
-``quality --joint``: the ``before`` columns are the penalty (today's default), ``now`` the
-joint solve.
+``quality --joint`` / ``--select``: the ``before`` columns are the penalty (today's
+default), ``now`` the joint solve / the per-region choice between the joint solve and the
+penalty (``multi_frame="select"``, :func:`phonedeblur.guard.select_joint`); with
+``--skip-before`` that mode alone. ``joint%``: the share of the frame the choice took from
+the joint solve.
 ``real``: the real recordings with the recording's calibration: sharpness (p99 edge
 slope, :func:`phonedeblur.metrics.sharpness`) of blurred, single, multi (before issue #19,
 the previous default without the helper consistency check, now, and the joint solve;
@@ -68,6 +71,8 @@ BEFORE = PipelineConfig(align_config=replace(PipelineConfig().align_config, max_
 NOW = PipelineConfig()
 #: Helpers' own observations as joint data terms (``--joint``).
 JOINT = PipelineConfig(multi_frame="joint")
+#: The per-region choice between the joint solve and the penalty (``--select``).
+SELECT = PipelineConfig(multi_frame="select")
 #: Without the consistency guard (``--no-guard``).
 UNGUARDED = PipelineConfig(guard=None)
 #: Without the helper consistency check and the main frame's share (``--no-check``).
@@ -101,7 +106,7 @@ def quality(args):
     w, h = map(int, args.size.split("x"))
     rows, cpu = [], []
     print(f"{'session':26s} {'exp_ms':>6s} {'blur':>5s} {'single':>7s} {'before':>7s} {'now':>7s} "
-          f"{'bef-1':>6s} {'now-1':>6s} {'guard%':>6s} {'main%':>6s}  methods  rho (helper consistency)")
+          f"{'bef-1':>6s} {'now-1':>6s} {'guard%':>6s} {'main%':>6s} {'joint%':>6s}  methods  rho (helper consistency)")
     for k in range(args.first, args.first + args.sessions):
         s, info = strong_session(k, w, h)
         cal, R = s.truth.calibration, s.device.R_cam_imu
@@ -115,13 +120,14 @@ def quality(args):
         if args.no_check:
             now = replace(now, helper_check=None)
         t0 = time.process_time()
-        if args.joint and args.skip_before:     # the joint solve alone
-            now = replace(now, multi_frame="joint")
+        alt = "joint" if args.joint else "select" if args.select else None
+        if alt and args.skip_before:     # the joint solve / the choice alone
+            now = replace(now, multi_frame=alt)
         n = deblur_frame(s, idx, now, calibration=cal, R_cam_imu=R)
         t_now = time.process_time() - t0
-        if args.joint and not args.skip_before:     # "before" becomes the penalty (today's), "now" the joint solve
+        if alt and not args.skip_before:     # "before" becomes the penalty (today's), "now" the other mode
             b, t0 = n, time.process_time()
-            n = deblur_frame(s, idx, replace(now, multi_frame="joint"), calibration=cal, R_cam_imu=R)
+            n = deblur_frame(s, idx, replace(now, multi_frame=alt), calibration=cal, R_cam_imu=R)
             cpu.append((t_now, time.process_time() - t0))
         else:
             b = n if args.skip_before else deblur_frame(s, idx, BEFORE, calibration=cal, R_cam_imu=R)
@@ -131,7 +137,7 @@ def quality(args):
         rho = " ".join(f"{r.consistency:.1f}" for r in n.helpers)
         print(f"{info['name']:26s} {info['exposure_ms']:6.0f} {_blur(s, track, K, idx):5.0f} {p1:7.2f} {pb:7.2f} "
               f"{pn:7.2f} {pb - p1:+6.2f} {pn - p1:+6.2f} {100 * n.guard_fallback_fraction:6.1f} "
-              f"{100 * n.main_share:6.1f}  {meth}  rho {rho}", flush=True)
+              f"{100 * n.main_share:6.1f} {100 * n.joint_fraction:6.1f}  {meth}  rho {rho}", flush=True)
     r = np.array(rows)
     d_b, d_n = r[:, 1] - r[:, 0], r[:, 2] - r[:, 0]
     print(f"{len(r)} sessions: mean single {r[:, 0].mean():.2f}, before {r[:, 1].mean():.2f}, now {r[:, 2].mean():.2f} dB")
@@ -139,8 +145,8 @@ def quality(args):
           f"< -0.05 dB); now mean {d_n.mean():+.2f} (min {d_n.min():+.2f}, {np.sum(d_n < -0.05)} sessions < -0.05 dB)")
     if cpu:
         c = np.array(cpu)
-        print(f"('before' = penalty, 'now' = joint) CPU s per session (process time, noisy): penalty "
-              f"{c[:, 0].mean():.2f}, joint {c[:, 1].mean():.2f} (ratio {c[:, 1].sum() / c[:, 0].sum():.2f})")
+        print(f"('before' = penalty, 'now' = {alt}) CPU s per session (process time, noisy): penalty "
+              f"{c[:, 0].mean():.2f}, {alt} {c[:, 1].mean():.2f} (ratio {c[:, 1].sum() / c[:, 0].sum():.2f})")
     print(f"target multi >= single - 0.05 dB on every session: {'met' if np.all(d_n >= -0.05) else 'NOT met'}; "
           f"mean multi - single >= +2.5 dB: {'met' if d_n.mean() >= 2.5 else 'NOT met'}")
 
@@ -210,11 +216,11 @@ def video(args):
         cal, R = s.truth.calibration, s.device.R_cam_imu
         outs, singles, truths = [], [], []
         for i in range(len(s.frames)):
-            r = deblur_frame(s, i, JOINT if args.joint else NOW, calibration=cal, R_cam_imu=R)
+            r = deblur_frame(s, i, JOINT if args.joint else SELECT if args.select else NOW, calibration=cal, R_cam_imu=R)
             outs.append(r.image.astype(np.float64))
             singles.append(r.single_image.astype(np.float64))
             truths.append(s.truth.latent[s.frames[i].sequence].astype(np.float64))
-        flick = lambda seq: np.mean([np.abs(a - b).mean() for a, b in zip(seq[1:], seq[:-1])])  # noqa: E731
+        from phonedeblur.video import flicker as flick
         ft, fo, fs = flick(truths), flick(outs), flick(singles)
         p_m = [psnr(o.astype(np.uint8), t.astype(np.uint8)) for o, t in zip(outs, truths)]
         p_s = [psnr(o.astype(np.uint8), t.astype(np.uint8)) for o, t in zip(singles, truths)]
@@ -230,14 +236,15 @@ def real(args):
     for path in args.paths or ["recordings/real/cc9_frames99-122.mcap"]:
         s = read_session(path)[0]
         idx = len(s.frames) // 2
-        configs = [("before", BEFORE), ("no check", UNCHECKED), ("now", NOW), ("joint", JOINT)]
+        configs = [("before", BEFORE), ("no check", UNCHECKED), ("now", NOW), ("joint", JOINT), ("select", SELECT)]
         if args.joint:
             configs = configs[2:]
         for label, cfg in configs[1:] if args.skip_before and not args.joint else configs:
             r = deblur_frame(s, idx, replace(cfg, sync_mode="recording"))
             print(f"{path} frame {idx} [{label}]: sharpness blurred {sharpness(s.frames[idx].image):.1f}, single "
                   f"{sharpness(r.single_image):.1f}, multi {sharpness(r.image):.1f}; guard gave back "
-                  f"{100 * r.guard_fallback_fraction:.1f} %; main frame's share {100 * r.main_share:.1f} %; helpers "
+                  f"{100 * r.guard_fallback_fraction:.1f} %; main frame's share {100 * r.main_share:.1f} %; "
+                  + (f"from the joint solve {100 * r.joint_fraction:.1f} %; " if label == "select" else "") + "helpers "
                   + ", ".join(f"{x.method}(rho {x.consistency:.1f}; {x.reason[:30]})" for x in r.helpers), flush=True)
 
 
@@ -247,7 +254,7 @@ def speed(args):
     cal, R = s.truth.calibration, s.device.R_cam_imu
     idx = len(s.frames) // 2
     ref = s.truth.latent[s.frames[idx].sequence]
-    times = {"penalty": [], "joint": []}
+    times = {"penalty": [], "joint": [], "select": []}
     last = {}
     for _ in range(args.repeat):
         for mode in times:
@@ -260,8 +267,9 @@ def speed(args):
         st = ", ".join(f"{k} {v:.2f}" for k, v in r.timings_s.items() if k not in ("sync",))
         print(f"{info['name']} {w}x{h}, {len(r.helpers)} helpers, {mode}: CPU s {' '.join(f'{x:.2f}' for x in t)}; "
               f"PSNR single {psnr(r.single_image, ref):.2f} multi {psnr(r.image, ref):.2f}; wall stages: {st}")
-    print(f"CPU ratio joint / penalty (median of {args.repeat}): "
-          f"{np.median(times['joint']) / np.median(times['penalty']):.2f}")
+    for mode in ("joint", "select"):
+        print(f"CPU ratio {mode} / penalty (median of {args.repeat}): "
+              f"{np.median(times[mode]) / np.median(times['penalty']):.2f}")
 
 
 def main():
@@ -281,6 +289,9 @@ def main():
     p.add_argument("--joint", action="store_true",
                    help="quality: compare the penalty ('before' columns) with multi_frame='joint' ('now'); "
                         "with --skip-before the joint solve alone")
+    p.add_argument("--select", action="store_true",
+                   help="quality: compare the penalty ('before') with multi_frame='select' ('now'); with --skip-before "
+                        "the choice alone; video: deblur with multi_frame='select'")
     p.add_argument("--perturb-td-ms", type=float, default=0.0, help="align: deblur with td off by this")
     args = p.parse_args()
     if args.sessions is None:

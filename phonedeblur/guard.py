@@ -222,6 +222,61 @@ def blend_towards(image: np.ndarray, other: np.ndarray, alpha: np.ndarray, windo
 
 
 @dataclass(frozen=True)
+class SelectConfig:
+    """Settings of :func:`select_joint` (``PipelineConfig.select``).
+
+    Attributes
+    ----------
+    window_px : float
+        σ of the Gaussian window of the residual energies and of the smoothing of the
+        choice, pixels (16).
+    tolerance : float
+        ``τ_s``: relative excess residual energy of the joint solve over the
+        single-frame result up to which the joint solve is kept.
+    ramp : float
+        ``ρ_s``: excess beyond ``τ_s`` over which the choice moves from the joint solve to
+        the penalty's result.
+    """
+
+    window_px: float = 16.0
+    tolerance: float = 0.1
+    ramp: float = 0.2
+
+    def __post_init__(self):
+        for name in ("window_px", "ramp"):
+            if not getattr(self, name) > 0:
+                raise ValidationError(f"SelectConfig.{name} must be > 0, got {getattr(self, name)}")
+        if not self.tolerance >= 0:
+            raise ValidationError(f"SelectConfig.tolerance must be >= 0, got {self.tolerance}")
+
+
+def select_joint(joint: np.ndarray, penalty: np.ndarray, single: np.ndarray, blurred: np.ndarray, grid: TileGrid,
+                 kernels, noise_std: float, config: SelectConfig = SelectConfig(), *,
+                 data_mask: np.ndarray | None = None) -> GuardResult:
+    """Per region, the joint solve where it still explains the main observation, else the penalty's result.
+
+    ``Δ_J(x) = (e_J(x) − e_S(x)) / max(e_S(x), σ²)`` (:func:`residual_excess` of the joint
+    solve ``J`` against the single-frame result ``S``), ``α = clip((Δ_J − τ_s) / ρ_s, 0, 1)``
+    smoothed by ``G_s`` (:func:`blend_towards`), ``out = (1 − α) J + α P``. The joint solve
+    fits the helpers' own observations as data; where a helper is misregistered or its
+    kernel wrong, ``J`` compromises between the observations and its residual on the main
+    observation rises above the single-frame result's, while the penalty's result ``P``
+    (pulled towards deblurred helpers with consistency-checked weights) keeps the main
+    frame's data term in charge. ``GuardResult.fallback``: ``α``, the share taken from ``P``.
+    """
+    if not noise_std > 0:
+        raise ValidationError(f"select_joint: noise_std must be > 0, got {noise_std}")
+    J, Pn, S = (np.asarray(x, np.float32) for x in (joint, penalty, single))
+    if not (J.shape == Pn.shape == S.shape):
+        raise ValidationError(f"select_joint: joint {J.shape}, penalty {Pn.shape} and single {S.shape} differ")
+    excess = residual_excess(J, S, blurred, grid, kernels, noise_std, window_px=config.window_px, data_mask=data_mask)
+    alpha = np.clip((excess - config.tolerance) / config.ramp, 0.0, 1.0).astype(np.float32)
+    out, alpha = blend_towards(J, Pn, alpha, config.window_px)
+    return GuardResult(image=out, fallback=alpha, fallback_fraction=float(alpha.mean()),
+                       excess=excess.astype(np.float32))
+
+
+@dataclass(frozen=True)
 class HelperCheckConfig:
     """Settings of :func:`helper_consistency` and :func:`helper_weights`.
 
@@ -362,6 +417,7 @@ def helper_weights(helper_mu: list, main_blurriness: np.ndarray, *, main_share: 
     return mus, (mu0 if np.any(mu0 > 0) else None)
 
 
-__all__ = ["GuardConfig", "GuardResult", "HelperCheckConfig", "blend_towards", "consistency_factor", "guard",
+__all__ = ["GuardConfig", "GuardResult", "HelperCheckConfig", "SelectConfig", "blend_towards", "consistency_factor",
+           "guard", "select_joint",
            "helper_consistency", "residual_excess", "tile_means",
            "helper_weights", "residual_energy"]

@@ -40,8 +40,8 @@ from .align import (AlignConfig, PhotometricConfig, agreement_mask, align_pair, 
 from .deconv import DeconvConfig, default_lambda, deconvolve_tiles, estimate_noise_std
 from .deconv.tiled import HelperObservation
 from .deconv.noise import LAMBDA_COEF, estimate_noise_level
-from .guard import GuardConfig, HelperCheckConfig, consistency_factor, guard as consistency_guard, helper_consistency, \
-    helper_weights, residual_energy, tile_means
+from .guard import GuardConfig, HelperCheckConfig, SelectConfig, consistency_factor, guard as consistency_guard, \
+    helper_consistency, helper_weights, residual_energy, select_joint, tile_means
 from .errors import Cancelled, GyroCoverageError, SyncError, ValidationError  # noqa: F401 (Cancelled, SyncError: re-exported)
 from .job import Job, as_job
 from .kernels import KernelConfig, TileKernels, blurriness, frame_kernels, render_kernels
@@ -62,7 +62,7 @@ log = logging.getLogger(__name__)
 SYNC_MODES = ("auto", "estimate", "recording")
 RECTIFY_MODES = ("auto", "gl", "cpu", "none")
 ALIGN_MODES = ("features", "gyro")
-MULTI_MODES = ("penalty", "joint")
+MULTI_MODES = ("penalty", "joint", "select")
 
 #: The helper frames' deconvolution: β ×16 per step (see :attr:`PipelineConfig.helper_deconv`).
 HELPER_DECONV = DeconvConfig(beta_rate=16.0)
@@ -163,7 +163,7 @@ class PipelineConfig:
         so poor helpers pull less instead of sharing the full penalty. ``None``: the
         helper weights are ``1/blurriness`` × alignment confidence, normalised per tile
         (measured in docs/alignment.md, *Heavy blur*).
-    multi_frame : {"penalty", "joint"}
+    multi_frame : {"penalty", "joint", "select"}
         How the aligned helpers enter the main frame's multi-frame deconvolution.
         ``"penalty"`` (seed 001): a pull towards each helper's deblurred estimate,
         ``λμ/2 Σ_i w_i ‖I − I_i‖²``. ``"joint"``: each helper's own observation, warped to
@@ -177,7 +177,15 @@ class PipelineConfig:
         and k80–119) the joint solve fell more than 0.05 dB below the single frame on 3
         (worst −0.85 dB, hubble/k13), where the penalty never did; its mean gain was
         +3.07 / +2.70 dB against the penalty's +3.09 / +2.37; not yet measured on the
-        default sessions (docs/alignment.md, *Joint data terms*).
+        default sessions (docs/alignment.md, *Joint data terms*). ``"select"``: both
+        solves, then per region the joint solve where it still explains the main
+        observation about as well as the single-frame result, else the penalty's result
+        (:func:`phonedeblur.guard.select_joint`, settings ``select``; then the guard);
+        costs the joint solve's multi-frame stage on top of the penalty's
+        (docs/alignment.md, *Choosing per region*).
+    select : SelectConfig
+        Tolerance, ramp and window of the ``"select"`` choice
+        (:class:`~phonedeblur.guard.SelectConfig`).
     saturation : SaturationConfig or None
         Clipped pixels (linear ≥ 0.98, any channel, grown 1 px) are left out of the data
         term of every deconvolution of the frame, with more alternations per β
@@ -215,6 +223,7 @@ class PipelineConfig:
     helper_check: HelperCheckConfig | None = HelperCheckConfig()
     saturation: SaturationConfig | None = SaturationConfig()
     multi_frame: str = "penalty"
+    select: SelectConfig = SelectConfig()
     refine: RefineConfig | None = None
     ringing_guard: RingingGuardConfig | None = None
 
@@ -254,6 +263,7 @@ class HelperRecord:
     used_fraction: float = 0.0      # of the frame, after the agreement mask (weights summed)
     align_sigma_px: float = float("nan")  # measured alignment uncertainty (photometric), corners
     consistency: float = float("nan")  # ρ: its residual on the main data / the single frame's (whole frame)
+    joint_consistency: float = float("nan")  # multi_frame="select": the joint term's ρ (median ē_j/ē_0 over tiles)
 
 
 @dataclass
@@ -298,6 +308,7 @@ class DeblurResult:
     main_share: float = 0.0  # mean weight of the main frame's own estimate in the multi-frame penalty
     refinement: RefineResult | None = None  # PipelineConfig.refine's record (calibration: what was used)
     ringing_safe_fraction: float = 0.0  # of the single-frame result taken from the safer estimate
+    joint_fraction: float = float("nan")  # multi_frame="select": share of the frame taken from the joint solve
 
 
 def choose_frame(session: Session, *, index: int | None = None, time_ns: int | None = None,
@@ -620,7 +631,8 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
     e_single = None
     main_share = 0.0
     single_display = resp.to_display(single) if config.helper_agreement is not None else None
-    joint = config.multi_frame == "joint"
+    joint = config.multi_frame in ("joint", "select")
+    penalty = config.multi_frame in ("penalty", "select")
     observations, e0_tiles = [], None
     for n, h in enumerate(helper_ids):
         job.progress("helper frames", 1 + 2 * n, total)
@@ -656,12 +668,14 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
                 ob, extra["consistency"] = _joint_observation(h_single, H, mask, extra.get("align_sigma_px"),
                                                               single, tk.grid, e0_tiles)
             observations.append(ob)
-            w = observations[-1].weight
-            records.append(HelperRecord(index=h, sequence=hf.sequence, method=method, weight_mean=float(w.mean()),
-                                        blurriness_mean=float(h_tk.blurriness.mean()),
-                                        valid_fraction=float(valid.mean()),
-                                        used_fraction=float(np.mean(observations[-1].mask)), **extra))
-            continue
+            if not penalty:
+                w = observations[-1].weight
+                records.append(HelperRecord(index=h, sequence=hf.sequence, method=method, weight_mean=float(w.mean()),
+                                            blurriness_mean=float(h_tk.blurriness.mean()),
+                                            valid_fraction=float(valid.mean()),
+                                            used_fraction=float(np.mean(observations[-1].mask)), **extra))
+                continue
+            extra["joint_consistency"] = extra.pop("consistency")
         # weight: inverse blurriness (seed 001) times the alignment confidence (and the consistency)
         w = alignment_confidence(extra.get("align_sigma_px")) / np.maximum(h_tk.blurriness, 1e-6)
         if config.helper_check is not None:
@@ -679,12 +693,13 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
         helpers.append(warped)
         weights.append(w)
         masks.append(mask)
+    joint_image = None
     if observations:
         job.progress("multi-frame", total - 1, total)
         with job.stage("multiframe"):
-            final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, _main_config(config, noise, main, first),
-                                     noise_std=noise, main_estimate=single, data_mask=first.observed, job=job,
-                                     observations=observations)
+            final = joint_image = deconvolve_tiles(
+                first.observed_image, tk.grid, tk.kernels, _main_config(config, noise, main, first), noise_std=noise,
+                main_estimate=single, data_mask=first.observed, job=job, observations=observations)
     if helpers:
         job.progress("multi-frame", total - 1, total)
         if config.helper_check is not None:
@@ -697,6 +712,14 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
             final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, _main_config(config, noise, main, first),
                                      helpers=helpers, helper_weights=weights, helper_masks=masks, noise_std=noise,
                                      main_estimate=single, data_mask=first.observed, job=job)
+    select_fraction = float("nan")
+    if joint_image is not None and helpers:
+        # "select": the joint solve where it explains the main observation about as well as
+        # the single-frame result does, the penalty's result where it does not
+        with job.stage("select"):
+            g = select_joint(joint_image, final, single, first.observed_image, tk.grid, tk.kernels, noise,
+                             config.select, data_mask=first.observed)
+        final, select_fraction = g.image, 1.0 - g.fallback_fraction
     if (helpers or observations) and config.guard is not None:
         with job.stage("guard"):
             g = consistency_guard(final, single, first.observed_image, tk.grid, tk.kernels, noise, config.guard,
@@ -707,7 +730,8 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
                         sequence=main.sequence, calibration=calibration, kernels=tk, helpers=records,
                         sync=prepared.sync_summary(), noise_std=float(noise), R_cam_imu=R_cam_imu,
                         prepared=prepared, guard_fallback_fraction=float(fallback),
-                        main_share=main_share, refinement=refinement, ringing_safe_fraction=safe_fraction)
+                        main_share=main_share, refinement=refinement, ringing_safe_fraction=safe_fraction,
+                        joint_fraction=select_fraction)
 
 
 __all__ = [

@@ -178,3 +178,29 @@ def test_helper_consistency_floors_the_single_frame_residual_at_the_noise_varian
     rho, rho_f = G.helper_consistency(helper, valid, B, B, grid, [[k]], noise_std=sigma)
     assert rho_raw[0, 0] > 1e6                       # the single frame's residual is 0: no scale
     assert rho[0, 0] == pytest.approx(2.0, rel=0.15) and rho_f == pytest.approx(2.0, rel=0.15)
+
+
+def test_select_joint_keeps_a_consistent_joint_solve_and_takes_the_penalty_where_it_fails():
+    """The joint solve is kept where it explains the main observation about as well as the
+    single-frame result; where it does not (here: a region ghosted by a misregistered
+    helper) the penalty's result is taken, smoothly."""
+    L, B, grid, ks = _problem(0.005)
+    single = L + 0.01 * RNG.standard_normal(L.shape).astype(np.float32)
+    penalty = L + 0.005 * RNG.standard_normal(L.shape).astype(np.float32)
+    kept = G.select_joint(L, penalty, single, B, grid, ks, 0.005)
+    assert kept.fallback_fraction < 0.02 and np.allclose(kept.image, L, atol=0.01)
+    joint = L.copy()
+    joint[40:80, 60:100] = 0.5 * (L + np.roll(L, 6, axis=1))[40:80, 60:100]     # two helpers 6 px apart
+    s = G.select_joint(joint, penalty, single, B, grid, ks, 0.005, G.SelectConfig(window_px=6.0))
+    assert s.fallback[60, 80] > 0.9 and s.fallback[10, 10] < 0.05 and s.fallback[110, 150] < 0.05
+    assert abs(s.image[60, 80] - penalty[60, 80]) < 0.15 * abs(joint[60, 80] - penalty[60, 80]) + 1e-3
+    assert np.abs(np.diff(s.fallback, axis=1)).max() < 0.1
+    # the fallback goes to the penalty's result, not to the single frame's
+    assert np.abs(s.image[55:65, 75:85] - penalty[55:65, 75:85]).mean() < \
+        0.5 * np.abs(s.image[55:65, 75:85] - single[55:65, 75:85]).mean()
+    with pytest.raises(ValidationError):
+        G.select_joint(L, penalty[:, :100], single, B, grid, ks, 0.005)
+    with pytest.raises(ValidationError):
+        G.select_joint(L, penalty, single, B, grid, ks, 0.0)
+    with pytest.raises(ValidationError):
+        G.SelectConfig(ramp=0)

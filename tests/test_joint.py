@@ -130,5 +130,15 @@ def test_pipeline_joint_mode_beats_the_single_frame_with_the_true_calibration():
     assert p_joint > p_single + 0.5, (p_single, p_joint)
     assert len(r.helpers) == 2 and all(0 < h.weight_mean <= 1 for h in r.helpers), r.helpers
     assert "multiframe" in r.timings_s and "helper_check" not in r.timings_s
+    # "select": both solves; with a tolerance nothing exceeds it is the joint solve bit for bit
+    from phonedeblur.guard import SelectConfig
+
+    every = deblur_frame(s, 1, PipelineConfig(multi_frame="select", select=SelectConfig(tolerance=1e9)),
+                         calibration=cal, R_cam_imu=R)
+    assert np.array_equal(every.image, r.image) and every.joint_fraction == 1.0
+    sel = deblur_frame(s, 1, PipelineConfig(multi_frame="select"), calibration=cal, R_cam_imu=R)
+    assert 0 <= sel.joint_fraction <= 1 and "select" in sel.timings_s and "helper_check" in sel.timings_s
+    assert psnr(sel.image, ref) > p_single + 0.5, (p_single, psnr(sel.image, ref))
+    assert all(np.isfinite(h.joint_consistency) and np.isfinite(h.consistency) for h in sel.helpers), sel.helpers
     with pytest.raises(ValidationError, match="multi_frame"):
         PipelineConfig(multi_frame="blend")

@@ -12,7 +12,7 @@ from rich.table import Table
 from ..align import AlignConfig, available_detectors
 from ..errors import Cancelled, GyroCoverageError, PhonedeblurError, SyncError
 from ..job import Job
-from ..pipeline import ALIGN_MODES, RECTIFY_MODES, SYNC_MODES, PipelineConfig, choose_frame, deblur_frame
+from ..pipeline import ALIGN_MODES, MULTI_MODES, RECTIFY_MODES, SYNC_MODES, PipelineConfig, choose_frame, deblur_frame
 from ..prepare import prepare
 from ..recording import TOPIC_GYRO, read_session
 from ._common import (IMAGE_SUFFIXES, add_force_flag, atomic_output, check_output, non_negative_int,
@@ -29,7 +29,8 @@ def add_parser(sub) -> None:
                     "sync refuses to deblur. Examples:\n"
                     "  phonedeblur deblur rec.mcap -o out.png              # the middle frame\n"
                     "  phonedeblur deblur rec.mcap --sharpest -o out.png   # the least blurred frame\n"
-                    "  phonedeblur deblur rec.mcap --all -o outdir/        # every frame",
+                    "  phonedeblur deblur rec.mcap --all -o outdir/        # every frame\n"
+                    "  phonedeblur deblur rec.mcap --all -o outdir/ --video out.mp4   # ... and as a video",
         formatter_class=__import__("argparse").RawDescriptionHelpFormatter)
     p.add_argument("recording", help="a phonedeblur .mcap recording (see `phonedeblur import` for others)")
     p.add_argument("-o", "--output", required=True,
@@ -51,6 +52,13 @@ def add_parser(sub) -> None:
     p.add_argument("--detector", default="orb", help=f"feature detector ({', '.join(available_detectors())})")
     p.add_argument("--gamma", type=number(0, 10, open_lo=True), default=2.2, help="camera response gamma (1: linear)")
     p.add_argument("--single-out", help="also write the single-frame result here")
+    p.add_argument("--video", metavar="OUT.mp4",
+                   help="with --all: also write the deblurred frames as an H.264 video (.mp4/.mkv/.mov), each frame "
+                        "at its own time (phonedeblur.video)")
+    p.add_argument("--multi-frame", choices=MULTI_MODES, default="penalty",
+                   help="how helpers enter the multi-frame solve: penalty (default), joint (their observations as "
+                        "data terms) or select (per region the joint solve where it still explains the main frame, "
+                        "else the penalty's)")
     p.add_argument("--annotations", metavar="OUT.mcap",
                    help="also write, for Foxglove, the input and deblurred frame(s) with the tile grid, the blur "
                         "kernels and their blurriness as foxglove.ImageAnnotations (docs/foxglove.md)")
@@ -76,6 +84,16 @@ def run(args) -> int:
     if args.single_out:
         check_output(args.single_out, option="--single-out", inputs=(args.recording,), outputs=(args.output,),
                      force=args.force, suffixes=IMAGE_SUFFIXES)
+    if args.video:
+        from ..video import VIDEO_SUFFIXES
+
+        if not args.all:
+            raise PhonedeblurError("--video needs --all (a video of every frame); for one frame use -o")
+        if args.blind or dual:
+            raise PhonedeblurError("--video is only available with the gyro pipeline (not with --blind, "
+                                   "--all-cameras or --depth)")
+        check_output(args.video, option="--video", inputs=(args.recording,), outputs=(args.output, args.annotations),
+                     force=args.force, suffixes=VIDEO_SUFFIXES)
     if args.annotations and args.blind:
         raise PhonedeblurError("--annotations draws the gyro pipeline's tile kernels; the blind path (--blind) "
                                "has none: drop one of the two")
@@ -89,7 +107,8 @@ def run(args) -> int:
     if not session.frames:
         raise PhonedeblurError(f"{args.recording}: no frames")
     config = PipelineConfig(helpers=args.helpers, sync_mode=args.sync, rectify=args.rectify, align_mode=args.alignment,
-                            gamma=args.gamma, align_config=replace(AlignConfig(), detector=args.detector))
+                            gamma=args.gamma, align_config=replace(AlignConfig(), detector=args.detector),
+                            multi_frame=args.multi_frame)
     if args.blind:
         return run_blind(args, session, "requested", _write)
     if dual:
@@ -137,6 +156,14 @@ def run(args) -> int:
             results.append((out, r))
     if not results:
         raise PhonedeblurError("no frame could be deblurred")
+    video = None
+    if args.video:
+        from ..video import write_video
+
+        with atomic_output(args.video) as tmp:
+            video = write_video(tmp, [r.image for _, r in results], [session.frames[r.frame_index].timestamp_ns
+                                                                      for _, r in results])
+        video = replace(video, path=str(args.video))
     if args.annotations:
         from ..foxglove_annotations import write_annotations
 
@@ -144,9 +171,14 @@ def run(args) -> int:
             write_annotations(tmp, session, [r for _, r in results])
     summary = [_summary(out, r) for out, r in results]
     if args.json:
-        print_json(summary if args.all else summary[0])
+        print_json({"frames": summary, "video": vars(video)} if video else summary if args.all else summary[0])
         return 0
     _print_summary(results, prepared, report)
+    if video:
+        console.print(f"video     {video.path}: {video.frames} frames, {video.width}x{video.height}, "
+                      f"{video.rate_hz:.2f} Hz nominal, {video.duration_s:.2f} s, {video.codec} crf {video.crf}"
+                      + (f" (padded by {video.padded[0]} column(s), {video.padded[1]} row(s) to an even size)"
+                         if any(video.padded) else ""))
     return 0
 
 
