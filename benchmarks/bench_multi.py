@@ -239,6 +239,8 @@ def real(args):
         configs = [("before", BEFORE), ("no check", UNCHECKED), ("now", NOW), ("joint", JOINT), ("select", SELECT)]
         if args.joint:
             configs = configs[2:]
+        elif args.select:       # the default and the choice only
+            configs = [configs[2], configs[4]]
         for label, cfg in configs[1:] if args.skip_before and not args.joint else configs:
             r = deblur_frame(s, idx, replace(cfg, sync_mode="recording"))
             print(f"{path} frame {idx} [{label}]: sharpness blurred {sharpness(s.frames[idx].image):.1f}, single "
@@ -291,7 +293,7 @@ def main():
                         "with --skip-before the joint solve alone")
     p.add_argument("--select", action="store_true",
                    help="quality: compare the penalty ('before') with multi_frame='select' ('now'); with --skip-before "
-                        "the choice alone; video: deblur with multi_frame='select'")
+                        "the choice alone; video: deblur with multi_frame='select'; real: the default and 'select' only")
     p.add_argument("--perturb-td-ms", type=float, default=0.0, help="align: deblur with td off by this")
     args = p.parse_args()
     if args.sessions is None:
