@@ -654,7 +654,15 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
     for n, h in enumerate(helper_ids):
         job.progress("helper frames", 1 + 2 * n, total)
         hf = session.frames[h]
-        h_single = _single(session, h, track, K, calibration, config, job, grid=tk.grid)
+        try:
+            h_single = _single(session, h, track, K, calibration, config, job, grid=tk.grid)
+        except ValidationError as e:
+            # a helper that cannot be deconvolved (its blur exceeds max_kernel_px, its
+            # rectification leaves no pixel) is left out; the main frame is still deblurred
+            log.info("helper frame %d left out: %s", h, e)
+            records.append(HelperRecord(index=h, sequence=hf.sequence, method="skipped", weight_mean=0.0,
+                                        blurriness_mean=float("nan"), reason=f"left out: {e}"))
+            continue
         h_lin, h_tk = h_single.image, h_single.kernels
         with job.stage("align"):
             H_gyro = frame_gyro_homography(track, K, main, hf, calibration.readout_ns)

@@ -142,3 +142,30 @@ def test_pipeline_joint_mode_beats_the_single_frame_with_the_true_calibration():
     assert all(np.isfinite(h.joint_consistency) and np.isfinite(h.consistency) for h in sel.helpers), sel.helpers
     with pytest.raises(ValidationError, match="multi_frame"):
         PipelineConfig(multi_frame="blend")
+
+
+def test_a_helper_blurred_beyond_the_kernel_limit_is_left_out_not_fatal():
+    """A helper whose kernels would exceed max_kernel_px (strong-blur session k161's frame 1:
+    449 px) used to abort the whole frame; it is left out and recorded, the main frame deblurred."""
+    from dataclasses import replace
+
+    from phonedeblur.kernels import KernelConfig, frame_kernels
+    from phonedeblur.pipeline import PipelineConfig, deblur_frame
+    from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session
+
+    cfg = replace(SimConfig(), width=240, height=180, focal_px=233.0, n_frames=3, latent_frames=0, fps=10.0,
+                  exposure_ns=80_000_000, readout_ns=15_000_000, noise_std=0.01, shake=ShakeConfig(shake_scale=3.0))
+    s = simulate_session("astronaut", cfg, rng=3)[0]
+    cal, R = s.truth.calibration, s.device.R_cam_imu
+    from phonedeblur.motion import orientation_track
+
+    track = orientation_track(s.gyro, cal, R)
+    K = s.camera_for(cal).K
+    side = [max(max(k.shape) for row in frame_kernels(track, f, cal, K).kernels for k in row) for f in s.frames]
+    limit = side[1] + 2                                   # the main frame's kernels fit
+    assert max(side[0], side[2]) > limit, side            # a helper's do not (this session, seed 3)
+    r = deblur_frame(s, 1, PipelineConfig(kernels=replace(KernelConfig(), max_kernel_px=limit)),
+                     calibration=cal, R_cam_imu=R)
+    skipped = [h for h in r.helpers if h.method == "skipped"]
+    assert skipped and all("max_kernel_px" in h.reason and h.weight_mean == 0 for h in skipped)
+    assert r.image.shape == r.single_image.shape
