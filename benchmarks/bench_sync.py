@@ -7,6 +7,7 @@
     python benchmarks/bench_sync.py realistic [--seeds 50] [--seconds 2.5]
     python benchmarks/bench_sync.py segments [--data DIR]
     python benchmarks/bench_sync.py burst [--seeds 6]
+    python benchmarks/bench_sync.py centroid [--seeds 8] [--size 480x320] [--levels 0,1]
 
 ``table``: sessions from the simulator (480x320, 30 fps, exposure 5–10 ms) with true td
 uniform in [-80, 80] ms, focal 400 px with the nominal off by up to ±20 %, readout
@@ -50,6 +51,15 @@ from the *measured* gyro with the profile's calibration, are compared with the o
 dots (``white_dots.match_dots``, seed 001's check; NCC ≥ 0.9 is the accuracy of #3). Same
 run, same dots: the true calibration (the ceiling) and the burst's nominal calibration (the
 floor). Also the burst synced alone (must refuse, saying what is missing).
+
+``centroid``: the blurred-centroid bias (#15) on the default ``bench_pipeline.py quality``
+sessions (seeds 100…, 30 ms exposures): per tracking level, the least-squares scale of the
+tracked displacements against the displacements the sync's centroid model predicts with
+the *true* calibration and noise-free gyro (``+x %``: tracks move x % more than the model
+says; the focal follows it), plain tracks and like-with-like re-tracked ones
+(:mod:`phonedeblur.sync.reblur`, kernels from the truth), with the median transfer
+residual; then the sync's errors with plain tracks (``reblur.iterations=0``) and as
+shipped (kernels from its own first estimate), with the stated one-sigma and verdict.
 
 ``real``: the VideoIMUCapture and CC9 recordings of ``shared/data/real`` through
 :mod:`phonedeblur.importers` (frames halved in size for speed, intrinsics scaled, focal
@@ -273,6 +283,63 @@ def real(data: Path = REAL) -> int:
     return 0
 
 
+def centroid(n: int, size: str = "480x320", levels=(0, 1)) -> int:
+    from bench_pipeline import sessions
+
+    from phonedeblur.sync.config import ReblurConfig, TrackConfig
+    from phonedeblur.sync.reblur import reblur_pairs
+    from phonedeblur.sync.transfer import predict_pairs
+
+    w, h = map(int, size.split("x"))
+
+    def scale(track, pairs, tr, C, K):
+        pred, obs, _ = predict_pairs(track, pairs, tr.td_ns, tr.focal_px, tr.readout_ns, np.zeros(3), C, K[0, 2],
+                                     K[1, 2])
+        p0 = np.concatenate([p.pts0 for p in pairs])
+        dp, do = pred - p0, obs - p0
+        return 100 * (np.sum(dp * do) / np.sum(dp * dp) - 1), float(np.median(np.linalg.norm(obs - pred, axis=1)))
+
+    print(f"{n} default pipeline sessions at {size}; scale of tracked vs centroid-model displacement (true "
+          f"calibration, noise-free gyro), median residual px")
+    print("| session | level | plain scale | plain median | like-with-like scale | median | sync plain: focal / td / "
+          "readout err (verdict) | sync as shipped: focal / td / readout err ± 1σ (verdict) |")
+    print("|---|---|---|---|---|---|---|---|")
+    agg = {}
+    for name, s, _ in sessions(n, w, h):
+        tr = s.truth.calibration
+        track = RawGyroTrack.from_gyro(s.truth.gyro)
+        C, K = s.device.R_cam_imu, s.camera.K
+        for lvl in levels:
+            tc = TrackConfig(track_level=lvl)
+            pairs = [p for p in track_frames(s.frames, tc) if len(p) >= 6]
+            rb = reblur_pairs(s.frames, pairs, track, tr.td_ns, tr.focal_px, tr.readout_ns, np.zeros(3), C, K[0, 2],
+                              K[1, 2], tc)
+            (a, ma), (b, mb) = scale(track, pairs, tr, C, K), scale(track, rb, tr, C, K)
+            errs = []
+            for cfg in (SyncConfig(tracking=tc, reblur=ReblurConfig(iterations=0)), SyncConfig(tracking=tc)):
+                r = synchronise(s, cfg)
+                c = r.calibration
+                e = (100 * (c.focal_px / tr.focal_px - 1), (c.td_ns - tr.td_ns) / 1e6, (c.readout_ns - tr.readout_ns) / 1e6)
+                sd = (100 * c.std.get("focal_px", np.nan) / c.focal_px, c.std.get("td_ns", np.nan) / 1e6,
+                      c.std.get("readout_ns", np.nan) / 1e6)
+                errs.append((e, sd, r.verdict))
+                agg.setdefault((lvl, len(errs)), []).append((e, r.verdict))
+            (e0, _, v0), (e1, sd1, v1) = errs
+            print(f"| {name} | {lvl} | {a:+.2f} % | {ma:.2f} | {b:+.2f} % | {mb:.2f} | {e0[0]:+.2f} % / {e0[1]:+.2f} / "
+                  f"{e0[2]:+.2f} ms ({v0}) | {e1[0]:+.2f}±{sd1[0]:.2f} % / {e1[1]:+.2f}±{sd1[1]:.2f} / "
+                  f"{e1[2]:+.2f}±{sd1[2]:.2f} ms ({v1}) |", flush=True)
+    for (lvl, k), v in sorted(agg.items()):
+        e = np.abs(np.array([x[0] for x in v]))
+        good = [x for x in v if x[1] == "good"]
+        g = np.abs(np.array([x[0] for x in good])) if good else np.zeros((0, 3))
+        print(f"level {lvl}, {'plain' if k == 1 else 'as shipped'}: max |err| focal {e[:, 0].max():.2f} %, td "
+              f"{e[:, 1].max():.2f} ms, readout {e[:, 2].max():.2f} ms; good {len(good)}/{len(v)}, of them within "
+              f"focal 1 %, td 0.5 ms, readout 1 ms: "
+              f"{int(np.sum((g[:, 0] <= 1) & (g[:, 1] <= 0.5) & (g[:, 2] <= 1)))}; wrong-good (> 2 %, > 2 ms): "
+              f"{int(np.sum((g[:, 0] > 2) | (g[:, 1] > 2)))}")
+    return 0
+
+
 KINDS = ("rotation", "walking", "close", "objects", "walking+object", "assumed exposure", "distortion")
 
 
@@ -484,11 +551,14 @@ def burst(phones: int, seconds: float = 2.5) -> int:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("what", choices=("table", "throughput", "live", "real", "realistic", "segments", "burst"))
+    p.add_argument("what", choices=("table", "throughput", "live", "real", "realistic", "segments", "burst",
+                                    "centroid"))
     p.add_argument("--seeds", type=int, default=10)
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--first", type=int, default=0, help="realistic: first seed")
     p.add_argument("--kinds", default=None, help="realistic: comma-separated kinds to keep (of KINDS)")
+    p.add_argument("--size", default="480x320", help="centroid: session size")
+    p.add_argument("--levels", default="0,1", help="centroid: tracking levels")
     p.add_argument("--data", type=Path, default=REAL, help="real: the folder of the real sample recordings")
     a = p.parse_args(argv)
     if a.what == "table":
@@ -499,6 +569,8 @@ def main(argv=None) -> int:
         return live(a.seconds)
     if a.what == "segments":
         return segments(a.data)
+    if a.what == "centroid":
+        return centroid(a.seeds if a.seeds != 10 else 8, a.size, tuple(int(x) for x in a.levels.split(",")))
     if a.what == "burst":
         return burst(a.seeds, a.seconds if a.seconds != 10.0 else 2.5)
     if a.what == "realistic":

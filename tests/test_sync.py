@@ -466,6 +466,30 @@ def test_kernel_cost_of_a_focal_error_is_the_blur_scaled():
     assert kc3.px > 0.1
 
 
+def test_kernel_cost_integrates_the_gyro_once_per_bias_and_gives_what_fresh_tracks_give(monkeypatch):
+    # issue 15: td, focal, readout and exposure perturbations share one integration (a td change
+    # shifts the knot times only); the result is the same as integrating afresh for every one
+    from phonedeblur.model import Calibration
+    from phonedeblur.motion import orientation_track
+    from phonedeblur.sync import kernel_cost as KC
+    t = np.arange(0, 400) * 5_000_000
+    g = np.random.default_rng(3)
+    w = np.column_stack([np.sin(2 * np.pi * f * t * 1e-9 + g.uniform(0, 6)) for f in (3.0, 7.0, 11.0)])
+    gyro = GyroSeries(t.astype(np.int64), 0.3 * w)
+    K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1.0]])
+    frames = [(int(0.5e9 + k * 33_333_333), 15_000_000) for k in range(8)]
+    cal = Calibration(td_ns=3_000_000, focal_px=300.0, readout_ns=20_000_000, bias_rad_s=np.array([1e-3, 0, -2e-3]))
+    sigma = {"td_ms": 0.3, "focal_px": 2.0, "readout_ms": 0.5, "bias_x_rad_s": 1e-3, "bias_z_rad_s": 2e-3,
+             "exposure_rel": 0.05}
+    calls = []
+    monkeypatch.setattr(KC, "orientation_track", lambda *a, **k: calls.append(1) or orientation_track(*a, **k))
+    shared = KC.kernel_cost(gyro, np.eye(3), K, 320, 240, frames, cal, sigma)
+    assert len(calls) == 1 + 2 * 2, len(calls)         # base + (bias x, bias z) at ±σ
+    monkeypatch.setattr(KC._Tracks, "at", lambda self, c: orientation_track(self.gyro, c, self.C))
+    fresh = KC.kernel_cost(gyro, np.eye(3), K, 320, 240, frames, cal, sigma)
+    assert shared.as_dict() == fresh.as_dict() and shared.px > 0.05
+
+
 def test_variance_factor_never_shrinks_the_filter_sigma(session):
     # small residuals would shrink the EKF covariance; the stated one-sigma stays at least the EKF's
     from phonedeblur.sync.offline import _variance_factor

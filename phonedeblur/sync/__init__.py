@@ -12,6 +12,9 @@ is wrong, the axis mapping) from feature tracks and the gyro:
    initialization");
 3. :mod:`.ekf` — a filterpy ``ExtendedKalmanFilter`` on the rotation-only transfer of the
    tracked features at their row times, gated (Jia & Evans 2014);
+   :mod:`.reblur` then re-tracks every feature between patches re-blurred by each
+   other's gyro-predicted kernel at the first estimate (like with like: no
+   blurred-centroid bias) and the EKF passes run again (offline);
 4. a verdict (``good`` / ``weak_motion`` / ``failed``) with its reason, the covariance,
    and the feature-transfer RMS with the nominal and the estimated calibration.
 
@@ -29,11 +32,11 @@ from __future__ import annotations
 import importlib
 
 __all__ = ["SyncConfig", "SyncResult", "LiveEstimate", "SyncFilter", "offline", "TrackConfig", "EKFConfig",
-           "CoarseResult", "PairTracks", "STATE_NAMES", "signed_permutations", "feature_transfer_rms",
+           "ReblurConfig", "CoarseResult", "PairTracks", "STATE_NAMES", "signed_permutations", "feature_transfer_rms",
            "undistort_pairs"]
 
 #: Where each public name lives (imported on first access, PEP 562).
-_HOME = {"SyncConfig": "config", "TrackConfig": "config", "EKFConfig": "config",
+_HOME = {"SyncConfig": "config", "TrackConfig": "config", "EKFConfig": "config", "ReblurConfig": "config",
          "SyncResult": "offline", "synchronise": "offline", "feature_transfer_rms": "offline",
          "undistort_pairs": "offline", "VERDICTS": "offline",
          "LiveEstimate": "live_filter", "SyncFilter": "live_filter",

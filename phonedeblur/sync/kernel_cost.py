@@ -22,8 +22,8 @@ with ``R`` integrated from the bias-corrected gyro on the camera clock
   centroid.
 
 For parameter ``i`` with one-sigma ``σᵢ`` the change per sigma ``Gᵢ = (d(θ + σᵢeᵢ) −
-d(θ − σᵢeᵢ))/2`` is taken by central differences (re-integrating the gyro for td and
-bias, rescaling ``K`` for the focal, the row times for the readout, every exposure for
+d(θ − σᵢeᵢ))/2`` is taken by central differences (re-integrating the gyro for the bias,
+shifting the integrated track's knot times for td (:class:`_Tracks`), rescaling ``K`` for the focal, the row times for the readout, every exposure for
 the exposure); with the parameters' correlation ``ρ`` the covariance of the 2-vector
 error of every path sample is ``Σ = Σᵢⱼ ρᵢⱼ Gᵢ Gⱼᵀ``, and its ``k``-sigma bound is
 ``k·√λ_max(Σ)`` (first order: the error propagation of a linearised model). The cost is
@@ -134,9 +134,36 @@ def _frames(frames, height: int) -> list:
     return out
 
 
-def _offsets(gyro, cal: Calibration, R_cam_imu, K, frames, pts, readout_ns, exposure_factor, n_samples):
+class _Tracks:
+    """Orientation tracks of one gyro at perturbed calibrations, integrated once per bias.
+
+    :func:`~phonedeblur.motion.orientation_track` integrates ``ω − b`` and maps the gyro
+    clock to the camera clock by ``t_cam = t_gyro − td``; the integration depends only on
+    time *differences*, so a track at another td is the same quaternions on knot times
+    shifted by the td change (bit-identical to integrating again). Focal, readout and
+    exposure perturbations use the base track itself. So the 14 perturbations of
+    :func:`kernel_cost` integrate the gyro 1 + 2 × (bias components with σ > 0) times (at most
+    7), where they integrated it 15 times.
+    """
+
+    def __init__(self, gyro, R_cam_imu):
+        self.gyro, self.C = gyro, R_cam_imu
+        self._by_bias: dict = {}
+        self.integrations = 0
+
+    def at(self, cal: Calibration):
+        key = tuple(float(b) for b in np.asarray(cal.bias_rad_s, float))
+        if key not in self._by_bias:
+            self._by_bias[key] = (int(cal.td_ns), orientation_track(self.gyro, cal, self.C))
+            self.integrations += 1
+        td0, tr = self._by_bias[key]
+        if int(cal.td_ns) == td0:
+            return tr
+        return replace(tr, times_ns=tr.times_ns - np.int64(int(cal.td_ns) - td0))
+
+
+def _offsets(track, K, frames, pts, readout_ns, exposure_factor, n_samples):
     """Offsets (F, P, n, 2) of every frame, NaN for frames the gyro does not cover."""
-    track = orientation_track(gyro, cal, R_cam_imu)
     out = np.full((len(frames), pts.shape[0], n_samples, 2), np.nan)
     for k, f in enumerate(frames):
         g = replace(f, exposure_ns=max(int(round(f.exposure_ns * exposure_factor)), 1)) if exposure_factor != 1.0 else f
@@ -187,6 +214,7 @@ def kernel_cost(gyro: GyroSeries, R_cam_imu, K, width: int, height: int, frames,
         c = np.asarray(correlation, float)
         rho[:c.shape[0], :c.shape[1]] = c
     f0 = 0.5 * (K[0, 0] + K[1, 1])
+    tracks = _Tracks(gyro, R_cam_imu)
 
     def at(i: int | None, step: float):
         cal, Ki, ro, ef = calibration, K, float(calibration.readout_ns), 1.0
@@ -203,7 +231,7 @@ def kernel_cost(gyro: GyroSeries, R_cam_imu, K, width: int, height: int, frames,
             cal = replace(cal, bias_rad_s=b)
         elif i == 6:
             ef = max(1.0 + step, 1e-3)
-        return _offsets(gyro, cal, R_cam_imu, Ki, fr, pts, ro, ef, n_samples)
+        return _offsets(tracks.at(cal), Ki, fr, pts, ro, ef, n_samples)
 
     base = at(None, 0.0)
     G, used = [], []
