@@ -38,7 +38,7 @@ from ..blind.compare import register_translation
 from ..errors import ValidationError
 from ..model import Session
 from ..response import GammaResponse
-from .deblur import DualConfig, DualResult, _gray, _main_inverse_depth, stereo_depth
+from .deblur import DualConfig, DualResult, _gray, _main_inverse_depth, frame_pair, stereo_depth
 
 
 @dataclass(frozen=True)
@@ -93,17 +93,7 @@ class _View:
 
 def _views(session: Session, sequence: int | None, tele: str | None) -> tuple[_View, _View]:
     """Main and further view of one frame pair (no gyro needed)."""
-    if not session.cameras:
-        raise ValidationError("this session has one camera: a dual-lens deblur needs a second one "
-                              "(a recording with /cameras/<name>/ topics)")
-    stream = session.cameras[0] if tele is None else session.stream(tele)
-    if not np.allclose(stream.R_main_cam, np.eye(3), atol=1e-3):
-        raise ValidationError(f"camera {stream.name}: R_main_cam is not the identity; only parallel lenses are "
-                              f"supported so far")
-    if sequence is None:
-        sequence = session.frames[len(session.frames) // 2].sequence
-    fm = session.frames[session.frame_index(sequence)]
-    fo = stream.frame_by_sequence(sequence)
+    stream, fm, fo = frame_pair(session, sequence, tele=tele)
     rm = fm.readout_ns if fm.readout_ns > 0 else session.calibration.readout_ns
     ro = fo.readout_ns if fo.readout_ns > 0 else stream.calibration.readout_ns
     return (_View("main", fm, session.camera_for().K, np.zeros(3), rm),

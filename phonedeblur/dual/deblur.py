@@ -432,9 +432,10 @@ def _soft_masks(inverse_depth: np.ndarray, centres: np.ndarray, sigma_px: float 
 
 
 # --------------------------------------------------------------------------- pipeline
-def session_lenses(session: Session, sequence: int | None = None, *, tele: str | None = None) -> tuple[Lens, Lens]:
-    """The main lens and one further lens (``tele``, default the first stream) of a multi-camera session,
-    for the frame pair of ``sequence`` (default: the middle main frame)."""
+def frame_pair(session: Session, sequence: int | None = None, *, tele: str | None = None):
+    """``(stream, main frame, its frame)`` of the further camera ``tele`` (default the first
+    stream) for the frame pair of ``sequence`` (default: the middle main frame); refuses a
+    one-camera session and non-parallel lenses."""
     if not session.cameras:
         raise ValidationError("this session has one camera: a dual-lens deblur needs a second one "
                               "(a recording with /cameras/<name>/ topics)")
@@ -444,8 +445,13 @@ def session_lenses(session: Session, sequence: int | None = None, *, tele: str |
                               f"supported so far")
     if sequence is None:
         sequence = session.frames[len(session.frames) // 2].sequence
-    main_frame = session.frames[session.frame_index(sequence)]
-    other_frame = stream.frame_by_sequence(sequence)
+    return stream, session.frames[session.frame_index(sequence)], stream.frame_by_sequence(sequence)
+
+
+def session_lenses(session: Session, sequence: int | None = None, *, tele: str | None = None) -> tuple[Lens, Lens]:
+    """The main lens and one further lens (``tele``, default the first stream) of a multi-camera session,
+    for the frame pair of ``sequence`` (default: the middle main frame)."""
+    stream, main_frame, other_frame = frame_pair(session, sequence, tele=tele)
     R = session.device.R_cam_imu
     main = Lens("main", main_frame, session.camera_for().K, session.calibration,
                 orientation_track(session.gyro, session.calibration, R), np.zeros(3), session.frames)
@@ -890,5 +896,5 @@ def depth_psnr(inverse_depth: np.ndarray, true_depth_m: np.ndarray, *, border_px
 
 
 __all__ = ["CoarseObservation", "DualConfig", "DualResult", "Lens", "blurred_pair", "coarse_in_fine_lens",
-           "deblur_pair", "depth_psnr", "lens_kernels", "plane_homography", "session_lenses", "stereo_depth",
+           "deblur_pair", "depth_psnr", "frame_pair", "lens_kernels", "plane_homography", "session_lenses", "stereo_depth",
            "warp_between", "warp_pose", "wide_observation"]
