@@ -45,8 +45,8 @@ class LambdaSelectConfig:
     factors : tuple of float
         ``λ / λ_rule`` tried, each one full deconvolution of the main frame (1 is the
         rule's own and reuses its estimate when given). Default octaves 1/16 … 2: the best
-        λ of H.264 frames at phone bitrates is 1/12–1/2 of the capped rule's, of JPEG
-        frames 1/2–2 (``benchmarks/bench_robust.py lam``).
+        λ of H.264 frames at phone bitrates measured 1/11–2× the capped rule's (28 sessions), of
+        JPEG 92 frames 1/2–2× (``benchmarks/bench_robust.py lam``).
     """
 
     factors: tuple = (1 / 16, 1 / 8, 1 / 4, 1 / 2, 1.0, 2.0)
@@ -70,7 +70,8 @@ class LambdaChoice:
         The λ it started from (the pipeline's rule for the frame).
     factor : float
     factors, scores : tuple of float
-        The grid and its score ``S(f)`` (1: as well predicted as with the rule's λ; lower is better).
+        The grid and its score ``S(f)``, lower is better: 1 is the error with the rule's λ
+        (with the smallest factor's when 1 is not on the grid).
     helpers : int
         Helper observations the choice rests on.
     estimate : (H, W[, C]) float32
