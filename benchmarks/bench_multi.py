@@ -22,9 +22,12 @@ on every session and the mean gain.
 ``align``: every helper of every session: its blur extent, the corner error
 (:func:`phonedeblur.align.corner_error_px`, mean of the four corners, against the
 noise-free truth gyro's homography) of the gyro homography, of the feature homography on
-the deblurred pair (when one was found and accepted), and of the photometric refinement
-(:func:`phonedeblur.align.refine_helper`) with its measured σ; summarised for helpers with
-40–100 px blur. ``--perturb-td-ms`` deblurs with a wrong ``td`` (the gyro prior is then off
+the deblurred pair (when one was found and accepted), of the photometric refinement
+(:func:`phonedeblur.align.refine_helper`: the main estimate re-blurred with the helper's
+kernels) and of the cross-blurred one (:func:`phonedeblur.align.refine_cross`: each
+observation blurred with the other frame's kernels), each with its measured σ, both with the
+correction restricted to a camera rotation (``K``; ``--free-corners``: all eight corner
+coordinates); summarised for helpers with 20–40 and 40–100 px blur. ``--perturb-td-ms`` deblurs with a wrong ``td`` (the gyro prior is then off
 by pixels) to show what the refinement corrects.
 ``video``: every frame of a session deblurred (each with up to 4 helpers); flicker =
 mean over consecutive frames of the mean absolute difference of the outputs, against the
@@ -161,7 +164,7 @@ def align(args):
     cfg = PipelineConfig()
     out = []
     print(f"{'session':26s} {'helper':>6s} {'blur':>5s} {'gyro':>6s} {'feat':>6s} {'photo':>6s} {'sigma':>6s} "
-          f"{'t_s':>5s}  notes")
+          f"{'t_s':>5s} {'cross':>6s} {'sigma':>6s} {'t_s':>5s}  notes")
     for k in range(args.first, args.first + args.sessions):
         s, info = strong_session(k, w, h)
         cal = s.truth.calibration
@@ -182,15 +185,21 @@ def align(args):
             Hg = A.frame_gyro_homography(track, K, main, hf, cal.readout_ns)
             al = A.align_pair(resp.to_display_u8(m.image), resp.to_display_u8(hs.image), Hg, cfg.align_config)
             t = time.perf_counter()
+            Kr = None if args.free_corners else K
             ph = A.refine_helper(m.image, hs.observed_image, hs.kernels, Hg, A.PhotometricConfig(),
-                                 helper_mask=hs.observed)
+                                 helper_mask=hs.observed, K=Kr)
             dt = time.perf_counter() - t
+            t = time.perf_counter()
+            cr = A.refine_cross(m.observed_image, m.kernels, hs.observed_image, hs.kernels, Hg, A.PhotometricConfig(),
+                                main_mask=m.observed, helper_mask=hs.observed, K=Kr)
+            dt_c = time.perf_counter() - t
             e = lambda H: A.corner_error_px(H, Ht, w, h)  # noqa: E731
             blur = A.frame_blur_extent_px(truth, K, hf)
             fe = e(al.H) if al.method == "features" else float("nan")
-            out.append((blur, e(Hg), fe, e(ph.H), ph.sigma_px, ph.accepted))
+            out.append((blur, e(Hg), fe, e(ph.H), ph.sigma_px, ph.accepted, e(cr.H), cr.sigma_px, cr.accepted))
             print(f"{info['name']:26s} {j:6d} {blur:5.0f} {e(Hg):6.2f} {fe:6.2f} {e(ph.H):6.2f} {ph.sigma_px:6.2f} "
-                  f"{dt:5.2f}  {al.reason[:40] or 'features accepted'}; {ph.reason[:50] or 'refined'}", flush=True)
+                  f"{dt:5.2f} {e(cr.H):6.2f} {cr.sigma_px:6.2f} {dt_c:5.2f}  {al.reason[:40] or 'features accepted'}; "
+                  f"{ph.reason[:50] or 'refined'}; cross: {cr.reason[:50] or 'refined'}", flush=True)
     a = np.array(out, dtype=float)
     for lo, hi in ((20, 40), (40, 100)):
         sel = (a[:, 0] >= lo) & (a[:, 0] < hi)
@@ -201,12 +210,17 @@ def align(args):
         print(f"helpers with {lo}-{hi} px blur: {sel.sum()}; corner error median / p90 / max px: "
               f"gyro {np.median(b[:, 1]):.2f} / {np.percentile(b[:, 1], 90):.2f} / {b[:, 1].max():.2f}; "
               f"photometric {np.median(b[:, 3]):.2f} / {np.percentile(b[:, 3], 90):.2f} / {b[:, 3].max():.2f} "
-              f"({int(b[:, 5].sum())} accepted); features accepted on {f.size}: "
+              f"({int(b[:, 5].sum())} accepted); cross {np.median(b[:, 6]):.2f} / {np.percentile(b[:, 6], 90):.2f} / "
+              f"{b[:, 6].max():.2f} ({int(b[:, 8].sum())} accepted); features accepted on {f.size}: "
               + (f"{np.median(f):.2f} / {np.percentile(f, 90):.2f} / {f.max():.2f}" if f.size else "-"))
-        acc = b[b[:, 5] > 0]
-        if len(acc):
-            print(f"   accepted refinements: error <= 2 sigma on {np.mean(acc[:, 3] <= 2 * acc[:, 4]):.0%}; "
-                  f"share with error <= 0.3 px: refined {np.mean(acc[:, 3] <= 0.3):.0%}, gyro {np.mean(acc[:, 1] <= 0.3):.0%}")
+        print(f"   share with corner error <= 0.3 px: gyro {np.mean(b[:, 1] <= 0.3):.0%}, photometric "
+              f"{np.mean(b[:, 3] <= 0.3):.0%}, cross {np.mean(b[:, 6] <= 0.3):.0%}")
+        for label, c_err, c_sig, c_acc in (("photometric", 3, 4, 5), ("cross", 6, 7, 8)):
+            acc = b[b[:, c_acc] > 0]
+            if len(acc):
+                print(f"   accepted {label} refinements ({len(acc)}): error <= 2 sigma on "
+                      f"{np.mean(acc[:, c_err] <= 2 * acc[:, c_sig]):.0%}; error <= 0.3 px: refined "
+                      f"{np.mean(acc[:, c_err] <= 0.3):.0%}, gyro {np.mean(acc[:, 1] <= 0.3):.0%}")
 
 
 def video(args):
@@ -294,6 +308,9 @@ def main():
     p.add_argument("--select", action="store_true",
                    help="quality: compare the penalty ('before') with multi_frame='select' ('now'); with --skip-before "
                         "the choice alone; video: deblur with multi_frame='select'; real: the default and 'select' only")
+    p.add_argument("--free-corners", action="store_true",
+                   help="align: fit all eight corner coordinates (default: the correction is a camera rotation, "
+                        "refine_photometric's K)")
     p.add_argument("--perturb-td-ms", type=float, default=0.0, help="align: deblur with td off by this")
     args = p.parse_args()
     if args.sessions is None:

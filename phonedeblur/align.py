@@ -1099,8 +1099,13 @@ def _pyramid(img, mask, levels):
 
 
 def _gn_fit(T_pts, x_pts, S, Sx, Sy, S_mask, scale, src_corners, c_prior, delta, gain, bias, config,
-            iterations, P):
-    """Gauss–Newton with Huber weights on one level; returns (delta, gain, bias, A, r_rms, n)."""
+            iterations, P, basis=None):
+    """Gauss–Newton with Huber weights on one level; returns (delta, gain, bias, A, r_rms, n).
+
+    ``basis`` (8, p): the corner offsets ``δ`` move only along its columns (``δ += basis·Δθ``;
+    a rotation-only correction, :func:`rotation_basis`); ``A`` is then the normal matrix of
+    ``(θ, gain, bias)``. None: all eight corner coordinates are free."""
+    n_p = 8 if basis is None else basis.shape[1]
     hs, ws = S.shape
     D = np.diag([1.0 / scale, 1.0 / scale, 1.0])
     Dinv = np.diag([scale, scale, 1.0])
@@ -1132,31 +1137,61 @@ def _gn_fit(T_pts, x_pts, S, Sx, Sy, S_mask, scale, src_corners, c_prior, delta,
         sigma = max(1.4826 * float(np.median(np.abs(r - np.median(r)))), 1e-6)
         rms = sigma
         w = np.minimum(1.0, config.huber * sigma / np.maximum(np.abs(r), 1e-12))
-        J = np.empty((n_ok, 10))
-        J[:, :8] = gain * (gx[:, None] * dy[:, ok, 0].T + gy[:, None] * dy[:, ok, 1].T)
-        J[:, 8] = sv
-        J[:, 9] = 1.0
+        J = np.empty((n_ok, n_p + 2))
+        J8 = gain * (gx[:, None] * dy[:, ok, 0].T + gy[:, None] * dy[:, ok, 1].T)
+        J[:, :n_p] = J8 if basis is None else J8 @ basis
+        J[:, n_p] = sv
+        J[:, n_p + 1] = 1.0
         Jw = J * (w / sigma ** 2)[:, None]
         A_mat = J.T @ Jw
-        A_mat[:8, :8] += P
         g = Jw.T @ r
-        g[:8] -= P @ delta
+        if basis is None:
+            A_mat[:8, :8] += P
+            g[:8] -= P @ delta
+        else:
+            A_mat[:n_p, :n_p] += basis.T @ P @ basis
+            g[:n_p] -= basis.T @ (P @ delta)
         try:
-            step = np.linalg.solve(A_mat + 1e-9 * np.eye(10), g)
+            step = np.linalg.solve(A_mat + 1e-9 * np.eye(n_p + 2), g)
         except np.linalg.LinAlgError:
             return delta, gain, bias, None, rms, n_ok
-        step[:8] = np.clip(step[:8], -2.0 * scale, 2.0 * scale)   # a few px per iteration at most
-        delta = delta + step[:8]
-        gain, bias = gain + float(step[8]), bias + float(step[9])
-        if np.max(np.abs(step[:8])) < 0.003:
+        step[:n_p] = np.clip(step[:n_p], -2.0 * scale, 2.0 * scale)   # a few px per iteration at most
+        d_step = step[:8] if basis is None else basis @ step[:n_p]
+        delta = delta + d_step
+        gain, bias = gain + float(step[n_p]), bias + float(step[n_p + 1])
+        if np.max(np.abs(d_step)) < 0.003:
             break
     return delta, gain, bias, A_mat, rms, n_ok
 
 
+def rotation_basis(H_prior: np.ndarray, K: np.ndarray, width: int, height: int, eps_rad: float = 1e-4) -> np.ndarray:
+    """(8, 3) corner offsets of ``H_prior · K R(θ) K⁻¹`` per unit of each rotation angle, at θ = 0.
+
+    ``R(θ) = exp([θ]×)`` a small rotation of the source camera about its centre (pixel
+    frame of ``K``: x right, y down, z forward, OpenCV's). Between two views of a camera
+    that only rotates (the pipeline's model, DESIGN.md) the true homography is
+    ``K R K⁻¹``, so the error of a gyro homography with the right ``K`` is such a rotation:
+    three parameters instead of the eight corner coordinates. Columns are scaled to unit RMS
+    corner displacement (so the parameters are in pixels, as the prior and step limits);
+    linearised (central differences of ``eps_rad``), for corrections of a few pixels.
+    """
+    Hp = normalize_homography(H_prior, "rotation_basis H_prior")
+    Kf = np.asarray(K, np.float64)
+    corners = image_corners(width, height)
+    cols = []
+    for k in range(3):
+        w = np.zeros(3)
+        w[k] = eps_rad
+        pts = [apply_homography(Hp @ Kf @ cv2.Rodrigues(sgn * w)[0] @ np.linalg.inv(Kf), corners) for sgn in (1, -1)]
+        col = ((pts[0] - pts[1]) / (2 * eps_rad)).ravel()
+        cols.append(col / max(float(np.sqrt(np.mean(col.reshape(4, 2) ** 2) * 2)), 1e-12))
+    return np.stack(cols, axis=1)
+
+
 def refine_photometric(target: np.ndarray, source: np.ndarray, H_init: np.ndarray,
                        config: PhotometricConfig = PhotometricConfig(), *, H_prior: np.ndarray | None = None,
-                       target_mask: np.ndarray | None = None, source_mask: np.ndarray | None = None
-                       ) -> PhotometricFit:
+                       target_mask: np.ndarray | None = None, source_mask: np.ndarray | None = None,
+                       K: np.ndarray | None = None) -> PhotometricFit:
     """Refine a source → target homography on image intensities, with a Gaussian prior.
 
     Minimises, over the homography ``H`` (parametrised by where it puts the source image's
@@ -1187,6 +1222,14 @@ def refine_photometric(target: np.ndarray, source: np.ndarray, H_init: np.ndarra
     config : PhotometricConfig
     target_mask, source_mask : (H, W) bool, optional
         Pixels that may be used (e.g. observed, inside the rectified frame).
+    K : (3, 3), optional
+        Camera matrix: restrict the correction of the prior to a rotation of the source
+        camera, ``H = H_prior · K R K⁻¹`` (:func:`rotation_basis`, three parameters; the
+        prior ``Σ_c ‖c − c_prior‖²/(2σ²)`` and the split-half σ are still on the corners).
+        For two frames of a camera that only rotates with a known ``K`` (the pipeline's
+        model) this is the exact family; on heavily blurred pairs the eight free corner
+        coordinates are poorly constrained (their fit extrapolates to the corners from the
+        centre a kernel radius in from the borders). None: all eight free.
 
     Returns
     -------
@@ -1211,6 +1254,7 @@ def refine_photometric(target: np.ndarray, source: np.ndarray, H_init: np.ndarra
     Tp, Tm = _pyramid(T, tm, levels)
     Sp, Sm = _pyramid(S, sm, levels)
     P = np.eye(8) / config.prior_sigma_px ** 2
+    basis = None if K is None else rotation_basis(Hp, K, ws, hs)
     gain, bias = 1.0, 0.0
     refused = PhotometricFit(H=Hp, accepted=False, sigma_px=float(config.prior_sigma_px))
     A_mat, rms, n_ok, fine = None, float("nan"), 0, None
@@ -1229,7 +1273,8 @@ def refine_photometric(target: np.ndarray, source: np.ndarray, H_init: np.ndarra
         T_pts = Tl[ys, xs]
         # prior at this level's resolution: δ is in full-resolution px, so P is unchanged
         delta, gain, bias, A_mat, rms, n_ok = _gn_fit(T_pts, x_pts, Sl, Sx, Sy, Sm[lev], scale, src_corners,
-                                                      c_prior, delta, gain, bias, config, config.iterations, P)
+                                                      c_prior, delta, gain, bias, config, config.iterations, P,
+                                                      basis)
         fine = (T_pts, x_pts, Sl, Sx, Sy, Sm[lev], scale, xs, ys)
     if A_mat is None or fine is None:
         return replace(refused, reason="too few overlapping pixels to register")
@@ -1240,7 +1285,10 @@ def refine_photometric(target: np.ndarray, source: np.ndarray, H_init: np.ndarra
                                        f"{config.min_texture} x residual variance {rms ** 2:.3g})")
     # Gauss–Newton posterior of the corners (lower bound: residuals are correlated)
     try:
-        cov = np.linalg.inv(A_mat)[:8, :8]
+        n_p = 8 if basis is None else basis.shape[1]
+        cov = np.linalg.inv(A_mat)[:n_p, :n_p]
+        if basis is not None:
+            cov = basis @ cov @ basis.T
         sigma_gn = float(np.sqrt(max(np.trace(cov), 0.0) / 4.0))
     except np.linalg.LinAlgError:
         sigma_gn = float("inf")
@@ -1252,7 +1300,7 @@ def refine_photometric(target: np.ndarray, source: np.ndarray, H_init: np.ndarra
             halves.append(None)
             continue
         d_h = _gn_fit(T_pts[sel], x_pts[sel], Sl, Sx, Sy, Sml, scale, src_corners, c_prior, delta.copy(),
-                      gain, bias, config, max(4, config.iterations // 2), P)[0]
+                      gain, bias, config, max(4, config.iterations // 2), P, basis)[0]
         halves.append(d_h)
     if halves[0] is None or halves[1] is None:
         sigma_split = float("inf")
@@ -1293,7 +1341,7 @@ def alignment_confidence(sigma_px, scale_px: float = 0.5) -> float:
 
 def refine_helper(main_latent: np.ndarray, helper_observed: np.ndarray, helper_kernels, H_init: np.ndarray,
                   config: PhotometricConfig = PhotometricConfig(), *, H_prior: np.ndarray | None = None,
-                  helper_mask=None, rounds: int = 2) -> PhotometricFit:
+                  helper_mask=None, rounds: int = 2, K: np.ndarray | None = None) -> PhotometricFit:
     """Register a blurred helper by comparing like with like: the main estimate re-blurred.
 
     The helper's observation ``B_h`` (linear, rolling-shutter rectified) is
@@ -1329,6 +1377,8 @@ def refine_helper(main_latent: np.ndarray, helper_observed: np.ndarray, helper_k
         Observed pixels of the helper.
     rounds : int
         Template re-renderings (2).
+    K : (3, 3), optional
+        Camera matrix: the correction is a rotation (:func:`refine_photometric`'s ``K``).
 
     Returns
     -------
@@ -1359,7 +1409,125 @@ def refine_helper(main_latent: np.ndarray, helper_observed: np.ndarray, helper_k
             return PhotometricFit(H=Hp, accepted=False, sigma_px=float(config.prior_sigma_px),
                                   reason="no helper pixel is a kernel radius inside the main frame")
         fit = refine_photometric(T, B, np.eye(3), config, H_prior=np.linalg.inv(H0) @ Hp, target_mask=tm,
-                                 source_mask=helper_mask)
+                                 source_mask=helper_mask, K=K)
+        if not fit.accepted:
+            break
+        H0 = normalize_homography(H0 @ fit.H)
+    H = H0 if fit.accepted else Hp
+    return replace(fit, H=H, shift_px=corner_error_px(H, Hp, w, h))
+
+
+def mapped_kernels(tk, H) -> list:
+    """The kernels of ``tk`` (a :class:`~phonedeblur.kernels.TileKernels`) at the tiles of another
+    frame with the same tile grid: for each tile centre ``x`` of the other frame, the kernel of
+    ``tk``'s tile whose centre is nearest ``π(H⁻¹ x)`` (``H`` maps ``tk``'s frame → the other).
+    The inter-frame motion moves content by up to tens of pixels and a frame's kernels vary
+    over its image (rotation about the optical axis, rolling shutter), so the same tile index
+    would pair content with another place's blur. Kernels are not re-oriented by ``H`` (its
+    rotation between neighbouring frames is a fraction of a degree).
+    """
+    ny, nx = tk.grid.shape
+    c = np.array([[tk.grid.centre(i, j) for j in range(nx)] for i in range(ny)], np.float64)   # (ny, nx, 2) u, v
+    y = apply_homography(np.linalg.inv(np.asarray(H, np.float64)), c.reshape(-1, 2)).reshape(ny, nx, 2)
+    flat = c.reshape(-1, 2)
+    out = []
+    for i in range(ny):
+        row = []
+        for j in range(nx):
+            n = int(np.argmin(np.sum((flat - y[i, j]) ** 2, axis=1)))
+            row.append(tk.kernels[n // nx][n % nx])
+        out.append(row)
+    return out
+
+
+def _kernel_radius(kernels) -> tuple[int, int]:
+    return (max(k.shape[0] for row in kernels for k in row) // 2, max(k.shape[1] for row in kernels for k in row) // 2)
+
+
+def _erode_by(mask, radius) -> np.ndarray:
+    ry, rx = radius
+    return cv2.erode(np.asarray(mask).astype(np.uint8), np.ones((2 * ry + 1, 2 * rx + 1), np.uint8),
+                     borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+
+
+def refine_cross(main_observed: np.ndarray, main_kernels, helper_observed: np.ndarray, helper_kernels,
+                 H_init: np.ndarray, config: PhotometricConfig = PhotometricConfig(), *,
+                 H_prior: np.ndarray | None = None, main_mask=None, helper_mask=None,
+                 rounds: int = 2, K: np.ndarray | None = None) -> PhotometricFit:
+    """Register a blurred helper on the two *observations*, each blurred with the other's kernels.
+
+    With ``B_m = k_m ⊛ L_m + n_m`` (main) and ``B_h = k_h ⊛ L_h + n_h`` (helper), both linear
+    and rolling-shutter rectified, and ``L_h(y) = L_m(π(H y))`` for the true helper → main
+    homography ``H``: in the helper's geometry
+
+    ``T(y) = [k_h ⊛ (B_m ∘ H₀)](y) ≈ (k_h ⊛ k_m' ⊛ L_h)(y)`` and
+    ``S(y) = [k_m' ⊛ B_h](y) = (k_m' ⊛ k_h ⊛ L_h)(y)``,
+
+    ``k_m'`` the main frame's kernels at ``π(H₀ y)`` (:func:`mapped_kernels`, not re-oriented).
+    Convolution commutes, so both carry the same blur ``k_h ⊛ k_m'`` and agree up to the
+    small correction ``C = H₀⁻¹ H``: ``S(y) ≈ T(π(C y))`` — the like-with-like comparison of
+    the sync's re-tracking (``phonedeblur/sync/reblur.py``) applied to a homography.
+    Unlike :func:`refine_helper` no deconvolved estimate enters (its ringing and kernel
+    errors are what biased that fit by 1–2 px on 40–70 px blur); the price is an image
+    blurred twice, whose remaining texture is all the fit sees. :func:`refine_photometric`
+    fits ``C`` (target ``T``, source ``S``, prior at ``H₀⁻¹ H_prior``) and ``H = H₀ C``,
+    ``rounds`` times with ``T`` re-rendered at the new ``H₀``. The uncertainty is the fit's
+    measured one (split halves and Gauss–Newton posterior).
+
+    Parameters
+    ----------
+    main_observed : (H, W[, 3]) float32
+        The main frame's linear (rectified) observation.
+    main_kernels, helper_kernels : TileKernels
+        Each frame's kernels, on tile grids of the same size and layout.
+    helper_observed : (H, W[, 3]) float32
+        The helper's linear (rectified) observation.
+    H_init : (3, 3)
+        Helper → main homography to start from (the gyro's); the prior's centre unless
+        ``H_prior`` is given.
+    config : PhotometricConfig
+    main_mask, helper_mask : (H, W) bool, optional
+        Observed pixels of each frame.
+    rounds : int
+        Template re-renderings (2).
+    K : (3, 3), optional
+        Camera matrix: the correction is a rotation (:func:`refine_photometric`'s ``K``).
+
+    Returns
+    -------
+    PhotometricFit
+        ``H`` helper → main; ``shift_px`` against ``H_prior`` (or ``H_init``).
+    """
+    from .reblur import reblur
+
+    Bm = np.asarray(main_observed, np.float32)
+    Bh = np.asarray(helper_observed, np.float32)
+    gm, gh = main_kernels.grid, helper_kernels.grid
+    if Bm.shape != Bh.shape or (gh.height, gh.width) != Bh.shape[:2] or (gm.height, gm.width) != Bm.shape[:2] \
+            or gm.shape != gh.shape:
+        raise ValidationError(f"refine_cross: images {Bm.shape}, {Bh.shape} and tile grids "
+                              f"{gm.height}x{gm.width} {gm.shape}, {gh.height}x{gh.width} {gh.shape} must match")
+    H0 = normalize_homography(H_init, "refine_cross H_init")
+    Hp = H0 if H_prior is None else normalize_homography(H_prior, "refine_cross H_prior")
+    rh, rm = _kernel_radius(helper_kernels.kernels), _kernel_radius(main_kernels.kernels)
+    h, w = Bh.shape[:2]
+    mm = np.ones(Bm.shape[:2], bool) if main_mask is None else np.asarray(main_mask) > 0
+    hm = np.ones(Bh.shape[:2], bool) if helper_mask is None else np.asarray(helper_mask) > 0
+    # the main kernels at the helper's tiles: tile centre y ↦ the main tile nearest π(H₀ y)
+    km = mapped_kernels(main_kernels, np.linalg.inv(H0))
+    S = reblur(Bh, gh, km)
+    sm = _erode_by(hm, rm)
+    fit = None
+    for _ in range(max(1, int(rounds))):
+        warped, valid = warp_to_main(Bm, np.linalg.inv(H0), Bh.shape[:2])
+        wm, _ = warp_to_main(mm.astype(np.float32), np.linalg.inv(H0), Bh.shape[:2])
+        T = reblur(warped, gh, helper_kernels.kernels)
+        tm = _erode_by(valid & (wm > 0.999), rh)
+        if not tm.any() or not sm.any():
+            return PhotometricFit(H=Hp, accepted=False, sigma_px=float(config.prior_sigma_px),
+                                  reason="no pixel is a kernel radius inside both frames")
+        fit = refine_photometric(T, S, np.eye(3), config, H_prior=np.linalg.inv(H0) @ Hp, target_mask=tm,
+                                 source_mask=sm, K=K)
         if not fit.accepted:
             break
         H0 = normalize_homography(H0 @ fit.H)
@@ -1373,5 +1541,6 @@ __all__ = [
     "align_pair", "align_points", "alignment_confidence", "apply_homography",
     "available_detectors", "corner_error_px", "decide", "detect", "fit_homography", "frame_blur_extent_px",
     "frame_gyro_homography", "gyro_homography", "image_corners", "match_features", "normalize_homography",
-    "refine_helper", "refine_photometric", "resolve_detector", "to_gray_u8", "warp_to_main"
+    "mapped_kernels", "refine_cross", "refine_helper", "refine_photometric", "resolve_detector", "rotation_basis",
+    "to_gray_u8", "warp_to_main"
 ]

@@ -36,7 +36,7 @@ import numpy as np
 
 from .align import (AlignConfig, PhotometricConfig, agreement_mask, align_pair, alignment_confidence,
                     frame_blur_extent_px,
-                    frame_gyro_homography, refine_helper, warp_to_main)
+                    frame_gyro_homography, mapped_kernels, refine_helper, warp_to_main)
 from .deconv import DeconvConfig, default_lambda, deconvolve_tiles, estimate_noise_std
 from .deconv.tiled import HelperObservation
 from .deconv.noise import LAMBDA_COEF, estimate_noise_level
@@ -171,7 +171,7 @@ class PipelineConfig:
         the main frame, with its own kernels as one more data term
         ``λ_j/2 ‖M_j⊙(k_j ⊛ I − B_j)‖²`` ([CJLS09], :mod:`phonedeblur.deconv.solver`,
         *Joint data terms*), with the helper's kernels taken at the warped tile centres
-        (:func:`mapped_kernels`), ``λ_j = λ · min(1, ē_0/ē_j)`` per tile × the alignment
+        (:func:`~phonedeblur.align.mapped_kernels`), ``λ_j = λ · min(1, ē_0/ē_j)`` per tile × the alignment
         confidence (:func:`_joint_observation`), ``M_j`` its valid, observed and agreeing
         pixels; ``helper_check`` is then not used, the guard is. Default ``"penalty"``:
         on 80 strong-blur sessions (``benchmarks/bench_multi.py quality --joint``, k0–39
@@ -550,29 +550,6 @@ def _joint_observation(h_single: _Single, H, mask, align_sigma_px, single, grid,
     rel = ej / e0_tiles
     rho = float(np.median(rel[np.isfinite(rel)])) if np.isfinite(rel).any() else float("nan")
     return HelperObservation(image=obs, mask=m.astype(np.float32), kernels=kern, weight=w), rho
-
-
-def mapped_kernels(tk: TileKernels, H) -> list:
-    """The helper's kernels at the main frame's tiles: for each tile centre ``x`` (the grids
-    are the same), the kernel of the helper tile whose centre is nearest ``π(H⁻¹ x)``
-    (``H`` helper → main). The inter-frame motion moves content by up to tens of pixels,
-    and the helper's kernels vary over its image (rotation about the optical axis,
-    rolling shutter), so the same tile index would pair content with another place's blur.
-    """
-    from .align import apply_homography
-
-    ny, nx = tk.grid.shape
-    c = np.array([[tk.grid.centre(i, j) for j in range(nx)] for i in range(ny)], np.float64)   # (ny, nx, 2) u, v
-    y = apply_homography(np.linalg.inv(np.asarray(H, np.float64)), c.reshape(-1, 2)).reshape(ny, nx, 2)
-    flat = c.reshape(-1, 2)
-    out = []
-    for i in range(ny):
-        row = []
-        for j in range(nx):
-            n = int(np.argmin(np.sum((flat - y[i, j]) ** 2, axis=1)))
-            row.append(tk.kernels[n // nx][n % nx])
-        out.append(row)
-    return out
 
 
 def deblur_frame(session: Session, index: int | None = None, config: PipelineConfig = PipelineConfig(), *,

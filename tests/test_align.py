@@ -411,6 +411,83 @@ def test_refine_helper_registers_a_heavily_blurred_helper_like_with_like():
     assert A.corner_error_px(direct.H, T_TRUE, W, H) > 1.0
 
 
+K_ROT = np.array([[320.0, 0, 159.5], [0, 320.0, 119.5], [0, 0, 1]])
+
+
+def _rot_h(rotvec):
+    """``K R K⁻¹``: the homography of a camera rotation (rad), the pipeline's model between frames."""
+    return K_ROT @ cv2.Rodrigues(np.asarray(rotvec, np.float64))[0] @ np.linalg.inv(K_ROT)
+
+
+def _trail(size, amp, freq, phase=0.0, vertical=False):
+    k = np.zeros((size, size), np.float32)
+    c = size // 2
+    for t in np.linspace(0, 1, 300):
+        a, b = int(round(c + amp * np.sin(freq * t + phase))), int(round(t * (size - 1)))
+        k[(b, a) if vertical else (a, b)] += 1
+    return k / k.sum()
+
+
+def test_rotation_basis_is_the_linearised_corner_motion_of_a_camera_rotation():
+    Hp = _rot_h([0.002, -0.001, 0.003])
+    B = A.rotation_basis(Hp, K_ROT, W, H)
+    assert B.shape == (8, 3)
+    assert np.allclose(np.sqrt(np.mean(B.reshape(4, 2, 3) ** 2, axis=(0, 1)) * 2), 1.0)
+    c = A.image_corners(W, H)
+    w = np.array([4e-4, -3e-4, 5e-4])                  # rad: corner moves of about a pixel
+    moved = A.apply_homography(Hp @ _rot_h(w), c) - A.apply_homography(Hp, c)
+    theta, *_ = np.linalg.lstsq(B, moved.ravel(), rcond=None)
+    assert np.abs(B @ theta - moved.ravel()).max() < 0.01 < np.abs(moved).max()
+
+
+def test_photometric_refinement_restricted_to_a_rotation_stays_a_rotation():
+    """With ``K`` the correction is ``K R K⁻¹``: three parameters, and the result is such a
+    homography exactly (up to the linearisation), where the eight-corner fit is free."""
+    view = _smooth_scene(3)
+    T = _rot_h([0.003, -0.004, 0.006])
+    target, source = view(np.eye(3)), view(T)
+    H0 = T @ _rot_h([0.004, -0.003, 0.0])                # about 1.5 px off
+    assert A.corner_error_px(H0, T, W, H) > 1.0
+    fit = A.refine_photometric(target, source, H0, K=K_ROT)
+    assert fit.accepted, fit.reason
+    assert A.corner_error_px(fit.H, T, W, H) < 0.1
+    R = np.linalg.inv(K_ROT) @ np.linalg.inv(H0) @ fit.H @ K_ROT
+    R = R / np.cbrt(np.linalg.det(R))
+    assert np.allclose(R @ R.T, np.eye(3), atol=1e-4)     # the correction is a rotation
+    free = A.refine_photometric(target, source, H0)
+    Rf = np.linalg.inv(K_ROT) @ np.linalg.inv(H0) @ free.H @ K_ROT
+    Rf = Rf / np.cbrt(np.linalg.det(Rf))
+    assert not np.allclose(Rf @ Rf.T, np.eye(3), atol=1e-4)
+
+
+def test_refine_cross_registers_two_differently_blurred_observations():
+    """Main and helper each blurred by its own 31-/41-px curved trail: each observation
+    re-blurred with the other's kernel carries the same blur, so the fit finds the
+    latent-to-latent homography without any deblurred estimate."""
+    from types import SimpleNamespace
+
+    from phonedeblur.reblur import convolve
+    from phonedeblur.tiles import TileGrid
+
+    view = _smooth_scene(4)
+    k_m, k_h = _trail(31, 7, 4.0), _trail(41, 10, 3.0, 0.5, vertical=True)
+    T = _rot_h([0.002, 0.003, -0.005])
+    B_m, B_h = convolve(view(np.eye(3)), k_m), convolve(view(T), k_h)
+    grid = TileGrid.uniform(H, W, 1, 1)
+    tk_m, tk_h = SimpleNamespace(grid=grid, kernels=[[k_m]]), SimpleNamespace(grid=grid, kernels=[[k_h]])
+    H0 = T @ _rot_h([-0.003, 0.004, 0.002])
+    assert A.corner_error_px(H0, T, W, H) > 1.0
+    for K in (None, K_ROT):
+        fit = A.refine_cross(B_m, tk_m, B_h, tk_h, H0, K=K)
+        assert fit.accepted, fit.reason
+        assert A.corner_error_px(fit.H, T, W, H) < 0.3, K
+    # the blurred pair compared directly is off by the kernels' different centroids
+    direct = A.refine_photometric(B_m, B_h, H0, A.PhotometricConfig(max_shift_px=50), K=K_ROT)
+    assert A.corner_error_px(direct.H, T, W, H) > 1.0
+    with pytest.raises(ValidationError):
+        A.refine_cross(B_m[:100], tk_m, B_h, tk_h, H0)
+
+
 def test_alignment_confidence():
     assert A.alignment_confidence(None) == 1.0 and A.alignment_confidence(float("nan")) == 1.0
     assert A.alignment_confidence(0.5) == pytest.approx(0.5)
