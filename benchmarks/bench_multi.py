@@ -37,15 +37,16 @@ per frame of single and multi.
 with 4 helpers, the penalty (``multi_frame="penalty"``) against the joint solve
 (``"joint"``) and the choice between them (``"select"``), alternating ``--repeat`` times in the same run; stage times of the last run
 of each. Timings on a loaded machine are noisy: compare the ratio.
-``quality --joint`` / ``--select``: the ``before`` columns are the penalty (today's
-default), ``now`` the joint solve / the per-region choice between the joint solve and the
-penalty (``multi_frame="select"``, :func:`phonedeblur.guard.select_joint`); with
-``--skip-before`` that mode alone. ``joint%``: the share of the frame the choice took from
-the joint solve.
+``quality --joint`` / ``--select``: the ``before`` columns are the penalty (the default
+before session 17), ``now`` the joint solve / the per-region choice between the joint solve
+and the penalty (``multi_frame="select"``, :func:`phonedeblur.guard.select_joint`, the
+default since session 17); with ``--skip-before`` that mode alone. ``joint%``: the share of
+the frame the choice took from the joint solve. ``--penalty`` (quality, video): ``now`` is
+the penalty alone.
 ``real``: the real recordings with the recording's calibration: sharpness (p99 edge
 slope, :func:`phonedeblur.metrics.sharpness`) of blurred, single, multi (before issue #19,
-the previous default without the helper consistency check, now, and the joint solve;
-``--joint``: now and joint only), what the guard gave
+the penalty without the helper consistency check, the penalty, the joint solve and now, the
+default ``"select"``; ``--joint``: the last three; ``--select``: the penalty and now), what the guard gave
 back and the main frame's own share of the multi-frame penalty (``--skip-before``: not
 the first).
 """
@@ -69,17 +70,20 @@ SCENES = ["rocket", "chelsea", "camera", "immunohistochemistry", "coins", "hubbl
 
 #: The pipeline before issue #19: features on deblurred frames whatever their blur, no guard.
 BEFORE = PipelineConfig(align_config=replace(PipelineConfig().align_config, max_deblurred_blur_px=1e9), guard=None,
-                        helper_check=None)
-#: The default now (blur gate on features, helper consistency check, consistency guard).
+                        helper_check=None, multi_frame="penalty")
+#: The default now (blur gate on features, helper consistency check, consistency guard, and
+#: since session 17 ``multi_frame="select"``).
 NOW = PipelineConfig()
+#: The penalty alone (seed 001's multi-frame term; the default before session 17).
+PENALTY = PipelineConfig(multi_frame="penalty")
 #: Helpers' own observations as joint data terms (``--joint``).
 JOINT = PipelineConfig(multi_frame="joint")
 #: The per-region choice between the joint solve and the penalty (``--select``).
 SELECT = PipelineConfig(multi_frame="select")
 #: Without the consistency guard (``--no-guard``).
-UNGUARDED = PipelineConfig(guard=None)
+UNGUARDED = PipelineConfig(guard=None, multi_frame="penalty")
 #: Without the helper consistency check and the main frame's share (``--no-check``).
-UNCHECKED = PipelineConfig(helper_check=None)
+UNCHECKED = PipelineConfig(helper_check=None, multi_frame="penalty")
 
 
 def strong_session(k: int, width: int = 400, height: int = 300, n_frames: int = 5, seed: int = 500):
@@ -117,7 +121,7 @@ def quality(args):
         track = orientation_track(s.gyro, cal, R)
         idx = len(s.frames) // 2
         ref = s.truth.latent[s.frames[idx].sequence]
-        now = NOW
+        now = PENALTY if args.penalty else NOW
         if args.no_guard:
             now = replace(now, guard=None)
         if args.no_check:
@@ -126,7 +130,8 @@ def quality(args):
         alt = "joint" if args.joint else "select" if args.select else None
         if alt and args.skip_before:     # the joint solve / the choice alone
             now = replace(now, multi_frame=alt)
-        n = deblur_frame(s, idx, now, calibration=cal, R_cam_imu=R)
+        n = deblur_frame(s, idx, replace(now, multi_frame="penalty") if alt and not args.skip_before else now,
+                         calibration=cal, R_cam_imu=R)
         t_now = time.process_time() - t0
         if alt and not args.skip_before:     # "before" becomes the penalty (today's), "now" the other mode
             b, t0 = n, time.process_time()
@@ -230,7 +235,8 @@ def video(args):
         cal, R = s.truth.calibration, s.device.R_cam_imu
         outs, singles, truths = [], [], []
         for i in range(len(s.frames)):
-            r = deblur_frame(s, i, JOINT if args.joint else SELECT if args.select else NOW, calibration=cal, R_cam_imu=R)
+            cfg = JOINT if args.joint else SELECT if args.select else PENALTY if args.penalty else NOW
+            r = deblur_frame(s, i, cfg, calibration=cal, R_cam_imu=R)
             outs.append(r.image.astype(np.float64))
             singles.append(r.single_image.astype(np.float64))
             truths.append(s.truth.latent[s.frames[i].sequence].astype(np.float64))
@@ -250,17 +256,18 @@ def real(args):
     for path in args.paths or ["recordings/real/cc9_frames99-122.mcap"]:
         s = read_session(path)[0]
         idx = len(s.frames) // 2
-        configs = [("before", BEFORE), ("no check", UNCHECKED), ("now", NOW), ("joint", JOINT), ("select", SELECT)]
+        configs = [("before", BEFORE), ("no check", UNCHECKED), ("penalty", PENALTY), ("joint", JOINT), ("now", NOW)]
         if args.joint:
             configs = configs[2:]
-        elif args.select:       # the default and the choice only
+        elif args.select:       # the penalty and the default (the choice) only
             configs = [configs[2], configs[4]]
         for label, cfg in configs[1:] if args.skip_before and not args.joint else configs:
             r = deblur_frame(s, idx, replace(cfg, sync_mode="recording"))
             print(f"{path} frame {idx} [{label}]: sharpness blurred {sharpness(s.frames[idx].image):.1f}, single "
                   f"{sharpness(r.single_image):.1f}, multi {sharpness(r.image):.1f}; guard gave back "
                   f"{100 * r.guard_fallback_fraction:.1f} %; main frame's share {100 * r.main_share:.1f} %; "
-                  + (f"from the joint solve {100 * r.joint_fraction:.1f} %; " if label == "select" else "") + "helpers "
+                  + (f"from the joint solve {100 * r.joint_fraction:.1f} %; " if cfg.multi_frame == "select" else "")
+                  + "helpers "
                   + ", ".join(f"{x.method}(rho {x.consistency:.1f}; {x.reason[:30]})" for x in r.helpers), flush=True)
 
 
@@ -307,10 +314,12 @@ def main():
                         "with --skip-before the joint solve alone")
     p.add_argument("--select", action="store_true",
                    help="quality: compare the penalty ('before') with multi_frame='select' ('now'); with --skip-before "
-                        "the choice alone; video: deblur with multi_frame='select'; real: the default and 'select' only")
+                        "the choice alone; video: deblur with multi_frame='select'; real: the penalty and the default ('select') only")
     p.add_argument("--free-corners", action="store_true",
                    help="align: fit all eight corner coordinates (default: the correction is a camera rotation, "
                         "refine_photometric's K)")
+    p.add_argument("--penalty", action="store_true",
+                   help="quality, video: 'now' is multi_frame='penalty' (the default before session 17)")
     p.add_argument("--perturb-td-ms", type=float, default=0.0, help="align: deblur with td off by this")
     args = p.parse_args()
     if args.sessions is None:

@@ -16,8 +16,11 @@ Stages (DESIGN.md, seed 001's algorithm outline), each a function of another mod
    (:func:`phonedeblur.deconv.deconvolve_tiles`, linear intensity);
 5. **alignment** of the deblurred helpers to the main frame
    (:func:`phonedeblur.align.align_pair`, the gyro homography as guess, check, fallback);
-6. **multi-frame deconvolution** of the main frame with the aligned helpers, each tile
-   weighted by the inverse of the helper's blurriness there (seed 001);
+6. **multi-frame deconvolution** of the main frame with the aligned helpers: a pull towards
+   their deblurred estimates, each tile weighted by the inverse of the helper's blurriness
+   there (seed 001) and its consistency, and a solve with their own observations as data
+   terms; per region the latter where it still explains the main observation, else the
+   former (``PipelineConfig.multi_frame``, default ``"select"``);
 7. the camera response is re-applied.
 
 Every stage is timed (``DeblurResult.timings_s``) as a stage of the caller's
@@ -173,17 +176,19 @@ class PipelineConfig:
         *Joint data terms*), with the helper's kernels taken at the warped tile centres
         (:func:`~phonedeblur.align.mapped_kernels`), ``λ_j = λ · min(1, ē_0/ē_j)`` per tile × the alignment
         confidence (:func:`_joint_observation`), ``M_j`` its valid, observed and agreeing
-        pixels; ``helper_check`` is then not used, the guard is. Default ``"penalty"``:
-        on 80 strong-blur sessions (``benchmarks/bench_multi.py quality --joint``, k0–39
-        and k80–119) the joint solve fell more than 0.05 dB below the single frame on 3
-        (worst −0.85 dB, hubble/k13), where the penalty never did; its mean gain was
-        +3.07 / +2.70 dB against the penalty's +3.09 / +2.37; not yet measured on the
-        default sessions (docs/alignment.md, *Joint data terms*). ``"select"``: both
-        solves, then per region the joint solve where it still explains the main
-        observation about as well as the single-frame result, else the penalty's result
-        (:func:`phonedeblur.guard.select_joint`, settings ``select``; then the guard);
-        costs the joint solve's multi-frame stage on top of the penalty's
-        (docs/alignment.md, *Choosing per region*).
+        pixels; ``helper_check`` is then not used, the guard is. On 80 strong-blur
+        sessions (``benchmarks/bench_multi.py quality --joint``, k0–39 and k80–119) the
+        joint solve alone fell more than 0.05 dB below the single frame on 3 (worst
+        −0.85 dB, hubble/k13), where the penalty never did (docs/alignment.md, *Joint data
+        terms*). ``"select"`` (default since session 17): both solves, then per region the
+        joint solve where it still explains the main observation about as well as the
+        single-frame result, else the penalty's result (:func:`phonedeblur.guard.select_joint`,
+        settings ``select``; then the guard); costs the joint solve's multi-frame stage on
+        top of the penalty's (1.38× the penalty's CPU on one session). Measured with
+        ``benchmarks/bench_multi.py quality --select --skip-before`` on every session of
+        the strong-blur sets run so far, it never fell more than 0.05 dB below the single
+        frame and its mean gain was above +2.5 dB (docs/alignment.md, *Choosing per
+        region*, with the figures and which sessions).
     select : SelectConfig
         Tolerance, ramp and window of the ``"select"`` choice
         (:class:`~phonedeblur.guard.SelectConfig`).
@@ -232,7 +237,7 @@ class PipelineConfig:
     guard: GuardConfig | None = GuardConfig()
     helper_check: HelperCheckConfig | None = HelperCheckConfig()
     saturation: SaturationConfig | None = SaturationConfig()
-    multi_frame: str = "penalty"
+    multi_frame: str = "select"
     select: SelectConfig = SelectConfig()
     refine: RefineConfig | None = None
     ringing_guard: RingingGuardConfig | None = None

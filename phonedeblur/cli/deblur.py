@@ -59,10 +59,10 @@ def add_parser(sub) -> None:
     p.add_argument("--video", metavar="OUT.mp4",
                    help="with --all: also write the deblurred frames as an H.264 video (.mp4/.mkv/.mov), each frame "
                         "at its own time (phonedeblur.video)")
-    p.add_argument("--multi-frame", choices=MULTI_MODES, default="penalty",
-                   help="how helpers enter the multi-frame solve: penalty (default), joint (their observations as "
-                        "data terms) or select (per region the joint solve where it still explains the main frame, "
-                        "else the penalty's)")
+    p.add_argument("--multi-frame", choices=MULTI_MODES, default=PipelineConfig().multi_frame,
+                   help="how helpers enter the multi-frame solve: penalty (a pull towards their deblurred "
+                        "estimates), joint (their observations as data terms) or select (default: both, then per "
+                        "region the joint solve where it still explains the main frame, else the penalty's)")
     p.add_argument("--annotations", metavar="OUT.mcap",
                    help="also write, for Foxglove, the input and deblurred frame(s) with the tile grid, the blur "
                         "kernels and their blurriness as foxglove.ImageAnnotations (docs/foxglove.md)")
