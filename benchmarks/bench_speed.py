@@ -6,7 +6,8 @@
     python benchmarks/bench_speed.py profile [--only 720] [--top 30]
     python benchmarks/bench_speed.py sessions [--sessions 6] [--gain 1.6]
     python benchmarks/bench_speed.py compare [--sessions 4] [--only 1080p [--quick]] [--margin-in-overlap] [--gain 1.6]
-                                             [--helpers-saturated] [--against defaults]
+                                             [--helpers-saturated] [--border-i-step cg]
+                                             [--helper-border-i-step cg] [--against defaults|mm]
 
 (``PYTHONPATH=.`` from the repository root, or the package installed.)
 
@@ -177,12 +178,12 @@ def targets(args):
               flush=True)
         best = None
         for _ in range(args.repeat):
-            res = run_once(s, idx, helpers)
+            res = run_once(s, idx, helpers, variant_config(args))
             if best is None or res[1] < best[1]:
                 best = res
         _print_result(f"best of {args.repeat}", *best, floor, s, idx, None if args.quick else target)
         if args.memory:
-            peak, rss = peak_memory(s, idx, helpers)
+            peak, rss = peak_memory(s, idx, helpers, variant_config(args))
             print(f"    memory: tracemalloc peak {peak / 2**30:.2f} GiB above inputs; process peak RSS "
                   f"{rss / 2**30:.2f} GiB (includes the simulation)", flush=True)
 
@@ -198,7 +199,7 @@ def blur_table(args):
         s, refs = brightened(s, args.gain) if args.gain != 1 else (s, s.truth.latent)
         if n == 0:
             run_once(s, idx, 0)          # warm-up (first calls: imports, GL context)
-        r, wall, cpu = run_once(s, idx, 0)
+        r, wall, cpu = run_once(s, idx, 0, variant_config(args))
         ref = refs[s.frames[idx].sequence]
         d = r.timings_s["deconv_main"]
         print(f"{blur:8.1f} {str(r.kernels.grid.shape):>8s} {100 * clipped_fraction(s.frames[idx]):6.2f} {d:9.3f} "
@@ -219,7 +220,7 @@ def pixel_table(args):
         floor = fft_floor_s(h, w)
         if n == 0:
             run_once(s, idx, 0)          # warm-up
-        r, wall, cpu = run_once(s, idx, 0)
+        r, wall, cpu = run_once(s, idx, 0, variant_config(args))
         d = r.timings_s["deconv_main"]
         print(f"{w}x{h:<5d} {w * h / 1e6:5.1f} {blur:8.1f} {str(r.kernels.grid.shape):>8s} "
               f"{100 * clipped_fraction(s.frames[idx]):6.2f} {floor * 1e3:9.2f} "
@@ -229,11 +230,31 @@ def pixel_table(args):
 def reference_config() -> PipelineConfig:
     """The pipeline as it was before issue 18 (the tile solver's reference settings): no
     warm start, every tile of a frame with clipped pixels saturated, the helpers' too
-    (``per_tile=False``, ``helpers=True``)."""
+    (``per_tile=False``, ``helpers=True``), the MM I-step at the image border too."""
     base = PipelineConfig()
-    old = dict(warm_start_betas=0, margin_in_overlap=False)
+    old = dict(warm_start_betas=0, margin_in_overlap=False, border_i_step="mm")
     return replace(base, deconv=replace(base.deconv, **old), helper_deconv=replace(base.helper_deconv, **old),
                    saturation=replace(base.saturation, per_tile=False, helpers=True))
+
+
+def variant_config(args) -> PipelineConfig:
+    """Today's defaults with the options of the command line (``--margin-in-overlap``,
+    ``--helpers-saturated``, ``--border-i-step``, ``--helper-border-i-step``)."""
+    new = PipelineConfig()
+    if getattr(args, "margin_in_overlap", False):
+        new = replace(new, deconv=replace(new.deconv, margin_in_overlap=True),
+                      helper_deconv=replace(new.helper_deconv, margin_in_overlap=True))
+    if getattr(args, "helpers_saturated", False):
+        new = replace(new, saturation=replace(new.saturation, helpers=True))
+    if getattr(args, "border_i_step", ""):
+        new = replace(new, deconv=replace(new.deconv, border_i_step=args.border_i_step))
+    if getattr(args, "cg_iters", None) is not None:
+        new = replace(new, deconv=replace(new.deconv, cg_iters=args.cg_iters))
+    if getattr(args, "border_min_radius", None) is not None:
+        new = replace(new, deconv=replace(new.deconv, border_min_radius_px=args.border_min_radius))
+    if getattr(args, "helper_border_i_step", "") and new.helper_deconv is not None:
+        new = replace(new, helper_deconv=replace(new.helper_deconv, border_i_step=args.helper_border_i_step))
+    return new
 
 
 def brightened(session, gain: float):
@@ -262,13 +283,11 @@ def compare(args):
             s, refs = brightened(s, args.gain)
             ref_img = refs[s.frames[idx].sequence]
         out = {}
-        new = PipelineConfig()
-        if args.margin_in_overlap:
-            new = replace(new, deconv=replace(new.deconv, margin_in_overlap=True),
-                          helper_deconv=replace(new.helper_deconv, margin_in_overlap=True))
-        if args.helpers_saturated:
-            new = replace(new, saturation=replace(new.saturation, helpers=True))
+        new = variant_config(args)
         base = PipelineConfig() if args.against == "defaults" else reference_config()
+        if args.against == "mm":
+            base = replace(new, deconv=replace(new.deconv, border_i_step="mm"),
+                           helper_deconv=None if new.helper_deconv is None else replace(new.helper_deconv, border_i_step="mm"))
         for label, cfg in (("ref", base), ("new", new)):
             r, wall, cpu = run_once(s, idx, cfg.helpers, cfg)
             out[label] = (psnr(r.image, ref_img), psnr(r.single_image, ref_img), cpu, wall)
@@ -290,7 +309,7 @@ def sessions_mode(args):
         s = replace(s, gyro=s.truth.gyro)
         s, refs = brightened(s, args.gain) if args.gain != 1 else (s, s.truth.latent)
         ref = refs[s.frames[idx].sequence]
-        r, wall, cpu = run_once(s, idx, PipelineConfig().helpers)
+        r, wall, cpu = run_once(s, idx, PipelineConfig().helpers, variant_config(args))
         rows.append((psnr(r.single_image, ref), psnr(r.image, ref), cpu))
         print(f"{name:28s} single {rows[-1][0]:.3f} final {rows[-1][1]:.3f} dB; CPU {cpu:.2f} s, wall {wall:.2f} s "
               f"(multiframe {r.timings_s.get('multiframe', 0.0):.2f}); clipped {100 * clipped_fraction(s.frames[idx]):.2f} %",
@@ -334,8 +353,16 @@ def main():
                    help="compare: the defaults with DeconvConfig.margin_in_overlap=True")
     p.add_argument("--helpers-saturated", action="store_true",
                    help="compare: the defaults with SaturationConfig.helpers=True (the behaviour before)")
-    p.add_argument("--against", default="reference", choices=["reference", "defaults"],
-                   help="compare: the baseline, reference_config() (before issue 18) or today's defaults")
+    p.add_argument("--border-i-step", default="", choices=["", "mm", "cg"],
+                   help="targets/compare/sessions: the defaults with PipelineConfig.deconv.border_i_step set to this")
+    p.add_argument("--border-min-radius", type=int, default=None,
+                   help="targets/compare/sessions/blur/pixels: PipelineConfig.deconv.border_min_radius_px")
+    p.add_argument("--cg-iters", type=int, default=None, help="as --border-min-radius: PipelineConfig.deconv.cg_iters")
+    p.add_argument("--helper-border-i-step", default="", choices=["", "mm", "cg"],
+                   help="targets/compare/sessions: the defaults with PipelineConfig.helper_deconv.border_i_step set to this")
+    p.add_argument("--against", default="reference", choices=["reference", "defaults", "mm"],
+                   help="compare: the baseline, reference_config() (before issue 18), today's defaults, or "
+                        "'mm': the compared settings with border_i_step='mm' (main and helper deconvolution)")
     args = p.parse_args()
     if args.quick and args.mode == "blur" and args.size == "1280x720":
         args.size = "480x320"

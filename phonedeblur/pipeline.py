@@ -67,6 +67,10 @@ MULTI_MODES = ("penalty", "joint", "select")
 
 #: The helper frames' deconvolution: β ×16 per step (see :attr:`PipelineConfig.helper_deconv`).
 HELPER_DECONV = DeconvConfig(beta_rate=16.0)
+#: The main frame's deconvolution: the tile solver's defaults, except that tiles at the
+#: image border with a kernel half-extent of 12 px or more take the conjugate-gradient
+#: I-step (``DeconvConfig.border_i_step``; docs/speed.md, *CG I-step*).
+MAIN_DECONV = DeconvConfig(border_i_step="cg", border_min_radius_px=12)
 
 
 @dataclass(frozen=True)
@@ -126,7 +130,11 @@ class PipelineConfig:
     kernels : KernelConfig
         The stage's own defaults (a stage called directly behaves as in the pipeline).
     deconv : DeconvConfig
-        Deconvolution of the main frame (single and multi-frame), the stage's defaults.
+        Deconvolution of the main frame (single and multi-frame). Default
+        :data:`MAIN_DECONV`: the stage's defaults, with the CG I-step at the image border
+        for kernels of half-extent ≥ 12 px (1920×1080, 40 px blur: single frame +0.23 dB;
+        1280×720 single frames, 40 / 80 px: +0.34 / +0.16 dB at ×1.08 / ×1.19 the CPU time;
+        smaller kernels unchanged; docs/speed.md).
     helper_deconv : DeconvConfig or None
         Deconvolution of the helper frames (``None``: the same as ``deconv``). Default
         :data:`HELPER_DECONV`: β grows ×16 per step (3 steps instead of 7): over 8
@@ -223,7 +231,7 @@ class PipelineConfig:
     lambda_per_noise: float | str | None = "auto"
     lambda_noise_floor: float = 0.008
     kernels: KernelConfig = KernelConfig()
-    deconv: DeconvConfig = DeconvConfig()
+    deconv: DeconvConfig = MAIN_DECONV
     helper_deconv: DeconvConfig | None = HELPER_DECONV
     align_config: AlignConfig = AlignConfig()
     sync_config: SyncConfig | None = None
@@ -793,5 +801,5 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
 
 __all__ = [
     "ALIGN_MODES", "DeblurResult", "MULTI_MODES", "HelperRecord", "LAMBDA_PER_NOISE_BY_JPEG", "PipelineConfig",
-    "RECTIFY_MODES", "SYNC_MODES", "HELPER_DECONV", "choose_frame", "choose_helpers", "deblur_frame", "lambda_per_noise_for",
+    "RECTIFY_MODES", "SYNC_MODES", "HELPER_DECONV", "MAIN_DECONV", "choose_frame", "choose_helpers", "deblur_frame", "lambda_per_noise_for",
 ]

@@ -169,8 +169,11 @@ def combine_weights(*weights) -> np.ndarray | None:
 def saturated_config(config: DeconvConfig, saturation: SaturationConfig = SaturationConfig()) -> DeconvConfig:
     """``config`` with at least ``saturation.inner_iters`` alternations per β (for a solve
     whose data weight excludes clipped pixels; the momentum is then capped at 1 by the solver
-    at repeated β)."""
-    return replace(config, inner_iters=max(int(config.inner_iters), int(saturation.inner_iters)))
+    at repeated β), each with the majorise–minimise I-step (``i_step="mm"``, also at the
+    image border: a conjugate-gradient I-step with the frame's alternations lost −10 dB near
+    the highlights of ``benchmarks/bench_robust.py saturation``, docs/speed.md)."""
+    return replace(config, inner_iters=max(int(config.inner_iters), int(saturation.inner_iters)),
+                   i_step="mm", border_i_step="mm")
 
 
 def deconvolve_saturated(blurred: np.ndarray, kernel: np.ndarray, config: DeconvConfig = DeconvConfig(), *,

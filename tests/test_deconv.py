@@ -541,3 +541,58 @@ def test_hole_args_of_the_pipeline_follow_the_saturation_switches():
     assert _hole_args(PipelineConfig(), dc, clipped, helper=True) == (dc, {})          # helpers=False
     assert "hole_config" in _hole_args(PipelineConfig(saturation=SaturationConfig(helpers=True)), dc, clipped,
                                        helper=True)[1]
+
+
+# ----------------------------------------------------------------------------- CG I-step (issue 18)
+
+@pytest.mark.parametrize("with_mask", [False, True])
+def test_cg_i_step_solves_the_masked_quadratic_that_mm_converges_to(monkeypatch, with_mask):
+    """With the w-step held at w = 0 the alternations only repeat the I-step: majorise–minimise
+    then converges (slowly) to the masked quadratic's minimiser, and the conjugate gradients
+    must reach the same point in far fewer transforms (band and holes alike)."""
+    rng = np.random.default_rng(3)
+    k = motion_kernel(7, rng)
+    truth, obs = physical_case((40, 48), k, 0.01, rng)
+    mask = None
+    if with_mask:
+        mask = np.ones(obs.shape, np.float32)
+        mask[10:20, 12:30] = 0
+    monkeypatch.setattr(Solver, "_pixel_step", lambda self, I, D, *a, **kw: D.fill(0.0))
+    base = dict(beta0=256.0, beta_max=256.0, workers=1)
+    mm, mm_half = (deconvolve(obs, k, DeconvConfig(inner_iters=n, **base), noise_std=0.01, data_mask=mask)
+                   for n in (6000, 3000))
+    assert np.abs(mm - mm_half).max() < 1e-4               # the reference has converged
+    st = {}
+    cg = deconvolve(obs, k, DeconvConfig(i_step="cg", cg_iters=40, **base), noise_std=0.01, data_mask=mask, stats=st)
+    assert np.abs(cg - mm).max() < 1e-4, np.abs(cg - mm).max()
+    assert st["n_fft"] + st["n_ifft"] < 100
+    short = deconvolve(obs, k, DeconvConfig(i_step="cg", cg_iters=3, **base), noise_std=0.01, data_mask=mask)
+    assert np.abs(short - mm).max() > 1e-3                 # so the comparison can fail
+
+
+def test_border_cg_changes_only_tiles_at_the_image_border_and_improves_them():
+    """``border_i_step="cg"``: tiles whose solve region touches the frame edge take the CG
+    I-step; an interior tile (its region clear of the edge) is bit-identical, and on a large
+    kernel the border converges better than with one MM step per β."""
+    rng = np.random.default_rng(5)
+    k = motion_kernel(21, rng)
+    truth, obs = physical_case((150, 150), k, 0.01, rng, scene="coffee")
+    grid = TileGrid.uniform(150, 150, 5, 5, overlap_px=4)
+    ks = [[k] * 5 for _ in range(5)]
+    mm = deconvolve_tiles(obs, grid, ks, DeconvConfig(workers=1, tile_threads=1), noise_std=0.01)
+    cg = deconvolve_tiles(obs, grid, ks, DeconvConfig(workers=1, tile_threads=1, border_i_step="cg"), noise_std=0.01)
+    core = grid.core(2, 2)                                 # regions of the centre tile: 12 + 2 px from the edge
+    inner = (slice(core[0].start + 4, core[0].stop - 4), slice(core[1].start + 4, core[1].stop - 4))
+    assert np.array_equal(mm[inner], cg[inner])
+    edge = np.zeros(obs.shape, bool)
+    edge[:15], edge[-15:], edge[:, :15], edge[:, -15:] = True, True, True, True
+    assert not np.array_equal(mm[edge], cg[edge])
+    t = RESP.to_display(truth)
+    p_mm, p_cg = psnr(RESP.to_display(mm)[edge], t[edge]), psnr(RESP.to_display(cg)[edge], t[edge])
+    assert p_cg > p_mm + 0.1, (p_mm, p_cg)
+    # the radius rule: a kernel smaller than border_min_radius_px keeps the MM step everywhere
+    big = DeconvConfig(workers=1, tile_threads=1, border_i_step="cg", border_min_radius_px=k.shape[0] // 2 + 1)
+    assert np.array_equal(deconvolve_tiles(obs, grid, ks, big, noise_std=0.01), mm)
+    for bad in (dict(i_step="x"), dict(border_i_step="fft"), dict(cg_iters=0), dict(border_min_radius_px=-1)):
+        with pytest.raises(ValidationError):
+            DeconvConfig(**bad)

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from ..errors import ValidationError
 
 BOUNDARIES = ("masked", "replicate", "circular")
+I_STEPS = ("mm", "cg")
 
 
 @dataclass(frozen=True)
@@ -73,6 +74,27 @@ class DeconvConfig:
         (``benchmarks/bench_speed.py compare --sessions 6 --only 1080p --quick
         --margin-in-overlap``; loaded machine, times noisy).
 
+    i_step : {"mm", "cg"}
+        How the masked I-step is solved (``boundary="masked"``). ``"mm"`` (default, the
+        reference): one majorise–minimise step per alternation, the completion of the
+        unobserved pixels from the previous iterate (:mod:`.boundary`). ``"cg"``:
+        ``cg_iters`` conjugate-gradient steps on the masked quadratic itself, preconditioned
+        by the FFT-diagonal I-step (:meth:`Solver.solve`, *CG I-step*); joint data terms
+        (``observations``) always take ``"mm"``.
+    cg_iters : int
+        Conjugate-gradient steps per alternation with ``i_step="cg"`` (and ``border_i_step``).
+    border_i_step : {"mm", "cg"}
+        :func:`deconvolve_tiles`: the I-step of the tiles whose solve region touches the
+        image border (there the unobserved band lies next to output pixels, and one
+        majorise–minimise step per β leaves it under-converged with a large kernel) and
+        holds no pixel of ``holes``, where that tile's kernel has a half-extent of at least
+        ``border_min_radius_px``; the other tiles take ``i_step``. ``"mm"``: as every other
+        tile, the behaviour before. Measured in docs/speed.md, *CG I-step*.
+    border_min_radius_px : int
+        Smallest kernel half-extent (px, the larger of rows and columns) for which a border
+        tile takes ``border_i_step`` (small kernels converge at the border with the MM
+        step, and there the CG step costs up to ×2.9 the solve for nothing).
+
     Which variant computes the boundary completion (band strips or domain FFTs, the same
     minimiser) is an argument of :func:`deconvolve`, not a setting: it changes the time
     only.
@@ -92,6 +114,10 @@ class DeconvConfig:
     boundary_momentum: float = 1.5
     warm_start_betas: int = 2
     margin_in_overlap: bool = False
+    i_step: str = "mm"
+    cg_iters: int = 1
+    border_i_step: str = "mm"
+    border_min_radius_px: int = 0
 
     def __post_init__(self):
         if not 0.0 < self.alpha <= 1.0:
@@ -109,6 +135,15 @@ class DeconvConfig:
         if self.boundary not in BOUNDARIES:
             raise ValidationError(f"DeconvConfig.boundary must be one of {BOUNDARIES}, got {self.boundary!r}")
 
+        if self.i_step not in I_STEPS:
+            raise ValidationError(f"DeconvConfig.i_step must be one of {I_STEPS}, got {self.i_step!r}")
+        if self.border_i_step not in I_STEPS:
+            raise ValidationError(f"DeconvConfig.border_i_step must be one of {I_STEPS}, got {self.border_i_step!r}")
+        if self.border_min_radius_px < 0:
+            raise ValidationError(f"DeconvConfig.border_min_radius_px must be >= 0, got {self.border_min_radius_px}")
+        if self.cg_iters < 1:
+            raise ValidationError(f"DeconvConfig.cg_iters must be >= 1, got {self.cg_iters}")
+
     def betas(self) -> list[float]:
         """The β continuation schedule, one entry per alternation."""
         out, b = [], float(self.beta0)
@@ -118,4 +153,4 @@ class DeconvConfig:
         return out
 
 
-__all__ = ["BOUNDARIES", "DeconvConfig"]
+__all__ = ["BOUNDARIES", "DeconvConfig", "I_STEPS"]

@@ -217,6 +217,13 @@ class Solver:
         nt = self.workers if I.size >= self.thread_min_pixels else 1
         scratches = [{} for _ in range(max(1, min(nt, I.shape[1] // 8)))]
         pool = ThreadPoolExecutor(max_workers=len(scratches)) if len(scratches) > 1 else None
+        if cfg.i_step == "cg" and comp is not None and obs is None:
+            try:
+                I = self._solve_cg(I, betas, N0, base_den, extra, pool, scratches)
+            finally:
+                if pool is not None:
+                    pool.shutdown()
+            return I[:, self.py:self.py + self.H, self.px:self.px + self.W]
         try:
             nt = len(scratches)
             lo, hi = min_max(I, pool, nt)
@@ -252,6 +259,119 @@ class Solver:
             if pool is not None:
                 pool.shutdown()
         return I[:, self.py:self.py + self.H, self.px:self.px + self.W]
+
+
+    def unobserved(self) -> np.ndarray:
+        """``1 − M`` on the domain, ``(Hp, Wp)`` float32: the band outside the image and the
+        data mask's holes inside it."""
+        u = getattr(self.completion, "unobserved", None)
+        if u is None:
+            u = 1 - self.embed(np.ones((self.H, self.W), np.float32), "zero")
+        return u
+
+    def _solve_cg(self, I, betas, N0, base_den, extra, pool, scratches):
+        """The β continuation with the I-step solved by preconditioned conjugate gradients
+        (``DeconvConfig.i_step="cg"``); returns the domain-sized iterate.
+
+        *CG I-step.* At fixed β and ``w`` the I-step minimises the masked quadratic whose
+        normal equations are ``A I = b`` with (spectra; ``U = 1 − M`` on the domain, ``E``
+        the helper-cover term of the penalty, ``P`` the FFT-diagonal I-step operator of
+        [KF09] eq. 3)::
+
+            A X = P X − λ conj(K) F(U ⊙ F⁻¹(K X)) − F(E ⊙ F⁻¹ X),
+            P   = λ|K|² + λμ + β(|Dx|² + |Dy|²),     b = N0 + F(β ∂ᵀw)
+
+        (``A = λKᵀMK + β∇ᵀ∇ + λμ (1 − E/λμ)``: symmetric positive definite). One
+        majorise–minimise step of :mod:`.boundary` is ``X ← X + P⁻¹(b − A X)``, a
+        Richardson step with preconditioner ``P``; here ``config.cg_iters`` steps of
+        conjugate gradients with the same preconditioner (Hestenes–Stiefel PCG, warm
+        started from the current iterate) take its place, each two transforms (four with
+        ``E``). The CG runs on the rfft2 half-spectrum with the real inner product
+        ``⟨x, y⟩ = Σ_rfft c_u Re(conj(X) Y)`` (``c_u`` = 1 on the columns without a mirror
+        image, 2 elsewhere), which equals ``N ⟨x, y⟩`` in the image domain, so the
+        iterates are those of the spatial PCG. Channels are independent systems.
+        """
+        cfg = self.config
+        alpha = float(cfg.alpha)
+        U = self.unobserved()
+        K, Kc_lam = self.K, self.Kc_lam
+        nt = len(scratches)
+        Wp = self.shape[1]
+        C = I.shape[0]
+        single = [0, -1] if Wp % 2 == 0 else [0]       # rfft columns without a mirror image
+
+        def dot(a, b):
+            """``⟨a, b⟩`` per channel, ``(C,)`` float64 (BLAS dots of the interleaved parts)."""
+            av, bv = a.reshape(C, -1).view(np.float32), b.reshape(C, -1).view(np.float32)
+            out = np.empty(C)
+            for c in range(C):
+                e = a[c][:, single].ravel()
+                f = b[c][:, single].ravel()
+                out[c] = 2.0 * float(np.dot(av[c], bv[c])) - float(np.vdot(e, f).real)
+            return out
+
+        def mul_real(X, r, out=None):
+            """``X ⊙ r`` for complex64 ``X`` and a real float32 ``r`` (no complex promotion of ``r``)."""
+            out = np.empty_like(X) if out is None else out
+            np.multiply(X.view(np.float32).reshape(X.shape + (2,)), r[..., None],
+                        out=out.view(np.float32).reshape(X.shape + (2,)))
+            return out
+
+        def apply_A(X, P):
+            KX = self._ifft(X * K, overwrite=True)
+            KX *= U
+            out = self._fft(KX)
+            del KX
+            out *= -Kc_lam
+            if extra is not None:
+                x = self._ifft(X)
+                x *= extra
+                out -= self._fft(x)
+            out += mul_real(X, P)
+            return out
+
+        D = np.empty_like(I)
+        X = self._fft(I)
+        n_cg = int(cfg.cg_iters)
+        R = FD_prev = None
+        fyx = self.fy[:, None] + self.fx[None, :]
+        for it, beta in enumerate(betas):
+            lo, hi = min_max(I, pool, nt)
+            table, inv_h, n = w_table(alpha, float(beta), table_vmax(lo, hi))
+            self._pixel_step(I, D, table, inv_h, n, pool, scratches, None)
+            FD = self._fft(D)
+            den = base_den + np.float32(beta) * fyx
+            inv_den = np.reciprocal(den)
+            if R is None:               # r = b − A x once; later by recurrence (no transforms)
+                R = FD + N0
+                R -= apply_A(X, den)
+            else:                       # b and A change by β∂ᵀw and (β − β_prev)|D|²
+                R += FD
+                R -= FD_prev
+                dX = mul_real(X, fyx * np.float32(beta - beta_prev))
+                R -= dX
+                del dX
+            FD_prev, beta_prev = FD, beta
+            Z = mul_real(R, inv_den)
+            Pd = Z.copy()
+            rz = dot(R, Z)
+            for k in range(n_cg):
+                Q = apply_A(Pd, den)
+                pq = dot(Pd, Q)
+                a = np.where(pq > 0, rz / np.where(pq > 0, pq, 1), 0.0).astype(np.float32)[:, None, None]
+                X += a * Pd
+                R -= a * Q
+                if k == n_cg - 1:
+                    break
+                mul_real(R, inv_den, out=Z)
+                rz_new = dot(R, Z)
+                b_ = np.where(rz > 0, rz_new / np.where(rz > 0, rz, 1), 0.0).astype(np.float32)[:, None, None]
+                Pd *= b_
+                Pd += Z
+                rz = rz_new
+            del Z, Pd, Q
+            I = self._ifft(X)
+        return I
 
 
 class ObservationTerms:

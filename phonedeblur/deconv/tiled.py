@@ -76,6 +76,10 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
         The helpers' own observations as joint data terms (``λ_j = λ ·
         weight[i, j]``, :mod:`phonedeblur.deconv.solver`, *Joint data terms*), each cut per
         tile like ``blurred``; with ``main_estimate`` the solve is warm-started from it.
+    config.border_i_step, config.border_min_radius_px
+        The I-step (``DeconvConfig.i_step``) of the tiles whose solve region touches the
+        image border and holds no pixel of ``holes``, where their kernel's half-extent is
+        at least ``border_min_radius_px``.
     hole_config : DeconvConfig, optional
         Settings of the tiles whose solve region (extent and data margin) holds a pixel
         of ``holes``; the other tiles use ``config``. The pipeline passes the frame's
@@ -155,6 +159,9 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
         margin = (max(ry + config.pad_px - cut, 0), max(rx + config.pad_px - cut, 0))
         region, inner = tile_region(grid, i, j, margin)
         cfg = hole_tile_config if holes is not None and holes[region].any() else tile_config
+        if cfg is tile_config and config.border_i_step != config.i_step and \
+                max(k.shape) // 2 >= config.border_min_radius_px and touches_border(region, B.shape):
+            cfg = border_tile_config
         Bt = B[region]
         mt = None if mask is None else check_data_mask(mask[region], Bt.shape[:2], config.boundary)
         target, I0t = None, None if I0 is None else I0[region]
@@ -182,6 +189,7 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
     # GIL), each tile's FFTs single-threaded so the pool does not oversubscribe the cores.
     threads = config.tile_threads or (os.cpu_count() or 1)
     tile_config = replace(config, workers=1) if threads > 1 and config.workers is None else config
+    border_tile_config = replace(tile_config, i_step=config.border_i_step)
     hole_tile_config = hole_config
     if hole_config is not None and threads > 1 and hole_config.workers is None:
         hole_tile_config = replace(hole_config, workers=1)
@@ -201,6 +209,11 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
     return blend_tiles(outs, grid)
 
 
+def touches_border(region, shape) -> bool:
+    """Whether the ``(rows, cols)`` slices ``region`` reach an edge of an image of ``shape``."""
+    return region[0].start == 0 or region[1].start == 0 or region[0].stop == shape[0] or region[1].stop == shape[1]
+
+
 def deconvolve_display(image: np.ndarray, grid: TileGrid, kernels, config: DeconvConfig = DeconvConfig(), *,
                        response=None, **kwargs) -> np.ndarray:
     """Display-referred image in, display-referred uint8 out: undo the camera response,
@@ -217,4 +230,4 @@ def deconvolve_display(image: np.ndarray, grid: TileGrid, kernels, config: Decon
 
 
 
-__all__ = ["HelperObservation", "deconvolve_display", "deconvolve_tiles"]
+__all__ = ["HelperObservation", "deconvolve_display", "deconvolve_tiles", "touches_border"]
