@@ -8,6 +8,7 @@
     python benchmarks/bench_sync.py segments [--data DIR]
     python benchmarks/bench_sync.py burst [--seeds 6]
     python benchmarks/bench_sync.py centroid [--seeds 8] [--size 480x320] [--levels 0,1]
+    python benchmarks/bench_sync.py levels [--seeds 8] [--size 480x320] [--levels 1,0]
 
 ``table``: sessions from the simulator (480x320, 30 fps, exposure 5–10 ms) with true td
 uniform in [-80, 80] ms, focal 400 px with the nominal off by up to ±20 %, readout
@@ -60,6 +61,11 @@ says; the focal follows it), plain tracks and like-with-like re-tracked ones
 (:mod:`phonedeblur.sync.reblur`, kernels from the truth), with the median transfer
 residual; then the sync's errors with plain tracks (``reblur.iterations=0``) and as
 shipped (kernels from its own first estimate), with the stated one-sigma and verdict.
+
+``levels``: the sync's CPU time (process time of ``synchronise``) and errors per tracking
+level (``TrackConfig.track_level``) on the default ``bench_pipeline.py quality`` sessions,
+as a ratio to the first level given (the baseline, same run, same sessions); says which
+level ``"auto"`` picks at that size.
 
 ``real``: the VideoIMUCapture and CC9 recordings of ``shared/data/real`` through
 :mod:`phonedeblur.importers` (frames halved in size for speed, intrinsics scaled, focal
@@ -323,7 +329,7 @@ def centroid(n: int, size: str = "480x320", levels=(0, 1)) -> int:
                 sd = (100 * c.std.get("focal_px", np.nan) / c.focal_px, c.std.get("td_ns", np.nan) / 1e6,
                       c.std.get("readout_ns", np.nan) / 1e6)
                 errs.append((e, sd, r.verdict))
-                agg.setdefault((lvl, len(errs)), []).append((e, r.verdict))
+                agg.setdefault((lvl, len(errs)), []).append((e, r.verdict, sd))
             (e0, _, v0), (e1, sd1, v1) = errs
             print(f"| {name} | {lvl} | {a:+.2f} % | {ma:.2f} | {b:+.2f} % | {mb:.2f} | {e0[0]:+.2f} % / {e0[1]:+.2f} / "
                   f"{e0[2]:+.2f} ms ({v0}) | {e1[0]:+.2f}±{sd1[0]:.2f} % / {e1[1]:+.2f}±{sd1[1]:.2f} / "
@@ -336,7 +342,9 @@ def centroid(n: int, size: str = "480x320", levels=(0, 1)) -> int:
               f"{e[:, 1].max():.2f} ms, readout {e[:, 2].max():.2f} ms; good {len(good)}/{len(v)}, of them within "
               f"focal 1 %, td 0.5 ms, readout 1 ms: "
               f"{int(np.sum((g[:, 0] <= 1) & (g[:, 1] <= 0.5) & (g[:, 2] <= 1)))}; wrong-good (> 2 %, > 2 ms): "
-              f"{int(np.sum((g[:, 0] > 2) | (g[:, 1] > 2)))}")
+              f"{int(np.sum((g[:, 0] > 2) | (g[:, 1] > 2)))}; |err| <= stated 2σ: "
+              + ", ".join(f"{n} {int(np.sum(e[:, j] <= 2 * np.array([x[2][j] for x in v])))}/{len(v)}"
+                          for j, n in enumerate(("focal", "td", "readout"))))
     return 0
 
 
@@ -549,16 +557,48 @@ def burst(phones: int, seconds: float = 2.5) -> int:
     return 0
 
 
+def levels(n: int, size: str = "480x320", lvls=(1, 0)) -> int:
+    """Sync CPU and errors per tracking level on the default pipeline sessions (#15)."""
+    from bench_pipeline import sessions
+
+    from phonedeblur.sync.config import TrackConfig
+
+    w, h = map(int, size.split("x"))
+    auto = TrackConfig().level_for(w)
+    print(f"{n} default pipeline sessions at {size} (track_level 'auto' picks {auto}); CPU s of synchronise "
+          f"(process time, noisy on a shared machine), ratio to level {lvls[0]} in the same run")
+    print("| session | " + " | ".join(f"level {lv}: CPU s, focal / td / readout err, verdict" for lv in lvls) + " |")
+    print("|---|" + "---|" * len(lvls))
+    cpu = {lv: [] for lv in lvls}
+    for name, s, _ in sessions(n, w, h):
+        tr = s.truth.calibration
+        cells = []
+        for lv in lvls:
+            t = time.process_time()
+            r = synchronise(s, SyncConfig(tracking=TrackConfig(track_level=lv)))
+            cpu[lv].append(time.process_time() - t)
+            c = r.calibration
+            cells.append(f"{cpu[lv][-1]:.2f} s, {100 * (c.focal_px / tr.focal_px - 1):+.2f} % / "
+                         f"{(c.td_ns - tr.td_ns) / 1e6:+.2f} / {(c.readout_ns - tr.readout_ns) / 1e6:+.2f} ms, {r.verdict}")
+        print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
+    base = np.array(cpu[lvls[0]])
+    print("CPU ratio to level %d: " % lvls[0] + ", ".join(
+        f"level {lv} median {np.median(np.array(cpu[lv]) / base):.2f}x (range {np.min(np.array(cpu[lv]) / base):.2f}–"
+        f"{np.max(np.array(cpu[lv]) / base):.2f})" for lv in lvls[1:]))
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("what", choices=("table", "throughput", "live", "real", "realistic", "segments", "burst",
-                                    "centroid"))
+                                    "centroid", "levels"))
     p.add_argument("--seeds", type=int, default=10)
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--first", type=int, default=0, help="realistic: first seed")
     p.add_argument("--kinds", default=None, help="realistic: comma-separated kinds to keep (of KINDS)")
     p.add_argument("--size", default="480x320", help="centroid: session size")
-    p.add_argument("--levels", default="0,1", help="centroid: tracking levels")
+    p.add_argument("--levels", default="0,1", help="centroid, levels: tracking levels (levels: the first is the "
+                                                   "CPU baseline)")
     p.add_argument("--data", type=Path, default=REAL, help="real: the folder of the real sample recordings")
     a = p.parse_args(argv)
     if a.what == "table":
@@ -571,6 +611,8 @@ def main(argv=None) -> int:
         return segments(a.data)
     if a.what == "centroid":
         return centroid(a.seeds if a.seeds != 10 else 8, a.size, tuple(int(x) for x in a.levels.split(",")))
+    if a.what == "levels":
+        return levels(a.seeds if a.seeds != 10 else 8, a.size, tuple(int(x) for x in a.levels.split(",")))
     if a.what == "burst":
         return burst(a.seeds, a.seconds if a.seconds != 10.0 else 2.5)
     if a.what == "realistic":

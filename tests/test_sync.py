@@ -256,6 +256,27 @@ def test_tracking_on_pyramid_level_reports_full_resolution_pixels():
         assert p.pts0[:, 0].max() > 200 and p.pts0[:, 1].max() > 150  # full-resolution coordinates
 
 
+def test_auto_tracking_level_follows_the_image_width(session, result):
+    from phonedeblur.sync.live_filter import live_tracking
+    from phonedeblur.sync.tracks import TrackConfig
+
+    auto = TrackConfig()
+    assert auto.auto and [auto.level_for(w) for w in (320, 960, 961, 1920, 1921, 7680)] == [0, 0, 1, 1, 2, 3]
+    with pytest.raises(ValueError, match="auto"):
+        auto.scale
+    full = auto.for_width(640)
+    assert (full.track_level, full.levels, full.scale) == (0, 4, 1.0)     # the largest motion caught is kept
+    assert TrackConfig(track_level=2).for_width(640).track_level == 2      # a set level is kept
+    assert TrackConfig(auto_max_width_px=200).level_for(640) == 2
+    assert live_tracking(auto, 640).track_level == 1                       # live: no re-tracking, half size
+    assert live_tracking(TrackConfig(track_level=0), 640).track_level == 0
+    with pytest.raises(ValueError):
+        TrackConfig(track_level="fine")
+    # the offline sync resolves it for the session's size and says which level it used
+    assert result.track_level == auto.level_for(session.camera.width)
+    assert result.summary()["track_level"] == result.track_level
+
+
 def test_live_filter_skips_frames_once_converged(session):
     cfg = SyncConfig(live_init_s=1.0, live_converged_updates=8, live_converged_stride=3)
     f = SyncFilter.for_session(session, cfg)
@@ -650,7 +671,7 @@ def test_strong_blur_focal_bias_is_removed_by_like_with_like_tracking():
     # 30 ms exposures, 3x shake: blur up to 12 px at 480x320. Plain half-resolution tracks put the
     # focal 2.4 % high (a 'good' with a wrong focal in session 14); re-tracking each feature between
     # patches re-blurred by the other frame's kernel (the default) brings it within 0.6 %
-    from phonedeblur.sync.config import ReblurConfig
+    from phonedeblur.sync.config import ReblurConfig, TrackConfig
 
     cfg = dataclasses.replace(SimConfig(), width=480, height=320, focal_px=480 * 0.97, n_frames=20,
                               latent_frames=1, shake=ShakeConfig(shake_scale=3.0), td_ns=-3_000_000,
@@ -669,7 +690,8 @@ def test_strong_blur_focal_bias_is_removed_by_like_with_like_tracking():
     # the tracking-scale check (off by default now) still runs when asked: with plain tracks the
     # quarter-resolution ones disagree beyond noise, so their estimate is used and the change joins
     # the one-sigma
-    r = synchronise(s, SyncConfig(reblur=ReblurConfig(iterations=0), scale_check=True))
+    r = synchronise(s, SyncConfig(reblur=ReblurConfig(iterations=0), scale_check=True,
+                                  tracking=TrackConfig(track_level=1)))
     sc = r.cross_validation["scale_check"]
     assert sc["level"] == 2 and sc["adopted"] and sc["significant"][1], sc
     assert abs(r.calibration.focal_px / tr.focal_px - 1) < 0.012

@@ -33,16 +33,30 @@ class TrackConfig:
         Shi–Tomasi quality relative to the best corner (default 0.005).
     min_distance_px : float
         Minimum corner spacing (default 10 px).
-    track_level : int
+    track_level : int or "auto"
         Pyramid level the corners are detected and tracked on: 0 full resolution, 1 half
-        size (default), 2 quarter size. Positions are reported at full resolution.
+        size, 2 quarter size. Positions are reported at full resolution. Default
+        ``"auto"`` (:meth:`for_width`): the finest level at which the image is at most
+        ``auto_max_width_px`` wide, i.e. full resolution up to 960 px wide, half size up to
+        1920. Measured with the like-with-like re-tracking on the default pipeline
+        sessions (``benchmarks/bench_sync.py levels``; the blur in pixels grows with the
+        image size, the shake being the same in angle): at 480×320 full-resolution tracks
+        put all 8 estimates within issue 15's accuracy where half-resolution ones missed
+        one (clock: td +1.00 ms, readout −1.99 ms), for about 1.2× the sync CPU; at
+        720×480 both levels are within it; at 1280×720 the full-resolution tracks were
+        the worse ones (blur of 25–65 px against an 11 px window: focal −3.8 %, td
+        −1.8 ms where half size gave −0.6 %, −0.01 ms).
+    auto_max_width_px : int
+        See ``track_level`` (default 960).
     win_px : int
         Lucas–Kanade window side at each pyramid level, in pixels of the tracking level
         (default 11, i.e. 22 full-resolution pixels at level 1).
     levels : int
         Pyramid levels above the tracking level (default 3: motions up to about
-        ``win_px/2·2^(track_level+levels)`` ≈ 90 full-resolution px per frame are caught,
-        as with the former full-resolution 21 px window and 3 levels).
+        ``win_px/2·2^(track_level+levels)`` ≈ 90 full-resolution px per frame are caught at
+        level 1, as with the former full-resolution 21 px window and 3 levels). With
+        ``track_level="auto"`` the level chosen gets at least ``4 − level`` pyramid levels
+        above it, so the largest motion caught does not shrink at full resolution.
     lk_iterations, lk_epsilon : int, float
         Lucas–Kanade stopping criteria per level (default 20 iterations or a step below
         0.03 px of the tracking level).
@@ -66,7 +80,8 @@ class TrackConfig:
     grid: tuple = (6, 6)
     quality_level: float = 0.005
     min_distance_px: float = 10.0
-    track_level: int = 1
+    track_level: int | str = "auto"
+    auto_max_width_px: int = 960
     win_px: int = 11
     levels: int = 3
     lk_iterations: int = 20
@@ -78,12 +93,43 @@ class TrackConfig:
     reuse: bool = True
 
     def __post_init__(self):
-        if not 0 <= int(self.track_level) <= 4:
-            raise ValueError(f"TrackConfig.track_level must be 0..4, got {self.track_level}")
+        if self.track_level == "auto":
+            if int(self.auto_max_width_px) < 16:
+                raise ValueError(f"TrackConfig.auto_max_width_px must be >= 16, got {self.auto_max_width_px}")
+        elif isinstance(self.track_level, str) or not 0 <= int(self.track_level) <= 4:
+            raise ValueError(f"TrackConfig.track_level must be 0..4 or 'auto', got {self.track_level!r}")
+
+    @property
+    def auto(self) -> bool:
+        """True when the tracking level is chosen from the image width (:meth:`for_width`)."""
+        return self.track_level == "auto"
+
+    def level_for(self, width: int) -> int:
+        """The pyramid level used for images ``width`` px wide: ``track_level`` when it is set,
+        else the finest level ``L`` (0..4) with ``width / 2^L <= auto_max_width_px``."""
+        if not self.auto:
+            return int(self.track_level)
+        lvl = 0
+        while lvl < 4 and width / 2 ** lvl > int(self.auto_max_width_px):
+            lvl += 1
+        return lvl
+
+    def for_width(self, width: int) -> "TrackConfig":
+        """This config with the level resolved for images ``width`` px wide (unchanged when
+        ``track_level`` is set; with ``"auto"`` also at least ``4 − level`` pyramid levels)."""
+        if not self.auto:
+            return self
+        from dataclasses import replace
+
+        lvl = self.level_for(width)
+        return replace(self, track_level=lvl, levels=max(int(self.levels), 4 - lvl))
 
     @property
     def scale(self) -> float:
-        """Full-resolution pixels per pixel of the tracking level (``2^track_level``)."""
+        """Full-resolution pixels per pixel of the tracking level (``2^track_level``); an
+        ``"auto"`` config must be resolved first (:meth:`for_width`)."""
+        if self.auto:
+            raise ValueError("TrackConfig.track_level is 'auto': resolve it with for_width(image width) first")
         return float(2 ** int(self.track_level))
 
 

@@ -16,13 +16,13 @@ import numpy as np
 from ..errors import GyroCoverageError
 from ..model import Calibration, CameraModel, Frame, GyroSeries, Session
 from .coarse import CoarseResult
-from .config import SyncConfig
+from .config import SyncConfig, TrackConfig
 from .ekf import CalibrationEKF, UpdateInfo, calibration_from_state
 from .offline import SyncResult, _coarse, _failed, _finish, _judge, _x0_std0, undistort_pairs
 from .tracks import FrameTracker
 from .transfer import RawGyroTrack
 
-__all__ = ["LiveEstimate", "SyncFilter"]
+__all__ = ["LiveEstimate", "SyncFilter", "live_tracking"]
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +47,20 @@ class LiveEstimate:
 
 
 # --------------------------------------------------------------------------- live
+def live_tracking(tracking: TrackConfig, width: int) -> TrackConfig:
+    """The tracking config of the live filter: ``track_level="auto"`` resolves to at least
+    level 1 (half resolution) here. The live path has no like-with-like re-tracking, and
+    plain tracks are the more biased the finer they are (the blurred-centroid bias:
+    measured with ``benchmarks/bench_sync.py centroid``, plain tracks put the focal up to
+    5.7 % off at full resolution and 2.4 % at half, on the 8 default 480×320 sessions)."""
+    if not tracking.auto:
+        return tracking
+    from dataclasses import replace
+
+    lvl = max(1, tracking.level_for(width))
+    return replace(tracking, track_level=lvl, levels=max(int(tracking.levels), 4 - lvl))
+
+
 class SyncFilter:
     """The same synchronisation, frame by frame, for the live link.
 
@@ -81,7 +95,7 @@ class SyncFilter:
         self.C_given = np.asarray(R_cam_imu, dtype=np.float64)
         self.config = config
         self.track = RawGyroTrack()
-        self.tracker = FrameTracker(config.tracking)
+        self.tracker = FrameTracker(live_tracking(config.tracking, camera.width))
         self.ekf: CalibrationEKF | None = None
         self.coarse: CoarseResult | None = None
         self._pending: collections.deque = collections.deque()

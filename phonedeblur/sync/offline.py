@@ -95,6 +95,9 @@ class SyncResult:
         The like-with-like re-tracking (:func:`_reblur_passes`): per iteration the pairs
         kept, the fraction of features kept and the change of the estimate it made
         (units of ``state_names``); ``skipped`` when off.
+    track_level : int or None
+        The pyramid level the features were tracked at (``TrackConfig.track_level``
+        resolved for the image width; None when the sync failed before tracking).
     variance_factor : float
         The a-posteriori variance factor of the residuals (:func:`_variance_factor`); the
         covariance is scaled by it only when it is above 1.
@@ -132,6 +135,7 @@ class SyncResult:
     accuracy: dict = field(default_factory=dict)
     variance_factor: float = 1.0
     reblur: dict = field(default_factory=dict)
+    track_level: int | None = None
 
     @property
     def ok(self) -> bool:
@@ -155,7 +159,8 @@ class SyncResult:
                 "coarse_runner_up_score": None if self.coarse is None else self.coarse.runner_up_score,
                 "assumptions": list(self.assumptions), "coverage": self.coverage,
                 "exposure_ms": self.exposure_ms, "exposure_note": self.exposure_note,
-                "cross_validation": dict(self.cross_validation), "reblur": dict(self.reblur), "bias_observable": self.bias_observable,
+                "cross_validation": dict(self.cross_validation), "reblur": dict(self.reblur), "track_level": self.track_level,
+                "bias_observable": self.bias_observable,
                 "bias_note": self.bias_note, "kernel_cost": dict(self.kernel_cost), "accuracy": dict(self.accuracy)}
 
 
@@ -399,8 +404,11 @@ def _assumption_notes(metadata: dict) -> tuple:
 
 
 def _synchronise(session: Session, config: SyncConfig, job: Job | None) -> SyncResult:
+    from dataclasses import replace
+
     C = session.device.R_cam_imu
     cam = session.camera
+    config = replace(config, tracking=config.tracking.for_width(cam.width))   # "auto" → this size's level
     cx, cy = cam.K[0, 2], cam.K[1, 2]
     nominal = session.calibration
     if len(session.gyro) < 2:
@@ -482,7 +490,8 @@ def _synchronise(session: Session, config: SyncConfig, job: Job | None) -> SyncR
         scale.pop("result", None)
         scale.pop("pairs_list", None)
     res = _finish(config, coarse, ekf, pairs, track, nominal, C, cx, cy, n_up, off, acc, coarse.axes_detected)
-    res = replace(res, exposure_ms=stated_ms * factor, exposure_note=exp_note, reblur=reblur)
+    res = replace(res, exposure_ms=stated_ms * factor, exposure_note=exp_note, reblur=reblur,
+                  track_level=int(config.tracking.track_level))
     exposure_sigma_rel = 0.0
     if exp_spread != (0.0, 0.0, 0.0, 0.0):      # the exposure's ambiguity is part of the stated uncertainty
         exposure_sigma_rel = 0.5 * (exp_spread[3] - exp_spread[2]) / max(stated_ms * factor, 1e-6)

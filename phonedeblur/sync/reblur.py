@@ -110,7 +110,8 @@ def reblur_pairs(frames, pairs, track: RawGyroTrack, td_ns: float, focal_px: flo
     td_ns, focal_px, readout_ns, bias_rad_s, C, cx, cy
         The calibration the kernels are rendered with (the current estimate).
     tracking : TrackConfig
-        Its ``track_level`` is the pyramid level the patches are compared at.
+        Its ``track_level`` is the pyramid level the patches are compared at (``"auto"``:
+        resolved for the frames' width, :meth:`~.config.TrackConfig.level_for`).
     exposure_factor : float
         Multiplies every stated exposure (when the exposure was estimated).
     camera : CameraModel, optional
@@ -130,7 +131,7 @@ def reblur_pairs(frames, pairs, track: RawGyroTrack, td_ns: float, focal_px: flo
     """
     from .offline import undistort_pairs
 
-    lvl = int(tracking.track_level)
+    lvl = tracking.level_for(frames[pairs[0].index0].width) if pairs else 0
     sc = float(2 ** lvl)
     lin = {}
 

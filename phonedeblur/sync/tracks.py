@@ -4,8 +4,8 @@ Corners (Shi–Tomasi, bucketed over a grid so that every band of rows is repres
 rolling-shutter readout is only observable through features on different rows) are
 tracked from one frame to the next with pyramidal Lucas–Kanade, checked
 forward–backward, and filtered by a RANSAC homography. For speed, detection and
-tracking run on a level of the image pyramid (``TrackConfig.track_level``, default 1:
-half size, ``cv2.pyrDown``), and positions are scaled back to full-resolution pixels:
+tracking run on a level of the image pyramid (``TrackConfig.track_level``: 1 is half
+size, ``cv2.pyrDown``; the default ``"auto"`` picks it from the image width), and positions are scaled back to full-resolution pixels:
 ``pyrDown`` centres level pixel ``x`` on full-resolution pixel ``2x``, so with the pixel-centre
 origin of DESIGN.md ``u_full = 2^level · u_level`` exactly. The pyramid's blur makes LK a little
 less precise per feature (measured: the transfer residual after sync grows by well
@@ -211,8 +211,11 @@ class FrameTracker:
         self._prev = None
 
     def push(self, frame: Frame, index: int) -> PairTracks | None:
-        """Add the next frame; returns the tracks from the previous frame (None for the first)."""
-        cfg = self.config
+        """Add the next frame; returns the tracks from the previous frame (None for the first).
+
+        A ``track_level="auto"`` config is resolved for the frame's width
+        (:meth:`TrackConfig.for_width`)."""
+        cfg = self.config.for_width(frame.width)
         scale = cfg.scale
         grey = tracking_image(frame.image, cfg.track_level)
         out = None
