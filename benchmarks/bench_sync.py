@@ -9,6 +9,7 @@
     python benchmarks/bench_sync.py burst [--seeds 6]
     python benchmarks/bench_sync.py centroid [--seeds 8] [--size 480x320] [--levels 0,1]
     python benchmarks/bench_sync.py levels [--seeds 8] [--size 480x320] [--levels 1,0]
+    python benchmarks/bench_sync.py coplanar [--seeds 14] [--first 1000] [--kinds walking,close] [--ppd 1,1000]
 
 ``table``: sessions from the simulator (480x320, 30 fps, exposure 5–10 ms) with true td
 uniform in [-80, 80] ms, focal 400 px with the nominal off by up to ±20 %, readout
@@ -66,6 +67,12 @@ shipped (kernels from its own first estimate), with the stated one-sigma and ver
 level (``TrackConfig.track_level``) on the default ``bench_pipeline.py quality`` sessions,
 as a ratio to the first level given (the baseline, same run, same sessions); says which
 level ``"auto"`` picks at that size.
+
+``coplanar``: on ``realistic`` sessions (same seeds and kinds), the EKF's errors (as shipped)
+against those of the translation-tolerant coplanarity refinement started from the EKF's
+estimate (:mod:`phonedeblur.sync.coplanar`, one translation direction per ``--ppd`` frame
+pairs), with its stated one-sigma; per kind the median errors. ``segments`` prints the same
+refinement for each real recording.
 
 ``real``: the VideoIMUCapture and CC9 recordings of ``shared/data/real`` through
 :mod:`phonedeblur.importers` (frames halved in size for speed, intrinsics scaled, focal
@@ -486,6 +493,73 @@ def segments(data: Path = REAL) -> int:
             print(f"   kernel cost: {r.kernel_cost}")
         print(f"   transfer median {r.median_before_px:.2f} -> {r.median_after_px:.2f} px (at {h.camera.width}x"
               f"{h.camera.height}), {r.n_pairs} pairs; cross-validation {r.cross_validation}", flush=True)
+        if r.pairs:
+            q, el = _coplanar_of(h, r)
+            print(f"   coplanarity refinement from it ({el:.1f} CPU s): td {q.x[0]:.2f}±{q.std[0]:.2f} ms, focal "
+                  f"{scale * q.x[1]:.1f}±{scale * q.std[1]:.1f} px (full size), readout {q.x[2]:.2f}±{q.std[2]:.2f} ms, "
+                  f"bias {np.round(q.x[3:6], 4).tolist()} ±{np.round(q.std[3:6], 4).tolist()}; Sampson median "
+                  f"{q.median_start_px:.3f} -> {q.median_px:.3f} px, {q.n_features} features in {q.n_pairs} pairs; "
+                  f"{q.message}", flush=True)
+    return 0
+
+
+def _coplanar_of(session, r, pairs_per_direction: int = 1):
+    """:func:`~phonedeblur.sync.coplanar.coplanar_refine` from the EKF estimate of ``r`` on its pairs
+    (the readout bounded by the frame period); returns (result, CPU s)."""
+    from phonedeblur.sync.coplanar import coplanar_refine
+
+    c = r.calibration
+    x = np.array([c.td_ns / 1e6, c.focal_px, c.readout_ns / 1e6, *c.bias_rad_s])
+    period = float(np.median(np.diff([f.timestamp_ns for f in session.frames]))) / 1e6
+    K = session.camera.K
+    t = time.process_time()
+    q = coplanar_refine(list(r.pairs), RawGyroTrack.from_gyro(session.gyro), x, r.R_cam_imu, K[0, 2], K[1, 2],
+                        pairs_per_direction=pairs_per_direction, max_readout_ms=period, margin_ms=10.0)
+    return q, time.process_time() - t
+
+
+def coplanar(seeds: int, seconds: float, first: int, kinds=None, ppd=(1,)) -> int:
+    """EKF (as shipped) against the coplanarity refinement from it, on ``realistic`` sessions."""
+    print("| seed | kind | EKF verdict | EKF td / focal / readout / bias err | " + " | ".join(
+        f"coplanar ({k} pair{'s' if k > 1 else ''}/direction) td / focal / readout / bias err, 1σ" for k in ppd) + " |")
+    print("|---|---|---|---|" + "---|" * len(ppd))
+    rows = []
+    for seed in range(first, first + seeds):
+        kind, cfg, scene = realistic_config(seed, seconds)
+        if kinds and kind not in kinds:
+            continue
+        s, _ = simulate_session(scene, cfg, rng=seed)
+        r = synchronise(s)
+        tr = s.truth.calibration
+        xt = np.array([tr.td_ns / 1e6, tr.focal_px, tr.readout_ns / 1e6, *tr.bias_rad_s])
+        c = r.calibration
+        xe = np.array([c.td_ns / 1e6, c.focal_px, c.readout_ns / 1e6, *c.bias_rad_s])
+        err = lambda x: (x[0] - xt[0], 100 * (x[1] / xt[1] - 1), x[2] - xt[2], float(np.abs(x[3:6] - xt[3:6]).max()))  # noqa: E731
+        fmt = lambda e: f"{e[0]:+.2f} / {e[1]:+.2f} % / {e[2]:+.2f} ms / {e[3]:.1e}"  # noqa: E731
+        cells, row = [], {"kind": kind, "ekf": err(xe), "verdict": r.verdict}
+        if not r.pairs:
+            print(f"| {seed} | {kind} | {r.verdict} | {fmt(err(xe))} | no pairs |")
+            continue
+        for k in ppd:
+            q, el = _coplanar_of(s, r, k)
+            e = err(q.x)
+            row[k] = (e, q.std)
+            cells.append(f"{fmt(e)} (1σ {q.std[0]:.2f} ms, {100 * q.std[1] / q.x[1]:.2f} %, {q.std[2]:.2f} ms, "
+                         f"{q.std[3:6].max():.1e}; {el:.1f} s)")
+        rows.append(row)
+        print(f"| {seed} | {kind} | {r.verdict} | {fmt(err(xe))} | " + " | ".join(cells) + " |", flush=True)
+    for kd in KINDS:
+        sel = [x for x in rows if x["kind"] == kd]
+        if not sel:
+            continue
+        a = np.abs(np.array([x["ekf"] for x in sel]))
+        line = (f"{kd} ({len(sel)}): median |err| EKF td {np.median(a[:, 0]):.2f} ms, focal {np.median(a[:, 1]):.2f} %, "
+                f"readout {np.median(a[:, 2]):.2f} ms, bias {np.median(a[:, 3]):.1e}")
+        for k in ppd:
+            b = np.abs(np.array([x[k][0] for x in sel]))
+            line += (f"; coplanar/{k}: {np.median(b[:, 0]):.2f} ms, {np.median(b[:, 1]):.2f} %, {np.median(b[:, 2]):.2f} ms, "
+                     f"{np.median(b[:, 3]):.1e}")
+        print(line)
     return 0
 
 
@@ -591,12 +665,13 @@ def levels(n: int, size: str = "480x320", lvls=(1, 0)) -> int:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("what", choices=("table", "throughput", "live", "real", "realistic", "segments", "burst",
-                                    "centroid", "levels"))
+                                    "centroid", "levels", "coplanar"))
     p.add_argument("--seeds", type=int, default=10)
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--first", type=int, default=0, help="realistic: first seed")
     p.add_argument("--kinds", default=None, help="realistic: comma-separated kinds to keep (of KINDS)")
     p.add_argument("--size", default="480x320", help="centroid: session size")
+    p.add_argument("--ppd", default="1", help="coplanar: frame pairs per translation direction (comma-separated)")
     p.add_argument("--levels", default="0,1", help="centroid, levels: tracking levels (levels: the first is the "
                                                    "CPU baseline)")
     p.add_argument("--data", type=Path, default=REAL, help="real: the folder of the real sample recordings")
@@ -611,6 +686,9 @@ def main(argv=None) -> int:
         return segments(a.data)
     if a.what == "centroid":
         return centroid(a.seeds if a.seeds != 10 else 8, a.size, tuple(int(x) for x in a.levels.split(",")))
+    if a.what == "coplanar":
+        return coplanar(a.seeds, a.seconds if a.seconds != 10.0 else 2.5, a.first,
+                        a.kinds.split(",") if a.kinds else None, tuple(int(k) for k in a.ppd.split(",")))
     if a.what == "levels":
         return levels(a.seeds if a.seeds != 10 else 8, a.size, tuple(int(x) for x in a.levels.split(",")))
     if a.what == "burst":
