@@ -626,6 +626,29 @@ def _latent(B: np.ndarray, mdf: MDF, lam: float, alpha: float, patch_px: int, ov
 
 
 # --------------------------------------------------------------------------- estimation
+def _support_step(Bs, L_pred, w, active, gbl, groups, Ks, step, half, Qg, config, rng_, prune, centre_block,
+                  *, closed_form=False):
+    """One MDF step of :func:`estimate_mdf` on the ``active`` poses: patches of the predicted
+    latent at each pose, the MDF solve from the current ``w`` (block groups averaged; the
+    closed-form start where asked), then prune, normalise and recentre. Returns ``(w, stats)``."""
+    act_idx = np.flatnonzero(active.ravel())
+    rotvecs = grid_indices(half)[act_idx] * step
+    patches, _ = _patches(Bs, L_pred, gbl, Ks, rotvecs, config.patch_px, config.edge_fraction,
+                          masked=config.data_term == "masked", rmap_tau=config.rmap_tau, rmap_px=config.rmap_px)
+    flat = w.reshape(w.shape[0], -1)[:, act_idx]
+    w0 = np.stack([flat[g].mean(axis=0) for g in groups])
+    if closed_form:
+        wc = _closed_form_start(patches, len(groups), len(act_idx), config.closed_form_eps)
+        ok = wc.sum(axis=1) > 0
+        w0[ok] = wc[ok]
+    wa, st = _mdf_step(patches, w0, Qg, config, rng_)
+    full = np.zeros((w.shape[0], active.size))
+    for gi, g in enumerate(groups):
+        full[np.ix_(g, act_idx)] = wa[gi]
+    w = _prune_normalise(full.reshape(w.shape), prune, config.prune_components)
+    return _recentre(w, half, centre_block), st
+
+
 def estimate_mdf(image_linear: np.ndarray, K: np.ndarray, exposure_ns: int, readout_ns: int,
                  config: BlindConfig = BlindConfig(), *, initial: MDF | None = None, job: Job | None = None,
                  rng: int = 0, on_level=None, fixed_latent: np.ndarray | None = None) -> BlindEstimate:
@@ -731,24 +754,9 @@ def estimate_mdf(image_linear: np.ndarray, K: np.ndarray, exposure_ns: int, read
                               l0_lambda=l0_lam if config.latent_prior == "l0" else None)
             l0_lam = max(l0_lam * config.l0_decay, config.l0_lambda_min)
             L_pred = _shock(L_s, config.shock_iters)
-            act_idx = np.flatnonzero(active.ravel())
-            rotvecs = grid_indices(half)[act_idx] * step
-            patches, _ = _patches(Bs, L_pred, gbl, Ks, rotvecs, config.patch_px, config.edge_fraction,
-                                  masked=config.data_term == "masked", rmap_tau=config.rmap_tau,
-                                  rmap_px=config.rmap_px)
-            flat = w.reshape(len(blocks), -1)[:, act_idx]
-            w0 = np.stack([flat[g].mean(axis=0) for g in groups])
-            if config.mdf_start == "closed-form":
-                wc = _closed_form_start(patches, len(groups), len(act_idx), config.closed_form_eps)
-                ok = wc.sum(axis=1) > 0
-                w0[ok] = wc[ok]
-            wa, st = _mdf_step(patches, w0, Qg, config, rng_)
-            full = np.zeros((len(blocks), active.size))
-            for gi, g in enumerate(groups):
-                full[np.ix_(g, act_idx)] = wa[gi]
             prune = config.prune if (s != 1.0 or config.final_prune is None) else config.final_prune
-            w = _prune_normalise(full.reshape(w.shape), prune, config.prune_components)
-            w = _recentre(w, half, centre_block)
+            w, st = _support_step(Bs, L_pred, w, active, gbl, groups, Ks, step, half, Qg, config, rng_, prune,
+                                  centre_block, closed_form=config.mdf_start == "closed-form")
             info.setdefault("lipschitz", []).append(st["lipschitz"])
         if s == 1.0:
             # polish: the pruned support only selects poses; re-solve on it, dilated by one
@@ -756,19 +764,8 @@ def estimate_mdf(image_linear: np.ndarray, K: np.ndarray, exposure_ns: int, read
             # true MDF 2.4 dB, docs/blind.md)
             for _ in range(config.polish_steps):
                 active = ndimage.binary_dilation((w > 0).any(axis=0), structure=np.ones((3, 3, 3), bool))
-                act_idx = np.flatnonzero(active.ravel())
-                rotvecs = grid_indices(half)[act_idx] * step
-                patches, _ = _patches(Bs, L_pred, gbl, Ks, rotvecs, config.patch_px, config.edge_fraction,
-                                      masked=config.data_term == "masked", rmap_tau=config.rmap_tau,
-                                      rmap_px=config.rmap_px)
-                flat = w.reshape(len(blocks), -1)[:, act_idx]
-                w0 = np.stack([flat[g].mean(axis=0) for g in groups])
-                wa, st = _mdf_step(patches, w0, Qg, config, rng_)
-                full = np.zeros((len(blocks), active.size))
-                for gi, g in enumerate(groups):
-                    full[np.ix_(g, act_idx)] = wa[gi]
-                w = _prune_normalise(full.reshape(w.shape), config.polish_prune, config.prune_components)
-                w = _recentre(w, half, centre_block)
+                w, _ = _support_step(Bs, L_pred, w, active, gbl, groups, Ks, step, half, Qg, config, rng_,
+                                     config.polish_prune, centre_block)
         prev = (w, step, half)
         levels.append(info)
         if on_level is not None:
