@@ -68,6 +68,12 @@ MULTI_MODES = ("penalty", "joint", "select")
 #: The helper frames' deconvolution: β ×16 per step (see :attr:`PipelineConfig.helper_deconv`).
 HELPER_DECONV = DeconvConfig(beta_rate=16.0)
 
+#: Smallest noise std (linear units) the pipeline works with. The wavelet MAD of a flat,
+#: noise-free decoded frame is exactly 0 (a clock face through H.264 at 0.1 bit/px, or a
+#: JPEG 95 one), and the residual tests of the guards divide by σ²; such a frame is
+#: deconvolved as if its noise were this (the λ rule's floor too).
+NOISE_STD_MIN = 1e-4
+
 
 @dataclass(frozen=True)
 class PipelineConfig:
@@ -447,9 +453,9 @@ def _deconv_config(config: PipelineConfig, noise_std: float, frame: Frame, *, he
             raise ValidationError("PipelineConfig.lambda_per_noise='measured' needs the frame's measured noise level")
         return replace(base, lam=LAMBDA_COEF / max(float(noise_level), config.lambda_noise_floor))
     if config.lambda_per_noise == "auto":
-        lam = min(lambda_per_noise_for(frame.jpeg_quality) / max(noise_std, 1e-4), LAMBDA_COEF / config.lambda_noise_floor)
+        lam = min(lambda_per_noise_for(frame.jpeg_quality) / max(noise_std, NOISE_STD_MIN), LAMBDA_COEF / config.lambda_noise_floor)
     else:
-        lam = float(config.lambda_per_noise) / max(noise_std, 1e-4)
+        lam = float(config.lambda_per_noise) / max(noise_std, NOISE_STD_MIN)
     return replace(base, lam=lam)
 
 
@@ -502,7 +508,7 @@ def _single(session, index, track, K, cal, config, job: Job, *, grid=None, noise
         with job.stage("rectify"):
             lin, observed = _rectify(lin, track, K, f, cal, config.rectify)
     if noise_std is None:
-        noise_std = estimate_noise_std(lin)
+        noise_std = max(estimate_noise_std(lin), NOISE_STD_MIN)
     dc = _deconv_config(config, noise_std, f, helper=grid is not None, noise_level=level)
     clipped = None if config.saturation is None else saturation_weight(lin, config.saturation,
                                                                              kernel_radius_px=kernel_radius(tk.kernels))

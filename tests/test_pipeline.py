@@ -137,3 +137,21 @@ def test_rectification_holes_are_not_data():
     p = {b: psnr(deblur_frame(s, idx, PipelineConfig(helpers=0, rectify=b), calibration=cal).image, ref)
          for b in ("cpu", "none")}
     assert p["cpu"] > p["none"] - 0.3 and p["cpu"] > psnr(frame.image, ref) + 10, p
+
+
+def test_a_frame_whose_noise_measures_zero_is_deblurred_with_the_noise_floor():
+    """A flat, noise-free frame decoded from JPEG 95 measures σ = 0 exactly (wavelet MAD); the
+    guards' residual tests divide by σ², which failed with 'noise_std must be > 0' (found on an
+    H.264 clock session of ``bench_robust.py lam``). The pipeline works at NOISE_STD_MIN."""
+    from phonedeblur.deconv import estimate_noise_std
+    from phonedeblur.pipeline import NOISE_STD_MIN
+    from phonedeblur.response import GammaResponse
+    from phonedeblur.simulate import SimConfig, simulate_session
+    s, _ = simulate_session("clock", replace(SimConfig(), width=160, height=120, focal_px=155, n_frames=5,
+                                             latent_frames=1, noise_std=0.0, jpeg_quality=95,
+                                             shake=ShakeConfig(shake_scale=4.0)), rng=3)
+    assert estimate_noise_std(GammaResponse(2.2).to_linear(s.frames[2].image)) == 0.0     # the case itself
+    r = deblur_frame(s, 2, PipelineConfig(helpers=2, rectify="none"), calibration=s.truth.calibration)
+    assert r.noise_std == NOISE_STD_MIN and len(r.helpers) == 2 and np.isfinite(r.image.astype(float)).all()
+    truth = s.truth.latent[s.frames[2].sequence]
+    assert psnr(r.image, truth) > psnr(s.frames[2].image, truth) + 1.0      # measured +2.5 dB (3.2 px blur)
