@@ -16,13 +16,15 @@ over each helper ``j`` (``B_j`` its linear observation warped to the main frame,
 its kernels at the main frame's tiles, ``M_j`` its valid, observed and agreeing pixels:
 :class:`~phonedeblur.deconv.tiled.HelperObservation`). The score ``S(f) = mean_j e_j(f) /
 e_j(1)`` (each helper relative to its own error at the rule's λ, so a noisier helper does
-not dominate) is minimised over the grid; the result is the estimate at that ``f``. The
-held-out error mixes the helpers' own noise and alignment error, which do not depend on
-``λ``, with the estimate's error seen through ``k_j``: frequencies that every helper's
-kernel also removes are not tested, so the choice can lean to the regularised side (seen
-on the H.264 sessions of ``benchmarks/bench_robust.py lam``: up to one octave). It is
-hold-out cross-validation for a regularisation weight, the helper frames being the
-held-out data; the solver stays the hyper-Laplacian one of :mod:`phonedeblur.deconv.solver`.
+not dominate) is minimised over the grid, extended beyond its edge while the score still
+falls there (:attr:`LambdaSelectConfig.extend`). The held-out error mixes the helpers' own
+noise and alignment error, which do not depend on ``λ``, with the estimate's error seen
+through ``k_j``: frequencies that every helper's kernel also removes are not tested, so the
+minimum of ``S`` lies on the regularised side of the best λ. The λ used is therefore
+``2^shift · f_min · λ_rule`` (:attr:`LambdaSelectConfig.shift_octaves`, measured there) and
+the result is the estimate at that λ. It is hold-out cross-validation for a regularisation
+weight, the helper frames being the held-out data; the solver stays the hyper-Laplacian one
+of :mod:`phonedeblur.deconv.solver`.
 """
 
 from __future__ import annotations
@@ -47,15 +49,30 @@ class LambdaSelectConfig:
         rule's own and reuses its estimate when given). Default octaves 1/16 … 2: the best
         λ of H.264 frames at phone bitrates measured 1/11–2× the capped rule's (28 sessions), of
         JPEG 92 frames 1/2–2× (``benchmarks/bench_robust.py lam``).
+    extend : int
+        Factors added beyond the grid's edge (at the ratio of its two outermost factors) while
+        the score's minimum is at that edge; :attr:`LambdaChoice.at_edge` says when it still is.
+    shift_octaves : float
+        ``log2`` of the step from the score's minimum to the λ used (one more solve unless
+        0). The minimum of ``S`` sat 0–1.5 octaves below the λ of the best PSNR on H.264 and
+        JPEG 92 sessions; with 0.5 all 37 sessions of seeds 900–905 and, held out, 1300–1307
+        (H.264 0.25 and 0.1 bit/px, JPEG 92) were within 0.3 dB of the best λ (worst 0.16 dB;
+        with 0: 34 of 37, worst 0.54 dB; with 1: 33 of 37), ``benchmarks/bench_robust.py lam``.
     """
 
     factors: tuple = (1 / 16, 1 / 8, 1 / 4, 1 / 2, 1.0, 2.0)
+    extend: int = 1
+    shift_octaves: float = 0.5
 
     def __post_init__(self):
         f = tuple(float(x) for x in self.factors)
         if len(f) < 2 or not all(np.isfinite(x) and x > 0 for x in f) or len(set(f)) != len(f):
             raise ValidationError(f"LambdaSelectConfig.factors must be >= 2 distinct positive numbers, got {self.factors}")
         object.__setattr__(self, "factors", tuple(sorted(f)))
+        if not (isinstance(self.extend, int) and self.extend >= 0):
+            raise ValidationError(f"LambdaSelectConfig.extend must be an int >= 0, got {self.extend!r}")
+        if not np.isfinite(self.shift_octaves):
+            raise ValidationError(f"LambdaSelectConfig.shift_octaves must be finite, got {self.shift_octaves}")
 
 
 @dataclass
@@ -65,13 +82,21 @@ class LambdaChoice:
     Attributes
     ----------
     lam : float
-        The chosen λ (``factor · lam_rule``).
+        The λ used (``factor · lam_rule``).
     lam_rule : float
         The λ it started from (the pipeline's rule for the frame).
     factor : float
+        ``2^shift_octaves · minimum``.
+    minimum : float
+        The factor of the lowest score.
     factors, scores : tuple of float
-        The grid and its score ``S(f)``, lower is better: 1 is the error with the rule's λ
-        (with the smallest factor's when 1 is not on the grid).
+        The factors tried (the grid and its extension) and their score ``S(f)``, lower is
+        better: 1 is the error with the rule's λ (with the smallest factor's when 1 is not on
+        the grid).
+    at_edge : bool
+        The minimum is the smallest or largest factor tried, after the extension: the best λ
+        may lie further out (seen on real recordings with a wrong calibration, where smoother
+        estimates keep predicting the helpers better).
     helpers : int
         Helper observations the choice rests on.
     estimate : (H, W[, C]) float32
@@ -81,15 +106,26 @@ class LambdaChoice:
     lam: float
     lam_rule: float
     factor: float
+    minimum: float
     factors: tuple
     scores: tuple
+    at_edge: bool
     helpers: int
     estimate: np.ndarray
 
     def summary(self) -> dict:
         """JSON-ready record (without the estimate)."""
-        return dict(lam=self.lam, lam_rule=self.lam_rule, factor=self.factor, factors=list(self.factors),
-                    scores=list(self.scores), helpers=self.helpers)
+        return dict(lam=self.lam, lam_rule=self.lam_rule, factor=self.factor, minimum=self.minimum,
+                    factors=list(self.factors), scores=list(self.scores), at_edge=self.at_edge, helpers=self.helpers)
+
+
+def video_source(metadata: dict) -> str | None:
+    """The video a session's frames were decoded from, as its importer recorded it
+    (``import.video``: VideoIMUCapture, OpenCamera-Sensors, gcsv, MARS), else None. Such frames
+    went through a video codec that removed the noise the λ rule measures, so ``deblur
+    --lambda auto`` cross-validates λ for them (docs/deconvolution.md)."""
+    v = metadata.get("import.video")
+    return str(v) if v else None
 
 
 def held_out_error(estimate: np.ndarray, grid: TileGrid, observations) -> np.ndarray:
@@ -109,8 +145,10 @@ def held_out_error(estimate: np.ndarray, grid: TileGrid, observations) -> np.nda
 def cross_validated_lambda(solve, lam_rule: float, grid: TileGrid, observations,
                            config: LambdaSelectConfig = LambdaSelectConfig(), *,
                            rule_estimate: np.ndarray | None = None) -> LambdaChoice:
-    """Choose the main frame's λ on the grid ``config.factors × lam_rule`` by the held-out
-    error on the helpers (module docstring).
+    """Choose the main frame's λ by the held-out error on the helpers, on the grid
+    ``config.factors × lam_rule`` (extended at its edge), stepped by ``config.shift_octaves``
+    (module docstring). Solves: one per factor tried (the rule's own reused when given), plus
+    one at the shifted factor.
 
     Parameters
     ----------
@@ -133,9 +171,10 @@ def cross_validated_lambda(solve, lam_rule: float, grid: TileGrid, observations,
     lam0 = float(lam_rule)
     if not (np.isfinite(lam0) and lam0 > 0):
         raise ValidationError(f"cross_validated_lambda: lam_rule must be > 0, got {lam_rule}")
-    order = sorted(config.factors, key=lambda f: (f != 1.0, f))      # the rule's own first: the reference
-    ref, scores, best, best_est = None, {}, None, None
-    for f in order:
+    ref, scores, best = None, {}, [None, None]       # best: (factor, estimate) of the lowest score so far
+
+    def score(f):
+        nonlocal ref
         est = np.asarray(rule_estimate if f == 1.0 and rule_estimate is not None else solve(lam0 * f), np.float32)
         e = held_out_error(est, grid, obs)
         if ref is None:
@@ -144,11 +183,26 @@ def cross_validated_lambda(solve, lam_rule: float, grid: TileGrid, observations,
                 raise ValidationError("cross_validated_lambda needs at least one helper observation with a "
                                       "non-empty mask")
         scores[f] = float(np.nanmean(e / ref))
-        if best is None or scores[f] < scores[best]:
-            best, best_est = f, est                  # only the best estimate is kept (memory: one frame)
-    return LambdaChoice(lam=lam0 * best, lam_rule=lam0, factor=best, factors=config.factors,
-                        scores=tuple(scores[f] for f in config.factors), helpers=int(np.isfinite(ref).sum()),
-                        estimate=best_est)
+        if best[0] is None or scores[f] < scores[best[0]]:
+            best[:] = [f, est]                   # only the best estimate is kept (memory: one frame)
+
+    for f in sorted(config.factors, key=lambda f: (f != 1.0, f)):    # the rule's own first: the reference
+        score(f)
+    g = config.factors
+    for _ in range(config.extend):              # a minimum at the edge: one factor further, while it falls
+        tried = sorted(scores)
+        if best[0] == tried[0]:
+            score(tried[0] * g[0] / g[1])
+        elif best[0] == tried[-1]:
+            score(tried[-1] * g[-1] / g[-2])
+        else:
+            break
+    tried, minimum = sorted(scores), best[0]
+    factor = minimum * 2.0 ** config.shift_octaves
+    estimate = best[1] if factor == minimum else np.asarray(solve(lam0 * factor), np.float32)
+    return LambdaChoice(lam=lam0 * factor, lam_rule=lam0, factor=factor, minimum=minimum, factors=tuple(tried),
+                        scores=tuple(scores[f] for f in tried), at_edge=minimum in (tried[0], tried[-1]),
+                        helpers=int(np.isfinite(ref).sum()), estimate=estimate)
 
 
-__all__ = ["LambdaChoice", "LambdaSelectConfig", "cross_validated_lambda", "held_out_error"]
+__all__ = ["LambdaChoice", "LambdaSelectConfig", "cross_validated_lambda", "held_out_error", "video_source"]

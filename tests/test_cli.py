@@ -197,11 +197,38 @@ def test_deblur_human_summary_says_the_calibration_decision(small_recording, tmp
     assert summary["calibration_decision"].startswith("forced") and {"td_ms", "std"} <= set(summary["calibration"])
 
 
+def test_deblur_lambda_auto_cross_validates_frames_decoded_from_a_video(small_sim, tmp_path, capsys):
+    """``--lambda auto`` (the default) cross-validates λ where the importer recorded a source
+    video (``import.video``) and keeps the noise rule elsewhere; ``--lambda rule`` overrides."""
+    from dataclasses import replace
+
+    from phonedeblur.recording import write_session
+    session, encoded = small_sim
+    rec = tmp_path / "from_video.mcap"
+    write_session(rec, replace(session, metadata={**session.metadata, "import.video": "clip.mp4"}),
+                  encoded_frames=encoded)
+    base = ["--frame", "2", "--sync", "recording", "--helpers", "1", "--json", "--force"]
+    assert main(["deblur", str(rec), "-o", str(tmp_path / "a.png"), *base]) == 0
+    assert json.loads(capsys.readouterr().out)["lambda_choice"]["helpers"] >= 1
+    assert main(["deblur", str(rec), "-o", str(tmp_path / "a.png"), *base, "--lambda", "rule"]) == 0
+    assert json.loads(capsys.readouterr().out)["lambda_choice"] is None
+    plain = tmp_path / "camera.mcap"
+    write_session(plain, session, encoded_frames=encoded)
+    assert main(["deblur", str(plain), "-o", str(tmp_path / "a.png"), *base]) == 0
+    assert json.loads(capsys.readouterr().out)["lambda_choice"] is None
+    assert main(["deblur", str(rec), "-o", str(tmp_path / "a.png"), *base[:-2], "--force"]) == 0
+    assert "frames decoded from the video clip.mp4" in capsys.readouterr().out
+
+
 def test_deblur_lambda_cross_reports_its_choice_or_says_it_had_no_helper(small_recording, tmp_path, capsys):
     out = tmp_path / "l.png"
     base = ["deblur", str(small_recording), "-o", str(out), "--frame", "2", "--sync", "recording", "--lambda", "cross"]
     assert main(base + ["--helpers", "1", "--json"]) == 0
     ch = json.loads(capsys.readouterr().out)["lambda_choice"]
-    assert ch["helpers"] >= 1 and ch["lam"] == pytest.approx(ch["factor"] * ch["lam_rule"]) and len(ch["scores"]) == 6
+    assert ch["helpers"] >= 1 and ch["lam"] == pytest.approx(ch["factor"] * ch["lam_rule"])
+    assert len(ch["scores"]) == len(ch["factors"]) in (6, 7) and ch["minimum"] in ch["factors"]
+    assert main(base + ["--helpers", "1", "--force"]) == 0
+    text = capsys.readouterr().out
+    assert f"score's minimum ×{ch['minimum']:g}" in text and (("at the edge" in text) == ch["at_edge"])
     assert main(base + ["--helpers", "0", "--force"]) == 0
-    assert "had no usable helper frame" in capsys.readouterr().out
+    assert "--lambda cross, but no usable helper frame" in capsys.readouterr().out

@@ -374,12 +374,20 @@ def test_cross_validated_lambda_recovers_from_a_rule_that_trusts_the_data_too_mu
     ch = cross_validated_lambda(solve, lam_rule, grid, helpers, cfg)
     p = {f: psnr(np.clip(solve(lam_rule * f), 0, 1), np.clip(truth, 0, 1), border_px=8) for f in cfg.factors}
     assert ch.factor < 1 and ch.lam == pytest.approx(ch.factor * lam_rule) and ch.helpers == 2
-    assert p[ch.factor] >= p[1.0] + 1.0, (ch.summary(), p)
-    assert p[ch.factor] >= max(p.values()) - 0.5, (ch.summary(), p)
+    assert ch.factor == pytest.approx(ch.minimum * 2 ** cfg.shift_octaves) and not ch.at_edge
+    p_chosen = psnr(np.clip(ch.estimate, 0, 1), np.clip(truth, 0, 1), border_px=8)
+    assert p_chosen >= p[1.0] + 1.0, (ch.summary(), p)
+    assert p_chosen >= max(p.values()) - 0.5, (ch.summary(), p)
     assert np.array_equal(ch.estimate, solve(ch.lam))
-    assert ch.scores[cfg.factors.index(1.0)] == pytest.approx(1.0)
-    # the other way: λ 8× too small (over-smoothed) → the largest factor tried
-    assert cross_validated_lambda(solve, 15 / 0.02 / 8, grid, helpers, cfg).factor == max(cfg.factors)
+    assert ch.scores[ch.factors.index(1.0)] == pytest.approx(1.0)
+    assert ch.scores[ch.factors.index(ch.minimum)] == min(ch.scores)
+    # the other way: λ 8× too small (over-smoothed) → the largest factor of the grid, then
+    # one octave beyond it (extend=1), where the score still falls: at the edge, and said so
+    up = cross_validated_lambda(solve, 15 / 0.02 / 8, grid, helpers, cfg)
+    assert up.factors == (*cfg.factors, 4.0) and up.minimum == 4.0 and up.at_edge, up.summary()
+    # without the step and the extension: the grid's own minimum, its estimate reused
+    flat = cross_validated_lambda(solve, 15 / 0.02 / 8, grid, helpers, LambdaSelectConfig(extend=0, shift_octaves=0))
+    assert flat.factors == cfg.factors and flat.factor == flat.minimum == 2.0 and flat.at_edge
 
 
 def test_cross_validated_lambda_refuses_bad_settings_and_empty_helpers():
@@ -388,6 +396,9 @@ def test_cross_validated_lambda_refuses_bad_settings_and_empty_helpers():
     for bad in ((1.0,), (1.0, 1.0), (0.5, -1.0), (0.5, float("nan"))):
         with pytest.raises(ValidationError):
             LambdaSelectConfig(factors=bad)
+    for bad in (dict(extend=-1), dict(extend=1.5), dict(shift_octaves=float("inf"))):
+        with pytest.raises(ValidationError):
+            LambdaSelectConfig(**bad)
     _, main, grid, kern, helpers = _cv_problem(size=48)
 
     def solve(lam):
@@ -411,7 +422,8 @@ def test_the_pipeline_solves_with_the_cross_validated_lambda(small_session):
                                                         lambda_select=LambdaSelectConfig(factors=(0.25, 1.0))),
                      calibration=cal)
     ch = r.lambda_choice
-    assert ch is not None and ch.helpers >= 1 and ch.factor in (0.25, 1.0) and len(ch.scores) == 2
+    assert ch is not None and ch.helpers >= 1 and ch.minimum in ch.factors and len(ch.scores) == len(ch.factors) >= 2
+    assert ch.factor == pytest.approx(ch.minimum * 2 ** 0.5)
     fixed = deblur_frame(small_session, idx, PipelineConfig(**base, helpers=0, deconv=replace(DeconvConfig(), lam=ch.lam)),
                          calibration=cal)
     assert np.array_equal(r.single_image, fixed.single_image)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -12,7 +13,7 @@ from rich.table import Table
 from ..align import AlignConfig, available_detectors
 from ..errors import Cancelled, GyroCoverageError, PhonedeblurError, SyncError
 from ..job import Job
-from ..lambda_select import LambdaSelectConfig
+from ..lambda_select import LambdaSelectConfig, video_source
 from ..pipeline import ALIGN_MODES, MULTI_MODES, RECTIFY_MODES, SYNC_MODES, PipelineConfig, choose_frame, deblur_frame
 from ..prepare import prepare
 from ..recording import TOPIC_GYRO, read_session
@@ -52,9 +53,10 @@ def add_parser(sub) -> None:
                    help="how helper frames are registered to the main frame")
     p.add_argument("--detector", default="orb", help=f"feature detector ({', '.join(available_detectors())})")
     p.add_argument("--gamma", type=number(0, 10, open_lo=True), default=2.2, help="camera response gamma (1: linear)")
-    p.add_argument("--lambda", dest="lam", choices=("rule", "cross"), default="rule",
-                   help="the main frame's data weight λ: from the noise rule (default) or cross-validated on the "
-                        "helpers (best for frames decoded from video; one more main-frame solve per λ tried, 5)")
+    p.add_argument("--lambda", dest="lam", choices=("auto", "rule", "cross"), default="auto",
+                   help="the main frame's data weight λ: from the noise rule, or cross-validated on the helpers "
+                        "(6–7 more main-frame solves; the noise rule misreads frames decoded from video); auto "
+                        "(default): cross-validated when the importer recorded that the frames came from a video")
     p.add_argument("--single-out", help="also write the single-frame result here")
     p.add_argument("--video", metavar="OUT.mp4",
                    help="with --all: also write the deblurred frames as an H.264 video (.mp4/.mkv/.mov), each frame "
@@ -110,10 +112,11 @@ def run(args) -> int:
     session, report = read_session(args.recording, require_gyro=not (args.blind or args.fallback == "blind"))
     if not session.frames:
         raise PhonedeblurError(f"{args.recording}: no frames")
+    lam_why = _cross_lambda(args.lam, session)
     config = PipelineConfig(helpers=args.helpers, sync_mode=args.sync, rectify=args.rectify, align_mode=args.alignment,
                             gamma=args.gamma, align_config=replace(AlignConfig(), detector=args.detector),
                             multi_frame=args.multi_frame,
-                            lambda_select=LambdaSelectConfig() if args.lam == "cross" else None)
+                            lambda_select=LambdaSelectConfig() if lam_why else None)
     if args.blind:
         return run_blind(args, session, "requested", _write)
     if dual:
@@ -178,13 +181,22 @@ def run(args) -> int:
     if args.json:
         print_json({"frames": summary, "video": vars(video)} if video else summary if args.all else summary[0])
         return 0
-    _print_summary(results, prepared, report, args.lam)
+    _print_summary(results, prepared, report, lam_why)
     if video:
         console.print(f"video     {video.path}: {video.frames} frames, {video.width}x{video.height}, "
                       f"{video.rate_hz:.2f} Hz nominal, {video.duration_s:.2f} s, {video.codec} crf {video.crf}"
                       + (f" (padded by {video.padded[0]} column(s), {video.padded[1]} row(s) to an even size)"
                          if any(video.padded) else ""))
     return 0
+
+
+def _cross_lambda(mode: str, session) -> str | None:
+    """Why ``--lambda`` cross-validates λ (``cross``, or ``auto`` with frames decoded from a
+    video), or None for the noise rule."""
+    video = video_source(session.metadata)
+    if mode == "cross":
+        return "--lambda cross"
+    return f"--lambda auto: frames decoded from the video {video}" if mode == "auto" and video else None
 
 
 def _summary(out: str, r) -> dict:
@@ -197,7 +209,7 @@ def _summary(out: str, r) -> dict:
             "lambda_choice": r.lambda_choice.summary() if r.lambda_choice is not None else None}
 
 
-def _print_summary(results, prepared, report, lam: str = "rule") -> None:
+def _print_summary(results, prepared, report, lam_why: str | None = None) -> None:
     out, r = results[-1]
     c = r.calibration
     console.print(f"calib     {prepared.how}: td {c.td_ns / 1e6:.2f} ms, focal {c.focal_px:.1f} px, "
@@ -211,12 +223,16 @@ def _print_summary(results, prepared, report, lam: str = "rule") -> None:
                       f"{r.timings_s.get('total', 0):.2f} s")
     if len(results) > 5:
         console.print(f"... {len(results)} frames in all")
-    if r.lambda_choice is None and lam == "cross":
-        console.print("[yellow]λ         --lambda cross had no usable helper frame: the noise rule's λ was used[/]")
+    if r.lambda_choice is None and lam_why:
+        console.print(f"[yellow]λ         {lam_why}, but no usable helper frame: the noise rule's λ was used[/]")
     elif r.lambda_choice is not None:
         ch = r.lambda_choice
-        console.print(f"λ         cross-validated on {ch.helpers} helper(s): {ch.lam:.0f} = ×{ch.factor:g} the rule's "
-                      f"{ch.lam_rule:.0f}")
+        console.print(f"λ         cross-validated on {ch.helpers} helper(s) ({lam_why}): {ch.lam:.0f} = ×{ch.factor:.3g} "
+                      f"the rule's {ch.lam_rule:.0f} (the held-out score's minimum ×{ch.minimum:g}, stepped "
+                      f"{math.log2(ch.factor / ch.minimum):+g} octave)")
+        if ch.at_edge:
+            console.print(f"[yellow]λ         the held-out score was still falling at the edge of the factors tried "
+                          f"(×{min(ch.factors):g} … ×{max(ch.factors):g}): the kernels may be wrong (check the sync)[/]")
     if r.helpers:
         t = Table("helper", "seq", "alignment", "inliers", "Δgyro px", "weight", "blur px", "used")
         for h in r.helpers:
