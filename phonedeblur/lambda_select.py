@@ -52,6 +52,11 @@ class LambdaSelectConfig:
     extend : int
         Factors added beyond the grid's edge (at the ratio of its two outermost factors) while
         the score's minimum is at that edge; :attr:`LambdaChoice.at_edge` says when it still is.
+    at_edge : {"use", "rule"}
+        What a minimum still at the edge gives: that factor (stepped) or the rule's λ. A score
+        that keeps falling does not bound λ: on the real VideoIMUCapture recording (its sync
+        refused, so the recording's calibration and wrong kernels) it fell to ×1/32; on 1 of 36
+        simulator sessions (true kernels) to ×1/32 as well, where it was right.
     shift_octaves : float
         ``log2`` of the step from the score's minimum to the λ used (one more solve unless
         0). The minimum of ``S`` sat 0–1.5 octaves below the λ of the best PSNR on H.264 and
@@ -63,6 +68,7 @@ class LambdaSelectConfig:
     factors: tuple = (1 / 16, 1 / 8, 1 / 4, 1 / 2, 1.0, 2.0)
     extend: int = 1
     shift_octaves: float = 0.5
+    at_edge: str = "use"
 
     def __post_init__(self):
         f = tuple(float(x) for x in self.factors)
@@ -71,6 +77,8 @@ class LambdaSelectConfig:
         object.__setattr__(self, "factors", tuple(sorted(f)))
         if not (isinstance(self.extend, int) and self.extend >= 0):
             raise ValidationError(f"LambdaSelectConfig.extend must be an int >= 0, got {self.extend!r}")
+        if self.at_edge not in ("use", "rule"):
+            raise ValidationError(f"LambdaSelectConfig.at_edge must be 'use' or 'rule', got {self.at_edge!r}")
         if not np.isfinite(self.shift_octaves):
             raise ValidationError(f"LambdaSelectConfig.shift_octaves must be finite, got {self.shift_octaves}")
 
@@ -86,7 +94,7 @@ class LambdaChoice:
     lam_rule : float
         The λ it started from (the pipeline's rule for the frame).
     factor : float
-        ``2^shift_octaves · minimum``.
+        ``2^shift_octaves · minimum``, or 1 where ``fallback``.
     minimum : float
         The factor of the lowest score.
     factors, scores : tuple of float
@@ -97,6 +105,9 @@ class LambdaChoice:
         The minimum is the smallest or largest factor tried, after the extension: the best λ
         may lie further out (seen on real recordings with a wrong calibration, where smoother
         estimates keep predicting the helpers better).
+    fallback : bool
+        The rule's λ was used because the minimum was at the edge (``LambdaSelectConfig.at_edge
+        = "rule"``).
     helpers : int
         Helper observations the choice rests on.
     estimate : (H, W[, C]) float32
@@ -110,13 +121,15 @@ class LambdaChoice:
     factors: tuple
     scores: tuple
     at_edge: bool
+    fallback: bool
     helpers: int
     estimate: np.ndarray
 
     def summary(self) -> dict:
         """JSON-ready record (without the estimate)."""
         return dict(lam=self.lam, lam_rule=self.lam_rule, factor=self.factor, minimum=self.minimum,
-                    factors=list(self.factors), scores=list(self.scores), at_edge=self.at_edge, helpers=self.helpers)
+                    factors=list(self.factors), scores=list(self.scores), at_edge=self.at_edge, fallback=self.fallback,
+                    helpers=self.helpers)
 
 
 def video_source(metadata: dict) -> str | None:
@@ -172,6 +185,8 @@ def cross_validated_lambda(solve, lam_rule: float, grid: TileGrid, observations,
     if not (np.isfinite(lam0) and lam0 > 0):
         raise ValidationError(f"cross_validated_lambda: lam_rule must be > 0, got {lam_rule}")
     ref, scores, best = None, {}, [None, None]       # best: (factor, estimate) of the lowest score so far
+    keep_rule = config.at_edge == "rule"
+    rule = [None]
 
     def score(f):
         nonlocal ref
@@ -183,6 +198,8 @@ def cross_validated_lambda(solve, lam_rule: float, grid: TileGrid, observations,
                 raise ValidationError("cross_validated_lambda needs at least one helper observation with a "
                                       "non-empty mask")
         scores[f] = float(np.nanmean(e / ref))
+        if f == 1.0 and keep_rule:
+            rule[0] = est
         if best[0] is None or scores[f] < scores[best[0]]:
             best[:] = [f, est]                   # only the best estimate is kept (memory: one frame)
 
@@ -198,10 +215,17 @@ def cross_validated_lambda(solve, lam_rule: float, grid: TileGrid, observations,
         else:
             break
     tried, minimum = sorted(scores), best[0]
-    factor = minimum * 2.0 ** config.shift_octaves
-    estimate = best[1] if factor == minimum else np.asarray(solve(lam0 * factor), np.float32)
+    at_edge = minimum in (tried[0], tried[-1])
+    fallback = at_edge and keep_rule
+    factor = 1.0 if fallback else minimum * 2.0 ** config.shift_octaves
+    if fallback and rule[0] is not None:
+        estimate = rule[0]
+    elif factor == minimum:
+        estimate = best[1]
+    else:
+        estimate = np.asarray(solve(lam0 * factor), np.float32)
     return LambdaChoice(lam=lam0 * factor, lam_rule=lam0, factor=factor, minimum=minimum, factors=tuple(tried),
-                        scores=tuple(scores[f] for f in tried), at_edge=minimum in (tried[0], tried[-1]),
+                        scores=tuple(scores[f] for f in tried), at_edge=at_edge, fallback=fallback,
                         helpers=int(np.isfinite(ref).sum()), estimate=estimate)
 
 

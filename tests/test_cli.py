@@ -229,6 +229,6 @@ def test_deblur_lambda_cross_reports_its_choice_or_says_it_had_no_helper(small_r
     assert len(ch["scores"]) == len(ch["factors"]) in (6, 7) and ch["minimum"] in ch["factors"]
     assert main(base + ["--helpers", "1", "--force"]) == 0
     text = capsys.readouterr().out
-    assert f"score's minimum ×{ch['minimum']:g}" in text and (("at the edge" in text) == ch["at_edge"])
+    assert f"×{ch['minimum']:g}" in text and (("the edge of the factors tried" in text) == ch["at_edge"])
     assert main(base + ["--helpers", "0", "--force"]) == 0
     assert "--lambda cross, but no usable helper frame" in capsys.readouterr().out

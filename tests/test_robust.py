@@ -384,7 +384,11 @@ def test_cross_validated_lambda_recovers_from_a_rule_that_trusts_the_data_too_mu
     # the other way: λ 8× too small (over-smoothed) → the largest factor of the grid, then
     # one octave beyond it (extend=1), where the score still falls: at the edge, and said so
     up = cross_validated_lambda(solve, 15 / 0.02 / 8, grid, helpers, cfg)
-    assert up.factors == (*cfg.factors, 4.0) and up.minimum == 4.0 and up.at_edge, up.summary()
+    assert up.factors == (*cfg.factors, 4.0) and up.minimum == 4.0 and up.at_edge and not up.fallback, up.summary()
+    # ... or, asked to keep the rule where the score does not bound λ, the rule's own estimate
+    kept = cross_validated_lambda(solve, 15 / 0.02 / 8, grid, helpers, replace(cfg, at_edge="rule"))
+    assert kept.fallback and kept.factor == 1.0 and np.array_equal(kept.estimate, solve(15 / 0.02 / 8))
+    assert kept.scores == up.scores
     # without the step and the extension: the grid's own minimum, its estimate reused
     flat = cross_validated_lambda(solve, 15 / 0.02 / 8, grid, helpers, LambdaSelectConfig(extend=0, shift_octaves=0))
     assert flat.factors == cfg.factors and flat.factor == flat.minimum == 2.0 and flat.at_edge
@@ -396,7 +400,7 @@ def test_cross_validated_lambda_refuses_bad_settings_and_empty_helpers():
     for bad in ((1.0,), (1.0, 1.0), (0.5, -1.0), (0.5, float("nan"))):
         with pytest.raises(ValidationError):
             LambdaSelectConfig(factors=bad)
-    for bad in (dict(extend=-1), dict(extend=1.5), dict(shift_octaves=float("inf"))):
+    for bad in (dict(extend=-1), dict(extend=1.5), dict(shift_octaves=float("inf")), dict(at_edge="clip")):
         with pytest.raises(ValidationError):
             LambdaSelectConfig(**bad)
     _, main, grid, kern, helpers = _cv_problem(size=48)

@@ -112,11 +112,11 @@ def run(args) -> int:
     session, report = read_session(args.recording, require_gyro=not (args.blind or args.fallback == "blind"))
     if not session.frames:
         raise PhonedeblurError(f"{args.recording}: no frames")
-    lam_why = _cross_lambda(args.lam, session)
+    lam_select, lam_why = _lambda_select(args.lam, session)
     config = PipelineConfig(helpers=args.helpers, sync_mode=args.sync, rectify=args.rectify, align_mode=args.alignment,
                             gamma=args.gamma, align_config=replace(AlignConfig(), detector=args.detector),
                             multi_frame=args.multi_frame,
-                            lambda_select=LambdaSelectConfig() if lam_why else None)
+                            lambda_select=lam_select)
     if args.blind:
         return run_blind(args, session, "requested", _write)
     if dual:
@@ -190,13 +190,16 @@ def run(args) -> int:
     return 0
 
 
-def _cross_lambda(mode: str, session) -> str | None:
-    """Why ``--lambda`` cross-validates λ (``cross``, or ``auto`` with frames decoded from a
-    video), or None for the noise rule."""
+def _lambda_select(mode: str, session) -> tuple:
+    """``(LambdaSelectConfig, why)`` where ``--lambda`` cross-validates λ (``cross``; ``auto``
+    with frames decoded from a video, keeping the rule's λ where the score does not bound it),
+    ``(None, None)`` for the noise rule."""
     video = video_source(session.metadata)
     if mode == "cross":
-        return "--lambda cross"
-    return f"--lambda auto: frames decoded from the video {video}" if mode == "auto" and video else None
+        return LambdaSelectConfig(), "--lambda cross"
+    if mode == "auto" and video:
+        return LambdaSelectConfig(at_edge="rule"), f"--lambda auto: frames decoded from the video {video}"
+    return None, None
 
 
 def _summary(out: str, r) -> dict:
@@ -227,12 +230,17 @@ def _print_summary(results, prepared, report, lam_why: str | None = None) -> Non
         console.print(f"[yellow]λ         {lam_why}, but no usable helper frame: the noise rule's λ was used[/]")
     elif r.lambda_choice is not None:
         ch = r.lambda_choice
-        console.print(f"λ         cross-validated on {ch.helpers} helper(s) ({lam_why}): {ch.lam:.0f} = ×{ch.factor:.3g} "
-                      f"the rule's {ch.lam_rule:.0f} (the held-out score's minimum ×{ch.minimum:g}, stepped "
-                      f"{math.log2(ch.factor / ch.minimum):+g} octave)")
-        if ch.at_edge:
-            console.print(f"[yellow]λ         the held-out score was still falling at the edge of the factors tried "
-                          f"(×{min(ch.factors):g} … ×{max(ch.factors):g}): the kernels may be wrong (check the sync)[/]")
+        edge = (f"the held-out score was still falling at ×{ch.minimum:g}, the edge of the factors tried "
+                f"(×{min(ch.factors):g} … ×{max(ch.factors):g}), so it does not bound λ (wrong kernels? check the sync)")
+        if ch.fallback:
+            console.print(f"[yellow]λ         cross-validated on {ch.helpers} helper(s) ({lam_why}): {edge}; the noise "
+                          f"rule's λ {ch.lam_rule:.0f} was used[/]")
+        else:
+            console.print(f"λ         cross-validated on {ch.helpers} helper(s) ({lam_why}): {ch.lam:.0f} = ×{ch.factor:.3g} "
+                          f"the rule's {ch.lam_rule:.0f} (the held-out score's minimum ×{ch.minimum:g}, stepped "
+                          f"{math.log2(ch.factor / ch.minimum):+g} octave)")
+            if ch.at_edge:
+                console.print(f"[yellow]λ         {edge}[/]")
     if r.helpers:
         t = Table("helper", "seq", "alignment", "inliers", "Δgyro px", "weight", "blur px", "used")
         for h in r.helpers:
