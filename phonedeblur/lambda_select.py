@@ -52,17 +52,18 @@ class LambdaSelectConfig:
     extend : int
         Factors added beyond the grid's edge (at the ratio of its two outermost factors) while
         the score's minimum is at that edge; :attr:`LambdaChoice.at_edge` says when it still is.
+    shift_octaves : float
+        ``log2`` of the step from the score's minimum to the λ used (one more solve unless
+        0). The minimum of ``S`` sat 0–2 octaves below the λ of the best PSNR on H.264 and
+        JPEG 92 sessions (seeds 900–905, where 0.5 was chosen, and 1300–1307): stepped by 0.5 it
+        was within 0.3 dB of the best λ on 41 of 42 (worst 0.43 dB; unstepped 32 of 42, worst
+        0.85 dB; one octave 37 of 42). ``benchmarks/bench_robust.py lam`` and docs/deconvolution.md
+        (with a fresh set through the pipeline).
     at_edge : {"use", "rule"}
         What a minimum still at the edge gives: that factor (stepped) or the rule's λ. A score
         that keeps falling does not bound λ: on the real VideoIMUCapture recording (its sync
-        refused, so the recording's calibration and wrong kernels) it fell to ×1/32; on 1 of 36
+        refused, so the recording's calibration and wrong kernels) it fell to ×1/32; on 1 of 42
         simulator sessions (true kernels) to ×1/32 as well, where it was right.
-    shift_octaves : float
-        ``log2`` of the step from the score's minimum to the λ used (one more solve unless
-        0). The minimum of ``S`` sat 0–1.5 octaves below the λ of the best PSNR on H.264 and
-        JPEG 92 sessions; with 0.5 all 37 sessions of seeds 900–905 and, held out, 1300–1307
-        (H.264 0.25 and 0.1 bit/px, JPEG 92) were within 0.3 dB of the best λ (worst 0.16 dB;
-        with 0: 34 of 37, worst 0.54 dB; with 1: 33 of 37), ``benchmarks/bench_robust.py lam``.
     """
 
     factors: tuple = (1 / 16, 1 / 8, 1 / 4, 1 / 2, 1.0, 2.0)

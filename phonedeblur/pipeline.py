@@ -208,12 +208,14 @@ class PipelineConfig:
     lambda_select : LambdaSelectConfig or None
         Choose the main frame's λ by cross-validation on the helpers: the main frame is
         deconvolved with λ_rule × each of ``factors`` and the λ whose estimate, blurred with
-        each helper's kernels, best predicts that helper's own observation is used for the
-        single- and multi-frame solves (:func:`phonedeblur.lambda_select.cross_validated_lambda`;
-        ``DeblurResult.lambda_choice``). Needs a helper; costs one main-frame solve per
-        factor. ``None`` (default): the rule of ``lambda_per_noise``. On frames decoded from
-        H.264 it came within 0.3 dB of the best λ on 11 of 12 held-out sessions (the rule: 4);
-        on JPEG 92 it was no better than the rule (docs/deconvolution.md).
+        each helper's kernels, best predicts that helper's own observation (stepped half an
+        octave up) is used for the single- and multi-frame solves
+        (:func:`phonedeblur.lambda_select.cross_validated_lambda`; ``DeblurResult.lambda_choice``).
+        Needs a helper; costs 6–7 main-frame solves. ``None`` (default): the rule of
+        ``lambda_per_noise`` (``deblur --lambda auto`` sets it for frames decoded from a video).
+        On frames decoded from H.264 (seeds 1700–1705) it came within 0.3 dB of the best λ on
+        10 of 12 sessions (the rule: 2), the multi-frame result +0.55 / +0.67 dB over the rule's
+        (docs/deconvolution.md).
     ringing_guard : RingingGuardConfig or None
         Blend the main frame's single-frame estimate towards a more regularised one (λ ×
         ``lam_factor``) wherever its extra sharpening does not explain the observation
