@@ -67,6 +67,16 @@ MULTI_MODES = ("penalty", "joint", "select")
 
 #: The helper frames' deconvolution: β ×16 per step (see :attr:`PipelineConfig.helper_deconv`).
 HELPER_DECONV = DeconvConfig(beta_rate=16.0)
+#: The main frame's deconvolution: the tile solver's defaults, except that tiles at the
+#: image border with a kernel half-extent of 12 px or more take the conjugate-gradient
+#: I-step (``DeconvConfig.border_i_step``; docs/speed.md, *CG I-step*).
+MAIN_DECONV = DeconvConfig(border_i_step="cg", border_min_radius_px=12)
+
+#: Smallest noise std (linear units) the pipeline works with. The wavelet MAD of a flat,
+#: noise-free decoded frame is exactly 0 (a clock face through H.264 at 0.1 bit/px, or a
+#: JPEG 95 one), and the residual tests of the guards divide by σ²; such a frame is
+#: deconvolved as if its noise were this (the λ rule's floor too).
+NOISE_STD_MIN = 1e-4
 
 
 @dataclass(frozen=True)
@@ -126,7 +136,11 @@ class PipelineConfig:
     kernels : KernelConfig
         The stage's own defaults (a stage called directly behaves as in the pipeline).
     deconv : DeconvConfig
-        Deconvolution of the main frame (single and multi-frame), the stage's defaults.
+        Deconvolution of the main frame (single and multi-frame). Default
+        :data:`MAIN_DECONV`: the stage's defaults, with the CG I-step at the image border
+        for kernels of half-extent ≥ 12 px (1920×1080, 40 px blur: single frame +0.23 dB;
+        1280×720 single frames, 40 / 80 px: +0.34 / +0.16 dB at ×1.08 / ×1.19 the CPU time;
+        smaller kernels unchanged; docs/speed.md).
     helper_deconv : DeconvConfig or None
         Deconvolution of the helper frames (``None``: the same as ``deconv``). Default
         :data:`HELPER_DECONV`: β grows ×16 per step (3 steps instead of 7): over 8
@@ -202,12 +216,14 @@ class PipelineConfig:
     lambda_select : LambdaSelectConfig or None
         Choose the main frame's λ by cross-validation on the helpers: the main frame is
         deconvolved with λ_rule × each of ``factors`` and the λ whose estimate, blurred with
-        each helper's kernels, best predicts that helper's own observation is used for the
-        single- and multi-frame solves (:func:`phonedeblur.lambda_select.cross_validated_lambda`;
-        ``DeblurResult.lambda_choice``). Needs a helper; costs one main-frame solve per
-        factor. ``None`` (default): the rule of ``lambda_per_noise``. On frames decoded from
-        H.264 it came within 0.3 dB of the best λ on 11 of 12 held-out sessions (the rule: 4);
-        on JPEG 92 it was no better than the rule (docs/deconvolution.md).
+        each helper's kernels, best predicts that helper's own observation (stepped half an
+        octave up) is used for the single- and multi-frame solves
+        (:func:`phonedeblur.lambda_select.cross_validated_lambda`; ``DeblurResult.lambda_choice``).
+        Needs a helper; costs 6–7 main-frame solves. ``None`` (default): the rule of
+        ``lambda_per_noise`` (``deblur --lambda auto`` sets it for frames decoded from a video).
+        On frames decoded from H.264 (seeds 1700–1705) it came within 0.3 dB of the best λ on
+        10 of 12 sessions (the rule: 2), the multi-frame result +0.55 / +0.67 dB over the rule's
+        (docs/deconvolution.md).
     ringing_guard : RingingGuardConfig or None
         Blend the main frame's single-frame estimate towards a more regularised one (λ ×
         ``lam_factor``) wherever its extra sharpening does not explain the observation
@@ -223,7 +239,7 @@ class PipelineConfig:
     lambda_per_noise: float | str | None = "auto"
     lambda_noise_floor: float = 0.008
     kernels: KernelConfig = KernelConfig()
-    deconv: DeconvConfig = DeconvConfig()
+    deconv: DeconvConfig = MAIN_DECONV
     helper_deconv: DeconvConfig | None = HELPER_DECONV
     align_config: AlignConfig = AlignConfig()
     sync_config: SyncConfig | None = None
@@ -447,9 +463,9 @@ def _deconv_config(config: PipelineConfig, noise_std: float, frame: Frame, *, he
             raise ValidationError("PipelineConfig.lambda_per_noise='measured' needs the frame's measured noise level")
         return replace(base, lam=LAMBDA_COEF / max(float(noise_level), config.lambda_noise_floor))
     if config.lambda_per_noise == "auto":
-        lam = min(lambda_per_noise_for(frame.jpeg_quality) / max(noise_std, 1e-4), LAMBDA_COEF / config.lambda_noise_floor)
+        lam = min(lambda_per_noise_for(frame.jpeg_quality) / max(noise_std, NOISE_STD_MIN), LAMBDA_COEF / config.lambda_noise_floor)
     else:
-        lam = float(config.lambda_per_noise) / max(noise_std, 1e-4)
+        lam = float(config.lambda_per_noise) / max(noise_std, NOISE_STD_MIN)
     return replace(base, lam=lam)
 
 
@@ -502,7 +518,7 @@ def _single(session, index, track, K, cal, config, job: Job, *, grid=None, noise
         with job.stage("rectify"):
             lin, observed = _rectify(lin, track, K, f, cal, config.rectify)
     if noise_std is None:
-        noise_std = estimate_noise_std(lin)
+        noise_std = max(estimate_noise_std(lin), NOISE_STD_MIN)
     dc = _deconv_config(config, noise_std, f, helper=grid is not None, noise_level=level)
     clipped = None if config.saturation is None else saturation_weight(lin, config.saturation,
                                                                              kernel_radius_px=kernel_radius(tk.kernels))
@@ -793,5 +809,5 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
 
 __all__ = [
     "ALIGN_MODES", "DeblurResult", "MULTI_MODES", "HelperRecord", "LAMBDA_PER_NOISE_BY_JPEG", "PipelineConfig",
-    "RECTIFY_MODES", "SYNC_MODES", "HELPER_DECONV", "choose_frame", "choose_helpers", "deblur_frame", "lambda_per_noise_for",
+    "RECTIFY_MODES", "SYNC_MODES", "HELPER_DECONV", "MAIN_DECONV", "choose_frame", "choose_helpers", "deblur_frame", "lambda_per_noise_for",
 ]
