@@ -75,6 +75,12 @@ HELPER_DECONV = DeconvConfig(beta_rate=16.0)
 #: I-step (``DeconvConfig.border_i_step``; docs/speed.md, *CG I-step*).
 MAIN_DECONV = DeconvConfig(border_i_step="cg", border_min_radius_px=12)
 
+#: Smallest noise std (linear units) the pipeline works with. The wavelet MAD of a flat,
+#: noise-free decoded frame is exactly 0 (a clock face through H.264 at 0.1 bit/px, or a
+#: JPEG 95 one), and the residual tests of the guards divide by σ²; such a frame is
+#: deconvolved as if its noise were this (the λ rule's floor too).
+NOISE_STD_MIN = 1e-4
+
 
 @dataclass(frozen=True)
 class PipelineConfig:
@@ -215,12 +221,14 @@ class PipelineConfig:
     lambda_select : LambdaSelectConfig or None
         Choose the main frame's λ by cross-validation on the helpers: the main frame is
         deconvolved with λ_rule × each of ``factors`` and the λ whose estimate, blurred with
-        each helper's kernels, best predicts that helper's own observation is used for the
-        single- and multi-frame solves (:func:`phonedeblur.lambda_select.cross_validated_lambda`;
-        ``DeblurResult.lambda_choice``). Needs a helper; costs one main-frame solve per
-        factor. ``None`` (default): the rule of ``lambda_per_noise``. On frames decoded from
-        H.264 it came within 0.3 dB of the best λ on 11 of 12 held-out sessions (the rule: 4);
-        on JPEG 92 it was no better than the rule (docs/deconvolution.md).
+        each helper's kernels, best predicts that helper's own observation (stepped half an
+        octave up) is used for the single- and multi-frame solves
+        (:func:`phonedeblur.lambda_select.cross_validated_lambda`; ``DeblurResult.lambda_choice``).
+        Needs a helper; costs 6–7 main-frame solves. ``None`` (default): the rule of
+        ``lambda_per_noise`` (``deblur --lambda auto`` sets it for frames decoded from a video).
+        On frames decoded from H.264 (seeds 1700–1705) it came within 0.3 dB of the best λ on
+        10 of 12 sessions (the rule: 2), the multi-frame result +0.55 / +0.67 dB over the rule's
+        (docs/deconvolution.md).
     ringing_guard : RingingGuardConfig or None
         Blend the main frame's single-frame estimate towards a more regularised one (λ ×
         ``lam_factor``) wherever its extra sharpening does not explain the observation
@@ -460,9 +468,9 @@ def _deconv_config(config: PipelineConfig, noise_std: float, frame: Frame, *, he
             raise ValidationError("PipelineConfig.lambda_per_noise='measured' needs the frame's measured noise level")
         return replace(base, lam=LAMBDA_COEF / max(float(noise_level), config.lambda_noise_floor))
     if config.lambda_per_noise == "auto":
-        lam = min(lambda_per_noise_for(frame.jpeg_quality) / max(noise_std, 1e-4), LAMBDA_COEF / config.lambda_noise_floor)
+        lam = min(lambda_per_noise_for(frame.jpeg_quality) / max(noise_std, NOISE_STD_MIN), LAMBDA_COEF / config.lambda_noise_floor)
     else:
-        lam = float(config.lambda_per_noise) / max(noise_std, 1e-4)
+        lam = float(config.lambda_per_noise) / max(noise_std, NOISE_STD_MIN)
     return replace(base, lam=lam)
 
 
@@ -515,7 +523,7 @@ def _single(session, index, track, K, cal, config, job: Job, *, grid=None, noise
         with job.stage("rectify"):
             lin, observed = _rectify(lin, track, K, f, cal, config.rectify)
     if noise_std is None:
-        noise_std = estimate_noise_std(lin)
+        noise_std = max(estimate_noise_std(lin), NOISE_STD_MIN)
     dc = _deconv_config(config, noise_std, f, helper=grid is not None, noise_level=level)
     clipped = None if config.saturation is None else saturation_weight(lin, config.saturation,
                                                                              kernel_radius_px=kernel_radius(tk.kernels))
