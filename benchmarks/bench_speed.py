@@ -230,11 +230,12 @@ def pixel_table(args):
 def reference_config() -> PipelineConfig:
     """The pipeline as it was before issue 18 (the tile solver's reference settings): no
     warm start, every tile of a frame with clipped pixels saturated, the helpers' too
-    (``per_tile=False``, ``helpers=True``), the MM I-step at the image border too."""
+    (``per_tile=False``, ``helpers=True``) and with all their alternations in the warm-started
+    multi-frame solve (``warm_inner_iters=None``), the MM I-step at the image border too."""
     base = PipelineConfig()
     old = dict(warm_start_betas=0, margin_in_overlap=False, border_i_step="mm")
     return replace(base, deconv=replace(base.deconv, **old), helper_deconv=replace(base.helper_deconv, **old),
-                   saturation=replace(base.saturation, per_tile=False, helpers=True))
+                   saturation=replace(base.saturation, per_tile=False, helpers=True, warm_inner_iters=None))
 
 
 def variant_config(args) -> PipelineConfig:
@@ -248,6 +249,8 @@ def variant_config(args) -> PipelineConfig:
         new = replace(new, saturation=replace(new.saturation, helpers=True))
     if getattr(args, "border_i_step", ""):
         new = replace(new, deconv=replace(new.deconv, border_i_step=args.border_i_step))
+    if getattr(args, "sat_warm_iters", None) is not None:
+        new = replace(new, saturation=replace(new.saturation, warm_inner_iters=args.sat_warm_iters or None))
     if getattr(args, "cg_iters", None) is not None:
         new = replace(new, deconv=replace(new.deconv, cg_iters=args.cg_iters))
     if getattr(args, "border_min_radius", None) is not None:
@@ -357,6 +360,8 @@ def main():
                    help="targets/compare/sessions: the defaults with PipelineConfig.deconv.border_i_step set to this")
     p.add_argument("--border-min-radius", type=int, default=None,
                    help="targets/compare/sessions/blur/pixels: PipelineConfig.deconv.border_min_radius_px")
+    p.add_argument("--sat-warm-iters", type=int, default=None,
+                   help="as --border-min-radius: PipelineConfig.saturation.warm_inner_iters (0: None)")
     p.add_argument("--cg-iters", type=int, default=None, help="as --border-min-radius: PipelineConfig.deconv.cg_iters")
     p.add_argument("--helper-border-i-step", default="", choices=["", "mm", "cg"],
                    help="targets/compare/sessions: the defaults with PipelineConfig.helper_deconv.border_i_step set to this")

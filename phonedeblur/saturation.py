@@ -82,6 +82,14 @@ class SaturationConfig:
         deliberately short, ``PipelineConfig.helper_deconv``). Measured in docs/speed.md,
         *Helpers*: on 6 sessions with clipping in every tile the final image +0.26 to
         +3.2 dB at ×0.6 the CPU time, on two with a few clipped tiles −0.05 / −0.07 dB.
+    warm_inner_iters : int or None
+        Alternations per β of the saturated tiles in a warm-started (multi-frame) solve,
+        which starts from the single-frame estimate that already took ``inner_iters``
+        (``DeconvConfig.warm_inner_iters``); None: ``inner_iters`` (the behaviour before).
+        4 (chosen on the 960×540 20 px case among 16, 8, 4, 1), on 6 standard sessions
+        brightened ×1.6 (clipping in every tile) and the 1080p case brightened alike: final
+        image −0.001…+0.354 dB (mean +0.078), CPU time ×0.71–0.90; 1 swung −1.0…+1.2 dB.
+        Measured in docs/speed.md, *Warm-started saturated tiles*.
     depth : float
         Clipped pixels farther than ``depth`` × the kernel radius from every unclipped pixel
         stay data (:func:`saturation_weight`). 2 measured as good as no limit on the
@@ -95,6 +103,7 @@ class SaturationConfig:
     depth: float = 2.0
     per_tile: bool = True
     helpers: bool = False
+    warm_inner_iters: int | None = 4
 
     def __post_init__(self):
         if not 0.0 < self.threshold <= 1.0:
@@ -107,6 +116,8 @@ class SaturationConfig:
             raise ValidationError(f"SaturationConfig.depth must be > 0, got {self.depth}")
         if self.inner_iters < 1:
             raise ValidationError(f"SaturationConfig.inner_iters must be >= 1, got {self.inner_iters}")
+        if self.warm_inner_iters is not None and self.warm_inner_iters < 1:
+            raise ValidationError(f"SaturationConfig.warm_inner_iters must be >= 1 or None, got {self.warm_inner_iters}")
 
 
 def clipped_pixels(linear: np.ndarray, threshold: float = SaturationConfig.threshold) -> np.ndarray:
@@ -169,11 +180,13 @@ def combine_weights(*weights) -> np.ndarray | None:
 def saturated_config(config: DeconvConfig, saturation: SaturationConfig = SaturationConfig()) -> DeconvConfig:
     """``config`` with at least ``saturation.inner_iters`` alternations per β (for a solve
     whose data weight excludes clipped pixels; the momentum is then capped at 1 by the solver
-    at repeated β), each with the majorise–minimise I-step (``i_step="mm"``, also at the
-    image border: a conjugate-gradient I-step with the frame's alternations lost −10 dB near
-    the highlights of ``benchmarks/bench_robust.py saturation``, docs/speed.md)."""
+    at repeated β; a warm-started solve ``saturation.warm_inner_iters``), each with the
+    majorise–minimise I-step (``i_step="mm"``, also at the
+    image border: three conjugate-gradient steps per I-step with one alternation per β
+    instead lost 7.5 dB near the highlights of ``benchmarks/bench_robust.py saturation``,
+    docs/speed.md)."""
     return replace(config, inner_iters=max(int(config.inner_iters), int(saturation.inner_iters)),
-                   i_step="mm", border_i_step="mm")
+                   i_step="mm", border_i_step="mm", warm_inner_iters=saturation.warm_inner_iters)
 
 
 def deconvolve_saturated(blurred: np.ndarray, kernel: np.ndarray, config: DeconvConfig = DeconvConfig(), *,

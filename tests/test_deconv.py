@@ -548,8 +548,8 @@ def test_hole_args_of_the_pipeline_follow_the_saturation_switches():
 @pytest.mark.parametrize("with_mask", [False, True])
 def test_cg_i_step_solves_the_masked_quadratic_that_mm_converges_to(monkeypatch, with_mask):
     """With the w-step held at w = 0 the alternations only repeat the I-step: majorise–minimise
-    then converges (slowly) to the masked quadratic's minimiser, and the conjugate gradients
-    must reach the same point in far fewer transforms (band and holes alike)."""
+    then converges (slowly: 2000 steps) to the masked quadratic's minimiser, and the conjugate
+    gradients must reach the same point in far fewer transforms (band and holes alike)."""
     rng = np.random.default_rng(3)
     k = motion_kernel(7, rng)
     truth, obs = physical_case((40, 48), k, 0.01, rng)
@@ -558,13 +558,13 @@ def test_cg_i_step_solves_the_masked_quadratic_that_mm_converges_to(monkeypatch,
         mask = np.ones(obs.shape, np.float32)
         mask[10:20, 12:30] = 0
     monkeypatch.setattr(Solver, "_pixel_step", lambda self, I, D, *a, **kw: D.fill(0.0))
-    base = dict(beta0=256.0, beta_max=256.0, workers=1)
+    base = dict(beta0=1024.0, beta_max=1024.0, workers=1)
     mm, mm_half = (deconvolve(obs, k, DeconvConfig(inner_iters=n, **base), noise_std=0.01, data_mask=mask)
-                   for n in (6000, 3000))
+                   for n in (2000, 1000))
     assert np.abs(mm - mm_half).max() < 1e-4               # the reference has converged
     st = {}
     cg = deconvolve(obs, k, DeconvConfig(i_step="cg", cg_iters=40, **base), noise_std=0.01, data_mask=mask, stats=st)
-    assert np.abs(cg - mm).max() < 1e-4, np.abs(cg - mm).max()
+    assert np.abs(cg - mm).max() < 1e-5, np.abs(cg - mm).max()
     assert st["n_fft"] + st["n_ifft"] < 100
     short = deconvolve(obs, k, DeconvConfig(i_step="cg", cg_iters=3, **base), noise_std=0.01, data_mask=mask)
     assert np.abs(short - mm).max() > 1e-3                 # so the comparison can fail
@@ -596,3 +596,29 @@ def test_border_cg_changes_only_tiles_at_the_image_border_and_improves_them():
     for bad in (dict(i_step="x"), dict(border_i_step="fft"), dict(cg_iters=0), dict(border_min_radius_px=-1)):
         with pytest.raises(ValidationError):
             DeconvConfig(**bad)
+
+
+def test_warm_inner_iters_sets_the_alternations_of_a_warm_started_solve():
+    """``warm_inner_iters``: the β values left after the warm start's skip, each that many
+    times: with 1 the saturated settings' warm-started solve is exactly the one-alternation
+    solve, with ``inner_iters`` (or None) exactly the solve before; a cold solve ignores it."""
+    from dataclasses import replace
+
+    from phonedeblur.saturation import SaturationConfig, saturated_config
+
+    rng = np.random.default_rng(12)
+    truth, obs, k, helpers, mus = _multi_case(rng, (64, 72))
+    single = deconvolve(obs, k, noise_std=0.01)
+    kw = dict(helpers=helpers, helper_weights=mus, main_estimate=single, noise_std=0.01)
+    sat = DeconvConfig(inner_iters=4)
+    one = deconvolve(obs, k, DeconvConfig(), **kw)
+    four = deconvolve(obs, k, sat, **kw)
+    assert not np.array_equal(one, four)
+    np.testing.assert_array_equal(deconvolve(obs, k, replace(sat, warm_inner_iters=1), **kw), one)
+    np.testing.assert_array_equal(deconvolve(obs, k, replace(sat, warm_inner_iters=4), **kw), four)
+    cold = deconvolve(obs, k, sat, noise_std=0.01)
+    np.testing.assert_array_equal(deconvolve(obs, k, replace(sat, warm_inner_iters=1), noise_std=0.01), cold)
+    assert saturated_config(DeconvConfig(), SaturationConfig(warm_inner_iters=3)).warm_inner_iters == 3
+    for bad in (lambda: DeconvConfig(warm_inner_iters=0), lambda: SaturationConfig(warm_inner_iters=0)):
+        with pytest.raises(ValidationError, match="warm_inner_iters"):
+            bad()

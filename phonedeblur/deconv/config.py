@@ -61,6 +61,10 @@ class DeconvConfig:
         sessions and a 960×540 one with 20 px blur, CPU time of the whole pipeline ×0.94
         (noisy); 3 lost −0.03 dB (worst −0.075), 4 −0.11 dB
         (``benchmarks/bench_speed.py compare --sessions 6 --only 1080p --quick``).
+    warm_inner_iters : int or None
+        Alternations per β of a warm-started solve (one given the single-frame estimate,
+        see ``warm_start_betas``); None: ``inner_iters``. The pipeline's saturated tiles
+        set it from ``SaturationConfig.warm_inner_iters``.
     margin_in_overlap : bool
         :func:`deconvolve_tiles`: each tile is solved on its extent (core + blending
         overlap) enlarged by a data margin of the kernel radius + ``pad_px``; True counts
@@ -113,6 +117,7 @@ class DeconvConfig:
     tile_threads: int | None = None
     boundary_momentum: float = 1.5
     warm_start_betas: int = 2
+    warm_inner_iters: int | None = None
     margin_in_overlap: bool = False
     i_step: str = "mm"
     cg_iters: int = 1
@@ -127,6 +132,8 @@ class DeconvConfig:
         if not (self.beta0 > 0 and self.beta_rate > 1 and self.beta_max >= self.beta0):
             raise ValidationError(f"DeconvConfig beta schedule invalid: beta0={self.beta0}, "
                                   f"beta_rate={self.beta_rate}, beta_max={self.beta_max}")
+        if self.warm_inner_iters is not None and self.warm_inner_iters < 1:
+            raise ValidationError(f"DeconvConfig.warm_inner_iters must be >= 1 or None, got {self.warm_inner_iters}")
         if self.warm_start_betas < 0:
             raise ValidationError(f"DeconvConfig.warm_start_betas must be >= 0, got {self.warm_start_betas}")
         if self.inner_iters < 1 or self.pad_px < 0 or self.mu < 0:

@@ -165,7 +165,8 @@ class Solver:
         ``init``: ``(C, H, W)`` starting estimate (e.g. the single-frame result before a
         multi-frame solve): the continuation then starts there and skips its first
         ``config.warm_start_betas`` β values (× ``inner_iters`` alternations; at least
-        one alternation remains).
+        one alternation remains); the others take ``config.warm_inner_iters``
+        alternations each where that is set.
         ``observations``: the helpers' joint data terms, an :class:`ObservationTerms` of
         this solver (module docstring, *Joint data terms*), or None.
 
@@ -182,7 +183,12 @@ class Solver:
         betas = self.betas
         if init is not None:
             I = self.embed(init, "edge")
-            betas = betas[min(cfg.warm_start_betas * cfg.inner_iters, len(betas) - 1):]
+            if cfg.warm_inner_iters is None or cfg.warm_inner_iters == cfg.inner_iters:
+                betas = betas[min(cfg.warm_start_betas * cfg.inner_iters, len(betas) - 1):]
+            else:                       # the β values after the skipped ones, each warm_inner_iters times
+                values = betas[::cfg.inner_iters]
+                values = values[min(cfg.warm_start_betas, len(values) - 1):]
+                betas = [b for b in values for _ in range(cfg.warm_inner_iters)]
         if comp is not None:
             Bz = self.embed(B, "zero")
             if getattr(comp, "unobserved", None) is not None:
