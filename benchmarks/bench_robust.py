@@ -421,6 +421,7 @@ def cmd_calib(args):
 
     from bench_multi import strong_session
 
+    from phonedeblur.blind.compare import aligned_psnr
     from phonedeblur.metrics import psnr
     from phonedeblur.pipeline import PipelineConfig, deblur_frame
     from phonedeblur.refine import RefineConfig
@@ -453,12 +454,16 @@ def cmd_calib(args):
             outs[name] = o
         r = [psnr(outs[n].single_image, ref) for n in ("t", "p")] + [psnr(outs[n].image, ref) for n in ("t", "p")] + \
             [psnr(outs[n].single_image, ref) for n in ("tr", "pr")] + [psnr(outs[n].image, ref) for n in ("tr", "pr")]
+        # the same after undoing a global sub-pixel shift (16 px border for both): a td error
+        # moves the latent's reference time, i.e. shifts a sharp result
+        ra = [aligned_psnr(getattr(outs[n], a_), ref, border_px=16)[0]
+              for a_ in ("single_image", "image") for n in ("t", "p", "pr")]
         pr, tr = outs["pr"].refinement, outs["tr"].refinement
         c1 = outs["pr"].calibration
         err = (100 * (c1.focal_px / true.focal_px - 1), (c1.td_ns - true.td_ns) / 1e6, (c1.readout_ns - true.readout_ns) / 1e6)
         mv = tr.moved if tr is not None and tr.accepted else {"focal_pct": 0.0, "td_ms": 0.0, "readout_ms": 0.0}
         t_ref = np.mean([x.seconds for x in (pr, tr) if x is not None]) if (pr or tr) else float("nan")
-        rows.append(dict(r=r, err0=(100 * d["focal"], d["td_ms"], d["readout_ms"]), err1=err, t_ref=t_ref,
+        rows.append(dict(r=r, ra=ra, err0=(100 * d["focal"], d["td_ms"], d["readout_ms"]), err1=err, t_ref=t_ref,
                          t_pipe=float(np.mean(tm[:2]))))
         print(f"{info['name']:24s} {float(outs['t'].kernels.blurriness.mean()):5.1f} {100 * d['focal']:+6.1f} "
               f"{d['td_ms']:+6.1f} {d['readout_ms']:+6.1f} | " + " ".join(f"{v:6.2f}" for v in r[:4]) +
@@ -475,6 +480,10 @@ def cmd_calib(args):
     print(f"  perturbed, no refinement:    single {loss(0, 1)}, multi {loss(2, 3)}")
     print(f"  perturbed, refined:          single {loss(0, 5)}, multi {loss(2, 7)}")
     print(f"  true, refined (cost):        single {loss(0, 4)}, multi {loss(2, 6)}")
+    b = np.array([x["ra"] for x in rows])
+    da = lambda i, j: f"mean {(b[:, i] - b[:, j]).mean():+.2f} dB (worst {(b[:, i] - b[:, j]).max():+.2f})"  # noqa: E731
+    print(f"  after a global sub-pixel shift (aligned PSNR, 16 px border): perturbed single {da(0, 1)}, multi {da(3, 4)}; "
+          f"perturbed refined single {da(0, 2)}, multi {da(3, 5)}")
     e0 = np.abs([x["err0"] for x in rows])
     e1 = np.abs([x["err1"] for x in rows])
     print(f"  |calibration error| mean before -> after refinement: focal {e0[:, 0].mean():.2f} -> {e1[:, 0].mean():.2f} %, "

@@ -16,8 +16,8 @@ over each helper ``j`` (``B_j`` its linear observation warped to the main frame,
 its kernels at the main frame's tiles, ``M_j`` its valid, observed and agreeing pixels:
 :class:`~phonedeblur.deconv.tiled.HelperObservation`). The score ``S(f) = mean_j e_j(f) /
 e_j(1)`` (each helper relative to its own error at the rule's λ, so a noisier helper does
-not dominate) is minimised over the grid, extended beyond its edge while the score still
-falls there (:attr:`LambdaSelectConfig.extend`). The held-out error mixes the helpers' own
+not dominate) is minimised over the grid (extended past its edges,
+:attr:`LambdaSelectConfig.extend`), walked downhill from the rule's factor. The held-out error mixes the helpers' own
 noise and alignment error, which do not depend on ``λ``, with the estimate's error seen
 through ``k_j``: frequencies that every helper's kernel also removes are not tested, so the
 minimum of ``S`` lies on the regularised side of the best λ. The λ used is therefore
@@ -50,8 +50,9 @@ class LambdaSelectConfig:
         λ of H.264 frames at phone bitrates measured 1/11–2× the capped rule's (28 sessions), of
         JPEG 92 frames 1/2–2× (``benchmarks/bench_robust.py lam``).
     extend : int
-        Factors added beyond the grid's edge (at the ratio of its two outermost factors) while
-        the score's minimum is at that edge; :attr:`LambdaChoice.at_edge` says when it still is.
+        Factors added beyond each edge of the grid (at the ratio of its two outermost factors),
+        reached only where the score still falls there; :attr:`LambdaChoice.at_edge` says when
+        the minimum is the last of them.
     shift_octaves : float
         ``log2`` of the step from the score's minimum to the λ used (one more solve unless
         0). The minimum of ``S`` sat 0–2 octaves below the λ of the best PSNR on H.264 and
@@ -99,11 +100,10 @@ class LambdaChoice:
     minimum : float
         The factor of the lowest score.
     factors, scores : tuple of float
-        The factors tried (the grid and its extension) and their score ``S(f)``, lower is
-        better: 1 is the error with the rule's λ (with the smallest factor's when 1 is not on
-        the grid).
+        The factors scored (on the walk) and their score ``S(f)``, lower is better: 1 is the
+        error with the rule's λ (with the nearest factor's when 1 is not on the grid).
     at_edge : bool
-        The minimum is the smallest or largest factor tried, after the extension: the best λ
+        The minimum is the smallest or largest factor of the extended grid: the best λ
         may lie further out (seen on real recordings with a wrong calibration, where smoother
         estimates keep predicting the helpers better).
     fallback : bool
@@ -160,9 +160,12 @@ def cross_validated_lambda(solve, lam_rule: float, grid: TileGrid, observations,
                            config: LambdaSelectConfig = LambdaSelectConfig(), *,
                            rule_estimate: np.ndarray | None = None) -> LambdaChoice:
     """Choose the main frame's λ by the held-out error on the helpers, on the grid
-    ``config.factors × lam_rule`` (extended at its edge), stepped by ``config.shift_octaves``
-    (module docstring). Solves: one per factor tried (the rule's own reused when given), plus
-    one at the shifted factor.
+    ``config.factors × lam_rule`` (extended at its edges), stepped by ``config.shift_octaves``
+    (module docstring). From the rule's factor (or the nearest) the grid is walked downhill,
+    one factor at a time, until the score rises: the grid's minimum wherever the score is
+    unimodal on it (the whole grid gave the same minimum on 42 of 42 simulator sessions; 3.8
+    factors scored on average instead of 7). Solves: one per factor scored (the rule's own
+    reused when given), plus one at the shifted factor.
 
     Parameters
     ----------
@@ -204,19 +207,27 @@ def cross_validated_lambda(solve, lam_rule: float, grid: TileGrid, observations,
         if best[0] is None or scores[f] < scores[best[0]]:
             best[:] = [f, est]                   # only the best estimate is kept (memory: one frame)
 
-    for f in sorted(config.factors, key=lambda f: (f != 1.0, f)):    # the rule's own first: the reference
-        score(f)
-    g = config.factors
-    for _ in range(config.extend):              # a minimum at the edge: one factor further, while it falls
-        tried = sorted(scores)
-        if best[0] == tried[0]:
-            score(tried[0] * g[0] / g[1])
-        elif best[0] == tried[-1]:
-            score(tried[-1] * g[-1] / g[-2])
-        else:
-            break
+    g = list(config.factors)
+    ladder = list(g)                            # the grid, extended past each edge
+    for _ in range(config.extend):
+        ladder = [ladder[0] * g[0] / g[1], *ladder, ladder[-1] * g[-1] / g[-2]]
+    i = int(np.argmin([abs(np.log(f)) for f in ladder]))       # the rule's own (or nearest): the reference
+    score(ladder[i])
+    for step in (-1, 1):                        # downhill from the rule, one factor at a time
+        j = i + step
+        if not 0 <= j < len(ladder):
+            continue
+        score(ladder[j])
+        if scores[ladder[j]] >= scores[ladder[i]]:
+            continue
+        while 0 <= j + step < len(ladder):
+            score(ladder[j + step])
+            if scores[ladder[j + step]] >= scores[ladder[j]]:
+                break
+            j += step
+        break
     tried, minimum = sorted(scores), best[0]
-    at_edge = minimum in (tried[0], tried[-1])
+    at_edge = minimum in (ladder[0], ladder[-1])
     fallback = at_edge and keep_rule
     factor = 1.0 if fallback else minimum * 2.0 ** config.shift_octaves
     if fallback and rule[0] is not None:

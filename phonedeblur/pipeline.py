@@ -224,7 +224,7 @@ class PipelineConfig:
         each helper's kernels, best predicts that helper's own observation (stepped half an
         octave up) is used for the single- and multi-frame solves
         (:func:`phonedeblur.lambda_select.cross_validated_lambda`; ``DeblurResult.lambda_choice``).
-        Needs a helper; costs 6–7 main-frame solves. ``None`` (default): the rule of
+        Needs a helper; costs 3–5 main-frame solves. ``None`` (default): the rule of
         ``lambda_per_noise`` (``deblur --lambda auto`` sets it for frames decoded from a video).
         On frames decoded from H.264 (seeds 1700–1705) it came within 0.3 dB of the best λ on
         10 of 12 sessions (the rule: 2), the multi-frame result +0.55 / +0.67 dB over the rule's

@@ -226,7 +226,7 @@ def test_deblur_lambda_cross_reports_its_choice_or_says_it_had_no_helper(small_r
     assert main(base + ["--helpers", "1", "--json"]) == 0
     ch = json.loads(capsys.readouterr().out)["lambda_choice"]
     assert ch["helpers"] >= 1 and ch["lam"] == pytest.approx(ch["factor"] * ch["lam_rule"])
-    assert len(ch["scores"]) == len(ch["factors"]) in (6, 7) and ch["minimum"] in ch["factors"]
+    assert len(ch["scores"]) == len(ch["factors"]) >= 2 and ch["minimum"] in ch["factors"]
     assert main(base + ["--helpers", "1", "--force"]) == 0
     text = capsys.readouterr().out
     assert f"×{ch['minimum']:g}" in text and (("the edge of the factors tried" in text) == ch["at_edge"])

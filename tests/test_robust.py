@@ -381,17 +381,19 @@ def test_cross_validated_lambda_recovers_from_a_rule_that_trusts_the_data_too_mu
     assert np.array_equal(ch.estimate, solve(ch.lam))
     assert ch.scores[ch.factors.index(1.0)] == pytest.approx(1.0)
     assert ch.scores[ch.factors.index(ch.minimum)] == min(ch.scores)
-    # the other way: λ 8× too small (over-smoothed) → the largest factor of the grid, then
+    # the walk scored the rule's factor and went down only while the score fell
+    assert ch.factors[-1] <= 2.0 and ch.factors.index(ch.minimum) in (0, 1), ch.summary()
+    # the other way: λ 8× too small (over-smoothed) → up the grid to its largest factor, then
     # one octave beyond it (extend=1), where the score still falls: at the edge, and said so
     up = cross_validated_lambda(solve, 15 / 0.02 / 8, grid, helpers, cfg)
-    assert up.factors == (*cfg.factors, 4.0) and up.minimum == 4.0 and up.at_edge and not up.fallback, up.summary()
+    assert up.factors == (0.5, 1.0, 2.0, 4.0) and up.minimum == 4.0 and up.at_edge and not up.fallback, up.summary()
     # ... or, asked to keep the rule where the score does not bound λ, the rule's own estimate
     kept = cross_validated_lambda(solve, 15 / 0.02 / 8, grid, helpers, replace(cfg, at_edge="rule"))
     assert kept.fallback and kept.factor == 1.0 and np.array_equal(kept.estimate, solve(15 / 0.02 / 8))
     assert kept.scores == up.scores
     # without the step and the extension: the grid's own minimum, its estimate reused
     flat = cross_validated_lambda(solve, 15 / 0.02 / 8, grid, helpers, LambdaSelectConfig(extend=0, shift_octaves=0))
-    assert flat.factors == cfg.factors and flat.factor == flat.minimum == 2.0 and flat.at_edge
+    assert flat.factors == (0.5, 1.0, 2.0) and flat.factor == flat.minimum == 2.0 and flat.at_edge
 
 
 def test_cross_validated_lambda_refuses_bad_settings_and_empty_helpers():

@@ -55,7 +55,7 @@ def add_parser(sub) -> None:
     p.add_argument("--gamma", type=number(0, 10, open_lo=True), default=2.2, help="camera response gamma (1: linear)")
     p.add_argument("--lambda", dest="lam", choices=("auto", "rule", "cross"), default="auto",
                    help="the main frame's data weight λ: from the noise rule, or cross-validated on the helpers "
-                        "(6–7 more main-frame solves; the noise rule misreads frames decoded from video); auto "
+                        "(3–5 more main-frame solves; the noise rule misreads frames decoded from video); auto "
                         "(default): cross-validated when the importer recorded that the frames came from a video")
     p.add_argument("--single-out", help="also write the single-frame result here")
     p.add_argument("--video", metavar="OUT.mp4",
