@@ -227,7 +227,7 @@ class PipelineConfig:
         Needs a helper; costs 3–5 main-frame solves. ``None`` (default): the rule of
         ``lambda_per_noise`` (``deblur --lambda auto`` sets it for frames decoded from a video).
         On frames decoded from H.264 (seeds 1700–1705) it came within 0.3 dB of the best λ on
-        10 of 12 sessions (the rule: 2), the multi-frame result +0.55 / +0.67 dB over the rule's
+        10 of 12 sessions (the rule: 2), the multi-frame result +0.62 / +0.72 dB over the rule's
         (docs/deconvolution.md).
     ringing_guard : RingingGuardConfig or None
         Blend the main frame's single-frame estimate towards a more regularised one (λ ×
