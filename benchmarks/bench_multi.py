@@ -22,9 +22,12 @@ on every session and the mean gain.
 ``align``: every helper of every session: its blur extent, the corner error
 (:func:`phonedeblur.align.corner_error_px`, mean of the four corners, against the
 noise-free truth gyro's homography) of the gyro homography, of the feature homography on
-the deblurred pair (when one was found and accepted), and of the photometric refinement
-(:func:`phonedeblur.align.refine_helper`) with its measured σ; summarised for helpers with
-40–100 px blur. ``--perturb-td-ms`` deblurs with a wrong ``td`` (the gyro prior is then off
+the deblurred pair (when one was found and accepted), of the photometric refinement
+(:func:`phonedeblur.align.refine_helper`: the main estimate re-blurred with the helper's
+kernels) and of the cross-blurred one (:func:`phonedeblur.align.refine_cross`: each
+observation blurred with the other frame's kernels), each with its measured σ, both with the
+correction restricted to a camera rotation (``K``; ``--free-corners``: all eight corner
+coordinates); summarised for helpers with 20–40 and 40–100 px blur. ``--perturb-td-ms`` deblurs with a wrong ``td`` (the gyro prior is then off
 by pixels) to show what the refinement corrects.
 ``video``: every frame of a session deblurred (each with up to 4 helpers); flicker =
 mean over consecutive frames of the mean absolute difference of the outputs, against the
@@ -34,15 +37,16 @@ per frame of single and multi.
 with 4 helpers, the penalty (``multi_frame="penalty"``) against the joint solve
 (``"joint"``) and the choice between them (``"select"``), alternating ``--repeat`` times in the same run; stage times of the last run
 of each. Timings on a loaded machine are noisy: compare the ratio.
-``quality --joint`` / ``--select``: the ``before`` columns are the penalty (today's
-default), ``now`` the joint solve / the per-region choice between the joint solve and the
-penalty (``multi_frame="select"``, :func:`phonedeblur.guard.select_joint`); with
-``--skip-before`` that mode alone. ``joint%``: the share of the frame the choice took from
-the joint solve.
+``quality --joint`` / ``--select``: the ``before`` columns are the penalty (the default
+before session 17), ``now`` the joint solve / the per-region choice between the joint solve
+and the penalty (``multi_frame="select"``, :func:`phonedeblur.guard.select_joint`, the
+default since session 17); with ``--skip-before`` that mode alone. ``joint%``: the share of
+the frame the choice took from the joint solve. ``--penalty`` (quality, video): ``now`` is
+the penalty alone.
 ``real``: the real recordings with the recording's calibration: sharpness (p99 edge
 slope, :func:`phonedeblur.metrics.sharpness`) of blurred, single, multi (before issue #19,
-the previous default without the helper consistency check, now, and the joint solve;
-``--joint``: now and joint only), what the guard gave
+the penalty without the helper consistency check, the penalty, the joint solve and now, the
+default ``"select"``; ``--joint``: the last three; ``--select``: the penalty and now), what the guard gave
 back and the main frame's own share of the multi-frame penalty (``--skip-before``: not
 the first).
 """
@@ -66,17 +70,20 @@ SCENES = ["rocket", "chelsea", "camera", "immunohistochemistry", "coins", "hubbl
 
 #: The pipeline before issue #19: features on deblurred frames whatever their blur, no guard.
 BEFORE = PipelineConfig(align_config=replace(PipelineConfig().align_config, max_deblurred_blur_px=1e9), guard=None,
-                        helper_check=None)
-#: The default now (blur gate on features, helper consistency check, consistency guard).
+                        helper_check=None, multi_frame="penalty")
+#: The default now (blur gate on features, helper consistency check, consistency guard, and
+#: since session 17 ``multi_frame="select"``).
 NOW = PipelineConfig()
+#: The penalty alone (seed 001's multi-frame term; the default before session 17).
+PENALTY = PipelineConfig(multi_frame="penalty")
 #: Helpers' own observations as joint data terms (``--joint``).
 JOINT = PipelineConfig(multi_frame="joint")
 #: The per-region choice between the joint solve and the penalty (``--select``).
 SELECT = PipelineConfig(multi_frame="select")
 #: Without the consistency guard (``--no-guard``).
-UNGUARDED = PipelineConfig(guard=None)
+UNGUARDED = PipelineConfig(guard=None, multi_frame="penalty")
 #: Without the helper consistency check and the main frame's share (``--no-check``).
-UNCHECKED = PipelineConfig(helper_check=None)
+UNCHECKED = PipelineConfig(helper_check=None, multi_frame="penalty")
 
 
 def strong_session(k: int, width: int = 400, height: int = 300, n_frames: int = 5, seed: int = 500):
@@ -114,7 +121,7 @@ def quality(args):
         track = orientation_track(s.gyro, cal, R)
         idx = len(s.frames) // 2
         ref = s.truth.latent[s.frames[idx].sequence]
-        now = NOW
+        now = PENALTY if args.penalty else NOW
         if args.no_guard:
             now = replace(now, guard=None)
         if args.no_check:
@@ -123,7 +130,8 @@ def quality(args):
         alt = "joint" if args.joint else "select" if args.select else None
         if alt and args.skip_before:     # the joint solve / the choice alone
             now = replace(now, multi_frame=alt)
-        n = deblur_frame(s, idx, now, calibration=cal, R_cam_imu=R)
+        n = deblur_frame(s, idx, replace(now, multi_frame="penalty") if alt and not args.skip_before else now,
+                         calibration=cal, R_cam_imu=R)
         t_now = time.process_time() - t0
         if alt and not args.skip_before:     # "before" becomes the penalty (today's), "now" the other mode
             b, t0 = n, time.process_time()
@@ -161,7 +169,7 @@ def align(args):
     cfg = PipelineConfig()
     out = []
     print(f"{'session':26s} {'helper':>6s} {'blur':>5s} {'gyro':>6s} {'feat':>6s} {'photo':>6s} {'sigma':>6s} "
-          f"{'t_s':>5s}  notes")
+          f"{'t_s':>5s} {'cross':>6s} {'sigma':>6s} {'t_s':>5s}  notes")
     for k in range(args.first, args.first + args.sessions):
         s, info = strong_session(k, w, h)
         cal = s.truth.calibration
@@ -182,15 +190,21 @@ def align(args):
             Hg = A.frame_gyro_homography(track, K, main, hf, cal.readout_ns)
             al = A.align_pair(resp.to_display_u8(m.image), resp.to_display_u8(hs.image), Hg, cfg.align_config)
             t = time.perf_counter()
+            Kr = None if args.free_corners else K
             ph = A.refine_helper(m.image, hs.observed_image, hs.kernels, Hg, A.PhotometricConfig(),
-                                 helper_mask=hs.observed)
+                                 helper_mask=hs.observed, K=Kr)
             dt = time.perf_counter() - t
+            t = time.perf_counter()
+            cr = A.refine_cross(m.observed_image, m.kernels, hs.observed_image, hs.kernels, Hg, A.PhotometricConfig(),
+                                main_mask=m.observed, helper_mask=hs.observed, K=Kr)
+            dt_c = time.perf_counter() - t
             e = lambda H: A.corner_error_px(H, Ht, w, h)  # noqa: E731
             blur = A.frame_blur_extent_px(truth, K, hf)
             fe = e(al.H) if al.method == "features" else float("nan")
-            out.append((blur, e(Hg), fe, e(ph.H), ph.sigma_px, ph.accepted))
+            out.append((blur, e(Hg), fe, e(ph.H), ph.sigma_px, ph.accepted, e(cr.H), cr.sigma_px, cr.accepted))
             print(f"{info['name']:26s} {j:6d} {blur:5.0f} {e(Hg):6.2f} {fe:6.2f} {e(ph.H):6.2f} {ph.sigma_px:6.2f} "
-                  f"{dt:5.2f}  {al.reason[:40] or 'features accepted'}; {ph.reason[:50] or 'refined'}", flush=True)
+                  f"{dt:5.2f} {e(cr.H):6.2f} {cr.sigma_px:6.2f} {dt_c:5.2f}  {al.reason[:40] or 'features accepted'}; "
+                  f"{ph.reason[:50] or 'refined'}; cross: {cr.reason[:50] or 'refined'}", flush=True)
     a = np.array(out, dtype=float)
     for lo, hi in ((20, 40), (40, 100)):
         sel = (a[:, 0] >= lo) & (a[:, 0] < hi)
@@ -201,12 +215,17 @@ def align(args):
         print(f"helpers with {lo}-{hi} px blur: {sel.sum()}; corner error median / p90 / max px: "
               f"gyro {np.median(b[:, 1]):.2f} / {np.percentile(b[:, 1], 90):.2f} / {b[:, 1].max():.2f}; "
               f"photometric {np.median(b[:, 3]):.2f} / {np.percentile(b[:, 3], 90):.2f} / {b[:, 3].max():.2f} "
-              f"({int(b[:, 5].sum())} accepted); features accepted on {f.size}: "
+              f"({int(b[:, 5].sum())} accepted); cross {np.median(b[:, 6]):.2f} / {np.percentile(b[:, 6], 90):.2f} / "
+              f"{b[:, 6].max():.2f} ({int(b[:, 8].sum())} accepted); features accepted on {f.size}: "
               + (f"{np.median(f):.2f} / {np.percentile(f, 90):.2f} / {f.max():.2f}" if f.size else "-"))
-        acc = b[b[:, 5] > 0]
-        if len(acc):
-            print(f"   accepted refinements: error <= 2 sigma on {np.mean(acc[:, 3] <= 2 * acc[:, 4]):.0%}; "
-                  f"share with error <= 0.3 px: refined {np.mean(acc[:, 3] <= 0.3):.0%}, gyro {np.mean(acc[:, 1] <= 0.3):.0%}")
+        print(f"   share with corner error <= 0.3 px: gyro {np.mean(b[:, 1] <= 0.3):.0%}, photometric "
+              f"{np.mean(b[:, 3] <= 0.3):.0%}, cross {np.mean(b[:, 6] <= 0.3):.0%}")
+        for label, c_err, c_sig, c_acc in (("photometric", 3, 4, 5), ("cross", 6, 7, 8)):
+            acc = b[b[:, c_acc] > 0]
+            if len(acc):
+                print(f"   accepted {label} refinements ({len(acc)}): error <= 2 sigma on "
+                      f"{np.mean(acc[:, c_err] <= 2 * acc[:, c_sig]):.0%}; error <= 0.3 px: refined "
+                      f"{np.mean(acc[:, c_err] <= 0.3):.0%}, gyro {np.mean(acc[:, 1] <= 0.3):.0%}")
 
 
 def video(args):
@@ -216,7 +235,8 @@ def video(args):
         cal, R = s.truth.calibration, s.device.R_cam_imu
         outs, singles, truths = [], [], []
         for i in range(len(s.frames)):
-            r = deblur_frame(s, i, JOINT if args.joint else SELECT if args.select else NOW, calibration=cal, R_cam_imu=R)
+            cfg = JOINT if args.joint else SELECT if args.select else PENALTY if args.penalty else NOW
+            r = deblur_frame(s, i, cfg, calibration=cal, R_cam_imu=R)
             outs.append(r.image.astype(np.float64))
             singles.append(r.single_image.astype(np.float64))
             truths.append(s.truth.latent[s.frames[i].sequence].astype(np.float64))
@@ -236,17 +256,18 @@ def real(args):
     for path in args.paths or ["recordings/real/cc9_frames99-122.mcap"]:
         s = read_session(path)[0]
         idx = len(s.frames) // 2
-        configs = [("before", BEFORE), ("no check", UNCHECKED), ("now", NOW), ("joint", JOINT), ("select", SELECT)]
+        configs = [("before", BEFORE), ("no check", UNCHECKED), ("penalty", PENALTY), ("joint", JOINT), ("now", NOW)]
         if args.joint:
             configs = configs[2:]
-        elif args.select:       # the default and the choice only
+        elif args.select:       # the penalty and the default (the choice) only
             configs = [configs[2], configs[4]]
         for label, cfg in configs[1:] if args.skip_before and not args.joint else configs:
             r = deblur_frame(s, idx, replace(cfg, sync_mode="recording"))
             print(f"{path} frame {idx} [{label}]: sharpness blurred {sharpness(s.frames[idx].image):.1f}, single "
                   f"{sharpness(r.single_image):.1f}, multi {sharpness(r.image):.1f}; guard gave back "
                   f"{100 * r.guard_fallback_fraction:.1f} %; main frame's share {100 * r.main_share:.1f} %; "
-                  + (f"from the joint solve {100 * r.joint_fraction:.1f} %; " if label == "select" else "") + "helpers "
+                  + (f"from the joint solve {100 * r.joint_fraction:.1f} %; " if cfg.multi_frame == "select" else "")
+                  + "helpers "
                   + ", ".join(f"{x.method}(rho {x.consistency:.1f}; {x.reason[:30]})" for x in r.helpers), flush=True)
 
 
@@ -293,7 +314,12 @@ def main():
                         "with --skip-before the joint solve alone")
     p.add_argument("--select", action="store_true",
                    help="quality: compare the penalty ('before') with multi_frame='select' ('now'); with --skip-before "
-                        "the choice alone; video: deblur with multi_frame='select'; real: the default and 'select' only")
+                        "the choice alone; video: deblur with multi_frame='select'; real: the penalty and the default ('select') only")
+    p.add_argument("--free-corners", action="store_true",
+                   help="align: fit all eight corner coordinates (default: the correction is a camera rotation, "
+                        "refine_photometric's K)")
+    p.add_argument("--penalty", action="store_true",
+                   help="quality, video: 'now' is multi_frame='penalty' (the default before session 17)")
     p.add_argument("--perturb-td-ms", type=float, default=0.0, help="align: deblur with td off by this")
     args = p.parse_args()
     if args.sessions is None:

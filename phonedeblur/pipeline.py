@@ -16,8 +16,11 @@ Stages (DESIGN.md, seed 001's algorithm outline), each a function of another mod
    (:func:`phonedeblur.deconv.deconvolve_tiles`, linear intensity);
 5. **alignment** of the deblurred helpers to the main frame
    (:func:`phonedeblur.align.align_pair`, the gyro homography as guess, check, fallback);
-6. **multi-frame deconvolution** of the main frame with the aligned helpers, each tile
-   weighted by the inverse of the helper's blurriness there (seed 001);
+6. **multi-frame deconvolution** of the main frame with the aligned helpers: a pull towards
+   their deblurred estimates, each tile weighted by the inverse of the helper's blurriness
+   there (seed 001) and its consistency, and a solve with their own observations as data
+   terms; per region the latter where it still explains the main observation, else the
+   former (``PipelineConfig.multi_frame``, default ``"select"``);
 7. the camera response is re-applied.
 
 Every stage is timed (``DeblurResult.timings_s``) as a stage of the caller's
@@ -36,7 +39,7 @@ import numpy as np
 
 from .align import (AlignConfig, PhotometricConfig, agreement_mask, align_pair, alignment_confidence,
                     frame_blur_extent_px,
-                    frame_gyro_homography, refine_helper, warp_to_main)
+                    frame_gyro_homography, mapped_kernels, refine_helper, warp_to_main)
 from .deconv import DeconvConfig, default_lambda, deconvolve_tiles, estimate_noise_std
 from .deconv.tiled import HelperObservation
 from .deconv.noise import LAMBDA_COEF, estimate_noise_level
@@ -185,19 +188,21 @@ class PipelineConfig:
         the main frame, with its own kernels as one more data term
         ``λ_j/2 ‖M_j⊙(k_j ⊛ I − B_j)‖²`` ([CJLS09], :mod:`phonedeblur.deconv.solver`,
         *Joint data terms*), with the helper's kernels taken at the warped tile centres
-        (:func:`mapped_kernels`), ``λ_j = λ · min(1, ē_0/ē_j)`` per tile × the alignment
+        (:func:`~phonedeblur.align.mapped_kernels`), ``λ_j = λ · min(1, ē_0/ē_j)`` per tile × the alignment
         confidence (:func:`_joint_observation`), ``M_j`` its valid, observed and agreeing
-        pixels; ``helper_check`` is then not used, the guard is. Default ``"penalty"``:
-        on 80 strong-blur sessions (``benchmarks/bench_multi.py quality --joint``, k0–39
-        and k80–119) the joint solve fell more than 0.05 dB below the single frame on 3
-        (worst −0.85 dB, hubble/k13), where the penalty never did; its mean gain was
-        +3.07 / +2.70 dB against the penalty's +3.09 / +2.37; not yet measured on the
-        default sessions (docs/alignment.md, *Joint data terms*). ``"select"``: both
-        solves, then per region the joint solve where it still explains the main
-        observation about as well as the single-frame result, else the penalty's result
-        (:func:`phonedeblur.guard.select_joint`, settings ``select``; then the guard);
-        costs the joint solve's multi-frame stage on top of the penalty's
-        (docs/alignment.md, *Choosing per region*).
+        pixels; ``helper_check`` is then not used, the guard is. On 80 strong-blur
+        sessions (``benchmarks/bench_multi.py quality --joint``, k0–39 and k80–119) the
+        joint solve alone fell more than 0.05 dB below the single frame on 3 (worst
+        −0.85 dB, hubble/k13), where the penalty never did (docs/alignment.md, *Joint data
+        terms*). ``"select"`` (default since session 17): both solves, then per region the
+        joint solve where it still explains the main observation about as well as the
+        single-frame result, else the penalty's result (:func:`phonedeblur.guard.select_joint`,
+        settings ``select``; then the guard); costs the joint solve's multi-frame stage on
+        top of the penalty's (1.38× the penalty's CPU on one session). Measured with
+        ``benchmarks/bench_multi.py quality --select --skip-before`` on every session of
+        the strong-blur sets run so far, it never fell more than 0.05 dB below the single
+        frame and its mean gain was above +2.5 dB (docs/alignment.md, *Choosing per
+        region*, with the figures and which sessions).
     select : SelectConfig
         Tolerance, ramp and window of the ``"select"`` choice
         (:class:`~phonedeblur.guard.SelectConfig`).
@@ -248,7 +253,7 @@ class PipelineConfig:
     guard: GuardConfig | None = GuardConfig()
     helper_check: HelperCheckConfig | None = HelperCheckConfig()
     saturation: SaturationConfig | None = SaturationConfig()
-    multi_frame: str = "penalty"
+    multi_frame: str = "select"
     select: SelectConfig = SelectConfig()
     refine: RefineConfig | None = None
     ringing_guard: RingingGuardConfig | None = None
@@ -566,29 +571,6 @@ def _joint_observation(h_single: _Single, H, mask, align_sigma_px, single, grid,
     rel = ej / e0_tiles
     rho = float(np.median(rel[np.isfinite(rel)])) if np.isfinite(rel).any() else float("nan")
     return HelperObservation(image=obs, mask=m.astype(np.float32), kernels=kern, weight=w), rho
-
-
-def mapped_kernels(tk: TileKernels, H) -> list:
-    """The helper's kernels at the main frame's tiles: for each tile centre ``x`` (the grids
-    are the same), the kernel of the helper tile whose centre is nearest ``π(H⁻¹ x)``
-    (``H`` helper → main). The inter-frame motion moves content by up to tens of pixels,
-    and the helper's kernels vary over its image (rotation about the optical axis,
-    rolling shutter), so the same tile index would pair content with another place's blur.
-    """
-    from .align import apply_homography
-
-    ny, nx = tk.grid.shape
-    c = np.array([[tk.grid.centre(i, j) for j in range(nx)] for i in range(ny)], np.float64)   # (ny, nx, 2) u, v
-    y = apply_homography(np.linalg.inv(np.asarray(H, np.float64)), c.reshape(-1, 2)).reshape(ny, nx, 2)
-    flat = c.reshape(-1, 2)
-    out = []
-    for i in range(ny):
-        row = []
-        for j in range(nx):
-            n = int(np.argmin(np.sum((flat - y[i, j]) ** 2, axis=1)))
-            row.append(tk.kernels[n // nx][n % nx])
-        out.append(row)
-    return out
 
 
 def deblur_frame(session: Session, index: int | None = None, config: PipelineConfig = PipelineConfig(), *,
