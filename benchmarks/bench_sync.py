@@ -406,6 +406,15 @@ def realistic_config(seed: int, seconds: float):
     return kind, SimConfig(**base, **extra), SCENES[seed % len(SCENES)]
 
 
+def realistic_sessions(first: int, seeds: int, seconds: float, kinds=None):
+    """``(seed, kind, SimConfig, session)`` of the ``realistic`` sessions ``first … first + seeds - 1``
+    (those of ``kinds`` only, when given)."""
+    for seed in range(first, first + seeds):
+        kind, cfg, scene = realistic_config(seed, seconds)
+        if not kinds or kind in kinds:
+            yield seed, kind, cfg, simulate_session(scene, cfg, rng=seed)[0]
+
+
 def realistic(seeds: int, seconds: float, first: int = 0, kinds=None) -> int:
     """Run with ``min_good_score`` 0 so that both verdicts come from one run: as shipped
     (``SyncConfig().min_good_score``: ``good`` also needs the explained fraction above it — the
@@ -415,11 +424,7 @@ def realistic(seeds: int, seconds: float, first: int = 0, kinds=None) -> int:
           "bias claimed | exposure (ms) true/used | kernel 2σ (px) | issue acc. at 2σ | sync (s) | reason |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     rows = []
-    for seed in range(first, first + seeds):
-        kind, cfg, scene = realistic_config(seed, seconds)
-        if kinds and kind not in kinds:
-            continue
-        s, _ = simulate_session(scene, cfg, rng=seed)
+    for seed, kind, cfg, s in realistic_sessions(first, seeds, seconds, kinds):
         t = time.perf_counter()
         r = synchronise(s, SyncConfig(min_good_score=0.0))
         el = time.perf_counter() - t
@@ -524,11 +529,7 @@ def coplanar(seeds: int, seconds: float, first: int, kinds=None, ppd=(1,)) -> in
         f"coplanar ({k} pair{'s' if k > 1 else ''}/direction) td / focal / readout / bias err, 1σ" for k in ppd) + " |")
     print("|---|---|---|---|" + "---|" * len(ppd))
     rows = []
-    for seed in range(first, first + seeds):
-        kind, cfg, scene = realistic_config(seed, seconds)
-        if kinds and kind not in kinds:
-            continue
-        s, _ = simulate_session(scene, cfg, rng=seed)
+    for seed, kind, cfg, s in realistic_sessions(first, seeds, seconds, kinds):
         r = synchronise(s)
         tr = s.truth.calibration
         xt = np.array([tr.td_ns / 1e6, tr.focal_px, tr.readout_ns / 1e6, *tr.bias_rad_s])
