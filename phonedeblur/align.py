@@ -1394,8 +1394,7 @@ def refine_helper(main_latent: np.ndarray, helper_observed: np.ndarray, helper_k
                               f"helper image {B.shape[:2]}")
     H0 = normalize_homography(H_init, "refine_helper H_init")
     Hp = H0 if H_prior is None else normalize_homography(H_prior, "refine_helper H_prior")
-    ry = max(k.shape[0] for row in helper_kernels.kernels for k in row) // 2
-    rx = max(k.shape[1] for row in helper_kernels.kernels for k in row) // 2
+    radius = _kernel_radius(helper_kernels.kernels)
     h, w = B.shape[:2]
     fit = None
     for _ in range(max(1, int(rounds))):
@@ -1403,8 +1402,7 @@ def refine_helper(main_latent: np.ndarray, helper_observed: np.ndarray, helper_k
         lat, valid = warp_to_main(main_latent, np.linalg.inv(H0), B.shape[:2])
         T = reblur(lat, grid, helper_kernels.kernels)
         # the template is wrong within a kernel radius of where the latent had no data
-        tm = cv2.erode(valid.astype(np.uint8), np.ones((2 * ry + 1, 2 * rx + 1), np.uint8),
-                       borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+        tm = _erode_by(valid, radius)
         if not tm.any():
             return PhotometricFit(H=Hp, accepted=False, sigma_px=float(config.prior_sigma_px),
                                   reason="no helper pixel is a kernel radius inside the main frame")
