@@ -198,8 +198,9 @@ class PipelineConfig:
         joint solve where it still explains the main observation about as well as the
         single-frame result, else the penalty's result (:func:`phonedeblur.guard.select_joint`,
         settings ``select``; then the guard); costs the joint solve's multi-frame stage on
-        top of the penalty's (1.38× the penalty's CPU on one session). Measured with
-        ``benchmarks/bench_multi.py quality --select --skip-before`` on every session of
+        top of the penalty's (CPU 1.69× the penalty's on one 720×480 session with 4
+        helpers, ``benchmarks/bench_multi.py speed --repeat 2``; 2.3–2.5× on two 400×300
+        ones; noisy). Measured with ``benchmarks/bench_multi.py quality --select --skip-before`` on every session of
         the strong-blur sets run so far, it never fell more than 0.05 dB below the single
         frame and its mean gain was above +2.5 dB (docs/alignment.md, *Choosing per
         region*, with the figures and which sessions).
