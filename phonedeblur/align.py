@@ -1396,23 +1396,14 @@ def refine_helper(main_latent: np.ndarray, helper_observed: np.ndarray, helper_k
     Hp = H0 if H_prior is None else normalize_homography(H_prior, "refine_helper H_prior")
     radius = _kernel_radius(helper_kernels.kernels)
     h, w = B.shape[:2]
-    fit = None
-    for _ in range(max(1, int(rounds))):
-        # the main latent in the helper's geometry: x_main = H0 · y
+    def template(H0):
+        # the main latent in the helper's geometry (x_main = H0 · y), re-blurred; it is wrong
+        # within a kernel radius of where the latent had no data
         lat, valid = warp_to_main(main_latent, np.linalg.inv(H0), B.shape[:2])
-        T = reblur(lat, grid, helper_kernels.kernels)
-        # the template is wrong within a kernel radius of where the latent had no data
-        tm = _erode_by(valid, radius)
-        if not tm.any():
-            return PhotometricFit(H=Hp, accepted=False, sigma_px=float(config.prior_sigma_px),
-                                  reason="no helper pixel is a kernel radius inside the main frame")
-        fit = refine_photometric(T, B, np.eye(3), config, H_prior=np.linalg.inv(H0) @ Hp, target_mask=tm,
-                                 source_mask=helper_mask, K=K)
-        if not fit.accepted:
-            break
-        H0 = normalize_homography(H0 @ fit.H)
-    H = H0 if fit.accepted else Hp
-    return replace(fit, H=H, shift_px=corner_error_px(H, Hp, w, h))
+        return reblur(lat, grid, helper_kernels.kernels), _erode_by(valid, radius)
+
+    return _refine_rounds(template, B, helper_mask, H0, Hp, config, rounds, K, (w, h),
+                          "no helper pixel is a kernel radius inside the main frame")
 
 
 def mapped_kernels(tk, H) -> list:
@@ -1446,6 +1437,25 @@ def _erode_by(mask, radius) -> np.ndarray:
     ry, rx = radius
     return cv2.erode(np.asarray(mask).astype(np.uint8), np.ones((2 * ry + 1, 2 * rx + 1), np.uint8),
                      borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+
+
+def _refine_rounds(template, source, source_mask, H0, Hp, config, rounds, K, size, empty_reason) -> PhotometricFit:
+    """The rounds of :func:`refine_helper` and :func:`refine_cross`: ``template(H0)`` gives the
+    target image and its mask in the source's geometry at the current ``H0``; the correction
+    fitted by :func:`refine_photometric` (prior at ``H0⁻¹ Hp``) updates ``H0`` while accepted.
+    Returns the fit with ``H`` (the last accepted ``H0``, else ``Hp``) and its shift from ``Hp``."""
+    fit = None
+    for _ in range(max(1, int(rounds))):
+        T, tm = template(H0)
+        if not tm.any():
+            return PhotometricFit(H=Hp, accepted=False, sigma_px=float(config.prior_sigma_px), reason=empty_reason)
+        fit = refine_photometric(T, source, np.eye(3), config, H_prior=np.linalg.inv(H0) @ Hp, target_mask=tm,
+                                 source_mask=source_mask, K=K)
+        if not fit.accepted:
+            break
+        H0 = normalize_homography(H0 @ fit.H)
+    H = H0 if fit.accepted else Hp
+    return replace(fit, H=H, shift_px=corner_error_px(H, Hp, *size))
 
 
 def refine_cross(main_observed: np.ndarray, main_kernels, helper_observed: np.ndarray, helper_kernels,
@@ -1515,22 +1525,14 @@ def refine_cross(main_observed: np.ndarray, main_kernels, helper_observed: np.nd
     km = mapped_kernels(main_kernels, np.linalg.inv(H0))
     S = reblur(Bh, gh, km)
     sm = _erode_by(hm, rm)
-    fit = None
-    for _ in range(max(1, int(rounds))):
+    def template(H0):
         warped, valid = warp_to_main(Bm, np.linalg.inv(H0), Bh.shape[:2])
         wm, _ = warp_to_main(mm.astype(np.float32), np.linalg.inv(H0), Bh.shape[:2])
-        T = reblur(warped, gh, helper_kernels.kernels)
         tm = _erode_by(valid & (wm > 0.999), rh)
-        if not tm.any() or not sm.any():
-            return PhotometricFit(H=Hp, accepted=False, sigma_px=float(config.prior_sigma_px),
-                                  reason="no pixel is a kernel radius inside both frames")
-        fit = refine_photometric(T, S, np.eye(3), config, H_prior=np.linalg.inv(H0) @ Hp, target_mask=tm,
-                                 source_mask=sm, K=K)
-        if not fit.accepted:
-            break
-        H0 = normalize_homography(H0 @ fit.H)
-    H = H0 if fit.accepted else Hp
-    return replace(fit, H=H, shift_px=corner_error_px(H, Hp, w, h))
+        return reblur(warped, gh, helper_kernels.kernels), (tm if sm.any() else np.zeros_like(tm))
+
+    return _refine_rounds(template, S, sm, H0, Hp, config, rounds, K, (w, h),
+                          "no pixel is a kernel radius inside both frames")
 
 
 __all__ = [
