@@ -6,32 +6,36 @@ gives every frame a slightly wrong kernel, and several differently blurred frame
 static scene say so: with the right kernels one latent image explains them all, with wrong
 ones it does not.
 
-The criterion (a variable projection)
--------------------------------------
+The criterion (the multichannel cross-relation, read where it is exact)
+-----------------------------------------------------------------------
 On a patch, frame ``j`` of the burst observes ``B_j = L ⊛ k_j + n_j``: one latent ``L``
 (the main frame's latent reference, DESIGN.md) and each frame's kernel ``k_j(θ)`` rendered
 from the gyro with the calibration ``θ = (focal scale, Δtd, Δreadout)`` *relative to the
-main frame's latent orientation* (so ``k_j`` also carries the inter-frame motion). In
-Fourier, per frequency ``ω``, the least-squares latent has a closed form and eliminating it
-leaves the residual (the two-channel identity ``B_1 K_2 − B_2 K_1 = 0`` of multichannel
-blind deconvolution, Harikumar & Bresler 1999, Šroubek & Milanfar 2012, generalised to
-``n`` frames)::
+main frame's latent orientation* (so ``k_j`` also carries the inter-frame motion). For every
+pair the cross-relation ``B_i ⊛ k_j − B_j ⊛ k_i = n_i ⊛ k_j − n_j ⊛ k_i`` holds with the
+true kernels (Harikumar & Bresler 1999; Šroubek & Milanfar 2012), whatever ``L`` is. The
+criterion is::
 
-    R(θ) = Σ_patches Σ_ω W(ω) [ Σ_j |B̂_j|² − |Σ_j conj(K̂_j) B̂_j|² / (Σ_j |K̂_j|² + ε) ]
+    R(θ) = Σ_patches Σ_{i<j} ‖int(g ⊛ (B_i ⊛ k_j − B_j ⊛ k_i))‖² / mean_ω W(ω)(|K̂_i|² + |K̂_j|²)
 
-With the true kernels and white noise its expectation is ``σ² (n − 1) Σ W`` whatever the
-kernels are (no bias towards wider or narrower blur, unlike a prior-based latent), and any
-kernel error adds ``|L|² |K_i K̂_j − K_j K̂_i|²``-type energy. ``W(ω) = |∇(ω)|²`` (the
-gradient's frequency response) works on edges, not on the shading that the patch window
-distorts most. The refined ``θ`` minimises ``R(θ)/R(θ₀) + κ Σ ((θ − θ₀)/σ)²`` (a Gaussian
-prior from the sync's one-sigmas, or assumed ones) inside ``±bound_sigmas·σ``, by
-Nelder–Mead; it is accepted only if ``R`` fell by at least ``min_gain`` and the patches agree
-(``t ≥ min_t``, :class:`RefineConfig`).
+``g`` is a gradient filter (``|Ĝ|² = W(ω) = |∇(ω)|² · exp(−|ω|²/f_max²)``: edges, not
+shading, and not the finest scales, which hold mostly noise, JPEG error and the splatting's
+discretisation). ``int`` keeps the interior of an *unwindowed* patch whose margin exceeds
+the kernels' reach, so the circular products there are the linear convolutions and the
+identity is exact; the normaliser is the expected energy of the filtered noise per pixel
+for white noise, so the noise term is ``σ² · |int|`` for every pair and every ``θ``: the
+criterion favours neither wider nor narrower kernels. (The first version windowed the
+patches with a Hann window and eliminated the latent per frequency; the window tapers the
+data after the blur and the model before it, which pulled the focal 2–4 % low on the exact
+calibration.) The refined ``θ`` minimises ``R(θ)/R(θ₀) + κ Σ ((θ − θ₀)/σ)²`` (a Gaussian
+prior from the sync's one-sigmas, or assumed ones) inside ``±bound_sigmas·σ``, by per-axis
+line scans and Nelder–Mead; it is accepted only if ``R`` fell by at least ``min_gain`` and
+the patches agree (``t ≥ min_t``, :class:`RefineConfig`).
 
 Cheap by construction: grey linear frames downscaled so that the longer side is at most
-``max_side_px``, Hann-windowed patches of the central part of the main frame, the patch of
-each other frame cut around where the gyro (at ``θ₀``) says the latent patch landed, and
-the kernels splatted straight into the patch's FFT grid. Nothing is deconvolved.
+``max_side_px``, patches on a grid over the main frame, the patch of each other frame cut
+around where the gyro (at ``θ₀``) says the latent patch landed, and the kernels splatted
+straight into the patch's FFT grid. Nothing is deconvolved.
 
 Kernel model (the convention of :mod:`phonedeblur.kernels`): for a latent point ``p`` of
 the main frame at its reference time ``t_ref`` and a frame ``j`` starting at ``t_j``,
@@ -43,12 +47,10 @@ window). ``Δtd`` shifts every camera time by ``+Δtd`` (``t_gyro = t_cam + td``
 ``weighting="area"``, the simulator's radiance-warp model).
 
 Measured (docs/deconvolution.md, *calibration refinement*; ``benchmarks/bench_robust.py
-calib``): on strong-blur simulator sessions with focal ±5 %, td ±3 ms, readout ±3 ms errors
-it takes back most of the multi-frame loss, but with the exact calibration it is not free:
-the criterion prefers smaller kernels when patches are only ``patch_factor`` = 2 kernels wide
-(the window tapers the data after the blur, the model before it), and where the patch test
-lets a refinement through that bias costs up to 0.6 dB. Hence ``PipelineConfig.refine`` is off
-by default.
+calib``): on the exact calibration of strong-blur simulator sessions the minimum still sits
+up to focal +1.1 % and td/readout ±1.3 ms away (a model mismatch not found yet), worth
+0.8–6.4 % of ``R``, hence ``min_gain`` = 0.1; calibrations off by focal ±5 %, td ±3 ms,
+readout ±3 ms fall by 21–88 %. ``PipelineConfig.refine`` is off by default.
 
 What it cannot see: a pure translation common to all frames (no frame observes the latent
 position itself), and anything on a frame whose patches are clipped (left out,
@@ -62,6 +64,7 @@ from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
+import scipy.fft as sfft
 
 from .align import warp_to_main
 from .errors import GyroCoverageError, ValidationError
@@ -82,13 +85,12 @@ class RefineConfig:
     max_side_px : int
         The frames are downscaled (area) so that their longer side is at most this (never
         upscaled). 400 (assumed): enough pixels per kernel at 20–65 px of blur.
-    crop : float
-        Fraction (each axis) of the main frame, about its centre, covered by patches (0.9).
     patch_px : int or None
-        Patch side; None (default): ``patch_factor`` × the longest kernel extent at ``θ₀``,
-        clipped to 48–160 and to the crop.
-    patch_factor : float
-        See ``patch_px`` (2).
+        Side of a patch's interior, where the residual is read; None (default): half the
+        longest kernel extent at ``θ₀``, clipped to 16–64. Each patch adds a margin of 1.2 ×
+        the kernel's half-extent + 3 on every side.
+    max_patches : int
+        The patch centres are spaced so that there are at most about this many (96).
     helpers : int
         Frames used besides the main one, nearest first (4).
     sigma_focal, sigma_td_ms, sigma_readout_ms : float
@@ -101,7 +103,10 @@ class RefineConfig:
         ``κ``: the criterion is ``R/R₀``, so moving 1σ costs ``κ`` of the initial
         residual (0.002, assumed).
     min_gain : float
-        Smallest relative decrease of ``R`` for the refined ``θ`` to be used (0.005).
+        Smallest relative decrease of ``R`` for the refined ``θ`` to be used (0.1, assumed:
+        on the exact calibration of strong-blur simulator sessions the search still finds
+        0.8–6.4 % by moving focal ≤ 1.1 % and td/readout ≤ 1.3 ms, a model mismatch that
+        costs up to 0.2 dB, while calibrations off by the issue's errors gave 21–88 %).
     max_evals : int
         Criterion evaluations of the search (120).
     max_clipped : float
@@ -124,16 +129,15 @@ class RefineConfig:
     """
 
     max_side_px: int = 400
-    crop: float = 0.9
     patch_px: int | None = None
-    patch_factor: float = 2.0
+    max_patches: int = 96
     helpers: int = 4
     sigma_focal: float = 0.03
     sigma_td_ms: float = 2.0
     sigma_readout_ms: float = 2.0
     bound_sigmas: float = 3.0
     prior_weight: float = 0.002
-    min_gain: float = 0.005
+    min_gain: float = 0.1
     max_evals: int = 120
     max_clipped: float = 0.002
     min_patches: int = 6
@@ -144,8 +148,8 @@ class RefineConfig:
     def __post_init__(self):
         if self.max_side_px < 32:
             raise ValidationError(f"RefineConfig.max_side_px must be >= 32, got {self.max_side_px}")
-        if not 0.1 <= self.crop <= 1.0:
-            raise ValidationError(f"RefineConfig.crop must be in [0.1, 1], got {self.crop}")
+        if self.max_patches < 1:
+            raise ValidationError(f"RefineConfig.max_patches must be >= 1, got {self.max_patches}")
         if self.patch_px is not None and self.patch_px < 16:
             raise ValidationError(f"RefineConfig.patch_px must be >= 16 or None, got {self.patch_px}")
         for name in ("sigma_focal", "sigma_td_ms", "sigma_readout_ms", "bound_sigmas", "substep_px", "max_frequency"):
@@ -285,55 +289,62 @@ class _Problem:
                           [cx - 0.3 * Ww, cy + 0.3 * Hw], [cx + 0.3 * Ww, cy - 0.3 * Hw]])
         off, _ = self._trajectories(np.zeros(3), np.round(probe))
         ext = off - off.mean(axis=2, keepdims=True)
-        extent = float(np.max(np.abs(ext))) * 2 + 1
+        half = float(np.max(np.abs(ext)))
+        extent = half * 2 + 1
         length = float(np.max(np.sum(np.linalg.norm(np.diff(off, axis=2), axis=-1), axis=2)))
         self.n_samples = int(np.clip(np.ceil(1.5 * length / config.substep_px), 64, 4096))
-        if config.patch_px is not None:
-            P = int(config.patch_px)
-        else:
-            P = int(np.clip(config.patch_factor * extent, 48, 160))
-        P = min(P, int(config.crop * min(Hw, Ww)))
-        P -= P % 2
+        # interior P (the residual is read there) and margin m: every kernel offset, with the
+        # search's slack, stays inside ±m, so the interior sees only data of its own patch
+        P = int(config.patch_px) if config.patch_px is not None else int(np.clip(0.5 * extent, 16, 64))
+        m = int(np.ceil(1.2 * half + 3))
+        Q = P + 2 * m
+        Q += Q % 2
         if P < 16:
             raise ValidationError(f"refine: frame {Ww}x{Hw} at scale {a:.2f} too small for patches")
-        self.P = P
-        # patch centres on the central crop of the main frame, spaced P/2
-        def centres(n, size):
-            lo, hi = (1 - config.crop) / 2 * n + P / 2, n - (1 - config.crop) / 2 * n - P / 2
+        self.P, self.Q, self.m = P, Q, m
+        # patch centres: the interiors apart (so patches are independent for the t-test) and
+        # at most about max_patches of them, every patch inside the main frame
+        step = max(P, np.sqrt(max(Ww - Q, 1) * max(Hw - Q, 1) / config.max_patches))
+
+        def centres(n):
+            lo, hi = Q / 2, n - Q / 2
             if hi <= lo:
                 return np.array([(n - 1) / 2])
-            k = max(1, int(np.floor((hi - lo) / (P / 2))) + 1)
+            k = max(1, int(np.floor((hi - lo) / step)) + 1)
             return np.linspace(lo, hi, k)
-        us, vs = centres(Ww, P), centres(Hw, P)
+        us, vs = centres(Ww), centres(Hw)
         pts = np.round(np.array([(u, v) for v in vs for u in us], dtype=np.float64))
         off, wts = self._trajectories(np.zeros(3), pts)
         shift = np.round(np.sum(off * wts[..., None], axis=2) / np.maximum(wts.sum(axis=2), 1e-12)[..., None])
         self.pts, self.shift = pts, shift                          # shift: (n_pts, n_frames, 2) integer px
-        # observed patches (windowed, FFT) and validity
-        win = np.outer(np.hanning(P + 2)[1:-1], np.hanning(P + 2)[1:-1])
-        fy = np.fft.fftfreq(P)[:, None]
-        fx = np.fft.rfftfreq(P)[None, :]
-        self.Wf = ((2 * np.sin(np.pi * fx)) ** 2 + (2 * np.sin(np.pi * fy)) ** 2) * \
-            np.exp(-(fx ** 2 + fy ** 2) / config.max_frequency ** 2)
+        # observed patches (unwindowed, FFT) and validity
+        fy = np.fft.fftfreq(Q)[:, None]
+        fx = np.fft.rfftfreq(Q)[None, :]
+        roll = np.exp(-(fx ** 2 + fy ** 2) / config.max_frequency ** 2)
+        self.Wf = ((2 * np.sin(np.pi * fx)) ** 2 + (2 * np.sin(np.pi * fy)) ** 2) * roll
+        # gradient filters with |Gx|² + |Gy|² = Wf, and each rfft column's multiplicity
+        self.G = np.stack([(1 - np.exp(-2j * np.pi * fx)) * np.sqrt(roll),
+                           (1 - np.exp(-2j * np.pi * fy)) * np.sqrt(roll)])
+        mult = np.full(Q // 2 + 1, 2.0)
+        mult[0] = 1.0
+        mult[-1] = 1.0 if Q % 2 == 0 else 2.0
+        self.mult = mult / (Q * Q)
         nP, nF = len(pts), len(self.frames)
-        B = np.zeros((nP, nF, P, P // 2 + 1), np.complex128)
+        B = np.zeros((nP, nF, Q, Q // 2 + 1), np.complex128)
         valid = np.zeros((nP, nF), bool)
         for i, p in enumerate(pts):
             for j in range(nF):
-                u0 = int(p[0] + shift[i, j, 0]) - P // 2
-                v0 = int(p[1] + shift[i, j, 1]) - P // 2
-                if u0 < 0 or v0 < 0 or u0 + P > Ww or v0 + P > Hw:
+                u0 = int(p[0] + shift[i, j, 0]) - Q // 2
+                v0 = int(p[1] + shift[i, j, 1]) - Q // 2
+                if u0 < 0 or v0 < 0 or u0 + Q > Ww or v0 + Q > Hw:
                     continue
-                if self.clipped[j][v0:v0 + P, u0:u0 + P].mean() > config.max_clipped:
+                if self.clipped[j][v0:v0 + Q, u0:u0 + Q].mean() > config.max_clipped:
                     continue
-                patch = imgs[j][v0:v0 + P, u0:u0 + P]
-                patch = (patch - np.sum(patch * win) / np.sum(win)) * win
-                B[i, j] = np.fft.rfft2(patch)
+                patch = imgs[j][v0:v0 + Q, u0:u0 + Q]
+                B[i, j] = sfft.rfft2(patch - patch.mean())
                 valid[i, j] = True
         keep = valid[:, 0] & (valid.sum(axis=1) >= 2)
         self.B, self.valid, self.pts, self.shift = B[keep], valid[keep], pts[keep], shift[keep]
-        self.patch_energy = np.sum(self.Wf * np.sum(np.abs(self.B) ** 2, axis=1), axis=(1, 2))
-        self.energy = float(np.sum(self.patch_energy))
 
     # θ = (relative focal change, Δtd ns, Δreadout ns)
     def _trajectories(self, theta, pts):
@@ -385,7 +396,7 @@ class _Problem:
     def kernels_hat(self, theta) -> np.ndarray:
         """K̂ (n_pts, n_frames, P, P/2+1): each frame's kernel at each patch, relative to its patch shift."""
         off, w = self._trajectories(theta, self.pts)
-        P = self.P
+        P = self.Q
         s = off - self.shift[:, :, None, :]
         ix, iy = np.floor(s[..., 0]), np.floor(s[..., 1])
         fx, fy = s[..., 0] - ix, s[..., 1] - iy
@@ -401,17 +412,35 @@ class _Problem:
                         minlength=nP * nF * P * P).reshape(nP, nF, P, P)
         tot = k.sum(axis=(2, 3), keepdims=True)
         k = k / np.maximum(tot, 1e-300)
-        return np.fft.rfft2(k)
+        return sfft.rfft2(k)
 
     def residual(self, theta, *, per_patch: bool = False):
         """``R(θ)`` (float), or each patch's share of it ((n_pts,) array)."""
-        Kh = self.kernels_hat(theta) * self.valid[:, :, None, None]
-        num = np.abs(np.sum(np.conj(Kh) * self.B, axis=1)) ** 2
-        den = np.sum(np.abs(Kh) ** 2, axis=1) + 1e-12
-        explained = np.sum(self.Wf * num / den, axis=(1, 2))
-        if per_patch:
-            return self.patch_energy - explained
-        return float(self.energy - np.sum(explained))
+        r = self._cross_relation(self.kernels_hat(theta))
+        return r if per_patch else float(np.sum(r))
+
+    def _cross_relation(self, Kh):
+        """Per patch: ``Σ_{i<j} ‖int(g ⊛ (B_i ⊛ k_j − B_j ⊛ k_i))‖² / mean_ω W(|K̂_i|² + |K̂_j|²)``.
+
+        ``int`` keeps the interior (``P``×``P``), where the circular products are the linear
+        convolutions of the unwindowed patches: with the true kernels the difference is zero
+        up to noise, whose expected energy there is ``σ² P²`` for every pair whatever the
+        kernels (the normaliser), so the criterion favours neither wider nor narrower kernels.
+        """
+        m, P = self.m, self.P
+        nF = Kh.shape[1]
+        power = np.sum(self.Wf * np.abs(Kh) ** 2 * self.mult, axis=(2, 3))     # (n_pts, n_frames)
+        out = np.zeros(len(Kh))
+        for i in range(nF):
+            for j in range(i + 1, nF):
+                both = self.valid[:, i] & self.valid[:, j]
+                if not both.any():
+                    continue
+                D = self.B[both, i] * Kh[both, j] - self.B[both, j] * Kh[both, i]
+                e = sfft.irfft2(self.G[:, None] * D[None], s=(self.Q, self.Q), axes=(-2, -1))
+                e = np.sum(e[..., m:m + P, m:m + P] ** 2, axis=(0, 2, 3))
+                out[both] += e / np.maximum(power[both, i] + power[both, j], 1e-300)
+        return out
 
 
 def refine_calibration(session: Session, index: int, others, track: OrientationTrack, calibration: Calibration,
@@ -511,7 +540,11 @@ def refine_calibration(session: Session, index: int, others, track: OrientationT
         np.maximum(prob.residual(np.zeros(3), per_patch=True), 1e-300)
     t_stat = float(-d.mean() / max(d.std(ddof=1) / np.sqrt(len(d)), 1e-12)) if len(d) > 1 else 0.0
     res.t_statistic = t_stat
-    if gain >= config.min_gain and t_stat >= config.min_t:
+    edge = [n for n, z in zip(PARAMETERS, zb) if abs(z) >= lim - 0.02]
+    if edge:
+        res.reason = (f"the search ended at the edge of its box (±{lim:g} σ) in {', '.join(edge)}: the images do "
+                      f"not bound it there (residual down {100 * gain:.1f} %, t = {t_stat:.1f}); initial calibration kept")
+    elif gain >= config.min_gain and t_stat >= config.min_t:
         res.calibration, res.accepted = refined, True
         res.reason = (f"cross-frame residual down {100 * gain:.1f} %, t = {t_stat:.1f} over {len(prob.pts)} patches "
                       f"({len(use) + 1} frames)")

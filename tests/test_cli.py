@@ -220,6 +220,24 @@ def test_deblur_lambda_auto_cross_validates_frames_decoded_from_a_video(small_si
     assert "frames decoded from the video clip.mp4" in capsys.readouterr().out
 
 
+def test_deblur_refine_calibration_reports_what_it_did(small_recording, tmp_path, capsys):
+    """``--refine-calibration`` runs the cross-frame refinement and says whether it used it,
+    what the search found and which prior one-sigmas were assumed; without the flag (or
+    without helpers) there is no refinement record."""
+    out = tmp_path / "r.png"
+    base = ["deblur", str(small_recording), "-o", str(out), "--frame", "2", "--sync", "recording", "--force"]
+    assert main(base + ["--helpers", "2", "--refine-calibration", "--json"]) == 0
+    rec = json.loads(capsys.readouterr().out)["refinement"]
+    assert isinstance(rec["accepted"], bool) and rec["reason"] and set(rec["moved"]) == {"focal_pct", "td_ms", "readout_ms"}
+    assert main(base + ["--helpers", "2", "--refine-calibration"]) == 0
+    text = capsys.readouterr().out
+    assert ("refine    used:" if rec["accepted"] else "refine    not used") in text
+    assert main(base + ["--helpers", "2", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["refinement"] is None
+    assert main(base + ["--helpers", "0", "--refine-calibration", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["refinement"] is None
+
+
 def test_deblur_lambda_cross_reports_its_choice_or_says_it_had_no_helper(small_recording, tmp_path, capsys):
     out = tmp_path / "l.png"
     base = ["deblur", str(small_recording), "-o", str(out), "--frame", "2", "--sync", "recording", "--lambda", "cross"]

@@ -305,6 +305,17 @@ def test_refinement_leaves_the_true_calibration_alone(strong_burst):
         abs(c.readout_ns - true.readout_ns) < 5e5, r.summary()
 
 
+def test_refinement_that_ends_at_the_edge_of_its_box_is_not_used(strong_burst):
+    """5 % off in focal with a prior box of ±1.5 % (σ 0.5 %): the search runs into the box's
+    edge, where the images do not bound it, and the initial calibration is kept."""
+    from phonedeblur.refine import RefineConfig
+    s, idx, true, _ = strong_burst
+    wrong = replace(true, focal_px=true.focal_px * 1.05)
+    r = _refine(strong_burst, wrong, RefineConfig(sigma_focal=0.005))
+    assert not r.accepted and r.calibration is wrong and "edge of its box" in r.reason and "focal" in r.reason, r.reason
+    assert r.moved["focal_pct"] == pytest.approx(-1.5, abs=0.05)
+
+
 def test_refinement_without_neighbours_or_patches_changes_nothing(strong_burst):
     from phonedeblur.motion import orientation_track
     from phonedeblur.refine import RefineConfig, refine_calibration
@@ -314,7 +325,7 @@ def test_refinement_without_neighbours_or_patches_changes_nothing(strong_burst):
     assert not r.accepted and r.calibration is true and "nothing to compare" in r.reason
     r = _refine(strong_burst, true, RefineConfig(min_patches=1000))
     assert not r.accepted and r.calibration is true and "min_patches" in r.reason
-    for bad in (dict(max_side_px=8), dict(crop=0.0), dict(patch_px=4), dict(sigma_td_ms=0.0), dict(helpers=0),
+    for bad in (dict(max_side_px=8), dict(max_patches=0), dict(patch_px=4), dict(sigma_td_ms=0.0), dict(helpers=0),
                 dict(max_clipped=2.0), dict(max_frequency=-1.0)):
         with pytest.raises(ValidationError):
             RefineConfig(**bad)

@@ -17,6 +17,7 @@ from ..lambda_select import LambdaSelectConfig, video_source
 from ..pipeline import ALIGN_MODES, MULTI_MODES, RECTIFY_MODES, SYNC_MODES, PipelineConfig, choose_frame, deblur_frame
 from ..prepare import prepare
 from ..recording import TOPIC_GYRO, read_session
+from ..refine import RefineConfig
 from ._common import (IMAGE_SUFFIXES, add_force_flag, atomic_output, check_output, non_negative_int,
                       number, time_s, add_json_flag, console, err_console, print_json)
 from .deblur_blind import add_arguments as add_blind_arguments, run_blind
@@ -57,6 +58,10 @@ def add_parser(sub) -> None:
                    help="the main frame's data weight λ: from the noise rule, or cross-validated on the helpers "
                         "(3–5 more main-frame solves; the noise rule misreads frames decoded from video); auto "
                         "(default): cross-validated when the importer recorded that the frames came from a video")
+    p.add_argument("--refine-calibration", action="store_true",
+                   help="refine focal, td and readout per main frame from the helpers' cross-frame consistency "
+                        "before any kernel is made (phonedeblur.refine; needs helpers; kept only where the images "
+                        "clearly prefer it; a few seconds per frame)")
     p.add_argument("--single-out", help="also write the single-frame result here")
     p.add_argument("--video", metavar="OUT.mp4",
                    help="with --all: also write the deblurred frames as an H.264 video (.mp4/.mkv/.mov), each frame "
@@ -116,7 +121,7 @@ def run(args) -> int:
     config = PipelineConfig(helpers=args.helpers, sync_mode=args.sync, rectify=args.rectify, align_mode=args.alignment,
                             gamma=args.gamma, align_config=replace(AlignConfig(), detector=args.detector),
                             multi_frame=args.multi_frame,
-                            lambda_select=lam_select)
+                            lambda_select=lam_select, refine=RefineConfig() if args.refine_calibration else None)
     if args.blind:
         return run_blind(args, session, "requested", _write)
     if dual:
@@ -209,7 +214,8 @@ def _summary(out: str, r) -> dict:
             "sync": r.sync, "tiles": list(r.kernels.grid.shape),
             "blurriness_mean_px": float(r.kernels.blurriness.mean()),
             "helpers": [vars(h) for h in r.helpers], "timings_s": r.timings_s,
-            "lambda_choice": r.lambda_choice.summary() if r.lambda_choice is not None else None}
+            "lambda_choice": r.lambda_choice.summary() if r.lambda_choice is not None else None,
+            "refinement": r.refinement.summary() if r.refinement is not None else None}
 
 
 def _print_summary(results, prepared, report, lam_why: str | None = None) -> None:
@@ -241,6 +247,15 @@ def _print_summary(results, prepared, report, lam_why: str | None = None) -> Non
                           f"{math.log2(ch.factor / ch.minimum):+g} octave)")
             if ch.at_edge:
                 console.print(f"[yellow]λ         {edge}[/]")
+    if r.refinement is not None:
+        f = r.refinement
+        m = f.moved
+        moved = f"focal {m['focal_pct']:+.2f} %, td {m['td_ms']:+.2f} ms, readout {m['readout_ms']:+.2f} ms"
+        assumed = f" (prior σ assumed for {', '.join(f.sigmas['assumed'])})" if f.sigmas.get("assumed") else ""
+        if f.accepted:
+            console.print(f"refine    used: {moved}; {f.reason}{assumed}")
+        else:
+            console.print(f"refine    not used ({f.reason}); the search found {moved}{assumed}")
     if r.helpers:
         t = Table("helper", "seq", "alignment", "inliers", "Δgyro px", "weight", "blur px", "used")
         for h in r.helpers:
