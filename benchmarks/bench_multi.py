@@ -28,7 +28,10 @@ kernels) and of the cross-blurred one (:func:`phonedeblur.align.refine_cross`: e
 observation blurred with the other frame's kernels), each with its measured σ, both with the
 correction restricted to a camera rotation (``K``; ``--free-corners``: all eight corner
 coordinates); summarised for helpers with 20–40 and 40–100 px blur. ``--perturb-td-ms`` deblurs with a wrong ``td`` (the gyro prior is then off
-by pixels) to show what the refinement corrects.
+by pixels) to show what the refinement corrects. ``gyroL`` is the gyro homography from the
+prepared (trapezoidal, ``rates="linear"``) track, ``gyro`` the pipeline's
+(``PipelineConfig.align_rates="cubic"``), where the refinements start. ``--gyro-only``: the
+two gyro homographies alone, no deblurring (seconds per session).
 ``video``: every frame of a session deblurred (each with up to 4 helpers); flicker =
 mean over consecutive frames of the mean absolute difference of the outputs, against the
 same of the true latent frames (ratio 1 = the truth's own frame-to-frame change), and PSNR
@@ -159,17 +162,20 @@ def quality(args):
           f"mean multi - single >= +2.5 dB: {'met' if d_n.mean() >= 2.5 else 'NOT met'}")
 
 
-def align(args):
-    from phonedeblur.job import Job
-    from phonedeblur.pipeline import _single
-    from phonedeblur.response import GammaResponse
+def _gyro_summary(label, err):
+    e = np.asarray(err, float)
+    return (f"{label} {np.median(e):.3f} / {np.percentile(e, 90):.3f} / {e.max():.3f} px, "
+            f"{np.mean(e <= 0.3):.0%} <= 0.3 px")
+
+
+def align_gyro(args):
+    """``align --gyro-only``: the gyro homographies alone (no deblurring): linear (the
+    trapezoid, the prepared track) against the pipeline's ``align_rates="cubic"`` track."""
+    from phonedeblur.pipeline import _align_track
 
     w, h = map(int, args.size.split("x"))
-    resp = GammaResponse(2.2)
-    cfg = PipelineConfig()
-    out = []
-    print(f"{'session':26s} {'helper':>6s} {'blur':>5s} {'gyro':>6s} {'feat':>6s} {'photo':>6s} {'sigma':>6s} "
-          f"{'t_s':>5s} {'cross':>6s} {'sigma':>6s} {'t_s':>5s}  notes")
+    rows = []
+    print(f"{'session':26s} {'helper':>6s} {'blur':>5s} {'linear':>7s} {'cubic':>7s}")
     for k in range(args.first, args.first + args.sessions):
         s, info = strong_session(k, w, h)
         cal = s.truth.calibration
@@ -179,6 +185,50 @@ def align(args):
         K = s.camera_for(cal).K
         truth = orientation_track(s.truth.gyro, s.truth.calibration, R)
         track = orientation_track(s.gyro, cal, R)
+        cubic = _align_track(s, list(range(len(s.frames))), track, cal, R, PipelineConfig(align_rates="cubic"))
+        idx = len(s.frames) // 2
+        main = s.frames[idx]
+        for j, hf in enumerate(s.frames):
+            if j == idx:
+                continue
+            Ht = A.frame_gyro_homography(truth, K, main, hf, s.truth.calibration.readout_ns)
+            e = [A.corner_error_px(A.frame_gyro_homography(t, K, main, hf, cal.readout_ns), Ht, w, h)
+                 for t in (track, cubic)]
+            blur = A.frame_blur_extent_px(truth, K, hf)
+            rows.append((blur, *e))
+            print(f"{info['name']:26s} {j:6d} {blur:5.0f} {e[0]:7.3f} {e[1]:7.3f}", flush=True)
+    a = np.array(rows, float)
+    for lo, hi in ((20, 40), (40, 100)):
+        b = a[(a[:, 0] >= lo) & (a[:, 0] < hi)]
+        if len(b):
+            print(f"helpers with {lo}-{hi} px blur: {len(b)} (sessions k{args.first}-{args.first + args.sessions - 1}); "
+                  f"gyro homography corner error median / p90 / max: {_gyro_summary('linear', b[:, 1])}; "
+                  f"{_gyro_summary('cubic', b[:, 2])}")
+
+
+def align(args):
+    from phonedeblur.job import Job
+    from phonedeblur.pipeline import _align_track, _single
+    from phonedeblur.response import GammaResponse
+
+    if args.gyro_only:
+        return align_gyro(args)
+    w, h = map(int, args.size.split("x"))
+    resp = GammaResponse(2.2)
+    cfg = PipelineConfig()
+    out = []
+    print(f"{'session':26s} {'helper':>6s} {'blur':>5s} {'gyroL':>6s} {'gyro':>6s} {'feat':>6s} {'photo':>6s} "
+          f"{'sigma':>6s} {'t_s':>5s} {'cross':>6s} {'sigma':>6s} {'t_s':>5s}  notes")
+    for k in range(args.first, args.first + args.sessions):
+        s, info = strong_session(k, w, h)
+        cal = s.truth.calibration
+        if args.perturb_td_ms:
+            cal = replace(cal, td_ns=cal.td_ns + int(args.perturb_td_ms * 1e6))
+        R = s.device.R_cam_imu
+        K = s.camera_for(cal).K
+        truth = orientation_track(s.truth.gyro, s.truth.calibration, R)
+        track = orientation_track(s.gyro, cal, R)
+        fine = _align_track(s, list(range(len(s.frames))), track, cal, R, cfg)    # the pipeline's (cubic)
         idx = len(s.frames) // 2
         main = s.frames[idx]
         m = _single(s, idx, track, K, cal, cfg, Job())
@@ -187,7 +237,8 @@ def align(args):
                 continue
             hs = _single(s, j, track, K, cal, cfg, Job(), grid=m.kernels.grid)
             Ht = A.frame_gyro_homography(truth, K, main, hf, s.truth.calibration.readout_ns)
-            Hg = A.frame_gyro_homography(track, K, main, hf, cal.readout_ns)
+            H_lin = A.frame_gyro_homography(track, K, main, hf, cal.readout_ns)
+            Hg = A.frame_gyro_homography(fine, K, main, hf, cal.readout_ns)
             al = A.align_pair(resp.to_display_u8(m.image), resp.to_display_u8(hs.image), Hg, cfg.align_config)
             t = time.perf_counter()
             Kr = None if args.free_corners else K
@@ -201,8 +252,9 @@ def align(args):
             e = lambda H: A.corner_error_px(H, Ht, w, h)  # noqa: E731
             blur = A.frame_blur_extent_px(truth, K, hf)
             fe = e(al.H) if al.method == "features" else float("nan")
-            out.append((blur, e(Hg), fe, e(ph.H), ph.sigma_px, ph.accepted, e(cr.H), cr.sigma_px, cr.accepted))
-            print(f"{info['name']:26s} {j:6d} {blur:5.0f} {e(Hg):6.2f} {fe:6.2f} {e(ph.H):6.2f} {ph.sigma_px:6.2f} "
+            out.append((blur, e(Hg), fe, e(ph.H), ph.sigma_px, ph.accepted, e(cr.H), cr.sigma_px, cr.accepted,
+                        e(H_lin)))
+            print(f"{info['name']:26s} {j:6d} {blur:5.0f} {e(H_lin):6.2f} {e(Hg):6.2f} {fe:6.2f} {e(ph.H):6.2f} {ph.sigma_px:6.2f} "
                   f"{dt:5.2f} {e(cr.H):6.2f} {cr.sigma_px:6.2f} {dt_c:5.2f}  {al.reason[:40] or 'features accepted'}; "
                   f"{ph.reason[:50] or 'refined'}; cross: {cr.reason[:50] or 'refined'}", flush=True)
     a = np.array(out, dtype=float)
@@ -213,7 +265,8 @@ def align(args):
         b = a[sel]
         f = b[:, 2][np.isfinite(b[:, 2])]
         print(f"helpers with {lo}-{hi} px blur: {sel.sum()}; corner error median / p90 / max px: "
-              f"gyro {np.median(b[:, 1]):.2f} / {np.percentile(b[:, 1], 90):.2f} / {b[:, 1].max():.2f}; "
+              f"gyro linear {np.median(b[:, 9]):.2f} / {np.percentile(b[:, 9], 90):.2f} / {b[:, 9].max():.2f}; "
+              f"gyro (cubic, the pipeline's) {np.median(b[:, 1]):.2f} / {np.percentile(b[:, 1], 90):.2f} / {b[:, 1].max():.2f}; "
               f"photometric {np.median(b[:, 3]):.2f} / {np.percentile(b[:, 3], 90):.2f} / {b[:, 3].max():.2f} "
               f"({int(b[:, 5].sum())} accepted); cross {np.median(b[:, 6]):.2f} / {np.percentile(b[:, 6], 90):.2f} / "
               f"{b[:, 6].max():.2f} ({int(b[:, 8].sum())} accepted); features accepted on {f.size}: "
@@ -320,6 +373,8 @@ def main():
                         "refine_photometric's K)")
     p.add_argument("--penalty", action="store_true",
                    help="quality, video: 'now' is multi_frame='penalty' (the default before session 17)")
+    p.add_argument("--gyro-only", action="store_true",
+                   help="align: the gyro homographies alone, linear (trapezoid) and cubic rates (no deblurring)")
     p.add_argument("--perturb-td-ms", type=float, default=0.0, help="align: deblur with td off by this")
     args = p.parse_args()
     if args.sessions is None:

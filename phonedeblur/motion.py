@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import GyroCoverageError
+from .errors import GyroCoverageError, ValidationError
 from .model import Calibration, GyroSeries
 
 #: A gap longer than this many median sample periods inside a requested window is an error.
@@ -204,8 +204,41 @@ def integrate_rates(times_ns: np.ndarray, omega_cam: np.ndarray) -> np.ndarray:
     return q
 
 
+#: Rate interpolations of :func:`orientation_track`.
+RATE_INTERPOLATIONS = ("linear", "cubic")
+
+
+def cubic_rates(times_ns: np.ndarray, omega: np.ndarray, substeps: int, max_gap_ns: float):
+    """Rates (N, 3) at ``times_ns`` (N,) resampled ``substeps`` times finer on a cubic spline.
+
+    Each run of samples without a gap (spacing ≤ ``max_gap_ns``) and with at least 4 samples
+    is interpolated by a not-a-knot cubic spline per axis (``scipy.interpolate.CubicSpline``)
+    and every interval is cut into ``substeps`` equal parts (integer ns); shorter runs and
+    the gaps themselves are kept as they are, so a gap stays one long interval that
+    :meth:`OrientationTrack.check_window` still refuses. Returns ``(times_ns, omega)``.
+    """
+    from scipy.interpolate import CubicSpline
+
+    t = np.asarray(times_ns, np.int64)
+    w = np.asarray(omega, np.float64)
+    cuts = np.flatnonzero(np.diff(t) > max_gap_ns) + 1
+    ts, ws = [], []
+    for a, b in zip(np.r_[0, cuts], np.r_[cuts, t.size]):
+        tt, ww = t[a:b], w[a:b]
+        if tt.size >= 4 and substeps > 1:
+            rel = (tt - tt[0]).astype(np.float64)
+            frac = np.arange(substeps, dtype=np.float64) / substeps
+            dense = (rel[:-1, None] + np.diff(rel)[:, None] * frac[None, :]).ravel()
+            dense = np.unique(np.r_[np.round(dense), rel[-1]])
+            tt, ww = tt[0] + dense.astype(np.int64), CubicSpline(rel, ww, axis=0)(dense)
+        ts.append(tt)
+        ws.append(ww)
+    return np.concatenate(ts), np.concatenate(ws)
+
+
 def orientation_track(gyro: GyroSeries, calibration: Calibration, R_cam_imu: np.ndarray,
-                      *, max_gap_periods: float = MAX_GAP_PERIODS) -> OrientationTrack:
+                      *, max_gap_periods: float = MAX_GAP_PERIODS, rates: str = "linear",
+                      substeps: int = 8) -> OrientationTrack:
     """Camera orientation over the gyro's span, on the camera clock.
 
     Parameters
@@ -218,13 +251,31 @@ def orientation_track(gyro: GyroSeries, calibration: Calibration, R_cam_imu: np.
         IMU-to-camera rotation.
     max_gap_periods : float
         Sample spacing, in median periods, beyond which a window spanning it is refused.
+    rates : {"linear", "cubic"}
+        How the rate runs between samples. ``"linear"``: the trapezoidal rate of
+        :func:`integrate_rates` per sample interval, with the knots at the samples (slerp
+        between them). ``"cubic"``: the rates on a cubic spline through the samples,
+        integrated on ``substeps`` sub-intervals per sample interval (:func:`cubic_rates`;
+        the knots are then ``substeps`` times denser). The trapezoid's error on the angle
+        is ``dt²/12 · ω'`` per interval and slerp's between knots up to ``dt²/8 · ω'``, so on
+        hand tremor (8–12 Hz, rates of 0.1–1 rad/s) sampled at 200 Hz it reaches tenths of a
+        pixel over a frame gap (``benchmarks/bench_multi.py align``); the spline's is of
+        order ``dt⁴``. ``max_gap_ns`` stays that of the samples.
+    substeps : int
+        Sub-intervals per sample interval for ``rates="cubic"`` (8).
     """
     if len(gyro) < 2:
         raise GyroCoverageError(f"need at least 2 gyro samples, got {len(gyro)}")
+    if rates not in RATE_INTERPOLATIONS:
+        raise ValidationError(f"orientation_track: rates must be one of {RATE_INTERPOLATIONS}, got {rates!r}")
+    if int(substeps) < 1:
+        raise ValidationError(f"orientation_track: substeps must be >= 1, got {substeps}")
     omega_cam = (np.asarray(gyro.omega_rad_s) - calibration.bias_rad_s) @ np.asarray(R_cam_imu).T
     t_cam = gyro.timestamps_ns - np.int64(calibration.td_ns)
-    q = integrate_rates(t_cam, omega_cam)
     period = float(np.median(np.diff(t_cam)))
+    if rates == "cubic":
+        t_cam, omega_cam = cubic_rates(t_cam, omega_cam, int(substeps), max_gap_periods * period)
+    q = integrate_rates(t_cam, omega_cam)
     return OrientationTrack(times_ns=t_cam, quats=q, max_gap_ns=max_gap_periods * period)
 
 
@@ -235,7 +286,7 @@ def rotation_homography(K: np.ndarray, R_rel: np.ndarray) -> np.ndarray:
 
 
 __all__ = [
-    "MAX_GAP_PERIODS", "OrientationTrack", "integrate_rates", "orientation_track", "quat_conjugate",
+    "MAX_GAP_PERIODS", "OrientationTrack", "RATE_INTERPOLATIONS", "cubic_rates", "integrate_rates", "orientation_track", "quat_conjugate",
     "quat_from_rotvec", "quat_multiply", "quat_to_matrix", "quat_to_rotvec",
     "rotation_homography", "slerp"
 ]

@@ -49,8 +49,8 @@ from .errors import Cancelled, GyroCoverageError, SyncError, ValidationError  # 
 from .job import Job, as_job
 from .lambda_select import LambdaChoice, LambdaSelectConfig, cross_validated_lambda
 from .kernels import KernelConfig, TileKernels, blurriness, frame_kernels, render_kernels
-from .model import Calibration, Frame, Session
-from .motion import OrientationTrack, orientation_track
+from .model import Calibration, Frame, GyroSeries, Session
+from .motion import RATE_INTERPOLATIONS, OrientationTrack, orientation_track
 from .prepare import Prepared, prepare
 from .reblur import reblur
 from .refine import RefineConfig, RefineResult, refine_calibration
@@ -105,6 +105,15 @@ class PipelineConfig:
     align_mode : {"features", "gyro"}
         Register helpers by features (with the gyro as guess, check and fallback) or by
         the gyro homography alone.
+    align_rates : {"cubic", "linear"}
+        How the gyro rates are interpolated for the helpers' gyro homographies
+        (:func:`~phonedeblur.motion.orientation_track`'s ``rates``; the kernels and the
+        rectification keep the prepared track). ``"cubic"`` (default): a cubic spline
+        through the samples over the frames' span. With the true calibration on the
+        strong-blur sessions (``benchmarks/bench_multi.py align``, k0–19, 33 helpers with
+        40–100 px blur) the gyro homography's corner error was 0.28 / 0.54 / 0.76 px
+        (median / p90 / max) with ``"linear"`` (the trapezoid at 200 Hz on hand tremor) and
+        0.036 / 0.057 / 0.077 px with ``"cubic"``.
     gamma : float
         Camera response (gamma curve) undone before and re-applied after deconvolution.
     lambda_per_noise : "auto", "measured", float or None
@@ -241,6 +250,7 @@ class PipelineConfig:
     sync_mode: str = "auto"
     rectify: str = "auto"
     align_mode: str = "features"
+    align_rates: str = "cubic"
     gamma: float = 2.2
     lambda_per_noise: float | str | None = "auto"
     lambda_noise_floor: float = 0.008
@@ -262,7 +272,7 @@ class PipelineConfig:
 
     def __post_init__(self):
         for name, allowed in (("sync_mode", SYNC_MODES), ("rectify", RECTIFY_MODES), ("align_mode", ALIGN_MODES),
-                              ("multi_frame", MULTI_MODES)):
+                              ("multi_frame", MULTI_MODES), ("align_rates", RATE_INTERPOLATIONS)):
             if getattr(self, name) not in allowed:
                 raise ValidationError(f"PipelineConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if self.helpers < 0:
@@ -620,6 +630,25 @@ def deblur_frame(session: Session, index: int | None = None, config: PipelineCon
     return result
 
 
+def _align_track(session, frame_ids, track, cal, R_cam_imu, config) -> OrientationTrack:
+    """The orientation track of the helpers' gyro homographies (``config.align_rates``):
+    ``track`` itself for ``"linear"``; for ``"cubic"`` the gyro over the frames' span (their
+    exposures, plus 10 samples each side for the spline's ends) integrated on a cubic spline
+    of the rates. Only relative rotations between these frames are taken from it."""
+    if config.align_rates == "linear" or not frame_ids:
+        return track
+    fr = [session.frames[i] for i in frame_ids]
+    t = np.asarray(session.gyro.timestamps_ns, np.int64) - np.int64(cal.td_ns)
+    period = float(np.median(np.diff(t)))
+    lo = min(f.timestamp_ns for f in fr) - 10 * period
+    hi = max(f.timestamp_ns + cal.readout_ns + f.exposure_ns for f in fr) + 10 * period
+    sel = (t >= lo) & (t <= hi)
+    if sel.sum() < 4:
+        return track
+    g = GyroSeries(session.gyro.timestamps_ns[sel], session.gyro.omega_rad_s[sel])
+    return orientation_track(g, cal, R_cam_imu, rates=config.align_rates)
+
+
 def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> DeblurResult:
     calibration, R_cam_imu, track, K = prepared.calibration, prepared.R_cam_imu, prepared.track, prepared.camera.K
     index = choose_frame(session, index=index)
@@ -662,6 +691,7 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
     joint = config.multi_frame in ("joint", "select")
     penalty = config.multi_frame in ("penalty", "select")
     observations, e0_tiles = [], None
+    align_track = _align_track(session, [index, *helper_ids], track, calibration, R_cam_imu, config)
     held_out = []           # the helpers' own observations for lambda_select (penalty mode)
     for n, h in enumerate(helper_ids):
         job.progress("helper frames", 1 + 2 * n, total)
@@ -677,7 +707,7 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
             continue
         h_lin, h_tk = h_single.image, h_single.kernels
         with job.stage("align"):
-            H_gyro = frame_gyro_homography(track, K, main, hf, calibration.readout_ns)
+            H_gyro = frame_gyro_homography(align_track, K, main, hf, calibration.readout_ns)
             if config.align_mode == "features":
                 blur = (frame_blur_extent_px(track, K, main, calibration.readout_ns),
                         frame_blur_extent_px(track, K, hf, calibration.readout_ns))

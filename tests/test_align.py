@@ -505,3 +505,24 @@ def test_features_are_skipped_on_deblurred_frames_that_were_heavily_blurred(shar
         A.AlignConfig(max_deblurred_blur_px=0)
     with pytest.raises(ValidationError):
         A.PhotometricConfig(prior_sigma_px=0)
+
+
+def test_gyro_homographies_from_a_cubic_rate_track_are_closer_to_the_truth(blurred):
+    # heavy hand tremor sampled at 200 Hz: the trapezoid's angle error over a frame gap is
+    # what limited the gyro homography (issue 19); a spline through the rates removes it
+    from phonedeblur.pipeline import PipelineConfig, _align_track
+
+    s = blurred.session
+    cal = s.truth.calibration
+    ids = list(range(len(s.frames)))
+    main = len(s.frames) // 2
+    cubic = _align_track(s, ids, blurred.track, cal, s.device.R_cam_imu, PipelineConfig())
+    assert cubic is not blurred.track and cubic.times_ns.size > blurred.track.times_ns.size
+    assert _align_track(s, ids, blurred.track, cal, s.device.R_cam_imu,
+                        PipelineConfig(align_rates="linear")) is blurred.track
+    e_lin = np.array([A.corner_error_px(Hg, Ht, W, H) for Hg, Ht in zip(blurred.H_gyro, blurred.H_true)])
+    e_cub = np.array([A.corner_error_px(A.frame_gyro_homography(cubic, blurred.K, s.frames[main], f), Ht, W, H)
+                      for f, Ht in zip(blurred.helpers, blurred.H_true)])
+    # measured: linear 0.06-0.15 px, cubic 0.005-0.016 px
+    assert np.max(e_cub) < 0.3 * np.max(e_lin)
+    assert np.median(e_cub) < 0.05

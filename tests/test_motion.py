@@ -172,3 +172,53 @@ def test_track_quaternions_are_unit_and_start_at_identity():
     tr = OrientationTrack(t, q, 4e6)
     mid = tr.at(t[:-1] + 500_000)
     assert np.allclose(np.linalg.norm(mid, axis=-1), 1.0)
+
+
+def _tremor_gyro(rate_hz=200.0, f_hz=11.0, amp=0.8, dur_s=1.0):
+    t = np.round(np.arange(0.0, dur_s, 1.0 / rate_hz) * 1e9).astype(np.int64)
+    w = np.zeros((t.size, 3))
+    w[:, 2] = amp * np.sin(2 * np.pi * f_hz * t * 1e-9)
+    return GyroSeries(t, w)
+
+
+def _tremor_angle(t_ns, f_hz=11.0, amp=0.8):
+    # θ(t) = ∫ A sin(2πft) dt about a fixed axis (z): A/(2πf) (1 − cos 2πft)
+    return amp / (2 * np.pi * f_hz) * (1 - np.cos(2 * np.pi * f_hz * t_ns * 1e-9))
+
+
+def test_cubic_rates_integrate_tremor_far_better_than_the_trapezoid():
+    # 11 Hz tremor sampled at 200 Hz (the simulator's and many phones' gyro rate): the
+    # trapezoid and slerp between knots err by up to 4e-4 rad here (measured), the spline by 6e-6
+    g = _tremor_gyro()
+    t = np.linspace(100e6, 900e6, 57) + 1_700_000.0      # off the knots
+    errs = {}
+    for rates in ("linear", "cubic"):
+        tr = orientation_track(g, Calibration(), np.eye(3), rates=rates)
+        R = tr.matrix_at(t)
+        ang = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+        errs[rates] = np.max(np.abs(ang - _tremor_angle(t)))
+    assert errs["linear"] > 1e-4
+    assert errs["cubic"] < 2e-5
+    assert errs["cubic"] < errs["linear"] / 20
+
+
+def test_cubic_rates_keep_gaps_as_errors_and_constant_rates_exact():
+    gap = (5_400_000_000, 5_460_000_000)
+    track = orientation_track(make_gyro(gap=gap), Calibration(), np.eye(3), rates="cubic")
+    assert track.times_ns.size > 7 * make_gyro(gap=gap).timestamps_ns.size   # 8 sub-steps per interval
+    with pytest.raises(GyroCoverageError, match=r"gap of 70\.0 ms"):
+        track.at(np.linspace(5_350_000_000, 5_500_000_000, 10))
+    track.at(np.linspace(5_470_000_000, 5_900_000_000, 10))
+    omega = np.array([0.2, 0.5, -0.3])
+    tr = orientation_track(make_gyro(omega_cam=omega), Calibration(), np.eye(3), rates="cubic")
+    t_a, t_b = tr.start_ns + 123_456_789, tr.start_ns + 654_321_000
+    assert np.allclose(tr.relative(t_a, t_b), rodrigues(omega, -np.linalg.norm(omega) * (t_b - t_a) * 1e-9),
+                       atol=1e-10)
+
+
+def test_unknown_rate_interpolation_is_a_validation_error():
+    from phonedeblur.errors import ValidationError
+    with pytest.raises(ValidationError, match="rates must be one of"):
+        orientation_track(make_gyro(), Calibration(), np.eye(3), rates="quadratic")
+    with pytest.raises(ValidationError, match="substeps"):
+        orientation_track(make_gyro(), Calibration(), np.eye(3), rates="cubic", substeps=0)
