@@ -4,8 +4,8 @@
     python benchmarks/bench_sync.py throughput [--seconds 10]
     python benchmarks/bench_sync.py live [--seconds 10]
     python benchmarks/bench_sync.py real
-    python benchmarks/bench_sync.py realistic [--seeds 50] [--seconds 2.5]
-    python benchmarks/bench_sync.py segments [--data DIR]
+    python benchmarks/bench_sync.py realistic [--seeds 50] [--seconds 2.5] [--coplanar auto|off]
+    python benchmarks/bench_sync.py segments [--data DIR] [--coplanar auto|off]
     python benchmarks/bench_sync.py burst [--seeds 6]
     python benchmarks/bench_sync.py centroid [--seeds 8] [--size 480x320] [--levels 0,1]
     python benchmarks/bench_sync.py levels [--seeds 8] [--size 480x320] [--levels 1,0]
@@ -40,9 +40,12 @@ two numbers: the errors where the verdict is ``good`` against |td| ≤ 0.5 ms, f
 readout ≤ 1 ms, bias ≤ 2e-3 rad/s, and how often the verdict is ``good`` with
 |td error| > 2 ms or focal error > 2 % (must be never).
 
-``segments``: the issue-15 real cases, each synced once with the default config: CC9
-(103 frames), MARS Honor V10 (25 frames) and the VideoIMUCapture segments where the phone
-itself moves (records 0–59, 110–199, 520–632); frames larger than 700 px wide are halved.
+``segments``: the issue-15 real cases, each synced once with the default config (``--coplanar
+off``: without the coplanarity stage): CC9 (103 frames, 800x600, synced at full size), MARS
+Honor V10 (25 frames) and the VideoIMUCapture segments where the phone itself moves (records
+0–59, 110–199, 520–632); frames more than 960 px wide are halved (until session 17: more than
+700 px, so CC9 was synced at 400x300). Where the coplanarity stage ran, its estimate, its
+held-out Sampson median against the nominal calibration's and the blocks' td / readout.
 
 ``burst``: 5-frame bursts calibrated by a device profile (#15): per simulated phone (320x240,
 true td uniform in ±60 ms, focal 250–350 px with the nominal ±15 % off, readout 10–30 ms,
@@ -415,19 +418,18 @@ def realistic_sessions(first: int, seeds: int, seconds: float, kinds=None):
             yield seed, kind, cfg, simulate_session(scene, cfg, rng=seed)[0]
 
 
-def realistic(seeds: int, seconds: float, first: int = 0, kinds=None) -> int:
-    """Run with ``min_good_score`` 0 so that both verdicts come from one run: as shipped
-    (``SyncConfig().min_good_score``: ``good`` also needs the explained fraction above it — the
-    gate turns ``good`` into ``failed`` and nothing else) and without that gate."""
-    gate = SyncConfig().min_good_score
-    print("| seed | kind | verdict | score | td err (ms) | focal err (%) | readout err (ms) | bias err (rad/s) | "
-          "bias claimed | exposure (ms) true/used | kernel 2σ (px) | issue acc. at 2σ | sync (s) | reason |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+def realistic(seeds: int, seconds: float, first: int = 0, kinds=None, coplanar: str = "auto") -> int:
+    """Each session synced once with the shipped config (``SyncConfig(coplanar=coplanar)``; ``good``
+    needs the explained fraction >= ``min_good_score`` for the EKF, the coplanarity stage runs where
+    the EKF fails). The ``method`` column says which estimator the verdict is from."""
+    print("| seed | kind | verdict | method | score | td err (ms) | focal err (%) | readout err (ms) | bias err (rad/s) | "
+          "bias claimed | exposure (ms) true/used | kernel 2σ (px) | issue acc. at 2σ | sync (CPU s) | reason |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     rows = []
     for seed, kind, cfg, s in realistic_sessions(first, seeds, seconds, kinds):
-        t = time.perf_counter()
-        r = synchronise(s, SyncConfig(min_good_score=0.0))
-        el = time.perf_counter() - t
+        t = time.process_time()
+        r = synchronise(s, SyncConfig(coplanar=coplanar))
+        el = time.process_time() - t
         c, tr = r.calibration, s.truth.calibration
         e = ((c.td_ns - tr.td_ns) / 1e6, 100 * (c.focal_px / tr.focal_px - 1), (c.readout_ns - tr.readout_ns) / 1e6,
              float(np.abs(c.bias_rad_s - tr.bias_rad_s).max()))
@@ -435,14 +437,20 @@ def realistic(seeds: int, seconds: float, first: int = 0, kinds=None) -> int:
         exposure = (cfg.exposure_ns / 1e6, r.exposure_ms) if r.exposure_note.startswith("assumed") else None
         kpx = float(r.kernel_cost.get("px", float("nan")))
         met = r.accuracy.get("met")
+        cp = r.coplanar or {}
         rows.append(dict(kind=kind, verdict=r.verdict, score=score, e=e, bias=r.bias_observable, exposure=exposure,
-                         kpx=kpx, met=met))
-        print(f"| {seed} | {kind} | {r.verdict} | {score:.3f} | {e[0]:+.3f} | {e[1]:+.2f} | {e[2]:+.2f} | {e[3]:.1e} | "
-              f"{'yes' if r.bias_observable else 'no'} | {cfg.exposure_ns / 1e6:.1f}/{r.exposure_ms:.1f} | {kpx:.2f} | "
-              f"{'-' if met is None else ('met' if met else 'no')} | {el:.1f} | {r.reason[:90]} |", flush=True)
-    for label, good_of in ((f"as shipped (good also needs explained fraction >= {gate})",
-                            lambda x: x["verdict"] == "good" and x["score"] >= gate),
-                           ("without the explained-fraction gate", lambda x: x["verdict"] == "good")):
+                         kpx=kpx, met=met, method=r.method, cop_ran="verdict" in cp, cop_cpu=cp.get("cpu_s", 0.0),
+                         cpu=el))
+        print(f"| {seed} | {kind} | {r.verdict} | {r.method} | {score:.3f} | {e[0]:+.3f} | {e[1]:+.2f} | {e[2]:+.2f} | "
+              f"{e[3]:.1e} | {'yes' if r.bias_observable else 'no'} | {cfg.exposure_ns / 1e6:.1f}/{r.exposure_ms:.1f} | "
+              f"{kpx:.2f} | {'-' if met is None else ('met' if met else 'no')} | {el:.1f} | {r.reason[:90]} |", flush=True)
+    ran = [x for x in rows if x["cop_ran"]]
+    print(f"\ncoplanarity stage ran on {len(ran)}/{len(rows)} (where the EKF failed); good from it "
+          f"{sum(1 for x in rows if x['method'] == 'coplanarity')}; its CPU "
+          f"{sum(x['cop_cpu'] for x in ran):.1f} s of the total {sum(x['cpu'] for x in rows):.1f} s")
+    for label, good_of in (("as shipped", lambda x: x["verdict"] == "good"),
+                           ("EKF verdicts only (the coplanarity goods left out)",
+                            lambda x: x["verdict"] == "good" and x["method"] == "ekf")):
         good = [x for x in rows if good_of(x)]
         print(f"\n## {label}: {len(rows)} sessions (seeds {first}–{first + seeds - 1}), good {len(good)}")
         print("by kind (good/total): " + ", ".join(f"{k} {sum(1 for x in good if x['kind'] == k)}/"
@@ -465,7 +473,8 @@ def realistic(seeds: int, seconds: float, first: int = 0, kinds=None) -> int:
                   f"{max([x['e'][3] for x in good if not x['bias']], default=float('nan')):.1e} rad/s)")
         wrong = [x for x in good if abs(x["e"][0]) > 2 or abs(x["e"][1]) > 2]
         print(f"good with |td err| > 2 ms or focal err > 2 %: {len(wrong)} of {len(rows)} (target: never)"
-              + "".join(f"\n  {x['kind']}: td {x['e'][0]:+.2f} ms, focal {x['e'][1]:+.2f} %" for x in wrong))
+              + "".join(f"\n  {x['kind']} ({x['method']}): td {x['e'][0]:+.2f} ms, focal {x['e'][1]:+.2f} %"
+                        for x in wrong))
     ex = [x["exposure"] for x in rows if x["exposure"] is not None]
     if ex:
         ok = [abs(u - t) <= max(0.15 * t, 2.0) for t, u in ex]
@@ -474,7 +483,7 @@ def realistic(seeds: int, seconds: float, first: int = 0, kinds=None) -> int:
     return 0
 
 
-def segments(data: Path = REAL) -> int:
+def segments(data: Path = REAL, coplanar: str = "auto") -> int:
     from phonedeblur.importers import import_recording
 
     cases = [("cc9", "lhaippp_cc9_gyro_video", "cc9", {}), ("mars", "mars_honorv10_vio_common", "mars", {}),
@@ -483,13 +492,13 @@ def segments(data: Path = REAL) -> int:
              ("vic 520-632", "videoimucapture_sevivi", "videoimucapture", dict(first=520, stop=632))]
     for name, folder, fmt, opts in cases:
         s = import_recording(Path(data) / folder, fmt, **opts)
-        h = _half(s) if s.camera.width > 700 else s
+        h = _half(s) if s.camera.width > 960 else s
         scale = s.camera.width / h.camera.width
-        t = time.perf_counter()
-        r = synchronise(h)
-        el = time.perf_counter() - t
+        t = time.process_time()
+        r = synchronise(h, SyncConfig(coplanar=coplanar))
+        el = time.process_time() - t
         c, sd = r.calibration, r.calibration.std
-        print(f"{name}: {r.verdict} ({el:.1f} s) — {r.reason}")
+        print(f"{name}: {r.verdict} [{r.method}] ({el:.1f} CPU s) — {r.reason}")
         print(f"   td {c.td_ns / 1e6:.2f}±{sd.get('td_ns', np.nan) / 1e6:.2f} ms, focal {scale * c.focal_px:.1f}"
               f"±{scale * sd.get('focal_px', np.nan):.1f} px (full size; nominal {s.calibration.focal_px:.1f}), "
               f"readout {c.readout_ns / 1e6:.2f}±{sd.get('readout_ns', np.nan) / 1e6:.2f} ms, bias "
@@ -498,9 +507,21 @@ def segments(data: Path = REAL) -> int:
             print(f"   kernel cost: {r.kernel_cost}")
         print(f"   transfer median {r.median_before_px:.2f} -> {r.median_after_px:.2f} px (at {h.camera.width}x"
               f"{h.camera.height}), {r.n_pairs} pairs; cross-validation {r.cross_validation}", flush=True)
-        if r.pairs:
+        cp = dict(r.coplanar or {})
+        if "verdict" in cp:
+            cv = cp.get("cross_validation", {})
+            print(f"   coplanarity stage ({cp.get('cpu_s', float('nan')):.1f} CPU s): {cp['verdict']}; td "
+                  f"{cp['td_ms']:.2f} ms, focal {scale * cp['focal_px']:.1f} px (full size), readout "
+                  f"{cp['readout_ms']:.2f} ms, bias {np.round(cp['bias_rad_s'], 4).tolist()}; Sampson median "
+                  f"{cp['median_start_px']:.3f} -> {cp['median_px']:.3f} px; held-out Sampson median "
+                  f"{cv.get('heldout_median_px', float('nan')):.3f} px vs nominal "
+                  f"{cv.get('nominal_median_px', float('nan')):.3f} px (nominal/held-out "
+                  f"{cv.get('heldout_ratio', float('nan')):.2f}); blocks' td {np.round(cv.get('td_ms', []), 2).tolist()}, "
+                  f"readout {np.round(cv.get('readout_ms', []), 2).tolist()}", flush=True)
+        elif r.pairs:
             q, el = _coplanar_of(h, r)
-            print(f"   coplanarity refinement from it ({el:.1f} CPU s): td {q.x[0]:.2f}±{q.std[0]:.2f} ms, focal "
+            print(f"   ({cp.get('skipped', '')}) coplanarity refinement from it ({el:.1f} CPU s): td "
+                  f"{q.x[0]:.2f}±{q.std[0]:.2f} ms, focal "
                   f"{scale * q.x[1]:.1f}±{scale * q.std[1]:.1f} px (full size), readout {q.x[2]:.2f}±{q.std[2]:.2f} ms, "
                   f"bias {np.round(q.x[3:6], 4).tolist()} ±{np.round(q.std[3:6], 4).tolist()}; Sampson median "
                   f"{q.median_start_px:.3f} -> {q.median_px:.3f} px, {q.n_features} features in {q.n_pairs} pairs; "
@@ -672,6 +693,8 @@ def main(argv=None) -> int:
     p.add_argument("--first", type=int, default=0, help="realistic: first seed")
     p.add_argument("--kinds", default=None, help="realistic: comma-separated kinds to keep (of KINDS)")
     p.add_argument("--size", default="480x320", help="centroid: session size")
+    p.add_argument("--coplanar", default="auto", choices=("auto", "off"),
+                   help="realistic, segments: SyncConfig.coplanar (the coplanarity stage where the EKF fails)")
     p.add_argument("--ppd", default="1", help="coplanar: frame pairs per translation direction (comma-separated)")
     p.add_argument("--levels", default="0,1", help="centroid, levels: tracking levels (levels: the first is the "
                                                    "CPU baseline)")
@@ -684,7 +707,7 @@ def main(argv=None) -> int:
     if a.what == "live":
         return live(a.seconds)
     if a.what == "segments":
-        return segments(a.data)
+        return segments(a.data, a.coplanar)
     if a.what == "centroid":
         return centroid(a.seeds if a.seeds != 10 else 8, a.size, tuple(int(x) for x in a.levels.split(",")))
     if a.what == "coplanar":
@@ -696,7 +719,7 @@ def main(argv=None) -> int:
         return burst(a.seeds, a.seconds if a.seconds != 10.0 else 2.5)
     if a.what == "realistic":
         return realistic(a.seeds, a.seconds if a.seconds != 10.0 else 2.5, a.first,
-                         a.kinds.split(",") if a.kinds else None)
+                         a.kinds.split(",") if a.kinds else None, a.coplanar)
     return real(a.data)
 
 

@@ -4,7 +4,7 @@ it recovers what the rotation-only model cannot."""
 import numpy as np
 
 from phonedeblur.model import GyroSeries
-from phonedeblur.sync.coplanar import coplanar_refine, coplanar_residuals
+from phonedeblur.sync.coplanar import coplanar_cross_validate, coplanar_refine, coplanar_residuals
 from phonedeblur.sync.tracks import PairTracks
 from phonedeblur.sync.transfer import RawGyroTrack, exp_so3, transfer_errors
 
@@ -85,3 +85,23 @@ def test_coplanar_refine_recovers_readout_and_bias_of_a_translating_camera():
     r2 = coplanar_refine(pairs, track, truth + [0, 0, 12.0, 0, 0, 0], np.eye(3), CX, CY, max_readout_ms=25.0,
                          margin_ms=15.0)
     assert r2.x[2] <= 25.0 + 1e-9
+
+
+def test_coplanar_cross_validation_scores_held_out_pairs_against_the_nominal():
+    pairs, track = _scene(noise=0.1, seed=2, n_frames=21)
+    truth = np.array([0.0, F, 20.0, 0.0, 0.0, 0.0])
+    fit = coplanar_refine(pairs, track, truth + [0.5, 3.0, 2.0, 0.002, 0.0, -0.002], np.eye(3), CX, CY,
+                          max_readout_ms=33.3)
+    wrong = truth + [20.0, 0.15 * F, 6.0, 0.0, 0.0, 0.0]     # a recorder's nominal: td and focal far off
+    cv = coplanar_cross_validate(pairs, track, fit, wrong, np.eye(3), CX, CY, blocks=5, max_readout_ms=33.3)
+    assert cv["blocks"] == 5 and sum(cv["pairs"]) == len(pairs) and cv["scored_features"] > 1000
+    # (a per-pair free translation absorbs much of a wrong calibration's flow: the Sampson distance is
+    # far less sensitive than the rotation-only transfer, hence the large error of this nominal)
+    assert cv["heldout_median_px"] < 0.1 and cv["nominal_median_px"] > 1.5 * cv["heldout_median_px"], cv
+    # the blocks agree with the truth within a few of their jackknife sigmas (noise 0.1 px)
+    jk = np.asarray(cv["jack_std"])
+    assert np.all(np.isfinite(jk)) and jk[2] < 1.0 and abs(np.mean(cv["readout_ms"]) - 20.0) < 1.0, cv
+    # with the truth as "nominal" the held-out fit is no better: nothing to gain, and it says so
+    same = coplanar_cross_validate(pairs, track, fit, truth, np.eye(3), CX, CY, blocks=5, max_readout_ms=33.3)
+    assert same["heldout_ratio"] < 1.1, same
+    assert "skipped" in coplanar_cross_validate(pairs[:5], track, fit, truth, np.eye(3), CX, CY, blocks=5)

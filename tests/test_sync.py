@@ -645,8 +645,44 @@ def test_calibrate_saves_a_profile_that_calibrates_a_five_frame_burst(tmp_path, 
 
 def test_good_needs_the_rotation_to_explain_most_of_the_motion(session, result):
     assert result.coarse.score > 0.95 and result.verdict == "good"
-    r = synchronise(session, SyncConfig(min_good_score=0.999, passes=1))
+    assert result.method == "ekf" and "skipped" in result.coplanar, result.coplanar
+    r = synchronise(session, SyncConfig(min_good_score=0.999, passes=1, coplanar="off"))
     assert r.verdict == "failed" and "explains only" in r.reason and "parallax" in r.reason, r.reason
+    assert r.method == "ekf" and r.coplanar == {"skipped": "off (SyncConfig.coplanar)"}
+
+
+def test_coplanarity_stage_judges_its_own_estimate_where_the_ekf_failed(session):
+    """The EKF refused (rotation explains "too little" at an impossible 0.999 rule): the
+    coplanarity stage runs, cross-validates its own estimate against the nominal calibration on
+    held-out pairs, and replaces the EKF's result only when judged good, within the truth's bounds."""
+    r = synchronise(session, SyncConfig(min_good_score=0.999, passes=1, coplanar="auto"))
+    cp = r.coplanar
+    assert cp["ekf_verdict"] == "failed" and "explains only" in cp["ekf_reason"]
+    cv = cp["cross_validation"]
+    assert cv["method"] == "coplanarity" and cv["blocks"] == 5 and len(cv["td_ms"]) == 5
+    assert cv["stalled_refits"] < 5 and min(cv["jack_std"][:3]) > 0, cv
+    # the nominal calibration (td 100 ms, focal 14 %, readout 6 ms off) fits the held-out pairs far worse
+    assert cv["heldout_median_px"] * 1.5 < cv["nominal_median_px"], cv
+    if cp["verdict"] == "good":
+        assert r.verdict == "good" and r.method == "coplanarity"
+    else:      # the EKF's refusal stands, and says what the refinement found
+        assert r.verdict == "failed" and r.method == "ekf" and "coplanarity refinement" in r.reason
+        assert f": {cp['verdict']}, " in r.reason and r.calibration.focal_px != cp["focal_px"]
+    # 75 frames at 320x240: the refinement's focal one-sigma is about 1 % (its Gauss–Newton σ with the
+    # residual floored at the EKF's pixel sigma), so with a 3 % hard bound it is judged good
+    cfg = SyncConfig(min_good_score=0.999, passes=1, hard_accuracy={"td_ms": 2.0, "focal_rel": 0.03},
+                     coplanar="auto")
+    r = synchronise(session, cfg)
+    assert r.verdict == "good" and r.method == "coplanarity", r.reason
+    assert "the rotation-only EKF had failed" in r.reason and "held-out Sampson distance median" in r.reason
+    td, f, ro, _ = _errors(r.calibration, session.truth.calibration)
+    assert td <= 0.5 and f <= 0.01 and ro <= 1.0, (td, f, ro)
+    cv = r.coplanar["cross_validation"]
+    sd = r.calibration.std          # the stated one-sigma is at least the jackknife's
+    assert sd["td_ns"] / 1e6 >= cv["jack_std"][0] - 1e-9 and sd["focal_px"] >= cv["jack_std"][1] - 1e-9
+    assert not r.bias_observable and "does not claim a gyro bias" in r.bias_note
+    with pytest.raises(ValueError, match="coplanar"):
+        SyncConfig(coplanar="always")
 
 
 def test_sync_config_imports_light_and_every_public_name_stays_where_it_was():

@@ -129,11 +129,18 @@ def run(args) -> int:
         console.print(f"transfer RMS  nominal {s['residual_before_px']:.3f} px → estimated "
                       f"{s['residual_after_px']:.3f} px  ({s['n_pairs']} frame pairs)")
         console.print(f"exposure {s['exposure_ms']:.3g} ms ({s['exposure_note']})")
+        cp = s.get("coplanar") or {}
+        if s.get("method") == "coplanarity":
+            console.print("method   coplanarity refinement (translation-tolerant; the rotation-only EKF had failed: "
+                          f"{cp.get('ekf_verdict', '?')})")
+        elif cp.get("verdict"):
+            console.print(f"method   rotation-only EKF (the coplanarity refinement tried after it: {cp['verdict']})")
         cv = s["cross_validation"]
         if cv.get("td_ms"):
             tds, fs = cv["td_ms"], cv["focal_px"]
+            what = "Sampson distance" if cv.get("method") == "coplanarity" else "transfer"
             console.print(f"cross-validation  {cv['blocks']} blocks: td {min(tds):.2f}…{max(tds):.2f} ms, focal "
-                          f"{min(fs):.1f}…{max(fs):.1f} px; held-out transfer median {cv['heldout_median_px']:.3f} px "
+                          f"{min(fs):.1f}…{max(fs):.1f} px; held-out {what} median {cv['heldout_median_px']:.3f} px "
                           f"(in-sample {cv['insample_median_px']:.3f}, nominal {cv['nominal_median_px']:.3f} px)")
             console.print(f"bias     {s['bias_note']}")
         elif cv.get("skipped"):

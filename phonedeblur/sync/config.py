@@ -333,6 +333,20 @@ class SyncConfig:
         levels, the quarter-resolution estimate it adopts was the *worse* one (hubble focal
         −0.61 → −1.12 %, clock td +1.00 → +2.38 ms against the truth) and it refused 2 of 8
         sessions whose errors are within the issue's focal accuracy.
+    coplanar : {"auto", "off"}
+        Offline: when the rotation-only EKF's verdict is ``failed`` after it ran (an
+        implausible readout or bias, rotation explaining under ``min_good_score`` of the
+        motion, too few features passing its gate, a cross-validation that moves the
+        estimate — what a translating camera does to it), ``"auto"`` (default) refines the
+        calibration on the coplanarity (epipolar) residuals, which tolerate translation
+        (:mod:`phonedeblur.sync.coplanar`), and judges that estimate with its own block
+        cross-validation (:func:`~phonedeblur.sync.coplanar.coplanar_cross_validate`) and
+        the same kernel-cost and hard-accuracy rules; it replaces the EKF's only when
+        judged ``good`` (``SyncResult.method``). ``"off"`` (default until its check on the
+        realistic simulator sessions is done): the EKF's verdict stands.
+    coplanar_pairs_per_direction : int
+        Consecutive frame pairs sharing one translation direction in that refinement
+        (default 1: every pair its own).
     """
 
     search_ms: float = 300.0
@@ -370,6 +384,8 @@ class SyncConfig:
     cv_min_block_pairs: int = 10
     scale_check: bool = False
     reblur: ReblurConfig = ReblurConfig()
+    coplanar: str = "off"
+    coplanar_pairs_per_direction: int = 1
 
     def __post_init__(self):
         if self.detect_axes not in ("auto", "always", "never"):
@@ -383,5 +399,10 @@ class SyncConfig:
             raise ValueError(f"SyncConfig.cv_blocks must be >= 3, got {self.cv_blocks}")
         if not self.kernel_tolerance_px > 0:
             raise ValueError(f"SyncConfig.kernel_tolerance_px must be > 0, got {self.kernel_tolerance_px}")
+        if self.coplanar not in ("auto", "off"):
+            raise ValueError(f"SyncConfig.coplanar must be auto or off, got {self.coplanar!r}")
+        if int(self.coplanar_pairs_per_direction) < 1:
+            raise ValueError(f"SyncConfig.coplanar_pairs_per_direction must be >= 1, "
+                             f"got {self.coplanar_pairs_per_direction}")
         if int(self.min_pairs) < 2:
             raise ValueError(f"SyncConfig.min_pairs must be >= 2, got {self.min_pairs}")

@@ -56,7 +56,7 @@ import numpy as np
 
 from .transfer import RawGyroTrack, camera_rotations, covered_pairs
 
-__all__ = ["CoplanarResult", "coplanar_refine", "coplanar_residuals"]
+__all__ = ["CoplanarResult", "coplanar_refine", "coplanar_residuals", "coplanar_cross_validate"]
 
 
 @dataclass(frozen=True)
@@ -81,6 +81,9 @@ class CoplanarResult:
         The translation direction of each group (unit, camera frame of the second frame).
     success : bool
     message : str
+    residual_variance_px2 : float
+        The robust-weighted residual variance ``Σ w d² / dof`` (px²) before the floor at
+        ``scale_px²`` that scales ``covariance``.
     """
 
     x: np.ndarray
@@ -95,13 +98,15 @@ class CoplanarResult:
     directions: np.ndarray = field(repr=False)
     success: bool = True
     message: str = ""
+    residual_variance_px2: float = float("nan")
 
     def as_dict(self) -> dict:
         return {"td_ms": float(self.x[0]), "focal_px": float(self.x[1]), "readout_ms": float(self.x[2]),
                 "bias_rad_s": [float(v) for v in self.x[3:6]], "std": [float(v) for v in self.std],
                 "median_px": self.median_px, "median_start_px": self.median_start_px,
                 "inlier_fraction": self.inlier_fraction, "n_features": self.n_features, "n_pairs": self.n_pairs,
-                "n_groups": self.n_groups, "success": self.success, "message": self.message}
+                "n_groups": self.n_groups, "success": self.success, "message": self.message,
+                "residual_variance_px2": self.residual_variance_px2}
 
 
 class _Problem:
@@ -308,6 +313,13 @@ def coplanar_refine(pairs, track: RawGyroTrack, x0, C, cx: float, cy: float, *, 
         H = Jw.T @ Jw
         g = Jw.T @ rw
         improved = False
+        # the reference cost, profiled from the same direction/weight state as every candidate
+        # below: the IRLS profile is not converged after 3 rounds, and comparing a candidate's
+        # cost with one reached from another state let that difference (≈ 1 cost unit, measured
+        # on a 74-pair session) reject every small step ("no step lowers the cost" at the start)
+        state = prob.dirs.copy(), prob.weights.copy()
+        d, cost = profiled(x)
+        prob.dirs, prob.weights = state[0].copy(), state[1].copy()
         for _ in range(8):
             try:
                 delta = -np.linalg.solve(H + lam * np.diag(np.maximum(np.diag(H), 1e-12)), g)
@@ -317,7 +329,6 @@ def coplanar_refine(pairs, track: RawGyroTrack, x0, C, cx: float, cy: float, *, 
             xn = x.copy()
             xn[free] += delta
             xn = np.clip(xn, lo, hi)
-            dirs, wts = prob.dirs.copy(), prob.weights.copy()
             dn, cn = profiled(xn)
             if cn < cost:
                 improved = True
@@ -325,7 +336,7 @@ def coplanar_refine(pairs, track: RawGyroTrack, x0, C, cx: float, cy: float, *, 
                 x, d, cost = xn, dn, cn
                 lam = max(lam / 3, 1e-9)
                 break
-            prob.dirs, prob.weights = dirs, wts
+            prob.dirs, prob.weights = state[0].copy(), state[1].copy()
             lam *= 4
         if not improved:
             msg = "converged (no step lowers the cost)"
@@ -336,7 +347,8 @@ def coplanar_refine(pairs, track: RawGyroTrack, x0, C, cx: float, cy: float, *, 
     Jw, rw = reduced_jacobian(x, d)
     w = _weights(d, scale_px)
     dof = max(d.size - free.size - 2 * prob.n_groups, 1)
-    s2 = max(float(np.sum(w * d ** 2)) / dof, scale_px ** 2)
+    s2_raw = float(np.sum(w * d ** 2)) / dof
+    s2 = max(s2_raw, scale_px ** 2)
     cov = np.zeros((6, 6))
     try:
         cov[np.ix_(free, free)] = np.linalg.inv(Jw.T @ Jw) * s2
@@ -347,4 +359,76 @@ def coplanar_refine(pairs, track: RawGyroTrack, x0, C, cx: float, cy: float, *, 
     return CoplanarResult(x=x, std=std, covariance=cov, median_px=float(np.median(np.abs(d))),
                           median_start_px=float(np.median(np.abs(d_start))), inlier_fraction=float(np.mean(w > 0.5)),
                           n_features=int(d.size), n_pairs=len(prob.pairs), n_groups=prob.n_groups,
-                          directions=prob.dirs.copy(), success=ok, message=msg)
+                          directions=prob.dirs.copy(), success=ok, message=msg,
+                          residual_variance_px2=s2_raw)
+
+
+def coplanar_cross_validate(pairs, track: RawGyroTrack, fit: CoplanarResult, x_nominal, C, cx: float, cy: float,
+                            *, blocks: int = 5, pairs_per_direction: int = 1, scale_px: float = 0.5,
+                            estimate_readout: bool = True, max_readout_ms: float | None = None,
+                            margin_ms: float = 5.0, iterations: int = 10) -> dict:
+    """Block cross-validation of a coplanarity fit: held-out Sampson distances and a jackknife.
+
+    The pairs are cut into ``blocks`` contiguous blocks in time. For each block ``k``,
+    :func:`coplanar_refine` from ``fit.x`` over the *other* blocks gives ``x₋ₖ``; the
+    Sampson distances of block ``k``'s features (which that refit never saw) at ``x₋ₖ``
+    are the held-out residuals, those at ``x_nominal`` (the recording's calibration) and
+    at ``fit.x`` the nominal and in-sample ones, on the same features (each pair's
+    translation direction is a nuisance, profiled out on that pair's own features for
+    every calibration alike, :func:`coplanar_residuals`). Only held-out pairs the gyro
+    covers at all three calibrations (``margin_ms``) are scored. The spread of the
+    ``x₋ₖ`` is the delete-one-block jackknife standard error
+    ``σ²_jack = (K−1)/K · Σₖ (x₋ₖ − x̄)²`` (Efron & Tibshirani 1993, §11.2; blocks keep an
+    error that persists for a while — a moving object, a stretch of parallax — in one
+    sample), as :func:`phonedeblur.sync.offline._block_jackknife` does for the EKF.
+
+    Returns the same keys as that function (``blocks``, ``pairs``, ``jack_std`` in the
+    units of :data:`.ekf.STATE_NAMES`, the blocks' ``td_ms`` / ``focal_px`` /
+    ``readout_ms`` / ``bias_rad_s``, ``heldout_median_px``, ``insample_median_px``,
+    ``nominal_median_px``) plus ``heldout_ratio`` (nominal / held-out median),
+    ``stalled_refits`` (refits that did not move from ``fit.x``) and ``method =
+    "coplanarity"``; or ``{"skipped": why}`` (too few pairs, or every refit stalled, which
+    would make the jackknife a false zero).
+    """
+    K = int(blocks)
+    n = len(pairs)
+    if K < 3 or n < 2 * K:
+        return {"skipped": f"too few pairs for {K}-block cross-validation ({n}, need {2 * K})"}
+    edges = np.linspace(0, n, K + 1).round().astype(int)
+    parts = [list(pairs[edges[k]:edges[k + 1]]) for k in range(K)]
+    x_full = np.asarray(fit.x, np.float64)
+    x_nom = np.asarray(x_nominal, np.float64)
+    m_ns = float(margin_ms) * 1e6
+    xs, held, ins, nom = [], [], [], []
+    for k in range(K):
+        train = [p for j, b in enumerate(parts) if j != k for p in b]
+        r = coplanar_refine(train, track, x_full, C, cx, cy, pairs_per_direction=pairs_per_direction,
+                            scale_px=scale_px, estimate_readout=estimate_readout, max_readout_ms=max_readout_ms,
+                            margin_ms=margin_ms, iterations=iterations)
+        x = np.asarray(r.x, np.float64)
+        xs.append(x)
+        test = parts[k]
+        ok = None
+        for xx in (x, x_full, x_nom):
+            c = set(covered_pairs(track, test, xx[0] * 1e6, max(xx[2], 0.0) * 1e6, m_ns))
+            ok = c if ok is None else ok & c
+        test = [test[i] for i in sorted(ok)]
+        if not test:
+            continue
+        held.append(np.abs(coplanar_residuals(test, track, x, C, cx, cy, pairs_per_direction, scale_px)))
+        ins.append(np.abs(coplanar_residuals(test, track, x_full, C, cx, cy, pairs_per_direction, scale_px)))
+        nom.append(np.abs(coplanar_residuals(test, track, x_nom, C, cx, cy, pairs_per_direction, scale_px)))
+    X = np.array(xs)
+    stalled = int(np.sum(np.all(X == x_full[None], axis=1)))
+    if stalled == K:
+        return {"skipped": f"none of the {K} refits moved from the estimate (the optimiser stalled): the blocks "
+                           f"say nothing about its spread"}
+    jack = np.sqrt((K - 1) / K * np.sum((X - X.mean(axis=0)) ** 2, axis=0))
+    cat = lambda a: np.concatenate(a) if a else np.zeros(0)  # noqa: E731
+    med = lambda a: float(np.median(a)) if a.size else float("nan")  # noqa: E731
+    h, i, m = med(cat(held)), med(cat(ins)), med(cat(nom))
+    return {"method": "coplanarity", "blocks": K, "pairs": [len(b) for b in parts], "jack_std": jack.tolist(),
+            "td_ms": X[:, 0].tolist(), "focal_px": X[:, 1].tolist(), "readout_ms": X[:, 2].tolist(),
+            "bias_rad_s": X[:, 3:6].tolist(), "heldout_median_px": h, "insample_median_px": i,
+            "nominal_median_px": m, "heldout_ratio": m / h if h > 0 else float("nan"),
+            "scored_features": int(cat(held).size), "stalled_refits": stalled}

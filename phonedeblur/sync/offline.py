@@ -95,6 +95,14 @@ class SyncResult:
         The like-with-like re-tracking (:func:`_reblur_passes`): per iteration the pairs
         kept, the fraction of features kept and the change of the estimate it made
         (units of ``state_names``); ``skipped`` when off.
+    method : {"ekf", "coplanarity"}
+        Which estimator the calibration and verdict come from: the rotation-only EKF, or
+        the translation-tolerant coplanarity refinement (``SyncConfig.coplanar``), used
+        only when the EKF failed and the refinement was judged ``good``.
+    coplanar : dict
+        The coplanarity stage when it ran (:func:`_coplanar_stage`): its estimate, one-sigmas,
+        Sampson medians, cross-validation, verdict and reason, CPU seconds, and the EKF's
+        verdict and reason it was run after; ``skipped`` otherwise.
     track_level : int or None
         The pyramid level the features were tracked at (``TrackConfig.track_level``
         resolved for the image width; None when the sync failed before tracking).
@@ -136,6 +144,8 @@ class SyncResult:
     variance_factor: float = 1.0
     reblur: dict = field(default_factory=dict)
     track_level: int | None = None
+    method: str = "ekf"
+    coplanar: dict = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -160,7 +170,8 @@ class SyncResult:
                 "assumptions": list(self.assumptions), "coverage": self.coverage,
                 "exposure_ms": self.exposure_ms, "exposure_note": self.exposure_note,
                 "cross_validation": dict(self.cross_validation), "reblur": dict(self.reblur), "track_level": self.track_level,
-                "bias_observable": self.bias_observable,
+                "bias_observable": self.bias_observable, "method": self.method,
+                "coplanar": dict(self.coplanar),
                 "bias_note": self.bias_note, "kernel_cost": dict(self.kernel_cost), "accuracy": dict(self.accuracy)}
 
 
@@ -507,6 +518,8 @@ def _synchronise(session: Session, config: SyncConfig, job: Job | None) -> SyncR
     frame_times = [(f.timestamp_ns, int(round(f.exposure_ns * factor))) for f in frames]
     res = _judge(config, res, ekf, pairs, track, nominal, C, cam, std0, job, session.gyro, frame_times,
                  exposure_sigma_rel, exp_problem, scale)
+    res = _coplanar_stage(config, res, ekf, pairs, track, nominal, cam, job, session.gyro, frame_times,
+                          exposure_sigma_rel, exp_problem)
     if not cov.complete:
         from dataclasses import replace
         res = replace(res, reason=f"{res.reason}; {cov.describe()}, the others left out")
@@ -959,7 +972,9 @@ def _judge_cross_validation(config: SyncConfig, res: SyncResult, cv: dict, rb: d
         problems.append(cv.get("skipped", "no cross-validation"))
     if k_sig * b_sd > lim_b:
         problems.append(f"its one-sigma is {b_sd:.4f} rad/s")
-    if has_cv and not spread <= lim_b:
+    if rb.get("skipped"):
+        problems.append(rb["skipped"])
+    elif has_cv and not spread <= lim_b:
         problems.append(f"image regions disagree on it by {spread:.4f} rad/s (a steady translation with "
                         f"parallax — walking — looks like a bias to the rotation-only model)")
     observable = not problems
@@ -1007,8 +1022,9 @@ def _judge_cross_validation(config: SyncConfig, res: SyncResult, cv: dict, rb: d
             verdict, reason = "weak_motion", (f"{why}: a good verdict needs the cross-validation; use a longer "
                                               f"recording or a device profile (calibrate --save-profile); {reason}")
         elif np.isfinite(held) and np.isfinite(nom) and not held < nom:
-            verdict, reason = "failed", (f"cross-validation: on pairs it was not fit on the estimate transfers "
-                                         f"features no better than nominal (median {held:.2f} vs {nom:.2f} px)")
+            verdict, reason = "failed", (f"cross-validation: on pairs it was not fit on the estimate "
+                                         f"{'fits the coplanarity' if cv.get('method') == 'coplanarity' else 'transfers features'}"
+                                         f" no better than nominal (median {held:.2f} vs {nom:.2f} px)")
         elif not np.isfinite(cost.px):
             verdict, reason = "weak_motion", ("the kernel error of the estimate could not be evaluated (the gyro "
                                               "covers no frame's exposure at the perturbed calibrations)")
@@ -1061,7 +1077,8 @@ def _judge_cross_validation(config: SyncConfig, res: SyncResult, cv: dict, rb: d
             if ctx.get("exposure_problem") and cost.per_param_px.get("exposure_rel", 0.0) > 0.25 * tol:
                 reason += "; " + ctx["exposure_problem"]
         else:
-            reason += (f"; held-out transfer median {held:.2f} px (nominal {nom:.2f} px); {cost.describe()} "
+            what_held = "Sampson distance" if cv.get("method") == "coplanarity" else "transfer"
+            reason += (f"; held-out {what_held} median {held:.2f} px (nominal {nom:.2f} px); {cost.describe()} "
                        f"(tolerance {tol:g} px); {k_sig:g}σ " + ", ".join(
                            f"{label[k][0]} {k_sig * std[k] * label[k][1]:.2f} {label[k][2]}" for k in limits) +
                        (" (within the issue's accuracy)" if accuracy["met"] else
@@ -1076,3 +1093,111 @@ def _judge_cross_validation(config: SyncConfig, res: SyncResult, cv: dict, rb: d
             reason += "; " + ctx["exposure_problem"]
     return replace(res, calibration=replace(cal, std=std), verdict=verdict, reason=reason, cross_validation=cv,
                    bias_observable=observable, bias_note=note, kernel_cost=cost_d, accuracy=accuracy)
+
+
+# --------------------------------------------------------------------------- coplanarity stage
+def _coplanar_stage(config: SyncConfig, res: SyncResult, ekf: CalibrationEKF, pairs, track, nominal: Calibration,
+                    cam: CameraModel, job, gyro, frame_times, exposure_sigma_rel: float = 0.0,
+                    exposure_problem: str = "") -> SyncResult:
+    """Translation-tolerant second opinion where the rotation-only EKF failed (``SyncConfig.coplanar``).
+
+    Runs only when the EKF ran and its verdict is ``failed`` (not before it: too few
+    pairs, no td/axis mapping explaining the motion). From the EKF's estimate (the readout
+    clipped to the frame period), :func:`~.coplanar.coplanar_refine` minimises the robust
+    Sampson coplanarity residuals over td, focal, readout and bias with each pair's
+    translation direction profiled out. That estimate is judged on its own:
+
+    1. ``failed`` if its bias differs from the nominal by more than ``max_bias_rad_s``, its
+       readout sits at the frame-period bound, or fewer than ``min_accept_fraction`` of the
+       features keep a robust weight above 0.5; ``weak_motion`` below ``min_rate_rad_s``;
+    2. block cross-validation (:func:`~.coplanar.coplanar_cross_validate`, ``cv_blocks``
+       blocks): the held-out Sampson median must beat the nominal calibration's on the same
+       features, and the stated one-sigma is ``max(Gauss–Newton σ, jackknife σ)``;
+    3. the kernel cost and hard accuracy of :func:`_judge_cross_validation`, as for the EKF.
+       The gyro bias is never *claimed* from it (a bias about x/y is observed only through
+       perspective terms once a free translation direction absorbs uniform flow).
+
+    The result replaces the EKF's only when judged ``good`` (``method="coplanarity"``);
+    otherwise the EKF's verdict stands and the reason says what the refinement found.
+    ``SyncResult.coplanar`` holds the stage either way.
+    """
+    import time
+    from dataclasses import replace
+
+    from .coplanar import coplanar_cross_validate, coplanar_refine
+
+    if config.coplanar == "off":
+        return replace(res, coplanar={"skipped": "off (SyncConfig.coplanar)"})
+    if res.verdict != "failed" or ekf is None or res.n_updates == 0:
+        return replace(res, coplanar={"skipped": f"not needed (EKF verdict {res.verdict})" if res.verdict != "failed"
+                                      else "the EKF did not run"})
+    cx, cy = cam.K[0, 2], cam.K[1, 2]
+    steps = [(p.t1_ns - p.t0_ns) / (p.index1 - p.index0) for p in pairs if p.index1 > p.index0]
+    period_ms = float(np.median(steps)) / 1e6 if steps else float("nan")
+    max_ro = period_ms if (np.isfinite(period_ms) and period_ms > 0) else None
+    kw = dict(pairs_per_direction=int(config.coplanar_pairs_per_direction), scale_px=config.ekf.pixel_sigma_px,
+              estimate_readout=config.estimate_readout, max_readout_ms=max_ro, margin_ms=10.0)
+    x0 = ekf.x.copy()
+    if not config.estimate_readout:
+        x0[2] = nominal.readout_ns / 1e6
+    t_cpu = time.process_time()
+    job = as_job(job)
+    job.progress("coplanarity", 0, 1)
+    try:
+        q = coplanar_refine(list(pairs), track, x0, ekf.C, cx, cy, **kw)
+    except GyroCoverageError as e:
+        return replace(res, coplanar={"skipped": f"the gyro does not cover the refinement's pairs: {e}"},
+                       reason=f"{res.reason}; coplanarity refinement not run (gyro coverage)")
+    info = {"ekf_verdict": res.verdict, "ekf_reason": res.reason, **q.as_dict()}
+    if not q.success or not np.all(np.isfinite(q.x)):
+        info.update(verdict="failed", cpu_s=time.process_time() - t_cpu)
+        return replace(res, coplanar=info, reason=f"{res.reason}; coplanarity refinement did not converge "
+                                                   f"({q.message})")
+    cal = calibration_from_state(q.x, q.covariance)
+    db = np.asarray(cal.bias_rad_s) - np.asarray(nominal.bias_rad_s)
+    implausible = []
+    if np.max(np.abs(db)) > config.max_bias_rad_s:
+        implausible.append(f"gyro bias {np.round(cal.bias_rad_s, 4).tolist()} rad/s differs from the nominal by up "
+                           f"to {np.max(np.abs(db)):.3f} rad/s (> {config.max_bias_rad_s})")
+    if config.estimate_readout and max_ro is not None and q.x[2] >= max_ro - 0.05:
+        implausible.append(f"readout {q.x[2]:.1f} ms at its bound, the frame period {max_ro:.1f} ms")
+    rate = _motion_rms(track, pairs, cal.td_ns, cal.bias_rad_s)
+    head = (f"coplanarity refinement (translation-tolerant, after the rotation-only EKF failed): td "
+            f"{q.x[0]:.2f} ms, focal {q.x[1]:.1f} px, readout {q.x[2]:.2f} ms, Sampson median "
+            f"{q.median_start_px:.3f} → {q.median_px:.3f} px, {q.inlier_fraction:.0%} of {q.n_features} features "
+            f"inliers")
+    verdict, why = "good", ""
+    if implausible:
+        verdict, why = "failed", "implausible estimate: " + "; ".join(implausible)
+    elif q.inlier_fraction < config.min_accept_fraction:
+        verdict, why = "failed", f"only {q.inlier_fraction:.0%} of the features fit it (robust weight > 0.5)"
+    elif rate < config.min_rate_rad_s:
+        verdict, why = "weak_motion", f"camera rotation RMS {rate:.3f} rad/s < {config.min_rate_rad_s} rad/s"
+    if verdict != "good":
+        info.update(verdict=verdict, reason=why, cpu_s=time.process_time() - t_cpu)
+        return replace(res, coplanar=info, reason=f"{res.reason}; {head}: {verdict}, {why}")
+    if config.cross_validate:
+        xn = np.array([nominal.td_ns / 1e6, nominal.focal_px, nominal.readout_ns / 1e6, *nominal.bias_rad_s])
+        cv = coplanar_cross_validate(list(pairs), track, q, xn, ekf.C, cx, cy, blocks=int(config.cv_blocks), **kw)
+    else:
+        cv = {"skipped": "cross-validation off (SyncConfig.cross_validate)"}
+    before, med_b = res.residual_before_px, res.median_before_px
+    after, med_a = feature_transfer_rms(pairs, track, cal, ekf.C, cx, cy)
+    cand = replace(res, calibration=cal, covariance=np.asarray(q.covariance), verdict="good", reason=head,
+                   residual_after_px=after, median_after_px=med_a, accept_fraction=q.inlier_fraction,
+                   motion_rms_rad_s=rate, variance_factor=1.0, method="coplanarity")
+    rb = {"spread_rad_s": float("nan"),
+          "skipped": "the coplanarity fit does not claim a gyro bias (about x/y it is observed only through "
+                     "perspective terms once each pair's translation direction is free)"}
+    ctx = dict(gyro=gyro, frames=list(frame_times), width=cam.width, height=cam.height, cx=cx, cy=cy,
+               exposure_sigma_rel=float(exposure_sigma_rel), exposure_problem=exposure_problem,
+               scale={"skipped": "not run"})
+    judged = _judge_cross_validation(config, cand, cv, rb, ctx)
+    info.update(verdict=judged.verdict, reason=judged.reason, cross_validation=judged.cross_validation,
+                kernel_cost=judged.kernel_cost, cpu_s=time.process_time() - t_cpu,
+                transfer_median_px=[med_b, med_a])
+    job.progress("coplanarity", 1, 1)
+    if judged.verdict == "good":
+        return replace(judged, coplanar=info,
+                       reason=f"{judged.reason}; the rotation-only EKF had failed: {res.reason}")
+    return replace(res, coplanar=info, reason=f"{res.reason}; {head}: {judged.verdict}, {judged.reason}")
