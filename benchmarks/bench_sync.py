@@ -494,11 +494,15 @@ def segments(data: Path = REAL, coplanar: str = "auto") -> int:
         s = import_recording(Path(data) / folder, fmt, **opts)
         h = _half(s) if s.camera.width > 960 else s
         scale = s.camera.width / h.camera.width
+        tex = _texture(h)
         t = time.process_time()
         r = synchronise(h, SyncConfig(coplanar=coplanar))
         el = time.process_time() - t
         c, sd = r.calibration, r.calibration.std
         print(f"{name}: {r.verdict} [{r.method}] ({el:.1f} CPU s) — {r.reason}")
+        print(f"   texture: Laplacian variance of the grey frames at {h.camera.width} px median {np.median(tex):.1f} "
+              f"(10–90 %: {np.percentile(tex, 10):.1f}–{np.percentile(tex, 90):.1f}); median tracked features per "
+              f"pair {np.median([len(p) for p in r.pairs]) if r.pairs else 0:.0f}")
         print(f"   td {c.td_ns / 1e6:.2f}±{sd.get('td_ns', np.nan) / 1e6:.2f} ms, focal {scale * c.focal_px:.1f}"
               f"±{scale * sd.get('focal_px', np.nan):.1f} px (full size; nominal {s.calibration.focal_px:.1f}), "
               f"readout {c.readout_ns / 1e6:.2f}±{sd.get('readout_ns', np.nan) / 1e6:.2f} ms, bias "
@@ -527,6 +531,18 @@ def segments(data: Path = REAL, coplanar: str = "auto") -> int:
                   f"{q.median_start_px:.3f} -> {q.median_px:.3f} px, {q.n_features} features in {q.n_pairs} pairs; "
                   f"{q.message}", flush=True)
     return 0
+
+
+def _texture(session) -> np.ndarray:
+    """Per frame, the variance of the Laplacian of its grey image (8-bit units²): how much
+    trackable detail it holds (blank walls and strong blur: ≈ 1–5; a textured scene: 100s)."""
+    import cv2
+
+    out = []
+    for f in session.frames:
+        g = f.image if f.image.ndim == 2 else cv2.cvtColor(f.image, cv2.COLOR_BGR2GRAY)
+        out.append(float(cv2.Laplacian(g.astype(np.float32), cv2.CV_32F).var()))
+    return np.array(out)
 
 
 def _coplanar_of(session, r, pairs_per_direction: int = 1):
