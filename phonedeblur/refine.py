@@ -49,8 +49,9 @@ window). ``Δtd`` shifts every camera time by ``+Δtd`` (``t_gyro = t_cam + td``
 Measured (docs/deconvolution.md, *calibration refinement*; ``benchmarks/bench_robust.py
 calib``): on the exact calibration of strong-blur simulator sessions the minimum still sits
 up to focal +1.1 % and td/readout ±1.3 ms away (a model mismatch not found yet), worth
-0.8–6.4 % of ``R``, hence ``min_gain`` = 0.1; calibrations off by focal ±5 %, td ±3 ms,
-readout ±3 ms fall by 21–88 %. ``PipelineConfig.refine`` is off by default.
+0.7–6.4 % of ``R``, hence ``min_gain`` = 0.05; calibrations off by focal ±5 %, td ±3 ms,
+readout ±3 ms fall by 7–88 %. ``PipelineConfig.refine`` is off by default (``deblur
+--refine-calibration``).
 
 What it cannot see: a pure translation common to all frames (no frame observes the latent
 position itself), and anything on a frame whose patches are clipped (left out,
@@ -103,10 +104,11 @@ class RefineConfig:
         ``κ``: the criterion is ``R/R₀``, so moving 1σ costs ``κ`` of the initial
         residual (0.002, assumed).
     min_gain : float
-        Smallest relative decrease of ``R`` for the refined ``θ`` to be used (0.1, assumed:
-        on the exact calibration of strong-blur simulator sessions the search still finds
-        0.8–6.4 % by moving focal ≤ 1.1 % and td/readout ≤ 1.3 ms, a model mismatch that
-        costs up to 0.2 dB, while calibrations off by the issue's errors gave 21–88 %).
+        Smallest relative decrease of ``R`` for the refined ``θ`` to be used (0.05, assumed).
+        On the exact calibration of 11 strong-blur simulator sessions at 640×480 the search
+        still found 0.7–6.4 % (moving focal ≤ 1.1 %, td and readout ≤ 1.3 ms: a model
+        mismatch not found yet, worth up to 0.2 dB); calibrations off by focal ±5 %, td ±3 ms,
+        readout ±3 ms fell by 7–88 % (docs/deconvolution.md).
     max_evals : int
         Criterion evaluations of the search (120).
     max_clipped : float
@@ -137,7 +139,7 @@ class RefineConfig:
     sigma_readout_ms: float = 2.0
     bound_sigmas: float = 3.0
     prior_weight: float = 0.002
-    min_gain: float = 0.1
+    min_gain: float = 0.05
     max_evals: int = 120
     max_clipped: float = 0.002
     min_patches: int = 6
