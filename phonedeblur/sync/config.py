@@ -342,8 +342,7 @@ class SyncConfig:
         (:mod:`phonedeblur.sync.coplanar`), and judges that estimate with its own block
         cross-validation (:func:`~phonedeblur.sync.coplanar.coplanar_cross_validate`) and
         the same kernel-cost and hard-accuracy rules; it replaces the EKF's only when
-        judged ``good`` (``SyncResult.method``). ``"off"`` (default until its check on the
-        realistic simulator sessions is done): the EKF's verdict stands.
+        judged ``good`` (``SyncResult.method``). ``"off"``: the EKF's verdict stands.
     coplanar_pairs_per_direction : int
         Consecutive frame pairs sharing one translation direction in that refinement
         (default 1: every pair its own).
@@ -384,7 +383,7 @@ class SyncConfig:
     cv_min_block_pairs: int = 10
     scale_check: bool = False
     reblur: ReblurConfig = ReblurConfig()
-    coplanar: str = "off"
+    coplanar: str = "auto"
     coplanar_pairs_per_direction: int = 1
 
     def __post_init__(self):
