@@ -31,7 +31,9 @@ coordinates); summarised for helpers with 20–40 and 40–100 px blur. ``--pert
 by pixels) to show what the refinement corrects. ``gyroL`` is the gyro homography from the
 prepared (trapezoidal, ``rates="linear"``) track, ``gyro`` the pipeline's
 (``PipelineConfig.align_rates="cubic"``), where the refinements start. ``--gyro-only``: the
-two gyro homographies alone, no deblurring (seconds per session).
+two gyro homographies alone, no deblurring (seconds per session), and the cubic one's σ from
+the gyro's measured noise (:func:`phonedeblur.align.gyro_homography_sigma_px`, what the
+pipeline gives gyro-aligned helpers' weights).
 ``video``: every frame of a session deblurred (each with up to 4 helpers); flicker =
 mean over consecutive frames of the mean absolute difference of the outputs, against the
 same of the true latent frames (ratio 1 = the truth's own frame-to-frame change), and PSNR
@@ -171,11 +173,11 @@ def _gyro_summary(label, err):
 def align_gyro(args):
     """``align --gyro-only``: the gyro homographies alone (no deblurring): linear (the
     trapezoid, the prepared track) against the pipeline's ``align_rates="cubic"`` track."""
-    from phonedeblur.pipeline import _align_track
+    from phonedeblur.pipeline import _align_track, _gyro_sigma
 
     w, h = map(int, args.size.split("x"))
     rows = []
-    print(f"{'session':26s} {'helper':>6s} {'blur':>5s} {'linear':>7s} {'cubic':>7s}")
+    print(f"{'session':26s} {'helper':>6s} {'blur':>5s} {'linear':>7s} {'cubic':>7s} {'sigma':>7s}")
     for k in range(args.first, args.first + args.sessions):
         s, info = strong_session(k, w, h)
         cal = s.truth.calibration
@@ -188,22 +190,27 @@ def align_gyro(args):
         cubic = _align_track(s, list(range(len(s.frames))), track, cal, R, PipelineConfig(align_rates="cubic"))
         idx = len(s.frames) // 2
         main = s.frames[idx]
+        noise, period = _gyro_sigma(s, list(range(len(s.frames))), cal)
         for j, hf in enumerate(s.frames):
             if j == idx:
                 continue
             Ht = A.frame_gyro_homography(truth, K, main, hf, s.truth.calibration.readout_ns)
-            e = [A.corner_error_px(A.frame_gyro_homography(t, K, main, hf, cal.readout_ns), Ht, w, h)
-                 for t in (track, cubic)]
+            Hs = [A.frame_gyro_homography(t, K, main, hf, cal.readout_ns) for t in (track, cubic)]
+            e = [A.corner_error_px(H, Ht, w, h) for H in Hs]
+            gap = (hf.mid_exposure_ns(cal.readout_ns) - main.mid_exposure_ns(cal.readout_ns)) * 1e-9
+            sig = A.gyro_homography_sigma_px(Hs[1], K, w, h, noise, period, gap)
             blur = A.frame_blur_extent_px(truth, K, hf)
-            rows.append((blur, *e))
-            print(f"{info['name']:26s} {j:6d} {blur:5.0f} {e[0]:7.3f} {e[1]:7.3f}", flush=True)
+            rows.append((blur, *e, sig))
+            print(f"{info['name']:26s} {j:6d} {blur:5.0f} {e[0]:7.3f} {e[1]:7.3f} {sig:7.3f}", flush=True)
     a = np.array(rows, float)
     for lo, hi in ((20, 40), (40, 100)):
         b = a[(a[:, 0] >= lo) & (a[:, 0] < hi)]
         if len(b):
+            r = b[:, 2] / b[:, 3]
             print(f"helpers with {lo}-{hi} px blur: {len(b)} (sessions k{args.first}-{args.first + args.sessions - 1}); "
                   f"gyro homography corner error median / p90 / max: {_gyro_summary('linear', b[:, 1])}; "
-                  f"{_gyro_summary('cubic', b[:, 2])}")
+                  f"{_gyro_summary('cubic', b[:, 2])}; its sigma (gyro noise) {np.median(b[:, 3]):.3f} px median, "
+                  f"error / sigma median {np.median(r):.2f} max {r.max():.2f}, error <= 2 sigma on {np.mean(r <= 2):.0%}")
 
 
 def align(args):

@@ -36,6 +36,7 @@ Images may be ``uint8``, ``uint16`` or float (taken as values in ``[0, 1]``), gr
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, replace
 from functools import lru_cache
 
@@ -1339,6 +1340,57 @@ def alignment_confidence(sigma_px, scale_px: float = 0.5) -> float:
     return float(1.0 / (1.0 + (float(sigma_px) / float(scale_px)) ** 2))
 
 
+def gyro_noise_std(omega_rad_s, order: int = 6) -> float:
+    """White-noise std of gyro rate samples (rad/s, per sample and axis), measured from them.
+
+    The ``order``-th difference of white noise of std σ has the variance
+    ``σ² Σ_i C(n, i)²``, while a motion band-limited well below the sample rate shrinks as
+    ``(2π f dt)ⁿ`` (hand shake: 8–12 Hz sampled at 200 Hz, 0.38ⁿ). The robust std (1.4826 ×
+    MAD) of the 6th differences, scaled so, is the estimate (median over the three axes).
+    On the strong-blur sessions (``benchmarks/bench_multi.py``; simulated noise 0.002 rad/s)
+    it read 0.0016–0.0025 rad/s. ``nan`` for fewer than ``order + 8`` samples.
+    """
+    w = np.asarray(omega_rad_s, np.float64)
+    if w.ndim != 2 or w.shape[1] != 3 or w.shape[0] < order + 8:
+        return float("nan")
+    d = np.diff(w, n=order, axis=0)
+    c = float(sum(math.comb(order, i) ** 2 for i in range(order + 1)))
+    mad = 1.4826 * np.median(np.abs(d - np.median(d, axis=0)), axis=0) / np.sqrt(c)
+    return float(np.median(mad))
+
+
+def gyro_homography_sigma_px(H: np.ndarray, K: np.ndarray, width: int, height: int, noise_rad_s: float,
+                             period_s: float, gap_s: float) -> float:
+    """Corner uncertainty of a gyro homography from the gyro's white noise, pixels.
+
+    Integrating rates with noise of std ``σ_ω`` (rad/s per sample, :func:`gyro_noise_std`)
+    sampled every ``dt`` (``period_s``) over the gap ``T`` (``gap_s``) between the two
+    frames' reference times is a random walk: an angle error of std ``σ_ω √(dt T)`` per
+    axis, independent axes. It moves the corners of ``H · K R(δθ) K⁻¹`` by ``J δθ`` (``J``
+    the 8×3 corner Jacobian, central differences), so
+    ``σ_px = √(σ_ω² dt T · tr(J Jᵀ) / 4)``: the RMS over the four corners of their 2-D
+    std, as :attr:`PhotometricFit.sigma_px`. Errors of the calibration (bias, ``td``,
+    focal) are not in it: it is the gyro's share for a calibration taken as given. On the
+    strong-blur sessions with the true calibration and cubic rates (k0–9, 40 helpers) the
+    corner error was 0.78× σ (median; max 1.84×), ≤ 2σ on all 40 (σ 0.03–0.07 px).
+    ``nan`` when the noise is not known.
+    """
+    if not np.isfinite(noise_rad_s):
+        return float("nan")
+    Hp = normalize_homography(H, "gyro_homography_sigma_px H")
+    Kf = np.asarray(K, np.float64)
+    corners = image_corners(width, height)
+    eps = 1e-5
+    J = np.empty((8, 3))
+    for k in range(3):
+        w = np.zeros(3)
+        w[k] = eps
+        pts = [apply_homography(Hp @ Kf @ cv2.Rodrigues(sg * w)[0] @ np.linalg.inv(Kf), corners) for sg in (1, -1)]
+        J[:, k] = ((pts[0] - pts[1]) / (2 * eps)).ravel()
+    var_theta = float(noise_rad_s) ** 2 * float(period_s) * abs(float(gap_s))
+    return float(np.sqrt(np.trace(J @ J.T) * var_theta / 4.0))
+
+
 def refine_helper(main_latent: np.ndarray, helper_observed: np.ndarray, helper_kernels, H_init: np.ndarray,
                   config: PhotometricConfig = PhotometricConfig(), *, H_prior: np.ndarray | None = None,
                   helper_mask=None, rounds: int = 2, K: np.ndarray | None = None) -> PhotometricFit:
@@ -1540,7 +1592,7 @@ __all__ = [
     "METHOD_PHOTOMETRIC", "Matches", "PhotometricConfig", "PhotometricFit", "agreement_mask", "align_frames",
     "align_pair", "align_points", "alignment_confidence", "apply_homography",
     "available_detectors", "corner_error_px", "decide", "detect", "fit_homography", "frame_blur_extent_px",
-    "frame_gyro_homography", "gyro_homography", "image_corners", "match_features", "normalize_homography",
+    "frame_gyro_homography", "gyro_homography", "gyro_homography_sigma_px", "gyro_noise_std", "image_corners", "match_features", "normalize_homography",
     "mapped_kernels", "refine_cross", "refine_helper", "refine_photometric", "resolve_detector", "rotation_basis",
     "to_gray_u8", "warp_to_main"
 ]

@@ -38,8 +38,8 @@ import cv2
 import numpy as np
 
 from .align import (AlignConfig, PhotometricConfig, agreement_mask, align_pair, alignment_confidence,
-                    frame_blur_extent_px,
-                    frame_gyro_homography, mapped_kernels, refine_helper, warp_to_main)
+                    frame_blur_extent_px, frame_gyro_homography, gyro_homography_sigma_px, gyro_noise_std,
+                    mapped_kernels, refine_helper, warp_to_main)
 from .deconv import DeconvConfig, default_lambda, deconvolve_tiles, estimate_noise_std
 from .deconv.tiled import HelperObservation
 from .deconv.noise import LAMBDA_COEF, estimate_noise_level
@@ -304,7 +304,7 @@ class HelperRecord:
     valid_fraction: float = 0.0
     reason: str = ""
     used_fraction: float = 0.0      # of the frame, after the agreement mask (weights summed)
-    align_sigma_px: float = float("nan")  # measured alignment uncertainty (photometric), corners
+    align_sigma_px: float = float("nan")  # measured alignment uncertainty, corners px: gyro noise propagated (method "gyro"), photometric fit's, nan for features
     consistency: float = float("nan")  # ρ: its residual on the main data / the single frame's (whole frame)
     joint_consistency: float = float("nan")  # multi_frame="select": the joint term's ρ (median ē_j/ē_0 over tiles)
 
@@ -637,16 +637,30 @@ def _align_track(session, frame_ids, track, cal, R_cam_imu, config) -> Orientati
     of the rates. Only relative rotations between these frames are taken from it."""
     if config.align_rates == "linear" or not frame_ids:
         return track
+    g = _frames_gyro(session, frame_ids, cal)
+    if len(g) < 4:
+        return track
+    return orientation_track(g, cal, R_cam_imu, rates=config.align_rates)
+
+
+def _frames_gyro(session, frame_ids, cal) -> GyroSeries:
+    """The gyro samples over the frames' exposures (camera clock), 10 samples more each side."""
     fr = [session.frames[i] for i in frame_ids]
     t = np.asarray(session.gyro.timestamps_ns, np.int64) - np.int64(cal.td_ns)
     period = float(np.median(np.diff(t)))
     lo = min(f.timestamp_ns for f in fr) - 10 * period
     hi = max(f.timestamp_ns + cal.readout_ns + f.exposure_ns for f in fr) + 10 * period
     sel = (t >= lo) & (t <= hi)
-    if sel.sum() < 4:
-        return track
-    g = GyroSeries(session.gyro.timestamps_ns[sel], session.gyro.omega_rad_s[sel])
-    return orientation_track(g, cal, R_cam_imu, rates=config.align_rates)
+    return GyroSeries(session.gyro.timestamps_ns[sel], session.gyro.omega_rad_s[sel])
+
+
+def _gyro_sigma(session, frame_ids, cal):
+    """(noise std rad/s, sample period s) of the gyro over the frames' span
+    (:func:`~phonedeblur.align.gyro_noise_std`), for the gyro homographies' σ."""
+    g = _frames_gyro(session, frame_ids, cal)
+    if len(g) < 16:
+        return float("nan"), float("nan")
+    return gyro_noise_std(g.omega_rad_s), float(np.median(np.diff(g.timestamps_ns))) * 1e-9
 
 
 def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> DeblurResult:
@@ -692,6 +706,7 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
     penalty = config.multi_frame in ("penalty", "select")
     observations, e0_tiles = [], None
     align_track = _align_track(session, [index, *helper_ids], track, calibration, R_cam_imu, config)
+    gyro_noise, gyro_period = _gyro_sigma(session, [index, *helper_ids], calibration) if helper_ids else (0.0, 0.0)
     held_out = []           # the helpers' own observations for lambda_select (penalty mode)
     for n, h in enumerate(helper_ids):
         job.progress("helper frames", 1 + 2 * n, total)
@@ -717,6 +732,10 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
                 extra = dict(n_inliers=al.n_inliers, gyro_disagreement_px=al.gyro_disagreement_px, reason=al.reason)
             else:
                 H, method, extra = H_gyro, "gyro", {"reason": "gyro alignment requested"}
+            if method == "gyro":     # its σ from the gyro's measured noise over the frame gap
+                gap_s = (hf.mid_exposure_ns(calibration.readout_ns) - main.mid_exposure_ns(calibration.readout_ns)) * 1e-9
+                extra["align_sigma_px"] = gyro_homography_sigma_px(H_gyro, K, single.shape[1], single.shape[0],
+                                                                   gyro_noise, gyro_period, gap_s)
             if config.photometric is not None:
                 ph = refine_helper(single, h_single.observed_image, h_tk, H, config.photometric, H_prior=H_gyro,
                                    helper_mask=h_single.observed)

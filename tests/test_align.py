@@ -526,3 +526,43 @@ def test_gyro_homographies_from_a_cubic_rate_track_are_closer_to_the_truth(blurr
     # measured: linear 0.06-0.15 px, cubic 0.005-0.016 px
     assert np.max(e_cub) < 0.3 * np.max(e_lin)
     assert np.median(e_cub) < 0.05
+
+
+def test_gyro_noise_std_reads_the_white_noise_under_hand_tremor():
+    rng = np.random.default_rng(4)
+    t = np.arange(400) / 200.0
+    motion = np.stack([0.8 * np.sin(2 * np.pi * 11 * t), 0.5 * np.cos(2 * np.pi * 9 * t + 1), 0.3 * t], axis=1)
+    for sigma in (0.001, 0.003, 0.01):
+        est = A.gyro_noise_std(motion + sigma * rng.standard_normal(motion.shape))
+        assert 0.8 * sigma < est < 1.25 * sigma, (sigma, est)
+    assert np.isnan(A.gyro_noise_std(motion[:10]))
+
+
+def test_gyro_homography_sigma_matches_the_spread_of_noisy_gyro_homographies():
+    # Monte Carlo: the same tremor, noise of std 0.01 rad/s on 200-Hz samples, integrated
+    # (cubic rates) over a 150-ms gap; the corners' spread against the noise-free homography
+    from phonedeblur.model import Calibration as Cal
+
+    rng = np.random.default_rng(5)
+    period = 5_000_000
+    t = np.arange(200, dtype=np.int64) * period
+    tt = t * 1e-9
+    w = np.stack([0.8 * np.sin(2 * np.pi * 11 * tt), 0.5 * np.cos(2 * np.pi * 9 * tt), 0.2 * np.sin(3 * tt)], axis=1)
+    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+    t_a, t_b = 400_000_000, 550_000_000
+
+    def hom(omega):
+        tr = orientation_track(GyroSeries(t, omega), Cal(), np.eye(3), rates="cubic")
+        return A.gyro_homography(K, tr.matrix_at(t_a), tr.matrix_at(t_b))
+
+    H0 = hom(w)
+    sq = []
+    for _ in range(40):
+        Hn = hom(w + 0.01 * rng.standard_normal(w.shape))
+        c0, cn = A.apply_homography(H0, A.image_corners(W, H)), A.apply_homography(Hn, A.image_corners(W, H))
+        sq.append(np.mean(np.sum((cn - c0) ** 2, axis=1)))
+    spread = float(np.sqrt(np.mean(sq)))                          # RMS over corners and draws
+    sigma = A.gyro_homography_sigma_px(H0, K, W, H, 0.01, period * 1e-9, (t_b - t_a) * 1e-9)
+    assert 0.7 * spread < sigma < 1.4 * spread, (spread, sigma)
+    assert np.isclose(A.gyro_homography_sigma_px(H0, K, W, H, 0.02, period * 1e-9, 0.6), 4 * sigma, rtol=0.02)
+    assert np.isnan(A.gyro_homography_sigma_px(H0, K, W, H, float("nan"), 0.005, 0.1))

@@ -169,3 +169,27 @@ def test_a_helper_blurred_beyond_the_kernel_limit_is_left_out_not_fatal():
     skipped = [h for h in r.helpers if h.method == "skipped"]
     assert skipped and all("max_kernel_px" in h.reason and h.weight_mean == 0 for h in skipped)
     assert r.image.shape == r.single_image.shape
+
+
+def test_gyro_aligned_helpers_carry_the_gyro_sigma_and_a_noisy_gyro_weighs_them_less():
+    from dataclasses import replace
+
+    from phonedeblur.pipeline import PipelineConfig, deblur_frame
+    from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session
+
+    out = {}
+    for noise in (0.002, 0.2):
+        cfg = replace(SimConfig(), width=160, height=120, focal_px=155.0, n_frames=3, latent_frames=0, fps=10.0,
+                      exposure_ns=60_000_000, readout_ns=10_000_000, noise_std=0.01, gyro_noise_rad_s=noise,
+                      shake=ShakeConfig(shake_scale=2.0))
+        s = simulate_session("astronaut", cfg, rng=4)[0]
+        r = deblur_frame(s, 1, PipelineConfig(align_mode="gyro", multi_frame="penalty", helper_check=None),
+                         calibration=s.truth.calibration, R_cam_imu=s.device.R_cam_imu)
+        assert len(r.helpers) == 2 and all(h.method == "gyro" for h in r.helpers), r.helpers
+        out[noise] = r.helpers
+    # σ from the measured noise over the 100-ms gaps: ~0.01 px at 0.002 rad/s, 100x at 0.2
+    lo, hi = ([h.align_sigma_px for h in out[n]] for n in (0.002, 0.2))
+    assert all(0.001 < x < 0.1 for x in lo), lo
+    assert all(50 < b / a < 200 for a, b in zip(lo, hi)), (lo, hi)
+    # the weight takes alignment_confidence(σ): a σ of pixels costs most of it
+    assert all(b.weight_mean < 0.5 * a.weight_mean for a, b in zip(out[0.002], out[0.2])), out
