@@ -131,6 +131,8 @@ def quality(args):
             now = replace(now, guard=None)
         if args.no_check:
             now = replace(now, helper_check=None)
+        if args.penalty_tolerance is not None:
+            now = replace(now, select=replace(now.select, penalty_tolerance=args.penalty_tolerance))
         t0 = time.process_time()
         alt = "joint" if args.joint else "select" if args.select else None
         if alt and args.skip_before:     # the joint solve / the choice alone
@@ -380,6 +382,9 @@ def main():
                         "refine_photometric's K)")
     p.add_argument("--penalty", action="store_true",
                    help="quality, video: 'now' is multi_frame='penalty' (the default before session 17)")
+    p.add_argument("--penalty-tolerance", type=float, default=None,
+                   help="quality --select: SelectConfig.penalty_tolerance (the joint solve also against the penalty's "
+                        "result; default off)")
     p.add_argument("--gyro-only", action="store_true",
                    help="align: the gyro homographies alone, linear (trapezoid) and cubic rates (no deblurring)")
     p.add_argument("--perturb-td-ms", type=float, default=0.0, help="align: deblur with td off by this")

@@ -236,11 +236,19 @@ class SelectConfig:
     ramp : float
         ``ρ_s``: excess beyond ``τ_s`` over which the choice moves from the joint solve to
         the penalty's result.
+    penalty_tolerance : float or None
+        ``τ_p``: also take the penalty's result where the joint solve explains the main
+        observation worse than the penalty's result does by more than ``τ_p`` (relative
+        excess ``Δ_JP = (e_J − e_P)/max(e_P, σ²)``, the same ramp ``ρ_s``):
+        ``α = max(α_S, clip((Δ_JP − τ_p)/ρ_s, 0, 1))``. None (default): off, the choice
+        compares the joint solve with the single-frame result only. Opt-in, measured on
+        few sessions (docs/alignment.md).
     """
 
     window_px: float = 16.0
     tolerance: float = 0.1
     ramp: float = 0.2
+    penalty_tolerance: float | None = None
 
     def __post_init__(self):
         for name in ("window_px", "ramp"):
@@ -248,6 +256,8 @@ class SelectConfig:
                 raise ValidationError(f"SelectConfig.{name} must be > 0, got {getattr(self, name)}")
         if not self.tolerance >= 0:
             raise ValidationError(f"SelectConfig.tolerance must be >= 0, got {self.tolerance}")
+        if self.penalty_tolerance is not None and not self.penalty_tolerance >= 0:
+            raise ValidationError(f"SelectConfig.penalty_tolerance must be >= 0 or None, got {self.penalty_tolerance}")
 
 
 def select_joint(joint: np.ndarray, penalty: np.ndarray, single: np.ndarray, blurred: np.ndarray, grid: TileGrid,
@@ -262,7 +272,9 @@ def select_joint(joint: np.ndarray, penalty: np.ndarray, single: np.ndarray, blu
     kernel wrong, ``J`` compromises between the observations and its residual on the main
     observation rises above the single-frame result's, while the penalty's result ``P``
     (pulled towards deblurred helpers with consistency-checked weights) keeps the main
-    frame's data term in charge. ``GuardResult.fallback``: ``α``, the share taken from ``P``.
+    frame's data term in charge. With ``config.penalty_tolerance`` ``τ_p`` the joint solve
+    is also compared with ``P`` itself (``α = max(α, clip((Δ_JP − τ_p)/ρ_s, 0, 1))``, see
+    :class:`SelectConfig`). ``GuardResult.fallback``: ``α``, the share taken from ``P``.
     """
     if not noise_std > 0:
         raise ValidationError(f"select_joint: noise_std must be > 0, got {noise_std}")
@@ -271,6 +283,11 @@ def select_joint(joint: np.ndarray, penalty: np.ndarray, single: np.ndarray, blu
         raise ValidationError(f"select_joint: joint {J.shape}, penalty {Pn.shape} and single {S.shape} differ")
     excess = residual_excess(J, S, blurred, grid, kernels, noise_std, window_px=config.window_px, data_mask=data_mask)
     alpha = np.clip((excess - config.tolerance) / config.ramp, 0.0, 1.0).astype(np.float32)
+    if config.penalty_tolerance is not None:     # the joint solve also against the penalty's result
+        d_jp = residual_excess(J, Pn, blurred, grid, kernels, noise_std, window_px=config.window_px,
+                               data_mask=data_mask)
+        alpha = np.maximum(alpha, np.clip((d_jp - config.penalty_tolerance) / config.ramp, 0.0, 1.0)
+                           ).astype(np.float32)
     out, alpha = blend_towards(J, Pn, alpha, config.window_px)
     return GuardResult(image=out, fallback=alpha, fallback_fraction=float(alpha.mean()),
                        excess=excess.astype(np.float32))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy import signal
@@ -204,3 +206,23 @@ def test_select_joint_keeps_a_consistent_joint_solve_and_takes_the_penalty_where
         G.select_joint(L, penalty, single, B, grid, ks, 0.0)
     with pytest.raises(ValidationError):
         G.SelectConfig(ramp=0)
+
+
+def test_select_joint_against_the_penalty_too_takes_it_where_the_joint_solve_fits_worse():
+    """``penalty_tolerance``: where the single-frame result fits the main observation poorly
+    itself, a joint solve off by a fraction of a pixel passes the single-frame test; the
+    penalty's result, fitting better, is taken there when the joint solve is also compared
+    with it (and only there)."""
+    L, B, grid, ks = _problem(0.005)
+    single = L + 0.04 * RNG.standard_normal(L.shape).astype(np.float32)      # a poor single-frame fit
+    penalty = L + 0.004 * RNG.standard_normal(L.shape).astype(np.float32)
+    joint = L + 0.004 * RNG.standard_normal(L.shape).astype(np.float32)
+    joint[40:80, 60:100] = 0.5 * (L + np.roll(L, 1, axis=1))[40:80, 60:100]     # half a pixel off there
+    cfg = G.SelectConfig(window_px=6.0)
+    plain = G.select_joint(joint, penalty, single, B, grid, ks, 0.005, cfg)
+    both = G.select_joint(joint, penalty, single, B, grid, ks, 0.005, replace(cfg, penalty_tolerance=0.1))
+    assert plain.fallback[60, 80] < 0.05                  # the single-frame test passes it
+    assert both.fallback[60, 80] > 0.9 and both.fallback[10, 10] < 0.3 and both.fallback[110, 150] < 0.3
+    assert np.all(both.fallback >= plain.fallback - 1e-6)
+    with pytest.raises(ValidationError, match="penalty_tolerance"):
+        G.SelectConfig(penalty_tolerance=-1.0)
