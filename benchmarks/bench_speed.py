@@ -5,6 +5,7 @@
     python benchmarks/bench_speed.py pixels  [--quick] [--blur 30] [--mp 0.3 1 2 5 12] [--gain 0.8]
     python benchmarks/bench_speed.py profile [--only 720] [--top 30]
     python benchmarks/bench_speed.py sessions [--sessions 6] [--gain 1.6]
+    python benchmarks/bench_speed.py seams   [--mcap REC.mcap --frame 15 | --only 1080p [--quick]] [--border-reach 0.5]
     python benchmarks/bench_speed.py compare [--sessions 4] [--only 1080p [--quick]] [--margin-in-overlap] [--gain 1.6]
                                              [--helpers-saturated] [--border-i-step cg]
                                              [--helper-border-i-step cg] [--against defaults|mm]
@@ -40,6 +41,15 @@ PSNR differences and time ratios measured in the same run. ``--gain G`` brighten
 frame (display values × G, clipped at 255) to make sessions with clipped highlights (the
 saturation path); PSNR is then against the truth brightened the same way (a relative
 comparison of the two settings, not an absolute score).
+
+``seams``: the main frame's single-frame tile solve (captured from the pipeline with no
+helper) re-solved with the MM step everywhere, the CG border step over whole tiles (session
+17) and the CG border step within ``--border-reach`` kernel half-extents of the edge
+(``DeconvConfig.border_reach``); per variant the tiles' disagreement over their blending
+overlaps (:func:`phonedeblur.tiles.overlap_disagreement`, RMS in display levels 0–255,
+mean over adjacent pairs, on observed and on unobserved pixels, and on the pairs where a
+CG tile meets an MM tile), the CPU seconds, and for a simulated case the PSNR. A recording
+(``--mcap``) is deblurred with its own calibration (``sync_mode="recording"``).
 
 Stage times are the pipeline's own (:class:`phonedeblur.job.Job` stage timers:
 ``kernels``, ``rectify``, ``deconv_main`` (single-frame deconvolution of the main frame),
@@ -253,6 +263,8 @@ def variant_config(args) -> PipelineConfig:
         new = replace(new, saturation=replace(new.saturation, warm_inner_iters=args.sat_warm_iters or None))
     if getattr(args, "cg_iters", None) is not None:
         new = replace(new, deconv=replace(new.deconv, cg_iters=args.cg_iters))
+    if getattr(args, "border_reach", None) is not None:
+        new = replace(new, deconv=replace(new.deconv, border_reach=args.border_reach if args.border_reach >= 0 else None))
     if getattr(args, "border_min_radius", None) is not None:
         new = replace(new, deconv=replace(new.deconv, border_min_radius_px=args.border_min_radius))
     if getattr(args, "helper_border_i_step", "") and new.helper_deconv is not None:
@@ -321,6 +333,81 @@ def sessions_mode(args):
     print(f"mean: single {m[0]:.3f} dB, final {m[1]:.3f} dB, CPU {m[2]:.2f} s")
 
 
+def _main_solve_inputs(session, idx, config: PipelineConfig, calibration=None):
+    """The arguments of the pipeline's first ``deconvolve_tiles`` call (the main frame's
+    single-frame solve) for ``session`` frame ``idx`` without helpers: ``(args, kwargs)``."""
+    import phonedeblur.pipeline as pl
+    from phonedeblur.errors import Cancelled
+    calls = []
+    solve = pl.deconvolve_tiles
+
+    def capture(*a, **k):
+        calls.append((a, {key: v for key, v in k.items() if key != "job"}))
+        raise Cancelled("captured")          # stop the pipeline after the main frame's solve inputs
+
+    pl.deconvolve_tiles = capture
+    try:
+        deblur_frame(session, idx, replace(config, helpers=0), calibration=calibration)
+    except Cancelled:
+        pass
+    finally:
+        pl.deconvolve_tiles = solve
+    return calls[0]
+
+
+def seams(args):
+    from phonedeblur.deconv import deconvolve_tiles
+    from phonedeblur.tiles import overlap_disagreement
+    ref = None
+    if args.mcap:
+        from phonedeblur.recording import read_session
+        s, _ = read_session(args.mcap)
+        (B, grid, kernels, cfg), kw = _main_solve_inputs(s, args.frame, PipelineConfig(sync_mode="recording"))
+        label = f"{args.mcap} frame {args.frame}"
+    else:
+        name = args.only or "1080p"
+        s, idx, blur = CASES[name][1](args.quick)
+        (B, grid, kernels, cfg), kw = _main_solve_inputs(s, idx, PipelineConfig(), s.truth.calibration)
+        ref = s.truth.latent[s.frames[idx].sequence]
+        label = f"{name}{' (quick)' if args.quick else ''}, blur {blur:.1f} px"
+    mask = kw.get("data_mask")
+    observed = None if mask is None else (np.asarray(mask) >= 1).astype(np.float64)
+    resp = GammaResponse(2.2)
+    disp = lambda x: resp.to_display(np.clip(x, 0, None)) * 255
+    print(f"{label}: {B.shape[1]}x{B.shape[0]}, tiles {grid.shape}, kernel half-extents "
+          f"{min(max(k.shape) // 2 for r in kernels for k in r)}-{max(max(k.shape) // 2 for r in kernels for k in r)} px, "
+          f"unobserved {0 if observed is None else 100 * (1 - observed.mean()):.2f} % of pixels")
+    reach = 0.5 if args.border_reach is None else args.border_reach
+    variants = (("mm everywhere", replace(cfg, border_i_step="mm")),
+                ("cg border, whole tiles", replace(cfg, border_i_step="cg", border_reach=None)),
+                (f"cg border, reach {reach:g}", replace(cfg, border_i_step="cg", border_reach=reach)))
+    print(f"{'variant':26s} {'seam all':>8s} {'observed':>8s} {'unobs.':>8s} {'cg|mm':>6s} {'cg|cg':>6s} {'max':>6s} "
+          f"{'CPU s':>6s}" + ("  PSNR" if ref is not None else ""))
+    rows, kinds = [], None
+    for name, c in variants:
+        st = {}
+        t = time.process_time()
+        out = deconvolve_tiles(B, grid, kernels, c, **kw, stats=st)
+        cpu = time.process_time() - t
+        pairs = [np.r_[a.ravel(), b.ravel()] for a, b in
+                 (overlap_disagreement(st["tiles"], grid, weight=w, transform=disp)
+                  for w in (None, observed, None if observed is None else 1 - observed))]
+        rows.append((name, pairs, cpu, None if ref is None else psnr(resp.to_display_u8(out), ref)))
+        if c.border_reach is None and c.border_i_step == "cg":
+            # pair classes by the border rule: a CG tile against an MM one, or two CG tiles
+            tk = st["settings"] == "cg"
+            ny, nx = grid.shape
+            a = np.r_[[(tk[i, j], tk[i + 1, j]) for i in range(ny - 1) for j in range(nx)],
+                      [(tk[i, j], tk[i, j + 1]) for i in range(ny) for j in range(nx - 1)]].reshape(-1, 2)
+            kinds = (a[:, 0] != a[:, 1], a[:, 0] & a[:, 1])
+    for name, pairs, cpu, p_ in rows:
+        sel = lambda m: float(np.mean(pairs[0][m])) if m.any() else float("nan")
+        unobs = float(np.nanmean(pairs[2])) if observed is not None and np.isfinite(pairs[2]).any() else float("nan")
+        line = (f"{name:26s} {np.mean(pairs[0]):8.3f} {np.nanmean(pairs[1]):8.3f} {unobs:8.3f} {sel(kinds[0]):6.2f} "
+                f"{sel(kinds[1]):6.2f} {np.max(pairs[0]):6.2f} {cpu:6.2f}")
+        print(line + ("" if p_ is None else f"  {p_:.3f}"), flush=True)
+
+
 def profile(args):
     label, make, helpers, _ = CASES[args.only or "720"]
     s, idx, blur = make(args.quick)
@@ -338,7 +425,7 @@ def profile(args):
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("mode", choices=["targets", "blur", "pixels", "profile", "compare", "sessions"])
+    p.add_argument("mode", choices=["targets", "blur", "pixels", "profile", "compare", "sessions", "seams"])
     p.add_argument("--quick", action="store_true", help="smaller cases (a smoke run, not the targets)")
     p.add_argument("--only", default="", choices=["", *CASES], help="targets/profile: one case")
     p.add_argument("--repeat", type=int, default=1)
@@ -362,6 +449,10 @@ def main():
                    help="targets/compare/sessions/blur/pixels: PipelineConfig.deconv.border_min_radius_px")
     p.add_argument("--sat-warm-iters", type=int, default=None,
                    help="as --border-min-radius: PipelineConfig.saturation.warm_inner_iters (0: None)")
+    p.add_argument("--border-reach", type=float, default=None,
+                   help="PipelineConfig.deconv.border_reach (a negative value: None, the CG over whole border tiles)")
+    p.add_argument("--mcap", default="", help="seams: a recording (its own calibration)")
+    p.add_argument("--frame", type=int, default=15, help="seams: the recording's main frame")
     p.add_argument("--cg-iters", type=int, default=None, help="as --border-min-radius: PipelineConfig.deconv.cg_iters")
     p.add_argument("--helper-border-i-step", default="", choices=["", "mm", "cg"],
                    help="targets/compare/sessions: the defaults with PipelineConfig.helper_deconv.border_i_step set to this")
@@ -374,7 +465,7 @@ def main():
     if args.quick and args.mode == "pixels":
         args.mp = [m for m in args.mp if m <= 1] or [0.3]
     {"targets": targets, "blur": blur_table, "pixels": pixel_table, "profile": profile,
-     "compare": compare, "sessions": sessions_mode}[args.mode](args)
+     "compare": compare, "sessions": sessions_mode, "seams": seams}[args.mode](args)
 
 
 if __name__ == "__main__":

@@ -250,9 +250,27 @@ class SelectConfig:
             raise ValidationError(f"SelectConfig.tolerance must be >= 0, got {self.tolerance}")
 
 
+def select_fallback(joint: np.ndarray, single: np.ndarray, blurred: np.ndarray, grid: TileGrid, kernels,
+                    noise_std: float, config: SelectConfig = SelectConfig(), *,
+                    data_mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The weight :func:`select_joint` gives the penalty's result, from the joint solve and
+    the single-frame result alone: ``(α̃, Δ_J)``, both ``(H, W)`` float32 (``α̃`` smoothed as
+    in :func:`blend_towards`). Where ``α̃`` is 0 the choice keeps the joint solve exactly, so
+    the penalty's result is needed only where ``α̃ > 0`` (the pipeline solves only the tiles
+    that reach such a pixel)."""
+    if not noise_std > 0:
+        raise ValidationError(f"select_joint: noise_std must be > 0, got {noise_std}")
+    J, S = (np.asarray(x, np.float32) for x in (joint, single))
+    if J.shape != S.shape:
+        raise ValidationError(f"select_joint: joint {J.shape} and single {S.shape} differ")
+    excess = residual_excess(J, S, blurred, grid, kernels, noise_std, window_px=config.window_px, data_mask=data_mask)
+    alpha = np.clip((excess - config.tolerance) / config.ramp, 0.0, 1.0).astype(np.float32)
+    return np.clip(cv2.GaussianBlur(alpha, (0, 0), config.window_px), 0.0, 1.0), excess.astype(np.float32)
+
+
 def select_joint(joint: np.ndarray, penalty: np.ndarray, single: np.ndarray, blurred: np.ndarray, grid: TileGrid,
                  kernels, noise_std: float, config: SelectConfig = SelectConfig(), *,
-                 data_mask: np.ndarray | None = None) -> GuardResult:
+                 data_mask: np.ndarray | None = None, fallback=None) -> GuardResult:
     """Per region, the joint solve where it still explains the main observation, else the penalty's result.
 
     ``Δ_J(x) = (e_J(x) − e_S(x)) / max(e_S(x), σ²)`` (:func:`residual_excess` of the joint
@@ -263,17 +281,20 @@ def select_joint(joint: np.ndarray, penalty: np.ndarray, single: np.ndarray, blu
     observation rises above the single-frame result's, while the penalty's result ``P``
     (pulled towards deblurred helpers with consistency-checked weights) keeps the main
     frame's data term in charge. ``GuardResult.fallback``: ``α``, the share taken from ``P``.
+    ``fallback``: :func:`select_fallback`'s ``(α̃, Δ_J)`` of the same inputs, if computed
+    already (then ``P`` matters only where ``α̃ > 0``).
     """
     if not noise_std > 0:
         raise ValidationError(f"select_joint: noise_std must be > 0, got {noise_std}")
     J, Pn, S = (np.asarray(x, np.float32) for x in (joint, penalty, single))
     if not (J.shape == Pn.shape == S.shape):
         raise ValidationError(f"select_joint: joint {J.shape}, penalty {Pn.shape} and single {S.shape} differ")
-    excess = residual_excess(J, S, blurred, grid, kernels, noise_std, window_px=config.window_px, data_mask=data_mask)
-    alpha = np.clip((excess - config.tolerance) / config.ramp, 0.0, 1.0).astype(np.float32)
-    out, alpha = blend_towards(J, Pn, alpha, config.window_px)
-    return GuardResult(image=out, fallback=alpha, fallback_fraction=float(alpha.mean()),
-                       excess=excess.astype(np.float32))
+    if fallback is None:
+        fallback = select_fallback(J, S, blurred, grid, kernels, noise_std, config, data_mask=data_mask)
+    alpha, excess = fallback
+    a = alpha[..., None] if J.ndim == 3 else alpha
+    out = (J + a * (Pn - J)).astype(np.float32)        # blend_towards with the smoothed α̃
+    return GuardResult(image=out, fallback=alpha, fallback_fraction=float(alpha.mean()), excess=excess)
 
 
 @dataclass(frozen=True)
@@ -418,6 +439,6 @@ def helper_weights(helper_mu: list, main_blurriness: np.ndarray, *, main_share: 
 
 
 __all__ = ["GuardConfig", "GuardResult", "HelperCheckConfig", "SelectConfig", "blend_towards", "consistency_factor",
-           "guard", "select_joint",
+           "guard", "select_fallback", "select_joint",
            "helper_consistency", "residual_excess", "tile_means",
            "helper_weights", "residual_energy"]

@@ -44,7 +44,7 @@ from .deconv import DeconvConfig, default_lambda, deconvolve_tiles, estimate_noi
 from .deconv.tiled import HelperObservation
 from .deconv.noise import LAMBDA_COEF, estimate_noise_level
 from .guard import GuardConfig, HelperCheckConfig, SelectConfig, consistency_factor, guard as consistency_guard, \
-    helper_consistency, helper_weights, residual_energy, select_joint, tile_means
+    helper_consistency, helper_weights, residual_energy, select_fallback, select_joint, tile_means
 from .errors import Cancelled, GyroCoverageError, SyncError, ValidationError  # noqa: F401 (Cancelled, SyncError: re-exported)
 from .job import Job, as_job
 from .lambda_select import LambdaChoice, LambdaSelectConfig, cross_validated_lambda
@@ -57,7 +57,7 @@ from .refine import RefineConfig, RefineResult, refine_calibration
 from .ringing import RingingGuardConfig, ringing_guard
 from .response import GammaResponse
 from .saturation import SaturationConfig, combine_weights, kernel_radius, saturated_config, saturation_weight
-from .tiles import TileGrid
+from .tiles import TileGrid, tiles_reaching
 
 from .sync.config import SyncConfig  # light: dataclasses only (no filterpy/OpenCV import)
 
@@ -763,18 +763,26 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
                 main_share = float(np.mean(mu_main / (mu_main + sum(weights))))
                 helpers, weights = helpers + [single], weights + [mu_main]
                 masks = masks + [np.ones(single.shape[:2], np.float32)]
+        fallback, only = None, {}
+        if joint_image is not None:
+            # "select" keeps the joint solve exactly where its fallback weight is 0: the
+            # penalty's solve is needed only on the tiles that reach a pixel with weight > 0
+            with job.stage("select"):
+                fallback = select_fallback(joint_image, single, first.observed_image, tk.grid, tk.kernels, noise,
+                                           config.select, data_mask=first.observed)
+            only = dict(only=tiles_reaching(fallback[0] > 0, tk.grid), fill=joint_image)
         with job.stage("multiframe"):
             dc, holes = _hole_args(config, main_dc, first.clipped)
             final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, dc,
                                      helpers=helpers, helper_weights=weights, helper_masks=masks, noise_std=noise,
-                                     main_estimate=single, data_mask=first.observed, job=job, **holes)
+                                     main_estimate=single, data_mask=first.observed, job=job, **holes, **only)
     select_fraction = float("nan")
     if joint_image is not None and helpers:
         # "select": the joint solve where it explains the main observation about as well as
         # the single-frame result does, the penalty's result where it does not
         with job.stage("select"):
             g = select_joint(joint_image, final, single, first.observed_image, tk.grid, tk.kernels, noise,
-                             config.select, data_mask=first.observed)
+                             config.select, data_mask=first.observed, fallback=fallback)
         final, select_fraction = g.image, 1.0 - g.fallback_fraction
     if (helpers or observations) and config.guard is not None:
         with job.stage("guard"):

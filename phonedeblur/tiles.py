@@ -185,4 +185,71 @@ def blend_tiles(tiles, grid: TileGrid) -> np.ndarray:
     return acc / (wsum[..., None] if extra else wsum)
 
 
-__all__ = ["TileGrid", "blend_tiles", "split_tiles", "tile_region", "tile_window"]
+def tiles_reaching(pixels: np.ndarray, grid: TileGrid) -> np.ndarray:
+    """``(ny, nx)`` bool: which tiles' :meth:`TileGrid.extent` holds a True pixel of ``pixels`` (``(H, W)``)."""
+    p = np.asarray(pixels, dtype=bool)
+    if p.shape != (grid.height, grid.width):
+        raise ValidationError(f"tiles_reaching: pixels has shape {p.shape}, expected {(grid.height, grid.width)}")
+    ny, nx = grid.shape
+    return np.array([[bool(p[grid.extent(i, j)].any()) for j in range(nx)] for i in range(ny)]).reshape(ny, nx)
+
+
+def overlap_disagreement(tiles, grid: TileGrid, weight=None, transform=None) -> tuple[np.ndarray, np.ndarray]:
+    """How much adjacent tiles' solutions disagree where they overlap: the seam the blend hides.
+
+    :func:`blend_tiles` ramps from one tile's solution to its neighbour's across their
+    common overlap (``2·overlap_px`` wide); where the two differ by ``d`` there, the blended
+    image carries a ramp of height ``d`` across the tile boundary that the image content
+    does not have, a seam. A model and solver that are consistent across tiles (the same
+    kernel on both and converged) give ``d`` ≈ 0 away from the image border.
+
+    Parameters
+    ----------
+    tiles : list of ny lists of nx arrays
+        Per-tile solutions over their :meth:`TileGrid.extent` (``deconvolve_tiles(...,
+        stats=...)["tiles"]``), ``(h, w)`` or ``(h, w, C)``.
+    grid : TileGrid
+    weight : (H, W) array, optional
+        Pixel weights of the mean (e.g. a data mask, or ``1 − mask`` for the unobserved
+        pixels); None: all 1. A pair whose overlap has no weight gets nan.
+    transform : callable, optional
+        Applied to both solutions before differencing (e.g. to display levels).
+
+    Returns
+    -------
+    across_rows : (ny − 1, nx) float64
+        Weighted RMS of ``tile(i, j) − tile(i+1, j)`` over their common overlap (channels
+        pooled), the seam along the horizontal boundary between them.
+    across_cols : (ny, nx − 1) float64
+        The same for ``tile(i, j) − tile(i, j+1)`` (vertical boundaries).
+    """
+    ny, nx = grid.shape
+    if len(tiles) != ny or any(len(row) != nx for row in tiles):
+        raise ValidationError(f"overlap_disagreement: expected {ny} rows of {nx} tiles")
+    if weight is not None:
+        weight = np.asarray(weight, np.float64)
+        if weight.shape != (grid.height, grid.width):
+            raise ValidationError(f"overlap_disagreement: weight has shape {weight.shape}, "
+                                  f"expected {(grid.height, grid.width)}")
+    f = (lambda x: x) if transform is None else transform
+
+    def pair(a, b):
+        ea, eb = grid.extent(*a), grid.extent(*b)
+        rs = slice(max(ea[0].start, eb[0].start), min(ea[0].stop, eb[0].stop))
+        cs = slice(max(ea[1].start, eb[1].start), min(ea[1].stop, eb[1].stop))
+        if rs.stop <= rs.start or cs.stop <= cs.start:
+            return float("nan")
+        cut = lambda e, t: np.asarray(t, np.float64)[rs.start - e[0].start:rs.stop - e[0].start,
+                                                       cs.start - e[1].start:cs.stop - e[1].start]
+        d = f(cut(ea, tiles[a[0]][a[1]])) - f(cut(eb, tiles[b[0]][b[1]]))
+        d2 = (d * d).mean(axis=2) if d.ndim == 3 else d * d
+        w = np.ones(d2.shape) if weight is None else weight[rs, cs]
+        return float(np.sqrt((w * d2).sum() / w.sum())) if w.sum() > 0 else float("nan")
+
+    across_rows = np.array([[pair((i, j), (i + 1, j)) for j in range(nx)] for i in range(ny - 1)]).reshape(ny - 1, nx)
+    across_cols = np.array([[pair((i, j), (i, j + 1)) for j in range(nx - 1)] for i in range(ny)]).reshape(ny, nx - 1)
+    return across_rows, across_cols
+
+
+__all__ = ["TileGrid", "blend_tiles", "overlap_disagreement", "split_tiles", "tile_region", "tile_window",
+           "tiles_reaching"]

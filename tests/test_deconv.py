@@ -1,5 +1,7 @@
 """Non-blind deconvolution (Krishnan & Fergus 2009) with masked boundary and multi-frame penalty."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -622,3 +624,100 @@ def test_warm_inner_iters_sets_the_alternations_of_a_warm_started_solve():
     for bad in (lambda: DeconvConfig(warm_inner_iters=0), lambda: SaturationConfig(warm_inner_iters=0)):
         with pytest.raises(ValidationError, match="warm_inner_iters"):
             bad()
+
+
+def test_border_cg_leaves_no_seam_where_a_border_tile_meets_an_interior_one():
+    """The CG border step converges a tile differently from its MM neighbours (one global
+    line search per tile), so where a CG tile meets an MM tile their solutions disagree over
+    the blending overlap: a seam (docs/speed.md, *CG border seams*). With ``border_reach``
+    the CG solution is used only near the image edge, and the tiles' mean disagreement
+    (:func:`overlap_disagreement`) is no larger than with MM everywhere; without it, it is
+    (so the test can fail on a seam). Pixels farther than ``(reach + 1)·r`` from the edge
+    are bit-identical to the MM path."""
+    from phonedeblur.tiles import overlap_disagreement
+
+    rng = np.random.default_rng(0)
+    k = motion_kernel(25, rng)
+    truth, obs = physical_case((160, 160), k, 0.01, rng, scene="coffee")
+    mask = np.ones(obs.shape, np.float32)
+    yy, xx = np.mgrid[:160, :160]
+    mask[xx - 130 > 0.6 * yy] = 0                          # an unobserved wedge, as rectification leaves
+    grid = TileGrid.uniform(160, 160, 4, 4, overlap_px=8)
+    ks = [[k] * 4 for _ in range(4)]
+    base = DeconvConfig(workers=1, tile_threads=1)
+    disp = lambda x: RESP.to_display(np.clip(x, 0, None)) * 255
+
+    def run(cfg):
+        st = {}
+        out = deconvolve_tiles(obs, grid, ks, cfg, noise_std=0.01, data_mask=mask, stats=st)
+        rows, cols = overlap_disagreement(st["tiles"], grid, transform=disp)
+        return out, float(np.mean(np.r_[rows.ravel(), cols.ravel()])), st["settings"]
+
+    mm, seam_mm, s_mm = run(base)
+    whole, seam_whole, s_whole = run(replace(base, border_i_step="cg"))
+    near, seam_near, s_near = run(replace(base, border_i_step="cg", border_reach=0.5))
+    assert (s_mm == "mm").all() and (s_whole == "cg").sum() == 12 and (s_near == s_whole).all()
+    assert seam_whole > 1.1 * seam_mm, (seam_mm, seam_whole)    # the seam session 17's CG step made
+    assert seam_near <= seam_mm, (seam_mm, seam_near)
+    r = k.shape[0] // 2
+    deep = np.minimum.reduce([yy, xx, 159 - yy, 159 - xx]) >= 1.5 * r
+    assert np.array_equal(near[deep], mm[deep])
+    assert not np.array_equal(near[~deep], mm[~deep])
+    with pytest.raises(ValidationError):
+        DeconvConfig(border_reach=-1.0)
+
+
+def test_tiles_only_solves_the_chosen_tiles_exactly_and_fills_the_rest():
+    """``only``/``fill``: the solved tiles' pixels that no skipped tile's extent reaches are
+    bit-identical to the full solve; the pixels only skipped tiles cover are ``fill``."""
+    from phonedeblur.tiles import tiles_reaching
+
+    rng = np.random.default_rng(2)
+    k = motion_kernel(7, rng)
+    truth, obs = physical_case((60, 90), k, 0.01, rng)
+    grid = TileGrid.uniform(60, 90, 2, 3, overlap_px=6)
+    ks = [[k] * 3 for _ in range(2)]
+    cfg = DeconvConfig(workers=1, tile_threads=1)
+    full = deconvolve_tiles(obs, grid, ks, cfg, noise_std=0.01)
+    want = np.zeros((60, 90), bool)
+    want[5:10, 5:10] = True                                # reaches tile (0, 0) only
+    only = tiles_reaching(want, grid)
+    assert only.tolist() == [[True, False, False], [False, False, False]]
+    st = {}
+    part = deconvolve_tiles(obs, grid, ks, cfg, noise_std=0.01, only=only, fill=np.full_like(obs, 7.0), stats=st)
+    assert (st["settings"] == "skipped").sum() == 5
+    assert np.array_equal(part[:24, :24], full[:24, :24])     # core (0, 0) less the overlap
+    assert np.allclose(part[36:, 36:], 7.0) and not np.array_equal(part, full)
+    with pytest.raises(ValidationError, match="go together"):
+        deconvolve_tiles(obs, grid, ks, cfg, noise_std=0.01, only=only)
+    with pytest.raises(ValidationError, match="only has shape"):
+        deconvolve_tiles(obs, grid, ks, cfg, noise_std=0.01, only=only[:1], fill=obs)
+
+
+def test_select_solves_the_penalty_only_where_its_choice_takes_it_bit_identically(monkeypatch):
+    """``multi_frame="select"`` keeps the joint solve exactly where the fallback weight is 0,
+    so the pipeline solves the penalty only on the tiles that reach a pixel with weight > 0:
+    the image is bit-identical to solving it on every tile, with tiles skipped."""
+    import phonedeblur.pipeline as pl
+    from phonedeblur.guard import SelectConfig
+    from phonedeblur.simulate import ShakeConfig, SimConfig, simulate_session
+
+    cfg = replace(SimConfig(), width=240, height=180, focal_px=233.0, n_frames=3, latent_frames=0, fps=10.0,
+                  exposure_ns=80_000_000, readout_ns=15_000_000, noise_std=0.01, shake=ShakeConfig(shake_scale=3.0))
+    s = simulate_session("astronaut", cfg, rng=3)[0]
+    pc = pl.PipelineConfig(select=SelectConfig(window_px=3.0, tolerance=2.0))   # a local fallback: 1 of 4 tiles
+    calls = []
+    solve = pl.deconvolve_tiles
+
+    def spy(*a, **kw):
+        if "only" in kw:
+            calls.append(kw["only"].copy())
+        return solve(*a, **kw)
+
+    monkeypatch.setattr(pl, "deconvolve_tiles", spy)
+    part = pl.deblur_frame(s, 1, pc, calibration=s.truth.calibration, R_cam_imu=s.device.R_cam_imu)
+    assert len(calls) == 1 and 0 < calls[0].sum() < calls[0].size, calls   # some tiles skipped, not all
+    monkeypatch.setattr(pl, "tiles_reaching", lambda p, grid: np.ones(grid.shape, bool))
+    every = pl.deblur_frame(s, 1, pc, calibration=s.truth.calibration, R_cam_imu=s.device.R_cam_imu)
+    assert calls[1].all()
+    assert np.array_equal(part.image, every.image) and part.joint_fraction == every.joint_fraction

@@ -138,3 +138,28 @@ def test_hole_config_only_on_tiles_whose_region_holds_a_hole():
         deconvolve_tiles(blurred, grid, kernels, fast, hole_config=slow)
     with pytest.raises(ValidationError, match="holes has shape"):
         deconvolve_tiles(blurred, grid, kernels, fast, hole_config=slow, holes=holes[:10])
+
+
+def test_overlap_disagreement_measures_the_step_between_neighbouring_tiles():
+    """Tiles cut from one image agree (0); a tile offset by c disagrees by c with each
+    neighbour and only with them; a weight selects the pixels; bad shapes raise."""
+    from phonedeblur.tiles import overlap_disagreement
+
+    grid = TileGrid.uniform(60, 90, 3, 3, overlap_px=5)
+    img = np.random.default_rng(0).random((60, 90))
+    tiles = [[img[grid.extent(i, j)].copy() for j in range(3)] for i in range(3)]
+    rows, cols = overlap_disagreement(tiles, grid)
+    assert rows.shape == (2, 3) and cols.shape == (3, 2) and rows.max() == 0 and cols.max() == 0
+    tiles[1][1] = tiles[1][1] + 0.25
+    rows, cols = overlap_disagreement(tiles, grid)
+    assert np.allclose(rows[:, 1], 0.25) and np.allclose(cols[1], 0.25)
+    assert rows[:, [0, 2]].max() == 0 and cols[[0, 2]].max() == 0
+    w = np.zeros((60, 90))
+    w[:20] = 1                                     # only the top tile row's core
+    rows, cols = overlap_disagreement(tiles, grid, weight=w)
+    assert np.allclose(rows[0, 1], 0.25) and np.isnan(rows[1, 1]) and np.allclose(cols[1, 0], 0.25)
+    assert np.isnan(cols[2, 0])
+    with pytest.raises(ValidationError):
+        overlap_disagreement(tiles[:2], grid)
+    with pytest.raises(ValidationError):
+        overlap_disagreement(tiles, grid, weight=np.ones((5, 5)))

@@ -94,6 +94,14 @@ class DeconvConfig:
         holds no pixel of ``holes``, where that tile's kernel has a half-extent of at least
         ``border_min_radius_px``; the other tiles take ``i_step``. ``"mm"``: as every other
         tile, the behaviour before. Measured in docs/speed.md, *CG I-step*.
+    border_reach : float or None
+        :func:`deconvolve_tiles`: where a tile takes ``border_i_step``, it is also solved
+        with ``i_step`` and the two solutions are combined per pixel with the weight
+        :func:`~phonedeblur.deconv.tiled.border_weight` (1 within ``border_reach`` kernel
+        half-extents of the image edge, 0 beyond one more half-extent), so that deeper in,
+        where the tile meets its neighbours, it converged like them (the seam of
+        docs/speed.md, *CG border seams*; the border tiles pay both solves). None: the
+        border step over the whole tile (session 17).
     border_min_radius_px : int
         Smallest kernel half-extent (px, the larger of rows and columns) for which a border
         tile takes ``border_i_step`` (small kernels converge at the border with the MM
@@ -123,6 +131,7 @@ class DeconvConfig:
     cg_iters: int = 1
     border_i_step: str = "mm"
     border_min_radius_px: int = 0
+    border_reach: float | None = None
 
     def __post_init__(self):
         if not 0.0 < self.alpha <= 1.0:
@@ -148,6 +157,8 @@ class DeconvConfig:
             raise ValidationError(f"DeconvConfig.border_i_step must be one of {I_STEPS}, got {self.border_i_step!r}")
         if self.border_min_radius_px < 0:
             raise ValidationError(f"DeconvConfig.border_min_radius_px must be >= 0, got {self.border_min_radius_px}")
+        if self.border_reach is not None and not self.border_reach >= 0:
+            raise ValidationError(f"DeconvConfig.border_reach must be >= 0 or None, got {self.border_reach}")
         if self.cg_iters < 1:
             raise ValidationError(f"DeconvConfig.cg_iters must be >= 1, got {self.cg_iters}")
 

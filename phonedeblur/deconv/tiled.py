@@ -43,7 +43,8 @@ class HelperObservation:
 def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: DeconvConfig = DeconvConfig(), *,
                      helpers=None, helper_weights=None, helper_masks=None, noise_std: float | None = None,
                      main_estimate=None, data_mask=None, job: Job | None = None,
-                     observations=None, hole_config: DeconvConfig | None = None, holes=None) -> np.ndarray:
+                     observations=None, hole_config: DeconvConfig | None = None, holes=None,
+                     only=None, fill=None, stats: dict | None = None) -> np.ndarray:
     """Deconvolve each tile with its own kernel and blend the tiles with smooth windows.
 
     Each tile ``(i, j)`` is solved on its extent (core + ``grid.overlap_px``) enlarged by the
@@ -92,6 +93,20 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
     job : Job, optional
         Progress ``("tiles", done, ny·nx)`` after each tile; cancellation is checked before
         each tile and raises :class:`~phonedeblur.errors.Cancelled` naming it.
+    only : (ny, nx) bool array, optional
+        Solve only these tiles; every other tile takes ``fill`` over its extent (so the
+        result is exact wherever every tile covering a pixel was solved: at the pixels of
+        the solved tiles' extents that no skipped tile's extent reaches). The pipeline's
+        ``"select"`` solves the penalty only on the tiles its choice takes from
+        (:func:`phonedeblur.guard.select_fallback`).
+    fill : (H, W[, C]) array
+        Needed with ``only``.
+    stats : dict, optional
+        Filled with ``tiles`` (ny lists of nx arrays: each tile's solution over its
+        :meth:`~phonedeblur.tiles.TileGrid.extent`, before blending; for
+        :func:`phonedeblur.tiles.overlap_disagreement`) and ``settings`` (``(ny, nx)``
+        array of str: ``"hole"`` where the tile took ``hole_config``, else the I-step it
+        took, ``"mm"`` or ``"cg"``).
 
     Returns
     -------
@@ -143,8 +158,18 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
         holes = np.asarray(holes, dtype=bool)
         if holes.shape != B.shape[:2]:
             raise ValidationError(f"deconvolve_tiles: holes has shape {holes.shape}, expected {B.shape[:2]}")
+    if (only is None) != (fill is None):
+        raise ValidationError("deconvolve_tiles: only and fill go together")
+    if only is not None:
+        only = np.asarray(only, dtype=bool)
+        if only.shape != (ny, nx):
+            raise ValidationError(f"deconvolve_tiles: only has shape {only.shape}, expected {(ny, nx)}")
+        fill = np.asarray(fill, dtype=np.float32)
+        if fill.shape != B.shape:
+            raise ValidationError(f"deconvolve_tiles: fill has shape {fill.shape}, expected {B.shape}")
     total = ny * nx
     outs = [[None] * nx for _ in range(ny)]
+    taken = np.empty((ny, nx), dtype=object)
     job = as_job(job)
 
     def solve(i, j):
@@ -181,9 +206,18 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
             if mj is not None and not mj.any():
                 continue
             data_terms.append((np.asarray(o.image[region], np.float32), mj, kj, lam * wj))
+        if data_terms and cfg is border_tile_config:
+            cfg = tile_config                   # joint data terms always take the MM step
         out = deconvolve_with_target(Bt, k, cfg, lam, target, data_mask=mt, main_estimate=I0t,
                                      observations=data_terms or None)
+        if cfg is border_tile_config and config.border_reach is not None:
+            # the border step only near the image edge, the other tiles' step deeper in:
+            # where this tile meets a neighbour it then converged like the neighbour
+            out_in = deconvolve_with_target(Bt, k, tile_config, lam, target, data_mask=mt, main_estimate=I0t)
+            om = border_weight(region, B.shape, config.border_reach, max(k.shape) // 2)
+            out = out_in + (om[..., None] if out.ndim == 3 else om) * (out - out_in)
         outs[i][j] = out[inner]
+        taken[i, j] = "hole" if cfg is hole_tile_config and holes is not None else cfg.i_step
 
     # Tiles are independent: solve them on a thread pool (numpy and scipy.fft release the
     # GIL), each tile's FFTs single-threaded so the pool does not oversubscribe the cores.
@@ -194,6 +228,13 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
     if hole_config is not None and threads > 1 and hole_config.workers is None:
         hole_tile_config = replace(hole_config, workers=1)
     order = [(i, j) for i in range(ny) for j in range(nx)]
+    if only is not None:
+        for i, j in order:
+            if not only[i, j]:
+                outs[i][j] = fill[grid.extent(i, j)]
+                taken[i, j] = "skipped"
+        order = [(i, j) for i, j in order if only[i, j]]
+        total = len(order)
     if threads > 1 and total > 1:
         if holes is not None:       # the slow tiles first, so that no thread is left with one at the end
             order.sort(key=lambda ij: not holes[grid.extent(*ij)].any())
@@ -206,7 +247,26 @@ def deconvolve_tiles(blurred: np.ndarray, grid: TileGrid, kernels, config: Decon
         for n, (i, j) in enumerate(order):
             solve(i, j)
             job.progress("tiles", n + 1, total)
+    if stats is not None:
+        stats.update(tiles=outs, settings=taken.astype(str))
     return blend_tiles(outs, grid)
+
+
+def border_weight(region, shape, reach: float, radius_px: int) -> np.ndarray:
+    """Weight of the border I-step over ``region`` of an image of ``shape`` (float32, [0, 1]).
+
+    ``ω = clip(1 − (d − reach·r) / r, 0, 1)`` with ``d`` a pixel's distance (px) to the
+    nearest image edge (0 on the edge row or column) and ``r = max(radius_px, 1)`` the
+    tile kernel's half-extent: 1 within ``reach·r`` of the edge, 0 beyond ``(reach + 1)·r``
+    (``DeconvConfig.border_reach``).
+    """
+    r = float(max(int(radius_px), 1))
+    ys = np.arange(region[0].start, region[0].stop, dtype=np.float32)
+    xs = np.arange(region[1].start, region[1].stop, dtype=np.float32)
+    dy = np.minimum(ys, shape[0] - 1 - ys)
+    dx = np.minimum(xs, shape[1] - 1 - xs)
+    d = np.minimum(dy[:, None], dx[None, :])
+    return np.clip(1 - (d - np.float32(reach * r)) / np.float32(r), 0, 1).astype(np.float32)
 
 
 def touches_border(region, shape) -> bool:
@@ -230,4 +290,4 @@ def deconvolve_display(image: np.ndarray, grid: TileGrid, kernels, config: Decon
 
 
 
-__all__ = ["HelperObservation", "deconvolve_display", "deconvolve_tiles", "touches_border"]
+__all__ = ["HelperObservation", "border_weight", "deconvolve_display", "deconvolve_tiles", "touches_border"]
