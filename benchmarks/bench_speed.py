@@ -6,6 +6,7 @@
     python benchmarks/bench_speed.py profile [--only 720] [--top 30]
     python benchmarks/bench_speed.py sessions [--sessions 6] [--gain 1.6]
     python benchmarks/bench_speed.py seams   [--mcap REC.mcap --frame 15 | --only 1080p [--quick]] [--border-reach 0.5]
+                                             [--cg-steps 1 2 3] [--synthetic 5]
     python benchmarks/bench_speed.py compare [--sessions 4] [--only 1080p [--quick]] [--margin-in-overlap] [--gain 1.6]
                                              [--helpers-saturated] [--border-i-step cg]
                                              [--helper-border-i-step cg] [--against defaults|mm]
@@ -43,13 +44,17 @@ saturation path); PSNR is then against the truth brightened the same way (a rela
 comparison of the two settings, not an absolute score).
 
 ``seams``: the main frame's single-frame tile solve (captured from the pipeline with no
-helper) re-solved with the MM step everywhere, the CG border step over whole tiles (session
-17) and the CG border step within ``--border-reach`` kernel half-extents of the edge
+helper) re-solved with the MM step everywhere, the CG border step over whole tiles with
+``--cg-steps`` steps per β and the CG border step within ``--border-reach`` kernel half-extents of the edge
 (``DeconvConfig.border_reach``); per variant the tiles' disagreement over their blending
 overlaps (:func:`phonedeblur.tiles.overlap_disagreement`, RMS in display levels 0–255,
 mean over adjacent pairs, on observed and on unobserved pixels, and on the pairs where a
-CG tile meets an MM tile), the CPU seconds, and for a simulated case the PSNR. A recording
-(``--mcap``) is deblurred with its own calibration (``sync_mode="recording"``).
+CG tile meets an MM tile, and where two CG tiles meet), the CPU seconds, and for a simulated
+case the PSNR. A recording (``--mcap``) is deblurred with its own calibration
+(``sync_mode="recording"``). ``--synthetic N``: N uniform-blur cases (:func:`synthetic_case`,
+320×320, a 25 px motion kernel, 4×4 tiles with 16 px overlaps, the pipeline's radius rule of
+12 px), PSNR of the linear image against the truth; there every tile has the same kernel, so
+the disagreement is the solver's alone.
 
 Stage times are the pipeline's own (:class:`phonedeblur.job.Job` stage timers:
 ``kernels``, ``rectify``, ``deconv_main`` (single-frame deconvolution of the main frame),
@@ -355,9 +360,55 @@ def _main_solve_inputs(session, idx, config: PipelineConfig, calibration=None):
     return calls[0]
 
 
+SYNTHETIC_SCENES = ("coffee", "camera", "astronaut", "chelsea", "rocket")
+
+
+def synthetic_case(seed: int, size: int = 320, kernel_px: int = 25, sigma: float = 0.01):
+    """A uniform blur without tiles in the model: ``(truth, observation, kernel)``, grey, linear.
+
+    Scene ``SYNTHETIC_SCENES[seed % 5]`` (``phonedeblur.simulate.make_canvas``) blurred by a
+    random smooth motion path spanning ``kernel_px`` (seeded), ``'valid'`` convolution of a
+    larger canvas (the frame's border has real content beyond it, as in a camera), Gaussian
+    noise ``sigma``, quantised to 8 bits through γ 2.2. The same construction as
+    ``tests/test_deconv.py``'s ``physical_case``."""
+    from scipy.signal import fftconvolve
+
+    from phonedeblur.simulate import make_canvas
+    rng = np.random.default_rng(seed)
+    n = 300
+    vel = np.cumsum(rng.normal(size=(n, 2)), 0) * 0.05 + rng.normal(size=2)
+    path = np.cumsum(vel, 0)
+    path -= 0.5 * (path.max(0) + path.min(0))
+    path *= (kernel_px - 1) / max((path.max(0) - path.min(0)).max(), 1e-9)
+    r = int(np.ceil(np.abs(path).max())) + 1
+    k = np.zeros((2 * r + 1, 2 * r + 1))
+    for dx, dy in path:
+        ix, iy = int(np.floor(dx)), int(np.floor(dy))
+        fx, fy = dx - ix, dy - iy
+        k[r + iy:r + iy + 2, r + ix:r + ix + 2] += np.outer([1 - fy, fy], [1 - fx, fx])
+    k = (k / k.sum()).astype(np.float32)
+    resp = GammaResponse(2.2)
+    R = 24
+    canvas = make_canvas(SYNTHETIC_SCENES[seed % len(SYNTHETIC_SCENES)], size + 2 * R, size + 2 * R, resp).mean(axis=2)
+    src = canvas[R - r:R + size + r, R - r:R + size + r]
+    noisy = fftconvolve(src, k, mode="valid") + rng.normal(scale=sigma, size=(size, size))
+    obs = resp.to_linear(resp.to_display_u8(noisy.astype(np.float32)))
+    return canvas[R:R + size, R:R + size].astype(np.float32), obs, k
+
+
 def seams(args):
-    from phonedeblur.deconv import deconvolve_tiles
-    from phonedeblur.tiles import overlap_disagreement
+    from phonedeblur.deconv import DeconvConfig, deconvolve_tiles
+    from phonedeblur.tiles import TileGrid, overlap_disagreement
+    if args.synthetic:
+        for seed in range(args.synthetic):
+            truth, obs, k = synthetic_case(seed)
+            n = obs.shape[0]
+            grid = TileGrid.uniform(n, n, 4, 4, overlap_px=16)
+            print(f"synthetic seed {seed} ({SYNTHETIC_SCENES[seed % 5]}): {n}x{n}, uniform {k.shape[0]}x{k.shape[1]} "
+                  f"kernel in 4x4 tiles")
+            _seam_table(args, obs, grid, [[k] * 4 for _ in range(4)], DeconvConfig(border_min_radius_px=12),
+                        dict(noise_std=0.01), truth, linear_ref=True)
+        return
     ref = None
     if args.mcap:
         from phonedeblur.recording import read_session
@@ -370,17 +421,25 @@ def seams(args):
         (B, grid, kernels, cfg), kw = _main_solve_inputs(s, idx, PipelineConfig(), s.truth.calibration)
         ref = s.truth.latent[s.frames[idx].sequence]
         label = f"{name}{' (quick)' if args.quick else ''}, blur {blur:.1f} px"
+    _seam_table(args, B, grid, kernels, cfg, kw, ref)
+
+
+def _seam_table(args, B, grid, kernels, cfg, kw, ref, linear_ref=False):
+    from phonedeblur.deconv import deconvolve_tiles
+    from phonedeblur.tiles import overlap_disagreement
     mask = kw.get("data_mask")
     observed = None if mask is None else (np.asarray(mask) >= 1).astype(np.float64)
     resp = GammaResponse(2.2)
     disp = lambda x: resp.to_display(np.clip(x, 0, None)) * 255
-    print(f"{label}: {B.shape[1]}x{B.shape[0]}, tiles {grid.shape}, kernel half-extents "
-          f"{min(max(k.shape) // 2 for r in kernels for k in r)}-{max(max(k.shape) // 2 for r in kernels for k in r)} px, "
-          f"unobserved {0 if observed is None else 100 * (1 - observed.mean()):.2f} % of pixels")
+    if not linear_ref:
+        print(f"{label}: {B.shape[1]}x{B.shape[0]}, tiles {grid.shape}, kernel half-extents "
+              f"{min(max(k.shape) // 2 for r in kernels for k in r)}-{max(max(k.shape) // 2 for r in kernels for k in r)} px, "
+              f"unobserved {0 if observed is None else 100 * (1 - observed.mean()):.2f} % of pixels")
     reach = 0.5 if args.border_reach is None else args.border_reach
-    variants = (("mm everywhere", replace(cfg, border_i_step="mm")),
-                ("cg border, whole tiles", replace(cfg, border_i_step="cg", border_reach=None)),
-                (f"cg border, reach {reach:g}", replace(cfg, border_i_step="cg", border_reach=reach)))
+    variants = [("mm everywhere", replace(cfg, border_i_step="mm"))]
+    for n in args.cg_steps:
+        variants.append((f"cg border x{n}, whole tiles", replace(cfg, border_i_step="cg", border_reach=None, cg_iters=n)))
+    variants.append((f"cg border x{cfg.cg_iters}, reach {reach:g}", replace(cfg, border_i_step="cg", border_reach=reach)))
     print(f"{'variant':26s} {'seam all':>8s} {'observed':>8s} {'unobs.':>8s} {'cg|mm':>6s} {'cg|cg':>6s} {'max':>6s} "
           f"{'CPU s':>6s}" + ("  PSNR" if ref is not None else ""))
     rows, kinds = [], None
@@ -392,8 +451,14 @@ def seams(args):
         pairs = [np.r_[a.ravel(), b.ravel()] for a, b in
                  (overlap_disagreement(st["tiles"], grid, weight=w, transform=disp)
                   for w in (None, observed, None if observed is None else 1 - observed))]
-        rows.append((name, pairs, cpu, None if ref is None else psnr(resp.to_display_u8(out), ref)))
-        if c.border_reach is None and c.border_i_step == "cg":
+        if ref is None:
+            score = None
+        elif linear_ref:              # the synthetic case: PSNR of the linear image, [0, 1]
+            score = float(10 * np.log10(1 / np.mean((np.clip(out, 0, 1) - np.clip(ref, 0, 1)) ** 2)))
+        else:
+            score = psnr(resp.to_display_u8(out), ref)
+        rows.append((name, pairs, cpu, score))
+        if kinds is None and c.border_reach is None and c.border_i_step == "cg":
             # pair classes by the border rule: a CG tile against an MM one, or two CG tiles
             tk = st["settings"] == "cg"
             ny, nx = grid.shape
@@ -453,6 +518,8 @@ def main():
                    help="PipelineConfig.deconv.border_reach (a negative value: None, the CG over whole border tiles)")
     p.add_argument("--mcap", default="", help="seams: a recording (its own calibration)")
     p.add_argument("--frame", type=int, default=15, help="seams: the recording's main frame")
+    p.add_argument("--synthetic", type=int, default=0, help="seams: this many synthetic uniform-blur cases instead")
+    p.add_argument("--cg-steps", type=int, nargs="+", default=[1], help="seams: CG steps per β of the CG variants")
     p.add_argument("--cg-iters", type=int, default=None, help="as --border-min-radius: PipelineConfig.deconv.cg_iters")
     p.add_argument("--helper-border-i-step", default="", choices=["", "mm", "cg"],
                    help="targets/compare/sessions: the defaults with PipelineConfig.helper_deconv.border_i_step set to this")
