@@ -72,8 +72,10 @@ MULTI_MODES = ("penalty", "joint", "select")
 HELPER_DECONV = DeconvConfig(beta_rate=16.0)
 #: The main frame's deconvolution: the tile solver's defaults, except that tiles at the
 #: image border with a kernel half-extent of 12 px or more take the conjugate-gradient
-#: I-step (``DeconvConfig.border_i_step``; docs/speed.md, *CG I-step*).
-MAIN_DECONV = DeconvConfig(border_i_step="cg", border_min_radius_px=12)
+#: I-step (``DeconvConfig.border_i_step``; docs/speed.md, *CG I-step*), 3 steps per β
+#: (one step made seams where such a tile meets an MM tile and lost up to 1.5 dB on
+#: uniform blur; docs/speed.md, *CG border seams*).
+MAIN_DECONV = DeconvConfig(border_i_step="cg", border_min_radius_px=12, cg_iters=3)
 
 #: Smallest noise std (linear units) the pipeline works with. The wavelet MAD of a flat,
 #: noise-free decoded frame is exactly 0 (a clock face through H.264 at 0.1 bit/px, or a
@@ -150,9 +152,9 @@ class PipelineConfig:
     deconv : DeconvConfig
         Deconvolution of the main frame (single and multi-frame). Default
         :data:`MAIN_DECONV`: the stage's defaults, with the CG I-step at the image border
-        for kernels of half-extent ≥ 12 px (1920×1080, 40 px blur: single frame +0.23 dB;
-        1280×720 single frames, 40 / 80 px: +0.34 / +0.16 dB at ×1.08 / ×1.19 the CPU time;
-        smaller kernels unchanged; docs/speed.md).
+        for kernels of half-extent ≥ 12 px, 3 CG steps per β (1920×1080, 40 px blur: single
+        frame +0.31 dB against MM, one step +0.23; smaller kernels unchanged; docs/speed.md,
+        *CG I-step* and *CG border seams*).
     helper_deconv : DeconvConfig or None
         Deconvolution of the helper frames (``None``: the same as ``deconv``). Default
         :data:`HELPER_DECONV`: β grows ×16 per step (3 steps instead of 7): over 8
