@@ -7,6 +7,7 @@
     python benchmarks/bench_speed.py sessions [--sessions 6] [--gain 1.6]
     python benchmarks/bench_speed.py seams   [--mcap REC.mcap --frame 15 | --only 1080p [--quick]] [--border-reach 0.5]
                                              [--cg-steps 1 2 3] [--synthetic 5]
+    python benchmarks/bench_speed.py select-tiles [--sessions 8]
     python benchmarks/bench_speed.py compare [--sessions 4] [--only 1080p [--quick]] [--margin-in-overlap] [--gain 1.6]
                                              [--helpers-saturated] [--border-i-step cg]
                                              [--helper-border-i-step cg] [--against defaults|mm]
@@ -424,6 +425,27 @@ def seams(args):
     _seam_table(args, B, grid, kernels, cfg, kw, ref)
 
 
+def tile_overhead(grid, kernels, cfg) -> tuple[float, float, float]:
+    """Pixels the tile solver processes per frame pixel: the tiles' extents (core + blending
+    overlap), their solve regions (+ the kernel radius + ``pad_px`` data margin, clipped to
+    the frame) and their periodic FFT domains (+ the unobserved band, rounded up to a fast
+    length), each summed over the tiles and divided by the frame's pixels."""
+    from phonedeblur.tiles import tile_region
+    ext = reg = dom = 0
+    ny, nx = grid.shape
+    for i in range(ny):
+        for j in range(nx):
+            ry, rx = kernels[i][j].shape[0] // 2 + cfg.pad_px, kernels[i][j].shape[1] // 2 + cfg.pad_px
+            (ys, xs), _ = tile_region(grid, i, j, (ry, rx))
+            e = grid.extent(i, j)
+            h, w = ys.stop - ys.start, xs.stop - xs.start
+            ext += (e[0].stop - e[0].start) * (e[1].stop - e[1].start)
+            reg += h * w
+            dom += sfft.next_fast_len(h + 2 * ry, real=True) * sfft.next_fast_len(w + 2 * rx, real=True)
+    n = grid.height * grid.width
+    return ext / n, reg / n, dom / n
+
+
 def _seam_table(args, B, grid, kernels, cfg, kw, ref, linear_ref=False):
     from phonedeblur.deconv import deconvolve_tiles
     from phonedeblur.tiles import overlap_disagreement
@@ -435,6 +457,8 @@ def _seam_table(args, B, grid, kernels, cfg, kw, ref, linear_ref=False):
         print(f"{label}: {B.shape[1]}x{B.shape[0]}, tiles {grid.shape}, kernel half-extents "
               f"{min(max(k.shape) // 2 for r in kernels for k in r)}-{max(max(k.shape) // 2 for r in kernels for k in r)} px, "
               f"unobserved {0 if observed is None else 100 * (1 - observed.mean()):.2f} % of pixels")
+        e, r, d = tile_overhead(grid, kernels, cfg)
+        print(f"pixels solved per frame pixel: tile extents {e:.2f}, solve regions {r:.2f}, FFT domains {d:.2f}")
     reach = 0.5 if args.border_reach is None else args.border_reach
     variants = [("mm everywhere", replace(cfg, border_i_step="mm"))]
     for n in args.cg_steps:
@@ -473,6 +497,31 @@ def _seam_table(args, B, grid, kernels, cfg, kw, ref, linear_ref=False):
         print(line + ("" if p_ is None else f"  {p_:.3f}"), flush=True)
 
 
+def select_tiles(args):
+    """How many of the penalty's tiles ``"select"`` solves (those its fallback weight
+    reaches), per standard 720×480 session (truth calibration and gyro, 4 helpers)."""
+    import phonedeblur.pipeline as pl
+    from bench_pipeline import sessions
+    counts = []
+    solve = pl.deconvolve_tiles
+
+    def spy(*a, **kw):
+        if "only" in kw:
+            counts.append((int(np.sum(kw["only"])), int(np.size(kw["only"]))))
+        return solve(*a, **kw)
+
+    pl.deconvolve_tiles = spy
+    try:
+        for name, s, idx in sessions(args.sessions, 720, 480):
+            s = replace(s, gyro=s.truth.gyro)
+            r, wall, cpu = run_once(s, idx, PipelineConfig().helpers)
+            n, total = counts[-1] if counts else (0, 0)
+            print(f"{name:28s} penalty tiles solved {n} of {total}; joint fraction {r.joint_fraction:.3f}; "
+                  f"multiframe {r.timings_s.get('multiframe', 0.0):.2f} s, CPU {cpu:.2f} s", flush=True)
+    finally:
+        pl.deconvolve_tiles = solve
+
+
 def profile(args):
     label, make, helpers, _ = CASES[args.only or "720"]
     s, idx, blur = make(args.quick)
@@ -490,7 +539,7 @@ def profile(args):
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("mode", choices=["targets", "blur", "pixels", "profile", "compare", "sessions", "seams"])
+    p.add_argument("mode", choices=["targets", "blur", "pixels", "profile", "compare", "sessions", "seams", "select-tiles"])
     p.add_argument("--quick", action="store_true", help="smaller cases (a smoke run, not the targets)")
     p.add_argument("--only", default="", choices=["", *CASES], help="targets/profile: one case")
     p.add_argument("--repeat", type=int, default=1)
@@ -532,7 +581,8 @@ def main():
     if args.quick and args.mode == "pixels":
         args.mp = [m for m in args.mp if m <= 1] or [0.3]
     {"targets": targets, "blur": blur_table, "pixels": pixel_table, "profile": profile,
-     "compare": compare, "sessions": sessions_mode, "seams": seams}[args.mode](args)
+     "compare": compare, "sessions": sessions_mode, "seams": seams,
+     "select-tiles": select_tiles}[args.mode](args)
 
 
 if __name__ == "__main__":
