@@ -44,7 +44,7 @@ from .deconv import DeconvConfig, default_lambda, deconvolve_tiles, estimate_noi
 from .deconv.tiled import HelperObservation
 from .deconv.noise import LAMBDA_COEF, estimate_noise_level
 from .guard import GuardConfig, HelperCheckConfig, SelectConfig, consistency_factor, guard as consistency_guard, \
-    helper_consistency, helper_weights, residual_energy, select_joint, tile_means
+    helper_consistency, helper_weights, residual_energy, select_fallback, select_joint, tile_means
 from .errors import Cancelled, GyroCoverageError, SyncError, ValidationError  # noqa: F401 (Cancelled, SyncError: re-exported)
 from .job import Job, as_job
 from .lambda_select import LambdaChoice, LambdaSelectConfig, cross_validated_lambda
@@ -57,7 +57,7 @@ from .refine import RefineConfig, RefineResult, refine_calibration
 from .ringing import RingingGuardConfig, ringing_guard
 from .response import GammaResponse
 from .saturation import SaturationConfig, combine_weights, kernel_radius, saturated_config, saturation_weight
-from .tiles import TileGrid
+from .tiles import TileGrid, tiles_reaching
 
 from .sync.config import SyncConfig  # light: dataclasses only (no filterpy/OpenCV import)
 
@@ -72,8 +72,10 @@ MULTI_MODES = ("penalty", "joint", "select")
 HELPER_DECONV = DeconvConfig(beta_rate=16.0)
 #: The main frame's deconvolution: the tile solver's defaults, except that tiles at the
 #: image border with a kernel half-extent of 12 px or more take the conjugate-gradient
-#: I-step (``DeconvConfig.border_i_step``; docs/speed.md, *CG I-step*).
-MAIN_DECONV = DeconvConfig(border_i_step="cg", border_min_radius_px=12)
+#: I-step (``DeconvConfig.border_i_step``; docs/speed.md, *CG I-step*), 3 steps per β
+#: (one step made seams where such a tile meets an MM tile and lost up to 1.5 dB on
+#: uniform blur; docs/speed.md, *CG border seams*).
+MAIN_DECONV = DeconvConfig(border_i_step="cg", border_min_radius_px=12, cg_iters=3)
 
 #: Smallest noise std (linear units) the pipeline works with. The wavelet MAD of a flat,
 #: noise-free decoded frame is exactly 0 (a clock face through H.264 at 0.1 bit/px, or a
@@ -150,9 +152,9 @@ class PipelineConfig:
     deconv : DeconvConfig
         Deconvolution of the main frame (single and multi-frame). Default
         :data:`MAIN_DECONV`: the stage's defaults, with the CG I-step at the image border
-        for kernels of half-extent ≥ 12 px (1920×1080, 40 px blur: single frame +0.23 dB;
-        1280×720 single frames, 40 / 80 px: +0.34 / +0.16 dB at ×1.08 / ×1.19 the CPU time;
-        smaller kernels unchanged; docs/speed.md).
+        for kernels of half-extent ≥ 12 px, 3 CG steps per β (1920×1080, 40 px blur: single
+        frame +0.31 dB against MM, one step +0.23; smaller kernels unchanged; docs/speed.md,
+        *CG I-step* and *CG border seams*).
     helper_deconv : DeconvConfig or None
         Deconvolution of the helper frames (``None``: the same as ``deconv``). Default
         :data:`HELPER_DECONV`: β grows ×16 per step (3 steps instead of 7): over 8
@@ -812,18 +814,27 @@ def _deblur_frame(session, index, config, prepared: Prepared, job: Job) -> Deblu
                 main_share = float(np.mean(mu_main / (mu_main + sum(weights))))
                 helpers, weights = helpers + [single], weights + [mu_main]
                 masks = masks + [np.ones(single.shape[:2], np.float32)]
+        fallback, only = None, {}
+        if joint_image is not None and config.select.penalty_tolerance is None:
+            # "select" keeps the joint solve exactly where its fallback weight is 0: the
+            # penalty's solve is needed only on the tiles that reach a pixel with weight > 0
+            # (with penalty_tolerance the weight depends on the penalty's result: every tile)
+            with job.stage("select"):
+                fallback = select_fallback(joint_image, single, first.observed_image, tk.grid, tk.kernels, noise,
+                                           config.select, data_mask=first.observed)
+            only = dict(only=tiles_reaching(fallback[0] > 0, tk.grid), fill=joint_image)
         with job.stage("multiframe"):
             dc, holes = _hole_args(config, main_dc, first.clipped)
             final = deconvolve_tiles(first.observed_image, tk.grid, tk.kernels, dc,
                                      helpers=helpers, helper_weights=weights, helper_masks=masks, noise_std=noise,
-                                     main_estimate=single, data_mask=first.observed, job=job, **holes)
+                                     main_estimate=single, data_mask=first.observed, job=job, **holes, **only)
     select_fraction = float("nan")
     if joint_image is not None and helpers:
         # "select": the joint solve where it explains the main observation about as well as
         # the single-frame result does, the penalty's result where it does not
         with job.stage("select"):
             g = select_joint(joint_image, final, single, first.observed_image, tk.grid, tk.kernels, noise,
-                             config.select, data_mask=first.observed)
+                             config.select, data_mask=first.observed, fallback=fallback)
         final, select_fraction = g.image, 1.0 - g.fallback_fraction
     if (helpers or observations) and config.guard is not None:
         with job.stage("guard"):
