@@ -310,6 +310,12 @@ def test_verdict_refuses_implausible_bias_and_a_worse_median(session, result):
     v, why = _assess(cfg, result.coarse, slow, 50, 0.9, 0.3, 2.0, 0.2, 1.5, 0.15, nominal, 33_333_333)
     assert v == "failed" and "frame period" in why
     assert _assess(cfg, result.coarse, cal, 50, 0.9, 0.3, 2.0, 0.2, 1.5, 0.15, nominal, 33_333_333)[0] == "good"
+    # few features through the gate: the reason says how few were tracked when that is the likely cause
+    # (VideoIMUCapture's fast segments: 17-22 per pair on a blank desk, Laplacian variance ~2)
+    v, why = _assess(cfg, result.coarse, cal, 50, 0.06, 2.0, 9.8, 9.6, 9.8, 9.6, nominal, 33_333_333, 17.0, 120)
+    assert v == "failed" and "gating" in why and "only 17 tracked features per pair" in why, why
+    v, why = _assess(cfg, result.coarse, cal, 50, 0.06, 2.0, 9.8, 9.6, 9.8, 9.6, nominal, 33_333_333, 100.0, 120)
+    assert v == "failed" and "gating" in why and "texture" not in why, why
 
 
 def test_video_offset_is_the_one_the_gyro_explains():

@@ -263,7 +263,8 @@ def _rms_median(err: np.ndarray) -> tuple[float, float]:
 def _assess(config: SyncConfig, coarse: CoarseResult, cal: Calibration, n_pairs: int, accept: float,
             rms_rate: float, before: float, after: float, med_before: float = float("nan"),
             med_after: float = float("nan"), nominal: Calibration | None = None,
-            frame_period_ns: float = float("nan")) -> tuple[str, str]:
+            frame_period_ns: float = float("nan"), features_per_pair: float = float("nan"),
+            max_features: int = 0) -> tuple[str, str]:
     if n_pairs < config.min_pairs:
         return "failed", f"only {n_pairs} frame pairs with tracks (need {config.min_pairs})"
     if not np.isfinite(coarse.score) or coarse.score < config.min_coarse_score:
@@ -271,7 +272,11 @@ def _assess(config: SyncConfig, coarse: CoarseResult, cal: Calibration, n_pairs:
                           f"and axis mapping (best explained fraction {coarse.score:.2f} < "
                           f"{config.min_coarse_score})")
     if accept < config.min_accept_fraction:
-        return "failed", f"only {accept:.0%} of the tracked features agree with the estimate (gating)"
+        few = ""
+        if np.isfinite(features_per_pair) and max_features and features_per_pair < 0.5 * max_features:
+            few = (f"; only {features_per_pair:.0f} tracked features per pair (median; up to {max_features} are "
+                   f"detected per frame): frames with little texture or strong blur track poorly")
+        return "failed", f"only {accept:.0%} of the tracked features agree with the estimate (gating){few}"
     k = config.max_worse
     if np.isfinite(before) and np.isfinite(after) and after > before * k:
         return "failed", (f"the estimate transfers features worse than nominal: RMS {before:.2f} → {after:.2f} px "
@@ -328,8 +333,9 @@ def _finish(config, coarse, ekf, pairs, track, session_cal, session_C, cx, cy, n
     rate = _motion_rms(track, pairs, cal.td_ns, cal.bias_rad_s)
     steps = [(p.t1_ns - p.t0_ns) / (p.index1 - p.index0) for p in pairs if p.index1 > p.index0]
     period = float(np.median(steps)) if steps else float("nan")
+    n_feat = float(np.median([len(p) for p in pairs])) if pairs else float("nan")
     verdict, reason = _assess(config, coarse, cal, len(pairs), accept, rate, before, after, med_b, med_a,
-                              session_cal, period)
+                              session_cal, period, n_feat, int(config.tracking.max_features))
     log.info("sync %s: %s", verdict, reason)
     return SyncResult(calibration=cal, R_cam_imu=ekf.C.copy(), verdict=verdict, reason=reason,
                       residual_before_px=before, residual_after_px=after, covariance=P, coarse=coarse,
