@@ -396,22 +396,22 @@ class _Problem:
         return np.stack(offs, axis=1), np.stack(wts, axis=1)
 
     def kernels_hat(self, theta) -> np.ndarray:
-        """K̂ (n_pts, n_frames, P, P/2+1): each frame's kernel at each patch, relative to its patch shift."""
+        """K̂ (n_pts, n_frames, Q, Q/2+1): each frame's kernel at each patch, relative to its patch shift."""
         off, w = self._trajectories(theta, self.pts)
-        P = self.Q
+        Q = self.Q
         s = off - self.shift[:, :, None, :]
         ix, iy = np.floor(s[..., 0]), np.floor(s[..., 1])
         fx, fy = s[..., 0] - ix, s[..., 1] - iy
         nP, nF = s.shape[:2]
-        blk = (np.arange(nP * nF).reshape(nP, nF, 1) * P * P).astype(np.int64)
+        blk = (np.arange(nP * nF).reshape(nP, nF, 1) * Q * Q).astype(np.int64)
         ix, iy = ix.astype(np.int64), iy.astype(np.int64)
         idx, val = [], []
         for dy, wy in ((0, 1 - fy), (1, fy)):
             for dx, wx in ((0, 1 - fx), (1, fx)):
-                idx.append(blk + ((iy + dy) % P) * P + (ix + dx) % P)
+                idx.append(blk + ((iy + dy) % Q) * Q + (ix + dx) % Q)
                 val.append(w * wy * wx)
         k = np.bincount(np.concatenate(idx, axis=None), weights=np.concatenate(val, axis=None),
-                        minlength=nP * nF * P * P).reshape(nP, nF, P, P)
+                        minlength=nP * nF * Q * Q).reshape(nP, nF, Q, Q)
         tot = k.sum(axis=(2, 3), keepdims=True)
         k = k / np.maximum(tot, 1e-300)
         return sfft.rfft2(k)
@@ -538,8 +538,8 @@ def refine_calibration(session: Session, index: int, others, track: OrientationT
     res.residual_refined, res.n_evals = r1, n_evals
     gain = 1 - r1 / r0
     # consistency over patches: each patch's relative change, its mean against its standard error
-    d = (prob.residual(th, per_patch=True) - prob.residual(np.zeros(3), per_patch=True)) / \
-        np.maximum(prob.residual(np.zeros(3), per_patch=True), 1e-300)
+    r0_patch = prob.residual(np.zeros(3), per_patch=True)
+    d = (prob.residual(th, per_patch=True) - r0_patch) / np.maximum(r0_patch, 1e-300)
     t_stat = float(-d.mean() / max(d.std(ddof=1) / np.sqrt(len(d)), 1e-12)) if len(d) > 1 else 0.0
     res.t_statistic = t_stat
     edge = [n for n, z in zip(PARAMETERS, zb) if abs(z) >= lim - 0.02]
