@@ -172,6 +172,19 @@ def _gyro_summary(label, err):
             f"{np.mean(e <= 0.3):.0%} <= 0.3 px")
 
 
+def _align_case(k: int, w: int, h: int, perturb_td_ms: float):
+    """Strong-blur session ``k`` for the alignment benches: ``(session, info, calibration (the
+    truth, td moved by ``perturb_td_ms``), R_cam_imu, K, true track, measured-gyro track)``."""
+    s, info = strong_session(k, w, h)
+    cal = s.truth.calibration
+    if perturb_td_ms:
+        cal = replace(cal, td_ns=cal.td_ns + int(perturb_td_ms * 1e6))
+    R = s.device.R_cam_imu
+    K = s.camera_for(cal).K
+    truth = orientation_track(s.truth.gyro, s.truth.calibration, R)
+    return s, info, cal, R, K, truth, orientation_track(s.gyro, cal, R)
+
+
 def align_gyro(args):
     """``align --gyro-only``: the gyro homographies alone (no deblurring): linear (the
     trapezoid, the prepared track) against the pipeline's ``align_rates="cubic"`` track."""
@@ -181,14 +194,7 @@ def align_gyro(args):
     rows = []
     print(f"{'session':26s} {'helper':>6s} {'blur':>5s} {'linear':>7s} {'cubic':>7s} {'sigma':>7s}")
     for k in range(args.first, args.first + args.sessions):
-        s, info = strong_session(k, w, h)
-        cal = s.truth.calibration
-        if args.perturb_td_ms:
-            cal = replace(cal, td_ns=cal.td_ns + int(args.perturb_td_ms * 1e6))
-        R = s.device.R_cam_imu
-        K = s.camera_for(cal).K
-        truth = orientation_track(s.truth.gyro, s.truth.calibration, R)
-        track = orientation_track(s.gyro, cal, R)
+        s, info, cal, R, K, truth, track = _align_case(k, w, h, args.perturb_td_ms)
         cubic = _align_track(s, list(range(len(s.frames))), track, cal, R, PipelineConfig(align_rates="cubic"))
         idx = len(s.frames) // 2
         main = s.frames[idx]
@@ -229,14 +235,7 @@ def align(args):
     print(f"{'session':26s} {'helper':>6s} {'blur':>5s} {'gyroL':>6s} {'gyro':>6s} {'feat':>6s} {'photo':>6s} "
           f"{'sigma':>6s} {'t_s':>5s} {'cross':>6s} {'sigma':>6s} {'t_s':>5s}  notes")
     for k in range(args.first, args.first + args.sessions):
-        s, info = strong_session(k, w, h)
-        cal = s.truth.calibration
-        if args.perturb_td_ms:
-            cal = replace(cal, td_ns=cal.td_ns + int(args.perturb_td_ms * 1e6))
-        R = s.device.R_cam_imu
-        K = s.camera_for(cal).K
-        truth = orientation_track(s.truth.gyro, s.truth.calibration, R)
-        track = orientation_track(s.gyro, cal, R)
+        s, info, cal, R, K, truth, track = _align_case(k, w, h, args.perturb_td_ms)
         fine = _align_track(s, list(range(len(s.frames))), track, cal, R, cfg)    # the pipeline's (cubic)
         idx = len(s.frames) // 2
         main = s.frames[idx]
